@@ -1,0 +1,1 @@
+"""carf's command line (installed as the package ``carf_cli``): thin wrappers that parse, call, print."""
