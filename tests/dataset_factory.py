@@ -79,5 +79,8 @@ def make_dataset(path, n_success: int = 6, n_failed: int = 3, num_steps: int = 1
     ds.write(S.STEPS, pa.concat_tables(step_tables))
     if camera:
         ds.write(S.frames_table(camera), pa.concat_tables(frame_tables))
-    ds.record_stage("ingest", {"factory": True, "seed": seed}, ds.table_fingerprint(S.EPISODES, S.STEPS))
+    # The mapping's gripper convention, as `carf ingest` records it: action dim 3 is the gripper command.
+    gripper_cfg = {"open": 0.0, "closed": 1.0, "action_index": 3, "action_open": 0.0, "action_closed": 1.0}
+    ds.record_stage("ingest", {"factory": True, "seed": seed, "gripper": gripper_cfg},
+                    ds.table_fingerprint(S.EPISODES, S.STEPS))
     return ds
