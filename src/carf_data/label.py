@@ -1,0 +1,314 @@
+"""The `label` stage: subtasks for every episode, progress labels and synthetic failures for the
+successful ones (section III-A of the paper).
+
+Reads ``episodes`` and ``steps``; writes ``subtasks`` (every episode, failed ones too: the viewer
+draws their boundaries), ``labels`` (steps of successful episodes), ``synthetic`` (perturbed variants
+of successful episodes), and rewrites ``episodes`` with ``num_subtasks`` filled. All four tables
+are published by one manifest update, so a crash leaves the previous labelling readable.
+
+Idempotent: the stage's fingerprint covers its config, the gripper convention and the parts of
+``episodes`` and ``steps``; a second run with the same config finds it current and writes nothing.
+Recording a new labelling marks the stages downstream (score, audit, view) stale.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from carf_data import progress as P
+from carf_data import schema as S
+from carf_data import subtasks as ST
+from carf_data import synthetic as SY
+from carf_data.errors import CarfError
+from carf_data.store import Dataset, fingerprint
+
+STAGE = "label"
+PHASES = ("read", "segment", "label", "synthetic", "write")
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Every knob of `carf label`, with its default (the CLI reads its defaults from here)."""
+
+    beta: float = P.BETA  # eq. (3) curvature; paper: 1
+    t0: int = P.T0  # ramp length in steps; paper: 30
+    close_threshold: float = ST.CLOSE_THRESHOLD  # hysteresis: closed once g >= this
+    open_threshold: float = ST.OPEN_THRESHOLD  # ... open once g <= this
+    min_dwell: int = ST.MIN_DWELL  # a gripper state held fewer steps is chatter
+    rescale: bool = True  # stretch each episode's gripper range to 0..1 before thresholding
+    min_swing: float = ST.MIN_SWING  # an episode whose gripper moves less than this has K = 1
+    variants: int = SY.VARIANTS  # synthetic failures per successful episode
+    perturbations: int = SY.PERTURBATIONS  # flipped windows per variant
+    width: int = SY.WIDTH  # steps per flipped window
+    seed: int = 0
+
+    def validate(self) -> None:
+        def bad(flag: str, why: str) -> CarfError:
+            return CarfError(f"--{flag} {why}", hint=f"see `carf label --help` for the default")
+
+        if not self.beta > 0:
+            raise bad("beta", f"must be > 0 (got {self.beta})")
+        if self.t0 < 1:
+            raise bad("t0", f"must be >= 1 (got {self.t0})")
+        if not 0.0 <= self.open_threshold < self.close_threshold <= 1.0:
+            raise bad("open-threshold", f"must satisfy 0 <= open ({self.open_threshold}) < close "
+                                        f"({self.close_threshold}) <= 1")
+        if self.min_dwell < 1:
+            raise bad("min-dwell", f"must be >= 1 (got {self.min_dwell})")
+        if not 0.0 < self.min_swing <= 1.0:
+            raise bad("min-swing", f"must be in (0, 1] (got {self.min_swing})")
+        if self.variants < 0:
+            raise bad("variants", f"must be >= 0 (got {self.variants})")
+        if self.perturbations < 1:
+            raise bad("perturbations", f"must be >= 1 (got {self.perturbations})")
+        if self.width < 1:
+            raise bad("width", f"must be >= 1 (got {self.width})")
+
+
+@dataclass
+class LabelSummary:
+    episodes: int = 0
+    labelled: int = 0  # successful episodes, whose steps got progress labels
+    failed: int = 0
+    unknown: int = 0  # success is null: subtasks only
+    steps: int = 0
+    label_rows: int = 0
+    k_histogram: dict[int, int] = field(default_factory=dict)
+    no_change: list[str] = field(default_factory=list)  # episodes with no gripper change (K = 1)
+    variants: int = 0
+    synthetic_rows: int = 0
+    perturbed_steps: int = 0
+    skipped: bool = False  # already current: nothing written
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["k_histogram"] = {str(k): v for k, v in self.k_histogram.items()}
+        d.pop("skipped")
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], skipped: bool) -> LabelSummary:
+        d = dict(d)
+        d["k_histogram"] = {int(k): v for k, v in d.get("k_histogram", {}).items()}
+        return cls(**d, skipped=skipped)
+
+
+class NoGripperChangeWarning(UserWarning):
+    """Episodes whose gripper never changes state get one subtask (K = 1)."""
+
+
+def _gripper_convention(ds: Dataset) -> dict[str, Any]:
+    ingest = ds.stage("ingest")
+    if ingest is None:
+        raise CarfError("has no ingest record in carf.json", path=str(ds.path), hint="run `carf ingest SRC --out DS` first")
+    return dict(ingest.get("config", {}).get("gripper") or {})
+
+
+def _fingerprint(ds: Dataset, config: LabelConfig, gripper: dict[str, Any]) -> str:
+    return fingerprint({"config": asdict(config), "gripper": gripper,
+                        "inputs": {t: ds.parts(t) for t in (S.EPISODES, S.STEPS)}})
+
+
+def _read_steps(ds: Dataset, episodes: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray]:
+    """Steps sorted by (episode, step) in the order of ``episodes`` (sorted by id), and the offsets."""
+    steps = ds.scan(S.STEPS).select(S.EPISODE_ID, S.STEP, S.GRIPPER, S.ACTION).sort(S.EPISODE_ID, S.STEP).collect()
+    counts = steps.group_by(S.EPISODE_ID, maintain_order=True).len()
+    ids = episodes[S.EPISODE_ID]
+    if counts.height != ids.len() or not (counts[S.EPISODE_ID] == ids).all():
+        have = set(counts[S.EPISODE_ID].to_list())
+        want = set(ids.to_list())
+        missing, extra = sorted(want - have), sorted(have - want)
+        eid = (missing or extra)[0]
+        what = "has no steps" if missing else "has steps but no row in `episodes`"
+        raise CarfError(f"{what} ({len(missing)} without steps, {len(extra)} without an episode row)",
+                        path=str(ds.path), episode=eid, hint="re-run `carf ingest`")
+    lens = counts["len"].to_numpy().astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lens)])
+    expected = np.arange(len(steps)) - np.repeat(offsets[:-1], lens)
+    bad = np.flatnonzero(steps[S.STEP].to_numpy() != expected)
+    if len(bad):
+        e = int(np.searchsorted(offsets, bad[0], side="right") - 1)
+        raise CarfError("steps are not numbered 0..n-1 without gaps or repeats", path=str(ds.path),
+                        episode=ids[e], hint="re-run `carf ingest`")
+    declared = episodes[S.NUM_STEPS].to_numpy()
+    off = np.flatnonzero(declared != lens)
+    if len(off):
+        e = int(off[0])
+        raise CarfError(f"episodes.num_steps is {declared[e]} but `steps` has {lens[e]} rows", path=str(ds.path),
+                        episode=ids[e], hint="re-run `carf ingest`")
+    return steps, offsets
+
+
+def _gripper_array(ds: Dataset, steps: pl.DataFrame, ids: pl.Series, offsets: np.ndarray) -> np.ndarray:
+    g = steps[S.GRIPPER].cast(pl.Float64).fill_null(np.nan).to_numpy()
+    missing = np.isnan(g)
+    if missing.any():
+        eid_of = ST.episode_ids(offsets)
+        per_ep = np.bincount(eid_of[missing], minlength=len(ids))
+        lens = np.diff(offsets)
+        whole = np.flatnonzero(per_ep == lens)
+        if len(whole):
+            raise CarfError(
+                f"has no gripper signal ({len(whole)} episode(s) with steps.gripper empty), so it cannot be "
+                "split into subtasks", path=str(ds.path), episode=ids[int(whole[0])],
+                hint='add `gripper = "<topic>.<field>"` under [fields] in the mapping and re-run `carf ingest`')
+        first = int(np.flatnonzero(missing)[0])
+        e = int(eid_of[first])
+        raise CarfError(f"gripper is missing or NaN at {int(per_ep[e])} step(s), first at step {first - offsets[e]}",
+                        path=str(ds.path), episode=ids[e],
+                        hint="check the gripper topic's rate against [clock] max_staleness_ms and re-run `carf ingest`")
+    return np.clip(g, 0.0, 1.0)
+
+
+def _action_matrix(ds: Dataset, col: pl.Series, ids: list[str], offsets: np.ndarray) -> np.ndarray:
+    """The action list column as an (N, D) float32 matrix (every step of a dataset has one D)."""
+    lens = col.list.len().to_numpy()
+    if len(lens) and (lens != lens[0]).any():
+        e = int(np.searchsorted(offsets, int(np.flatnonzero(lens != lens[0])[0]), side="right") - 1)
+        raise CarfError("action vectors differ in length across steps", path=str(ds.path), episode=ids[e],
+                        hint="ingest episodes of one rig (one mapping) into one dataset")
+    dim = int(lens[0]) if len(lens) else 0
+    values = col.explode().cast(pl.Float32).to_numpy()
+    return values.reshape(len(lens), dim)
+
+
+def _list_column(matrix: np.ndarray) -> pa.Array:
+    rows, dim = matrix.shape
+    offsets = pa.array(np.arange(rows + 1, dtype=np.int32) * np.int32(dim))
+    return pa.ListArray.from_arrays(offsets, pa.array(matrix.reshape(-1), pa.float32()))
+
+
+def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool = False,
+                  on_phase: Callable[[str], None] | None = None) -> LabelSummary:
+    """Label ``ds`` (see the module docstring). ``on_phase(name)`` is called as each of PHASES ends."""
+    config = config or LabelConfig()
+    config.validate()
+    done = on_phase or (lambda name: None)
+    gripper_cfg = _gripper_convention(ds)
+    fp = _fingerprint(ds, config, gripper_cfg)
+    outputs = (S.SUBTASKS, S.LABELS, S.SYNTHETIC)
+    if not force and ds.is_current(STAGE, fp) and all(ds.has(t) for t in outputs):
+        for name in PHASES:
+            done(name)
+        return LabelSummary.from_json(ds.stage(STAGE).get("summary", {}), skipped=True)
+
+    episodes_arrow = ds.read_arrow(S.EPISODES)
+    order = pl.from_arrow(episodes_arrow).with_row_index("_row").sort(S.EPISODE_ID)
+    ids = order[S.EPISODE_ID]
+    steps, offsets = _read_steps(ds, order)
+    g = _gripper_array(ds, steps, ids, offsets)
+    done("read")
+
+    subtask, k = ST.segment(g, offsets, config.close_threshold, config.open_threshold, config.min_dwell,
+                            config.rescale, config.min_swing)
+    done("segment")
+
+    success = order[S.SUCCESS].fill_null(False).to_numpy().astype(bool)
+    prog = P.progress_labels(subtask, offsets, config.beta, config.t0)
+    eid = ST.episode_ids(offsets)
+    in_success = success[eid]
+    ids_arrow = ids.to_arrow()
+    step_arrow = pa.array(steps[S.STEP].to_numpy(), pa.int32())
+    rows = np.flatnonzero(in_success)
+    labels = pa.table({
+        S.EPISODE_ID: ids_arrow.take(pa.array(eid[rows])), S.STEP: step_arrow.take(pa.array(rows)),
+        S.SUBTASK: pa.array(subtask[rows], pa.int16()), S.PROGRESS: pa.array(prog[rows], pa.float32()),
+    })
+    sp_ep, sp_k, sp_start, sp_end = ST.spans(subtask, offsets)
+    subtasks = pa.table({
+        S.EPISODE_ID: ids_arrow.take(pa.array(sp_ep)), S.SUBTASK: pa.array(sp_k, pa.int16()),
+        S.START_STEP: pa.array(sp_start, pa.int32()), S.END_STEP: pa.array(sp_end, pa.int32()),
+    })
+    done("label")
+
+    synthetic, syn = _synthetic_table(ds, config, gripper_cfg, steps, ids, offsets, success, g, prog)
+    done("synthetic")
+
+    # episodes with num_subtasks, in their stored row order, every other column (and extras) kept.
+    k_by_row = np.empty(len(k), np.int64)
+    k_by_row[order["_row"].to_numpy()] = k
+    col = episodes_arrow.schema.get_field_index(S.NUM_SUBTASKS)
+    k_arr = pa.array(k_by_row, pa.int16())
+    episodes_new = (episodes_arrow.set_column(col, S.NUM_SUBTASKS, k_arr) if col >= 0
+                    else episodes_arrow.append_column(S.NUM_SUBTASKS, k_arr))
+
+    no_change = ids.filter(pl.Series(k == 1)).to_list()
+    summary = LabelSummary(
+        episodes=len(k), labelled=int(success.sum()),
+        failed=int(order[S.SUCCESS].not_().sum()),  # nulls stay null and are not counted
+        unknown=int(order[S.SUCCESS].is_null().sum()), steps=int(offsets[-1]), label_rows=len(rows),
+        k_histogram=dict(sorted(Counter(k.tolist()).items())), no_change=no_change,
+        variants=syn[0], synthetic_rows=syn[1], perturbed_steps=syn[2],
+    )
+    _publish(ds, {S.SUBTASKS: subtasks, S.LABELS: labels, S.SYNTHETIC: synthetic, S.EPISODES: episodes_new},
+             config, gripper_cfg, summary)
+    done("write")
+    if no_change:
+        warnings.warn(f"{len(no_change)} episode(s) have no gripper change and get K = 1 "
+                      f"(first: {no_change[0]}); check the gripper field or --min-swing if that is wrong",
+                      NoGripperChangeWarning, stacklevel=2)
+    return summary
+
+
+def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, Any], steps: pl.DataFrame,
+                     ids: pl.Series, offsets: np.ndarray, success: np.ndarray, g: np.ndarray,
+                     prog: np.ndarray) -> tuple[pa.Table, tuple[int, int, int]]:
+    """The `synthetic` table and (variants, rows, perturbed steps)."""
+    empty = S.SCHEMAS[S.SYNTHETIC].empty_table()
+    ep_idx = np.flatnonzero(success)
+    if config.variants == 0 or len(ep_idx) == 0:
+        return empty, (0, 0, 0)
+    missing = [key for key in ("action_index", "action_open", "action_closed") if key not in gripper_cfg]
+    if missing:
+        raise CarfError(f"carf.json has no gripper command convention ({', '.join(missing)} missing under "
+                        "stages.ingest.config.gripper), needed to flip the gripper command", path=str(ds.path),
+                        hint="add action_index, action_open, action_closed under [gripper] in the mapping and "
+                             "re-run `carf ingest`, or pass --variants 0")
+    lens = np.diff(offsets)
+    sel = np.flatnonzero(success[ST.episode_ids(offsets)])  # the steps of successful episodes, in order
+    sub_offsets = np.concatenate([[0], np.cumsum(lens[ep_idx])])
+    eids = [ids[int(e)] for e in ep_idx]
+    action = _action_matrix(ds, steps[S.ACTION].gather(sel), eids, sub_offsets)
+    index = int(gripper_cfg["action_index"])
+    if not -action.shape[1] <= index < action.shape[1]:
+        raise CarfError(f"gripper action_index {index} is outside the action vector (dimension {action.shape[1]})",
+                        path=str(ds.path), hint="fix [gripper] action_index in the mapping and re-run `carf ingest`")
+    keys = np.array([SY.episode_key(e) for e in eids], np.uint64)
+    out = SY.make_synthetic(g[sel], action, prog[sel], sub_offsets, keys, action_index=index,
+                            action_open=float(gripper_cfg["action_open"]),
+                            action_closed=float(gripper_cfg["action_closed"]), variants=config.variants,
+                            perturbations=config.perturbations, width=config.width, seed=config.seed)
+    variant_ids = pa.array([f"{e}#syn{v}" for e in eids for v in range(config.variants)])
+    pair = pa.array(out.episode * config.variants + out.variant)
+    table = pa.table({
+        S.VARIANT_ID: variant_ids.take(pair), S.EPISODE_ID: pa.array(eids).take(pa.array(out.episode)),
+        S.STEP: pa.array(out.step, pa.int32()), S.GRIPPER: pa.array(out.gripper, pa.float32()),
+        S.ACTION: _list_column(out.action), S.PERTURBED: pa.array(out.perturbed),
+        S.PROGRESS: pa.array(out.progress, pa.float32()),
+    })
+    return table, (len(eids) * config.variants, len(out.step), int(out.perturbed.sum()))
+
+
+def _publish(ds: Dataset, tables: dict[str, pa.Table], config: LabelConfig, gripper_cfg: dict[str, Any],
+             summary: LabelSummary) -> None:
+    """Write every part, then switch all four tables and the stage record in one manifest save."""
+    old = {t: ds.parts(t) for t in tables}
+    new = {t: ds.write_part(t, data) for t, data in tables.items()}
+    for t, part in new.items():
+        entry = ds.manifest["tables"].get(t, {})
+        meta = {k: v for k, v in entry.items() if k not in ("parts", "updated")}
+        ds.set_parts(t, [part], meta)
+    # The fingerprint names the episodes part just written, so the next run with this config is current.
+    ds.record_stage(STAGE, asdict(config), _fingerprint(ds, config, gripper_cfg), outputs_changed=True,
+                    save=False, summary=summary.to_json())
+    ds.save_manifest()
+    for t in tables:
+        ds.sweep(t, keep=[new[t]], also=old[t])

@@ -1,0 +1,170 @@
+"""Subtask segmentation from the gripper signal (section III-A of the paper, made robust).
+
+The paper splits an episode "based on change in the gripper state". A real gripper signal is not a
+clean 0/1 step: it ramps while closing, stops half-way on a grasped object, and chatters near the
+switching point. So, per episode and vectorised over all steps of all episodes at once:
+
+1. **normalise** to 0 (open) .. 1 (closed) with the mapping's convention (``carf ingest`` already
+   stores ``steps.gripper`` this way), then optionally **rescale** each episode to its own range, so a
+   gripper that stops at 0.4 on a wide object still reads as "closed";
+2. **binarise with hysteresis**: closed once the signal reaches ``close_threshold``, open once it
+   falls to ``open_threshold``, unchanged in between;
+3. **debounce**: a run of one state shorter than ``min_dwell`` steps is chatter and takes the state of
+   the last run that lasted (or of the first one that does, at the start of an episode);
+4. **boundaries** at the remaining state changes; K = boundaries + 1.
+
+Every function takes flat arrays over the concatenation of episodes plus ``offsets`` (int64, length
+E + 1, ``offsets[e]:offsets[e+1]`` are the steps of episode e, every episode non-empty).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Defaults live in LabelConfig (carf_data.label); these are the same values for direct array callers.
+CLOSE_THRESHOLD = 0.6
+OPEN_THRESHOLD = 0.4
+MIN_DWELL = 5
+MIN_SWING = 0.15
+
+
+def normalise(raw: np.ndarray, open_value: float, closed_value: float) -> np.ndarray:
+    """Map a raw gripper reading to 0 (open) .. 1 (closed).
+
+    g = clip((raw - open) / (closed - open), 0, 1); works whichever of open/closed is larger.
+    """
+    if open_value == closed_value:
+        raise ValueError("gripper open and closed values must differ")
+    g = (np.asarray(raw, np.float64) - open_value) / (closed_value - open_value)
+    return np.clip(g, 0.0, 1.0)
+
+
+def episode_ids(offsets: np.ndarray) -> np.ndarray:
+    """The episode index of every step (int64, length offsets[-1])."""
+    offsets = np.asarray(offsets, np.int64)
+    return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+
+
+def rescale_per_episode(g: np.ndarray, offsets: np.ndarray, min_swing: float = MIN_SWING) -> np.ndarray:
+    """Stretch each episode's signal to span 0..1: (g - min_e) / (max_e - min_e).
+
+    An episode whose range max_e - min_e is below ``min_swing`` has no gripper motion to speak of
+    (noise on a wiping task): it is set to a constant, closed if its mean is >= 0.5, so noise can
+    never be stretched into state changes.
+    """
+    g = np.asarray(g, np.float64)
+    starts = np.asarray(offsets[:-1], np.int64)
+    lo = np.minimum.reduceat(g, starts)
+    hi = np.maximum.reduceat(g, starts)
+    mean = np.add.reduceat(g, starts) / np.diff(offsets)
+    swing = hi - lo
+    moving = swing >= min_swing
+    eid = episode_ids(offsets)
+    out = (g - lo[eid]) / np.where(moving, swing, 1.0)[eid]
+    still = ~moving[eid]
+    out[still] = (mean[eid][still] >= 0.5).astype(np.float64)
+    return out
+
+
+def binarise(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_THRESHOLD,
+             open_threshold: float = OPEN_THRESHOLD) -> np.ndarray:
+    """Hysteresis: 1 (closed) once g >= close_threshold, 0 (open) once g <= open_threshold.
+
+    In the band between the thresholds the previous state holds. Vectorised as a forward fill of the
+    last step that was outside the band (never across an episode start); an episode that starts in
+    the band starts closed if g >= the band's midpoint.
+    """
+    if not open_threshold < close_threshold:
+        raise ValueError(f"open_threshold ({open_threshold}) must be below close_threshold ({close_threshold})")
+    g = np.asarray(g, np.float64)
+    n = len(g)
+    starts = np.asarray(offsets[:-1], np.int64)
+    state = np.where(g >= close_threshold, 1, np.where(g <= open_threshold, 0, -1)).astype(np.int8)
+    first = state[starts]
+    mid = 0.5 * (open_threshold + close_threshold)
+    state[starts] = np.where(first >= 0, first, (g[starts] >= mid).astype(np.int8))
+    # Forward fill: index of the last decided step at or before each step. Episode starts are always
+    # decided, so the fill never reaches into the previous episode.
+    idx = np.where(state >= 0, np.arange(n), 0)
+    np.maximum.accumulate(idx, out=idx)
+    return state[idx]
+
+
+def debounce(state: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -> np.ndarray:
+    """Remove runs shorter than ``min_dwell`` steps (chatter).
+
+    A run is a maximal stretch of one state within an episode. Each short run takes the state of the
+    last long run before it in its episode, or, before the episode's first long run, of that run. An
+    episode with no run of ``min_dwell`` steps (shorter than the dwell and not constant) keeps its
+    first run's state throughout. Chatter inside a run thus leaves the boundaries where they were.
+    """
+    state = np.asarray(state, np.int8)
+    n = len(state)
+    if n == 0:
+        return state.copy()
+    starts = np.asarray(offsets[:-1], np.int64)
+    new_run = np.empty(n, bool)
+    new_run[0] = True
+    new_run[1:] = state[1:] != state[:-1]
+    new_run[starts] = True
+    run_start = np.flatnonzero(new_run)
+    run_len = np.diff(np.append(run_start, n))
+    num_runs = len(run_start)
+    run_ep = episode_ids(offsets)[run_start]
+    first_run = np.searchsorted(run_start, starts)  # index of each episode's first run
+    long = run_len >= min_dwell
+    has_long = np.bincount(run_ep, weights=long, minlength=len(starts)) > 0
+    long[first_run[~has_long]] = True
+    ridx = np.arange(num_runs)
+    last_long = np.maximum.accumulate(np.where(long, ridx, -1))
+    next_long = np.minimum.accumulate(np.where(long, ridx, num_runs)[::-1])[::-1]
+    # Before an episode's first long run, last_long points into the previous episode: use next_long.
+    src = np.where(last_long >= first_run[run_ep], last_long, next_long)
+    return np.repeat(state[run_start[src]], run_len)
+
+
+def boundaries(state: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Subtask of every step (0-based, int16) and K per episode (int64) from a debounced state.
+
+    A boundary is a state change between two steps of one episode; subtask = boundaries so far.
+    """
+    state = np.asarray(state)
+    n = len(state)
+    starts = np.asarray(offsets[:-1], np.int64)
+    change = np.zeros(n, np.int64)
+    if n > 1:
+        change[1:] = state[1:] != state[:-1]
+    change[starts] = 0
+    count = np.cumsum(change)
+    # Subtract the count reached at each episode's first step (cumsum across episodes).
+    subtask = count - np.repeat(count[starts], np.diff(offsets))
+    k = subtask[np.asarray(offsets[1:], np.int64) - 1] + 1 if n else np.zeros(0, np.int64)
+    return subtask.astype(np.int16), k.astype(np.int64)
+
+
+def spans(subtask: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One row per (episode, subtask): episode index, subtask index, start step, end step (exclusive),
+    steps counted within the episode (as the ``subtasks`` table stores them)."""
+    subtask = np.asarray(subtask)
+    n = len(subtask)
+    starts = np.asarray(offsets[:-1], np.int64)
+    new = np.empty(n, bool)
+    if n:
+        new[0] = True
+        new[1:] = subtask[1:] != subtask[:-1]
+    new[starts] = True
+    seg_start = np.flatnonzero(new)
+    seg_end = np.append(seg_start[1:], n)
+    ep = episode_ids(offsets)[seg_start]
+    base = np.asarray(offsets, np.int64)[ep]
+    return ep, subtask[seg_start].astype(np.int16), seg_start - base, seg_end - base
+
+
+def segment(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_THRESHOLD,
+            open_threshold: float = OPEN_THRESHOLD, min_dwell: int = MIN_DWELL, rescale: bool = True,
+            min_swing: float = MIN_SWING) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised gripper signal -> (subtask per step, K per episode): rescale, binarise, debounce."""
+    if rescale:
+        g = rescale_per_episode(g, offsets, min_swing)
+    state = debounce(binarise(g, offsets, close_threshold, open_threshold), offsets, min_dwell)
+    return boundaries(state, offsets)
