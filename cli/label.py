@@ -1,9 +1,96 @@
-"""`carf label` commands (not yet implemented)."""
+"""`carf label DS`: subtasks from the gripper, progress labels, synthetic failures."""
 
 from __future__ import annotations
 
+import warnings
+from pathlib import Path
+from typing import Annotated
+
 import typer
+from carf_cli import common
+from rich.table import Table
+
+_HELP = {
+    "beta": "Curvature of the progress ramp, phi(r) = (e^(beta r) - 1)/(e^beta - 1), eq. (3).",
+    "t0": "Length in steps of the ramp at the end of each subtask (shorter subtasks ramp over their whole length).",
+    "close_threshold": "Hysteresis: the gripper counts as closed once its 0..1 signal reaches this.",
+    "open_threshold": "Hysteresis: ... and as open again once it falls to this.",
+    "min_dwell": "A gripper state held for fewer steps is chatter and moves no boundary.",
+    "rescale": "Stretch each episode's gripper range to 0..1 before thresholding (a grasp on a wide object reads as closed).",
+    "min_swing": "An episode whose gripper moves less than this (0..1) has no state change: K = 1.",
+    "variants": "Synthetic failures per successful episode (0: none).",
+    "perturbations": "Flipped gripper windows per synthetic variant.",
+    "width": "Steps per flipped window.",
+    "seed": "Seed of the synthetic perturbations.",
+}
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the carf app."""
+    from carf_data.label import LabelConfig
+
+    d = LabelConfig()
+
+    @app.command("label")
+    def label(
+        ds: Annotated[Path, typer.Argument(help="The dataset folder (made by `carf ingest`).")],
+        beta: Annotated[float, typer.Option(help=_HELP["beta"])] = d.beta,
+        t0: Annotated[int, typer.Option("--t0", help=_HELP["t0"])] = d.t0,
+        close_threshold: Annotated[float, typer.Option(help=_HELP["close_threshold"])] = d.close_threshold,
+        open_threshold: Annotated[float, typer.Option(help=_HELP["open_threshold"])] = d.open_threshold,
+        min_dwell: Annotated[int, typer.Option(help=_HELP["min_dwell"])] = d.min_dwell,
+        rescale: Annotated[bool, typer.Option("--rescale/--no-rescale", help=_HELP["rescale"])] = d.rescale,
+        min_swing: Annotated[float, typer.Option(help=_HELP["min_swing"])] = d.min_swing,
+        variants: Annotated[int, typer.Option(help=_HELP["variants"])] = d.variants,
+        perturbations: Annotated[int, typer.Option(help=_HELP["perturbations"])] = d.perturbations,
+        width: Annotated[int, typer.Option(help=_HELP["width"])] = d.width,
+        seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
+        force: Annotated[bool, typer.Option("--force", help="Relabel even if the labels are current.")] = False,
+    ) -> None:
+        """Split every episode into subtasks at gripper changes, label the progress of successful ones
+        (equations (1)-(3) of the paper) and make synthetic failures from them."""
+        from carf_data.label import PHASES, LabelConfig, NoGripperChangeWarning, label_dataset
+        from carf_data.store import Dataset
+
+        with common.user_errors():
+            config = LabelConfig(beta=beta, t0=t0, close_threshold=close_threshold, open_threshold=open_threshold,
+                                 min_dwell=min_dwell, rescale=rescale, min_swing=min_swing, variants=variants,
+                                 perturbations=perturbations, width=width, seed=seed)
+            dataset = Dataset.open(ds)
+            with common.progress_bar(transient=True) as bar, warnings.catch_warnings():
+                # The K = 1 warning is printed below from the summary, in one line.
+                warnings.simplefilter("ignore", NoGripperChangeWarning)
+                task = bar.add_task("label", total=len(PHASES))
+                summary = label_dataset(dataset, config, force=force,
+                                        on_phase=lambda name: bar.update(task, advance=1, description=f"label: {name}"))
+            _print_summary(ds, summary)
+
+
+def _print_summary(path: Path, s) -> None:
+    out = common.console
+    if s.skipped:
+        out.print(f"labels of {path} are current (same config and inputs): nothing written; --force relabels")
+    table = Table(title=f"carf label {path}", show_header=False)
+    table.add_column("", style="bold")
+    table.add_column("", justify="right")
+    table.add_row("episodes", str(s.episodes))
+    table.add_row("labelled (successful)", str(s.labelled))
+    table.add_row("failed (subtasks only)", str(s.failed))
+    if s.unknown:
+        table.add_row("success unknown (subtasks only)", str(s.unknown))
+    table.add_row("steps", str(s.steps))
+    table.add_row("label rows", str(s.label_rows))
+    table.add_row("synthetic variants", str(s.variants))
+    table.add_row("synthetic rows (perturbed)", f"{s.synthetic_rows} ({s.perturbed_steps})")
+    out.print(table)
+    hist = Table(title="subtasks per episode (K)")
+    hist.add_column("K", justify="right")
+    hist.add_column("episodes", justify="right")
+    for k, n in sorted(s.k_histogram.items()):
+        hist.add_row(str(k), str(n))
+    out.print(hist)
+    if s.no_change:
+        common.err_console.print(
+            f"[yellow]warning:[/] {len(s.no_change)} episode(s) have no gripper change and get K = 1 "
+            f"(first: {s.no_change[0]}); if they should have subtasks, check the gripper field or --min-swing",
+            highlight=False, soft_wrap=True)

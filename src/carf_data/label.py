@@ -52,7 +52,7 @@ class LabelConfig:
 
     def validate(self) -> None:
         def bad(flag: str, why: str) -> CarfError:
-            return CarfError(f"--{flag} {why}", hint=f"see `carf label --help` for the default")
+            return CarfError(f"--{flag} {why}", hint="see `carf label --help` for the default")
 
         if not self.beta > 0:
             raise bad("beta", f"must be > 0 (got {self.beta})")
