@@ -1,0 +1,212 @@
+"""The progress scorer (paper section III-B): a 3-layer MLP from (o_t, a_t .. a_{t+H-1}) to H progress
+values, its training loop, and its checkpoint (safetensors weights + a JSON config; loading never
+unpickles).
+
+Inputs are normalised with per-dimension statistics of the training steps, stored with the weights as
+buffers so a checkpoint is self-contained:
+
+    x = [ (o_t - mu_o) / sigma_o ,  (a_{t+j} - mu_a) / sigma_a  for j = 0 .. H-1 ]
+
+The data stay as step arrays plus an (N, H) chunk index (``chunks.chunk_index``); each batch gathers its
+chunks, so memory grows with steps, not with steps x H.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from carf_data import defaults
+from carf_data.errors import CarfError
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    """Scorer hyper-parameters (paper section IV-A where it gives them)."""
+
+    horizon: int = defaults.CHUNK_HORIZON  # H actions in, H progress values out
+    hidden: int = 256  # width of the two hidden layers (the paper does not give it)
+    lr: float = 3e-4  # AdamW learning rate (paper)
+    weight_decay: float = 0.01  # AdamW default
+    batch_size: int = 64  # paper
+    epochs: int = 10  # paper
+    val_share: float = 0.2  # share of successful episodes (with their synthetic variants) held out
+    seed: int = 0
+
+
+class ProgressScorer(nn.Module):
+    """Linear -> ReLU -> Linear -> ReLU -> Linear: (obs, H actions) -> H progress values."""
+
+    def __init__(self, obs_dim: int, action_dim: int, horizon: int, hidden: int):
+        super().__init__()
+        self.obs_dim, self.action_dim, self.horizon, self.hidden = obs_dim, action_dim, horizon, hidden
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("action_mean", torch.zeros(action_dim))
+        self.register_buffer("action_std", torch.ones(action_dim))
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim + horizon * action_dim, hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, horizon),
+        )
+
+    def set_normalisation(self, obs: np.ndarray, actions: np.ndarray) -> None:
+        """mu, sigma per dimension over the training steps; sigma of a constant dimension is 1."""
+        for name, x in (("obs", obs), ("action", actions)):
+            x = torch.as_tensor(x, dtype=torch.float64)
+            std = x.std(0, unbiased=False)
+            std = torch.where(std > 1e-6, std, torch.ones_like(std))
+            getattr(self, f"{name}_mean").copy_(x.mean(0))
+            getattr(self, f"{name}_std").copy_(std)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """obs (B, D_o), actions (B, H, D_a) -> progress (B, H)."""
+        o = (obs - self.obs_mean) / self.obs_std
+        a = ((actions - self.action_mean) / self.action_std).flatten(1)
+        return self.net(torch.cat([o, a], 1))
+
+    def dims(self) -> dict[str, int]:
+        return {"obs_dim": self.obs_dim, "action_dim": self.action_dim, "horizon": self.horizon,
+                "hidden": self.hidden}
+
+
+@dataclass
+class ChunkData:
+    """Step arrays (rows of consecutive steps of many sequences) and the chunks over them."""
+
+    obs: np.ndarray  # (N_steps, D_o) float32
+    actions: np.ndarray  # (N_steps, D_a) float32
+    index: np.ndarray  # (N_chunks, H) int64 rows into the step arrays; chunk i starts at row index[i, 0]
+    progress: np.ndarray | None = None  # (N_steps,) float32 targets
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def gather(self, rows: np.ndarray | torch.Tensor, obs: torch.Tensor, actions: torch.Tensor,
+               progress: torch.Tensor | None = None):
+        idx = torch.as_tensor(self.index[rows]) if isinstance(rows, np.ndarray) else rows
+        batch = (obs[idx[:, 0]], actions[idx])
+        return batch + ((progress[idx],) if progress is not None else ())
+
+
+def _tensors(data: ChunkData):
+    t = (torch.from_numpy(np.ascontiguousarray(data.obs, np.float32)),
+         torch.from_numpy(np.ascontiguousarray(data.actions, np.float32)),
+         torch.from_numpy(np.ascontiguousarray(data.index, np.int64)))
+    p = None if data.progress is None else torch.from_numpy(np.ascontiguousarray(data.progress, np.float32))
+    return t + (p,)
+
+
+@torch.inference_mode()
+def predict(model: ProgressScorer, data: ChunkData, batch_size: int = 65536) -> np.ndarray:
+    """Predicted progress (N_chunks, H), batched, in inference mode."""
+    model.eval()
+    obs, actions, index, _ = _tensors(data)
+    out = torch.empty((len(index), model.horizon), dtype=torch.float32)
+    for s in range(0, len(index), batch_size):
+        idx = index[s:s + batch_size]
+        out[s:s + batch_size] = model(obs[idx[:, 0]], actions[idx])
+    return out.numpy()
+
+
+@torch.inference_mode()
+def mse(model: ProgressScorer, data: ChunkData, batch_size: int = 65536) -> float:
+    """Mean over chunks and the H positions of (p_hat - p)^2."""
+    pred = predict(model, data, batch_size)
+    return float(np.mean((pred - data.progress[data.index]) ** 2))
+
+
+def train_scorer(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
+                 on_batch: Callable[[int, int], None] | None = None) -> tuple[ProgressScorer, dict]:
+    """Fit a scorer with AdamW on MSE to the progress labels; returns the model and metrics
+    (``val_mse``, ``train_mse``, ``constant_mse`` = the MSE of predicting the mean training label,
+    per-epoch losses, seconds). ``on_batch(done, total)`` is called after every batch."""
+    if len(train) == 0:
+        raise CarfError("no training chunks for the scorer")
+    torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    model = ProgressScorer(train.obs.shape[1], train.actions.shape[1], config.horizon, config.hidden)
+    model.set_normalisation(train.obs, train.actions)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    obs, actions, index, progress = _tensors(train)
+    n = len(index)
+    per_epoch = (n + config.batch_size - 1) // config.batch_size
+    total = per_epoch * config.epochs
+    history, done, t0 = [], 0, time.perf_counter()
+    for _ in range(config.epochs):
+        model.train()
+        order = torch.randperm(n, generator=gen)
+        running = 0.0
+        for s in range(0, n, config.batch_size):
+            idx = index[order[s:s + config.batch_size]]
+            pred = model(obs[idx[:, 0]], actions[idx])
+            loss = torch.mean((pred - progress[idx]) ** 2)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            running += loss.item() * len(idx)
+            done += 1
+            if on_batch is not None:
+                on_batch(done, total)
+        history.append(running / n)
+    seconds = time.perf_counter() - t0
+    mean_label = float(train.progress[train.index].mean())  # the best constant predictor's value
+    metrics = {"train_mse": mse(model, train), "epoch_loss": history, "train_seconds": seconds,
+               "train_chunks": n, "val_chunks": 0 if val is None else len(val), "val_mse": None,
+               "constant_mse": None}
+    if val is not None and len(val):
+        metrics["val_mse"] = mse(model, val)
+        metrics["constant_mse"] = float(np.mean((val.progress[val.index] - mean_label) ** 2))
+    return model, metrics
+
+
+def save(model: ProgressScorer, folder: Path, meta: dict) -> None:
+    """Write ``model.safetensors`` (weights and normalisation buffers) and ``config.json`` (dims plus
+    ``meta``: the scorer config, input fingerprint, metrics) to ``folder``, each atomically."""
+    from safetensors.torch import save as st_save
+
+    from carf_data.store import atomic_write_bytes
+
+    folder = Path(folder)
+    tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    atomic_write_bytes(folder / WEIGHTS_FILE, st_save(tensors))
+    # The config lands last: a folder whose config names a fingerprint has the matching weights.
+    atomic_write_bytes(folder / CONFIG_FILE, json.dumps({**model.dims(), **meta}, indent=2, sort_keys=True).encode())
+
+
+def read_config(folder: Path) -> dict | None:
+    path = Path(folder) / CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+
+
+def load(folder: Path) -> tuple[ProgressScorer, dict]:
+    """Rebuild a scorer from ``folder`` (safetensors only: no pickle is ever loaded)."""
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    cfg = read_config(folder)
+    if cfg is None or not (folder / WEIGHTS_FILE).is_file():
+        raise CarfError("no trained scorer here", path=str(folder), hint="run `carf score DS --retrain`")
+    model = ProgressScorer(int(cfg["obs_dim"]), int(cfg["action_dim"]), int(cfg["horizon"]), int(cfg["hidden"]))
+    model.load_state_dict(load_file(str(folder / WEIGHTS_FILE)))
+    model.eval()
+    return model, cfg
+
+
+def config_dict(config: ScorerConfig) -> dict:
+    return asdict(config)

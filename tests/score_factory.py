@@ -1,0 +1,19 @@
+"""Labelled datasets for the score/audit tests: tests/dataset_factory.make_dataset() run through the
+real `carf label` stage (carf_data.label.label_dataset)."""
+
+from __future__ import annotations
+
+import warnings
+
+from carf_data.label import LabelConfig, label_dataset
+from carf_data.store import Dataset
+from dataset_factory import make_dataset
+
+
+def make_labelled(path, variants: int = 2, label_seed: int = 0, **kw) -> Dataset:
+    """make_dataset(path, **kw), then `carf label` with ``variants`` synthetic failures per success."""
+    ds = make_dataset(path, **kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # failed factory episodes have no gripper change: K = 1 warnings
+        label_dataset(ds, LabelConfig(variants=variants, seed=label_seed))
+    return Dataset.open(path)
