@@ -1,9 +1,98 @@
-"""`carf train` commands (not yet implemented)."""
+"""`carf train DS --method M` and `carf eval RUN --task T`: parse, call carf_train, print.
 
-from __future__ import annotations
+Defaults come from carf_train.config (TrainConfig, PRESETS, EvalConfig); torch is imported only when a
+command runs, so `carf --help` stays fast."""
+
+import os
+from pathlib import Path
+from typing import Annotated
 
 import typer
+from carf_cli.common import console, err_console, progress_bar
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the carf app."""
+    """Add `train` and `eval` to the carf app."""
+    from carf_train.config import METHODS, PRESETS, EvalConfig, TrainConfig
+
+    t = TrainConfig()
+    e = EvalConfig()
+
+    def d(value) -> str:  # options left unset take the preset's value, else the TrainConfig default
+        return f"(default: {value})"
+
+    @app.command("train")
+    def train_cmd(
+        dataset: Annotated[Path, typer.Argument(help="A carf dataset with a `curated` table (after `carf score`).")],
+        method: Annotated[str, typer.Option("--method", "-m", help=f"One of: {', '.join(METHODS)}.")] = t.method,
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder. (default: DS/runs/<method>)")] = None,
+        seed: Annotated[int, typer.Option(help="Seed of weights, batches and noise: same seed, same run.")] = t.seed,
+        preset: Annotated[str, typer.Option(help=f"One of: {', '.join(PRESETS)} (paper: AdamW lr 1e-5, "
+                                            "batch 64, 50 epochs).")] = "default",
+        epochs: Annotated[int | None, typer.Option(help=d(t.epochs))] = None,
+        lr: Annotated[float | None, typer.Option(help=d(t.lr))] = None,
+        batch_size: Annotated[int | None, typer.Option(help=f"Per process. {d(t.batch_size)}")] = None,
+        n_obs: Annotated[int | None, typer.Option(help=f"Observed steps: t and those before. {d(t.n_obs)}")] = None,
+        pad: Annotated[str | None, typer.Option(help=f"Chunks past an episode's end: repeat_last | drop. "
+                                                f"{d(t.pad)}")] = None,
+        balance: Annotated[str | None, typer.Option(help="Batches: quota | uniform. (default: quota for carf, "
+                                                    "attract_only, repel_only; else uniform)")] = None,
+        lambda1: Annotated[float | None, typer.Option(help=f"Attraction weight. {d(t.lambda1)}")] = None,
+        lambda2: Annotated[float | None, typer.Option(help=f"Repulsion weight. {d(t.lambda2)}")] = None,
+        hidden: Annotated[int | None, typer.Option(help=f"Velocity network width. {d(t.hidden)}")] = None,
+        blocks: Annotated[int | None, typer.Option(help=f"FiLM residual blocks. {d(t.blocks)}")] = None,
+        flow_steps: Annotated[int | None, typer.Option(help=f"Euler steps when sampling. {d(t.flow_steps)}")] = None,
+        n_action_steps: Annotated[int | None, typer.Option(help=f"Actions run per plan. {d(t.n_action_steps)}")] = None,
+        guidance_scale: Annotated[float | None, typer.Option(help=f"cgfm guidance. {d(t.guidance_scale)}")] = None,
+    ) -> None:
+        """Train a flow-matching policy on DS's curated chunks: weights, norm stats, config, metrics, curves."""
+        from carf_train.config import make_config
+        from carf_train.train import train
+
+        cfg = make_config(preset, method=method, seed=seed, epochs=epochs, lr=lr, batch_size=batch_size,
+                          n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
+                          blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
+                          guidance_scale=guidance_scale)
+        run = out or dataset / "runs" / method
+        if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 draws and prints
+            train(dataset, run, cfg)
+            return
+        with progress_bar() as bar:
+            r = train(dataset, run, cfg, progress=bar)
+        last = r.metrics[-1]
+        terms = "  ".join(f"{k} {last[k]:.4g}" for k in ("loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion",
+                                                          "classifier") if last.get(k) is not None)
+        counts = ", ".join(f"{k} {v}" for k, v in r.class_counts.items())
+        procs = f"{r.world_size} processes" if r.world_size > 1 else "1 process"
+        console.print(f"trained {cfg.method} on chunks: {counts} ({procs}, {r.seconds:.1f} s, "
+                      f"{r.samples_per_s:.0f} samples/s)")
+        console.print(f"last epoch: {terms}")
+        console.print(f"run: {run}")
+
+    @app.command("eval")
+    def eval_cmd(
+        run: Annotated[Path, typer.Argument(help="A run folder written by `carf train`.")],
+        task: Annotated[str, typer.Option("--task", "-t", help="MuJoCo task (see `carf sim`).")] = e.task,
+        episodes: Annotated[int, typer.Option("--episodes", "-n", help="Closed-loop rollouts.")] = e.episodes,
+        seed: Annotated[int, typer.Option(help="Initial conditions: the same for every method.")] = e.seed,
+        record: Annotated[int, typer.Option(help="Write this many rollouts as a Rerun .rrd.")] = e.record,
+        batch_envs: Annotated[int, typer.Option(help="Task instances stepped side by side.")] = e.batch_envs,
+        flow_steps: Annotated[int | None, typer.Option(help="Euler steps. (default: the run's)")] = None,
+        n_action_steps: Annotated[int | None, typer.Option(help="Actions per plan. (default: the run's)")] = None,
+        guidance_scale: Annotated[float | None, typer.Option(help="cgfm only. (default: the run's)")] = None,
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Result JSON. "
+                                                 "(default: RUN/eval/<task>_seed<S>.json)")] = None,
+    ) -> None:
+        """Roll a trained policy out in a MuJoCo task: success rate with a Wilson 95% interval, saved as JSON."""
+        from carf_train.evaluate import evaluate
+
+        cfg = EvalConfig(episodes=episodes, seed=seed, record=record, batch_envs=batch_envs, flow_steps=flow_steps,
+                         n_action_steps=n_action_steps, guidance_scale=guidance_scale, task=task)
+        with progress_bar() as bar:
+            r = evaluate(run, task, cfg, progress=bar, out=out)
+        lo, hi = r.wilson95
+        console.print(f"{r.method} on {r.task}: {r.successes}/{r.episodes} = {100 * r.success_rate:.1f}% "
+                      f"(Wilson 95% {100 * lo:.1f}-{100 * hi:.1f}%), seed {r.seed}, {r.steps_per_s:.0f} steps/s")
+        if r.recording:
+            err_console.print(f"rollouts: {r.recording} (open with `rerun {r.recording}`)")
+        console.print(f"saved: {r.saved}")

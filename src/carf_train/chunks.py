@@ -1,0 +1,256 @@
+"""Training chunks: (observation at t, the H actions from t, the chunk's class), read from the
+``curated`` and ``steps`` tables through their documented schema (``carf_data.schema``).
+
+A chunk is one row of ``curated``: ``(episode_id, start_step=t, class)``.
+
+- **Observation**: the state at t and the ``n_obs - 1`` states before it, oldest first; before an
+  episode's first step the first state is repeated (the policy sees "no motion yet").
+- **Action chunk**: the actions at t .. t+H-1. Past the episode's last step, ``pad="repeat_last"``
+  repeats the last action (the convention of Diffusion Policy / LeRobot: a policy near the end of an
+  episode learns to keep doing what ends it); ``pad="drop"`` drops chunks that would need padding.
+- **Normalisation**: every state and action dimension is standardised, (x - mean) / std, with the
+  mean and std of the steps of the episodes used for training; a constant dimension gets std 1.
+  The statistics are saved in the run folder (``norm.safetensors``) and used again by ``carf eval``.
+
+The chunks are not materialised: the states and actions of the used episodes sit in two flat
+float32 tensors and a chunk is two rows of gather indices (``obs_index`` (N, n_obs) and
+``act_index`` (N, H)), so a batch is one ``index_select`` per tensor.
+
+**Class-balanced batches** (``balance="quota"``, the default of the class-aware methods): every
+batch has the same size B and gives each class present in the data a fixed quota,
+``share_c = max(freq_c, min_class_share)`` renormalised to sum 1, ``n_c = round(B * share_c)``
+(at least 1). Within a class the chunks are drawn in a fresh random permutation, cycled when a
+class needs more draws per epoch than it has chunks, so a small class (a few failure-critical
+chunks) is oversampled rather than absent and every per-class loss term is defined in every batch.
+``balance="uniform"`` draws a plain permutation of all chunks (wrapped to fill the last batch).
+An epoch has ceil(N / B) batches either way.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+from safetensors.numpy import load_file, save_file
+
+from carf_data import schema as S
+from carf_data.errors import CarfError
+from carf_data.store import Dataset
+
+# Class indices used in tensors (order of schema.CURATED_CLASSES).
+CLASS_INDEX = {name: i for i, name in enumerate(S.CURATED_CLASSES)}
+SUC, SUC_FAIL, FAIL_FAIL = (CLASS_INDEX[S.SUCCESS_CLASS], CLASS_INDEX[S.PROGRESSIVE], CLASS_INDEX[S.FAILURE_CRITICAL])
+
+
+@dataclass
+class NormStats:
+    """Per-dimension mean and std of states and actions: x_norm = (x - mean) / std."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    action_mean: np.ndarray
+    action_std: np.ndarray
+
+    @classmethod
+    def fit(cls, states: np.ndarray, actions: np.ndarray) -> NormStats:
+        def std(x: np.ndarray) -> np.ndarray:
+            s = x.std(0)
+            return np.where(s < 1e-6, 1.0, s).astype(np.float32)  # a constant dimension stays as is
+
+        return cls(states.mean(0).astype(np.float32), std(states), actions.mean(0).astype(np.float32), std(actions))
+
+    def norm_state(self, x):
+        return (x - _like(self.state_mean, x)) / _like(self.state_std, x)
+
+    def norm_action(self, x):
+        return (x - _like(self.action_mean, x)) / _like(self.action_std, x)
+
+    def denorm_action(self, x):
+        return x * _like(self.action_std, x) + _like(self.action_mean, x)
+
+    def save(self, path: str | os.PathLike) -> None:
+        save_file({k: np.ascontiguousarray(v) for k, v in self.__dict__.items()}, str(path))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> NormStats:
+        return cls(**load_file(str(path)))
+
+
+def _like(a: np.ndarray, x):
+    return torch.as_tensor(a, dtype=x.dtype, device=x.device) if isinstance(x, torch.Tensor) else a
+
+
+@dataclass
+class ChunkData:
+    """All chunks of a training set, as gather indices into flat normalised state/action tensors."""
+
+    states: torch.Tensor  # (num_steps, state_dim) normalised
+    actions: torch.Tensor  # (num_steps, action_dim) normalised
+    obs_index: torch.Tensor  # (N, n_obs) rows of `states`, oldest first
+    act_index: torch.Tensor  # (N, H) rows of `actions`
+    cls: torch.Tensor  # (N,) int64 class index (CLASS_INDEX)
+    success: torch.Tensor  # (N,) float32: 1 if the chunk's episode succeeded (trajectory-level label)
+    norm: NormStats
+
+    def __len__(self) -> int:
+        return int(self.cls.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.states.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.act_index.shape[1])
+
+    @property
+    def n_obs(self) -> int:
+        return int(self.obs_index.shape[1])
+
+    def class_counts(self) -> dict[str, int]:
+        counts = torch.bincount(self.cls, minlength=len(S.CURATED_CLASSES)).tolist()
+        return dict(zip(S.CURATED_CLASSES, counts, strict=True))
+
+    def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The chunks at ``idx``: obs (B, n_obs*state_dim), actions (B, H, action_dim), cls, success."""
+        obs = self.states[self.obs_index[idx].reshape(-1)].reshape(len(idx), -1)
+        act = self.actions[self.act_index[idx].reshape(-1)].reshape(len(idx), self.horizon, -1)
+        return {"obs": obs, "actions": act, "cls": self.cls[idx], "success": self.success[idx]}
+
+    def subset(self, mask: torch.Tensor) -> ChunkData:
+        return ChunkData(self.states, self.actions, self.obs_index[mask], self.act_index[mask], self.cls[mask],
+                         self.success[mask], self.norm)
+
+
+def _flat(df: pl.DataFrame, column: str, where: str) -> np.ndarray:
+    """A list<float32> column as an (n, d) array; every row must have the same length d."""
+    lens = df.get_column(column).list.len()
+    if lens.n_unique() > 1:
+        bad = df.filter(lens != lens.mode().first()).get_column(S.EPISODE_ID).first()
+        raise CarfError(f"`{column}` vectors have different lengths ({lens.min()}..{lens.max()})", path=where,
+                        episode=bad, hint="re-ingest with one mapping for all episodes")
+    d = int(lens.first()) if len(lens) else 0
+    out = df.get_column(column).explode().to_numpy().astype(np.float32, copy=False).reshape(len(df), d)
+    if not np.isfinite(out).all():
+        row = int(np.nonzero(~np.isfinite(out).all(1))[0][0])
+        raise CarfError(f"`{column}` has NaN or inf at step {df[S.STEP][row]}", path=where,
+                        episode=df[S.EPISODE_ID][row], hint="fix the recording or drop the episode")
+    return out
+
+
+def load_tables(path: str | os.PathLike) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """The ``curated`` rows and the ``steps`` of the episodes they name, sorted by (episode, step)."""
+    ds = Dataset.open(path)
+    if not ds.has(S.CURATED):
+        raise CarfError("has no `curated` table", path=str(path), hint="run `carf score DS` first")
+    curated = ds.read(S.CURATED, [S.EPISODE_ID, S.START_STEP, S.CLASS])
+    if curated.is_empty():
+        raise CarfError("the `curated` table is empty", path=str(path), hint="check `carf score`'s thresholds")
+    bad = curated.filter(~pl.col(S.CLASS).is_in(list(S.CURATED_CLASSES)))
+    if not bad.is_empty():
+        raise CarfError(f"`curated` has class {bad[S.CLASS][0]!r}", path=str(path), episode=bad[S.EPISODE_ID][0],
+                        hint=f"classes must be {', '.join(S.CURATED_CLASSES)}")
+    episodes = curated.select(S.EPISODE_ID).unique()
+    steps = (ds.scan(S.STEPS).select([S.EPISODE_ID, S.STEP, S.STATE, S.ACTION])
+             .join(episodes.lazy(), on=S.EPISODE_ID, how="semi").sort([S.EPISODE_ID, S.STEP]).collect())
+    return curated, steps
+
+
+def build_chunks(curated: pl.DataFrame, steps: pl.DataFrame, horizon: int, n_obs: int, pad: str = "repeat_last",
+                 norm: NormStats | None = None, where: str = "dataset") -> ChunkData:
+    """Chunk gather indices for every ``curated`` row (see the module docstring for the conventions)."""
+    steps = steps.sort([S.EPISODE_ID, S.STEP])
+    states = _flat(steps, S.STATE, where)
+    actions = _flat(steps, S.ACTION, where)
+    # Per episode: first row in the flat arrays and length; steps must be 0..n-1 without gaps.
+    eps = (steps.with_row_index("row").group_by(S.EPISODE_ID, maintain_order=True)
+           .agg(pl.col("row").first().alias("first"), pl.len().alias("n"), pl.col(S.STEP).max().alias("last")))
+    gaps = eps.filter(pl.col("last") != pl.col("n") - 1)
+    if not gaps.is_empty():
+        raise CarfError("steps are not numbered 0..n-1 without gaps", path=where, episode=gaps[S.EPISODE_ID][0],
+                        hint="re-ingest the episode")
+    ch = curated.join(eps, on=S.EPISODE_ID, how="left")
+    missing = ch.filter(pl.col("n").is_null())
+    if not missing.is_empty():
+        raise CarfError("`curated` names an episode that has no steps", path=where,
+                        episode=missing[S.EPISODE_ID][0], hint="re-run `carf score DS`")
+    out = ch.filter((pl.col(S.START_STEP) < 0) | (pl.col(S.START_STEP) >= pl.col("n")))
+    if not out.is_empty():
+        raise CarfError(f"`curated` start_step {out[S.START_STEP][0]} is outside the episode", path=where,
+                        episode=out[S.EPISODE_ID][0], hint="re-run `carf score DS`")
+    if pad == "drop":
+        ch = ch.filter(pl.col(S.START_STEP) + horizon <= pl.col("n"))
+        if ch.is_empty():
+            raise CarfError(f"no chunk of H={horizon} steps fits without padding", path=where, hint="use pad=repeat_last")
+    first = ch["first"].to_numpy().astype(np.int64)[:, None]
+    last = first + ch["n"].to_numpy().astype(np.int64)[:, None] - 1
+    row = first + ch[S.START_STEP].to_numpy().astype(np.int64)[:, None]
+    obs_index = np.clip(row + np.arange(-(n_obs - 1), 1), first, None)  # repeat the first state before t=0
+    act_index = np.minimum(row + np.arange(horizon), last)  # repeat the last action past the end
+    cls = np.array(ch[S.CLASS].replace_strict(CLASS_INDEX, return_dtype=pl.Int64).to_numpy())
+    # Trajectory-level label: an episode is successful iff its chunks are of class success.
+    success = (cls == SUC).astype(np.float32)
+    if norm is None:
+        norm = NormStats.fit(states, actions)
+    return ChunkData(
+        states=torch.from_numpy(norm.norm_state(states).astype(np.float32)),
+        actions=torch.from_numpy(norm.norm_action(actions).astype(np.float32)),
+        obs_index=torch.from_numpy(obs_index), act_index=torch.from_numpy(act_index),
+        cls=torch.from_numpy(cls), success=torch.from_numpy(success), norm=norm)
+
+
+def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "repeat_last") -> ChunkData:
+    curated, steps = load_tables(path)
+    return build_chunks(curated, steps, horizon, n_obs, pad, where=str(Path(path)))
+
+
+def quota_counts(present: np.ndarray, freq: np.ndarray, batch_size: int, min_share: float) -> np.ndarray:
+    """Chunks per class in one batch: n_c = round(B * max(freq_c, min_share) / sum), >= 1, sum B."""
+    share = np.where(present, np.maximum(freq, min_share), 0.0)
+    share = share / share.sum()
+    raw = share * batch_size
+    counts = np.floor(raw).astype(np.int64)
+    counts = np.where(present & (counts == 0), 1, counts)
+    # Hand out what rounding left over (or take back an excess) by the largest remainders.
+    order = np.argsort(-(raw - np.floor(raw)))
+    while counts.sum() < batch_size:
+        for c in order:
+            if present[c] and counts.sum() < batch_size:
+                counts[c] += 1
+    while counts.sum() > batch_size:
+        c = int(np.argmax(counts))
+        counts[c] -= 1
+    return counts
+
+
+def epoch_batches(cls: torch.Tensor, batch_size: int, mode: str, min_share: float,
+                  generator: torch.Generator) -> torch.Tensor:
+    """(num_batches, B) chunk indices for one epoch (see the module docstring: quota / uniform)."""
+    n = int(cls.shape[0])
+    num_batches = max(1, math.ceil(n / batch_size))
+    if mode == "uniform":
+        reps = math.ceil(num_batches * batch_size / n)
+        perm = torch.cat([torch.randperm(n, generator=generator) for _ in range(reps)])
+        return perm[: num_batches * batch_size].reshape(num_batches, batch_size)
+    k = len(S.CURATED_CLASSES)
+    freq = torch.bincount(cls, minlength=k).numpy()
+    counts = quota_counts(freq > 0, freq / n, batch_size, min_share)
+    parts = []
+    for c in range(k):
+        if counts[c] == 0:
+            continue
+        members = torch.nonzero(cls == c).squeeze(1)
+        need = int(counts[c]) * num_batches
+        reps = math.ceil(need / len(members))
+        draws = torch.cat([members[torch.randperm(len(members), generator=generator)] for _ in range(reps)])
+        parts.append(draws[:need].reshape(num_batches, int(counts[c])))
+    return torch.cat(parts, 1)

@@ -1,0 +1,130 @@
+"""TrainConfig: the single source of the policy's hyper-parameters (and of every default `carf train`
+and `carf eval` show in their ``--help``).
+
+The paper's settings (section IV-A: AdamW, lr 1e-5, batch 64, 50 epochs) are the ``paper`` preset.
+The defaults differ in learning rate and epochs only, because on a 2-core CPU and a few dozen
+episodes lr 1e-5 does not get a flow-matching policy off the ground in a useful time; the
+measurement that justifies them is in ``docs/method.md`` ("Why these defaults").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from carf_data.defaults import CHUNK_HORIZON
+from carf_data.errors import CarfError
+
+# ---- methods -----------------------------------------------------------------------------------
+CARF = "carf"  # L_suc + l1 L_suc|fail + l2 ReLU(sg(L_suc|fail) - L_fail|fail)
+SUCCESS_ONLY = "success_only"  # L_suc on successful chunks only
+ALL_DATA = "all_data"  # one flow-matching loss over every chunk, failures treated as successes
+CGFM = "cgfm"  # all-data velocity + a success/failure classifier that guides sampling
+ATTRACT_ONLY = "attract_only"  # L_suc + l1 L_suc|fail (ablation: no repulsion)
+REPEL_ONLY = "repel_only"  # L_suc + l2 ReLU(sg(L_suc|fail) - L_fail|fail) (ablation: no attraction)
+METHODS = (CARF, SUCCESS_ONLY, ALL_DATA, CGFM, ATTRACT_ONLY, REPEL_ONLY)
+
+# Methods whose loss treats the three classes differently: their batches are class-balanced.
+CLASS_AWARE = (CARF, ATTRACT_ONLY, REPEL_ONLY)
+
+LAMBDA1 = 0.05  # attraction weight (paper, shared across tasks)
+LAMBDA2 = 0.01  # repulsion weight (paper, shared across tasks)
+
+BALANCE_QUOTA = "quota"
+BALANCE_UNIFORM = "uniform"
+
+
+@dataclass
+class TrainConfig:
+    """Everything that decides a training run. Saved as ``config.json`` in the run folder."""
+
+    method: str = CARF
+    # -- data
+    horizon: int = CHUNK_HORIZON  # H: actions per chunk
+    n_obs: int = 2  # observation = the state at t and the n_obs - 1 steps before it
+    pad: str = "repeat_last"  # chunk padding past an episode's end: "repeat_last" | "drop"
+    balance: str | None = None  # "quota" | "uniform"; None: quota for class-aware methods, else uniform
+    min_class_share: float = 0.25  # quota: each present class gets at least this share of a batch
+    # -- loss
+    lambda1: float = LAMBDA1
+    lambda2: float = LAMBDA2
+    # -- model (an MLP with FiLM conditioning, sized for a 2-core CPU)
+    hidden: int = 256
+    blocks: int = 3
+    time_embed: int = 32
+    cls_hidden: int = 128  # cgfm classifier width
+    # -- optimiser
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 64
+    epochs: int = 30
+    grad_clip: float = 1.0
+    ema_decay: float = 0.995
+    seed: int = 0
+    # -- sampling / execution
+    flow_steps: int = 10  # Euler steps from noise (t=0) to an action chunk (t=1)
+    n_action_steps: int = 8  # receding horizon: execute this many of the H actions, then re-plan
+    guidance_scale: float = 1.0  # cgfm only: weight of the classifier gradient at sampling time
+    extra: dict[str, Any] = field(default_factory=dict)  # provenance (dataset, preset), not hyper-parameters
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise CarfError(f"unknown method {self.method!r}", hint=f"use one of {', '.join(METHODS)}")
+        if self.pad not in ("repeat_last", "drop"):
+            raise CarfError(f"unknown chunk padding {self.pad!r}", hint="use repeat_last or drop")
+        if self.balance not in (None, BALANCE_QUOTA, BALANCE_UNIFORM):
+            raise CarfError(f"unknown batch balancing {self.balance!r}", hint="use quota or uniform")
+        if not 0 < self.n_action_steps <= self.horizon:
+            raise CarfError(f"n_action_steps={self.n_action_steps} must be in 1..H={self.horizon}")
+        if self.n_obs < 1 or self.horizon < 1 or self.flow_steps < 1 or self.batch_size < 1:
+            raise CarfError("n_obs, horizon, flow_steps and batch_size must be >= 1")
+
+    @property
+    def balance_mode(self) -> str:
+        if self.balance is not None:
+            return self.balance
+        return BALANCE_QUOTA if self.method in CLASS_AWARE else BALANCE_UNIFORM
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@dataclass
+class EvalConfig:
+    """Defaults of `carf eval` (the paper evaluates 100 rollouts per task)."""
+
+    episodes: int = 100
+    seed: int = 0
+    record: int = 0  # how many rollouts to write as a Rerun recording
+    batch_envs: int = 25  # task instances stepped side by side (one policy batch)
+    flow_steps: int | None = None  # None: the run's TrainConfig.flow_steps
+    n_action_steps: int | None = None  # None: the run's TrainConfig.n_action_steps
+    guidance_scale: float | None = None  # cgfm only; None: the run's TrainConfig.guidance_scale
+    task: str = "pick_lift"
+
+
+# The paper's optimiser settings (section IV-A).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"lr": 1e-5, "batch_size": 64, "epochs": 50, "weight_decay": 1e-2},
+    "default": {},
+}
+
+
+def make_config(preset: str = "default", **overrides: Any) -> TrainConfig:
+    """The defaults, then a preset's values, then explicit overrides (None means "not given")."""
+    if preset not in PRESETS:
+        raise CarfError(f"unknown preset {preset!r}", hint=f"use one of {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    cfg = TrainConfig(**values)
+    cfg.extra = {**cfg.extra, "preset": preset}
+    return cfg

@@ -1,0 +1,216 @@
+"""`carf eval RUN --task T --episodes N --seed S`: closed-loop rollouts of a trained policy in a
+MuJoCo task, success rate with a Wilson 95% interval.
+
+Same initial conditions for every method: episode i of seed S starts from ``task.reset(s_i)``
+with ``s_i = SeedSequence(S).generate_state(N)[i]``, which depends on (S, i) only, never on the
+run; the policy's sampling noise comes from one generator seeded with S as well.
+
+Episodes run side by side in groups of ``batch_envs`` task instances so that the policy samples
+one batch of chunks for all of them at each re-plan (receding horizon: ``n_action_steps`` of the H
+actions, then re-plan). An episode ends at its first success or after ``task.max_steps`` steps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from carf_data.errors import CarfError
+from carf_train.cgfm import guided_velocity
+from carf_train.chunks import NormStats
+from carf_train.config import CGFM, EvalConfig, TrainConfig
+from carf_train.policy import RecedingHorizon, euler_sample
+from carf_train.train import FlowModel
+
+WILSON_Z = 1.959963984540054  # two-sided 95%
+
+
+def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """Wilson score interval: (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), p = k/n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    center = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The initial-condition seed of each episode: a function of (seed, episode index) only."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(episodes)]
+
+
+class Policy:
+    """A trained run, ready to act: raw state history (E, n_obs, state_dim) -> raw chunk (E, H, action_dim)."""
+
+    def __init__(self, run: str | os.PathLike, flow_steps: int | None = None, guidance_scale: float | None = None,
+                 weights: str = "model.safetensors"):
+        run = Path(run)
+        for name in ("config.json", weights, "norm.safetensors"):
+            if not (run / name).is_file():
+                raise CarfError(f"is not a training run (no {name})", path=str(run),
+                                hint="train one with `carf train DS --method M --out RUN`")
+        self.cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+        self.norm = NormStats.load(run / "norm.safetensors")
+        self.state_dim, self.action_dim = int(self.cfg.extra["state_dim"]), int(self.cfg.extra["action_dim"])
+        self.model = FlowModel(self.cfg, self.cfg.n_obs * self.state_dim, self.action_dim)
+        self.model.load_state_dict(load_file(str(run / weights)))
+        self.model.eval().requires_grad_(False)
+        self.flow_steps = flow_steps or self.cfg.flow_steps
+        scale = self.cfg.guidance_scale if guidance_scale is None else guidance_scale
+        self.velocity = self.model.velocity
+        if self.cfg.method == CGFM:
+            self.velocity = guided_velocity(self.model.velocity, self.model.classifier, scale)
+        self.generator = torch.Generator().manual_seed(0)
+
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(seed)
+
+    def plan(self, history: torch.Tensor) -> torch.Tensor:
+        obs = self.norm.norm_state(history.float()).flatten(1)
+        x = euler_sample(self.velocity, obs, (self.cfg.horizon, self.action_dim), self.flow_steps, self.generator)
+        return self.norm.denorm_action(x)
+
+
+@dataclass
+class EvalResult:
+    run: str
+    method: str
+    task: str
+    seed: int
+    episodes: int
+    successes: int
+    success_rate: float
+    wilson95: tuple[float, float]
+    steps: int
+    seconds: float
+    steps_per_s: float
+    per_episode: list[bool] = field(default_factory=list)
+    episode_steps: list[int] = field(default_factory=list)
+    initial_seeds: list[int] = field(default_factory=list)
+    recording: str | None = None
+    saved: str | None = None
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+def _default_factory(task: str) -> Callable[[], Any]:
+    from carf_train.sim import make_task
+
+    try:
+        make_task(task, render=False)  # fail now, with the list of tasks, rather than inside the loop
+    except (ValueError, KeyError, ImportError) as e:
+        raise CarfError(f"cannot make task {task!r}: {e}") from None
+    return lambda: make_task(task, render=False)
+
+
+def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, progress=None,
+             task_factory: Callable[[], Any] | None = None, out: str | os.PathLike | None = None) -> EvalResult:
+    """Roll the run's policy out in ``task`` for ``cfg.episodes`` episodes; save and return the result.
+
+    ``task_factory`` builds one task instance (default: ``carf_train.sim.make_task(task)``);
+    the JSON goes to ``out`` (default ``RUN/eval/<task>_seed<S>.json``)."""
+    cfg = cfg or EvalConfig()
+    if cfg.episodes < 1:
+        raise CarfError("--episodes must be >= 1")
+    run = Path(run)
+    policy = Policy(run, cfg.flow_steps, cfg.guidance_scale)
+    factory = task_factory or _default_factory(task)
+    n_act = cfg.n_action_steps or policy.cfg.n_action_steps
+    seeds = episode_seeds(cfg.seed, cfg.episodes)
+    policy.seed(cfg.seed)
+    success = np.zeros(cfg.episodes, bool)
+    ep_steps = np.zeros(cfg.episodes, np.int64)
+    recorded: list[dict[str, np.ndarray]] = []
+    envs = [factory() for _ in range(min(cfg.batch_envs, cfg.episodes))]
+    _check_dims(envs[0], policy, task, run)
+    bar = progress.add_task(f"eval {policy.cfg.method} on {task}", total=cfg.episodes) if progress else None
+    start = time.perf_counter()
+    for g0 in range(0, cfg.episodes, len(envs)):
+        ids = list(range(g0, min(g0 + len(envs), cfg.episodes)))
+        group = envs[: len(ids)]
+        states = torch.from_numpy(np.stack([env.reset(seeds[i]) for env, i in zip(group, ids, strict=True)]).astype(np.float32))
+        rh = RecedingHorizon(policy.plan, policy.cfg.n_obs, n_act)
+        rh.reset(states)
+        done = np.zeros(len(ids), bool)
+        keep = [k for k, i in enumerate(ids) if i < cfg.record]
+        traj = {k: ([states[k].numpy()], []) for k in keep}
+        max_steps = int(group[0].max_steps)
+        for _ in range(max_steps):
+            actions = rh.act(states).numpy()
+            for k, env in enumerate(group):
+                if done[k]:
+                    continue  # finished episodes keep their last state; the batch stays whole
+                states[k] = torch.from_numpy(np.asarray(env.step(actions[k]), np.float32))
+                ep_steps[ids[k]] += 1
+                if k in traj:
+                    traj[k][0].append(states[k].numpy().copy())
+                    traj[k][1].append(actions[k].copy())
+                if env.success():
+                    done[k] = True
+            if done.all():
+                break
+        success[ids] = done
+        for k in keep:
+            recorded.append({"episode": ids[k], "states": np.stack(traj[k][0][:-1]) if traj[k][1] else np.stack(traj[k][0]),
+                             "actions": np.stack(traj[k][1]) if traj[k][1] else np.zeros((0, policy.action_dim)),
+                             "success": bool(done[k])})
+        if bar is not None:
+            progress.advance(bar, len(ids))
+    seconds = time.perf_counter() - start
+    k = int(success.sum())
+    lo, hi = wilson_interval(k, cfg.episodes)
+    total = int(ep_steps.sum())
+    result = EvalResult(str(run), policy.cfg.method, task, cfg.seed, cfg.episodes, k, k / cfg.episodes, (lo, hi),
+                        total, seconds, total / max(seconds, 1e-9), success.tolist(), ep_steps.tolist(), seeds)
+    out = Path(out) if out else run / "eval" / f"{task}_seed{cfg.seed}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if recorded:
+        rrd = out.with_suffix(".rrd")
+        write_recording(rrd, recorded, policy.cfg.method, task, float(getattr(group[0], "control_hz", 20.0)))
+        result.recording = str(rrd)
+    result.saved = str(out)
+    out.write_text(result.to_json())
+    return result
+
+
+def _check_dims(env: Any, policy: Policy, task: str, run: Path) -> None:
+    if int(env.state_dim) != policy.state_dim or int(env.action_dim) != policy.action_dim:
+        raise CarfError(f"task {task} has state/action dims {env.state_dim}/{env.action_dim} but the policy was "
+                        f"trained on {policy.state_dim}/{policy.action_dim}", path=str(run),
+                        hint="evaluate on the task the training data was recorded in")
+
+
+def write_recording(path: Path, rollouts: list[dict[str, Any]], method: str, task: str, control_hz: float) -> None:
+    """Write rollouts as a Rerun recording: per episode, the state and action vectors as scalar
+    series on a ``step`` timeline (and ``time``, in seconds at the task's control rate)."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("carf_eval", recording_id=f"{method}-{task}-{path.stem}")
+    rec.save(str(path))
+    for r in rollouts:
+        base = f"rollouts/episode_{r['episode']:03d}"
+        for name in ("states", "actions"):
+            x = np.asarray(r[name], np.float64)
+            if len(x) == 0:
+                continue
+            steps = np.arange(len(x))
+            rec.send_columns(f"{base}/{name[:-1]}",
+                             indexes=[rr.TimeColumn("step", sequence=steps),
+                                      rr.TimeColumn("time", duration=steps / control_hz)],
+                             columns=rr.Scalars.columns(scalars=x.reshape(-1)).partition([x.shape[1]] * len(x)))
+        rec.log(f"{base}/success", rr.TextDocument(f"success: {r['success']}"), static=True)
+    rec.flush()
+    rec.disconnect()

@@ -1,0 +1,236 @@
+"""`carf train DS --method M --out RUN`: the training loop, top to bottom.
+
+1. read the ``curated`` chunks and the ``steps`` they point at (``chunks.load_chunks``);
+2. build the model: the velocity network (+ the classifier for ``cgfm``), and an EMA copy;
+3. each epoch: draw ceil(N / B) batches (class-balanced for the class-aware methods), and for each
+   batch sample t ~ U(0, 1) and x0 ~ N(0, I), compute the method's loss (``losses.method_loss``),
+   step AdamW, update the EMA;
+4. write the run folder::
+
+       RUN/model.safetensors       EMA weights (what `carf eval` runs)
+       RUN/model_last.safetensors  the raw weights after the last step
+       RUN/norm.safetensors        state/action mean and std
+       RUN/config.json             the full TrainConfig (+ dataset, dims, class counts in `extra`)
+       RUN/metrics.csv             per epoch: loss and each term (L_suc, L_suc|fail, L_fail|fail, repulsion)
+       RUN/curves.png              the same, plotted
+
+Under ``torchrun --nproc-per-node N`` the loop runs data-parallel (DDP, gloo backend, CPU): every
+process draws the same epoch's batches from the same seed and takes every N-th, so an epoch is
+still one pass over the data and the effective batch is N x B; gradients are averaged by DDP,
+metrics are all-reduced, and rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from safetensors.torch import save_file
+from torch import nn
+
+from carf_data.errors import CarfError
+from carf_train.cgfm import ChunkClassifier, classifier_loss
+from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, epoch_batches, load_chunks
+from carf_train.config import CGFM, SUCCESS_ONLY, TrainConfig
+from carf_train.ema import EMA
+from carf_train.losses import TERMS, method_loss, per_chunk_error
+from carf_train.policy import VelocityNet, flow_path
+
+METRIC_COLUMNS = ("epoch", "loss", *TERMS, "classifier", "seconds", "samples_per_s")
+
+
+class FlowModel(nn.Module):
+    """The trained parameters: the velocity network and, for cgfm, the chunk classifier.
+
+    ``forward`` returns the method's loss on a batch, so that DDP sees one module's forward."""
+
+    def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
+        super().__init__()
+        self.method, self.lambda1, self.lambda2 = cfg.method, cfg.lambda1, cfg.lambda2
+        self.velocity = VelocityNet(action_dim, cfg.horizon, obs_dim, cfg.hidden, cfg.blocks, cfg.time_embed)
+        self.classifier = (ChunkClassifier(action_dim, cfg.horizon, obs_dim, cfg.cls_hidden, cfg.time_embed)
+                           if cfg.method == CGFM else None)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, cls: torch.Tensor, success: torch.Tensor):
+        x1 = actions
+        x0 = torch.randn_like(x1)
+        t = torch.rand(x1.shape[0], dtype=x1.dtype)  # uniform flow time
+        x_t, v_star = flow_path(x0, x1, t)
+        err = per_chunk_error(self.velocity(x_t, t, obs), v_star)
+        loss, terms, present = method_loss(self.method, err, cls, self.lambda1, self.lambda2)
+        if self.classifier is not None:
+            c_loss = classifier_loss(self.classifier(x_t.detach(), t, obs), success)
+            loss = loss + c_loss  # separate parameters: the sum trains both independently
+            terms, present = {**terms, "classifier": c_loss}, {**present, "classifier": True}
+        return loss, terms, present
+
+
+@dataclass
+class RunResult:
+    out: Path
+    metrics: list[dict[str, Any]]
+    class_counts: dict[str, int]
+    seconds: float
+    samples_per_s: float
+    world_size: int
+
+
+def _init_distributed() -> tuple[int, int]:
+    """(rank, world size); joins the torchrun process group (gloo) when launched by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def check_data(data: ChunkData, method: str, where: str) -> ChunkData:
+    """The chunks a method trains on, or a CarfError if the data cannot support it."""
+    counts = data.class_counts()
+    if method == SUCCESS_ONLY:
+        data = data.subset(data.cls == SUC)
+    if counts["success"] == 0 and method != CGFM:
+        raise CarfError(f"`curated` has no success chunks, which method {method} needs", path=where,
+                        hint="add successful episodes, or use --method all_data")
+    if method == CGFM and (data.success.min() == data.success.max()):
+        raise CarfError("cgfm's classifier needs both successful and failed episodes in `curated`", path=where,
+                        hint="use --method all_data")
+    return data
+
+
+def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, progress=None,
+          data: ChunkData | None = None) -> RunResult:
+    """Train ``cfg.method`` on a dataset's curated chunks and write the run folder ``out``.
+
+    ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks)."""
+    rank, world = _init_distributed()
+    where = str(dataset)
+    if data is None:
+        data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad)
+    class_counts = data.class_counts()
+    data = check_data(data, cfg.method, where)
+    obs_dim = data.n_obs * data.state_dim
+
+    torch.manual_seed(cfg.seed)  # same initial weights on every rank
+    model = FlowModel(cfg, obs_dim, data.action_dim)
+    ema = EMA(model, cfg.ema_decay)
+    net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    torch.manual_seed(cfg.seed + 7919 * (rank + 1))  # ranks draw different noise and flow times
+
+    metrics: list[dict[str, Any]] = []
+    batch_gen = torch.Generator().manual_seed(cfg.seed)
+    task = None
+    start = time.perf_counter()
+    seen = 0
+    names = (*TERMS, "classifier")
+    for epoch in range(cfg.epochs):
+        t0 = time.perf_counter()
+        batches = _my_batches(data, cfg, batch_gen, rank, world)
+        if task is None and progress is not None and rank == 0:
+            task = progress.add_task(f"train {cfg.method}", total=cfg.epochs * len(batches))
+        sums = torch.zeros(1 + len(names), dtype=torch.float64)  # loss, then each term
+        counts = torch.zeros(1 + len(names), dtype=torch.float64)
+        for idx in batches:
+            b = data.batch(idx)
+            loss, terms, present = net(b["obs"], b["actions"], b["cls"], b["success"])
+            if not torch.isfinite(loss):
+                raise CarfError(f"the loss became {loss.item()} at epoch {epoch}", path=where,
+                                hint="lower --lr or check the dataset for extreme values")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            ema.update(model)
+            sums[0] += loss.item()
+            counts[0] += 1
+            for j, name in enumerate(names, 1):
+                if present.get(name, False):
+                    sums[j] += terms[name].item()
+                    counts[j] += 1
+            seen += len(idx)
+            if task is not None:
+                progress.advance(task)
+        if world > 1:
+            dist.all_reduce(sums)
+            dist.all_reduce(counts)
+        dt = time.perf_counter() - t0
+        row: dict[str, Any] = {"epoch": epoch, "loss": sums[0].item() / max(counts[0].item(), 1)}
+        for j, name in enumerate(names, 1):
+            row[name] = sums[j].item() / counts[j].item() if counts[j] > 0 else None  # never present: empty
+        row["seconds"] = dt
+        row["samples_per_s"] = len(batches) * cfg.batch_size * world / dt
+        metrics.append(row)
+    seconds = time.perf_counter() - start
+    result = RunResult(Path(out), metrics, class_counts, seconds, seen * world / max(seconds, 1e-9), world)
+    if rank == 0:
+        cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
+                     "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
+                     "class_index": CLASS_INDEX}
+        write_run(Path(out), cfg, model, ema.model, data, metrics)
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return result
+
+
+def _my_batches(data: ChunkData, cfg: TrainConfig, gen: torch.Generator, rank: int, world: int) -> torch.Tensor:
+    """This rank's share of one epoch's batches (every rank draws the same batches from the same seed)."""
+    batches = epoch_batches(data.cls, cfg.batch_size, cfg.balance_mode, cfg.min_class_share, gen)
+    per_rank = max(1, len(batches) // world)  # equal counts on every rank, or DDP would wait forever
+    return batches[(rank + world * torch.arange(per_rank)) % len(batches)]
+
+
+def _save_weights(module: nn.Module, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous() for k, v in module.state_dict().items()}, str(tmp))
+    os.replace(tmp, path)
+
+
+def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Module, data: ChunkData,
+              metrics: list[dict[str, Any]]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    _save_weights(ema_model, out / "model.safetensors")
+    _save_weights(model, out / "model_last.safetensors")
+    data.norm.save(out / "norm.safetensors")
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True))
+    with open(out / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+        w.writeheader()
+        for row in metrics:
+            w.writerow({k: ("" if row.get(k) is None else row[k]) for k in METRIC_COLUMNS})
+    plot_curves(metrics, out / "curves.png", cfg.method)
+
+
+def plot_curves(metrics: list[dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [m["epoch"] for m in metrics]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name in ("loss", "L_suc", "L_suc|fail", "L_fail|fail", "classifier"):
+        ys = [m.get(name) for m in metrics]
+        if any(y is not None for y in ys):
+            a.plot(epochs, [float("nan") if y is None else y for y in ys], label=name)
+    a.set_yscale("log")
+    a.set_xlabel("epoch")
+    a.set_title(f"{title}: flow-matching terms")
+    a.legend(fontsize=8)
+    b.plot(epochs, [float("nan") if m.get("repulsion") is None else m["repulsion"] for m in metrics], color="C3")
+    b.set_xlabel("epoch")
+    b.set_title("repulsion ReLU(sg(L_suc|fail) - L_fail|fail)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,120 @@
+"""Datasets and a task for the tests of `carf_train`, written through the store like a real stage.
+
+``PointMass`` is a tiny closed-loop task with the interface of ``carf_train.sim`` tasks
+(reset(seed) -> state, step(action) -> state, success(), dims, max_steps, control_hz): a point in
+the unit square that must reach a goal; state = [x, y, goal_x, goal_y], action = a velocity
+command (2-D) integrated at ``control_hz``. ``make_train_dataset`` records scripted episodes of it
+(successes drive to the goal; failures drive towards it, then away) and writes `episodes`,
+`steps` and a `curated` table per schema.CURATED: the steps of failed episodes while they move
+towards the goal are progressive, those moving away failure-critical.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from carf_data import schema as S
+from carf_data.store import Dataset, fingerprint
+
+
+class PointMass:
+    state_dim = 4
+    action_dim = 2
+    max_steps = 60
+    control_hz = 20.0
+    speed = 1.0  # max velocity command, units per second
+    radius = 0.06  # success: within this distance of the goal
+
+    def __init__(self, render: bool = False):
+        self.pos = np.zeros(2, np.float32)
+        self.goal = np.zeros(2, np.float32)
+
+    def reset(self, seed: int) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        self.pos = rng.uniform(0.1, 0.3, 2).astype(np.float32)
+        self.goal = rng.uniform(0.6, 0.9, 2).astype(np.float32)
+        return self.state()
+
+    def state(self) -> np.ndarray:
+        return np.concatenate([self.pos, self.goal]).astype(np.float32)
+
+    def step(self, action: np.ndarray) -> np.ndarray:
+        v = np.clip(np.asarray(action, np.float32)[:2], -self.speed, self.speed)
+        self.pos = np.clip(self.pos + v / self.control_hz, 0.0, 1.0).astype(np.float32)
+        return self.state()
+
+    def success(self) -> bool:
+        return bool(np.linalg.norm(self.pos - self.goal) < self.radius)
+
+
+def expert_action(state: np.ndarray, gain: float = 3.0) -> np.ndarray:
+    """Drive towards the goal, saturated at the task's speed."""
+    return np.clip(gain * (state[2:4] - state[0:2]), -PointMass.speed, PointMass.speed).astype(np.float32)
+
+
+def record_episode(seed: int, fail_at: int | None, steps: int = 60) -> tuple[np.ndarray, np.ndarray, bool]:
+    """States and actions of one scripted episode; after ``fail_at`` it drives away from the goal."""
+    task = PointMass()
+    s = task.reset(seed)
+    states, actions = [], []
+    for t in range(steps):
+        a = expert_action(s)
+        if fail_at is not None and t >= fail_at:
+            a = -a if np.abs(a).sum() > 1e-3 else np.array([-1.0, -1.0], np.float32)
+        states.append(s)
+        actions.append(a)
+        s = task.step(a)
+    return np.stack(states), np.stack(actions), task.success()
+
+
+def make_train_dataset(path, n_success: int = 8, n_failed: int = 4, steps: int = 60, seed: int = 0,
+                       classes: tuple[str, ...] = S.CURATED_CLASSES) -> Dataset:
+    """A point-mass dataset with `episodes`, `steps` and `curated` (only the given classes kept)."""
+    ds = Dataset.create(path)
+    ep_rows, step_tables, cur_rows = [], [], []
+    for i in range(n_success + n_failed):
+        ok = i < n_success
+        fail_at = None if ok else 10 + 3 * i % 15
+        states, actions, _ = record_episode(seed * 1000 + i, fail_at, steps)
+        eid = f"{'success' if ok else 'failure'}/ep_{i:03d}"
+        t = np.arange(steps)
+        step_tables.append(pa.table({
+            S.EPISODE_ID: [eid] * steps, S.STEP: pa.array(t, pa.int32()),
+            S.TIMESTAMP_NS: pa.array(t * 50_000_000, pa.int64()),
+            S.STATE: pa.array(list(states), pa.list_(pa.float32())),
+            S.ACTION: pa.array(list(actions), pa.list_(pa.float32())),
+            S.GRIPPER: pa.array(np.zeros(steps), pa.float32()),
+            S.EE_POS: pa.array([None] * steps, pa.list_(pa.float32())),
+        }))
+        ep_rows.append({S.EPISODE_ID: eid, S.SOURCE: f"{eid}.mcap", S.SOURCE_SHA256: fingerprint(eid),
+                        S.TASK: "point_mass", S.SUCCESS: ok, S.NUM_STEPS: steps, S.FPS: 20.0,
+                        S.FAILURE_MODE: None if ok else "drives_away", S.FAILURE_STEP: fail_at,
+                        S.CAMERAS: [], S.NUM_SUBTASKS: None})
+        for st in t:
+            if ok:
+                cls, g = S.SUCCESS_CLASS, None
+            else:
+                cls = S.PROGRESSIVE if st + 16 <= fail_at else S.FAILURE_CRITICAL if st >= fail_at else None
+                g = 0.1 if cls == S.PROGRESSIVE else -0.1
+            if cls is not None and cls in classes:
+                cur_rows.append({S.EPISODE_ID: eid, S.START_STEP: int(st), S.CLASS: cls, S.IMPORTANCE: g})
+    ds.write(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]))
+    ds.write(S.STEPS, pa.concat_tables(step_tables))
+    ds.write(S.CURATED, pa.Table.from_pylist(cur_rows, schema=S.SCHEMAS[S.CURATED]))
+    ds.record_stage("ingest", {"factory": "point_mass", "seed": seed}, ds.table_fingerprint(S.EPISODES, S.STEPS))
+    return ds
+
+
+def add_curated(ds: Dataset, every: int = 1) -> Dataset:
+    """A `curated` table for a tests/dataset_factory.make_dataset() dataset: success chunks for
+    successful episodes; failed ones split half progressive, half failure-critical."""
+    eps = ds.read(S.EPISODES, [S.EPISODE_ID, S.SUCCESS, S.NUM_STEPS])
+    rows = []
+    for eid, ok, n in eps.iter_rows():
+        for st in range(0, n, every):
+            cls = S.SUCCESS_CLASS if ok else (S.PROGRESSIVE if st < n // 2 else S.FAILURE_CRITICAL)
+            rows.append({S.EPISODE_ID: eid, S.START_STEP: st, S.CLASS: cls,
+                         S.IMPORTANCE: None if ok else (0.1 if cls == S.PROGRESSIVE else -0.1)})
+    ds.write(S.CURATED, pa.Table.from_pylist(rows, schema=S.SCHEMAS[S.CURATED]))
+    return ds
