@@ -1,9 +1,67 @@
-"""`carf sim` commands (not yet implemented)."""
+"""`carf sim record`: record scripted-expert episodes (and injected failures) of a MuJoCo task as MCAP."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
+from carf_cli import common
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the carf app."""
+    """Add `carf sim ...` to the carf app."""
+    from carf_train.sim.failures import FailureConfig
+    from carf_train.sim.recorder import RecordConfig
+
+    d, fd = RecordConfig(), FailureConfig()
+    sim = typer.Typer(name="sim", help="MuJoCo tasks: record expert and failed episodes as ROS 2 MCAP.",
+                      no_args_is_help=True)
+
+    @sim.command("record")
+    def record(
+        task: str = typer.Option(..., "--task", "-t", help="Task name: pick_lift, pick_place, sequence or metaworld/<env>-v3."),
+        out: Path = typer.Option(..., "--out", "-o", help="Output folder (success/, failure/, mapping.toml)."),
+        success: int = typer.Option(10, "--success", "-s", min=0, help="Successful expert episodes to record."),
+        failures: int = typer.Option(0, "--failures", "-f", min=0, help="Episodes with an injected failure."),
+        seed: int = typer.Option(d.seed, "--seed", help="Base seed (episode i uses seed+i)."),
+        mode: str = typer.Option(fd.mode, "--mode", help="After a failure: 'continue' to the time limit or 'stop' soon after."),
+        stop_after: int = typer.Option(fd.stop_after, "--stop-after", min=1, help="Steps kept after a failure in stop mode."),
+        kinds: str = typer.Option("", "--failure-kinds", help="Comma-separated failure kinds (default: all the task supports, in turn)."),
+        images: bool = typer.Option(d.images, "--images/--no-images", help="Record the front camera."),
+        image_size: int = typer.Option(d.image_size, "--image-size", min=16, help="Camera image side (pixels)."),
+        image_hz: float = typer.Option(d.image_hz, "--image-hz", min=0.1, help="Camera rate (Hz), at most the control rate."),
+        jpeg_quality: int = typer.Option(d.jpeg_quality, "--jpeg-quality", min=1, max=95, help="JPEG quality."),
+        noise: float = typer.Option(-1.0, "--noise", help="Expert action noise std in m (default: the expert's own)."),
+    ) -> None:
+        """Record N successful and M failed episodes of a task, one MCAP per episode, plus mapping.toml."""
+        from dataclasses import replace
+
+        from carf_data.errors import CarfError
+        from carf_train.sim import FAILURE_KINDS, TASKS
+        from carf_train.sim.recorder import record as run_record
+
+        if not task.startswith("metaworld/") and task not in TASKS:
+            raise CarfError(f"unknown task {task!r}", hint=f"choose from {', '.join(TASKS)} or metaworld/<env>-v3")
+        if mode not in ("continue", "stop"):
+            raise CarfError(f"unknown --mode {mode!r}", hint="use 'continue' or 'stop'")
+        kind_list = tuple(k.strip() for k in kinds.split(",") if k.strip())
+        bad = [k for k in kind_list if k not in FAILURE_KINDS]
+        if bad:
+            raise CarfError(f"unknown failure kind(s) {', '.join(bad)}", hint=f"choose from {', '.join(FAILURE_KINDS)}")
+        cfg = replace(d, seed=seed, images=images, image_size=image_size, image_hz=image_hz, jpeg_quality=jpeg_quality,
+                      noise=None if noise < 0 else noise, failure_kinds=kind_list,
+                      failure=replace(fd, mode=mode, stop_after=stop_after))
+        total = success + failures
+        with common.progress_bar() as bar:
+            job = bar.add_task(f"recording {task}", total=total)
+            try:
+                summary = run_record(task, success, failures, out, cfg, on_episode=lambda p: bar.advance(job))
+            except ValueError as e:
+                raise CarfError(str(e), path=str(out)) from e
+        common.console.print(
+            f"wrote {len(summary.paths)} episodes to {out} ({success} success, {failures} failure) + mapping.toml; "
+            f"simulated {summary.tried}: {summary.expert_misses} expert misses and "
+            f"{summary.failures_that_succeeded} failures that still succeeded were dropped"
+        )
+
+    app.add_typer(sim, name="sim")

@@ -1,0 +1,227 @@
+"""Scripted experts: a waypoint state machine per task, with action noise and failure injection.
+
+A plan is a list of phases; each phase has a stage name (``approach``, ``align``, ``descend``,
+``grasp``, ``lift``, ``transport``, ``place``, ``release``, ``retreat``, ``hold``), a target computed
+from the scene when the phase starts, a gripper command and a completion rule (within ``tol`` of the
+target after at least ``min_steps``, or ``max_steps`` elapsed). The action moves toward the target,
+
+    delta = clip(gain * (target - ee), -vmax, vmax) + N(0, noise^2),
+
+so the expert only uses what a policy could act with (the action layout of ``tasks.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from carf_train.sim import mjcf
+from carf_train.sim.failures import Failure, FailureConfig, draw_failure
+from carf_train.sim.tasks import CarriageTask
+
+OPEN_CMD, CLOSE_CMD = -1.0, 1.0
+GRASP_DZ = 0.004  # pad centre sits this far above the block centre when grasping
+CLEAR_Z = 0.12  # transit height
+ALIGN_DZ = 0.05  # pre-grasp height above the block centre
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Defaults of the scripted experts."""
+
+    noise: float = 0.001  # std of the Gaussian added to each delta (m)
+    waypoint_jitter: float = 0.002  # uniform jitter of each horizontal waypoint (m)
+    gain: float = 0.5
+    vmax: float = 0.007  # m per control step (0.14 m/s at 20 Hz)
+
+
+@dataclass
+class Phase:
+    stage: str
+    target: Callable[[CarriageTask], np.ndarray]
+    grip: float
+    obj: int | None = None
+    min_steps: int = 0
+    max_steps: int = 80
+    tol: float = 0.004
+    vmax: float | None = None
+    relative: bool = False  # the target is relative to where the phase starts (no offset added)
+
+
+class ScriptedExpert:
+    """Runs a plan on a task. Subclasses define ``plan(task, choice)`` and ``default_choice(task)``;
+    ``choice`` is what a wrong-object/target/order failure changes."""
+
+    task_name = ""
+    failure_kinds: tuple[str, ...] = ()  # the failures this task's plan can suffer
+
+    def __init__(self, seed: int | np.random.Generator = 0, noise: float | None = None,
+                 failure: str | None = None, failure_config: FailureConfig = FailureConfig(),
+                 config: ExpertConfig = ExpertConfig()):
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.config = config
+        self.noise = config.noise if noise is None else float(noise)
+        self.failure_kind = failure
+        self.failure_config = failure_config
+        self.failure: Failure | None = None
+        self._task: CarriageTask | None = None
+
+    # ---- what subclasses define ------------------------------------------------------------------
+    def default_choice(self, task: CarriageTask) -> dict:
+        return {}
+
+    def plan(self, task: CarriageTask, choice: dict) -> list[Phase]:
+        raise NotImplementedError
+
+    def alternative_choice(self, task: CarriageTask, choice: dict, failure: Failure) -> dict:
+        """The choice a wrong_* failure switches to."""
+        raise ValueError(f"{self.task_name}: failure {failure.kind!r} does not apply to this task")
+
+    def num_alternatives(self, task: CarriageTask) -> int:
+        return 1
+
+    # ---- running ----------------------------------------------------------------------------------
+    def _start(self, task: CarriageTask) -> None:
+        self._task = task
+        self.choice = self.default_choice(task)
+        self.phases = self.plan(task, self.choice)
+        self.failure = None
+        if self.failure_kind:
+            self.failure = draw_failure(self.failure_kind, [p.stage for p in self.phases], self.rng,
+                                        self.failure_config, self.num_alternatives(task))
+        self.failure_step: int | None = None
+        self.index = -1
+        self.steps = 0
+        self._forced_open = False
+        self._offset = np.zeros(3)
+        self._enter(0)
+
+    @property
+    def done(self) -> bool:
+        return self._task is not None and self.index >= len(self.phases)
+
+    def _enter(self, i: int) -> None:
+        self.index = i
+        self.in_phase = 0
+        if i >= len(self.phases):
+            return
+        f = self.failure
+        p = self.phases[i]
+        if f is not None and f.phase == i:
+            self._inject_at_phase_start(f)
+            p = self.phases[i]
+        if p.stage == "grasp" and self._forced_open and not (f and f.kind == "no_grasp" and f.phase == i):
+            self._forced_open = False  # a new grasp: a slip or missed grasp only spoils its own cycle
+        if p.stage == "approach" and f is not None and f.kind == "offset" and i > f.phase:
+            self._offset = np.zeros(3)  # the offset spoils one pick/place cycle
+        target = np.asarray(p.target(self._task), dtype=float) + (0.0 if p.relative else self._offset)
+        if p.stage in ("approach", "align", "transport", "place"):
+            target[:2] += self.rng.uniform(-1, 1, 2) * self.config.waypoint_jitter
+        self.target = np.clip(target, mjcf.WORKSPACE_LO, mjcf.WORKSPACE_HI)
+
+    def _inject_at_phase_start(self, f: Failure) -> None:
+        if f.kind == "no_grasp":
+            self._forced_open = True
+            self._mark_failure()
+        elif f.kind == "offset":
+            self._offset = np.array(f.offset)
+            self._mark_failure()
+        elif f.kind in ("wrong_object", "wrong_target", "wrong_order"):
+            self.choice = self.alternative_choice(self._task, self.choice, f)
+            self.phases[f.phase:] = self.plan(self._task, self.choice)[f.phase:]
+            self._mark_failure()
+
+    def _mark_failure(self) -> None:
+        if self.failure_step is None:
+            self.failure_step = self.steps
+
+    def act(self, task: CarriageTask) -> np.ndarray:
+        """The action for the task's current state (the first call after a reset starts the plan)."""
+        if self._task is not task or task.steps == 0 and self.steps != 0:
+            self._start(task)
+        while not self.done:
+            p = self.phases[self.index]
+            reached = np.linalg.norm(self.target - task.ee_pos()) < p.tol and self.in_phase >= p.min_steps
+            if reached or self.in_phase >= p.max_steps:
+                self._enter(self.index + 1)
+            else:
+                break
+        f = self.failure
+        if self.done:
+            p = self.phases[-1]
+            delta = np.zeros(3)
+        else:
+            p = self.phases[self.index]
+            if f is not None and f.kind == "slip" and f.phase == self.index and self.in_phase == f.delay:
+                self._forced_open = True
+                self._mark_failure()
+            vmax = p.vmax or self.config.vmax
+            delta = np.clip(self.config.gain * (self.target - task.ee_pos()), -vmax, vmax)
+        delta = delta + self.rng.normal(0.0, self.noise, 3)
+        grip = OPEN_CMD if self._forced_open else p.grip
+        self.in_phase += 1
+        self.steps += 1
+        return np.array([*delta, grip], dtype=np.float32)
+
+
+def _above(i: int, dz: float) -> Callable[[CarriageTask], np.ndarray]:
+    return lambda t: t.block_pos(i) + np.array([0.0, 0.0, dz])
+
+
+def _at_height(i: int, z: float) -> Callable[[CarriageTask], np.ndarray]:
+    return lambda t: np.array([*t.block_pos(i)[:2], z])
+
+
+def _here(dz: float = 0.0) -> Callable[[CarriageTask], np.ndarray]:
+    return lambda t: t.ee_pos() + np.array([0.0, 0.0, dz])
+
+
+def _lift_to(z: float) -> Callable[[CarriageTask], np.ndarray]:
+    return lambda t: np.array([*t.ee_pos()[:2], z])
+
+
+def pick_phases(i: int) -> list[Phase]:
+    """Approach block i from above, align, descend and grasp it."""
+    return [
+        Phase("approach", _at_height(i, CLEAR_Z), OPEN_CMD, obj=i, tol=0.01, min_steps=20),
+        Phase("align", _above(i, ALIGN_DZ), OPEN_CMD, obj=i, tol=0.004, min_steps=4),
+        Phase("descend", _above(i, GRASP_DZ), OPEN_CMD, obj=i, tol=0.003, min_steps=6, vmax=0.005),
+        Phase("grasp", _here(), CLOSE_CMD, obj=i, min_steps=10, max_steps=10, tol=1.0, relative=True),
+    ]
+
+
+def place_phases(i: int, goal: Callable[[CarriageTask], np.ndarray], release_z: float) -> list[Phase]:
+    """Lift block i, carry it over ``goal`` (xy), lower it to ``release_z``, release and retreat."""
+    return [
+        Phase("lift", _lift_to(CLEAR_Z), CLOSE_CMD, obj=i, tol=0.01, max_steps=40, relative=True),
+        Phase("transport", lambda t: np.array([*goal(t)[:2], CLEAR_Z]), CLOSE_CMD, obj=i, tol=0.006, min_steps=4),
+        Phase("place", lambda t: np.array([*goal(t)[:2], release_z]), CLOSE_CMD, obj=i, tol=0.004, min_steps=4,
+              vmax=0.005),
+        Phase("release", _here(), OPEN_CMD, obj=i, min_steps=8, max_steps=8, tol=1.0, relative=True),
+        Phase("retreat", _here(0.06), OPEN_CMD, obj=i, tol=0.01, max_steps=30, relative=True),
+    ]
+
+
+class PickLiftExpert(ScriptedExpert):
+    task_name = "pick_lift"
+    failure_kinds = ("no_grasp", "slip", "offset")
+
+    def plan(self, task, choice):
+        goal = lambda t: t.target + np.array([0.0, 0.0, GRASP_DZ])  # noqa: E731
+        return pick_phases(0) + [
+            Phase("lift", goal, CLOSE_CMD, obj=0, tol=0.004, min_steps=20, vmax=0.005),
+            Phase("hold", goal, CLOSE_CMD, obj=0, min_steps=16, max_steps=16, tol=1.0),
+        ]
+
+
+EXPERTS: dict[str, type[ScriptedExpert]] = {"pick_lift": PickLiftExpert}
+
+
+def make_expert(task_name: str, seed: int | np.random.Generator = 0, noise: float | None = None,
+                failure: str | None = None, failure_config: FailureConfig = FailureConfig()) -> ScriptedExpert:
+    """The scripted expert of a task. ``failure``: a kind from ``failures.FAILURE_KINDS`` to inject."""
+    if task_name not in EXPERTS:
+        raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(EXPERTS)}")
+    return EXPERTS[task_name](seed=seed, noise=noise, failure=failure, failure_config=failure_config)

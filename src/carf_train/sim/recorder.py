@@ -1,0 +1,302 @@
+"""Record simulated episodes as ROS 2 MCAP files, the way a real rig's ``ros2 bag record`` would.
+
+One file per episode, written with ``mcap_ros2.writer``; per control step, all at the same log time
+``BASE_TIME_NS + step * period`` (no wall clock, so the same seed gives the same bytes):
+
+| topic | type | content |
+| --- | --- | --- |
+| ``/carf/state`` | std_msgs/msg/Float32MultiArray | the task's state vector |
+| ``/carf/action`` | std_msgs/msg/Float32MultiArray | the action applied at this step |
+| ``/gripper/joint_states`` | sensor_msgs/msg/JointState | name ["gripper"], position [opening, m] |
+| ``/ee_pose`` | geometry_msgs/msg/PoseStamped | end-effector position, frame "world" |
+| ``/camera/front/image/compressed`` | sensor_msgs/msg/CompressedImage | JPEG, every ``image_every`` steps |
+
+and a metadata record ``carf`` with task, success, failure_mode, failure_step, seed (strings).
+Successes go to ``DIR/success/``, failures to ``DIR/failure/``; ``DIR/mapping.toml`` tells
+``carf ingest`` how to read them.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from carf_train.sim import mjcf
+from carf_train.sim.failures import EPISODE_MODES, FailureConfig
+
+BASE_TIME_NS = 1_700_000_000_000_000_000  # a fixed epoch for every recording (2023-11-14)
+METADATA_NAME = "carf"
+STATE_TOPIC = "/carf/state"
+ACTION_TOPIC = "/carf/action"
+GRIPPER_TOPIC = "/gripper/joint_states"
+EE_TOPIC = "/ee_pose"
+CAMERA_TOPIC = "/camera/front/image/compressed"
+
+_SEP = "\n" + "=" * 80 + "\n"
+_TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
+_HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
+# The ROS 2 message definitions, concatenated with their dependencies as rosbag2 writes them.
+MSGDEFS = {
+    "std_msgs/msg/Float32MultiArray": _SEP.join([
+        "MultiArrayLayout layout\nfloat32[] data",
+        "MSG: std_msgs/MultiArrayLayout\nMultiArrayDimension[] dim\nuint32 data_offset",
+        "MSG: std_msgs/MultiArrayDimension\nstring label\nuint32 size\nuint32 stride",
+    ]),
+    "sensor_msgs/msg/JointState": _SEP.join([
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort",
+        _HEADER, _TIME,
+    ]),
+    "geometry_msgs/msg/PoseStamped": _SEP.join([
+        "std_msgs/Header header\nPose pose",
+        _HEADER, _TIME,
+        "MSG: geometry_msgs/Pose\nPoint position\nQuaternion orientation",
+        "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z",
+        "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
+    ]),
+    "sensor_msgs/msg/CompressedImage": _SEP.join([
+        "std_msgs/Header header\nstring format\nuint8[] data",
+        _HEADER, _TIME,
+    ]),
+}
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """Defaults of ``carf sim record`` (the CLI reads them from here)."""
+
+    seed: int = 0
+    images: bool = True
+    image_size: int = 96
+    image_hz: float = 10.0
+    jpeg_quality: int = 70
+    noise: float | None = None  # expert action noise; None: the expert's default
+    failure_kinds: tuple[str, ...] = ()  # empty: every kind the task supports, in turn
+    failure: FailureConfig = FailureConfig()
+    max_tries: int = 5  # seeds tried per episode before giving up (expert miss / failure that succeeded)
+
+
+@dataclass
+class Episode:
+    """What one simulated episode produced, step by step (arrays of length num_steps)."""
+
+    task: str
+    seed: int
+    control_hz: float
+    states: np.ndarray  # (T, state_dim) float32
+    actions: np.ndarray  # (T, action_dim) float32
+    gripper: np.ndarray  # (T,) raw opening, m
+    ee_pos: np.ndarray  # (T, 3)
+    success: bool
+    failure_mode: str | None = None
+    failure_step: int | None = None
+    images: dict[int, bytes] = field(default_factory=dict)  # step -> JPEG
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.states)
+
+
+def failure_kinds_for(task_name: str) -> tuple[str, ...]:
+    from carf_train.sim.experts import EXPERTS
+
+    return EXPERTS[task_name].failure_kinds
+
+
+def run_episode(task, task_name: str, seed: int, failure: str | None = None, config: RecordConfig = RecordConfig(),
+                render: bool = False) -> Episode:
+    """Run the scripted expert (with ``failure`` injected, if given) from the scene of ``seed``.
+
+    Without a failure the episode ends when the expert's plan is done; with one it runs to the
+    task's time limit (``continue``) or ``stop_after`` steps past the failure (``stop``)."""
+    from carf_train.sim.experts import make_expert
+
+    fc = config.failure
+    if fc.mode not in EPISODE_MODES:
+        raise ValueError(f"unknown episode mode {fc.mode!r}; choose from {', '.join(EPISODE_MODES)}")
+    expert = make_expert(task_name, np.random.default_rng([seed, 1]), noise=config.noise, failure=failure,
+                         failure_config=fc)
+    every = max(1, round(task.control_hz / config.image_hz))
+    states, actions, grip, ee, images = [], [], [], [], {}
+    state = task.reset(seed)
+    for t in range(task.max_steps):
+        if render and t % every == 0:
+            images[t] = encode_jpeg(task.render(), config.jpeg_quality)
+        action = expert.act(task)
+        states.append(state)
+        actions.append(action)
+        grip.append(task.gripper())
+        ee.append(task.ee_pos())
+        state = task.step(action)
+        if failure is None and expert.done:
+            break
+        if failure is not None and fc.mode == "stop" and expert.failure_step is not None \
+                and t + 1 >= expert.failure_step + fc.stop_after:
+            break
+    return Episode(
+        task=task_name, seed=seed, control_hz=task.control_hz,
+        states=np.asarray(states, np.float32), actions=np.asarray(actions, np.float32),
+        gripper=np.asarray(grip, np.float64), ee_pos=np.asarray(ee, np.float64),
+        success=task.success(), failure_mode=failure, failure_step=expert.failure_step, images=images,
+    )
+
+
+def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=int(quality))
+    return buf.getvalue()
+
+
+def _header(t_ns: int, frame: str) -> dict:
+    return {"stamp": {"sec": t_ns // 1_000_000_000, "nanosec": t_ns % 1_000_000_000}, "frame_id": frame}
+
+
+def _multiarray(v: np.ndarray, label: str) -> dict:
+    return {"layout": {"dim": [{"label": label, "size": len(v), "stride": len(v)}], "data_offset": 0},
+            "data": [float(x) for x in v]}
+
+
+def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
+    """Write one episode as a ROS 2 MCAP (atomically: a temporary name, then a rename)."""
+    from mcap_ros2.writer import Writer
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    period = round(1e9 / ep.control_hz)
+    with open(tmp, "wb") as f:
+        w = Writer(f)
+        sch = {name: w.register_msgdef(name, text) for name, text in MSGDEFS.items()}
+        f32, js, pose, img = (sch["std_msgs/msg/Float32MultiArray"], sch["sensor_msgs/msg/JointState"],
+                              sch["geometry_msgs/msg/PoseStamped"], sch["sensor_msgs/msg/CompressedImage"])
+        for t in range(ep.num_steps):
+            ts = BASE_TIME_NS + t * period
+            w.write_message(STATE_TOPIC, f32, _multiarray(ep.states[t], "state"), log_time=ts, publish_time=ts, sequence=t)
+            w.write_message(ACTION_TOPIC, f32, _multiarray(ep.actions[t], "action"), log_time=ts, publish_time=ts,
+                            sequence=t)
+            w.write_message(GRIPPER_TOPIC, js, {"header": _header(ts, "gripper"), "name": ["gripper"],
+                                                "position": [float(ep.gripper[t])], "velocity": [], "effort": []},
+                            log_time=ts, publish_time=ts, sequence=t)
+            x, y, z = (float(v) for v in ep.ee_pos[t])
+            w.write_message(EE_TOPIC, pose, {"header": _header(ts, "world"), "pose": {
+                "position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}},
+                log_time=ts, publish_time=ts, sequence=t)
+            if t in ep.images:
+                w.write_message(CAMERA_TOPIC, img, {"header": _header(ts, "camera_front"), "format": "jpeg",
+                                                    "data": ep.images[t]}, log_time=ts, publish_time=ts, sequence=t)
+        w.add_metadata(METADATA_NAME, {
+            "task": ep.task,
+            "success": "true" if ep.success else "false",
+            "failure_mode": ep.failure_mode or "",
+            "failure_step": "" if ep.failure_step is None else str(int(ep.failure_step)),
+            "seed": str(int(ep.seed)),
+            "control_hz": repr(float(ep.control_hz)),
+        })
+        w.finish()
+    os.replace(tmp, path)
+
+
+MAPPING_TOML = """# How `carf ingest` reads the recordings of `carf sim record` (see docs/mapping-contract.md).
+[source]
+format = "mcap"
+
+[clock]
+topic = "{state}"
+max_staleness_ms = 200
+
+[fields]
+state = "{state}.data"
+action = "{action}.data"
+gripper = "{gripper}.position[0]"
+ee_pos = ["{ee}.pose.position.x", "{ee}.pose.position.y", "{ee}.pose.position.z"]
+
+[gripper]
+open = {open}
+closed = {closed}
+action_index = -1
+action_open = -1.0
+action_closed = 1.0
+
+[cameras]
+front = "{camera}"
+
+[labels]
+success = ["metadata", "path"]
+metadata_name = "{meta}"
+success_pattern = "(^|/)success/"
+failure_pattern = "(^|/)fail(ure|ed)?/"
+"""
+
+
+def write_mapping(out_dir: str | os.PathLike, images: bool = True) -> Path:
+    """Write ``mapping.toml`` beside the recordings (without [cameras] when there are no images)."""
+    text = MAPPING_TOML.format(state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
+                               camera=CAMERA_TOPIC, meta=METADATA_NAME, open=mjcf.OPEN, closed=mjcf.CLOSED)
+    if not images:
+        text = text.replace(f'[cameras]\nfront = "{CAMERA_TOPIC}"\n\n', "")
+    path = Path(out_dir) / "mapping.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+@dataclass
+class RecordSummary:
+    paths: list[Path]
+    tried: int = 0  # episodes simulated
+    expert_misses: int = 0  # expert episodes that failed the success check (not kept)
+    failures_that_succeeded: int = 0  # injected failures that still passed (not kept)
+
+
+def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.PathLike,
+           config: RecordConfig = RecordConfig(), on_episode: Callable[[Path], None] | None = None) -> RecordSummary:
+    """Record ``n_success`` expert episodes and ``n_failures`` injected failures of a task.
+
+    Kept episodes really pass / fail the success check (their labels are ground truth): an expert
+    miss or a failure that succeeded anyway is dropped and the next seed is tried, at most
+    ``max_tries`` per episode. Success i uses seeds from ``seed + i``, failure j from
+    ``seed + 100_000 + j`` (then ``+ 1_000_000`` per retry), so adding episodes keeps earlier files.
+    """
+    from carf_train.sim import make_task
+
+    kinds = tuple(config.failure_kinds) or failure_kinds_for(task_name)
+    unsupported = set(kinds) - set(failure_kinds_for(task_name))
+    if unsupported:
+        raise ValueError(f"task {task_name!r} has no failure {sorted(unsupported)}; it supports "
+                         f"{', '.join(failure_kinds_for(task_name))}")
+    out = Path(out_dir)
+    task = make_task(task_name, render=config.images, image_size=config.image_size)
+    summary = RecordSummary(paths=[])
+    jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
+    jobs += [(f"failure/{task_name}_{j:04d}_{kinds[j % len(kinds)]}.mcap", config.seed + 100_000 + j, kinds[j % len(kinds)])
+             for j in range(n_failures)]
+    try:
+        for rel, seed0, kind in jobs:
+            for attempt in range(config.max_tries):
+                seed = seed0 + attempt * 1_000_000
+                ep = run_episode(task, task_name, seed, kind, config, render=config.images)
+                summary.tried += 1
+                if ep.success == (kind is None):
+                    break
+                if kind is None:
+                    summary.expert_misses += 1
+                else:
+                    summary.failures_that_succeeded += 1
+            else:
+                raise RuntimeError(f"{task_name}: no {'successful' if kind is None else kind} episode in "
+                                   f"{config.max_tries} seeds from {seed0}")
+            path = out / rel
+            write_mcap(path, ep)
+            summary.paths.append(path)
+            if on_episode is not None:
+                on_episode(path)
+    finally:
+        task.close()
+    write_mapping(out, images=config.images)
+    return summary

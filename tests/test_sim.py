@@ -1,0 +1,161 @@
+"""MuJoCo tasks, scripted experts, failure injection and the MCAP recorder (own tasks, any mujoco >= 3.3)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from carf_train.sim import TASKS, make_expert, make_task  # noqa: E402
+from carf_train.sim import mjcf  # noqa: E402
+from carf_train.sim.failures import FailureConfig  # noqa: E402
+from carf_train.sim.recorder import (  # noqa: E402
+    ACTION_TOPIC, CAMERA_TOPIC, EE_TOPIC, GRIPPER_TOPIC, STATE_TOPIC, RecordConfig, failure_kinds_for, record,
+    run_episode, write_mcap,
+)
+
+
+def _rollout(name: str, seed: int, failure: str | None = None, mode: str = "continue"):
+    task = make_task(name)
+    cfg = RecordConfig(images=False, failure=FailureConfig(mode=mode))
+    return task, run_episode(task, name, seed, failure, cfg)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_interface(name):
+    task = make_task(name)
+    s = task.reset(3)
+    assert s.dtype == np.float32 and s.shape == (task.state_dim,)
+    np.testing.assert_array_equal(task.reset(3), s)  # same seed, same scene
+    assert not np.array_equal(task.reset(4), s)
+    s2 = task.step(np.zeros(task.action_dim, np.float32))
+    assert s2.shape == (task.state_dim,) and task.action_dim == 4
+    np.testing.assert_allclose(s2[:3], task.ee_pos(), atol=1e-6)
+    assert s2[3] == pytest.approx(task.gripper(), abs=1e-6)
+    assert abs(task.gripper() - mjcf.OPEN) < 2e-3  # starts open
+    assert task.max_steps > 0 and task.control_hz > 0 and task.num_subtasks >= 2
+    with pytest.raises(ValueError):
+        task.step(np.array([np.nan, 0, 0, 0]))
+
+
+def test_action_moves_the_end_effector_and_closes_the_gripper():
+    task = make_task("pick_lift")
+    task.reset(0)
+    start = task.ee_pos()
+    for _ in range(5):
+        task.step(np.array([0.01, 0.0, 0.0, 1.0], np.float32))
+    moved = task.ee_pos() - start
+    assert 0.03 < moved[0] < 0.06 and abs(moved[1]) < 0.005  # ~5 x 1 cm along x
+    assert task.gripper() < 0.005  # closed on nothing
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_expert_succeeds(name):
+    for seed in range(3):
+        task, ep = _rollout(name, seed)
+        assert ep.success, f"{name} expert failed on seed {seed}"
+        assert ep.num_steps < task.max_steps
+
+
+@pytest.mark.parametrize("name,kind", [(n, k) for n in TASKS for k in failure_kinds_for(n)])
+def test_each_failure_fails(name, kind):
+    task, ep = _rollout(name, 11, kind)
+    assert not ep.success and ep.failure_mode == kind
+    assert ep.failure_step is not None and 0 <= ep.failure_step < ep.num_steps
+    assert ep.num_steps == task.max_steps  # continue mode runs to the time limit
+
+
+def test_stop_mode_ends_soon_after_the_failure():
+    task, ep = _rollout("pick_lift", 5, "slip", mode="stop")
+    assert ep.num_steps == ep.failure_step + FailureConfig().stop_after
+    assert not ep.success
+
+
+def test_subtasks_are_long_enough_for_the_labeler():
+    """Each gripper-delimited subtask of an expert episode lasts well over t0 = 30 steps."""
+    for seed in range(3):
+        _, ep = _rollout("pick_lift", seed)
+        closed = ep.gripper < mjcf.OPEN / 2
+        edges = np.flatnonzero(np.diff(closed.astype(int))) + 1
+        assert len(edges) == 1  # one close: K = 2
+        assert np.diff(np.concatenate([[0], edges, [ep.num_steps]])).min() > 35
+
+
+def test_recording_reads_back_and_is_deterministic(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    cfg = RecordConfig(images=True, image_size=32)
+    summary = record("pick_lift", 1, 1, tmp_path / "a", cfg)
+    record("pick_lift", 1, 1, tmp_path / "b", cfg)
+    for p in summary.paths:
+        q = tmp_path / "b" / p.relative_to(tmp_path / "a")
+        assert p.read_bytes() == q.read_bytes()  # same seed, same bytes
+    assert (tmp_path / "a" / "mapping.toml").exists()
+    fail = [p for p in summary.paths if p.parent.name == "failure"][0]
+
+    # the simulator's own values for that episode
+    task = make_task("pick_lift", render=True, image_size=32)
+    ep = run_episode(task, "pick_lift", 100_000, "no_grasp", cfg, render=True)
+    with open(fail, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}["carf"]
+        msgs: dict[str, list] = {}
+        for schema, channel, message, ros in reader.iter_decoded_messages():
+            msgs.setdefault(channel.topic, []).append((message.log_time, schema.name, ros))
+    assert meta["task"] == "pick_lift" and meta["success"] == "false" and meta["failure_mode"] == "no_grasp"
+    assert meta["failure_step"] == str(ep.failure_step) and meta["seed"] == "100000"
+    assert len(msgs[STATE_TOPIC]) == len(msgs[ACTION_TOPIC]) == len(msgs[GRIPPER_TOPIC]) == ep.num_steps
+    np.testing.assert_array_equal(np.array([m[2].data for m in msgs[STATE_TOPIC]], np.float32), ep.states)
+    np.testing.assert_array_equal(np.array([m[2].data for m in msgs[ACTION_TOPIC]], np.float32), ep.actions)
+    np.testing.assert_allclose([m[2].position[0] for m in msgs[GRIPPER_TOPIC]], ep.gripper)
+    assert msgs[GRIPPER_TOPIC][0][2].name == ["gripper"] and msgs[GRIPPER_TOPIC][0][1] == "sensor_msgs/msg/JointState"
+    pose = msgs[EE_TOPIC][7][2]
+    assert pose.header.frame_id == "world"
+    np.testing.assert_allclose([pose.pose.position.x, pose.pose.position.y, pose.pose.position.z], ep.ee_pos[7])
+    times = [m[0] for m in msgs[STATE_TOPIC]]
+    assert times == [m[0] for m in msgs[ACTION_TOPIC]] and np.all(np.diff(times) == 50_000_000)
+    imgs = msgs[CAMERA_TOPIC]
+    assert len(imgs) == len(range(0, ep.num_steps, 2)) and imgs[0][2].format == "jpeg"
+    assert bytes(imgs[0][2].data) == ep.images[0] and bytes(imgs[0][2].data[:2]) == b"\xff\xd8"
+
+
+def test_kept_success_labels_are_true(tmp_path):
+    """A kept episode's label is ground truth: the written success flag matches the success check."""
+    from mcap.reader import make_reader
+
+    summary = record("pick_lift", 2, 0, tmp_path, RecordConfig(images=False))
+    for p in summary.paths:
+        with open(p, "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["carf"]
+        assert meta["success"] == "true" and meta["failure_mode"] == ""
+
+
+def test_write_mcap_is_atomic(tmp_path):
+    _, ep = _rollout("pick_lift", 0)
+    path = tmp_path / "x" / "ep.mcap"
+    write_mcap(path, ep)
+    assert path.exists() and not list(path.parent.glob("*.tmp"))
+
+
+def test_cli_record(tmp_path):
+    from typer.testing import CliRunner
+
+    from carf_cli.app import app
+    from carf_data.errors import CarfError
+
+    out = tmp_path / "rec"
+    r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--success", "1", "--failures", "1",
+                                 "--no-images", "--mode", "stop", "--failure-kinds", "slip", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert len(list((out / "success").glob("*.mcap"))) == 1
+    assert [p.name for p in (out / "failure").glob("*.mcap")] == ["pick_lift_0000_slip.mcap"]
+    assert "[cameras]" not in (out / "mapping.toml").read_text()
+    r = CliRunner().invoke(app, ["sim", "record", "--task", "nope", "--out", str(out)])
+    assert isinstance(r.exception, CarfError) and "nope" in str(r.exception)
+    r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--failure-kinds", "wrong_order",
+                                 "--failures", "1", "--out", str(out)])
+    assert isinstance(r.exception, CarfError) and "wrong_order" in str(r.exception)
