@@ -34,5 +34,8 @@ def user_errors() -> Iterator[None]:
     try:
         yield
     except CarfError as e:
-        err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        from rich.markup import escape
+
+        # escape: hints name TOML tables like [fields], which rich would swallow as markup.
+        err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         sys.exit(2)
