@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 from carf_cli import common
+from rich.markup import escape
 from rich.table import Table
 
 _HELP = {
@@ -92,5 +93,5 @@ def _print_summary(path: Path, s) -> None:
     if s.no_change:
         common.err_console.print(
             f"[yellow]warning:[/] {len(s.no_change)} episode(s) have no gripper change and get K = 1 "
-            f"(first: {s.no_change[0]}); if they should have subtasks, check the gripper field or --min-swing",
+            f"(first: {escape(s.no_change[0])}); if they should have subtasks, check the gripper field or --min-swing",
             highlight=False, soft_wrap=True)

@@ -1,0 +1,137 @@
+"""`carf label DS` end to end on datasets written through the store, and the stage's contracts."""
+
+import warnings
+
+import numpy as np
+import polars as pl
+import pytest
+from carf_cli.app import app
+from dataset_factory import make_dataset
+from typer.testing import CliRunner
+
+from carf_data import schema as S
+from carf_data.label import LabelConfig, NoGripperChangeWarning, label_dataset
+from carf_data.store import Dataset
+
+runner = CliRunner()
+
+
+def carf(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_label_writes_all_tables_and_a_summary(tmp_path):
+    path = tmp_path / "ds"
+    make_dataset(path, n_success=3, n_failed=2, num_steps=100, changes=(30, 70))
+    res = carf("label", path, "--variants", 2, "--width", 6)
+    assert res.exit_code == 0, res.output
+    assert "labelled (successful)" in res.stdout and "synthetic variants" in res.stdout and "K" in res.stdout
+    ds = Dataset.open(path)
+    episodes = ds.read(S.EPISODES).sort(S.EPISODE_ID)
+    # Successes close at 30 and open at 70 (K = 3); failures only close (K = 2).
+    assert dict(zip(episodes[S.EPISODE_ID], episodes[S.NUM_SUBTASKS], strict=True)) == {
+        **{f"success/ep_{i:03d}": 3 for i in range(3)}, **{f"failure/ep_{i:03d}": 2 for i in (3, 4)}}
+    subtasks = ds.read(S.SUBTASKS)
+    ep0 = subtasks.filter(pl.col(S.EPISODE_ID) == "success/ep_000").sort(S.SUBTASK)
+    assert ep0.select(S.START_STEP, S.END_STEP).rows() == [(0, 30), (30, 70), (70, 100)]
+    assert subtasks.filter(pl.col(S.EPISODE_ID) == "failure/ep_003").height == 2  # failed episodes too
+
+    labels = ds.read(S.LABELS)
+    assert set(labels[S.EPISODE_ID]) == {f"success/ep_{i:03d}" for i in range(3)}
+    assert labels.height == 300
+    last = labels.filter(pl.col(S.STEP) == 99)[S.PROGRESS]
+    assert (last == 1.0).all()
+    assert labels.filter(pl.col(S.STEP) == 29)[S.PROGRESS].to_list() == pytest.approx([1 / 3] * 3, abs=1e-6)
+
+    syn = ds.read(S.SYNTHETIC)
+    assert syn.schema == pl.from_arrow(S.SCHEMAS[S.SYNTHETIC].empty_table()).schema
+    assert set(syn[S.VARIANT_ID]) == {f"success/ep_{i:03d}#syn{v}" for i in range(3) for v in range(2)}
+    # The command (action dim 3, 0 open / 1 closed) and the gripper are flipped on perturbed steps only.
+    joined = syn.join(ds.read(S.STEPS), on=[S.EPISODE_ID, S.STEP], suffix="_src").join(
+        labels, on=[S.EPISODE_ID, S.STEP], suffix="_label")
+    cmd = np.array(joined[S.ACTION].to_list())[:, 3]
+    cmd_src = np.array(joined[S.ACTION + "_src"].to_list())[:, 3]
+    pert = joined[S.PERTURBED].to_numpy()
+    np.testing.assert_array_equal(cmd, np.where(pert, 1 - cmd_src, cmd_src))
+    np.testing.assert_array_equal(joined[S.GRIPPER].to_numpy(),
+                                  np.where(pert, 1 - joined[S.GRIPPER + "_src"].to_numpy(), joined[S.GRIPPER + "_src"]))
+    first = joined.filter(pl.col(S.PERTURBED)).group_by(S.VARIANT_ID).agg(pl.col(S.STEP).min().alias("first"))
+    j = joined.join(first, on=S.VARIANT_ID)
+    before = j.filter(pl.col(S.STEP) < pl.col("first"))
+    assert (before[S.PROGRESS] == before[S.PROGRESS + "_label"]).all()
+    assert (j.filter(pl.col(S.STEP) >= pl.col("first"))[S.PROGRESS] == 0).all()
+
+
+def test_labelling_twice_changes_nothing_and_a_new_config_marks_score_stale(tmp_path):
+    path = tmp_path / "ds"
+    ds = make_dataset(path, n_success=2, n_failed=1, num_steps=60, changes=(30,))
+    assert carf("label", path).exit_code == 0
+    ds.reload()
+    ds.record_stage("score", {}, "fp-score")
+    manifest = ds.manifest_path.read_bytes()
+    files = sorted(p.relative_to(path) for p in path.rglob("*.parquet"))
+    res = carf("label", path)
+    assert res.exit_code == 0 and "current" in res.stdout
+    assert ds.manifest_path.read_bytes() == manifest  # not even a timestamp or a part name changed
+    assert sorted(p.relative_to(path) for p in path.rglob("*.parquet")) == files
+
+    res = carf("label", path, "--beta", 2.0)
+    assert res.exit_code == 0, res.output
+    ds.reload()
+    assert ds.stage("score")["status"] == "stale"
+    assert ds.stage("label")["config"]["beta"] == 2.0
+    assert sorted(p.relative_to(path) for p in path.rglob("*.parquet")) != files
+    # Old parts were swept: one part per table.
+    assert all(len(list((path / t).glob("*.parquet"))) == 1 for t in (S.SUBTASKS, S.LABELS, S.SYNTHETIC, S.EPISODES))
+
+
+def test_no_gripper_change_gives_one_subtask_and_a_warning(tmp_path):
+    path = tmp_path / "ds"
+    make_dataset(path, n_success=2, n_failed=0, num_steps=50, changes=())
+    res = carf("label", path)
+    assert res.exit_code == 0, res.output
+    assert "no gripper change" in res.stderr and "K = 1" in res.stderr
+    ds = Dataset.open(path)
+    assert ds.read(S.EPISODES)[S.NUM_SUBTASKS].to_list() == [1, 1]
+    p = ds.read(S.LABELS).sort(S.EPISODE_ID, S.STEP)[S.PROGRESS].to_numpy()
+    assert p[0] == 0 and p[49] == 1.0 and p[19] == 0 and p[20] > 0  # one ramp over the last t0 = 30 steps
+    with pytest.warns(NoGripperChangeWarning, match="success/ep_000"):
+        label_dataset(ds, LabelConfig(seed=1))
+
+
+def test_missing_gripper_is_one_line_naming_episode_and_mapping_field(tmp_path):
+    path = tmp_path / "ds"
+    ds = make_dataset(path, n_success=2, n_failed=1, num_steps=40)
+    steps = ds.read(S.STEPS)
+    gone = pl.when(pl.col(S.EPISODE_ID) == "failure/ep_002").then(None).otherwise(pl.col(S.GRIPPER))
+    ds.write(S.STEPS, steps.with_columns(gone.alias(S.GRIPPER)))
+    res = carf("label", path)
+    assert res.exit_code == 2
+    line = res.stderr.strip()
+    assert "\n" not in line and "Traceback" not in res.output
+    assert "failure/ep_002" in line and 'gripper = "<topic>.<field>"' in line and "[fields]" in line
+
+
+def test_bad_flags_and_missing_convention_are_user_errors(tmp_path):
+    path = tmp_path / "ds"
+    ds = make_dataset(path, n_success=1, n_failed=0, num_steps=40)
+    res = carf("label", path, "--open-threshold", 0.7)
+    assert res.exit_code == 2 and "--open-threshold" in res.stderr
+    ingest = ds.stage("ingest")
+    ds.record_stage("ingest", {**ingest["config"], "gripper": {}}, ingest["fingerprint"])
+    res = carf("label", path)
+    assert res.exit_code == 2 and "action_index" in res.stderr and "--variants 0" in res.stderr
+    assert carf("label", path, "--variants", 0).exit_code == 0
+    assert Dataset.open(path).read(S.SYNTHETIC).height == 0
+
+
+def test_stage_summary_counts(tmp_path):
+    ds = make_dataset(tmp_path / "ds", n_success=2, n_failed=1, num_steps=60, changes=(20, 40))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # every episode changes: no K = 1 warning
+        s = label_dataset(ds, LabelConfig(variants=3, width=5, seed=3))
+    assert (s.episodes, s.labelled, s.failed, s.steps, s.label_rows) == (3, 2, 1, 180, 120)
+    assert s.k_histogram == {2: 1, 3: 2} and s.variants == 6 and s.synthetic_rows == 360
+    assert s.perturbed_steps == int(ds.read(S.SYNTHETIC)[S.PERTURBED].sum()) > 0
+    again = label_dataset(ds, LabelConfig(variants=3, width=5, seed=3))
+    assert again.skipped and again.k_histogram == s.k_histogram
