@@ -1,9 +1,132 @@
-"""`carf ingest` commands (not yet implemented)."""
+"""`carf ingest`, `carf inspect`, `carf info`: recordings in, a dataset out, and what is in either."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import typer
+from rich.markup import escape
+from rich.table import Table
+
+from carf_cli.common import console, err_console, progress_bar
+from carf_data.ingest import IngestConfig
+
+_DEFAULTS = IngestConfig()
+
+
+def ingest_cmd(
+    src: list[Path] = typer.Argument(..., help="Recordings: .mcap / .hdf5 files, LeRobot v3 folders, or folders of them."),
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset directory (created if absent)."),
+    mapping: Path = typer.Option(None, "--mapping", "-m", help="Mapping TOML (see docs/mapping.md). "
+                                 "Optional for LeRobot folders."),
+    workers: int = typer.Option(_DEFAULTS.workers, "--workers", "-j", min=1, help="Parallel reader processes."),
+    skip_bad: bool = typer.Option(_DEFAULTS.skip_bad, "--skip-bad", help="Exit 0 even if some recordings are bad "
+                                  "(they are reported and left out either way)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
+) -> None:
+    """Turn recordings into a Parquet dataset; re-running ingests only new or changed files."""
+    from carf_data.errors import CarfError
+    from carf_data.ingest import ingest
+    from carf_data.mapping import load_mapping, lerobot_default
+    from carf_data.sources import detect
+
+    if mapping is not None:
+        m = load_mapping(mapping)
+    elif all(p.is_dir() and detect(p) == "lerobot" for p in src):
+        m = lerobot_default()
+    else:
+        raise CarfError("a mapping file is needed for MCAP and HDF5 recordings",
+                        hint="pass --mapping rig.toml; `carf inspect FILE` lists the field paths (docs/mapping.md)")
+    cfg = IngestConfig(workers=workers, skip_bad=skip_bad)
+    with progress_bar() as bar:
+        task = bar.add_task("ingest", total=None)
+        report = ingest(src, out, m, cfg, on_start=lambda n: bar.update(task, total=n),
+                        on_unit=lambda _p: bar.advance(task))
+    if as_json:
+        console.print_json(json.dumps(report.to_dict()))
+    else:
+        console.print(
+            f"ingested {len(report.ingested)} file(s) ({report.episodes_added} episodes, {report.steps_added} steps), "
+            f"{report.unchanged} unchanged, {len(report.bad)} bad -> {out}"
+            + ("" if report.changed else " (dataset unchanged)")
+        )
+        if report.unlabeled:
+            shown = ", ".join(report.unlabeled[:5]) + (" ..." if len(report.unlabeled) > 5 else "")
+            err_console.print(f"[yellow]warning:[/] {len(report.unlabeled)} episode(s) have no success label "
+                              f"(success = null): {escape(shown)}", highlight=False)
+    for path, cause in report.bad:
+        err_console.print(f"[bold red]bad:[/] {escape(cause)}", highlight=False, soft_wrap=True)
+    if report.bad and not skip_bad:
+        raise typer.Exit(1)
+
+
+def inspect_cmd(
+    file: Path = typer.Argument(..., help="An .mcap or .hdf5 file, or a LeRobot v3 folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+) -> None:
+    """List topics (or keys), schema names, message counts and field paths, to write a mapping with."""
+    from carf_data.sources import inspect_path
+
+    info = inspect_path(file)
+    if as_json:
+        console.print_json(json.dumps(info, default=str))
+        return
+    if info["format"] == "mcap":
+        t = Table(title=str(file))
+        for c in ("topic", "schema", "encoding", "messages"):
+            t.add_column(c)
+        for tp in info["topics"]:
+            t.add_row(tp["topic"], tp["schema"], tp["encoding"], str(tp["messages"]))
+        console.print(t)
+        f = Table(title="field paths (of a sample message)")
+        f.add_column("path")
+        f.add_column("type")
+        for tp in info["topics"]:
+            for p, d in tp["fields"]:
+                f.add_row(p, d)
+            if tp["note"]:
+                f.add_row(tp["topic"], f"({tp['note']})")
+        console.print(f)
+        for name, meta in info["metadata"].items():
+            console.print(f"metadata {name!r}: {meta}", highlight=False)
+    else:
+        t = Table(title=f"{file} ({info['format']})")
+        t.add_column("path")
+        t.add_column("type")
+        for p, d in info["fields"]:
+            t.add_row(p, d)
+        console.print(t)
+        for k, v in info.get("notes", {}).items():
+            console.print(f"{k}: {v}", highlight=False)
+
+
+def info_cmd(
+    ds: Path = typer.Argument(..., help="A carf dataset directory."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """Print a summary of a dataset: episodes, labels, steps, dimensions, cameras, stages."""
+    from carf_data.info import summary
+    from carf_data.store import Dataset
+
+    s = summary(Dataset.open(ds))
+    if as_json:
+        console.print_json(json.dumps(s))
+        return
+    t = Table(title=str(ds), show_header=False)
+    t.add_column("key", style="bold")
+    t.add_column("value")
+    for k, v in s.items():
+        if k == "path":
+            continue
+        if isinstance(v, dict):
+            v = ", ".join(f"{a}: {b}" for a, b in v.items()) or "-"
+        t.add_row(k, str(v))
+    console.print(t)
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the carf app."""
+    app.command("ingest")(ingest_cmd)
+    app.command("inspect")(inspect_cmd)
+    app.command("info")(info_cmd)

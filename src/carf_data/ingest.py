@@ -1,0 +1,303 @@
+"""The ingest stage: recordings (MCAP / HDF5 / LeRobot v3) -> the `episodes`, `steps`, `frames/<camera>` tables.
+
+Incremental and crash-safe:
+- every unit (a file) is hashed (sha256); a unit whose content and mapping are unchanged is skipped, and
+  a run where nothing changed does not touch the dataset at all (not even ``carf.json``);
+- each changed unit is read, validated and written as one part per table (``Dataset.write_part``,
+  atomic rename), so memory is bounded by the largest single unit, with ``--workers`` processes in parallel;
+- the manifest, which lists the parts, is replaced once at the end; a crash before that leaves the previous
+  version readable and the orphan parts are swept by the next run.
+
+Episode ids come from the path relative to the SRC root ("success/ep_0003"; HDF5 "<file>/demo_3";
+LeRobot "<folder>/episode_000012"), so they are stable across re-ingests.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from carf_data import labels_source
+from carf_data import schema as S
+from carf_data import sources
+from carf_data.errors import CarfError
+from carf_data.mapping import Mapping
+from carf_data.sources import EpisodeData, Unit
+from carf_data.sources import fields as F
+from carf_data.store import Dataset, file_sha256, fingerprint
+
+STAGE = "ingest"
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Knobs of the ingest run (the mapping says what to read; this says how)."""
+
+    workers: int = 1  # processes reading units in parallel
+    skip_bad: bool = False  # a bad unit is reported either way; with skip_bad the run still succeeds
+    jpeg_quality: int = 90  # raw images are encoded to JPEG at this quality
+
+
+@dataclass
+class IngestReport:
+    units: int = 0  # units found under SRC
+    ingested: list[str] = field(default_factory=list)  # units read this run
+    unchanged: int = 0  # units skipped (same sha256 and mapping)
+    bad: list[tuple[str, str]] = field(default_factory=list)  # (path, cause)
+    episodes_added: int = 0
+    steps_added: int = 0
+    unlabeled: list[str] = field(default_factory=list)  # episode ids with success null
+    changed: bool = False  # the dataset was rewritten
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---- arrays -> Arrow (vectorised: one buffer per column, no per-step objects) ----------------------
+def f32_list_array(a: np.ndarray) -> pa.Array:
+    """(n, d) array -> list<float32> column of n rows, built from one flat buffer and an offsets array."""
+    a = np.ascontiguousarray(a, np.float32)
+    n, d = a.shape
+    offsets = pa.array(np.arange(0, (n + 1) * d, d, dtype=np.int32) if n else np.zeros(1, np.int32))
+    return pa.ListArray.from_arrays(offsets, pa.array(a.reshape(-1)))
+
+
+def _check_finite(a: np.ndarray, col: str, ep: EpisodeData) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        step, dim = (np.argwhere(bad)[0].tolist() + [0])[:2] if a.ndim == 2 else (int(np.argmax(bad)), 0)
+        raise CarfError(f"{col} has {a[bad][0]} at step {step} (dimension {dim})", path=ep.source,
+                        episode=ep.episode_id, hint="fix the recording or drop it (--skip-bad)")
+
+
+def normalise_gripper(raw: np.ndarray, open_: float, closed: float) -> np.ndarray:
+    """steps.gripper = clip((raw - open) / (closed - open), 0, 1): 0 fully open .. 1 fully closed."""
+    return (np.clip((raw - open_) / (closed - open_), 0.0, 1.0) + 0.0).astype(np.float32)  # +0.0: no -0.0
+
+
+def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], pa.Table, dict[str, pa.Table]]:
+    """Validate one episode's arrays and build its steps table and frames tables (and its row of episodes)."""
+    n = len(ep.timestamps_ns)
+    if n == 0:
+        raise CarfError("empty episode (no steps)", path=ep.source, episode=ep.episode_id, hint="drop the recording")
+    if len(ep.state) != n or len(ep.action) != n:
+        raise CarfError(f"state has {len(ep.state)} rows and action {len(ep.action)}, but there are {n} steps",
+                        path=ep.source, episode=ep.episode_id)
+    if ep.state.shape[1] == 0 or ep.action.shape[1] == 0:
+        raise CarfError("state or action has no dimensions", path=ep.source, episode=ep.episode_id)
+    _check_finite(ep.state, "state", ep)
+    _check_finite(ep.action, "action", ep)
+    if np.any(np.diff(ep.timestamps_ns) < 0):
+        raise CarfError("step times go backwards", path=ep.source, episode=ep.episode_id)
+    cols: dict[str, Any] = {
+        S.EPISODE_ID: pa.array(np.full(n, ep.episode_id, dtype=object), pa.string()),
+        S.STEP: pa.array(np.arange(n, dtype=np.int32)),
+        S.TIMESTAMP_NS: pa.array(np.asarray(ep.timestamps_ns, np.int64)),
+        S.STATE: f32_list_array(ep.state),
+        S.ACTION: f32_list_array(ep.action),
+    }
+    if ep.gripper_raw is not None:
+        _check_finite(ep.gripper_raw, "gripper", ep)
+        g = mapping.gripper
+        cols[S.GRIPPER] = pa.array(normalise_gripper(ep.gripper_raw, g.open, g.closed))
+    else:
+        cols[S.GRIPPER] = pa.nulls(n, pa.float32())
+    if ep.ee_pos is not None:
+        if ep.ee_pos.shape[1] != 3:
+            raise CarfError(f"ee_pos has {ep.ee_pos.shape[1]} dimensions, not 3", path=ep.source,
+                            episode=ep.episode_id, hint="map x, y, z (e.g. a list of three field paths)")
+        _check_finite(ep.ee_pos, "ee_pos", ep)
+        cols[S.EE_POS] = f32_list_array(ep.ee_pos)
+    else:
+        cols[S.EE_POS] = pa.nulls(n, pa.list_(pa.float32()))
+    steps = pa.table(cols, schema=S.SCHEMAS[S.STEPS])
+
+    frames: dict[str, pa.Table] = {}
+    for cam, fr in ep.frames.items():
+        st = F.frame_steps(ep.timestamps_ns, fr.timestamps_ns)
+        keep = st >= 0  # frames before the first step belong to no step
+        idx = np.flatnonzero(keep)
+        m = len(idx)
+        media = fr.media_type if isinstance(fr.media_type, str) else None
+        frames[cam] = pa.table({
+            S.EPISODE_ID: pa.array(np.full(m, ep.episode_id, dtype=object), pa.string()),
+            S.STEP: pa.array(st[idx].astype(np.int32)),
+            S.TIMESTAMP_NS: pa.array(np.asarray(fr.timestamps_ns, np.int64)[idx]),
+            S.MEDIA_TYPE: pa.array(np.full(m, media, dtype=object) if media else np.asarray(fr.media_type, object)[idx],
+                                   pa.string()),
+            S.IMAGE: pa.array([fr.images[i] for i in idx] if m != len(fr.images) else fr.images, pa.binary()),
+        }, schema=S.SCHEMAS[S.FRAMES])
+    row = {
+        S.EPISODE_ID: ep.episode_id, S.SOURCE: ep.source, S.SOURCE_SHA256: "", S.TASK: ep.task or mapping.source.task,
+        S.SUCCESS: None, S.NUM_STEPS: n, S.FPS: ep.fps, S.FAILURE_MODE: ep.failure_mode,
+        S.FAILURE_STEP: ep.failure_step, S.CAMERAS: sorted(frames), S.NUM_SUBTASKS: None,
+    }
+    return row, steps, frames
+
+
+# ---- one unit, in a worker or in-process ---------------------------------------------------------
+def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> dict[str, Any]:
+    """Read one unit and write its parts; returns the source record, or {"error": message} for a bad unit."""
+    try:
+        fmt = sources.get(unit.format)
+        csv = labels_source.load_csv(unit.root, mapping.labels)
+        rows, steps, frames = [], [], {}
+        dims: tuple[int, int] | None = None
+        for ep in fmt.read(unit, mapping):
+            row, st, fr = episode_tables(ep, mapping)
+            ep_dims = (ep.state.shape[1], ep.action.shape[1])
+            if dims is not None and ep_dims != dims:
+                raise CarfError(f"state/action have {ep_dims[0]}/{ep_dims[1]} dimensions, other episodes of the "
+                                f"file {dims[0]}/{dims[1]}", path=str(unit.path), episode=ep.episode_id)
+            dims = ep_dims
+            success, origin = labels_source.resolve(ep.episode_id, unit.rel, ep.labels, mapping.labels, csv)
+            row[S.SUCCESS] = success
+            row[S.SOURCE_SHA256] = sha
+            row["_label_source"] = origin
+            rows.append(row)
+            steps.append(st)
+            for cam, t in fr.items():
+                frames.setdefault(cam, []).append(t)
+        if not rows:
+            raise CarfError("no episodes in this file", path=str(unit.path), hint="drop it or check the format")
+    except CarfError as e:
+        return {"error": str(e)}
+    ds = Dataset(out)
+    ep_table = pa.Table.from_pylist([{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
+                                    schema=S.SCHEMAS[S.EPISODES])
+    parts = {S.EPISODES: ds.write_part(S.EPISODES, ep_table, part),
+             S.STEPS: ds.write_part(S.STEPS, pa.concat_tables(steps), part)}
+    for cam, ts in frames.items():
+        parts[S.frames_table(cam)] = ds.write_part(S.frames_table(cam), pa.concat_tables(ts), part)
+    return {
+        "size": unit.path.stat().st_size, "sha256": sha, "format": unit.format, "root": str(unit.root),
+        "rel": unit.rel, "mapping": mapping.fingerprint(), "episodes": [r[S.EPISODE_ID] for r in rows],
+        "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
+        "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
+        "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1], "parts": parts,
+    }
+
+
+def _part_name(unit: Unit, sha: str, mapping_fp: str) -> str:
+    # Deterministic: the same file with the same mapping always writes the same part names.
+    return fingerprint([unit.rel, sha, mapping_fp])[:20]
+
+
+# ---- the stage -----------------------------------------------------------------------------------
+def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mapping, config: IngestConfig = IngestConfig(),
+           on_start: Callable[[int], None] | None = None, on_unit: Callable[[str], None] | None = None) -> IngestReport:
+    """Ingest every recording under ``srcs`` into the dataset at ``out`` (created if absent).
+
+    Bad units are reported in the returned report, never half-written; the caller decides the exit status."""
+    units = sources.discover(list(srcs), mapping.source.format)
+    ds = Dataset(out)
+    ds.path.mkdir(parents=True, exist_ok=True)
+    existed = ds.exists()
+    recorded: dict[str, dict[str, Any]] = dict(ds.manifest["sources"])
+    mfp = mapping.fingerprint()
+    # Sources ingested earlier under another mapping are re-read with this one (one mapping per dataset).
+    listed = {str(u.path) for u in units}
+    for p, rec in recorded.items():
+        if p not in listed and rec.get("mapping") != mfp and Path(p).is_file():
+            units.append(Unit(Path(p), Path(rec.get("root", Path(p).parent)), rec.get("format", "mcap")))
+    report = IngestReport(units=len(units))
+
+    todo: list[tuple[Unit, str]] = []
+    for u in units:
+        sha = file_sha256(u.path)
+        rec = recorded.get(str(u.path))
+        if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp and _parts_present(ds, rec):
+            report.unchanged += 1
+        else:
+            todo.append((u, sha))
+    if on_start:
+        on_start(len(todo))
+
+    results: dict[str, dict[str, Any]] = {}
+    args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp)) for u, sha in todo]
+    if config.workers > 1 and len(args) > 1:
+        # spawn, not fork: polars/pyarrow thread pools do not survive a fork.
+        with ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(ingest_unit, *a): str(a[0].path) for a in args}
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                if on_unit:
+                    on_unit(futures[fut])
+    else:
+        for a in args:
+            results[str(a[0].path)] = ingest_unit(*a)
+            if on_unit:
+                on_unit(str(a[0].path))
+
+    # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
+    owner = {eid: p for p, rec in recorded.items() for eid in rec.get("episodes", [])}
+    dims = next(((r["state_dim"], r["action_dim"]) for r in recorded.values() if "state_dim" in r), None)
+    for u, _sha in todo:
+        p = str(u.path)
+        res = results[p]
+        if "error" not in res:
+            clash = [e for e in res["episodes"] if owner.get(e, p) != p]
+            if clash:
+                res = {"error": f"{p}: episode id {clash[0]} is already taken by {owner[clash[0]]} "
+                                f"(rename the file or ingest the folders into separate datasets)"}
+            elif dims is not None and (res["state_dim"], res["action_dim"]) != dims and _others(recorded, p):
+                res = {"error": f"{p}: state/action have {res['state_dim']}/{res['action_dim']} dimensions but the "
+                                f"dataset has {dims[0]}/{dims[1]} (same rig, same mapping: one dataset)"}
+        if "error" in res:
+            report.bad.append((p, res["error"]))
+            continue
+        dims = dims or (res["state_dim"], res["action_dim"])
+        old = recorded.get(p)
+        for e in (old or {}).get("episodes", []):
+            owner.pop(e, None)
+        for e in res["episodes"]:
+            owner[e] = p
+        recorded[p] = res
+        report.ingested.append(p)
+        report.episodes_added += len(res["episodes"])
+        report.steps_added += res["num_steps"]
+    report.unlabeled = sorted(e for r in recorded.values() for e in r.get("unlabeled", []))
+
+    if not report.ingested and existed and ds.has(S.EPISODES):
+        return report  # nothing changed: leave the dataset exactly as it was
+    _publish(ds, recorded, mapping)
+    report.changed = True
+    return report
+
+
+def _others(recorded: dict[str, dict[str, Any]], p: str) -> bool:
+    return any(k != p for k in recorded)
+
+
+def _parts_present(ds: Dataset, rec: dict[str, Any]) -> bool:
+    return all(part in ds.parts(table) for table, part in rec.get("parts", {}).items())
+
+
+def _publish(ds: Dataset, recorded: dict[str, dict[str, Any]], mapping: Mapping) -> None:
+    """List every source's parts as the tables, replace the manifest, then sweep parts no longer listed."""
+    old_tables = {t: ds.parts(t) for t in ds.tables() if t in (S.EPISODES, S.STEPS) or t.startswith(S.FRAMES + "/")}
+    tables: dict[str, list[str]] = {S.EPISODES: [], S.STEPS: []}
+    for p in sorted(recorded):
+        for table, part in recorded[p]["parts"].items():
+            tables.setdefault(table, []).append(part)
+    for t in old_tables:
+        if t not in tables:
+            ds.manifest["tables"].pop(t, None)
+    for t, parts in tables.items():
+        ds.set_parts(t, parts)
+    ds.manifest["sources"] = recorded
+    gripper = asdict(mapping.gripper) if mapping.gripper is not None else None
+    config = {"mapping": mapping.to_config(), "gripper": gripper}
+    fp = ds.table_fingerprint(*sorted(tables))
+    prev = ds.stage(STAGE)
+    ds.record_stage(STAGE, config, fp, outputs_changed=not prev or prev.get("fingerprint") != fp)
+    for t in set(old_tables) | set(tables):
+        ds.sweep(t, keep=tables.get(t, []))

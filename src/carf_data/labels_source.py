@@ -1,0 +1,92 @@
+"""Where an episode's success label comes from, tried in the mapping's ``[labels] success`` order.
+
+- ``metadata``: the MCAP metadata record (``[labels] metadata_name``, key ``success``);
+- ``next.success``: LeRobot's per-frame ``next.success`` column (the episode succeeded if any frame says so);
+- ``mask``: robomimic ``mask/<success_mask>`` / ``mask/<failure_mask>`` demo lists;
+- ``csv``: a sidecar CSV (``[labels] csv``, relative to the SRC root) with columns ``file`` or
+  ``episode_id``, and ``success``;
+- ``path``: regular expressions on the path relative to the SRC root (``success/`` and ``failure/`` folders).
+
+The first source that has a label wins; an episode none of them labels keeps ``success`` null and
+ingest reports it.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import polars as pl
+
+from carf_data.errors import CarfError
+from carf_data.mapping import LabelsSection
+
+_TRUE = {"true", "1", "yes", "success", "succeeded", "t", "y"}
+_FALSE = {"false", "0", "no", "failure", "failed", "fail", "f", "n"}
+
+
+def parse_label(v: object, *, path: str, where: str) -> bool | None:
+    """A success value from text or a number; empty means no label."""
+    if v is None:
+        return None
+    if isinstance(v, bool):
+        return v
+    s = str(v).strip().lower()
+    if s == "":
+        return None
+    if s in _TRUE:
+        return True
+    if s in _FALSE:
+        return False
+    raise CarfError(f"{where}: success = {v!r} is not a boolean", path=path, hint='write "true" or "false"')
+
+
+def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
+    """The sidecar CSV's labels, keyed by file (relative to the root, as written) and by episode id."""
+    if not cfg.csv:
+        return {}
+    p = Path(cfg.csv)
+    p = p if p.is_absolute() else root / p
+    if not p.is_file():
+        return {}
+    try:
+        df = pl.read_csv(p, infer_schema=False)
+    except pl.exceptions.PolarsError as e:
+        raise CarfError(f"cannot read the labels CSV ({e})", path=str(p)) from None
+    key = next((c for c in ("file", "episode_id", "path") if c in df.columns), None)
+    if key is None or "success" not in df.columns:
+        raise CarfError(f"labels CSV needs columns `file` (or `episode_id`) and `success`; it has {df.columns}",
+                        path=str(p))
+    out: dict[str, bool] = {}
+    for k, v in zip(df[key].to_list(), df["success"].to_list()):
+        label = parse_label(v, path=str(p), where=f"row {k}")
+        if label is not None and k is not None:
+            out[str(k).strip()] = label
+    return out
+
+
+def from_path(rel: str, cfg: LabelsSection) -> bool | None:
+    """True/False when the path matches exactly one of the success / failure patterns."""
+    ok = re.search(cfg.success_pattern, rel) is not None
+    bad = re.search(cfg.failure_pattern, rel) is not None
+    if ok == bad:
+        return None
+    return ok
+
+
+def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSection,
+            csv: dict[str, bool]) -> tuple[bool | None, str | None]:
+    """(success, the label source it came from), or (None, None) when no source labels the episode."""
+    for src in cfg.success:
+        if src in ("metadata", "next.success", "mask"):
+            if src in recorded:
+                return bool(recorded[src]), src
+        elif src == "csv":
+            for key in (episode_id, rel, rel.rsplit("/", 1)[-1]):
+                if key in csv:
+                    return csv[key], src
+        elif src == "path":
+            label = from_path(rel, cfg)
+            if label is not None:
+                return label, src
+    return None, None

@@ -1,0 +1,166 @@
+"""HDF5 demonstrations: the robomimic layout and the raw robosuite demo layout, many episodes per file.
+
+robomimic::  data/demo_N/obs/<key>, data/demo_N/actions, rewards, dones; mask/<filter> (demo name lists)
+robosuite::  data/demo_N/states, data/demo_N/actions (gripper command in the last action dimension)
+
+The mapping names keys relative to ``data/demo_N`` with optional selectors on the per-step dimension:
+``state = ["obs/robot0_eef_pos", "obs/robot0_gripper_qpos"]``, ``gripper = "actions[-1]"``. HDF5 has no
+timestamps: step i is at i / fps (``[source] fps``, default 20 Hz, robosuite's control rate). A camera
+key (``[cameras] agentview = "obs/agentview_image"``, uint8 (n, H, W, 3)) is encoded to JPEG per frame.
+Episode ids: "<file stem>/demo_N".
+"""
+
+from __future__ import annotations
+
+import io
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from carf_data.errors import CarfError
+from carf_data.sources import EpisodeData, Frames, Unit, episode_stem
+from carf_data.sources import fields as F
+
+SUFFIXES = (".hdf5", ".h5")
+DEFAULT_FPS = 20.0
+_DEMO = re.compile(r"demo_(\d+)$")
+
+
+def _datasets(group: Any, prefix: str = "") -> dict[str, Any]:
+    """Every dataset below ``group`` by its path relative to it ("obs/robot0_eef_pos")."""
+    import h5py
+
+    out: dict[str, Any] = {}
+    for k, v in group.items():
+        p = f"{prefix}{k}"
+        if isinstance(v, h5py.Dataset):
+            out[p] = v
+        elif isinstance(v, h5py.Group):
+            out.update(_datasets(v, p + "/"))
+    return out
+
+
+def _demos(data: Any) -> list[str]:
+    keyed = [(int(m.group(1)), k) for k in data.keys() if (m := _DEMO.match(k))]
+    return [k for _, k in sorted(keyed)]
+
+
+def _mask(f: Any, name: str) -> set[str] | None:
+    if "mask" not in f or name not in f["mask"]:
+        return None
+    return {x.decode() if isinstance(x, bytes) else str(x) for x in f["mask"][name][()]}
+
+
+def _jpeg(px: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(px.astype(np.uint8)).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+class Hdf5Source:
+    name = "hdf5"
+
+    def detect(self, path: Path) -> bool:
+        return path.is_file() and path.suffix.lower() in SUFFIXES
+
+    def units(self, root: Path) -> list[Path]:
+        return sorted(p for p in root.rglob("*") if p.suffix.lower() in SUFFIXES and p.is_file())
+
+    def _open(self, path: Path) -> Any:
+        import h5py
+
+        try:
+            return h5py.File(path, "r")
+        except OSError as e:
+            raise CarfError(f"not a readable HDF5 file ({e})", path=str(path),
+                            hint="the file is truncated or corrupt; pass --skip-bad to go on without it") from None
+
+    def read(self, unit: Unit, mapping: Any) -> Iterator[EpisodeData]:
+        path = str(unit.path)
+        stem = episode_stem(unit.rel)
+        fps = mapping.source.fps or DEFAULT_FPS
+        with self._open(unit.path) as f:
+            if "data" not in f:
+                raise CarfError(f"no `data` group (top-level keys: {', '.join(f.keys())})", path=path,
+                                hint="carf reads the robomimic / robosuite layout data/demo_N/...")
+            demos = _demos(f["data"])
+            if not demos:
+                raise CarfError("no data/demo_N groups", path=path)
+            ok_mask, bad_mask = _mask(f, mapping.labels.success_mask), _mask(f, mapping.labels.failure_mask)
+            for demo in demos:
+                episode = f"{stem}/{demo}"
+                try:
+                    yield self._episode(f["data"][demo], mapping, path, episode, fps, demo, ok_mask, bad_mask)
+                except OSError as e:
+                    raise CarfError(f"cannot read data/{demo} ({e})", path=path, episode=episode) from None
+
+    def _episode(self, g: Any, mapping: Any, path: str, episode: str, fps: float, demo: str,
+                 ok_mask: set[str] | None, bad_mask: set[str] | None) -> EpisodeData:
+        keys = _datasets(g)
+        fm = mapping.fields
+
+        def column(specs: tuple[str, ...]) -> np.ndarray:
+            parts = []
+            for spec in specs:
+                split = F.split_topic(spec, list(keys))
+                if split is None:
+                    raise CarfError(f"key {spec!r} is not in data/{demo}; keys: {', '.join(sorted(keys))}", path=path,
+                                    episode=episode, hint="fix the mapping (see `carf inspect FILE`)")
+                key, rest = split
+                parts.append(F.select_columns(keys[key][()], F.parse_indices(rest, spec), spec=spec, path=path,
+                                              episode=episode))
+            lengths = {len(p) for p in parts}
+            if len(lengths) > 1:
+                raise CarfError(f"fields {list(specs)} have different numbers of steps {sorted(lengths)}", path=path,
+                                episode=episode)
+            return np.concatenate(parts, axis=1)
+
+        state, action = column(fm.state), column(fm.action)
+        n = len(state)
+        if len(action) != n:
+            raise CarfError(f"state has {n} steps but action {len(action)}", path=path, episode=episode)
+        gripper = column((fm.gripper,)) if fm.gripper else None
+        if gripper is not None and gripper.shape[1] != 1:
+            raise CarfError(f"gripper {fm.gripper!r} is a vector of {gripper.shape[1]}, not one value", path=path,
+                            episode=episode, hint='select one dimension, e.g. "actions[-1]"')
+        ee = column(fm.ee_pos) if fm.ee_pos else None
+        t = (np.arange(n) * (1e9 / fps)).astype(np.int64)
+        frames = {}
+        for cam, key in mapping.cameras.items():
+            if key not in keys:
+                raise CarfError(f"camera {cam}: key {key!r} is not in data/{demo}; keys: {', '.join(sorted(keys))}",
+                                path=path, episode=episode)
+            px = keys[key][()]
+            if px.ndim not in (3, 4) or px.dtype != np.uint8:
+                raise CarfError(f"camera {cam}: {key} is {px.dtype}{list(px.shape)}, not uint8 (n, H, W[, 3])",
+                                path=path, episode=episode)
+            frames[cam] = Frames(t[: len(px)], [_jpeg(p) for p in px], "image/jpeg")
+        ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=t, state=state, action=action,
+                         gripper_raw=None if gripper is None else gripper[:, 0], ee_pos=ee, frames=frames, fps=fps)
+        if bad_mask is not None and demo in bad_mask:
+            ep.labels["mask"] = False
+        elif ok_mask is not None and demo in ok_mask:
+            ep.labels["mask"] = True
+        elif ok_mask is not None and bad_mask is None:
+            ep.labels["mask"] = False  # a success mask alone: demos not in it failed
+        return ep
+
+    def inspect(self, path: Path) -> dict[str, Any]:
+        with self._open(path) as f:
+            demos = _demos(f["data"]) if "data" in f else []
+            fields = []
+            if demos:
+                g = f["data"][demos[0]]
+                fields = [(k, f"{d.dtype}{list(d.shape)}") for k, d in sorted(_datasets(g).items())]
+            notes = {"demos": len(demos), "layout": "data/demo_N/<key>; keys of " + (demos[0] if demos else "-")}
+            if "mask" in f:
+                notes["masks"] = ", ".join(f"{k} ({len(f['mask'][k])})" for k in f["mask"])
+            return {"format": "hdf5", "path": str(path), "fields": fields, "notes": notes}
+
+
+SOURCE = Hdf5Source()

@@ -1,0 +1,383 @@
+"""MCAP recordings, one episode per file: ROS 2 (CDR), JSON and protobuf channels.
+
+Messages are decoded with the libraries' decoder factories (``mcap_ros2``, ``mcap_protobuf``, and a
+JSON one here), one decode per message of a mapped topic; each mapped field is gathered per topic into
+a list and stacked into a numpy array in one call, then aligned to the clock topic (``fields.align_asof``).
+Message times are ``log_time`` by default (``[clock] time = "publish_time"`` to change).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import struct
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from carf_data.errors import CarfError
+from carf_data.labels_source import parse_label
+from carf_data.sources import EpisodeData, Frames, Unit, episode_stem
+from carf_data.sources import fields as F
+
+SUFFIXES = (".mcap",)
+
+
+class JsonDecoderFactory:
+    """Decodes ``json`` message encoding (any schema encoding: jsonschema or none)."""
+
+    def decoder_for(self, message_encoding: str, schema: Any) -> Callable[[bytes], Any] | None:
+        return json.loads if message_encoding == "json" else None
+
+
+def _factories() -> list[Any]:
+    from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    return [Ros2Factory(), ProtobufFactory(), JsonDecoderFactory()]
+
+
+def _read_errors() -> tuple[type[BaseException], ...]:
+    """What a corrupt or truncated file raises inside the mcap reader and decoders."""
+    from mcap.exceptions import McapError
+
+    errs: list[type[BaseException]] = [McapError, struct.error, EOFError, ValueError, IndexError, OSError,
+                                       UnicodeDecodeError]
+    try:
+        import zstandard
+
+        errs.append(zstandard.ZstdError)
+    except ImportError:  # pragma: no cover - mcap depends on zstandard
+        pass
+    try:
+        from google.protobuf.message import DecodeError
+
+        errs.append(DecodeError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errs)
+
+
+class _File:
+    """An open MCAP file with its summary and one cached decoder per channel."""
+
+    def __init__(self, path: Path):
+        from mcap.reader import make_reader
+
+        self.path = path
+        self._f = open(path, "rb")
+        self.reader = make_reader(self._f)
+        self.summary = self.reader.get_summary()
+        if self.summary is None:
+            raise CarfError("MCAP file has no summary section (truncated, or still being written)", path=str(path),
+                            hint="re-record it or recover it with `mcap recover`")
+        self.factories = _factories()
+        self._decoders: dict[int, Callable[[bytes], Any]] = {}
+        self.topics = {c.topic: c for c in self.summary.channels.values()}
+
+    def close(self) -> None:
+        self._f.close()
+
+    def schema_name(self, topic: str) -> str:
+        ch = self.topics[topic]
+        s = self.summary.schemas.get(ch.schema_id)
+        return s.name if s else "(no schema)"
+
+    def count(self, topic: str) -> int | None:
+        stats = self.summary.statistics
+        if stats is None:
+            return None
+        return stats.channel_message_counts.get(self.topics[topic].id, 0)
+
+    def decoder(self, channel_id: int) -> Callable[[bytes], Any]:
+        dec = self._decoders.get(channel_id)
+        if dec is None:
+            ch = self.summary.channels[channel_id]
+            schema = self.summary.schemas.get(ch.schema_id)
+            for fac in self.factories:
+                dec = fac.decoder_for(ch.message_encoding, schema)
+                if dec is not None:
+                    break
+            if dec is None:
+                raise CarfError(
+                    f"topic {ch.topic}: no decoder for message encoding {ch.message_encoding!r} "
+                    f"(schema {schema.name if schema else None!r})", path=str(self.path),
+                    hint="carf decodes ROS 2 (cdr), protobuf and json channels",
+                )
+            self._decoders[channel_id] = dec
+        return dec
+
+    def topic_list(self) -> str:
+        return ", ".join(f"{t} ({self.schema_name(t)})" for t in sorted(self.topics))
+
+
+def _resolve(spec: str, file: _File, episode: str) -> tuple[str, tuple[F.Segment, ...]]:
+    split = F.split_topic(spec, list(file.topics))
+    if split is None:
+        raise CarfError(
+            f"mapped topic {F.guess_topic(spec)} (from {spec!r}) is not in the file; topics: {file.topic_list()}",
+            path=str(file.path), episode=episode, hint="fix the mapping (see `carf inspect FILE`)",
+        )
+    topic, rest = split
+    return topic, F.parse_path(rest, spec)
+
+
+def _media_type(fmt: str) -> str:
+    f = fmt.lower()
+    if "jpeg" in f or "jpg" in f:
+        return "image/jpeg"
+    if "png" in f:
+        return "image/png"
+    return f"image/{f or 'jpeg'}"
+
+
+_RAW_CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True), "mono8": (1, False),
+                 "8uc1": (1, False), "8uc3": (3, False)}
+
+
+def encode_raw_image(msg: Any, *, path: str, topic: str) -> bytes:
+    """A raw image message (sensor_msgs/msg/Image or foxglove RawImage) encoded to JPEG with Pillow."""
+    from PIL import Image
+
+    enc = (msg["encoding"] if isinstance(msg, dict) else msg.encoding).lower()
+    get = (lambda k: msg[k]) if isinstance(msg, dict) else (lambda k: getattr(msg, k))
+    if enc not in _RAW_CHANNELS:
+        raise CarfError(f"topic {topic}: raw image encoding {enc!r} is not supported", path=path,
+                        hint=f"supported: {', '.join(_RAW_CHANNELS)}")
+    c, bgr = _RAW_CHANNELS[enc]
+    h, w = int(get("height")), int(get("width"))
+    data = get("data")
+    if isinstance(data, str):
+        data = base64.b64decode(data)
+    row = int(get("step")) or w * c
+    px = np.frombuffer(bytes(data), np.uint8)[: h * row].reshape(h, row)[:, : w * c].reshape(h, w, c)
+    if bgr:
+        px = px[..., [2, 1, 0] + ([3] if c == 4 else [])]
+    if c == 4:
+        px = px[..., :3]
+    img = Image.fromarray(px[..., 0] if c == 1 else px)
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def _image_reader(schema_name: str, *, path: str, topic: str) -> Callable[[Any], tuple[bytes, str]]:
+    """msg -> (encoded bytes, media type) for a camera topic, chosen by its schema name."""
+    if "CompressedImage" in schema_name:
+        def compressed(msg: Any) -> tuple[bytes, str]:
+            data, fmt = (msg["data"], msg.get("format", "jpeg")) if isinstance(msg, dict) else (msg.data, msg.format)
+            if isinstance(data, str):  # JSON carries bytes as base64
+                data = base64.b64decode(data)
+            return bytes(data), _media_type(fmt)
+        return compressed
+    if schema_name.endswith("Image"):  # sensor_msgs/msg/Image, foxglove.RawImage
+        return lambda msg: (encode_raw_image(msg, path=path, topic=topic), "image/jpeg")
+    raise CarfError(f"camera topic {topic} has schema {schema_name}, not an image", path=path,
+                    hint="map a CompressedImage or Image topic under [cameras]")
+
+
+def _metadata(reader: Any, name: str) -> dict[str, str] | None:
+    for rec in reader.iter_metadata():
+        if rec.name == name:
+            return dict(rec.metadata)
+    return None
+
+
+class McapSource:
+    name = "mcap"
+
+    def detect(self, path: Path) -> bool:
+        return path.is_file() and path.suffix.lower() in SUFFIXES
+
+    def units(self, root: Path) -> list[Path]:
+        return sorted(p for p in root.rglob("*") if p.suffix.lower() in SUFFIXES and p.is_file())
+
+    def read(self, unit: Unit, mapping: Any) -> Iterator[EpisodeData]:
+        episode = episode_stem(unit.rel)
+        try:
+            yield self._read(unit, mapping, episode)
+        except CarfError:
+            raise
+        except _read_errors() as e:
+            raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(unit.path),
+                            episode=episode, hint="the file is truncated or corrupt; pass --skip-bad to go on without it") from None
+
+    def _read(self, unit: Unit, mapping: Any, episode: str) -> EpisodeData:
+        file = _File(unit.path)
+        try:
+            return self._read_open(file, unit, mapping, episode)
+        finally:
+            file.close()
+
+    def _read_open(self, file: _File, unit: Unit, mapping: Any, episode: str) -> EpisodeData:
+        path = str(unit.path)
+        fm = mapping.fields
+        specs: dict[str, tuple[str, ...]] = {"state": fm.state, "action": fm.action}
+        if fm.gripper:
+            specs["gripper"] = (fm.gripper,)
+        if fm.ee_pos:
+            specs["ee_pos"] = fm.ee_pos
+        resolved = {col: [_resolve(s, file, episode) for s in ss] for col, ss in specs.items()}
+        clock = mapping.clock.topic or resolved["state"][0][0]
+        if clock not in file.topics:
+            raise CarfError(f"clock topic {clock} is not in the file; topics: {file.topic_list()}", path=path,
+                            episode=episode, hint="fix [clock] topic in the mapping")
+        for cam, topic in mapping.cameras.items():
+            if topic not in file.topics:
+                raise CarfError(f"camera {cam}: topic {topic} is not in the file; topics: {file.topic_list()}",
+                                path=path, episode=episode, hint="fix [cameras] in the mapping")
+
+        # Per topic: the getters of the specs on it (one value list each).
+        getters: dict[str, list[tuple[tuple[F.Segment, ...], str]]] = {clock: []}
+        for col, rs in resolved.items():
+            for (topic, segs), spec in zip(rs, specs[col]):
+                getters.setdefault(topic, []).append((segs, spec))
+        uniq = {t: list(dict.fromkeys(gs)) for t, gs in getters.items()}
+        values: dict[tuple[str, str], list[Any]] = {(t, spec): [] for t, gs in uniq.items() for _, spec in gs}
+        times: dict[str, list[int]] = {t: [] for t in uniq}
+        cam_topics = {topic: cam for cam, topic in mapping.cameras.items()}
+        cam_times: dict[str, list[int]] = {t: [] for t in cam_topics}
+        cam_data: dict[str, list[bytes]] = {t: [] for t in cam_topics}
+        cam_media: dict[str, list[str]] = {t: [] for t in cam_topics}
+        image_of = {t: _image_reader(file.schema_name(t), path=path, topic=t) for t in cam_topics}
+        use_publish = mapping.clock.time == "publish_time"
+
+        # The one loop over messages: decode, then pick the mapped fields (no per-step work after this).
+        fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
+        for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
+                                                                   log_time_order=True):
+            topic = channel.topic
+            msg = file.decoder(channel.id)(message.data)
+            t = message.publish_time if use_publish else message.log_time
+            if topic in cam_topics:
+                data, media = image_of[topic](msg)
+                cam_times[topic].append(t)
+                cam_data[topic].append(data)
+                cam_media[topic].append(media)
+                if topic not in uniq:
+                    continue
+            times[topic].append(t)
+            pairs = fast.get(topic)
+            if pairs is None:  # first message of this topic: check every path, with errors that list fields
+                for segs, spec in uniq[topic]:
+                    F.check_path(msg, segs, spec=spec, path=path, topic=topic)
+                pairs = fast[topic] = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in uniq[topic]]
+            try:
+                for get, out in pairs:
+                    out.append(get(msg))
+            except (AttributeError, KeyError, IndexError, TypeError) as e:
+                raise CarfError(f"topic {topic}: message {len(times[topic]) - 1} lacks a mapped field ({e})",
+                                path=path, episode=episode) from None
+
+        step_t = np.asarray(times[clock], np.int64)
+        if len(step_t) == 0:
+            raise CarfError(f"empty episode: clock topic {clock} has no messages", path=path, episode=episode,
+                            hint="drop the file or map another clock topic")
+        order = {t: np.argsort(np.asarray(ts, np.int64), kind="stable") for t, ts in times.items()} if use_publish else {}
+        if use_publish:
+            step_t = step_t[order[clock]]
+        staleness_ns = int(mapping.clock.max_staleness_ms * 1e6)
+        index_of: dict[str, np.ndarray] = {}
+
+        def column(col: str) -> np.ndarray:
+            parts = []
+            for (topic, _), spec in zip(resolved[col], specs[col]):
+                if topic not in index_of:
+                    tt = np.asarray(times[topic], np.int64)
+                    if topic in order:
+                        tt = tt[order[topic]]
+                    if topic == clock:
+                        index_of[topic] = np.arange(len(step_t))
+                    elif len(tt) == 0:
+                        raise CarfError(f"topic {topic} has no messages (mapped by {spec!r})", path=path,
+                                        episode=episode)
+                    else:
+                        index_of[topic] = F.align_asof(step_t, tt, staleness_ns, topic=topic, path=path,
+                                                       episode=episode)
+                arr = F.stack_values(values[(topic, spec)], spec=spec, path=path, episode=episode)
+                if topic in order:
+                    arr = arr[order[topic]]
+                parts.append(arr[index_of[topic]])
+            return np.concatenate(parts, axis=1)
+
+        state = column("state")
+        action = column("action")
+        gripper = None
+        if "gripper" in resolved:
+            g = column("gripper")
+            if g.shape[1] != 1:
+                raise CarfError(f"gripper {fm.gripper!r} is a vector of {g.shape[1]}, not one value", path=path,
+                                episode=episode, hint="index one element, e.g. .position[0]")
+            gripper = g[:, 0]
+        ee_pos = column("ee_pos") if "ee_pos" in resolved else None
+
+        frames = {}
+        for topic, cam in cam_topics.items():
+            ft = np.asarray(cam_times[topic], np.int64)
+            media = cam_media[topic]
+            frames[cam] = Frames(ft, cam_data[topic], media[0] if media and len(set(media)) == 1 else media)
+
+        ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=step_t, state=state, action=action,
+                         gripper_raw=gripper, ee_pos=ee_pos, frames=frames)
+        if len(step_t) > 1 and step_t[-1] > step_t[0]:
+            ep.fps = float((len(step_t) - 1) / ((step_t[-1] - step_t[0]) / 1e9))
+        meta = _metadata(file.reader, mapping.labels.metadata_name)
+        if meta:
+            key = f"metadata {mapping.labels.metadata_name!r}"
+            if "success" in meta:
+                label = parse_label(meta["success"], path=path, where=key)
+                if label is not None:
+                    ep.labels["metadata"] = label
+            ep.task = meta.get("task") or None
+            ep.failure_mode = meta.get("failure_mode") or None
+            fs = meta.get("failure_step", "")
+            if fs not in ("", None):
+                try:
+                    ep.failure_step = int(float(fs))
+                except ValueError:
+                    raise CarfError(f"{key} failure_step = {fs!r} is not an integer", path=path,
+                                    episode=episode) from None
+        return ep
+
+    def inspect(self, path: Path) -> dict[str, Any]:
+        """Topics, schema names, encodings, message counts, and the field paths of one sample message each."""
+        try:
+            file = _File(path)
+        except _read_errors() as e:
+            raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(path)) from None
+        try:
+            topics = []
+            samples: dict[str, Any] = {}
+            wanted = set(file.topics)
+            try:
+                for _s, channel, message in file.reader.iter_messages():
+                    if channel.topic in wanted and channel.topic not in samples:
+                        try:
+                            samples[channel.topic] = file.decoder(channel.id)(message.data)
+                        except CarfError as e:
+                            samples[channel.topic] = e
+                        if len(samples) == len(wanted):
+                            break
+            except _read_errors() as e:
+                raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(path)) from None
+            for t in sorted(file.topics):
+                ch = file.topics[t]
+                sample = samples.get(t)
+                if isinstance(sample, CarfError):
+                    fields, note = [], str(sample)
+                elif sample is None:
+                    fields, note = [], "no messages"
+                else:
+                    fields, note = [(f"{t}.{p}" if p else t, d) for p, d in F.field_paths(sample)], None
+                topics.append({"topic": t, "schema": file.schema_name(t), "encoding": ch.message_encoding,
+                               "messages": file.count(t), "fields": fields, "note": note})
+            meta = {rec.name: dict(rec.metadata) for rec in file.reader.iter_metadata()}
+            return {"format": "mcap", "path": str(path), "topics": topics, "metadata": meta}
+        finally:
+            file.close()
+
+
+SOURCE = McapSource()
