@@ -212,3 +212,49 @@ def write_json_mcap(path: Path, n: int = 12, dim: int = 4) -> Path:
             w.add_message(cid, log_time=t, publish_time=t, data=json.dumps(msg).encode(), sequence=i)
         w.finish()
     return path
+
+
+def _proto_classes() -> dict:
+    """Protobuf message classes built from descriptors at run time (no generated code needed)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool
+    from google.protobuf.message_factory import GetMessageClass
+
+    F = descriptor_pb2.FieldDescriptorProto
+    fd = descriptor_pb2.FileDescriptorProto(name="carf_test.proto", package="carftest", syntax="proto3")
+    vec = fd.message_type.add(name="Vec3")
+    for i, n in enumerate("xyz"):
+        vec.field.add(name=n, number=i + 1, type=F.TYPE_DOUBLE, label=F.LABEL_OPTIONAL)
+    rs = fd.message_type.add(name="RobotState")
+    rs.field.add(name="joints", number=1, type=F.TYPE_FLOAT, label=F.LABEL_REPEATED)
+    rs.field.add(name="cmd", number=2, type=F.TYPE_FLOAT, label=F.LABEL_REPEATED)
+    rs.field.add(name="ee", number=3, type=F.TYPE_MESSAGE, type_name=".carftest.Vec3", label=F.LABEL_OPTIONAL)
+    rs.field.add(name="grip", number=4, type=F.TYPE_FLOAT, label=F.LABEL_OPTIONAL)
+    fg = descriptor_pb2.FileDescriptorProto(name="foxglove_ci.proto", package="foxglove", syntax="proto3")
+    ci = fg.message_type.add(name="CompressedImage")
+    ci.field.add(name="data", number=1, type=F.TYPE_BYTES, label=F.LABEL_OPTIONAL)
+    ci.field.add(name="format", number=2, type=F.TYPE_STRING, label=F.LABEL_OPTIONAL)
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fd)
+    pool.Add(fg)
+    return {"RobotState": GetMessageClass(pool.FindMessageTypeByName("carftest.RobotState")),
+            "CompressedImage": GetMessageClass(pool.FindMessageTypeByName("foxglove.CompressedImage"))}
+
+
+def write_protobuf_mcap(path: Path, n: int = 12, dim: int = 4) -> Path:
+    """A protobuf MCAP (mcap_protobuf's writer): /robot RobotState and /cam foxglove.CompressedImage."""
+    from mcap_protobuf.writer import Writer
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cls = _proto_classes()
+    st, ac, ee = state_of(0, n, dim), action_of(0, n, dim), ee_of(0, n)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        for i in range(n):
+            t = T0 + i * 50_000_000
+            msg = cls["RobotState"](joints=st[i].tolist(), cmd=ac[i].tolist(), grip=float(i) / n)
+            msg.ee.x, msg.ee.y, msg.ee.z = (float(v) for v in ee[i])
+            w.write_message("/robot", msg, log_time=t, publish_time=t)
+            if i % 2 == 0:
+                w.write_message("/cam", cls["CompressedImage"](data=jpeg(i), format="jpeg"), log_time=t, publish_time=t)
+        w.finish()
+    return path
