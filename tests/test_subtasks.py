@@ -50,6 +50,14 @@ def test_a_wide_grasp_needs_the_per_episode_rescale():
     assert np.flatnonzero(np.diff(sub)).tolist() == [19, 39]
 
 
+def test_a_spike_does_not_set_the_rescale_range():
+    # A two-step spike to 1.0 during a 0.45 grasp: the held range is still 0 .. 0.45.
+    g = np.concatenate([np.zeros(20), np.full(20, 0.45), np.zeros(20)])
+    g[25:27] = 1.0
+    assert ST.held_range(g, offsets_of([60]), min_dwell=5)[1].tolist() == [0.45]
+    assert ST.segment(g, offsets_of([60]), min_dwell=5)[1].tolist() == [3]
+
+
 def test_noise_below_min_swing_is_not_stretched_into_changes():
     rng = np.random.default_rng(0)
     g = np.concatenate([0.5 + rng.uniform(-0.05, 0.05, 50), rng.uniform(0.0, 0.1, 40)])

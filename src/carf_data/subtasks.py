@@ -5,8 +5,9 @@ clean 0/1 step: it ramps while closing, stops half-way on a grasped object, and 
 switching point. So, per episode and vectorised over all steps of all episodes at once:
 
 1. **normalise** to 0 (open) .. 1 (closed) with the mapping's convention (``carf ingest`` already
-   stores ``steps.gripper`` this way), then optionally **rescale** each episode to its own range, so a
-   gripper that stops at 0.4 on a wide object still reads as "closed";
+   stores ``steps.gripper`` this way), then optionally **rescale** each episode to the range of levels
+   it held for at least ``min_dwell`` steps, so a gripper that stops at 0.4 on a wide object still
+   reads as "closed" and a one-step spike does not set the range;
 2. **binarise with hysteresis**: closed once the signal reaches ``close_threshold``, open once it
    falls to ``open_threshold``, unchanged in between;
 3. **debounce**: a run of one state shorter than ``min_dwell`` steps is chatter and takes the state of
@@ -45,17 +46,45 @@ def episode_ids(offsets: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
 
 
-def rescale_per_episode(g: np.ndarray, offsets: np.ndarray, min_swing: float = MIN_SWING) -> np.ndarray:
-    """Stretch each episode's signal to span 0..1: (g - min_e) / (max_e - min_e).
+def held_range(g: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode, the lowest and highest level the signal *held* for ``min_dwell`` steps.
 
-    An episode whose range max_e - min_e is below ``min_swing`` has no gripper motion to speak of
+    hi_e = max_t min(g[t : t + dwell]) and lo_e = min_t max(g[t : t + dwell]) over windows inside
+    episode e: a chatter spike shorter than the dwell cannot set the range (a plain max would). An
+    episode shorter than the dwell falls back to its plain min and max.
+    """
+    g = np.asarray(g, np.float64)
+    n = len(g)
+    offsets = np.asarray(offsets, np.int64)
+    starts = offsets[:-1]
+    plain_lo, plain_hi = np.minimum.reduceat(g, starts), np.maximum.reduceat(g, starts)
+    w = int(min_dwell)
+    if w <= 1 or n < w:
+        return plain_lo, plain_hi
+    m = n - w + 1  # windows g[t : t + w], t < m
+    wmin, wmax = g[:m].copy(), g[:m].copy()
+    for i in range(1, w):  # a loop over the dwell, not over steps
+        np.minimum(wmin, g[i:m + i], out=wmin)
+        np.maximum(wmax, g[i:m + i], out=wmax)
+    inside = np.arange(m) + w <= offsets[1:][episode_ids(offsets)[:m]]
+    wmin = np.append(np.where(inside, wmin, -np.inf), np.full(w - 1, -np.inf))
+    wmax = np.append(np.where(inside, wmax, np.inf), np.full(w - 1, np.inf))
+    hi, lo = np.maximum.reduceat(wmin, starts), np.minimum.reduceat(wmax, starts)
+    short = np.isinf(hi)
+    return np.where(short, plain_lo, lo), np.where(short, plain_hi, hi)
+
+
+def rescale_per_episode(g: np.ndarray, offsets: np.ndarray, min_swing: float = MIN_SWING,
+                        min_dwell: int = MIN_DWELL) -> np.ndarray:
+    """Stretch each episode's signal to its held range: (g - lo_e) / (hi_e - lo_e) (see held_range).
+
+    An episode whose held range hi_e - lo_e is below ``min_swing`` has no gripper motion to speak of
     (noise on a wiping task): it is set to a constant, closed if its mean is >= 0.5, so noise can
     never be stretched into state changes.
     """
     g = np.asarray(g, np.float64)
     starts = np.asarray(offsets[:-1], np.int64)
-    lo = np.minimum.reduceat(g, starts)
-    hi = np.maximum.reduceat(g, starts)
+    lo, hi = held_range(g, offsets, min_dwell)
     mean = np.add.reduceat(g, starts) / np.diff(offsets)
     swing = hi - lo
     moving = swing >= min_swing
@@ -165,6 +194,6 @@ def segment(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_T
             min_swing: float = MIN_SWING) -> tuple[np.ndarray, np.ndarray]:
     """Normalised gripper signal -> (subtask per step, K per episode): rescale, binarise, debounce."""
     if rescale:
-        g = rescale_per_episode(g, offsets, min_swing)
+        g = rescale_per_episode(g, offsets, min_swing, min_dwell)
     state = debounce(binarise(g, offsets, close_threshold, open_threshold), offsets, min_dwell)
     return boundaries(state, offsets)
