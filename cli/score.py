@@ -1,9 +1,171 @@
-"""`carf score` commands (not yet implemented)."""
+"""`carf score DS` (scorer, importance, segment classes) and `carf audit DS` (threshold calibration)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
+from carf_cli import common
+from rich.markup import escape
+from rich.table import Table
+
+_HELP = {
+    "tau1": "Progressive if g >= tau1 (default: 0.25 / K of the task).",
+    "tau2": "Failure-critical if g <= tau2 (default: -0.25 / K of the task).",
+    "retrain": "Train the scorer even if the one in DS/scorer/ matches the inputs and config.",
+    "epochs": "Scorer training epochs.",
+    "lr": "AdamW learning rate.",
+    "batch_size": "Training batch size (chunks).",
+    "hidden": "Width of the scorer's two hidden layers.",
+    "val_share": "Share of successful episodes (with their synthetic variants) held out for validation and detection.",
+    "seed": "Seed of the held-out split and of training.",
+    "gripper": "Append the gripper state to the observation (so the scorer sees synthetic gripper flips).",
+    "view": "After scoring, open the segments in the Rerun viewer.",
+    "rrd": "After scoring, write the Rerun recording to this file.",
+    "serve": "After scoring, serve the recording in the Rerun web viewer.",
+    "include_success": "Include the successful episodes in the view.",
+    "name": "Name of the recording (default: from the thresholds).",
+}
+
+
+def _f(v) -> str:
+    return "–" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to the carf app."""
+    """Add `score` and `audit` to the carf app."""
+    from carf_data.audit import AuditConfig
+    from carf_data.score import ScoreConfig
+    from carf_data.scorer import ScorerConfig
+
+    d = ScorerConfig()
+    a = AuditConfig()
+
+    @app.command("score")
+    def score(
+        ds: Annotated[Path, typer.Argument(help="The labelled dataset folder (see `carf label`).")],
+        tau1: Annotated[float | None, typer.Option(help=_HELP["tau1"])] = ScoreConfig.tau1,
+        tau2: Annotated[float | None, typer.Option(help=_HELP["tau2"])] = ScoreConfig.tau2,
+        retrain: Annotated[bool, typer.Option("--retrain", help=_HELP["retrain"])] = False,
+        epochs: Annotated[int, typer.Option(help=_HELP["epochs"])] = d.epochs,
+        lr: Annotated[float, typer.Option(help=_HELP["lr"])] = d.lr,
+        batch_size: Annotated[int, typer.Option(help=_HELP["batch_size"])] = d.batch_size,
+        hidden: Annotated[int, typer.Option(help=_HELP["hidden"])] = d.hidden,
+        val_share: Annotated[float, typer.Option(help=_HELP["val_share"])] = d.val_share,
+        seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
+        gripper: Annotated[bool, typer.Option("--gripper/--no-gripper", help=_HELP["gripper"])] = ScoreConfig.use_gripper,
+        view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
+        rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
+        serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
+        include_success: Annotated[bool, typer.Option("--include-success", help=_HELP["include_success"])] = False,
+        name: Annotated[str | None, typer.Option(help=_HELP["name"])] = None,
+    ) -> None:
+        """Train (or reuse) the progress scorer, score every action chunk, and split failed episodes into
+        progressive / failure-critical / indeterminate segments. Changing only --tau1/--tau2 re-classifies
+        the stored scores without running the scorer."""
+        from carf_data.errors import CarfError
+        from carf_data.score import score_dataset
+        from carf_data.store import Dataset
+
+        with common.user_errors():
+            if epochs < 1 or batch_size < 1 or hidden < 1 or lr <= 0:
+                raise CarfError("--epochs, --batch-size and --hidden must be >= 1 and --lr > 0")
+            if not 0 <= val_share < 1:
+                raise CarfError(f"--val-share must lie in [0, 1), got {val_share}")
+            config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
+                                                     batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
+                                 tau1=tau1, tau2=tau2, use_gripper=gripper)
+            dataset = Dataset.open(ds)
+            with common.progress_bar(transient=True) as bar:
+                result = score_dataset(dataset, config, retrain=retrain, progress=bar)
+            _print_score(ds, result)
+            if view or rrd is not None or serve:
+                from carf_data import viewer
+
+                shown = viewer.show(dataset, rrd=rrd, serve=serve, include_success=include_success, name=name,
+                                    tau1=None, tau2=None)
+                common.console.print(shown.message, highlight=False)
+
+    @app.command("audit")
+    def audit(
+        ds: Annotated[Path, typer.Argument(help="A scored dataset folder (see `carf score`).")],
+        budget: Annotated[float, typer.Option(help="Largest false-alarm rate accepted for the recommended pair.")] =
+        a.false_alarm_budget,
+        out: Annotated[Path | None, typer.Option(help="Folder for report.md and the plots (default DS/audit).")] = None,
+    ) -> None:
+        """Sweep tau1 and tau2: class fractions, held-out recall and false-alarm rate for each pair, a
+        histogram of g per K, and a recommended pair under a false-alarm budget. Writes report.md + PNGs."""
+        from carf_data.audit import AuditConfig, audit_dataset
+        from carf_data.store import Dataset
+
+        with common.user_errors():
+            dataset = Dataset.open(ds)
+            result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, tau1_grid=a.tau1_grid,
+                                                        tau2_grid=a.tau2_grid, bins=a.bins), out)
+            _print_audit(ds, result, budget)
+
+
+def _print_score(path: Path, r) -> None:
+    out = common.console
+    if r.path == "unchanged":
+        out.print(f"scores of {escape(str(path))} are current (same inputs, scorer and thresholds): nothing written; "
+                  "--retrain retrains", highlight=False)
+    elif r.path == "reclassified":
+        out.print(f"thresholds changed: re-classified the stored scores in {r.seconds:.2f} s (scorer not run)",
+                  highlight=False)
+    elif r.trained:
+        out.print(f"trained the scorer in {_f(r.metrics.get('train_seconds'))} s", highlight=False)
+    else:
+        out.print("reused the trained scorer in DS/scorer/ (same inputs and config)", highlight=False)
+    table = Table(title=f"carf score {escape(str(path))}")
+    table.add_column("class")
+    table.add_column("chunks", justify="right")
+    table.add_column("episodes", justify="right")
+    for row in r.summary.iter_rows(named=True):
+        table.add_row(row["class"], str(row["chunks"]), str(row["episodes"]))
+    out.print(table)
+    m = r.metrics
+    for task, th in r.thresholds.items():
+        out.print(f"task {escape(task or '(none)')}: K = {th['K']}, tau1 = {th['tau1']:.4g}, tau2 = {th['tau2']:.4g}",
+                  highlight=False)
+    out.print(f"validation MSE {_f(m.get('val_mse'))} (a constant predictor: {_f(m.get('constant_mse'))}); "
+              f"held-out recall {_f(m.get('recall'))}, false alarm {_f(m.get('false_alarm'))}; "
+              f"recall on real failures with a failure_step {_f(m.get('real_recall'))} "
+              f"({m.get('real_failures_with_step', 0)} episodes)", highlight=False)
+    for n in r.notices:
+        out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
+    o = r.outputs
+    out.print(f"wrote {escape(o['scores'])}, {escape(o['segments'])}, {escape(o['curated'])}; scorer in "
+              f"{escape(o['scorer'])}; metrics in carf.json; calibrate with `carf audit {escape(str(path))}`",
+              highlight=False)
+
+
+def _print_audit(path: Path, r, budget: float) -> None:
+    out = common.console
+    cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "false_alarm",
+            "progressive_false_alarm"]
+    for task, rec in r.recommended.items():
+        cur = r.current[task]
+        table = Table(title=f"carf audit {escape(str(path))}: task {escape(task or '(none)')} (K = {rec['K']})")
+        table.add_column("")
+        for c in cols:
+            table.add_column(c.replace("_", " "), justify="right")
+        for row in r.table.filter(r.table["task"] == task).iter_rows(named=True):
+            mark = ""
+            if abs(row["tau1"] - rec["tau1"]) < 1e-9 and abs(row["tau2"] - rec["tau2"]) < 1e-9:
+                mark = "★"
+            if abs(row["tau1"] - cur["tau1"]) < 1e-9 and abs(row["tau2"] - cur["tau2"]) < 1e-9:
+                mark += "•"
+            table.add_row(mark, *[_f(row[c]) for c in cols], style="bold" if "★" in mark else None)
+        out.print(table)
+        out.print(f"• in use: tau1 {_f(cur['tau1'])}, tau2 {_f(cur['tau2'])} (recall {_f(cur.get('recall'))}, "
+                  f"false alarm {_f(cur.get('false_alarm'))})", highlight=False)
+        out.print(f"★ recommended (false-alarm budget {budget:g}): tau1 {_f(rec['tau1'])}, tau2 {_f(rec['tau2'])} "
+                  f"(recall {_f(rec.get('recall'))}, false alarm {_f(rec.get('false_alarm'))})", highlight=False)
+    for n in r.notices:
+        out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
+    out.print(f"report: {escape(str(r.report))} with {len(r.plots)} plot(s)", highlight=False)
+    if len(r.recommended) == 1:
+        rec = next(iter(r.recommended.values()))
+        out.print(f"apply: carf score {escape(str(path))} --tau1 {rec['tau1']:g} --tau2 {rec['tau2']:g}", highlight=False)

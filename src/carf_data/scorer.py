@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -126,13 +127,34 @@ def mse(model: ProgressScorer, data: ChunkData, batch_size: int = 65536) -> floa
     return float(np.mean((pred - data.progress[data.index]) ** 2))
 
 
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run with ``n`` intra-op threads, then restore. Batches of 64 through a small MLP are ~10x slower
+    with 2 threads than with 1 on a busy CPU (thread hand-off costs more than the maths)."""
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def train_scorer(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
-                 on_batch: Callable[[int, int], None] | None = None) -> tuple[ProgressScorer, dict]:
+                 on_batch: Callable[[int, int], None] | None = None, threads: int | None = 1
+                 ) -> tuple[ProgressScorer, dict]:
     """Fit a scorer with AdamW on MSE to the progress labels; returns the model and metrics
     (``val_mse``, ``train_mse``, ``constant_mse`` = the MSE of predicting the mean training label,
-    per-epoch losses, seconds). ``on_batch(done, total)`` is called after every batch."""
+    per-epoch losses, seconds). ``on_batch(done, total)`` is called after every batch; ``threads``:
+    torch threads while training (None: leave as is)."""
     if len(train) == 0:
         raise CarfError("no training chunks for the scorer")
+    with torch_threads(threads):
+        return _train(train, val, config, on_batch)
+
+
+def _train(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
+           on_batch: Callable[[int, int], None] | None) -> tuple[ProgressScorer, dict]:
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     model = ProgressScorer(train.obs.shape[1], train.actions.shape[1], config.horizon, config.hidden)
