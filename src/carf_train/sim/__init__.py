@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from carf_train.sim.failures import EPISODE_MODES, FAILURE_KINDS, FailureConfig
 
-TASKS = ("pick_lift",)
+TASKS = ("pick_lift", "pick_place", "sequence")
 METAWORLD_PREFIX = "metaworld/"
 
 
@@ -22,6 +22,14 @@ def _task_class(name: str):
         from carf_train.sim.pick_lift import PickLift
 
         return PickLift
+    if name == "pick_place":
+        from carf_train.sim.pick_place import PickPlace
+
+        return PickPlace
+    if name == "sequence":
+        from carf_train.sim.sequence import Sequence
+
+        return Sequence
     raise KeyError(name)
 
 

@@ -82,6 +82,12 @@ class ScriptedExpert:
     def num_alternatives(self, task: CarriageTask) -> int:
         return 1
 
+    def failure_stages(self, kind: str) -> list[str]:
+        """The plan's stage names as failure drawing sees them ("" marks a phase ``kind`` cannot hit)."""
+        if kind not in self.failure_kinds:
+            raise ValueError(f"{self.task_name}: no failure {kind!r}; this task has {', '.join(self.failure_kinds)}")
+        return [p.stage for p in self.phases]
+
     # ---- running ----------------------------------------------------------------------------------
     def _start(self, task: CarriageTask) -> None:
         self._task = task
@@ -89,7 +95,7 @@ class ScriptedExpert:
         self.phases = self.plan(task, self.choice)
         self.failure = None
         if self.failure_kind:
-            self.failure = draw_failure(self.failure_kind, [p.stage for p in self.phases], self.rng,
+            self.failure = draw_failure(self.failure_kind, self.failure_stages(self.failure_kind), self.rng,
                                         self.failure_config, self.num_alternatives(task))
         self.failure_step: int | None = None
         self.index = -1
@@ -204,6 +210,13 @@ def place_phases(i: int, goal: Callable[[CarriageTask], np.ndarray], release_z: 
     ]
 
 
+HOME = np.array([0.0, -0.10, 0.15])
+
+
+def home_phase() -> Phase:
+    return Phase("home", lambda t: HOME, OPEN_CMD, tol=0.01, min_steps=12, max_steps=50, relative=True)
+
+
 class PickLiftExpert(ScriptedExpert):
     task_name = "pick_lift"
     failure_kinds = ("no_grasp", "slip", "offset")
@@ -216,7 +229,78 @@ class PickLiftExpert(ScriptedExpert):
         ]
 
 
-EXPERTS: dict[str, type[ScriptedExpert]] = {"pick_lift": PickLiftExpert}
+class PickPlaceExpert(ScriptedExpert):
+    """Pick ``choice["object"]`` (the red block, 0) and drop it in bin ``choice["goal"]`` (the goal)."""
+
+    task_name = "pick_place"
+    failure_kinds = ("no_grasp", "slip", "offset", "wrong_object", "wrong_target")
+    RELEASE_Z = 0.036
+
+    def default_choice(self, task):
+        return {"object": 0, "goal": task.goal}
+
+    def plan(self, task, choice):
+        goal = choice["goal"]
+        return pick_phases(choice["object"]) + place_phases(choice["object"], lambda t: t.bin_pos(goal),
+                                                            self.RELEASE_Z) + [home_phase()]
+
+    def num_alternatives(self, task):
+        return 2
+
+    def alternative_choice(self, task, choice, failure):
+        if failure.kind == "wrong_object":
+            return {**choice, "object": 1 + failure.alternative % 2}
+        if failure.kind == "wrong_target":
+            return {**choice, "goal": 1 - choice["goal"]}
+        return super().alternative_choice(task, choice, failure)
+
+
+class SequenceExpert(ScriptedExpert):
+    """Stack the blocks on the pad in ``choice["order"]`` (the task's ORDER unless wrong_order)."""
+
+    task_name = "sequence"
+    failure_kinds = ("no_grasp", "slip", "offset", "wrong_order")
+    CLEARANCE = 0.006  # release this far above the resting height
+
+    def default_choice(self, task):
+        from carf_train.sim.sequence import ORDER
+
+        return {"order": tuple(ORDER)}
+
+    def plan(self, task, choice):
+        phases: list[Phase] = []
+        for level, i in enumerate(choice["order"]):
+            z = task.level_z(level) + GRASP_DZ + self.CLEARANCE
+            phases += pick_phases(i) + place_phases(i, lambda t: t.pad, z)
+        return phases + [home_phase()]
+
+    def _slot_of_phase(self, i: int) -> int:
+        return sum(1 for p in self.phases[: i + 1] if p.stage == "approach") - 1
+
+    def failure_stages(self, kind):
+        stages = super().failure_stages(kind)
+        if kind == "wrong_order":  # the last block has nothing left to swap with
+            last = len(self.choice["order"]) - 1
+            stages = [s if self._slot_of_phase(i) < last else "" for i, s in enumerate(stages)]
+        return stages
+
+    def num_alternatives(self, task):
+        return 2
+
+    def alternative_choice(self, task, choice, failure):
+        if failure.kind != "wrong_order":
+            return super().alternative_choice(task, choice, failure)
+        order = list(choice["order"])
+        j = self._slot_of_phase(failure.phase)
+        later = list(range(j + 1, len(order)))
+        k = later[failure.alternative % len(later)]
+        order[j], order[k] = order[k], order[j]
+        return {"order": tuple(order)}
+
+
+EXPERTS: dict[str, type[ScriptedExpert]] = {
+    "pick_lift": PickLiftExpert, "pick_place": PickPlaceExpert, "sequence": SequenceExpert,
+}
 
 
 def make_expert(task_name: str, seed: int | np.random.Generator = 0, noise: float | None = None,

@@ -72,8 +72,8 @@ def scene_xml(blocks: list[tuple[str, str]], bins: tuple[Bin, ...] = (), markers
     fx, fy, fz = FINGER_HALF
     lo, hi = WORKSPACE_LO, WORKSPACE_HI
     marker_xml = "".join(
-        f'<body name="{m}" mocap="true" pos="0 0 0.2"><geom name="{m}" type="sphere" size="0.012" '
-        f'rgba="1 0.6 0 0.45" contype="0" conaffinity="0"/></body>'
+        f'<body name="{m}" mocap="true" pos="0 0 0.2"><geom name="{m}" type="{"cylinder" if m == "pad" else "sphere"}" '
+        f'size="{"0.02 0.001" if m == "pad" else "0.012"}" rgba="1 0.6 0 0.45" contype="0" conaffinity="0"/></body>'
         for m in markers
     )
     return f"""
