@@ -159,3 +159,36 @@ def test_cli_record(tmp_path):
     r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--failure-kinds", "wrong_order",
                                  "--failures", "1", "--out", str(out)])
     assert isinstance(r.exception, CarfError) and "wrong_order" in str(r.exception)
+
+
+def test_recording_ingests_with_the_shipped_mapping(tmp_path):
+    """`carf ingest` with the mapping written beside the recordings gives back the simulator's values."""
+    from carf_data import schema as S
+    from carf_data.ingest import ingest
+    from carf_data.mapping import load_mapping
+    from carf_data.store import Dataset
+
+    cfg = RecordConfig(images=True, image_size=32, failure_kinds=("slip",))
+    rec = tmp_path / "rec"
+    record("pick_lift", 1, 1, rec, cfg)
+    report = ingest([rec], tmp_path / "ds", load_mapping(rec / "mapping.toml"))
+    assert not report.bad and report.episodes_added == 2
+    ds = Dataset(tmp_path / "ds")
+    eps = ds.read(S.EPISODES).sort(S.EPISODE_ID)
+    steps = ds.read(S.STEPS)
+    assert eps[S.SUCCESS].to_list() == [False, True]
+    fail = eps.row(0, named=True)
+    task = make_task("pick_lift", render=True, image_size=32)
+    sim = run_episode(task, "pick_lift", 100_000, "slip", cfg, render=True)
+    assert fail[S.FAILURE_MODE] == "slip" and fail[S.FAILURE_STEP] == sim.failure_step
+    assert fail[S.NUM_STEPS] == sim.num_steps and fail[S.TASK] == "pick_lift"
+    got = steps.filter(steps[S.EPISODE_ID] == fail[S.EPISODE_ID]).sort(S.STEP)
+    np.testing.assert_array_equal(np.stack(got[S.STATE].to_numpy()), sim.states)
+    np.testing.assert_array_equal(np.stack(got[S.ACTION].to_numpy()), sim.actions)
+    np.testing.assert_allclose(np.stack(got[S.EE_POS].to_numpy()), sim.ee_pos, atol=1e-6)
+    # the mapping's gripper convention: 0 open .. 1 closed, from the raw opening in metres
+    expect = np.clip((sim.gripper - mjcf.OPEN) / (mjcf.CLOSED - mjcf.OPEN), 0, 1)
+    np.testing.assert_allclose(got[S.GRIPPER].to_numpy(), expect, atol=1e-6)
+    assert got[S.GRIPPER].max() > 0.5  # the grasp shows up as "closed" for the labeler
+    frames = ds.read(S.frames_table("front"))
+    assert frames.height == sum(len(range(0, n, 2)) for n in eps[S.NUM_STEPS].to_list())
