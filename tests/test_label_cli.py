@@ -1,6 +1,8 @@
 """`carf label DS` end to end on datasets written through the store, and the stage's contracts."""
 
+import shutil
 import warnings
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -90,7 +92,7 @@ def test_no_gripper_change_gives_one_subtask_and_a_warning(tmp_path):
     make_dataset(path, n_success=2, n_failed=0, num_steps=50, changes=())
     res = carf("label", path)
     assert res.exit_code == 0, res.output
-    assert "no gripper change" in res.stderr and "K = 1" in res.stderr
+    assert "no gripper change" in res.stderr and "K = 1" in res.stderr and "(2 successful)" in res.stderr
     ds = Dataset.open(path)
     assert ds.read(S.EPISODES)[S.NUM_SUBTASKS].to_list() == [1, 1]
     p = ds.read(S.LABELS).sort(S.EPISODE_ID, S.STEP)[S.PROGRESS].to_numpy()
@@ -135,3 +137,32 @@ def test_stage_summary_counts(tmp_path):
     assert s.perturbed_steps == int(ds.read(S.SYNTHETIC)[S.PERTURBED].sum()) > 0
     again = label_dataset(ds, LabelConfig(variants=3, width=5, seed=3))
     assert again.skipped and again.k_histogram == s.k_histogram
+
+
+SAMPLES = Path(__file__).resolve().parents[1] / "samples"
+
+
+def test_label_after_real_ingest_of_sample_mcaps(tmp_path):
+    """Real MCAP recordings of the pick-lift task through `carf ingest`, then `carf label`: successes
+    grasp once (K = 2), a slip closes and reopens (K = 3), a missed grasp never closes (K = 1)."""
+    src = tmp_path / "rec"
+    for rel in ("success/pick_lift_0000.mcap", "success/pick_lift_0001.mcap", "failure/pick_lift_0001_slip.mcap",
+                "failure/pick_lift_0000_no_grasp.mcap"):
+        (src / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(SAMPLES / rel, src / rel)
+    res = carf("ingest", src, "--mapping", SAMPLES / "mapping.toml", "--out", tmp_path / "ds")
+    assert res.exit_code == 0, res.output
+    res = carf("label", tmp_path / "ds")
+    assert res.exit_code == 0, res.output
+    ds = Dataset.open(tmp_path / "ds")
+    k = dict(ds.read(S.EPISODES).select(S.EPISODE_ID, S.NUM_SUBTASKS).rows())
+    assert sorted(k.values()) == [1, 2, 2, 3]
+    assert k["failure/pick_lift_0001_slip"] == 3 and k["failure/pick_lift_0000_no_grasp"] == 1
+    labels = ds.read(S.LABELS)
+    last = labels.group_by(S.EPISODE_ID).agg(pl.col(S.PROGRESS).sort_by(S.STEP).last())
+    assert last.height == 2 and (last[S.PROGRESS] == 1.0).all()
+    # The sample rig commands the gripper with -1 (open) / +1 (close) in the last action dimension.
+    syn = ds.read(S.SYNTHETIC).join(ds.read(S.STEPS), on=[S.EPISODE_ID, S.STEP], suffix="_src")
+    cmd = np.array([a[-1] for a in syn[S.ACTION].to_list()])
+    src_cmd = np.array([a[-1] for a in syn[S.ACTION + "_src"].to_list()])
+    np.testing.assert_allclose(cmd, np.where(syn[S.PERTURBED].to_numpy(), -src_cmd, src_cmd), atol=1e-6)

@@ -83,6 +83,7 @@ class LabelSummary:
     label_rows: int = 0
     k_histogram: dict[int, int] = field(default_factory=dict)
     no_change: list[str] = field(default_factory=list)  # episodes with no gripper change (K = 1)
+    no_change_successful: int = 0  # ... of which successful (a failed no-grasp episode is expected)
     variants: int = 0
     synthetic_rows: int = 0
     perturbed_steps: int = 0
@@ -241,19 +242,22 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
                     else episodes_arrow.append_column(S.NUM_SUBTASKS, k_arr))
 
     no_change = ids.filter(pl.Series(k == 1)).to_list()
+    no_change_successful = int((success & (k == 1)).sum())
     summary = LabelSummary(
         episodes=len(k), labelled=int(success.sum()),
         failed=int(order[S.SUCCESS].not_().sum()),  # nulls stay null and are not counted
         unknown=int(order[S.SUCCESS].is_null().sum()), steps=int(offsets[-1]), label_rows=len(rows),
         k_histogram=dict(sorted(Counter(k.tolist()).items())), no_change=no_change,
+        no_change_successful=no_change_successful,
         variants=syn[0], synthetic_rows=syn[1], perturbed_steps=syn[2],
     )
     _publish(ds, {S.SUBTASKS: subtasks, S.LABELS: labels, S.SYNTHETIC: synthetic, S.EPISODES: episodes_new},
              config, gripper_cfg, summary)
     done("write")
     if no_change:
-        warnings.warn(f"{len(no_change)} episode(s) have no gripper change and get K = 1 "
-                      f"(first: {no_change[0]}); check the gripper field or --min-swing if that is wrong",
+        warnings.warn(f"{len(no_change)} episode(s) ({no_change_successful} successful) have no gripper change "
+                      f"and get K = 1 (first: {no_change[0]}); check the gripper field or --min-swing if that "
+                      "is wrong",
                       NoGripperChangeWarning, stacklevel=2)
     return summary
 
