@@ -118,3 +118,55 @@ def add_curated(ds: Dataset, every: int = 1) -> Dataset:
                          S.IMPORTANCE: None if ok else (0.1 if cls == S.PROGRESSIVE else -0.1)})
     ds.write(S.CURATED, pa.Table.from_pylist(rows, schema=S.SCHEMAS[S.CURATED]))
     return ds
+
+
+def make_pick_lift_dataset(path, n_success: int = 4, n_failed: int = 2, seed: int = 0, horizon: int = 16) -> Dataset:
+    """Episodes of the real pick_lift MuJoCo task (the sim's scripted expert, failures injected), with a
+    `curated` table: chunks of failed episodes that end before the failure step are progressive,
+    those starting at or after it failure-critical, the rest (straddling it) indeterminate, dropped."""
+    from carf_train.sim import make_task
+    from carf_train.sim.recorder import failure_kinds_for, run_episode
+
+    task = make_task("pick_lift", render=False)
+    kinds = failure_kinds_for("pick_lift")
+    ds = Dataset.create(path)
+    ep_rows, step_tables, cur_rows = [], [], []
+    i, tries = 0, 0
+    while i < n_success + n_failed and tries < 10 * (n_success + n_failed):
+        tries += 1
+        ok_wanted = i < n_success
+        ep = run_episode(task, "pick_lift", seed * 1000 + tries, None if ok_wanted else kinds[i % len(kinds)])
+        if ep.success != ok_wanted:
+            continue
+        eid = f"{'success' if ep.success else 'failure'}/pick_lift_{i:03d}"
+        n = ep.num_steps
+        t = np.arange(n)
+        step_tables.append(pa.table({
+            S.EPISODE_ID: [eid] * n, S.STEP: pa.array(t, pa.int32()),
+            S.TIMESTAMP_NS: pa.array((t * 1e9 / ep.control_hz).astype(np.int64), pa.int64()),
+            S.STATE: pa.array(list(ep.states), pa.list_(pa.float32())),
+            S.ACTION: pa.array(list(ep.actions), pa.list_(pa.float32())),
+            S.GRIPPER: pa.array(np.zeros(n), pa.float32()),
+            S.EE_POS: pa.array(list(ep.ee_pos.astype(np.float32)), pa.list_(pa.float32())),
+        }))
+        ep_rows.append({S.EPISODE_ID: eid, S.SOURCE: f"{eid}.mcap", S.SOURCE_SHA256: fingerprint(eid),
+                        S.TASK: "pick_lift", S.SUCCESS: ep.success, S.NUM_STEPS: n, S.FPS: ep.control_hz,
+                        S.FAILURE_MODE: ep.failure_mode, S.FAILURE_STEP: ep.failure_step, S.CAMERAS: [],
+                        S.NUM_SUBTASKS: None})
+        fstep = ep.failure_step if ep.failure_step is not None else n
+        for st in t:
+            if ep.success:
+                cls, g = S.SUCCESS_CLASS, None
+            elif st + horizon <= fstep:
+                cls, g = S.PROGRESSIVE, 0.1
+            elif st >= fstep:
+                cls, g = S.FAILURE_CRITICAL, -0.1
+            else:
+                continue
+            cur_rows.append({S.EPISODE_ID: eid, S.START_STEP: int(st), S.CLASS: cls, S.IMPORTANCE: g})
+        i += 1
+    ds.write(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]))
+    ds.write(S.STEPS, pa.concat_tables(step_tables))
+    ds.write(S.CURATED, pa.Table.from_pylist(cur_rows, schema=S.SCHEMAS[S.CURATED]))
+    ds.record_stage("ingest", {"factory": "pick_lift", "seed": seed}, ds.table_fingerprint(S.EPISODES, S.STEPS))
+    return ds

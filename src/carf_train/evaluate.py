@@ -146,7 +146,7 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
         rh.reset(states)
         done = np.zeros(len(ids), bool)
         keep = [k for k, i in enumerate(ids) if i < cfg.record]
-        traj = {k: ([states[k].numpy()], []) for k in keep}
+        traj = {k: ([states[k].numpy().copy()], []) for k in keep}  # states is updated in place
         max_steps = int(group[0].max_steps)
         for _ in range(max_steps):
             actions = rh.act(states).numpy()

@@ -172,11 +172,12 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         row["samples_per_s"] = len(batches) * cfg.batch_size * world / dt
         metrics.append(row)
     seconds = time.perf_counter() - start
+    spread = _replica_spread(model) if world > 1 else 0.0
     result = RunResult(Path(out), metrics, class_counts, seconds, seen * world / max(seconds, 1e-9), world)
     if rank == 0:
         cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
-                     "class_index": CLASS_INDEX}
+                     "class_index": CLASS_INDEX, "replica_spread": spread}
         write_run(Path(out), cfg, model, ema.model, data, metrics)
     if world > 1:
         dist.barrier()
@@ -189,6 +190,15 @@ def _my_batches(data: ChunkData, cfg: TrainConfig, gen: torch.Generator, rank: i
     batches = epoch_batches(data.cls, cfg.batch_size, cfg.balance_mode, cfg.min_class_share, gen)
     per_rank = max(1, len(batches) // world)  # equal counts on every rank, or DDP would wait forever
     return batches[(rank + world * torch.arange(per_rank)) % len(batches)]
+
+
+def _replica_spread(model: nn.Module) -> float:
+    """max - min over ranks of the sum of all weights: 0 when DDP kept the replicas in sync."""
+    total = torch.stack([p.detach().double().sum() for p in model.parameters()]).sum()
+    hi, lo = total.clone(), total.clone()
+    dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+    dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+    return float(hi - lo)
 
 
 def _save_weights(module: nn.Module, path: Path) -> None:

@@ -1,0 +1,131 @@
+"""The losses of every method against hand-computed values, and the repulsion's gradient."""
+
+import pytest
+import torch
+
+from carf_train.chunks import FAIL_FAIL, SUC, SUC_FAIL
+from carf_train.config import LAMBDA1, LAMBDA2, METHODS
+from carf_train.losses import class_terms, masked_mean, method_loss, per_chunk_error, repulsion
+
+torch.set_num_threads(1)
+
+S, P, F = SUC, SUC_FAIL, FAIL_FAIL
+
+
+def test_per_chunk_error_is_the_mean_squared_velocity_error():
+    v_pred = torch.tensor([[[1.0], [2.0]], [[0.0], [0.0]]])  # (B=2, H=2, A=1)
+    v_star = torch.tensor([[[0.0], [0.0]], [[3.0], [1.0]]])
+    # chunk 0: (1 + 4) / 2 = 2.5; chunk 1: (9 + 1) / 2 = 5
+    assert per_chunk_error(v_pred, v_star).tolist() == [2.5, 5.0]
+
+
+def test_carf_loss_equals_the_formula():
+    err = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    cls = torch.tensor([S, S, P, P, F, F])
+    loss, terms, present = method_loss("carf", err, cls, LAMBDA1, LAMBDA2)
+    # L_suc = 1.5, L_suc|fail = 3.5, L_fail|fail = 5.5 >= 3.5: R = 0
+    assert terms["L_suc"].item() == pytest.approx(1.5)
+    assert terms["L_suc|fail"].item() == pytest.approx(3.5)
+    assert terms["L_fail|fail"].item() == pytest.approx(5.5)
+    assert terms["repulsion"].item() == 0.0
+    assert loss.item() == pytest.approx(1.5 + 0.05 * 3.5)
+    assert all(present.values())
+    # failure-critical error below the reference: R = 3.5 - 1.0 = 2.5
+    err2 = torch.tensor([1.0, 2.0, 3.0, 4.0, 0.5, 1.5])
+    loss2, terms2, _ = method_loss("carf", err2, cls, LAMBDA1, LAMBDA2)
+    assert terms2["repulsion"].item() == pytest.approx(2.5)
+    assert loss2.item() == pytest.approx(1.5 + 0.05 * 3.5 + 0.01 * 2.5)
+
+
+@pytest.mark.parametrize("method,expected", [
+    ("attract_only", 1.5 + 0.05 * 3.5),
+    ("repel_only", 1.5 + 0.01 * 2.5),
+    ("success_only", 1.5),
+    ("all_data", (1 + 2 + 3 + 4 + 0.5 + 1.5) / 6),
+    ("cgfm", (1 + 2 + 3 + 4 + 0.5 + 1.5) / 6),
+])
+def test_baseline_and_ablation_losses(method, expected):
+    err = torch.tensor([1.0, 2.0, 3.0, 4.0, 0.5, 1.5])
+    cls = torch.tensor([S, S, P, P, F, F])
+    loss, _, _ = method_loss(method, err, cls, LAMBDA1, LAMBDA2)
+    assert loss.item() == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("classes", [[S, S], [P, P], [F, F], [S, P], [S, F], [P, F]])
+def test_a_missing_class_contributes_nothing_and_no_nan(method, classes):
+    w = torch.tensor(2.0, requires_grad=True)
+    err = w * torch.tensor([1.0, 3.0])
+    cls = torch.tensor(classes)
+    loss, terms, present = method_loss(method, err, cls, LAMBDA1, LAMBDA2)
+    assert torch.isfinite(loss)
+    for name, value in terms.items():
+        assert torch.isfinite(value)
+        if not present[name]:
+            assert value.item() == 0.0
+    if not (P in classes and F in classes):
+        assert terms["repulsion"].item() == 0.0  # no reference or nothing to repel
+    loss.backward()
+    assert torch.isfinite(w.grad)
+
+
+def test_masked_mean_of_nothing_is_zero_with_a_gradient_path():
+    v = torch.tensor([1.0, 2.0], requires_grad=True)
+    m = masked_mean(v, torch.tensor([False, False]))
+    assert m.item() == 0.0 and m.requires_grad
+    m.backward()
+    assert v.grad.tolist() == [0.0, 0.0]
+
+
+def _errors(theta_fail: torch.Tensor, theta_prog: torch.Tensor, targets_fail, targets_prog):
+    """Per-chunk errors of two tiny 'models': e = (theta - target)^2."""
+    return (theta_fail - torch.tensor(targets_fail)) ** 2, (theta_prog - torch.tensor(targets_prog)) ** 2
+
+
+def test_repulsion_gradient_is_minus_the_failure_loss_gradient_below_the_reference():
+    th_f = torch.tensor(0.2, requires_grad=True)
+    th_p = torch.tensor(0.0, requires_grad=True)
+    e_f, e_p = _errors(th_f, th_p, [0.0, 0.5], [2.0, 3.0])  # L_fail|fail ~ 0.09, L_suc|fail = 6.5
+    err = torch.cat([e_p, e_f])
+    cls = torch.tensor([P, P, F, F])
+    terms, _ = class_terms(err, cls)
+    assert terms["L_fail|fail"].item() < terms["L_suc|fail"].item()
+    (g_r,) = torch.autograd.grad(terms["repulsion"], th_f, retain_graph=True)
+    (g_ff,) = torch.autograd.grad(terms["L_fail|fail"], th_f, retain_graph=True)
+    assert g_r.item() == pytest.approx(-g_ff.item())
+    assert g_ff.item() != 0.0
+    # no gradient flows into the reference's parameters through stopgrad(L_suc|fail)
+    (g_ref,) = torch.autograd.grad(terms["repulsion"], th_p, allow_unused=True)
+    assert g_ref is None or g_ref.item() == 0.0
+
+
+def test_repulsion_gradient_vanishes_above_the_reference():
+    th_f = torch.tensor(5.0, requires_grad=True)
+    th_p = torch.tensor(0.0, requires_grad=True)
+    e_f, e_p = _errors(th_f, th_p, [0.0, 0.5], [1.0, 1.0])  # L_fail|fail ~ 22.6 > L_suc|fail = 1
+    err = torch.cat([e_p, e_f])
+    terms, _ = class_terms(err, torch.tensor([P, P, F, F]))
+    assert terms["repulsion"].item() == 0.0
+    (g_r,) = torch.autograd.grad(terms["repulsion"], th_f)
+    assert g_r.item() == 0.0
+
+
+def test_stopgrad_reference_in_the_full_carf_loss():
+    """d L/d theta_prog comes from lambda1 L_suc|fail only, never from the repulsion's reference."""
+    th_p = torch.tensor(0.0, requires_grad=True)
+    th_f = torch.tensor(0.1, requires_grad=True)
+    e_f, e_p = _errors(th_f, th_p, [0.0, 0.0], [2.0, 2.0])
+    err = torch.cat([torch.zeros(1), e_p, e_f])
+    cls = torch.tensor([S, P, P, F, F])
+    loss, terms, _ = method_loss("carf", err, cls, LAMBDA1, LAMBDA2)
+    assert terms["repulsion"].item() > 0
+    loss.backward()
+    # L_suc|fail = (th_p - 2)^2 -> d/dth_p = 2 (th_p - 2) = -4, times lambda1
+    assert th_p.grad.item() == pytest.approx(LAMBDA1 * -4.0)
+    # repulsion = ReLU(c - th_f^2) -> -lambda2 * 2 th_f
+    assert th_f.grad.item() == pytest.approx(-LAMBDA2 * 2 * 0.1)
+
+
+def test_repulsion_is_relu_of_the_margin():
+    assert repulsion(torch.tensor(2.0), torch.tensor(0.5)).item() == 1.5
+    assert repulsion(torch.tensor(0.5), torch.tensor(2.0)).item() == 0.0

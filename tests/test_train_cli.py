@@ -1,0 +1,115 @@
+"""`carf train` and `carf eval` end to end: the run folder, reproducibility, a real closed loop in the
+pick_lift MuJoCo task and in a point mass, the Rerun recording, and one-line errors."""
+
+import csv
+import json
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from safetensors.torch import load_file
+from train_factory import PointMass, make_pick_lift_dataset, make_train_dataset
+from typer.testing import CliRunner
+
+from carf_cli.app import app
+from carf_train.config import EvalConfig, TrainConfig, make_config
+from carf_train.evaluate import evaluate
+from carf_train.train import train
+
+torch.set_num_threads(1)
+TINY = ["--epochs", "2", "--hidden", "32", "--blocks", "1", "--batch-size", "32"]
+
+
+@pytest.fixture(scope="module")
+def pick_lift_ds(tmp_path_factory):
+    return make_pick_lift_dataset(tmp_path_factory.mktemp("pl") / "ds", n_success=3, n_failed=2)
+
+
+def test_train_then_eval_on_pick_lift(pick_lift_ds, tmp_path):
+    runner = CliRunner()
+    run = tmp_path / "run"
+    r = runner.invoke(app, ["train", str(pick_lift_ds.path), "--method", "carf", "--out", str(run), *TINY])
+    assert r.exit_code == 0, r.output
+    assert "trained carf" in r.output
+    for name in ("model.safetensors", "model_last.safetensors", "norm.safetensors", "config.json",
+                 "metrics.csv", "curves.png"):
+        assert (run / name).is_file(), name
+    cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    assert cfg.method == "carf" and cfg.epochs == 2 and cfg.lambda1 == 0.05 and cfg.lambda2 == 0.01
+    assert cfg.extra["state_dim"] == 14 and cfg.extra["action_dim"] == 4
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert len(rows) == 2
+    for term in ("loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion"):
+        assert np.isfinite(float(rows[-1][term])), term
+    assert Image.open(run / "curves.png").size[0] > 100
+    assert any(k.startswith("velocity.") for k in load_file(str(run / "model.safetensors")))
+
+    r = runner.invoke(app, ["eval", str(run), "--task", "pick_lift", "--episodes", "2", "--seed", "3",
+                            "--record", "1"])
+    assert r.exit_code == 0, r.output
+    assert "Wilson 95%" in r.output
+    res = json.loads((run / "eval" / "pick_lift_seed3.json").read_text())
+    assert res["episodes"] == 2 and len(res["per_episode"]) == 2
+    assert 0 <= res["wilson95"][0] <= res["success_rate"] <= res["wilson95"][1] <= 1
+    assert res["steps"] == sum(res["episode_steps"]) > 0
+
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(res["recording"])
+    entities = {str(c.entity_path) for c in reader.stream().to_chunks()}
+    assert "/rollouts/episode_000/state" in entities and "/rollouts/episode_000/action" in entities
+    rows = sum(c.num_rows for c in reader.stream().to_chunks() if str(c.entity_path).endswith("/action"))
+    assert rows == res["episode_steps"][0]
+
+
+def test_every_method_trains_and_evaluates_on_the_same_initial_conditions(tmp_path):
+    ds = make_train_dataset(tmp_path / "pm", n_success=6, n_failed=3)
+    results = {}
+    for method in ("carf", "success_only", "all_data", "cgfm", "attract_only", "repel_only"):
+        cfg = make_config(method=method, epochs=2, hidden=32, blocks=1, batch_size=32)
+        train(ds.path, tmp_path / method, cfg)
+        results[method] = evaluate(tmp_path / method, "point_mass", EvalConfig(episodes=4, seed=5, record=1),
+                                   task_factory=PointMass)
+    seeds = {tuple(r.initial_seeds) for r in results.values()}
+    assert len(seeds) == 1  # the same initial conditions for every method
+    from rerun.chunk import RrdReader
+
+    starts = set()
+    for r in results.values():
+        for c in RrdReader(r.recording).stream().to_chunks():
+            if str(c.entity_path).endswith("/state"):
+                rows = c.to_record_batch().select(["step", "Scalars:scalars"]).to_pylist()
+                first = [row for row in rows if row["step"] == 0]
+                starts.add(tuple(np.round(first[0]["Scalars:scalars"], 6)))
+    assert len(starts) == 1
+    assert results["cgfm"].method == "cgfm"
+
+
+def test_same_seed_same_weights(tmp_path):
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
+    w = []
+    for k, seed in enumerate((1, 1, 2)):
+        cfg = make_config(method="carf", epochs=2, hidden=32, blocks=1, batch_size=32, seed=seed)
+        train(ds.path, tmp_path / f"r{k}", cfg)
+        w.append(load_file(str(tmp_path / f"r{k}" / "model.safetensors")))
+    assert all(torch.equal(w[0][k], w[1][k]) for k in w[0])
+    assert not all(torch.equal(w[0][k], w[2][k]) for k in w[0])
+
+
+def test_paper_preset_and_overrides():
+    cfg = make_config("paper", method="all_data")
+    assert (cfg.lr, cfg.batch_size, cfg.epochs) == (1e-5, 64, 50)
+    assert make_config("paper", lr=3e-4).lr == 3e-4
+
+
+def test_user_errors_are_one_line(tmp_path):
+    ds = make_train_dataset(tmp_path / "pm", n_success=0, n_failed=3)
+    out = subprocess.run(["carf", "train", str(ds.path), "--method", "carf", *TINY], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "no success chunks" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run(["carf", "eval", str(tmp_path / "nowhere")], capture_output=True, text=True)
+    assert out.returncode == 2 and "not a training run" in out.stderr and "Traceback" not in out.stderr
+    r = CliRunner().invoke(app, ["train", str(ds.path), "--method", "nonsense"])
+    assert r.exit_code != 0 and "unknown method" in str(r.exception)
