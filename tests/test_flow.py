@@ -12,7 +12,15 @@ from train_factory import add_curated
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_train.cgfm import GUIDANCE_T_MIN, guided_velocity
-from carf_train.chunks import CLASS_INDEX, NormStats, build_chunks, epoch_batches, load_chunks, load_tables, quota_counts
+from carf_train.chunks import (
+    CLASS_INDEX,
+    NormStats,
+    build_chunks,
+    epoch_batches,
+    load_chunks,
+    load_tables,
+    quota_counts,
+)
 from carf_train.ema import EMA
 from carf_train.evaluate import episode_seeds, wilson_interval
 from carf_train.losses import per_chunk_error

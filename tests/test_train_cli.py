@@ -8,12 +8,12 @@ import subprocess
 import numpy as np
 import pytest
 import torch
+from carf_cli.app import app
 from PIL import Image
 from safetensors.torch import load_file
 from train_factory import PointMass, make_pick_lift_dataset, make_train_dataset
 from typer.testing import CliRunner
 
-from carf_cli.app import app
 from carf_train.config import EvalConfig, TrainConfig, make_config
 from carf_train.evaluate import evaluate
 from carf_train.train import train
