@@ -77,12 +77,20 @@ def test_labelling_twice_changes_nothing_and_a_new_config_marks_score_stale(tmp_
     assert ds.manifest_path.read_bytes() == manifest  # not even a timestamp or a part name changed
     assert sorted(p.relative_to(path) for p in path.rglob("*.parquet")) == files
 
+    # An ingest that rewrites an episodes part under the same name (num_subtasks null) is noticed.
+    part = ds.parts(S.EPISODES)[0]
+    ds.write_part(S.EPISODES, ds.read(S.EPISODES).with_columns(pl.lit(None).alias(S.NUM_SUBTASKS)), part=part)
+    res = carf("label", path)
+    assert res.exit_code == 0 and "current" not in res.stdout
+    assert ds.parts(S.EPISODES) == [part] and ds.read(S.EPISODES)[S.NUM_SUBTASKS].null_count() == 0
+    manifest = ds.manifest_path.read_bytes()
+
     res = carf("label", path, "--beta", 2.0)
     assert res.exit_code == 0, res.output
     ds.reload()
     assert ds.stage("score")["status"] == "stale"
     assert ds.stage("label")["config"]["beta"] == 2.0
-    assert sorted(p.relative_to(path) for p in path.rglob("*.parquet")) != files
+    assert ds.manifest_path.read_bytes() != manifest
     # Old parts were swept: one part per table.
     assert all(len(list((path / t).glob("*.parquet"))) == 1 for t in (S.SUBTASKS, S.LABELS, S.SYNTHETIC, S.EPISODES))
 
@@ -156,6 +164,10 @@ def test_label_after_real_ingest_of_sample_mcaps(tmp_path):
     assert res.exit_code == 0, res.output
     ds = Dataset.open(tmp_path / "ds")
     k = dict(ds.read(S.EPISODES).select(S.EPISODE_ID, S.NUM_SUBTASKS).rows())
+    # Labelling keeps ingest's one-part-per-source layout: a second ingest finds every source unchanged.
+    res = carf("ingest", src, "--mapping", SAMPLES / "mapping.toml", "--out", tmp_path / "ds", "--json")
+    assert res.exit_code == 0 and '"unchanged": 4' in res.stdout, res.stdout
+    assert "current" in carf("label", tmp_path / "ds").stdout
     assert sorted(k.values()) == [1, 2, 2, 3]
     assert k["failure/pick_lift_0001_slip"] == 3 and k["failure/pick_lift_0000_no_grasp"] == 1
     labels = ds.read(S.LABELS)

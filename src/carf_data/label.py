@@ -3,12 +3,15 @@ successful ones (section III-A of the paper).
 
 Reads ``episodes`` and ``steps``; writes ``subtasks`` (every episode, failed ones too: the viewer
 draws their boundaries), ``labels`` (steps of successful episodes), ``synthetic`` (perturbed variants
-of successful episodes), and rewrites ``episodes`` with ``num_subtasks`` filled. All four tables
-are published by one manifest update, so a crash leaves the previous labelling readable.
+of successful episodes), and fills ``episodes.num_subtasks``. The three label tables are published by
+one manifest update, so a crash leaves the previous labelling readable; ``episodes`` parts are
+rewritten in place under their own names (each atomically), so the one-part-per-source layout that
+`carf ingest` relies on to skip unchanged sources survives labelling.
 
 Idempotent: the stage's fingerprint covers its config, the gripper convention and the parts of
-``episodes`` and ``steps``; a second run with the same config finds it current and writes nothing.
-Recording a new labelling marks the stages downstream (score, audit, view) stale.
+``episodes`` and ``steps``; a second run with the same config finds it current (and every episode's
+num_subtasks filled) and writes nothing. Recording a new labelling marks the stages downstream
+(score, audit, view) stale.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from carf_data import progress as P
 from carf_data import schema as S
@@ -196,13 +200,12 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
     gripper_cfg = _gripper_convention(ds)
     fp = _fingerprint(ds, config, gripper_cfg)
     outputs = (S.SUBTASKS, S.LABELS, S.SYNTHETIC)
-    if not force and ds.is_current(STAGE, fp) and all(ds.has(t) for t in outputs):
+    if not force and ds.is_current(STAGE, fp) and all(ds.has(t) for t in outputs) and _num_subtasks_filled(ds):
         for name in PHASES:
             done(name)
         return LabelSummary.from_json(ds.stage(STAGE).get("summary", {}), skipped=True)
 
-    episodes_arrow = ds.read_arrow(S.EPISODES)
-    order = pl.from_arrow(episodes_arrow).with_row_index("_row").sort(S.EPISODE_ID)
+    order = ds.read(S.EPISODES).sort(S.EPISODE_ID)
     ids = order[S.EPISODE_ID]
     steps, offsets = _read_steps(ds, order)
     g = _gripper_array(ds, steps, ids, offsets)
@@ -233,14 +236,6 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
     synthetic, syn = _synthetic_table(ds, config, gripper_cfg, steps, ids, offsets, success, g, prog)
     done("synthetic")
 
-    # episodes with num_subtasks, in their stored row order, every other column (and extras) kept.
-    k_by_row = np.empty(len(k), np.int64)
-    k_by_row[order["_row"].to_numpy()] = k
-    col = episodes_arrow.schema.get_field_index(S.NUM_SUBTASKS)
-    k_arr = pa.array(k_by_row, pa.int16())
-    episodes_new = (episodes_arrow.set_column(col, S.NUM_SUBTASKS, k_arr) if col >= 0
-                    else episodes_arrow.append_column(S.NUM_SUBTASKS, k_arr))
-
     no_change = ids.filter(pl.Series(k == 1)).to_list()
     no_change_successful = int((success & (k == 1)).sum())
     summary = LabelSummary(
@@ -251,8 +246,8 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
         no_change_successful=no_change_successful,
         variants=syn[0], synthetic_rows=syn[1], perturbed_steps=syn[2],
     )
-    _publish(ds, {S.SUBTASKS: subtasks, S.LABELS: labels, S.SYNTHETIC: synthetic, S.EPISODES: episodes_new},
-             config, gripper_cfg, summary)
+    _publish(ds, {S.SUBTASKS: subtasks, S.LABELS: labels, S.SYNTHETIC: synthetic},
+             dict(zip(ids.to_list(), k.tolist(), strict=True)), config, fp, summary)
     done("write")
     if no_change:
         warnings.warn(f"{len(no_change)} episode(s) ({no_change_successful} successful) have no gripper change "
@@ -301,18 +296,39 @@ def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, An
     return table, (len(eids) * config.variants, len(out.step), int(out.perturbed.sum()))
 
 
-def _publish(ds: Dataset, tables: dict[str, pa.Table], config: LabelConfig, gripper_cfg: dict[str, Any],
+def _num_subtasks_filled(ds: Dataset) -> bool:
+    """False if some episode has no num_subtasks (e.g. `carf ingest` rewrote its part since)."""
+    return ds.read(S.EPISODES, [S.NUM_SUBTASKS])[S.NUM_SUBTASKS].null_count() == 0
+
+
+def _fill_num_subtasks(ds: Dataset, k_by_id: dict[str, int]) -> None:
+    """Rewrite each `episodes` part with num_subtasks filled, under its own name.
+
+    Keeping the part names keeps the table as `carf ingest` laid it out (one part per source, which
+    it checks to skip unchanged sources); each file is replaced atomically. Parts already right are
+    left alone."""
+    for part, path in zip(ds.parts(S.EPISODES), ds.part_paths(S.EPISODES), strict=True):
+        table = pq.read_table(path)
+        k = pa.array([k_by_id[e] for e in table.column(S.EPISODE_ID).to_pylist()], pa.int16())
+        col = table.schema.get_field_index(S.NUM_SUBTASKS)
+        if col >= 0 and table.column(col).equals(pa.chunked_array([k])):
+            continue
+        table = table.set_column(col, S.NUM_SUBTASKS, k) if col >= 0 else table.append_column(S.NUM_SUBTASKS, k)
+        ds.write_part(S.EPISODES, table, part=part)
+
+
+def _publish(ds: Dataset, tables: dict[str, pa.Table], k_by_id: dict[str, int], config: LabelConfig, fp: str,
              summary: LabelSummary) -> None:
-    """Write every part, then switch all four tables and the stage record in one manifest save."""
+    """Write the new parts, fill episodes.num_subtasks, then switch the three tables and the stage
+    record in one manifest save (a crash before it leaves the previous labels listed)."""
     old = {t: ds.parts(t) for t in tables}
     new = {t: ds.write_part(t, data) for t, data in tables.items()}
+    _fill_num_subtasks(ds, k_by_id)
     for t, part in new.items():
         entry = ds.manifest["tables"].get(t, {})
         meta = {k: v for k, v in entry.items() if k not in ("parts", "updated")}
         ds.set_parts(t, [part], meta)
-    # The fingerprint names the episodes part just written, so the next run with this config is current.
-    ds.record_stage(STAGE, asdict(config), _fingerprint(ds, config, gripper_cfg), outputs_changed=True,
-                    save=False, summary=summary.to_json())
+    ds.record_stage(STAGE, asdict(config), fp, outputs_changed=True, save=False, summary=summary.to_json())
     ds.save_manifest()
     for t in tables:
         ds.sweep(t, keep=[new[t]], also=old[t])
