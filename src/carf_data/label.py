@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from carf_data import progress as P
 from carf_data import schema as S
@@ -302,19 +301,24 @@ def _num_subtasks_filled(ds: Dataset) -> bool:
 
 
 def _fill_num_subtasks(ds: Dataset, k_by_id: dict[str, int]) -> None:
-    """Rewrite each `episodes` part with num_subtasks filled, under its own name.
+    """Rewrite the `episodes` parts whose num_subtasks is not K yet, each under its own name.
 
     Keeping the part names keeps the table as `carf ingest` laid it out (one part per source, which
-    it checks to skip unchanged sources); each file is replaced atomically. Parts already right are
-    left alone."""
-    for part, path in zip(ds.parts(S.EPISODES), ds.part_paths(S.EPISODES), strict=True):
-        table = pq.read_table(path)
-        k = pa.array([k_by_id[e] for e in table.column(S.EPISODE_ID).to_pylist()], pa.int16())
-        col = table.schema.get_field_index(S.NUM_SUBTASKS)
-        if col >= 0 and table.column(col).equals(pa.chunked_array([k])):
-            continue
-        table = table.set_column(col, S.NUM_SUBTASKS, k) if col >= 0 else table.append_column(S.NUM_SUBTASKS, k)
-        ds.write_part(S.EPISODES, table, part=part)
+    it checks to skip unchanged sources); each file is replaced atomically. One scan finds the parts
+    to rewrite, so a relabel that leaves K unchanged rewrites none."""
+    paths = ds.part_paths(S.EPISODES)
+    if not paths:
+        return
+    current = pl.scan_parquet([str(p) for p in paths], include_file_paths="_path").collect()
+    want = current[S.EPISODE_ID].replace_strict(k_by_id, return_dtype=pl.Int16)
+    stale = set(current.filter(current[S.NUM_SUBTASKS].ne_missing(want))["_path"].to_list())
+    if not stale:
+        return
+    filled = current.with_columns(want.alias(S.NUM_SUBTASKS)).filter(pl.col("_path").is_in(list(stale)))
+    by_path = filled.partition_by("_path", as_dict=True, include_key=False)
+    for part, path in zip(ds.parts(S.EPISODES), paths, strict=True):
+        if str(path) in stale:
+            ds.write_part(S.EPISODES, by_path[(str(path),)], part=part)
 
 
 def _publish(ds: Dataset, tables: dict[str, pa.Table], k_by_id: dict[str, int], config: LabelConfig, fp: str,
