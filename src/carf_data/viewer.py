@@ -1,0 +1,792 @@
+"""The segment viewer: scored episodes as Rerun recordings, logged by columns.
+
+One recording per episode, all under one application (``ViewConfig.application_id``), so the
+viewer's recording list steps through a hundred failed episodes with one click each and the one
+default layout (``blueprint.py``) applies to every one of them. A second application
+(``ViewConfig.dataset_application_id``) holds one recording of the dataset-level view: the
+histogram of g with the thresholds, class counts per episode and the list of all segments, each
+naming the episode (= the recording) it leads to. Everything goes into one .rrd file.
+
+Each episode recording has two timelines, ``step`` (sequence) and ``time`` (duration since the
+episode's first step), and these entities:
+
+    importance/g            g of the chunk starting at each step; line colour = its class
+    importance/tau1, tau2   the thresholds, as horizontal lines
+    importance/failure      the recorded failure step (when known), as a marker
+    progress/predicted      the scorer's p̂_t (first value of the chunk starting at t)
+    progress/label          the progress label (successful episodes)
+    gripper/state           the gripper signal, 0 open .. 1 closed
+    gripper/subtask_start   a marker at each subtask boundary
+    events                  a text event at each segment start (class, span, mean g), subtask
+                            start and the recorded failure
+    camera/<name>           the frames, logged encoded (never decoded)
+    world/path, world/arrows, world/ee, world/failure
+                            the end-effector path coloured by class, arrows for the motion,
+                            the current position, the failure position (when ee_pos is known)
+    histogram/...           the dataset's histogram of g (static, the same in every recording)
+
+Speed: every time-varying entity is sent with one ``send_columns`` call per episode (never one
+``rr.log`` per step); ``benchmarks/view.py`` measures the difference.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import rerun as rr
+
+from carf_data import schema as S
+from carf_data.errors import CarfError
+from carf_data.store import Dataset
+
+# The one class -> colour map (RGB): green progressive, red failure-critical, grey indeterminate.
+CLASS_COLORS: dict[str, tuple[int, int, int]] = {
+    S.PROGRESSIVE: (46, 160, 67),
+    S.FAILURE_CRITICAL: (218, 54, 51),
+    S.INDETERMINATE: (150, 150, 150),
+    S.SUCCESS_CLASS: (66, 133, 244),
+}
+TAU1_COLOR = CLASS_COLORS[S.PROGRESSIVE]
+TAU2_COLOR = CLASS_COLORS[S.FAILURE_CRITICAL]
+FAILURE_COLOR = (255, 200, 0)
+PREDICTED_COLOR = (66, 133, 244)
+LABEL_COLOR = (255, 255, 255)
+GRIPPER_COLOR = (200, 120, 255)
+
+# ---- entity paths and timelines (blueprint.py and the tests read these) ---------------------------
+STEP_TIMELINE = "step"
+TIME_TIMELINE = "time"
+EPISODE_TIMELINE = "episode"  # the dataset recording: one tick per episode
+
+IMPORTANCE = "importance"
+IMPORTANCE_G = "importance/g"
+TAU1_LINE = "importance/tau1"
+TAU2_LINE = "importance/tau2"
+FAILURE_MARKER = "importance/failure"
+PROGRESS = "progress"
+PROGRESS_PREDICTED = "progress/predicted"
+PROGRESS_LABEL = "progress/label"
+GRIPPER = "gripper"
+GRIPPER_STATE = "gripper/state"
+SUBTASK_START = "gripper/subtask_start"
+EVENTS = "events"
+CAMERA = "camera"
+WORLD = "world"
+WORLD_PATH = "world/path"
+WORLD_ARROWS = "world/arrows"
+WORLD_EE = "world/ee"
+WORLD_FAILURE = "world/failure"
+HISTOGRAM = "histogram"
+HISTOGRAM_BARS = "histogram/bars"
+HISTOGRAM_THRESHOLDS = "histogram/thresholds"
+HISTOGRAM_AXIS = "histogram/axis"
+DATASET = "dataset"
+DATASET_COUNTS = "dataset/counts"  # dataset/counts/<class>
+DATASET_SEGMENTS = "dataset/segments"
+DATASET_SUMMARY = "dataset/summary"
+
+
+def camera_entity(camera: str) -> str:
+    return f"{CAMERA}/{camera}"
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """Defaults of the viewer (the CLI reads them from here)."""
+
+    application_id: str = "carf"
+    dataset_application_id: str = "carf_dataset"
+    default_name: str = "segments"  # DS/views/<name>.rrd when no thresholds are overridden
+    views_dir: str = "views"
+    arrow_every: int = 6  # one motion arrow in 3D every this many steps
+    arrow_lookahead: int = 4  # an arrow points from ee[t] to ee[t + lookahead]
+    histogram_bins: int = 40
+    web_port: int = 9090
+    grpc_port: int = 9876
+    serve_wait_s: float = 20.0  # how long to wait for the web viewer's port to open
+
+
+DEFAULTS = ViewConfig()
+
+
+@dataclass
+class ViewResult:
+    """What `show` did: ``message`` is the line to print, ``path`` the .rrd written."""
+
+    message: str
+    path: Path | None
+    url: str | None = None
+    recordings: int = 0
+    pid: int | None = None  # the spawned viewer / web server, when one was started
+
+
+# ---- data ----------------------------------------------------------------------------------------
+@dataclass
+class EpisodeData:
+    """Everything one episode's recording shows, as arrays (one entry per step, chunk or frame)."""
+
+    episode_id: str
+    task: str | None
+    success: bool
+    tau1: float
+    tau2: float
+    failure_step: int | None
+    failure_mode: str | None
+    step: np.ndarray  # (T,) int64
+    time_ns: np.ndarray  # (T,) int64, since the episode's first step
+    time0_ns: int  # timestamp of the episode's first step
+    gripper: np.ndarray | None  # (T,) float32
+    ee: np.ndarray | None  # (T, 3) float32
+    chunk_step: np.ndarray  # (C,) int64 start step of each scored chunk
+    g: np.ndarray  # (C,) float32
+    chunk_class: np.ndarray  # (C,) str
+    predicted: np.ndarray  # (C,) float32: p̂ at the chunk's first step
+    label: np.ndarray | None  # (T,) float32 progress label (successful episodes)
+    subtask_start: np.ndarray  # (K,) int64
+    segments: pl.DataFrame  # this episode's rows of `segments`
+    frames: dict[str, pl.DataFrame] = field(default_factory=dict)  # camera -> (step, timestamp_ns, media_type, image)
+
+    def step_class(self) -> np.ndarray:
+        """Class of each step: that of the last chunk starting at or before it (chunks tile the episode)."""
+        if len(self.chunk_step) == 0:
+            return np.full(len(self.step), S.INDETERMINATE, dtype=object)
+        i = np.clip(np.searchsorted(self.chunk_step, self.step, side="right") - 1, 0, len(self.chunk_step) - 1)
+        return self.chunk_class[i]
+
+    def chunk_time_ns(self) -> np.ndarray:
+        idx = np.clip(np.searchsorted(self.step, self.chunk_step), 0, max(len(self.step) - 1, 0))
+        return self.time_ns[idx] if len(self.step) else np.zeros(len(self.chunk_step), np.int64)
+
+
+@dataclass
+class ViewData:
+    """The tables a view shows, filtered to its episodes, and the thresholds in effect."""
+
+    name: str
+    episodes: pl.DataFrame
+    thresholds: dict[str, tuple[float, float]]  # task -> (tau1, tau2)
+    scores: pl.DataFrame
+    segments: pl.DataFrame
+    steps: pl.DataFrame
+    subtasks: pl.DataFrame | None
+    labels: pl.DataFrame | None
+    frames: dict[str, pl.DataFrame]
+    reclassified: bool
+
+    @property
+    def cameras(self) -> list[str]:
+        return sorted(self.frames)
+
+    @property
+    def has_ee(self) -> bool:
+        return bool(self.steps[S.EE_POS].is_not_null().any()) if len(self.steps) else False
+
+    def iter_episodes(self) -> Iterator[EpisodeData]:
+        """Per-episode arrays, partitioned once per table (no per-step Python)."""
+        by = S.EPISODE_ID
+        steps = _partition(self.steps.sort(by, S.STEP), by)
+        scores = _partition(self.scores.sort(by, S.START_STEP), by)
+        segs = _partition(self.segments.sort(by, S.START_STEP), by)
+        subs = _partition(self.subtasks.sort(by, S.START_STEP), by) if self.subtasks is not None else {}
+        labels = _partition(self.labels.sort(by, S.STEP), by) if self.labels is not None else {}
+        frames = {cam: _partition(df.sort(by, S.STEP), by) for cam, df in self.frames.items()}
+        empty_scores = self.scores.clear()
+        for row in self.episodes.iter_rows(named=True):
+            eid = row[S.EPISODE_ID]
+            st = steps.get(eid)
+            if st is None:
+                raise CarfError("has no steps", episode=eid, hint="re-run `carf ingest`")
+            sc = scores.get(eid, empty_scores)
+            ts = st[S.TIMESTAMP_NS].to_numpy()
+            ee = None
+            if st[S.EE_POS].null_count() < len(st):
+                ee = np.asarray(st[S.EE_POS].to_list(), np.float32).reshape(-1, 3)
+            gripper = st[S.GRIPPER].to_numpy().astype(np.float32) if st[S.GRIPPER].null_count() < len(st) else None
+            lab = labels.get(eid)
+            label = None
+            if lab is not None and len(lab) == len(st):
+                label = lab[S.PROGRESS].to_numpy().astype(np.float32)
+            tau1, tau2 = _thresholds_for(self.thresholds, row[S.TASK], eid)
+            sub = subs.get(eid)
+            yield EpisodeData(
+                episode_id=eid, task=row[S.TASK], success=bool(row[S.SUCCESS]), tau1=tau1, tau2=tau2,
+                failure_step=row.get(S.FAILURE_STEP), failure_mode=row.get(S.FAILURE_MODE),
+                step=st[S.STEP].to_numpy().astype(np.int64), time_ns=(ts - ts[0]).astype(np.int64), time0_ns=int(ts[0]),
+                gripper=gripper, ee=ee,
+                chunk_step=sc[S.START_STEP].to_numpy().astype(np.int64),
+                g=sc[S.IMPORTANCE].to_numpy().astype(np.float32),
+                chunk_class=sc[S.SEGMENT_CLASS].to_numpy().astype(object),
+                predicted=sc[S.PROGRESS_PRED].list.first().to_numpy().astype(np.float32),
+                label=label,
+                subtask_start=(sub[S.START_STEP].to_numpy().astype(np.int64) if sub is not None
+                               else np.zeros(0, np.int64)),
+                segments=segs.get(eid, self.segments.clear()),
+                frames={cam: f[eid] for cam, f in frames.items() if eid in f},
+            )
+
+
+def _partition(df: pl.DataFrame, by: str) -> dict[str, pl.DataFrame]:
+    return {k[0]: v for k, v in df.partition_by(by, as_dict=True, maintain_order=True).items()}
+
+
+def _thresholds_for(thresholds: dict[str, tuple[float, float]], task: str | None, eid: str) -> tuple[float, float]:
+    if task in thresholds:
+        return thresholds[task]
+    if "" in thresholds:
+        return thresholds[""]
+    if len(set(thresholds.values())) == 1:
+        return next(iter(thresholds.values()))
+    raise CarfError(f"no thresholds recorded for task {task!r}", episode=eid,
+                    hint="pass --tau1 and --tau2, or re-run `carf score`")
+
+
+def stored_thresholds(ds: Dataset) -> dict[str, tuple[float, float]]:
+    """The effective (tau1, tau2) per task that `carf score` recorded ({} if none).
+
+    Read from the stage config: ``thresholds`` ({task: {"tau1", "tau2", ...}}), else plain
+    ``tau1``/``tau2`` numbers (key "" = every task)."""
+    cfg = (ds.stage("score") or {}).get("config", {})
+    per_task = cfg.get("thresholds")
+    if isinstance(per_task, dict) and per_task:
+        return {t: (float(v["tau1"]), float(v["tau2"])) for t, v in per_task.items()}
+    t1, t2 = cfg.get("tau1"), cfg.get("tau2")
+    if isinstance(t1, (int, float)) and isinstance(t2, (int, float)):
+        return {"": (float(t1), float(t2))}
+    return {}
+
+
+def resolve_thresholds(ds: Dataset, tau1: float | None, tau2: float | None) -> dict[str, tuple[float, float]]:
+    """Stored thresholds with ``tau1``/``tau2`` overriding them (for every task)."""
+    stored = stored_thresholds(ds)
+    if tau1 is None and tau2 is None:
+        if not stored:
+            raise CarfError("the score stage recorded no thresholds (tau1, tau2)", path=str(ds.path),
+                            hint="pass --tau1 and --tau2, or re-run `carf score DS`")
+        return stored
+    if not stored and (tau1 is None or tau2 is None):
+        raise CarfError("only one threshold given and none recorded", path=str(ds.path),
+                        hint="pass both --tau1 and --tau2")
+    base = stored or {"": (tau1, tau2)}
+    out = {k: (float(v[0] if tau1 is None else tau1), float(v[1] if tau2 is None else tau2)) for k, v in base.items()}
+    for k, (a, b) in out.items():
+        if not (np.isfinite(a) and np.isfinite(b)) or not b < a:
+            raise CarfError(f"tau2 ({b:g}) must be below tau1 ({a:g}){f' for task {k}' if k else ''}",
+                            hint="pass e.g. --tau1 0.1 --tau2 -0.1")
+    return out
+
+
+def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = None, tau1: float | None = None,
+              tau2: float | None = None, episodes: list[str] | None = None) -> ViewData:
+    """Read and filter the tables a view shows; re-classify from stored g when thresholds are given."""
+    eps = ds.read(S.EPISODES)
+    if episodes:
+        known = set(eps[S.EPISODE_ID].to_list())
+        missing = [e for e in episodes if e not in known]
+        if missing:
+            some = ", ".join(sorted(known)[:3])
+            raise CarfError(f"no episode {missing[0]!r}", path=str(ds.path), hint=f"episode ids look like {some}")
+        eps = eps.filter(pl.col(S.EPISODE_ID).is_in(episodes))
+    else:
+        keep = pl.col(S.SUCCESS).eq(False)
+        if include_success:
+            keep = keep | pl.col(S.SUCCESS).eq(True)
+        eps = eps.filter(keep)
+    if eps.is_empty():
+        raise CarfError("no failed episodes to show", path=str(ds.path),
+                        hint="pass --include-success to show successful ones")
+    eps = eps.sort(pl.col(S.SUCCESS).cast(pl.Int8), S.EPISODE_ID)  # failed first
+    ids = eps[S.EPISODE_ID].to_list()
+    sel = pl.col(S.EPISODE_ID).is_in(ids)
+
+    thresholds = resolve_thresholds(ds, tau1, tau2)
+    reclassified = tau1 is not None or tau2 is not None
+    if reclassified:
+        from carf_data.score import reclassify  # the score stage's own rule (eq. 8), no model
+
+        scores, segments = reclassify(ds, tau1, tau2)
+        scores, segments = scores.filter(sel), segments.filter(sel)
+    else:
+        scores = ds.scan(S.SCORES).filter(sel).collect()
+        if ds.has(S.SEGMENTS):
+            segments = ds.scan(S.SEGMENTS).filter(sel).collect()
+        else:
+            from carf_data.segments import segments_frame
+
+            segments = segments_frame(scores)
+    if name is None:
+        if reclassified:
+            name = "tau1={:g}_tau2={:g}".format(*next(iter(thresholds.values())))
+        else:
+            name = DEFAULTS.default_name
+    steps = ds.scan(S.STEPS).filter(sel).select(S.EPISODE_ID, S.STEP, S.TIMESTAMP_NS, S.GRIPPER, S.EE_POS).collect()
+    subtasks = ds.scan(S.SUBTASKS).filter(sel).collect() if ds.has(S.SUBTASKS) else None
+    labels = ds.scan(S.LABELS).filter(sel).collect() if ds.has(S.LABELS) else None
+    frames = {cam: ds.scan(S.frames_table(cam)).filter(sel).collect() for cam in ds.cameras()}
+    return ViewData(name=name, episodes=eps, thresholds=thresholds, scores=scores, segments=segments, steps=steps,
+                    subtasks=subtasks, labels=labels, frames={c: f for c, f in frames.items() if len(f)},
+                    reclassified=reclassified)
+
+
+# ---- logging -------------------------------------------------------------------------------------
+def rgba(rgb: tuple[int, int, int], alpha: int = 255) -> int:
+    """Rerun's packed 0xRRGGBBAA colour."""
+    r, g, b = rgb
+    return (r << 24) | (g << 16) | (b << 8) | alpha
+
+
+_CLASS_RGBA = {c: rgba(v) for c, v in CLASS_COLORS.items()}
+
+
+def class_colors(classes) -> np.ndarray:
+    """Packed RGBA colour per class name."""
+    return (pl.Series(values=np.asarray(classes, dtype=object), dtype=pl.String)
+            .replace_strict(_CLASS_RGBA, return_dtype=pl.UInt32).to_numpy())
+
+
+def _times(step: np.ndarray, time_ns: np.ndarray) -> list[rr.TimeColumn]:
+    return [rr.TimeColumn(STEP_TIMELINE, sequence=step),
+            rr.TimeColumn(TIME_TIMELINE, duration=np.asarray(time_ns, "timedelta64[ns]"))]
+
+
+def _span(a: int, b: int) -> str:
+    return f"steps {a}–{b - 1} ({b - a})"
+
+
+def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFAULTS) -> None:
+    """Send one episode's recording: one ``send_columns`` per time-varying entity."""
+    send = rec.send_columns
+    if len(ep.chunk_step):
+        ct = _times(ep.chunk_step, ep.chunk_time_ns())
+        rec.log(IMPORTANCE_G, rr.SeriesLines(names="g (line colour = class)", widths=3.0), static=True)
+        send(IMPORTANCE_G, ct, [*rr.Scalars.columns(scalars=ep.g),
+                                *rr.SeriesLines.columns(colors=class_colors(ep.chunk_class))])
+        ends = ep.chunk_step[[0, -1]]
+        end_t = _times(ends, ep.chunk_time_ns()[[0, -1]])
+        for path, tau, color, label in ((TAU1_LINE, ep.tau1, TAU1_COLOR, "τ1"), (TAU2_LINE, ep.tau2, TAU2_COLOR, "τ2")):
+            rec.log(path, rr.SeriesLines(colors=rgba(color), names=f"{label} = {tau:+.3f}", widths=1.5), static=True)
+            send(path, end_t, rr.Scalars.columns(scalars=np.full(2, tau)))
+        rec.log(PROGRESS_PREDICTED, rr.SeriesLines(colors=rgba(PREDICTED_COLOR), names="predicted p̂", widths=2.0),
+                static=True)
+        send(PROGRESS_PREDICTED, ct, rr.Scalars.columns(scalars=ep.predicted))
+    if ep.label is not None:
+        rec.log(PROGRESS_LABEL, rr.SeriesLines(colors=rgba(LABEL_COLOR), names="label", widths=1.5), static=True)
+        send(PROGRESS_LABEL, _times(ep.step, ep.time_ns), rr.Scalars.columns(scalars=ep.label))
+    if ep.gripper is not None:
+        rec.log(GRIPPER_STATE, rr.SeriesLines(colors=rgba(GRIPPER_COLOR), names="gripper (1 = closed)"), static=True)
+        send(GRIPPER_STATE, _times(ep.step, ep.time_ns), rr.Scalars.columns(scalars=ep.gripper))
+    in_ep = ep.subtask_start[(ep.subtask_start > 0) & (ep.subtask_start < len(ep.step))]
+    if len(in_ep):
+        rec.log(SUBTASK_START, rr.SeriesPoints(colors=rgba((255, 255, 255)), markers="Down", marker_sizes=6.0,
+                                               names="subtask boundary"), static=True)
+        send(SUBTASK_START, _times(in_ep, ep.time_ns[in_ep]), rr.Scalars.columns(scalars=np.full(len(in_ep), 1.1)))
+
+    failure = ep.failure_step if ep.failure_step is not None and 0 <= ep.failure_step < len(ep.step) else None
+    if failure is not None and len(ep.chunk_step):
+        i = int(np.clip(np.searchsorted(ep.chunk_step, failure, side="right") - 1, 0, len(ep.g) - 1))
+        rec.log(FAILURE_MARKER, rr.SeriesPoints(colors=rgba(FAILURE_COLOR), markers="Cross", marker_sizes=8.0,
+                                                names="recorded failure"), static=True)
+        send(FAILURE_MARKER, _times(np.array([failure]), ep.time_ns[[failure]]),
+             rr.Scalars.columns(scalars=ep.g[[i]]))
+
+    _log_events(rec, ep, failure)
+    for cam, fr in ep.frames.items():
+        # Frames keep their own timestamps, put on the episode's clock (since its first step).
+        ts = fr[S.TIMESTAMP_NS].to_numpy() - ep.time0_ns
+        send(camera_entity(cam), _times(fr[S.STEP].to_numpy().astype(np.int64), ts),
+             rr.EncodedImage.columns(blob=fr[S.IMAGE].to_list(), media_type=fr[S.MEDIA_TYPE].to_list()))
+    if ep.ee is not None:
+        _log_world(rec, ep, failure, cfg)
+
+
+def _log_events(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None) -> None:
+    seg = ep.segments
+    a = seg[S.START_STEP].to_numpy().astype(np.int64)
+    b = seg[S.END_STEP].to_numpy().astype(np.int64)
+    cls = seg[S.SEGMENT_CLASS].to_numpy().astype(object)
+    mean = seg[S.MEAN_IMPORTANCE].to_numpy()
+    text = [f"{c} · {_span(x, y)} · mean g {m:+.3f}" for x, y, c, m in zip(a, b, cls, mean, strict=True)]
+    level = list(cls)
+    color = list(class_colors(cls))
+    steps = list(a)
+    for k, s in enumerate(ep.subtask_start):
+        text.append(f"subtask {k + 1} starts")
+        level.append("subtask")
+        color.append(rgba((255, 255, 255)))
+        steps.append(int(s))
+    if failure is not None:
+        text.append(f"recorded failure{f' ({ep.failure_mode})' if ep.failure_mode else ''}")
+        level.append("failure")
+        color.append(rgba(FAILURE_COLOR))
+        steps.append(failure)
+    if not text:
+        return
+    steps_a = np.asarray(steps, np.int64)
+    order = np.argsort(steps_a, kind="stable")
+    steps_a = steps_a[order]
+    t = ep.time_ns[np.clip(steps_a, 0, len(ep.time_ns) - 1)]
+    rec.send_columns(EVENTS, _times(steps_a, t), rr.TextLog.columns(
+        text=[text[i] for i in order], level=[level[i] for i in order],
+        color=np.asarray(color, np.uint32)[order]))
+
+
+def _log_world(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None, cfg: ViewConfig) -> None:
+    """The paper's Fig. 4 view: the end-effector path coloured by class, with motion arrows."""
+    ee, cls, n = ep.ee, ep.step_class(), len(ep.step)
+    change = np.flatnonzero(cls[1:] != cls[:-1]) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [n]])
+    # Each run's strip also takes the next run's first point, so the path has no gaps.
+    strips = [ee[a:min(b + 1, n)] for a, b in zip(starts, ends, strict=True)]
+    rec.log(WORLD_PATH, rr.LineStrips3D(strips, colors=class_colors(cls[starts]), radii=-2.5), static=True)
+    idx = np.arange(0, n, max(1, cfg.arrow_every))
+    # The motion the step's action commands, seen as where the end effector goes next.
+    vec = ee[np.minimum(idx + cfg.arrow_lookahead, n - 1)] - ee[idx]
+    rec.log(WORLD_ARROWS, rr.Arrows3D(origins=ee[idx], vectors=vec, colors=class_colors(cls[idx]), radii=-1.5),
+            static=True)
+    rec.send_columns(WORLD_EE, _times(ep.step, ep.time_ns),
+                     rr.Points3D.columns(positions=ee, colors=class_colors(cls), radii=np.full(n, -7.0, np.float32)))
+    if failure is not None:
+        rec.log(WORLD_FAILURE, rr.Points3D(ee[[failure]], colors=rgba(FAILURE_COLOR), radii=-9.0,
+                                           labels=f"failure @ {failure}", show_labels=True), static=True)
+
+
+# ---- the histogram of g (drawn in 2D so the thresholds can be drawn in) ---------------------------
+HIST_WIDTH = 100.0  # scene units of the histogram's x axis
+HIST_HEIGHT = 50.0  # height of the tallest bar
+
+
+@dataclass
+class Histogram:
+    """Stacked bars of g per class over failed chunks, in scene units (y grows upwards as -y)."""
+
+    edges: np.ndarray  # (B+1,) g values
+    counts: dict[str, np.ndarray]  # class -> (B,) chunks per bin
+    thresholds: list[tuple[float, float]]
+    lo: float
+    hi: float
+
+    def x(self, g) -> np.ndarray:
+        return (np.asarray(g, np.float64) - self.lo) / (self.hi - self.lo) * HIST_WIDTH
+
+    @property
+    def total(self) -> int:
+        return int(sum(int(c.sum()) for c in self.counts.values()))
+
+
+_HIST_CLASSES = (S.FAILURE_CRITICAL, S.INDETERMINATE, S.PROGRESSIVE)
+
+
+def histogram(g: np.ndarray, classes: np.ndarray, thresholds: list[tuple[float, float]], bins: int) -> Histogram:
+    """Counts of g per bin and class; the range covers g and every threshold, padded by 5 %."""
+    g = np.asarray(g, np.float64)
+    vals = np.concatenate([g, np.ravel(thresholds)]) if len(thresholds) else g
+    lo, hi = (float(vals.min()), float(vals.max())) if len(vals) else (-1.0, 1.0)
+    pad = 0.05 * (hi - lo) if hi > lo else 0.5
+    lo, hi = lo - pad, hi + pad
+    edges = np.linspace(lo, hi, bins + 1)
+    counts = {c: np.histogram(g[classes == c], edges)[0] for c in _HIST_CLASSES}
+    return Histogram(edges=edges, counts=counts, thresholds=sorted(set(thresholds)), lo=lo, hi=hi)
+
+
+def log_histogram(rec: rr.RecordingStream, h: Histogram) -> None:
+    """Static 2D drawing: stacked class-coloured bars, the tau lines, an axis with ticks."""
+    total = sum(h.counts.values())
+    scale = HIST_HEIGHT / max(1, int(total.max()) if len(total) else 1)
+    x0, x1 = h.x(h.edges[:-1]), h.x(h.edges[1:])
+    xc, half = (x0 + x1) / 2, (x1 - x0) * 0.45
+    # Bars as thick vertical line strips (Boxes2D draws outlines only), stacked per class.
+    bars, colors, radii = [], [], []
+    bottom = np.zeros(len(x0))
+    for c in _HIST_CLASSES:
+        hgt = h.counts[c] * scale
+        for i in np.flatnonzero(hgt > 0):  # one strip per non-empty bin, at most `bins` per class
+            bars.append([[xc[i], -bottom[i]], [xc[i], -(bottom[i] + hgt[i])]])
+            colors.append(_CLASS_RGBA[c])
+            radii.append(half[i])
+        bottom += hgt
+    if bars:
+        rec.log(HISTOGRAM_BARS, rr.LineStrips2D(bars, colors=np.asarray(colors, np.uint32),
+                                                radii=np.asarray(radii, np.float32)), static=True)
+    strips, labels, cols = [], [], []
+    for k, (t1, t2) in enumerate(h.thresholds):
+        for tau, name, color in ((t1, "τ1", TAU1_COLOR), (t2, "τ2", TAU2_COLOR)):
+            x = float(h.x(tau))
+            strips.append([[x, 2.0], [x, -HIST_HEIGHT * 1.15 + 4 * k]])
+            labels.append(f"{name} = {tau:+.3f}")
+            cols.append(rgba(color))
+    if strips:
+        rec.log(HISTOGRAM_THRESHOLDS, rr.LineStrips2D(strips, colors=cols, labels=labels, radii=-2.0,
+                                                      show_labels=True), static=True)
+    ticks = np.array(sorted({h.lo + (h.hi - h.lo) * 0.02, 0.0 if h.lo < 0 < h.hi else h.lo, h.hi - (h.hi - h.lo) * 0.02}))
+    rec.log(HISTOGRAM_AXIS, rr.LineStrips2D([[[0.0, 0.0], [HIST_WIDTH, 0.0]]], colors=rgba((200, 200, 200)),
+                                            radii=-1.0), static=True)
+    rec.log(f"{HISTOGRAM_AXIS}/ticks", rr.Points2D(np.stack([h.x(ticks), np.full(len(ticks), 4.0)], 1),
+                                                   labels=[f"g = {t:+.2f}" for t in ticks], radii=-2.0,
+                                                   colors=rgba((200, 200, 200)), show_labels=True), static=True)
+    rec.log(f"{HISTOGRAM_AXIS}/title", rr.Points2D([[HIST_WIDTH / 2, -HIST_HEIGHT * 1.25]], radii=-0.1, show_labels=True,
+                                                   labels=f"g of {h.total} failed chunks · tallest bin "
+                                                          f"{int(total.max()) if len(total) else 0}",
+                                                   colors=rgba((200, 200, 200))), static=True)
+
+
+# ---- the dataset recording ----------------------------------------------------------------------
+def log_dataset(rec: rr.RecordingStream, data: ViewData, h: Histogram) -> None:
+    """Histogram, class counts per episode (on the ``episode`` timeline), the segment list, a summary."""
+    log_histogram(rec, h)
+    ids = data.episodes[S.EPISODE_ID].to_list()
+    index = {e: i for i, e in enumerate(ids)}
+    counts = (data.scores.group_by(S.EPISODE_ID, S.SEGMENT_CLASS).len()
+              .pivot(on=S.SEGMENT_CLASS, index=S.EPISODE_ID, values="len"))
+    counts = pl.DataFrame({S.EPISODE_ID: ids}).join(counts, on=S.EPISODE_ID, how="left").fill_null(0)
+    ep_t = [rr.TimeColumn(EPISODE_TIMELINE, sequence=np.arange(len(ids)))]
+    for c in (S.PROGRESSIVE, S.FAILURE_CRITICAL, S.INDETERMINATE):
+        if c not in counts.columns:
+            continue
+        path = f"{DATASET_COUNTS}/{c}"
+        rec.log(path, rr.SeriesLines(colors=_CLASS_RGBA[c], names=f"{c} chunks", widths=2.0), static=True)
+        rec.send_columns(path, ep_t, rr.Scalars.columns(scalars=counts[c].to_numpy().astype(np.float64)))
+    seg = data.segments.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS).sort(S.EPISODE_ID, S.START_STEP)
+    if len(seg):
+        e, a, b = seg[S.EPISODE_ID].to_list(), seg[S.START_STEP].to_list(), seg[S.END_STEP].to_list()
+        c, m = seg[S.SEGMENT_CLASS].to_list(), seg[S.MEAN_IMPORTANCE].to_list()
+        text = [f"{ei} · {ci} · {_span(ai, bi)} · mean g {mi:+.3f}" for ei, ai, bi, ci, mi in zip(e, a, b, c, m, strict=True)]
+        rec.send_columns(DATASET_SEGMENTS, [rr.TimeColumn(EPISODE_TIMELINE, sequence=[index[x] for x in e])],
+                         rr.TextLog.columns(text=text, level=c, color=class_colors(np.asarray(c, object))))
+    rec.log(DATASET_SUMMARY, rr.TextDocument(_summary_markdown(data, counts), media_type="text/markdown"),
+            static=True)
+
+
+def _summary_markdown(data: ViewData, counts: pl.DataFrame) -> str:
+    thr = "; ".join(f"{k or 'all tasks'}: τ1 = {a:+.3f}, τ2 = {b:+.3f}" for k, (a, b) in data.thresholds.items())
+    how = "re-classified from the stored g" if data.reclassified else "as `carf score` classified them"
+    cols = [c for c in (S.PROGRESSIVE, S.FAILURE_CRITICAL, S.INDETERMINATE) if c in counts.columns]
+    worst = counts.sort(S.FAILURE_CRITICAL if S.FAILURE_CRITICAL in cols else S.EPISODE_ID, descending=True)
+    lines = [
+        f"# {data.name}", "",
+        f"{len(data.episodes)} episodes, thresholds {thr} ({how}).", "",
+        "Each episode is a recording of its own (application `carf`, named after the episode): pick one in the "
+        "recordings list on the left to see its importance, progress, gripper, camera and 3D path. The segment "
+        "list here names the episode each segment belongs to.", "",
+        "| episode | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
+    ]
+    for row in worst.head(50).iter_rows(named=True):
+        lines.append(f"| {row[S.EPISODE_ID]} | " + " | ".join(str(row[c]) for c in cols) + " |")
+    if len(worst) > 50:
+        lines.append(f"| … {len(worst) - 50} more | " + " | ".join("" for _ in cols) + " |")
+    return "\n".join(lines)
+
+
+# ---- writing, spawning, serving ------------------------------------------------------------------
+def rerun_binary() -> str | None:
+    """The `rerun` executable shipped with rerun-sdk (or on PATH)."""
+    try:
+        import rerun_cli
+
+        p = Path(rerun_cli.__file__).parent / "rerun"
+        if p.is_file():
+            return str(p)
+    except ImportError:
+        pass
+    return shutil.which("rerun")
+
+
+def _recording(app: str, recording_id: str, name: str) -> tuple[rr.RecordingStream, rr.MemoryRecording]:
+    rec = rr.RecordingStream(app, recording_id=recording_id)
+    mem = rec.memory_recording()
+    rec.send_recording_name(name)
+    return rec, mem
+
+
+DATASET_FILE = "dataset.rrd"
+
+
+def episode_file(index: int, episode_id: str) -> str:
+    """File name of an episode's recording in a view folder: sorted like the episode list."""
+    return f"{index:04d}_{_file_name(episode_id)}.rrd"
+
+
+def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
+               on_episode: Callable[[int, int], None] | None = None) -> list[Path]:
+    """Write a view folder: ``dataset.rrd`` plus one .rrd per episode. Returns the files.
+
+    One file per recording because the Rerun viewer (0.41) shows one recording per .rrd file; a
+    folder of them opens as one dataset whose segments are the episodes. The folder is replaced
+    atomically (written aside, then renamed)."""
+    from carf_data import blueprint
+
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp.mkdir()
+    failed = data.scores.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
+    hist = histogram(failed[S.IMPORTANCE].to_numpy(), failed[S.SEGMENT_CLASS].to_numpy().astype(object),
+                     list(data.thresholds.values()), cfg.histogram_bins)
+    n_eps = len(data.episodes)
+    files = [DATASET_FILE]
+    try:
+        rec, mem = _recording(cfg.dataset_application_id, f"dataset@{data.name}", f"dataset · {data.name}")
+        rec.send_blueprint(blueprint.dataset_blueprint())
+        log_dataset(rec, data, hist)
+        (tmp / DATASET_FILE).write_bytes(mem.drain_as_bytes())
+        ep_bp = blueprint.episode_blueprint(cameras=data.cameras, has_world=data.has_ee)
+        for i, ep in enumerate(data.iter_episodes()):
+            rec, mem = _recording(cfg.application_id, f"{ep.episode_id}@{data.name}", f"{ep.episode_id} · {data.name}")
+            rec.send_blueprint(ep_bp)
+            log_histogram(rec, hist)
+            log_episode(rec, ep, cfg)
+            files.append(episode_file(i, ep.episode_id))
+            (tmp / files[-1]).write_bytes(mem.drain_as_bytes())
+            if on_episode is not None:
+                on_episode(i + 1, n_eps)
+        _replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return [out_dir / f for f in files]
+
+
+def _replace_dir(new: Path, target: Path) -> None:
+    """Put folder ``new`` at ``target``; a previous view there is removed after the rename."""
+    if target.exists() and not target.is_dir():
+        raise CarfError("exists and is not a folder", path=str(target), hint="pass another --rrd folder")
+    old = None
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(target, old)
+    os.replace(new, target)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def can_spawn_viewer() -> bool:
+    """A native viewer can be opened: a display is set and the `rerun` executable exists."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and rerun_binary() is not None
+
+
+def _port_open(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def serve_web(files: list[Path], cfg: ViewConfig = DEFAULTS) -> tuple[int, str]:
+    """Start `rerun FILES --serve-web` on 127.0.0.1 in the background; return (pid, viewer URL)."""
+    binary = rerun_binary()
+    if binary is None:
+        raise CarfError("the `rerun` executable is missing", hint="reinstall rerun-sdk")
+    folder = files[0].parent
+    for port in (cfg.web_port, cfg.grpc_port):
+        if _port_open(port):
+            raise CarfError(f"port {port} on 127.0.0.1 is in use (another viewer?)",
+                            hint=f"stop it, or open the recordings with `rerun {folder}`")
+    log = folder / "serve.log"
+    cmd = [binary, *map(str, files), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(cfg.web_port),
+           "--port", str(cfg.grpc_port)]
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)  # keeps serving after carf exits
+    deadline = time.monotonic() + cfg.serve_wait_s
+    while not _port_open(cfg.web_port):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is None:
+                proc.kill()
+            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
+            raise CarfError(f"the web viewer did not start ({tail[0]})", path=str(log))
+        time.sleep(0.1)
+    from urllib.parse import quote
+
+    url = f"http://127.0.0.1:{cfg.web_port}/?url={quote(f'rerun+http://127.0.0.1:{cfg.grpc_port}/proxy', safe='')}"
+    return proc.pid, url
+
+
+def spawn_viewer(path: Path) -> int:
+    """Open ``path`` in a native viewer, detached from carf; returns its pid."""
+    proc = subprocess.Popen([rerun_binary(), str(path)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    return proc.pid
+
+
+def _file_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._=+-]+", "_", name).strip("._") or DEFAULTS.default_name
+
+
+def default_path(ds: Dataset, name: str, cfg: ViewConfig = DEFAULTS) -> Path:
+    """DS/views/<name>/, the folder of a view's recordings."""
+    return ds.path / cfg.views_dir / _file_name(name)
+
+
+def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_success: bool = False,
+         name: str | None = None, tau1: float | None = None, tau2: float | None = None,
+         episodes: list[str] | None = None, on_episode: Callable[[int, int], None] | None = None) -> ViewResult:
+    """Write the segment view of ``ds`` and open it where it can be opened.
+
+    The view is a folder of recordings (``dataset.rrd`` and one .rrd per episode). ``rrd``: write
+    the folder there (and only write). ``serve``: also start the web viewer on 127.0.0.1. Otherwise a
+    native viewer opens when a display is available, else the folder goes to DS/views/<name>/ and the
+    message says how to open it. ``tau1``/``tau2`` re-classify the stored g (no scorer run); ``name``
+    defaults to "segments" or, with thresholds, "tau1=.._tau2=..".
+    """
+    data = load_view(ds, include_success=include_success, name=name, tau1=tau1, tau2=tau2, episodes=episodes)
+    path = Path(rrd) if rrd is not None else default_path(ds, data.name)
+    files = write_view(data, path, on_episode=on_episode)
+    ds.record_stage("view", {"name": data.name, "path": str(path), "include_success": include_success,
+                             "thresholds": {k: list(v) for k, v in data.thresholds.items()},
+                             "episodes": len(data.episodes)},
+                    ds.table_fingerprint(S.SCORES, S.SEGMENTS), outputs_changed=False)
+    what = f"{path}/ ({len(files) - 1} episode recordings + {DATASET_FILE})"
+    if serve:
+        pid, url = serve_web(files)
+        return ViewResult(f"wrote {what}; web viewer at {url} (stop it with `kill {pid}`)", path, url, len(files), pid)
+    if rrd is None and can_spawn_viewer():
+        pid = spawn_viewer(path)
+        return ViewResult(f"wrote {what}; opened it in the Rerun viewer", path, None, len(files), pid)
+    return ViewResult(f"wrote {what}; open it with: rerun {path}", path, None, len(files))
+
+
+def screenshot(folder: Path, png: Path, *, episode: int = 0, step: int | None = None, port: int = 9877,
+               settle_s: float = 4.0) -> Path:
+    """PNG of the default layout of one episode of a view folder, from a headless viewer.
+
+    Unlike `rerun --headless FOLDER --screenshot-to PNG` (which paints the first frame, before the
+    lazily loaded chunks arrive, while playing), this waits for the data and pauses at ``step``
+    (default: the recorded failure step, else the middle). Needs a Vulkan driver (e.g. Mesa lavapipe)."""
+    from rerun.experimental import ViewerClient
+
+    files = sorted(p for p in Path(folder).glob("*.rrd") if p.name != DATASET_FILE)
+    if not files:
+        raise CarfError("holds no episode recordings", path=str(folder), hint="write one with `carf view DS`")
+    target = files[min(episode, len(files) - 1)]
+    if step is None:
+        store = rr.chunk.RrdReader(target).stream().collect()
+        steps = [s for c in store.stream().to_chunks() if c.entity_path == f"/{FAILURE_MARKER}" and not c.is_static
+                 for s in c.to_record_batch().column(STEP_TIMELINE).to_pylist()]
+        if not steps:
+            steps = [s for c in store.stream().to_chunks() if c.entity_path == f"/{IMPORTANCE_G}"
+                     for s in c.to_record_batch().column(STEP_TIMELINE).to_pylist()]
+            steps = [steps[len(steps) // 2]] if steps else [0]
+        step = int(steps[0])
+    viewer = ViewerClient.spawn(headless=True, port=port, hide_welcome_screen=True, executable_path=rerun_binary())
+    try:
+        viewer.open([str(p) for p in files])
+        viewer.open(str(target))
+        time.sleep(settle_s / 2)
+        viewer.set_time(STEP_TIMELINE, sequence=step, play_state="paused")
+        time.sleep(settle_s / 2)
+        png = Path(png).resolve()
+        png.parent.mkdir(parents=True, exist_ok=True)
+        viewer.save_screenshot(str(png))
+    finally:
+        viewer.quit()
+    return png
