@@ -120,6 +120,12 @@ def test_missing_gripper_is_one_line_naming_episode_and_mapping_field(tmp_path):
     line = res.stderr.strip()
     assert "\n" not in line and "Traceback" not in res.output
     assert "failure/ep_002" in line and 'gripper = "<topic>.<field>"' in line and "[fields]" in line
+    # A gripper missing at some steps only is a different mistake (a stale topic), named by step.
+    gap = pl.when((pl.col(S.EPISODE_ID) == "success/ep_001") & (pl.col(S.STEP) >= 7)).then(float("nan")).otherwise(
+        pl.col(S.GRIPPER))
+    ds.write(S.STEPS, steps.with_columns(gap.alias(S.GRIPPER)))
+    res = carf("label", path)
+    assert res.exit_code == 2 and "success/ep_001" in res.stderr and "first at step 7" in res.stderr
 
 
 def test_bad_flags_and_missing_convention_are_user_errors(tmp_path):
