@@ -173,10 +173,12 @@ def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> 
     ds = Dataset(out)
     ep_table = pa.Table.from_pylist([{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
                                     schema=S.SCHEMAS[S.EPISODES])
-    parts = {S.EPISODES: ds.write_part(S.EPISODES, ep_table, part),
-             S.STEPS: ds.write_part(S.STEPS, pa.concat_tables(steps), part)}
+    # No fsync per part (three per episode would dominate small files): _publish syncs once before
+    # the manifest lists them, so a listed part is always on disk.
+    parts = {S.EPISODES: ds.write_part(S.EPISODES, ep_table, part, durable=False),
+             S.STEPS: ds.write_part(S.STEPS, pa.concat_tables(steps), part, durable=False)}
     for cam, ts in frames.items():
-        parts[S.frames_table(cam)] = ds.write_part(S.frames_table(cam), pa.concat_tables(ts), part)
+        parts[S.frames_table(cam)] = ds.write_part(S.frames_table(cam), pa.concat_tables(ts), part, durable=False)
     return {
         "size": unit.path.stat().st_size, "sha256": sha, "format": unit.format, "root": str(unit.root),
         "rel": unit.rel, "mapping": mapping.fingerprint(), "episodes": [r[S.EPISODE_ID] for r in rows],
@@ -283,6 +285,7 @@ def _parts_present(ds: Dataset, rec: dict[str, Any]) -> bool:
 
 def _publish(ds: Dataset, recorded: dict[str, dict[str, Any]], mapping: Mapping) -> None:
     """List every source's parts as the tables, replace the manifest, then sweep parts no longer listed."""
+    os.sync()  # the parts were written without fsync: make them durable before the manifest names them
     old_tables = {t: ds.parts(t) for t in ds.tables() if t in (S.EPISODES, S.STEPS) or t.startswith(S.FRAMES + "/")}
     tables: dict[str, list[str]] = {S.EPISODES: [], S.STEPS: []}
     for p in sorted(recorded):

@@ -180,17 +180,20 @@ class Dataset:
             return t.select(columns) if columns else t
         return pa.concat_tables([pq.read_table(p, columns=columns) for p in paths])
 
-    def write_part(self, table: str, data: pa.Table | pl.DataFrame, part: str | None = None) -> str:
+    def write_part(self, table: str, data: pa.Table | pl.DataFrame, part: str | None = None,
+                   durable: bool = True) -> str:
         """Write one part file of ``table`` atomically and return its name. Does not list it in the
-        manifest: pass the names to :meth:`set_parts` (then :meth:`save_manifest`) to publish them."""
+        manifest: pass the names to :meth:`set_parts` (then :meth:`save_manifest`) to publish them.
+        ``durable=False`` skips the per-file fsync; the caller must ``os.sync()`` before publishing."""
         arrow = _to_arrow(table, data)
         part = part or uuid.uuid4().hex[:16]
         path = self.path / table / f"{part}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         pq.write_table(arrow, tmp, compression="zstd")
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
+        if durable:
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
         return part
 

@@ -179,6 +179,14 @@ def _image_reader(schema_name: str, *, path: str, topic: str) -> Callable[[Any],
                     hint="map a CompressedImage or Image topic under [cameras]")
 
 
+def _sort_order(times: list[int]) -> np.ndarray | None:
+    """The stable argsort of message times, or None when they are already in order (the usual case)."""
+    t = np.asarray(times, np.int64)
+    if len(t) < 2 or bool(np.all(t[1:] >= t[:-1])):
+        return None
+    return np.argsort(t, kind="stable")
+
+
 def _metadata(reader: Any, name: str) -> dict[str, str] | None:
     for rec in reader.iter_metadata():
         if rec.name == name:
@@ -246,9 +254,11 @@ class McapSource:
         use_publish = mapping.clock.time == "publish_time"
 
         # The one loop over messages: decode, then pick the mapped fields (no per-step work after this).
+        # File order, not log-time order: the reader's merge heap costs as much as decoding; topics are
+        # sorted by time afterwards with one argsort each.
         fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
         for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
-                                                                   log_time_order=True):
+                                                                   log_time_order=False):
             topic = channel.topic
             msg = file.decoder(channel.id)(message.data)
             t = message.publish_time if use_publish else message.log_time
@@ -276,8 +286,8 @@ class McapSource:
         if len(step_t) == 0:
             raise CarfError(f"empty episode: clock topic {clock} has no messages", path=path, episode=episode,
                             hint="drop the file or map another clock topic")
-        order = {t: np.argsort(np.asarray(ts, np.int64), kind="stable") for t, ts in times.items()} if use_publish else {}
-        if use_publish:
+        order = {t: o for t, ts in times.items() if (o := _sort_order(ts)) is not None}
+        if clock in order:
             step_t = step_t[order[clock]]
         staleness_ns = int(mapping.clock.max_staleness_ms * 1e6)
         index_of: dict[str, np.ndarray] = {}
@@ -318,6 +328,11 @@ class McapSource:
         for topic, cam in cam_topics.items():
             ft = np.asarray(cam_times[topic], np.int64)
             media = cam_media[topic]
+            o = _sort_order(cam_times[topic])
+            if o is not None:
+                ft = ft[o]
+                cam_data[topic] = [cam_data[topic][i] for i in o]
+                media = [media[i] for i in o]
             frames[cam] = Frames(ft, cam_data[topic], media[0] if media and len(set(media)) == 1 else media)
 
         ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=step_t, state=state, action=action,

@@ -1,0 +1,137 @@
+"""Benchmark `carf ingest` against the bare mcap reader decoding the same messages, and its peak RSS.
+
+    python benchmarks/ingest.py                       # 200 episodes: time ratio + peak RSS
+    python benchmarks/ingest.py --rss-episodes 2000   # also peak RSS at 2000 episodes (generated once)
+
+Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState, one 96x96 JPEG camera at
+10 Hz, as ROS 2 MCAP written with mcap_ros2's writer (tests/ingest_fixtures.py). Generated once under
+--data and reused. The baseline iterates and decodes every message of every file with
+``mcap.reader`` + ``mcap_ros2.decoder.DecoderFactory`` in this process; ingest runs as the real CLI
+(``carf ingest --workers 1``) in a subprocess, so its time includes start-up, hashing, alignment,
+validation and Parquet writing. Peak RSS is the ingest subprocess's ``ru_maxrss`` (from ``os.wait4``).
+Targets (issue 2): ingest / bare decode <= 1.5; RSS(2000) / RSS(200) <= 1.2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+MAPPING = """
+[clock]
+topic = "/carf/state"
+max_staleness_ms = 200
+[fields]
+state = "/carf/state.data"
+action = "/carf/action.data"
+gripper = "/gripper/joint_states.position[0]"
+[gripper]
+open = 0.04
+closed = 0.0
+[cameras]
+front = "/camera/front/image/compressed"
+[labels]
+success = ["path"]
+"""
+
+
+def generate(folder: Path, episodes: int, steps: int) -> Path:
+    """Write ``episodes`` recordings into ``folder`` (skipped if a complete set is already there)."""
+    from ingest_fixtures import jpeg, write_rig_mcap
+
+    marker = folder / f".complete-{episodes}x{steps}"
+    if marker.exists():
+        return folder
+    shutil.rmtree(folder, ignore_errors=True)
+    images = [jpeg(i * 25, size=96) for i in range(10)]
+    t = time.perf_counter()
+    for i in range(episodes):
+        sub = "success" if i % 3 else "failure"
+        write_rig_mcap(folder / sub / f"ep_{i:05d}.mcap", ep=i, n=steps, hz=30.0, camera_every=3, images=images,
+                       skip_topics=("/ee_pose",))
+    marker.write_text("")
+    print(f"generated {episodes} episodes in {time.perf_counter() - t:.1f} s -> {folder}", file=sys.stderr)
+    return folder
+
+
+def bare_decode(folder: Path) -> tuple[float, int]:
+    """Seconds to iterate and decode every message of every file with the bare mcap reader."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    files = sorted(folder.rglob("*.mcap"))
+    t = time.perf_counter()
+    n = 0
+    for p in files:
+        with open(p, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _schema, _channel, _message, _decoded in reader.iter_decoded_messages():
+                n += 1
+    return time.perf_counter() - t, n
+
+
+def run_ingest(folder: Path, out: Path, mapping: Path, workers: int) -> tuple[float, int]:
+    """Wall seconds and peak RSS (bytes) of `carf ingest` in a subprocess."""
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "carf_cli.app", "ingest", str(folder), "--out", str(out), "--mapping", str(mapping),
+           "--workers", str(workers)]
+    t = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _pid, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"ingest failed: {proc.stderr.read().decode()[-2000:]}")
+    return wall, usage.ru_maxrss * 1024  # Linux reports KiB
+
+
+def cli_startup() -> float:
+    """Seconds `carf --version` takes: the start-up every `carf` command pays (imports of all stages)."""
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "carf_cli.app", "--version"], check=True, capture_output=True)
+    return time.perf_counter() - t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--rss-episodes", type=int, default=0, help="also measure peak RSS at this many episodes")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--data", type=Path, default=Path("/tmp/carf_bench_ingest"))
+    args = ap.parse_args()
+    mapping = args.data / "bench.toml"
+    args.data.mkdir(parents=True, exist_ok=True)
+    mapping.write_text(MAPPING)
+
+    small = generate(args.data / f"rec_{args.episodes}", args.episodes, args.steps)
+    bare, messages = bare_decode(small)
+    wall, rss = run_ingest(small, args.data / "ds", mapping, args.workers)
+    startup = cli_startup()
+    result = {"episodes": args.episodes, "steps": args.steps, "messages": messages, "bare_decode_s": round(bare, 2),
+              "ingest_s": round(wall, 2), "ratio": round(wall / bare, 3), "cli_startup_s": round(startup, 2),
+              "ratio_without_startup": round((wall - startup) / bare, 3), "peak_rss_mib": round(rss / 2**20, 1),
+              "workers": args.workers}
+    print(f"bare decode: {bare:.2f} s for {messages} messages; carf ingest --workers {args.workers}: {wall:.2f} s; "
+          f"ratio {wall / bare:.2f} (target <= 1.5); of which CLI start-up {startup:.2f} s "
+          f"(ratio without it {(wall - startup) / bare:.2f}); peak RSS {rss / 2**20:.0f} MiB")
+    if args.rss_episodes:
+        big = generate(args.data / f"rec_{args.rss_episodes}", args.rss_episodes, args.steps)
+        wall_big, rss_big = run_ingest(big, args.data / "ds_big", mapping, args.workers)
+        result.update({"rss_episodes": args.rss_episodes, "ingest_big_s": round(wall_big, 1),
+                       "peak_rss_big_mib": round(rss_big / 2**20, 1), "rss_ratio": round(rss_big / rss, 3)})
+        print(f"peak RSS: {rss / 2**20:.0f} MiB at {args.episodes} episodes, {rss_big / 2**20:.0f} MiB at "
+              f"{args.rss_episodes} ({wall_big:.0f} s); ratio {rss_big / rss:.2f} (target <= 1.2)")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
