@@ -21,6 +21,8 @@ _HELP = {
     "val_share": "Share of successful episodes (with their synthetic variants) held out for validation and detection.",
     "seed": "Seed of the held-out split and of training.",
     "gripper": "Append the gripper state to the observation (so the scorer sees synthetic gripper flips).",
+    "drop_ambiguous": "Leave out of scorer training the synthetic chunks after a flipped window, whose inputs equal "
+                      "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
     "view": "After scoring, open the segments in the Rerun viewer.",
     "rrd": "After scoring, write the Rerun recording to this file.",
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
@@ -55,6 +57,8 @@ def register(app: typer.Typer) -> None:
         val_share: Annotated[float, typer.Option(help=_HELP["val_share"])] = d.val_share,
         seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
         gripper: Annotated[bool, typer.Option("--gripper/--no-gripper", help=_HELP["gripper"])] = ScoreConfig.use_gripper,
+        drop_ambiguous: Annotated[bool, typer.Option("--drop-ambiguous/--keep-ambiguous", help=_HELP["drop_ambiguous"])] = (
+            ScoreConfig.drop_ambiguous_synthetic),
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
         serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
@@ -75,7 +79,7 @@ def register(app: typer.Typer) -> None:
                 raise CarfError(f"--val-share must lie in [0, 1), got {val_share}")
             config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
                                                      batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
-                                 tau1=tau1, tau2=tau2, use_gripper=gripper)
+                                 tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
@@ -129,7 +133,8 @@ def _print_score(path: Path, r) -> None:
     for task, th in r.thresholds.items():
         out.print(f"task {escape(task or '(none)')}: K = {th['K']}, tau1 = {th['tau1']:.4g}, tau2 = {th['tau2']:.4g}",
                   highlight=False)
-    out.print(f"validation MSE {_f(m.get('val_mse'))} (a constant predictor: {_f(m.get('constant_mse'))}); "
+    out.print(f"validation MSE {_f(m.get('val_mse'))} (a constant predictor: {_f(m.get('constant_mse'))}; held-out "
+              f"successful episodes alone: {_f(m.get('val_mse_success'))} vs {_f(m.get('constant_mse_success'))}); "
               f"held-out recall {_f(m.get('recall'))}, false alarm {_f(m.get('false_alarm'))}; "
               f"recall on real failures with a failure_step {_f(m.get('real_recall'))} "
               f"({m.get('real_failures_with_step', 0)} episodes)", highlight=False)

@@ -172,7 +172,9 @@ def test_rrd_flag_writes_the_view_after_scoring(scored, tmp_path):
     res = carf("score", tmp_path / "ds", "--epochs", 3, "--hidden", 64, "--tau1", 0.2, "--rrd", rrd)
     assert res.exit_code == 0, res.output
     assert "re-classified" in res.output and str(rrd) in res.output.replace("\n", "")
-    assert rrd.is_file() and rrd.stat().st_size > 0
+    # The viewer writes a recording (a file, or a folder of one .rrd per episode).
+    files = [rrd] if rrd.is_file() else sorted(rrd.glob("*.rrd"))
+    assert files and all(f.stat().st_size > 0 for f in files)
 
 
 def test_score_module_defaults_are_the_cli_defaults():

@@ -49,6 +49,9 @@ class ScoreConfig:
     tau1_scale: float = thresholds.TAU1_SCALE
     tau2_scale: float = thresholds.TAU2_SCALE
     use_gripper: bool = True  # append `gripper` to the observation
+    # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
+    # (after a flipped window ends): see _unambiguous.
+    drop_ambiguous_synthetic: bool = True
 
 
 @dataclass
@@ -114,6 +117,7 @@ class _Bank:
     obs: np.ndarray
     actions: np.ndarray
     progress: np.ndarray  # NaN where unlabelled (failed episodes)
+    perturbed: np.ndarray  # per step: flipped by a synthetic variant (False for real episodes)
     seqs: pl.DataFrame  # one row per sequence: seq, kind, name, episode_id, task, success, length, onset, onset_label
     seq: np.ndarray  # per chunk
     start: np.ndarray  # per chunk
@@ -152,6 +156,7 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) 
         raise CarfError(f"successful episode has no progress label at step {missing[S.STEP][0]}", path=path,
                         episode=str(missing[S.EPISODE_ID][0]), hint="run `carf label DS` again")
     progress = lab[S.PROGRESS].fill_null(float("nan")).to_numpy().astype(np.float32)
+    perturbed = np.zeros(len(progress), bool)
 
     lengths = steps.group_by(S.EPISODE_ID, maintain_order=True).len()
     seqs = eps.select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS).join(
@@ -194,12 +199,23 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) 
             detection.ONSET_LABEL)
         obs, actions = np.concatenate([obs, s_obs]), np.concatenate([actions, s_act])
         progress = np.concatenate([progress, s_prog])
+        perturbed = np.concatenate([perturbed, syn[S.PERTURBED].to_numpy()])
         seqs = pl.concat([seqs.select(syn_seqs.columns), syn_seqs])
     else:
         notices.append("no synthetic failures in `synthetic`: the scorer learns from successful episodes only")
     seqs = seqs.with_row_index("seq")
     seq, start, index = chunks.chunk_index(seqs["len"].to_numpy(), horizon)
-    return _Bank(obs, actions, progress, seqs, seq, start, index), notices
+    return _Bank(obs, actions, progress, perturbed, seqs, seq, start, index), notices
+
+
+def _unambiguous(bank: _Bank) -> np.ndarray:
+    """Per chunk: False for a synthetic chunk that starts after its variant's onset and holds no
+    flipped step. Such a chunk has exactly the inputs of its source episode's chunk (state from
+    `steps`, gripper and actions restored after the window) but the label 0, a contradiction an MLP
+    can only average. Chunks of real episodes, chunks before the onset and chunks holding a flip stay."""
+    syn = (bank.seqs["kind"] == "synthetic").to_numpy()[bank.seq]
+    onset = bank.seqs[detection.ONSET].fill_null(np.iinfo(np.int32).max).to_numpy()[bank.seq]
+    return ~syn | (bank.start < onset) | bank.perturbed[bank.index].any(1)
 
 
 def _split(success_ids: list[str], share: float, seed: int) -> set[str]:
@@ -249,8 +265,9 @@ def _summary(scores: pl.DataFrame) -> pl.DataFrame:
 
 def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame | None, ths, horizon: int,
              scorer_metrics: dict) -> dict[str, Any]:
-    out: dict[str, Any] = {k: scorer_metrics.get(k) for k in ("val_mse", "constant_mse", "train_mse", "train_seconds",
-                                                              "train_chunks", "val_chunks")}
+    out: dict[str, Any] = {k: scorer_metrics.get(k) for k in (
+        "val_mse", "constant_mse", "val_mse_success", "constant_mse_success", "val_mse_synthetic",
+        "constant_mse_synthetic", "train_mse", "train_seconds", "train_chunks", "val_chunks")}
     if heldout is not None and len(heldout):
         t1, t2 = _per_row(heldout, ths)
         out.update(detection.heldout_metrics(heldout, t1, t2, horizon))
@@ -282,6 +299,7 @@ def _stage_config(config: ScoreConfig, ths: dict) -> dict[str, Any]:
     tau2 = {v["tau2"] for v in ths.values()}
     return {
         "scorer": asdict(config.scorer), "use_gripper": config.use_gripper, "horizon": config.scorer.horizon,
+        "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic,
         "tau1_scale": config.tau1_scale, "tau2_scale": config.tau2_scale,
         "tau1_override": config.tau1, "tau2_override": config.tau2,
         # The effective pair: one float when every task shares it, else a task -> value mapping.
@@ -347,7 +365,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     horizon = config.scorer.horizon
     input_fp = ds.table_fingerprint(S.EPISODES, S.STEPS, S.LABELS, S.SYNTHETIC)
     scorer_fp = fingerprint({"inputs": input_fp, "scorer": asdict(config.scorer), "use_gripper": config.use_gripper,
-                             "format": SCORER_FORMAT})
+                             "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic, "format": SCORER_FORMAT})
     stage_cfg = _stage_config(config, ths)
     stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths})
     outputs = {"scorer": str(ds.path / SCORER_DIR), **{t: str(ds.path / t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
@@ -380,8 +398,9 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     is_val_seq = seqs[S.EPISODE_ID].is_in(sorted(held)).to_numpy()
     is_train_seq = (seqs["kind"] == "synthetic").to_numpy() | seqs[S.SUCCESS].fill_null(False).to_numpy()
     is_train_seq &= ~is_val_seq
+    keep = _unambiguous(bank) if config.drop_ambiguous_synthetic else np.ones(len(bank.seq), bool)
     is_real = (seqs["kind"] == "episode").to_numpy()
-    val_mask, train_mask = is_val_seq[bank.seq], is_train_seq[bank.seq]
+    val_mask, train_mask = is_val_seq[bank.seq] & keep, is_train_seq[bank.seq] & keep
 
     trained = False
     reuse = (not retrain and scorer_cfg is not None and scorer_cfg.get("fingerprint") == scorer_fp
@@ -417,6 +436,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
 
     if trained:
         heldout = _heldout_frame(bank, score_mask, val_mask, g)
+        scorer_metrics.update(_split_mse(bank, score_mask, val_mask, train_mask, pred))
         scorer_dir.mkdir(parents=True, exist_ok=True)
         buf = pa.BufferOutputStream()
         pq.write_table(heldout.to_arrow(), buf, compression="zstd")
@@ -428,6 +448,21 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     metrics = _metrics(scores, episodes, heldout, ths, horizon, scorer_metrics)
     _write(ds, scores, stage_cfg, stage_fp, metrics, scorer_fingerprint=scorer_fp, trained=trained)
     return result("scored", trained, scores, metrics)
+
+
+def _split_mse(bank: _Bank, score_mask, val_mask, train_mask, pred) -> dict[str, float | None]:
+    """Validation MSE of the held-out successful episodes and of their synthetic variants apart. After a
+    flipped window ends, a variant's inputs equal its source's while its label is 0: that part of the
+    synthetic error cannot be learned, so the success-only number says more about the scorer's fit."""
+    out: dict[str, float | None] = {}
+    sel = val_mask[score_mask]
+    syn = (bank.seqs["kind"] == "synthetic").to_numpy()[bank.seq[score_mask]]
+    target = bank.progress[bank.index[score_mask]]
+    mean = float(bank.progress[bank.index[train_mask]].mean()) if train_mask.any() else 0.0
+    for name, m in (("success", sel & ~syn), ("synthetic", sel & syn)):
+        out[f"val_mse_{name}"] = float(np.mean((pred[m] - target[m]) ** 2)) if m.any() else None
+        out[f"constant_mse_{name}"] = float(np.mean((target[m] - mean) ** 2)) if m.any() else None
+    return out
 
 
 def _heldout_frame(bank: _Bank, score_mask: np.ndarray, val_mask: np.ndarray, g_scored: np.ndarray) -> pl.DataFrame:
