@@ -19,6 +19,9 @@ progressive_false_alarm
     progressive (g >= tau1): what tau1 is calibrated by.
 progressive_recall
     share of held-out chunks whose label gain is > 0 that are called progressive.
+
+The two progressive measures skip the *ambiguous* synthetic chunks (after a flipped window, inputs
+equal to the source episode's, label 0): their label gain says nothing the inputs could show.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ SEQUENCE = "sequence"  # episode_id or variant_id
 LABEL_GAIN = "label_gain"  # p_{t+H-1} - p_t of the labels (padded like the predictions)
 ONSET = "onset"  # first perturbed step (synthetic), null for successful episodes
 ONSET_LABEL = "onset_label"  # label just before the onset (0 when the onset is step 0)
+AMBIGUOUS = "ambiguous"  # a synthetic chunk after the onset with no flipped step (see score._unambiguous)
 KIND_SUCCESS, KIND_SYNTHETIC = "success", "synthetic"
 
 
@@ -79,8 +83,9 @@ def heldout_metrics(heldout: pl.DataFrame, tau1, tau2, horizon: int) -> dict[str
         out["recall_drop"] = _share(hit[per[ONSET_LABEL].fill_null(0.0).to_numpy() > 0])
     else:
         out["recall"] = out["recall_drop"] = None
-    out["progressive_false_alarm"] = _share(prog[gain <= 0])
-    out["progressive_recall"] = _share(prog[gain > 0])
+    clear = ~heldout[AMBIGUOUS].to_numpy() if AMBIGUOUS in heldout.columns else np.ones(len(g), bool)
+    out["progressive_false_alarm"] = _share(prog[clear & (gain <= 0)])
+    out["progressive_recall"] = _share(prog[clear & (gain > 0)])
     return out
 
 

@@ -400,7 +400,9 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     is_train_seq &= ~is_val_seq
     keep = _unambiguous(bank) if config.drop_ambiguous_synthetic else np.ones(len(bank.seq), bool)
     is_real = (seqs["kind"] == "episode").to_numpy()
-    val_mask, train_mask = is_val_seq[bank.seq] & keep, is_train_seq[bank.seq] & keep
+    # Validation MSE on the kept chunks (what training optimises); detection on every held-out chunk.
+    val_all = is_val_seq[bank.seq]
+    val_mask, train_mask = val_all & keep, is_train_seq[bank.seq] & keep
 
     trained = False
     reuse = (not retrain and scorer_cfg is not None and scorer_cfg.get("fingerprint") == scorer_fp
@@ -420,7 +422,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         trained = True
 
     # Score every chunk of every real episode, and the held-out synthetic variants (for detection).
-    score_mask = is_real[bank.seq] | val_mask
+    score_mask = is_real[bank.seq] | val_all
     pred = scorer.predict(model, bank.data(score_mask))
     g = chunks.importance(pred)
     seq_ids, starts = bank.seq[score_mask], bank.start[score_mask]
@@ -435,7 +437,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     scores = _classified(scores, episodes, ths)
 
     if trained:
-        heldout = _heldout_frame(bank, score_mask, val_mask, g)
+        heldout = _heldout_frame(bank, score_mask, val_all, g, keep)
         scorer_metrics.update(_split_mse(bank, score_mask, val_mask, train_mask, pred))
         scorer_dir.mkdir(parents=True, exist_ok=True)
         buf = pa.BufferOutputStream()
@@ -465,7 +467,8 @@ def _split_mse(bank: _Bank, score_mask, val_mask, train_mask, pred) -> dict[str,
     return out
 
 
-def _heldout_frame(bank: _Bank, score_mask: np.ndarray, val_mask: np.ndarray, g_scored: np.ndarray) -> pl.DataFrame:
+def _heldout_frame(bank: _Bank, score_mask: np.ndarray, val_mask: np.ndarray, g_scored: np.ndarray,
+                   keep: np.ndarray) -> pl.DataFrame:
     """One row per held-out chunk: predicted g and the label gain, for detection metrics and the audit."""
     sel = val_mask[score_mask]
     rows = np.flatnonzero(val_mask)
@@ -483,4 +486,5 @@ def _heldout_frame(bank: _Bank, score_mask: np.ndarray, val_mask: np.ndarray, g_
         detection.LABEL_GAIN: pl.Series(chunks.importance(bank.progress[idx]), dtype=pl.Float32),
         detection.ONSET: seqs[detection.ONSET].gather(seq),
         detection.ONSET_LABEL: seqs[detection.ONSET_LABEL].gather(seq),
+        detection.AMBIGUOUS: pl.Series(~keep[rows], dtype=pl.Boolean),
     })
