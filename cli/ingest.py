@@ -4,31 +4,33 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import typer
+from carf_cli.common import console, err_console, progress_bar
 from rich.markup import escape
 from rich.table import Table
 
-from carf_cli.common import console, err_console, progress_bar
 from carf_data.ingest import IngestConfig
 
 _DEFAULTS = IngestConfig()
 
 
 def ingest_cmd(
-    src: list[Path] = typer.Argument(..., help="Recordings: .mcap / .hdf5 files, LeRobot v3 folders, or folders of them."),
-    out: Path = typer.Option(..., "--out", "-o", help="Dataset directory (created if absent)."),
-    mapping: Path = typer.Option(None, "--mapping", "-m", help="Mapping TOML (see docs/mapping.md). "
-                                 "Optional for LeRobot folders."),
-    workers: int = typer.Option(_DEFAULTS.workers, "--workers", "-j", min=1, help="Parallel reader processes."),
-    skip_bad: bool = typer.Option(_DEFAULTS.skip_bad, "--skip-bad", help="Exit 0 even if some recordings are bad "
-                                  "(they are reported and left out either way)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON on stdout."),
+    src: Annotated[list[Path], typer.Argument(help="Recordings: .mcap / .hdf5 files, LeRobot v3 folders, or folders "
+                                                   "of them.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (created if absent).")],
+    mapping: Annotated[Path | None, typer.Option("--mapping", "-m", help="Mapping TOML (see docs/mapping.md). "
+                                                 "Optional for LeRobot folders.")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Parallel reader processes.")] = _DEFAULTS.workers,
+    skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Exit 0 even if some recordings are bad (they are "
+                                           "reported and left out either way).")] = _DEFAULTS.skip_bad,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")] = False,
 ) -> None:
     """Turn recordings into a Parquet dataset; re-running ingests only new or changed files."""
     from carf_data.errors import CarfError
     from carf_data.ingest import ingest
-    from carf_data.mapping import load_mapping, lerobot_default
+    from carf_data.mapping import lerobot_default, load_mapping
     from carf_data.sources import detect
 
     if mapping is not None:
@@ -55,15 +57,15 @@ def ingest_cmd(
             shown = ", ".join(report.unlabeled[:5]) + (" ..." if len(report.unlabeled) > 5 else "")
             err_console.print(f"[yellow]warning:[/] {len(report.unlabeled)} episode(s) have no success label "
                               f"(success = null): {escape(shown)}", highlight=False)
-    for path, cause in report.bad:
+    for _path, cause in report.bad:
         err_console.print(f"[bold red]bad:[/] {escape(cause)}", highlight=False, soft_wrap=True)
     if report.bad and not skip_bad:
         raise typer.Exit(1)
 
 
 def inspect_cmd(
-    file: Path = typer.Argument(..., help="An .mcap or .hdf5 file, or a LeRobot v3 folder."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    file: Annotated[Path, typer.Argument(help="An .mcap or .hdf5 file, or a LeRobot v3 folder.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
 ) -> None:
     """List topics (or keys), schema names, message counts and field paths, to write a mapping with."""
     from carf_data.sources import inspect_path
@@ -102,8 +104,8 @@ def inspect_cmd(
 
 
 def info_cmd(
-    ds: Path = typer.Argument(..., help="A carf dataset directory."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    ds: Annotated[Path, typer.Argument(help="A carf dataset directory.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Print a summary of a dataset: episodes, labels, steps, dimensions, cameras, stages."""
     from carf_data.info import summary

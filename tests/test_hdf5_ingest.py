@@ -32,14 +32,14 @@ def write_robomimic(path, lengths=(12, 9, 7), success=("demo_0", "demo_10"), fai
     names = ["demo_0", "demo_2", "demo_10"][: len(lengths)]
     path.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(path, "w") as f:
-        for i, (name, n) in enumerate(zip(names, lengths)):
+        for i, (name, n) in enumerate(zip(names, lengths, strict=True)):
             g = f.create_group(f"data/{name}")
             for k, v in _demo(i, n).items():
                 g.create_dataset(k, data=v)
             g.attrs["num_samples"] = n
         f.create_dataset("mask/success", data=np.array([s.encode() for s in success]))
         f.create_dataset("mask/failed", data=np.array([s.encode() for s in failed]))
-    return dict(zip(names, range(len(names)))), dict(zip(names, lengths))
+    return dict(zip(names, range(len(names)), strict=True)), dict(zip(names, lengths, strict=True))
 
 
 ROBOMIMIC = {

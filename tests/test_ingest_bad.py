@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
 from carf_data import schema as S

@@ -8,11 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ingest_fixtures import (
-    RIG_MAPPING, T0, action_of, ee_of, gripper_of, jpeg, state_of, write_json_mcap, write_protobuf_mcap, write_rig_mcap,
+    RIG_MAPPING,
+    T0,
+    action_of,
+    ee_of,
+    gripper_of,
+    jpeg,
+    state_of,
+    write_json_mcap,
+    write_protobuf_mcap,
+    write_rig_mcap,
 )
 
 from carf_data import schema as S
-from carf_data.errors import CarfError
 from carf_data.ingest import ingest
 from carf_data.mapping import load_mapping, parse_mapping
 from carf_data.store import Dataset, file_sha256

@@ -25,9 +25,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from carf_data import labels_source
+from carf_data import labels_source, sources
 from carf_data import schema as S
-from carf_data import sources
 from carf_data.errors import CarfError
 from carf_data.mapping import Mapping
 from carf_data.sources import EpisodeData, Unit
@@ -43,7 +42,6 @@ class IngestConfig:
 
     workers: int = 1  # processes reading units in parallel
     skip_bad: bool = False  # a bad unit is reported either way; with skip_bad the run still succeeds
-    jpeg_quality: int = 90  # raw images are encoded to JPEG at this quality
 
 
 @dataclass

@@ -58,7 +58,7 @@ def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
         raise CarfError(f"labels CSV needs columns `file` (or `episode_id`) and `success`; it has {df.columns}",
                         path=str(p))
     out: dict[str, bool] = {}
-    for k, v in zip(df[key].to_list(), df["success"].to_list()):
+    for k, v in zip(df[key].to_list(), df["success"].to_list(), strict=True):
         label = parse_label(v, path=str(p), where=f"row {k}")
         if label is not None and k is not None:
             out[str(k).strip()] = label

@@ -8,10 +8,11 @@ The defaults below are the one place they are defined; ``docs/mapping.md`` and t
 from __future__ import annotations
 
 import difflib
-import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from carf_data.errors import CarfError
 from carf_data.store import fingerprint

@@ -18,6 +18,8 @@ import numpy as np
 
 from carf_data.errors import CarfError
 
+JPEG_QUALITY = 90  # raw images (ROS 2 Image, HDF5 arrays) are encoded to JPEG at this quality
+
 
 @dataclass
 class Frames:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from carf_data.errors import CarfError
-from carf_data.sources import EpisodeData, Frames, Unit, episode_stem
+from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem
 from carf_data.sources import fields as F
 
 SUFFIXES = (".hdf5", ".h5")
@@ -58,7 +58,7 @@ def _jpeg(px: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(px.astype(np.uint8)).save(buf, format="JPEG", quality=90)
+    Image.fromarray(px.astype(np.uint8)).save(buf, format="JPEG", quality=JPEG_QUALITY)
     return buf.getvalue()
 
 

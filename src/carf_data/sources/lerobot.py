@@ -50,7 +50,7 @@ def _tasks(root: Path) -> dict[int, str]:
     text = "task" if "task" in names else next((c for c in names if c != "task_index"), None)
     if "task_index" not in names or text is None:
         return {}
-    return dict(zip(t["task_index"].to_pylist(), t[text].to_pylist()))
+    return dict(zip(t["task_index"].to_pylist(), t[text].to_pylist(), strict=True))
 
 
 def _matrix(col: pa.ChunkedArray, spec: str, path: str) -> np.ndarray:
@@ -134,7 +134,7 @@ class LeRobotSource:
         # Episode boundaries in the sorted rows: one slice per episode, no per-row Python.
         starts = np.flatnonzero(np.r_[True, ep_idx[1:] != ep_idx[:-1]])
         ends = np.r_[starts[1:], len(ep_idx)]
-        for a, b in zip(starts, ends):
+        for a, b in zip(starts, ends, strict=True):
             e = int(ep_idx[a])
             episode = f"{root.name}/episode_{e:06d}"
             if ts is not None:

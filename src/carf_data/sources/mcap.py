@@ -20,7 +20,7 @@ import numpy as np
 
 from carf_data.errors import CarfError
 from carf_data.labels_source import parse_label
-from carf_data.sources import EpisodeData, Frames, Unit, episode_stem
+from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem
 from carf_data.sources import fields as F
 
 SUFFIXES = (".mcap",)
@@ -160,7 +160,7 @@ def encode_raw_image(msg: Any, *, path: str, topic: str) -> bytes:
         px = px[..., :3]
     img = Image.fromarray(px[..., 0] if c == 1 else px)
     buf = io.BytesIO()
-    img.save(buf, format="JPEG", quality=90)
+    img.save(buf, format="JPEG", quality=JPEG_QUALITY)
     return buf.getvalue()
 
 
@@ -241,7 +241,7 @@ class McapSource:
         # Per topic: the getters of the specs on it (one value list each).
         getters: dict[str, list[tuple[tuple[F.Segment, ...], str]]] = {clock: []}
         for col, rs in resolved.items():
-            for (topic, segs), spec in zip(rs, specs[col]):
+            for (topic, segs), spec in zip(rs, specs[col], strict=True):
                 getters.setdefault(topic, []).append((segs, spec))
         uniq = {t: list(dict.fromkeys(gs)) for t, gs in getters.items()}
         values: dict[tuple[str, str], list[Any]] = {(t, spec): [] for t, gs in uniq.items() for _, spec in gs}
@@ -294,7 +294,7 @@ class McapSource:
 
         def column(col: str) -> np.ndarray:
             parts = []
-            for (topic, _), spec in zip(resolved[col], specs[col]):
+            for (topic, _), spec in zip(resolved[col], specs[col], strict=True):
                 if topic not in index_of:
                     tt = np.asarray(times[topic], np.int64)
                     if topic in order:
