@@ -1,0 +1,40 @@
+"""`carf demo` on the bundled sample: the README's first command, run for real."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _demo(tmp_path, *extra):
+    out = tmp_path / "demo"
+    proc = subprocess.run([sys.executable, "-m", "carf_cli.app", "demo", "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                          env={"MUJOCO_GL": "egl", "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1",
+                               "COLUMNS": "200"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out, proc.stdout
+
+
+def test_demo_runs_ingest_to_view_on_the_sample(tmp_path):
+    out, stdout = _demo(tmp_path, "--no-train")
+    manifest = json.loads((out / "ds" / "carf.json").read_text())
+    assert {"ingest", "label", "score", "audit"} <= set(manifest["stages"])
+    assert all(s["status"] == "current" for s in manifest["stages"].values())
+    classes = manifest["metrics"]["score"]["classes"]
+    assert classes["success"]["episodes"] == 40
+    assert sorted((out / "views").glob("*.rrd"))
+    assert (out / "ds" / "audit" / "report.md").is_file()
+    assert "carf demo: the bundled pick-and-lift sample" in stdout
+
+
+@pytest.mark.slow
+def test_demo_trains_and_evaluates(tmp_path):
+    out, stdout = _demo(tmp_path, "--epochs", "1", "--rollouts", "2")
+    result = json.loads((out / "run-carf" / "eval" / "pick_lift_seed0.json").read_text())
+    assert result["episodes"] == 2
+    assert "eval" in stdout
