@@ -8,7 +8,8 @@ Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState,
 --data and reused. The baseline iterates and decodes every message of every file with
 ``mcap.reader`` + ``mcap_ros2.decoder.DecoderFactory`` in this process; ingest runs as the real CLI
 (``carf ingest --workers 1``) in a subprocess, so its time includes start-up, hashing, alignment,
-validation and Parquet writing. Peak RSS is the ingest subprocess's ``ru_maxrss`` (from ``os.wait4``).
+validation and Parquet writing. Each is run ``--repeat`` times, alternating, and the best time of each
+is reported (the machine may be shared). Peak RSS is the ingest subprocess's ``ru_maxrss`` (``os.wait4``).
 Targets (issue 2): ingest / bare decode <= 1.5; RSS(2000) / RSS(200) <= 1.2.
 """
 
@@ -106,6 +107,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--rss-episodes", type=int, default=0, help="also measure peak RSS at this many episodes")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each; the best time of each is reported")
     ap.add_argument("--data", type=Path, default=Path("/tmp/carf_bench_ingest"))
     args = ap.parse_args()
     mapping = args.data / "bench.toml"
@@ -113,13 +115,17 @@ def main() -> None:
     mapping.write_text(MAPPING)
 
     small = generate(args.data / f"rec_{args.episodes}", args.episodes, args.steps)
-    bare, messages = bare_decode(small)
-    wall, rss = run_ingest(small, args.data / "ds", mapping, args.workers)
-    startup = cli_startup()
+    # Alternate the two and keep each one's best run: the machine is shared, and noise only ever adds time.
+    bare = wall = startup = float("inf")
+    rss = 0
+    for _ in range(args.repeat):
+        b, messages = bare_decode(small)
+        w, r = run_ingest(small, args.data / "ds", mapping, args.workers)
+        bare, wall, rss, startup = min(bare, b), min(wall, w), max(rss, r), min(startup, cli_startup())
     result = {"episodes": args.episodes, "steps": args.steps, "messages": messages, "bare_decode_s": round(bare, 2),
               "ingest_s": round(wall, 2), "ratio": round(wall / bare, 3), "cli_startup_s": round(startup, 2),
               "ratio_without_startup": round((wall - startup) / bare, 3), "peak_rss_mib": round(rss / 2**20, 1),
-              "workers": args.workers}
+              "workers": args.workers, "repeat": args.repeat}
     print(f"bare decode: {bare:.2f} s for {messages} messages; carf ingest --workers {args.workers}: {wall:.2f} s; "
           f"ratio {wall / bare:.2f} (target <= 1.5); of which CLI start-up {startup:.2f} s "
           f"(ratio without it {(wall - startup) / bare:.2f}); peak RSS {rss / 2**20:.0f} MiB")

@@ -240,3 +240,25 @@ def test_fixture_talker_with_robot_mapping_lists_its_topics(tmp_path):
     assert "mapped topic /carf/state" in cause and "is not in the file" in cause
     for t in ("/rosout (rcl_interfaces/msg/Log)", "/parameter_events", "/topic (std_msgs/msg/String)"):
         assert t in cause
+
+
+def test_mapping_change_rereads_and_downstream_goes_stale_only_on_change(tmp_path):
+    import tomllib
+
+    rec = tmp_path / "rec"
+    for i in range(2):
+        write_rig_mcap(rec / "success" / f"ep_{i:04d}.mcap", ep=i, n=8)
+    m = load_mapping(rig(tmp_path))
+    ingest([rec], tmp_path / "ds", m)
+    ds = Dataset.open(tmp_path / "ds")
+    ds.record_stage("label", {}, "fp")  # a downstream stage that is current
+    assert not ingest([rec], tmp_path / "ds", m).changed
+    assert Dataset.open(tmp_path / "ds").stage("label")["status"] == "current"
+
+    text = RIG_MAPPING.replace('ee_pos = ["/ee_pose.pose.position.x", "/ee_pose.pose.position.y", "/ee_pose.pose.position.z"]', "")
+    r = ingest([rec], tmp_path / "ds", parse_mapping(tomllib.loads(text)))
+    assert len(r.ingested) == 2 and r.unchanged == 0
+    ds = Dataset.open(tmp_path / "ds")
+    assert ds.read(S.STEPS)[S.EE_POS].null_count() == 16
+    assert ds.stage("label")["status"] == "stale"
+    assert ds.stage("ingest")["config"]["mapping"]["fields"]["ee_pos"] is None

@@ -211,10 +211,11 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     report = IngestReport(units=len(units))
 
     todo: list[tuple[Unit, str]] = []
+    listed_parts = {t: set(ds.parts(t)) for t in ds.tables()}
     for u in units:
         sha = file_sha256(u.path)
         rec = recorded.get(str(u.path))
-        if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp and _parts_present(ds, rec):
+        if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp and _parts_present(listed_parts, rec):
             report.unchanged += 1
         else:
             todo.append((u, sha))
@@ -277,8 +278,8 @@ def _others(recorded: dict[str, dict[str, Any]], p: str) -> bool:
     return any(k != p for k in recorded)
 
 
-def _parts_present(ds: Dataset, rec: dict[str, Any]) -> bool:
-    return all(part in ds.parts(table) for table, part in rec.get("parts", {}).items())
+def _parts_present(listed: dict[str, set[str]], rec: dict[str, Any]) -> bool:
+    return all(part in listed.get(table, ()) for table, part in rec.get("parts", {}).items())
 
 
 def _publish(ds: Dataset, recorded: dict[str, dict[str, Any]], mapping: Mapping) -> None:
