@@ -55,16 +55,20 @@ def make_signals(total: int, seed: int = 0, min_len: int = 300, max_len: int = 1
 
 
 def measure(fn):
-    """Run fn once; wall time, peak traced (numpy) memory and RSS growth."""
+    """Run fn twice: once timed (tracemalloc off, it slows allocation), once under tracemalloc for the
+    peak of numpy's allocations. Also the RSS growth of the timed run."""
     proc = psutil.Process()
     rss0 = proc.memory_info().rss
-    tracemalloc.start()
     t = time.perf_counter()
     out = fn()
     dt = time.perf_counter() - t
+    rss = proc.memory_info().rss - rss0
+    del out
+    tracemalloc.start()
+    out = fn()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    return out, dt, peak, proc.memory_info().rss - rss0
+    return out, dt, peak, rss
 
 
 def bench_label(g, off, cfg: LabelConfig):

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from carf_data.subtasks import episode_ids
-
 # Paper defaults (section IV-A). LabelConfig (carf_data.label) reads them from here.
 BETA = 1.0
 T0 = 30
@@ -51,20 +49,25 @@ def progress_labels(subtask: np.ndarray, offsets: np.ndarray, beta: float = BETA
     if n == 0:
         return np.zeros(0, np.float32)
     starts = offsets[:-1]
-    eid = episode_ids(offsets)
     k_per_ep = subtask[offsets[1:] - 1] + 1
-    # Spans of each (episode, subtask) run, broadcast back to its steps.
+    # One segment per (episode, subtask) run.
     new = np.empty(n, bool)
     new[0] = True
-    new[1:] = subtask[1:] != subtask[:-1]
+    np.not_equal(subtask[1:], subtask[:-1], out=new[1:])
     new[starts] = True
     seg_start = np.flatnonzero(new)
     seg_len = np.diff(np.append(seg_start, n))
-    end = np.repeat(seg_start + seg_len, seg_len)  # exclusive end of the step's subtask
-    ramp = np.minimum(np.repeat(seg_len, seg_len), t0)
-    i = np.arange(n) - (end - ramp)  # index within the ramp; negative before it
-    r = np.clip((i + 1) / ramp, 0.0, 1.0)  # r_t = (i + 1) / min(L, t0); 0 before the ramp
+    seg_k = subtask[seg_start]
+    seg_K = np.repeat(k_per_ep, np.diff(np.searchsorted(seg_start, offsets)))
+    # Before the ramp: p = b_{k-1} = (k - 1) / K, eq. (1) (subtask is 0-based, so k - 1 = subtask).
+    p = np.repeat((seg_k / seg_K).astype(np.float32), seg_len)
+    # The ramp: the last min(L, t0) steps of each segment (only these need phi).
+    ramp = np.minimum(seg_len, t0)
+    ramp_first = np.cumsum(ramp) - ramp  # where each segment's ramp starts in the ramp arrays
+    i = np.arange(int(ramp.sum())) - np.repeat(ramp_first, ramp)  # index within the ramp
+    at = np.repeat(seg_start + seg_len - ramp, ramp) + i
+    r = (i + 1) / np.repeat(ramp, ramp)  # r_t = (i + 1) / min(L, t0): exactly 1 at the last step
     # p = b_{k-1} + (b_k - b_{k-1}) phi(r) = ((k - 1) + phi(r)) / K, eqs. (1)-(2); this form gives
     # exactly 1.0 at the last step.
-    p = (subtask + phi_exp(r, beta)) / k_per_ep[eid]
-    return p.astype(np.float32)
+    p[at] = ((np.repeat(seg_k, ramp) + phi_exp(r, beta)) / np.repeat(seg_K, ramp)).astype(np.float32)
+    return p

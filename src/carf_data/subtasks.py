@@ -40,6 +40,12 @@ def normalise(raw: np.ndarray, open_value: float, closed_value: float) -> np.nda
     return np.clip(g, 0.0, 1.0)
 
 
+def _floats(g: np.ndarray) -> np.ndarray:
+    """float32 stays float32 (half the memory traffic over 10 M steps); anything else becomes float64."""
+    g = np.asarray(g)
+    return g if g.dtype in (np.float32, np.float64) else g.astype(np.float64)
+
+
 def episode_ids(offsets: np.ndarray) -> np.ndarray:
     """The episode index of every step (int64, length offsets[-1])."""
     offsets = np.asarray(offsets, np.int64)
@@ -53,7 +59,7 @@ def held_range(g: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -
     episode e: a chatter spike shorter than the dwell cannot set the range (a plain max would). An
     episode shorter than the dwell falls back to its plain min and max.
     """
-    g = np.asarray(g, np.float64)
+    g = _floats(g)
     n = len(g)
     offsets = np.asarray(offsets, np.int64)
     starts = offsets[:-1]
@@ -66,9 +72,12 @@ def held_range(g: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -
     for i in range(1, w):  # a loop over the dwell, not over steps
         np.minimum(wmin, g[i:m + i], out=wmin)
         np.maximum(wmax, g[i:m + i], out=wmax)
-    inside = np.arange(m) + w <= offsets[1:][episode_ids(offsets)[:m]]
-    wmin = np.append(np.where(inside, wmin, -np.inf), np.full(w - 1, -np.inf))
-    wmax = np.append(np.where(inside, wmax, np.inf), np.full(w - 1, np.inf))
+    wmin, wmax = np.append(wmin, np.full(w - 1, -np.inf, g.dtype)), np.append(wmax, np.full(w - 1, np.inf, g.dtype))
+    # Windows that run past their episode's end start in its last w - 1 steps: void them.
+    ends = offsets[1:]
+    cross = (ends[:, None] - np.arange(1, w)[None, :]).ravel()
+    cross = cross[cross >= np.repeat(starts, w - 1)]
+    wmin[cross], wmax[cross] = -np.inf, np.inf
     hi, lo = np.maximum.reduceat(wmin, starts), np.minimum.reduceat(wmax, starts)
     short = np.isinf(hi)
     return np.where(short, plain_lo, lo), np.where(short, plain_hi, hi)
@@ -82,16 +91,18 @@ def rescale_per_episode(g: np.ndarray, offsets: np.ndarray, min_swing: float = M
     (noise on a wiping task): it is set to a constant, closed if its mean is >= 0.5, so noise can
     never be stretched into state changes.
     """
-    g = np.asarray(g, np.float64)
-    starts = np.asarray(offsets[:-1], np.int64)
+    g = _floats(g)
+    offsets = np.asarray(offsets, np.int64)
+    starts, lengths = offsets[:-1], np.diff(offsets)
     lo, hi = held_range(g, offsets, min_dwell)
-    mean = np.add.reduceat(g, starts) / np.diff(offsets)
     swing = hi - lo
     moving = swing >= min_swing
-    eid = episode_ids(offsets)
-    out = (g - lo[eid]) / np.where(moving, swing, 1.0)[eid]
-    still = ~moving[eid]
-    out[still] = (mean[eid][still] >= 0.5).astype(np.float64)
+    # A still episode maps to 0 - 0 + (closed ? 1 : 0): scale 0, offset = its constant state.
+    mean = np.add.reduceat(g.astype(np.float64), starts) / lengths
+    scale = np.where(moving, 1.0 / np.where(moving, swing, 1.0), 0.0).astype(g.dtype)
+    shift = np.where(moving, -lo * scale, (mean >= 0.5)).astype(g.dtype)
+    out = g * np.repeat(scale, lengths)
+    out += np.repeat(shift, lengths)
     return out
 
 
@@ -105,10 +116,12 @@ def binarise(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_
     """
     if not open_threshold < close_threshold:
         raise ValueError(f"open_threshold ({open_threshold}) must be below close_threshold ({close_threshold})")
-    g = np.asarray(g, np.float64)
+    g = _floats(g)
     n = len(g)
     starts = np.asarray(offsets[:-1], np.int64)
-    state = np.where(g >= close_threshold, 1, np.where(g <= open_threshold, 0, -1)).astype(np.int8)
+    state = np.full(n, -1, np.int8)  # -1: inside the band, undecided
+    state[g >= close_threshold] = 1
+    state[g <= open_threshold] = 0
     first = state[starts]
     mid = 0.5 * (open_threshold + close_threshold)
     state[starts] = np.where(first >= 0, first, (g[starts] >= mid).astype(np.int8))
