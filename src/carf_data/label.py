@@ -152,7 +152,7 @@ def _read_steps(ds: Dataset, episodes: pl.DataFrame) -> tuple[pl.DataFrame, np.n
 
 
 def _gripper_array(ds: Dataset, steps: pl.DataFrame, ids: pl.Series, offsets: np.ndarray) -> np.ndarray:
-    g = steps[S.GRIPPER].cast(pl.Float64).fill_null(np.nan).to_numpy()
+    g = steps[S.GRIPPER].cast(pl.Float32).fill_null(np.nan).to_numpy()
     missing = np.isnan(g)
     if missing.any():
         eid_of = ST.episode_ids(offsets)
