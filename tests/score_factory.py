@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import warnings
 
+from dataset_factory import make_dataset
+
 from carf_data.label import LabelConfig, label_dataset
 from carf_data.store import Dataset
-from dataset_factory import make_dataset
 
 
 def make_labelled(path, variants: int = 2, label_seed: int = 0, **kw) -> Dataset:

@@ -57,8 +57,8 @@ def test_success_chunks_are_success_whatever_their_importance():
 
 def _scores(classes_per_episode: dict[str, list[str]]) -> pl.DataFrame:
     rows = [(e, t, c, float(i)) for e, cs in classes_per_episode.items() for t, (c, i) in
-            enumerate(zip(cs, range(len(cs))))]
-    e, t, c, g = zip(*rows)
+            enumerate(zip(cs, range(len(cs)), strict=True))]
+    e, t, c, g = zip(*rows, strict=True)
     return pl.DataFrame({S.EPISODE_ID: e, S.START_STEP: pl.Series(t, dtype=pl.Int32), S.SEGMENT_CLASS: c,
                          S.IMPORTANCE: pl.Series(g, dtype=pl.Float32)})
 
@@ -75,8 +75,8 @@ def test_segments_are_maximal_runs_that_tile_the_episode(per_episode):
         s0, s1 = mine[S.START_STEP].to_list(), mine[S.END_STEP].to_list()
         assert s0[0] == 0 and s1[-1] == len(cs) and s0[1:] == s1[:-1]  # tile [0, T), half-open
         labels = mine[S.SEGMENT_CLASS].to_list()
-        assert all(a != b for a, b in zip(labels, labels[1:]))  # maximal: neighbours differ
-        for a, b, c, m in zip(s0, s1, labels, mine[S.MEAN_IMPORTANCE].to_list()):
+        assert all(a != b for a, b in zip(labels, labels[1:], strict=False))  # maximal: neighbours differ
+        for a, b, c, m in zip(s0, s1, labels, mine[S.MEAN_IMPORTANCE].to_list(), strict=True):
             assert set(cs[a:b]) == {c}
             assert m == pytest.approx(np.mean(np.arange(a, b)), rel=1e-6)
 

@@ -193,7 +193,7 @@ def _plots(out: Path, failed: pl.DataFrame, heldout, current, recommended, table
         ax.set(xlabel="importance g = p[t+H-1] - p[t]", ylabel="chunks of failed episodes",
                title=f"K = {k} ({', '.join(t or '(no task)' for t in tasks)}): {len(g)} chunks")
         handles, labels = ax.get_legend_handles_labels()
-        uniq = dict(zip(labels, handles))
+        uniq = dict(zip(labels, handles, strict=True))
         ax.legend(uniq.values(), uniq.keys(), fontsize=8)
         fig.tight_layout()
         p = out / f"importance_K{k}.png"

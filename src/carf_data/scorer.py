@@ -108,25 +108,6 @@ def _tensors(data: ChunkData):
     return t + (p,)
 
 
-@torch.inference_mode()
-def predict(model: ProgressScorer, data: ChunkData, batch_size: int = 65536) -> np.ndarray:
-    """Predicted progress (N_chunks, H), batched, in inference mode."""
-    model.eval()
-    obs, actions, index, _ = _tensors(data)
-    out = torch.empty((len(index), model.horizon), dtype=torch.float32)
-    for s in range(0, len(index), batch_size):
-        idx = index[s:s + batch_size]
-        out[s:s + batch_size] = model(obs[idx[:, 0]], actions[idx])
-    return out.numpy()
-
-
-@torch.inference_mode()
-def mse(model: ProgressScorer, data: ChunkData, batch_size: int = 65536) -> float:
-    """Mean over chunks and the H positions of (p_hat - p)^2."""
-    pred = predict(model, data, batch_size)
-    return float(np.mean((pred - data.progress[data.index]) ** 2))
-
-
 @contextmanager
 def torch_threads(n: int | None) -> Iterator[None]:
     """Run with ``n`` intra-op threads, then restore. Batches of 64 through a small MLP are ~10x slower
@@ -138,6 +119,30 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def predict(model: ProgressScorer, data: ChunkData, batch_size: int = 65536, threads: int | None = 1) -> np.ndarray:
+    """Predicted progress (N_chunks, H), batched, in inference mode (``threads``: as in train_scorer;
+    one thread measured faster than two on a shared 2-core CPU, see benchmarks/score.py)."""
+    with torch_threads(threads):
+        return _predict(model, data, batch_size)
+
+
+@torch.inference_mode()
+def _predict(model: ProgressScorer, data: ChunkData, batch_size: int) -> np.ndarray:
+    model.eval()
+    obs, actions, index, _ = _tensors(data)
+    out = torch.empty((len(index), model.horizon), dtype=torch.float32)
+    for s in range(0, len(index), batch_size):
+        idx = index[s:s + batch_size]
+        out[s:s + batch_size] = model(obs[idx[:, 0]], actions[idx])
+    return out.numpy()
+
+
+def mse(model: ProgressScorer, data: ChunkData, batch_size: int = 65536) -> float:
+    """Mean over chunks and the H positions of (p_hat - p)^2."""
+    pred = predict(model, data, batch_size)
+    return float(np.mean((pred - data.progress[data.index]) ** 2))
 
 
 def train_scorer(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
