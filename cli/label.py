@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 from typing import Annotated
@@ -47,6 +48,7 @@ def register(app: typer.Typer) -> None:
         width: Annotated[int, typer.Option(help=_HELP["width"])] = d.width,
         seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
         force: Annotated[bool, typer.Option("--force", help="Relabel even if the labels are current.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout.")] = False,
     ) -> None:
         """Split every episode into subtasks at gripper changes, label the progress of successful ones
         (equations (1)-(3) of the paper) and make synthetic failures from them."""
@@ -64,7 +66,10 @@ def register(app: typer.Typer) -> None:
                 task = bar.add_task("label", total=len(PHASES))
                 summary = label_dataset(dataset, config, force=force,
                                         on_phase=lambda name: bar.update(task, advance=1, description=f"label: {name}"))
-            _print_summary(ds, summary)
+            if as_json:
+                common.console.print_json(json.dumps({**summary.to_json(), "skipped": summary.skipped}))
+            else:
+                _print_summary(ds, summary)
 
 
 def _print_summary(path: Path, s) -> None:

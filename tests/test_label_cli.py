@@ -1,5 +1,6 @@
 """`carf label DS` end to end on datasets written through the store, and the stage's contracts."""
 
+import json
 import shutil
 import warnings
 from pathlib import Path
@@ -72,8 +73,9 @@ def test_labelling_twice_changes_nothing_and_a_new_config_marks_score_stale(tmp_
     ds.record_stage("score", {}, "fp-score")
     manifest = ds.manifest_path.read_bytes()
     files = sorted(p.relative_to(path) for p in path.rglob("*.parquet"))
-    res = carf("label", path)
-    assert res.exit_code == 0 and "current" in res.stdout
+    res = carf("label", path, "--json")
+    assert res.exit_code == 0 and json.loads(res.stdout)["skipped"] is True
+    assert json.loads(res.stdout)["k_histogram"] == {"1": 1, "2": 2}  # the failure never closes
     assert ds.manifest_path.read_bytes() == manifest  # not even a timestamp or a part name changed
     assert sorted(p.relative_to(path) for p in path.rglob("*.parquet")) == files
 
