@@ -31,6 +31,7 @@ Speed: every time-varying entity is sent with one ``send_columns`` call per epis
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import shutil
@@ -132,8 +133,18 @@ class ViewResult:
 
 # ---- data ----------------------------------------------------------------------------------------
 @dataclass
+class Frames:
+    """One camera's frames of one episode, still encoded."""
+
+    step: np.ndarray  # (F,) int64
+    timestamp_ns: np.ndarray  # (F,) int64
+    media_type: list[str]
+    image: list[bytes]
+
+
+@dataclass
 class EpisodeData:
-    """Everything one episode's recording shows, as arrays (one entry per step, chunk or frame)."""
+    """Everything one episode's recording shows, as arrays (one entry per step, chunk, segment or frame)."""
 
     episode_id: str
     task: str | None
@@ -149,19 +160,26 @@ class EpisodeData:
     ee: np.ndarray | None  # (T, 3) float32
     chunk_step: np.ndarray  # (C,) int64 start step of each scored chunk
     g: np.ndarray  # (C,) float32
-    chunk_class: np.ndarray  # (C,) str
+    chunk_code: np.ndarray  # (C,) int8 class, index into schema.CLASSES
     predicted: np.ndarray  # (C,) float32: p̂ at the chunk's first step
     label: np.ndarray | None  # (T,) float32 progress label (successful episodes)
     subtask_start: np.ndarray  # (K,) int64
-    segments: pl.DataFrame  # this episode's rows of `segments`
-    frames: dict[str, pl.DataFrame] = field(default_factory=dict)  # camera -> (step, timestamp_ns, media_type, image)
+    seg_start: np.ndarray  # (R,) int64, this episode's rows of `segments`
+    seg_end: np.ndarray  # (R,) int64, exclusive
+    seg_code: np.ndarray  # (R,) int8
+    seg_mean: np.ndarray  # (R,) float32 mean g
+    frames: dict[str, Frames] = field(default_factory=dict)
 
-    def step_class(self) -> np.ndarray:
-        """Class of each step: that of the last chunk starting at or before it (chunks tile the episode)."""
+    @property
+    def chunk_class(self) -> np.ndarray:
+        return _CLASS_NAMES[self.chunk_code]
+
+    def step_code(self) -> np.ndarray:
+        """Class code of each step: that of the last chunk starting at or before it (chunks tile the episode)."""
         if len(self.chunk_step) == 0:
-            return np.full(len(self.step), S.INDETERMINATE, dtype=object)
+            return np.full(len(self.step), CLASS_CODE[S.INDETERMINATE], np.int8)
         i = np.clip(np.searchsorted(self.chunk_step, self.step, side="right") - 1, 0, len(self.chunk_step) - 1)
-        return self.chunk_class[i]
+        return self.chunk_code[i]
 
     def chunk_time_ns(self) -> np.ndarray:
         idx = np.clip(np.searchsorted(self.step, self.chunk_step), 0, max(len(self.step) - 1, 0))
@@ -192,51 +210,74 @@ class ViewData:
         return bool(self.steps[S.EE_POS].is_not_null().any()) if len(self.steps) else False
 
     def iter_episodes(self) -> Iterator[EpisodeData]:
-        """Per-episode arrays, partitioned once per table (no per-step Python)."""
+        """Per-episode arrays: each table is sorted and turned into numpy once, then sliced."""
         by = S.EPISODE_ID
-        steps = _partition(self.steps.sort(by, S.STEP), by)
-        scores = _partition(self.scores.sort(by, S.START_STEP), by)
-        segs = _partition(self.segments.sort(by, S.START_STEP), by)
-        subs = _partition(self.subtasks.sort(by, S.START_STEP), by) if self.subtasks is not None else {}
-        labels = _partition(self.labels.sort(by, S.STEP), by) if self.labels is not None else {}
-        frames = {cam: _partition(df.sort(by, S.STEP), by) for cam, df in self.frames.items()}
-        empty_scores = self.scores.clear()
+        st = self.steps.sort(by, S.STEP)
+        st_at = _slices(st[by])
+        st_step = st[S.STEP].to_numpy().astype(np.int64)
+        st_ts = st[S.TIMESTAMP_NS].to_numpy().astype(np.int64)
+        st_grip = st[S.GRIPPER].cast(pl.Float32).fill_null(np.nan).to_numpy()
+        st_ee = np.stack([st[S.EE_POS].list.get(k, null_on_oob=True).cast(pl.Float32).fill_null(np.nan).to_numpy()
+                          for k in range(3)], 1)
+        sc = self.scores.sort(by, S.START_STEP)
+        sc_at = _slices(sc[by])
+        sc_step = sc[S.START_STEP].to_numpy().astype(np.int64)
+        sc_g = sc[S.IMPORTANCE].to_numpy().astype(np.float32)
+        sc_code = class_codes(sc[S.SEGMENT_CLASS])
+        sc_p0 = sc[S.PROGRESS_PRED].list.first().cast(pl.Float32).to_numpy()
+        sg = self.segments.sort(by, S.START_STEP)
+        sg_at = _slices(sg[by])
+        sg_cols = (sg[S.START_STEP].to_numpy().astype(np.int64), sg[S.END_STEP].to_numpy().astype(np.int64),
+                   class_codes(sg[S.SEGMENT_CLASS]), sg[S.MEAN_IMPORTANCE].to_numpy().astype(np.float32))
+        if self.subtasks is not None:
+            sub = self.subtasks.sort(by, S.START_STEP)
+            sub_at, sub_start = _slices(sub[by]), sub[S.START_STEP].to_numpy().astype(np.int64)
+        else:
+            sub_at, sub_start = {}, np.zeros(0, np.int64)
+        if self.labels is not None:
+            lab = self.labels.sort(by, S.STEP)
+            lab_at, lab_p = _slices(lab[by]), lab[S.PROGRESS].to_numpy().astype(np.float32)
+        else:
+            lab_at, lab_p = {}, np.zeros(0, np.float32)
+        cams = {}
+        for cam, df in self.frames.items():
+            df = df.sort(by, S.STEP)
+            cams[cam] = (_slices(df[by]), df[S.STEP].to_numpy().astype(np.int64),
+                         df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_list(), df[S.IMAGE].to_list())
+        none = slice(0, 0)
         for row in self.episodes.iter_rows(named=True):
             eid = row[S.EPISODE_ID]
-            st = steps.get(eid)
-            if st is None:
+            if eid not in st_at:
                 raise CarfError("has no steps", episode=eid, hint="re-run `carf ingest`")
-            sc = scores.get(eid, empty_scores)
-            ts = st[S.TIMESTAMP_NS].to_numpy()
-            ee = None
-            if st[S.EE_POS].null_count() < len(st):
-                ee = np.asarray(st[S.EE_POS].to_list(), np.float32).reshape(-1, 3)
-            gripper = st[S.GRIPPER].to_numpy().astype(np.float32) if st[S.GRIPPER].null_count() < len(st) else None
-            lab = labels.get(eid)
-            label = None
-            if lab is not None and len(lab) == len(st):
-                label = lab[S.PROGRESS].to_numpy().astype(np.float32)
+            s, c, r = st_at[eid], sc_at.get(eid, none), sg_at.get(eid, none)
+            ts = st_ts[s]
+            grip, ee = st_grip[s], st_ee[s]
+            lab_s = lab_at.get(eid, none)
             tau1, tau2 = _thresholds_for(self.thresholds, row[S.TASK], eid)
-            sub = subs.get(eid)
             yield EpisodeData(
                 episode_id=eid, task=row[S.TASK], success=bool(row[S.SUCCESS]), tau1=tau1, tau2=tau2,
                 failure_step=row.get(S.FAILURE_STEP), failure_mode=row.get(S.FAILURE_MODE),
-                step=st[S.STEP].to_numpy().astype(np.int64), time_ns=(ts - ts[0]).astype(np.int64), time0_ns=int(ts[0]),
-                gripper=gripper, ee=ee,
-                chunk_step=sc[S.START_STEP].to_numpy().astype(np.int64),
-                g=sc[S.IMPORTANCE].to_numpy().astype(np.float32),
-                chunk_class=sc[S.SEGMENT_CLASS].to_numpy().astype(object),
-                predicted=sc[S.PROGRESS_PRED].list.first().to_numpy().astype(np.float32),
-                label=label,
-                subtask_start=(sub[S.START_STEP].to_numpy().astype(np.int64) if sub is not None
-                               else np.zeros(0, np.int64)),
-                segments=segs.get(eid, self.segments.clear()),
-                frames={cam: f[eid] for cam, f in frames.items() if eid in f},
+                step=st_step[s], time_ns=ts - ts[0], time0_ns=int(ts[0]),
+                gripper=None if np.isnan(grip).all() else grip,
+                ee=None if np.isnan(ee).all() else ee,
+                chunk_step=sc_step[c], g=sc_g[c], chunk_code=sc_code[c], predicted=sc_p0[c],
+                label=lab_p[lab_s] if lab_s.stop - lab_s.start == s.stop - s.start else None,
+                subtask_start=sub_start[sub_at.get(eid, none)],
+                seg_start=sg_cols[0][r], seg_end=sg_cols[1][r], seg_code=sg_cols[2][r], seg_mean=sg_cols[3][r],
+                frames={cam: Frames(fs[f], ft[f], fm[f], fi[f]) for cam, (at, fs, ft, fm, fi) in cams.items()
+                        if (f := at.get(eid)) is not None},
             )
 
 
-def _partition(df: pl.DataFrame, by: str) -> dict[str, pl.DataFrame]:
-    return {k[0]: v for k, v in df.partition_by(by, as_dict=True, maintain_order=True).items()}
+def _slices(ids: pl.Series) -> dict[str, slice]:
+    """Row span of each id in a column sorted by id."""
+    arr = ids.to_numpy()
+    if len(arr) == 0:
+        return {}
+    change = np.flatnonzero(arr[1:] != arr[:-1]) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [len(arr)]])
+    return {arr[a]: slice(int(a), int(b)) for a, b in zip(starts, ends, strict=True)}
 
 
 def _thresholds_for(thresholds: dict[str, tuple[float, float]], task: str | None, eid: str) -> tuple[float, float]:
@@ -347,10 +388,20 @@ def rgba(rgb: tuple[int, int, int], alpha: int = 255) -> int:
 _CLASS_RGBA = {c: rgba(v) for c, v in CLASS_COLORS.items()}
 
 
+CLASS_CODE = {c: i for i, c in enumerate(S.CLASSES)}
+_CLASS_NAMES = np.asarray(S.CLASSES, dtype=object)
+_CODE_RGBA = np.array([_CLASS_RGBA[c] for c in S.CLASSES], np.uint32)
+
+
+def class_codes(classes) -> np.ndarray:
+    """int8 code (index into ``schema.CLASSES``) per class name."""
+    return (pl.Series(values=np.asarray(classes, dtype=object), dtype=pl.String)
+            .replace_strict(CLASS_CODE, return_dtype=pl.Int8).to_numpy())
+
+
 def class_colors(classes) -> np.ndarray:
     """Packed RGBA colour per class name."""
-    return (pl.Series(values=np.asarray(classes, dtype=object), dtype=pl.String)
-            .replace_strict(_CLASS_RGBA, return_dtype=pl.UInt32).to_numpy())
+    return _CODE_RGBA[class_codes(classes)]
 
 
 def _times(step: np.ndarray, time_ns: np.ndarray) -> list[rr.TimeColumn]:
@@ -362,99 +413,120 @@ def _span(a: int, b: int) -> str:
     return f"steps {a}–{b - 1} ({b - a})"
 
 
+@functools.lru_cache(maxsize=1024)
+def _style(path: str, value: float | None = None) -> rr.AsComponents:
+    """The static look of a series (name, colour, width): built once, logged into every recording."""
+    if path == IMPORTANCE_G:
+        return rr.SeriesLines(names="g (line colour = class)", widths=3.0)
+    if path in (TAU1_LINE, TAU2_LINE):
+        label, color = ("τ1", TAU1_COLOR) if path == TAU1_LINE else ("τ2", TAU2_COLOR)
+        return rr.SeriesLines(colors=rgba(color), names=f"{label} = {value:+.3f}", widths=1.5)
+    if path == PROGRESS_PREDICTED:
+        return rr.SeriesLines(colors=rgba(PREDICTED_COLOR), names="predicted p̂", widths=2.0)
+    if path == PROGRESS_LABEL:
+        return rr.SeriesLines(colors=rgba(LABEL_COLOR), names="label", widths=1.5)
+    if path == GRIPPER_STATE:
+        return rr.SeriesLines(colors=rgba(GRIPPER_COLOR), names="gripper (1 = closed)")
+    if path == SUBTASK_START:
+        return rr.SeriesPoints(colors=rgba((255, 255, 255)), markers="Down", marker_sizes=6.0, names="subtask boundary")
+    if path == FAILURE_MARKER:
+        return rr.SeriesPoints(colors=rgba(FAILURE_COLOR), markers="Cross", marker_sizes=8.0, names="recorded failure")
+    raise KeyError(path)
+
+
 def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFAULTS) -> None:
     """Send one episode's recording: one ``send_columns`` per time-varying entity."""
     send = rec.send_columns
+
+    def static(path: str, value: float | None = None) -> None:
+        rec.log(path, _style(path, value), static=True)
+
+    step_t = _times(ep.step, ep.time_ns)
     if len(ep.chunk_step):
-        ct = _times(ep.chunk_step, ep.chunk_time_ns())
-        rec.log(IMPORTANCE_G, rr.SeriesLines(names="g (line colour = class)", widths=3.0), static=True)
+        chunk_ns = ep.chunk_time_ns()
+        ct = _times(ep.chunk_step, chunk_ns)
+        static(IMPORTANCE_G)
         send(IMPORTANCE_G, ct, [*rr.Scalars.columns(scalars=ep.g),
-                                *rr.SeriesLines.columns(colors=class_colors(ep.chunk_class))])
-        ends = ep.chunk_step[[0, -1]]
-        end_t = _times(ends, ep.chunk_time_ns()[[0, -1]])
-        for path, tau, color, label in ((TAU1_LINE, ep.tau1, TAU1_COLOR, "τ1"), (TAU2_LINE, ep.tau2, TAU2_COLOR, "τ2")):
-            rec.log(path, rr.SeriesLines(colors=rgba(color), names=f"{label} = {tau:+.3f}", widths=1.5), static=True)
+                                *rr.SeriesLines.columns(colors=_CODE_RGBA[ep.chunk_code])])
+        end_t = _times(ep.chunk_step[[0, -1]], chunk_ns[[0, -1]])
+        for path, tau in ((TAU1_LINE, ep.tau1), (TAU2_LINE, ep.tau2)):
+            static(path, tau)
             send(path, end_t, rr.Scalars.columns(scalars=np.full(2, tau)))
-        rec.log(PROGRESS_PREDICTED, rr.SeriesLines(colors=rgba(PREDICTED_COLOR), names="predicted p̂", widths=2.0),
-                static=True)
+        static(PROGRESS_PREDICTED)
         send(PROGRESS_PREDICTED, ct, rr.Scalars.columns(scalars=ep.predicted))
     if ep.label is not None:
-        rec.log(PROGRESS_LABEL, rr.SeriesLines(colors=rgba(LABEL_COLOR), names="label", widths=1.5), static=True)
-        send(PROGRESS_LABEL, _times(ep.step, ep.time_ns), rr.Scalars.columns(scalars=ep.label))
+        static(PROGRESS_LABEL)
+        send(PROGRESS_LABEL, step_t, rr.Scalars.columns(scalars=ep.label))
     if ep.gripper is not None:
-        rec.log(GRIPPER_STATE, rr.SeriesLines(colors=rgba(GRIPPER_COLOR), names="gripper (1 = closed)"), static=True)
-        send(GRIPPER_STATE, _times(ep.step, ep.time_ns), rr.Scalars.columns(scalars=ep.gripper))
+        static(GRIPPER_STATE)
+        send(GRIPPER_STATE, step_t, rr.Scalars.columns(scalars=ep.gripper))
     in_ep = ep.subtask_start[(ep.subtask_start > 0) & (ep.subtask_start < len(ep.step))]
     if len(in_ep):
-        rec.log(SUBTASK_START, rr.SeriesPoints(colors=rgba((255, 255, 255)), markers="Down", marker_sizes=6.0,
-                                               names="subtask boundary"), static=True)
+        static(SUBTASK_START)
         send(SUBTASK_START, _times(in_ep, ep.time_ns[in_ep]), rr.Scalars.columns(scalars=np.full(len(in_ep), 1.1)))
 
     failure = ep.failure_step if ep.failure_step is not None and 0 <= ep.failure_step < len(ep.step) else None
     if failure is not None and len(ep.chunk_step):
         i = int(np.clip(np.searchsorted(ep.chunk_step, failure, side="right") - 1, 0, len(ep.g) - 1))
-        rec.log(FAILURE_MARKER, rr.SeriesPoints(colors=rgba(FAILURE_COLOR), markers="Cross", marker_sizes=8.0,
-                                                names="recorded failure"), static=True)
-        send(FAILURE_MARKER, _times(np.array([failure]), ep.time_ns[[failure]]),
-             rr.Scalars.columns(scalars=ep.g[[i]]))
+        static(FAILURE_MARKER)
+        send(FAILURE_MARKER, _times(np.array([failure]), ep.time_ns[[failure]]), rr.Scalars.columns(scalars=ep.g[[i]]))
 
     _log_events(rec, ep, failure)
     for cam, fr in ep.frames.items():
         # Frames keep their own timestamps, put on the episode's clock (since its first step).
-        ts = fr[S.TIMESTAMP_NS].to_numpy() - ep.time0_ns
-        send(camera_entity(cam), _times(fr[S.STEP].to_numpy().astype(np.int64), ts),
-             rr.EncodedImage.columns(blob=fr[S.IMAGE].to_list(), media_type=fr[S.MEDIA_TYPE].to_list()))
+        send(camera_entity(cam), _times(fr.step, fr.timestamp_ns - ep.time0_ns),
+             rr.EncodedImage.columns(blob=fr.image, media_type=fr.media_type))
     if ep.ee is not None:
-        _log_world(rec, ep, failure, cfg)
+        code = ep.step_code()
+        log_world_static(rec, ep, code, failure, cfg)
+        send(WORLD_EE, step_t, rr.Points3D.columns(positions=ep.ee, colors=_CODE_RGBA[code],
+                                                   radii=np.full(len(code), -7.0, np.float32)))
 
 
 def _log_events(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None) -> None:
-    seg = ep.segments
-    a = seg[S.START_STEP].to_numpy().astype(np.int64)
-    b = seg[S.END_STEP].to_numpy().astype(np.int64)
-    cls = seg[S.SEGMENT_CLASS].to_numpy().astype(object)
-    mean = seg[S.MEAN_IMPORTANCE].to_numpy()
-    text = [f"{c} · {_span(x, y)} · mean g {m:+.3f}" for x, y, c, m in zip(a, b, cls, mean, strict=True)]
-    level = list(cls)
-    color = list(class_colors(cls))
-    steps = list(a)
-    for k, s in enumerate(ep.subtask_start):
-        text.append(f"subtask {k + 1} starts")
-        level.append("subtask")
-        color.append(rgba((255, 255, 255)))
-        steps.append(int(s))
+    """One text event per segment start (class, span, mean g), subtask start and recorded failure."""
+    names = _CLASS_NAMES[ep.seg_code]
+    text = [f"{c} · {_span(x, y)} · mean g {m:+.3f}"
+            for x, y, c, m in zip(ep.seg_start.tolist(), ep.seg_end.tolist(), names, ep.seg_mean.tolist(), strict=True)]
+    level = list(names)
+    color = [_CODE_RGBA[ep.seg_code]]
+    steps = [ep.seg_start]
+    k = len(ep.subtask_start)
+    text += [f"subtask {i + 1} starts" for i in range(k)]
+    level += ["subtask"] * k
+    color.append(np.full(k, rgba((255, 255, 255)), np.uint32))
+    steps.append(ep.subtask_start)
     if failure is not None:
         text.append(f"recorded failure{f' ({ep.failure_mode})' if ep.failure_mode else ''}")
         level.append("failure")
-        color.append(rgba(FAILURE_COLOR))
-        steps.append(failure)
+        color.append(np.array([rgba(FAILURE_COLOR)], np.uint32))
+        steps.append(np.array([failure], np.int64))
     if not text:
         return
-    steps_a = np.asarray(steps, np.int64)
+    steps_a = np.concatenate(steps).astype(np.int64)
     order = np.argsort(steps_a, kind="stable")
     steps_a = steps_a[order]
     t = ep.time_ns[np.clip(steps_a, 0, len(ep.time_ns) - 1)]
     rec.send_columns(EVENTS, _times(steps_a, t), rr.TextLog.columns(
-        text=[text[i] for i in order], level=[level[i] for i in order],
-        color=np.asarray(color, np.uint32)[order]))
+        text=[text[i] for i in order], level=[level[i] for i in order], color=np.concatenate(color)[order]))
 
 
-def _log_world(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None, cfg: ViewConfig) -> None:
-    """The paper's Fig. 4 view: the end-effector path coloured by class, with motion arrows."""
-    ee, cls, n = ep.ee, ep.step_class(), len(ep.step)
+def log_world_static(rec: rr.RecordingStream, ep: EpisodeData, code: np.ndarray, failure: int | None,
+                     cfg: ViewConfig = DEFAULTS) -> None:
+    """The paper's Fig. 4 view, static parts: the end-effector path in one strip per class run
+    (coloured by class), motion arrows, the failure position. ``code``: class code per step."""
+    ee, n, cls = ep.ee, len(ep.step), code
     change = np.flatnonzero(cls[1:] != cls[:-1]) + 1
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [n]])
     # Each run's strip also takes the next run's first point, so the path has no gaps.
     strips = [ee[a:min(b + 1, n)] for a, b in zip(starts, ends, strict=True)]
-    rec.log(WORLD_PATH, rr.LineStrips3D(strips, colors=class_colors(cls[starts]), radii=-2.5), static=True)
+    rec.log(WORLD_PATH, rr.LineStrips3D(strips, colors=_CODE_RGBA[cls[starts]], radii=-2.5), static=True)
     idx = np.arange(0, n, max(1, cfg.arrow_every))
     # The motion the step's action commands, seen as where the end effector goes next.
     vec = ee[np.minimum(idx + cfg.arrow_lookahead, n - 1)] - ee[idx]
-    rec.log(WORLD_ARROWS, rr.Arrows3D(origins=ee[idx], vectors=vec, colors=class_colors(cls[idx]), radii=-1.5),
+    rec.log(WORLD_ARROWS, rr.Arrows3D(origins=ee[idx], vectors=vec, colors=_CODE_RGBA[cls[idx]], radii=-1.5),
             static=True)
-    rec.send_columns(WORLD_EE, _times(ep.step, ep.time_ns),
-                     rr.Points3D.columns(positions=ee, colors=class_colors(cls), radii=np.full(n, -7.0, np.float32)))
     if failure is not None:
         rec.log(WORLD_FAILURE, rr.Points3D(ee[[failure]], colors=rgba(FAILURE_COLOR), radii=-9.0,
                                            labels=f"failure @ {failure}", show_labels=True), static=True)
@@ -498,8 +570,10 @@ def histogram(g: np.ndarray, classes: np.ndarray, thresholds: list[tuple[float, 
     return Histogram(edges=edges, counts=counts, thresholds=sorted(set(thresholds)), lo=lo, hi=hi)
 
 
-def log_histogram(rec: rr.RecordingStream, h: Histogram) -> None:
-    """Static 2D drawing: stacked class-coloured bars, the tau lines, an axis with ticks."""
+def histogram_drawing(h: Histogram) -> list[tuple[str, rr.AsComponents]]:
+    """The histogram as static 2D archetypes: stacked class-coloured bars, the tau lines, an axis
+    with ticks. Built once per view, logged into every recording."""
+    parts: list[tuple[str, rr.AsComponents]] = []
     total = sum(h.counts.values())
     scale = HIST_HEIGHT / max(1, int(total.max()) if len(total) else 1)
     x0, x1 = h.x(h.edges[:-1]), h.x(h.edges[1:])
@@ -515,8 +589,8 @@ def log_histogram(rec: rr.RecordingStream, h: Histogram) -> None:
             radii.append(half[i])
         bottom += hgt
     if bars:
-        rec.log(HISTOGRAM_BARS, rr.LineStrips2D(bars, colors=np.asarray(colors, np.uint32),
-                                                radii=np.asarray(radii, np.float32)), static=True)
+        parts.append((HISTOGRAM_BARS, rr.LineStrips2D(bars, colors=np.asarray(colors, np.uint32),
+                                                     radii=np.asarray(radii, np.float32))))
     strips, labels, cols = [], [], []
     for k, (t1, t2) in enumerate(h.thresholds):
         for tau, name, color in ((t1, "τ1", TAU1_COLOR), (t2, "τ2", TAU2_COLOR)):
@@ -525,24 +599,30 @@ def log_histogram(rec: rr.RecordingStream, h: Histogram) -> None:
             labels.append(f"{name} = {tau:+.3f}")
             cols.append(rgba(color))
     if strips:
-        rec.log(HISTOGRAM_THRESHOLDS, rr.LineStrips2D(strips, colors=cols, labels=labels, radii=-2.0,
-                                                      show_labels=True), static=True)
+        parts.append((HISTOGRAM_THRESHOLDS, rr.LineStrips2D(strips, colors=cols, labels=labels, radii=-2.0,
+                                                           show_labels=True)))
     ticks = np.array(sorted({h.lo + (h.hi - h.lo) * 0.02, 0.0 if h.lo < 0 < h.hi else h.lo, h.hi - (h.hi - h.lo) * 0.02}))
-    rec.log(HISTOGRAM_AXIS, rr.LineStrips2D([[[0.0, 0.0], [HIST_WIDTH, 0.0]]], colors=rgba((200, 200, 200)),
-                                            radii=-1.0), static=True)
-    rec.log(f"{HISTOGRAM_AXIS}/ticks", rr.Points2D(np.stack([h.x(ticks), np.full(len(ticks), 4.0)], 1),
+    parts.append((HISTOGRAM_AXIS, rr.LineStrips2D([[[0.0, 0.0], [HIST_WIDTH, 0.0]]], colors=rgba((200, 200, 200)),
+                                                 radii=-1.0)))
+    parts.append((f"{HISTOGRAM_AXIS}/ticks", rr.Points2D(np.stack([h.x(ticks), np.full(len(ticks), 4.0)], 1),
                                                    labels=[f"g = {t:+.2f}" for t in ticks], radii=-2.0,
-                                                   colors=rgba((200, 200, 200)), show_labels=True), static=True)
-    rec.log(f"{HISTOGRAM_AXIS}/title", rr.Points2D([[HIST_WIDTH / 2, -HIST_HEIGHT * 1.25]], radii=-0.1, show_labels=True,
+                                                   colors=rgba((200, 200, 200)), show_labels=True)))
+    parts.append((f"{HISTOGRAM_AXIS}/title", rr.Points2D([[HIST_WIDTH / 2, -HIST_HEIGHT * 1.25]], radii=-0.1, show_labels=True,
                                                    labels=f"g of {h.total} failed chunks · tallest bin "
                                                           f"{int(total.max()) if len(total) else 0}",
-                                                   colors=rgba((200, 200, 200))), static=True)
+                                                   colors=rgba((200, 200, 200)))))
+    return parts
+
+
+def log_static(rec: rr.RecordingStream, parts: list[tuple[str, rr.AsComponents]]) -> None:
+    for path, archetype in parts:
+        rec.log(path, archetype, static=True)
 
 
 # ---- the dataset recording ----------------------------------------------------------------------
-def log_dataset(rec: rr.RecordingStream, data: ViewData, h: Histogram) -> None:
+def log_dataset(rec: rr.RecordingStream, data: ViewData, drawing: list[tuple[str, rr.AsComponents]]) -> None:
     """Histogram, class counts per episode (on the ``episode`` timeline), the segment list, a summary."""
-    log_histogram(rec, h)
+    log_static(rec, drawing)
     ids = data.episodes[S.EPISODE_ID].to_list()
     index = {e: i for i, e in enumerate(ids)}
     counts = (data.scores.group_by(S.EPISODE_ID, S.SEGMENT_CLASS).len()
@@ -608,6 +688,7 @@ def _recording(app: str, recording_id: str, name: str) -> tuple[rr.RecordingStre
 
 
 DATASET_FILE = "dataset.rrd"
+BLUEPRINT_FILE = "carf.rbl"
 
 
 def episode_file(index: int, episode_id: str) -> str:
@@ -631,18 +712,23 @@ def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
     failed = data.scores.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
     hist = histogram(failed[S.IMPORTANCE].to_numpy(), failed[S.SEGMENT_CLASS].to_numpy().astype(object),
                      list(data.thresholds.values()), cfg.histogram_bins)
+    drawing = histogram_drawing(hist)
     n_eps = len(data.episodes)
     files = [DATASET_FILE]
     try:
         rec, mem = _recording(cfg.dataset_application_id, f"dataset@{data.name}", f"dataset · {data.name}")
         rec.send_blueprint(blueprint.dataset_blueprint())
-        log_dataset(rec, data, hist)
+        log_dataset(rec, data, drawing)
         (tmp / DATASET_FILE).write_bytes(mem.drain_as_bytes())
         ep_bp = blueprint.episode_blueprint(cameras=data.cameras, has_world=data.has_ee)
+        # The layout once per folder (~100 kB): in the first episode's recording, which the viewer
+        # applies to every recording of the application, and as a .rbl for opening single files.
+        ep_bp.save(cfg.application_id, tmp / BLUEPRINT_FILE)
         for i, ep in enumerate(data.iter_episodes()):
             rec, mem = _recording(cfg.application_id, f"{ep.episode_id}@{data.name}", f"{ep.episode_id} · {data.name}")
-            rec.send_blueprint(ep_bp)
-            log_histogram(rec, hist)
+            if i == 0:
+                rec.send_blueprint(ep_bp)
+            log_static(rec, drawing)
             log_episode(rec, ep, cfg)
             files.append(episode_file(i, ep.episode_id))
             (tmp / files[-1]).write_bytes(mem.drain_as_bytes())
