@@ -185,3 +185,12 @@ def test_score_module_defaults_are_the_cli_defaults():
     assert scorer.ScorerConfig().epochs == 10 and scorer.ScorerConfig().horizon == 16
     assert default_thresholds(2) == (0.125, -0.125)
     assert score.STAGE == "score"
+
+
+def test_held_out_split_is_per_task_seeded_and_never_takes_all():
+    eps = pl.DataFrame({S.EPISODE_ID: [f"e{i}" for i in range(12)], S.TASK: ["a"] * 10 + ["b"] * 2,
+                        S.SUCCESS: [True] * 9 + [False] + [True, True]})
+    held = score._split(eps, 0.2, seed=0)
+    assert len(held & {f"e{i}" for i in range(9)}) == 2 and len(held & {"e10", "e11"}) == 1
+    assert "e9" not in held and held == score._split(eps, 0.2, seed=0)
+    assert score._split(eps, 0.0, seed=0) == set()

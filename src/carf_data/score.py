@@ -35,7 +35,7 @@ from carf_data.store import Dataset, atomic_write_bytes, fingerprint
 SCORER_DIR = "scorer"
 HELDOUT_FILE = "heldout.parquet"
 STAGE = "score"
-SCORER_FORMAT = 1  # bump when the scorer's inputs change meaning (forces retraining)
+SCORER_FORMAT = 2  # bump when what the scorer is trained or validated on changes (forces retraining)
 
 
 @dataclass(frozen=True)
@@ -217,14 +217,19 @@ def _unambiguous(bank: _Bank) -> np.ndarray:
     return ~syn | (bank.start < onset) | bank.perturbed[bank.index].any(1)
 
 
-def _split(success_ids: list[str], share: float, seed: int) -> set[str]:
-    """The held-out successful episodes: a seeded ``share`` of them (at least one, never all)."""
-    n = len(success_ids)
-    if n < 2 or share <= 0:
-        return set()
-    k = min(n - 1, max(1, int(round(share * n))))
-    rng = np.random.default_rng(seed)
-    return {success_ids[i] for i in rng.permutation(n)[:k]}
+def _split(episodes: pl.DataFrame, share: float, seed: int) -> set[str]:
+    """The held-out successful episodes: per task, a seeded ``share`` of them (at least one, never all),
+    so that every task's thresholds can be audited."""
+    ok = episodes.filter(pl.col(S.SUCCESS).fill_null(False)).select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""))
+    held: set[str] = set()
+    for _, part in sorted(ok.group_by(S.TASK), key=lambda kv: kv[0]):
+        ids = part[S.EPISODE_ID].sort().to_list()
+        n = len(ids)
+        if n < 2 or share <= 0:
+            continue
+        k = min(n - 1, max(1, int(round(share * n))))
+        held |= {ids[i] for i in np.random.default_rng(seed).permutation(n)[:k]}
+    return held
 
 
 # ---- outputs -----------------------------------------------------------------------------------
@@ -389,9 +394,9 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
 
     bank, more = _bank(ds, episodes, config.use_gripper, horizon)
     notices += more
-    held = _split(success_ids, config.scorer.val_share, config.scorer.seed)
+    held = _split(episodes, config.scorer.val_share, config.scorer.seed)
     if not held:
-        notices.append("fewer than 2 successful episodes (or --val-share 0): no held-out validation or detection")
+        notices.append("no task has 2 successful episodes (or --val-share 0): no held-out validation or detection")
     seqs = bank.seqs
     # Held out: the chosen successful episodes and their variants (a variant's episode_id is its source).
     is_val_seq = seqs[S.EPISODE_ID].is_in(sorted(held)).to_numpy()
