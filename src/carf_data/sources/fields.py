@@ -124,6 +124,14 @@ def _get(obj: Any, name: str) -> Any:
 def make_getter(segments: tuple[Segment, ...]) -> Callable[[Any], Any]:
     """A function msg -> value following ``segments``. Raises KeyError/IndexError/TypeError on a miss."""
 
+    # The common shapes get a closure with no loop (this runs once per message per field).
+    if len(segments) == 1 and not segments[0].indices:
+        name = segments[0].name
+        return lambda m: m[name] if isinstance(m, dict) else getattr(m, name)
+    if len(segments) == 1 and len(segments[0].indices) == 1 and not segments[0].indices[0].is_slice:
+        name, i = segments[0].name, segments[0].indices[0].start
+        return lambda m: (m[name] if isinstance(m, dict) else getattr(m, name))[i]
+
     def _getter(msg: Any) -> Any:
         v = msg
         for seg in segments:

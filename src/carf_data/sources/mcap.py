@@ -257,10 +257,14 @@ class McapSource:
         # File order, not log-time order: the reader's merge heap costs as much as decoding; topics are
         # sorted by time afterwards with one argsort each.
         fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
+        decoders: dict[int, Callable[[bytes], Any]] = {}
         for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
                                                                    log_time_order=False):
             topic = channel.topic
-            msg = file.decoder(channel.id)(message.data)
+            dec = decoders.get(channel.id)
+            if dec is None:
+                dec = decoders[channel.id] = file.decoder(channel.id)
+            msg = dec(message.data)
             t = message.publish_time if use_publish else message.log_time
             if topic in cam_topics:
                 data, media = image_of[topic](msg)
