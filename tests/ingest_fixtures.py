@@ -195,8 +195,13 @@ def write_rig_mcap(path: Path, ep: int = 0, n: int = 30, state_dim: int = 10, ac
     return path
 
 
-def write_json_mcap(path: Path, n: int = 12, dim: int = 4) -> Path:
-    """A JSON-encoded MCAP (mcap's writer): /robot with {"joints": [...], "cmd": [...], "grip": x}."""
+def write_json_mcap(path: Path, n: int = 12, dim: int = 4, reverse: bool = False, camera: bool = False) -> Path:
+    """A JSON-encoded MCAP (mcap's writer): /robot with {"joints": [...], "cmd": {"values": [...]}, "grip": x}.
+
+    ``reverse``: messages written newest first (file order != time order). ``camera``: a /cam topic of
+    foxglove.CompressedImage JSON messages (base64 data) every other step."""
+    import base64
+
     from mcap.writer import Writer
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -206,10 +211,16 @@ def write_json_mcap(path: Path, n: int = 12, dim: int = 4) -> Path:
         w.start(profile="", library="carf-tests")
         sid = w.register_schema("robot", "jsonschema", json.dumps({"type": "object"}).encode())
         cid = w.register_channel("/robot", "json", sid)
-        for i in range(n):
+        csid = w.register_schema("foxglove.CompressedImage", "jsonschema", json.dumps({"type": "object"}).encode())
+        ccid = w.register_channel("/cam", "json", csid)
+        for i in (range(n - 1, -1, -1) if reverse else range(n)):
             t = T0 + i * 50_000_000
             msg = {"joints": st[i].tolist(), "cmd": {"values": ac[i].tolist()}, "grip": float(i) / n}
             w.add_message(cid, log_time=t, publish_time=t, data=json.dumps(msg).encode(), sequence=i)
+            if camera and i % 2 == 0:
+                img = {"timestamp": {"sec": 0, "nsec": 0}, "frame_id": "cam", "format": "jpeg",
+                       "data": base64.b64encode(jpeg(i)).decode()}
+                w.add_message(ccid, log_time=t + 1000, publish_time=t + 1000, data=json.dumps(img).encode(), sequence=i)
         w.finish()
     return path
 

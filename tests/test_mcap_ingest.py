@@ -199,8 +199,9 @@ def test_staleness_beyond_limit_is_an_error(tmp_path):
     assert "topic /ee_pose has no message within 200 ms of step 12 (the latest message is 2" in cause
 
 
-def _drop_after(src: Path, dst: Path, topic: str, keep: int) -> None:
-    """Copy an MCAP keeping only the first ``keep`` messages of ``topic`` (real reader -> real writer)."""
+def _drop_after(src: Path, dst: Path, topic: str, keep: int, publish_shift_ns: int = 0) -> None:
+    """Copy an MCAP keeping only the first ``keep`` messages of ``topic`` (real reader -> real writer),
+    optionally with every publish_time moved by ``publish_shift_ns``."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
@@ -218,7 +219,7 @@ def _drop_after(src: Path, dst: Path, topic: str, keep: int) -> None:
                 seen += 1
                 if seen > keep:
                     continue
-            w.add_message(cids[ch.id], msg.log_time, msg.data, msg.publish_time)
+            w.add_message(cids[ch.id], msg.log_time, msg.data, msg.publish_time + publish_shift_ns)
         w.finish()
 
 
@@ -262,3 +263,28 @@ def test_mapping_change_rereads_and_downstream_goes_stale_only_on_change(tmp_pat
     assert ds.read(S.STEPS)[S.EE_POS].null_count() == 16
     assert ds.stage("label")["status"] == "stale"
     assert ds.stage("ingest")["config"]["mapping"]["fields"]["ee_pos"] is None
+
+
+def test_out_of_order_file_and_json_foxglove_images(tmp_path):
+    # Messages written newest first in one chunk: steps still come out in time order.
+    write_json_mcap(tmp_path / "rec" / "j.mcap", n=10, dim=3, reverse=True, camera=True)
+    m = parse_mapping({"fields": {"state": "/robot.joints", "action": "/robot.cmd.values"}, "cameras": {"cam": "/cam"}})
+    ingest([tmp_path / "rec"], tmp_path / "ds", m)
+    ds = Dataset.open(tmp_path / "ds")
+    st = ds.read(S.STEPS).sort(S.STEP)
+    assert st[S.TIMESTAMP_NS].to_list() == [T0 + i * 50_000_000 for i in range(10)]
+    np.testing.assert_array_equal(_list(st[S.STATE]), state_of(0, 10, 3))
+    fr = ds.read(S.frames_table("cam")).sort(S.TIMESTAMP_NS)
+    assert fr[S.STEP].to_list() == [0, 2, 4, 6, 8]
+    assert fr[S.IMAGE].to_list() == [jpeg(i) for i in range(0, 10, 2)]  # base64 in JSON -> the JPEG bytes
+
+
+def test_publish_time_clock(tmp_path):
+    src = write_rig_mcap(tmp_path / "src" / "ep.mcap", n=6)
+    _drop_after(src, tmp_path / "rec" / "ep.mcap", "/none", 0, publish_shift_ns=-7_000_000)
+    text = RIG_MAPPING.replace("max_staleness_ms = 200", 'max_staleness_ms = 200\ntime = "publish_time"')
+    ingest([tmp_path / "rec"], tmp_path / "ds", parse_mapping(__import__("tomllib").loads(text)))
+    ds = Dataset.open(tmp_path / "ds")
+    assert ds.read(S.STEPS).sort(S.STEP)[S.TIMESTAMP_NS].to_list() == [T0 - 7_000_000 + i * int(1e9 / 30)
+                                                                       for i in range(6)]
+    assert ds.stage("ingest")["config"]["mapping"]["clock"]["time"] == "publish_time"
