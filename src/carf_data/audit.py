@@ -145,6 +145,9 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         if rec["tau1"] is None:
             rec.update(tau1=round(d1, 6), tau2=round(d2, 6))
             notices.append(f"task {task or '(none)'}: nothing held out, the recommendation is the default pair")
+        elif t["recall"].null_count() == len(t):
+            notices.append(f"task {task or '(none)'}: no held-out synthetic failures, so recall is unmeasured; "
+                           "tau2 is chosen by false alarm alone (run `carf label` with --variants > 0)")
         elif not rec["budget_met"]:
             notices.append(f"task {task or '(none)'}: no threshold keeps the false-alarm rates within "
                            f"{config.false_alarm_budget:g}; the lowest-rate values are recommended")

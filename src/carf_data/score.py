@@ -90,7 +90,8 @@ def _flat(series: pl.Series, what: str, frame: pl.DataFrame, ids: str, path: str
     d = int(lens[0])
     if d == 0:
         raise CarfError(f"{what} is empty", path=path, episode=str(frame[ids][0]), hint="check the mapping")
-    return series.explode().to_numpy().astype(np.float32, copy=False).reshape(-1, d)
+    # astype copies: polars hands out read-only buffers, torch wants writable ones.
+    return series.explode().to_numpy().astype(np.float32).reshape(-1, d)
 
 
 def _check_finite(x: np.ndarray, frame: pl.DataFrame, ids: str, what: str, path: str) -> None:
