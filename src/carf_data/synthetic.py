@@ -91,9 +91,10 @@ def make_synthetic(gripper: np.ndarray, action: np.ndarray, progress: np.ndarray
     pair_off = np.repeat(offsets[:-1], variants)
     pair_row0 = np.concatenate([[0], np.cumsum(pair_len)])  # first output row of each (episode, variant)
     total = int(pair_row0[-1])
-    pair = np.repeat(np.arange(num_eps * variants), pair_len)
-    step = np.arange(total) - pair_row0[:-1][pair]
-    row = pair_off[pair] + step
+    # np.repeat of per-pair values rather than gathers by a per-row pair index: sequential, faster.
+    pair = np.repeat(np.arange(num_eps * variants, dtype=np.int32), pair_len)
+    step = np.arange(total) - np.repeat(pair_row0[:-1], pair_len)
+    row = step + np.repeat(pair_off, pair_len)
 
     starts = perturbation_starts(keys, lengths, variants, perturbations, seed)
     ends = np.minimum(starts + width, pair_len[:, None])
@@ -108,6 +109,7 @@ def make_synthetic(gripper: np.ndarray, action: np.ndarray, progress: np.ndarray
     a = action[row]
     col = a[perturbed, action_index]
     a[perturbed, action_index] = np.float32(action_open + action_closed) - col
-    p = np.where(step < first[pair], np.asarray(progress, np.float32)[row], np.float32(0.0))
+    p = np.asarray(progress, np.float32)[row]
+    p[step >= np.repeat(first, pair_len)] = 0.0
     return Synthetic(row=row, episode=pair // max(variants, 1), variant=pair % max(variants, 1), step=step,
                      gripper=g, action=a, perturbed=perturbed, progress=p)
