@@ -132,7 +132,7 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     if not len(failed):
         notices.append("no failed episodes: class fractions are empty")
 
-    tables, recommended, at_current = [], {}, {}
+    tables, recommended, at_current, at_default = [], {}, {}, {}
     for task, th in sorted(current.items()):
         k = int(th["K"])
         d1, d2 = thresholds.default_thresholds(k)
@@ -154,6 +154,7 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         rec.update({k2: v for k2, v in _row(t, rec["tau1"], rec["tau2"]).items() if k2 not in ("tau1", "tau2")})
         recommended[task] = rec
         at_current[task] = {"K": k, **_row(t, round(th["tau1"], 6), round(th["tau2"], 6))}
+        at_default[task] = {"K": k, **_row(t, round(d1, 6), round(d2, 6))}
         tables.append(t.with_columns(pl.lit(task).alias(S.TASK), pl.lit(k).alias("K")).select(
             S.TASK, "K", *t.columns))
     table = pl.concat(tables) if tables else pl.DataFrame()
@@ -162,9 +163,11 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     out.mkdir(parents=True, exist_ok=True)
     plots = _plots(out, failed, heldout, current, recommended, table, config, horizon)
     report = out / REPORT
-    atomic_write_bytes(report, _markdown(ds, table, current, at_current, recommended, plots, config, notices,
+    atomic_write_bytes(report, _markdown(ds, table, current, {"default": at_default, "in use": at_current,
+                                                              "recommended": recommended}, plots, config, notices,
                                          out).encode())
     ds.manifest.setdefault("metrics", {})[STAGE] = {"recommended": recommended, "current": at_current,
+                                                    "default": at_default,
                                                     "false_alarm_budget": config.false_alarm_budget,
                                                     "report": str(report)}
     ds.record_stage(STAGE, asdict(config), fingerprint({"score": st.get("fingerprint"), "audit": asdict(config)}),
@@ -227,7 +230,7 @@ def _fmt(v) -> str:
     return "–" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
 
 
-def _markdown(ds, table, current, at_current, recommended, plots, config, notices, out: Path) -> str:
+def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices, out: Path) -> str:
     cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "recall_drop",
             "false_alarm", "progressive_false_alarm", "progressive_recall"]
     lines = [f"# Threshold audit: `{ds.path}`", "",
@@ -239,13 +242,13 @@ def _markdown(ds, table, current, at_current, recommended, plots, config, notice
     lines += ["| task | K | pair | tau1 | tau2 | recall | false alarm | progressive | failure-critical | indeterminate |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for task in sorted(current):
-        for name, r in (("in use", at_current[task]), ("recommended", recommended[task])):
+        for name, per_task in pairs.items():
+            r = per_task[task]
             lines.append(f"| {task or '(none)'} | {current[task]['K']} | {name} | " + " | ".join(
                 _fmt(r.get(c)) for c in ("tau1", "tau2", "recall", "false_alarm", "progressive",
                                          "failure_critical", "indeterminate")) + " |")
-    tasks = [t for t in sorted(current) if recommended[t]["tau1"] is not None]
-    if len(tasks) == 1:
-        r = recommended[tasks[0]]
+    if len(current) == 1:
+        r = next(iter(pairs["recommended"].values()))
         lines += ["", f"Apply: `carf score {ds.path} --tau1 {r['tau1']:g} --tau2 {r['tau2']:g}` "
                       "(re-classifies from the stored scores; no retraining)."]
     lines += [""] + [f"![{p.stem}]({p.relative_to(out)})" for p in plots]
