@@ -186,3 +186,15 @@ def test_label_after_real_ingest_of_sample_mcaps(tmp_path):
     cmd = np.array([a[-1] for a in syn[S.ACTION].to_list()])
     src_cmd = np.array([a[-1] for a in syn[S.ACTION + "_src"].to_list()])
     np.testing.assert_allclose(cmd, np.where(syn[S.PERTURBED].to_numpy(), -src_cmd, src_cmd), atol=1e-6)
+
+
+def test_episode_without_success_label_gets_subtasks_only(tmp_path):
+    ds = make_dataset(tmp_path / "ds", n_success=2, n_failed=1, num_steps=60, changes=(30,))
+    eps = ds.read(S.EPISODES)
+    unknown = pl.when(pl.col(S.EPISODE_ID) == "success/ep_001").then(None).otherwise(pl.col(S.SUCCESS))
+    ds.write(S.EPISODES, eps.with_columns(unknown.alias(S.SUCCESS)))
+    s = label_dataset(ds, LabelConfig(variants=1))
+    assert (s.labelled, s.failed, s.unknown) == (1, 1, 1)
+    assert set(ds.read(S.LABELS)[S.EPISODE_ID]) == {"success/ep_000"}
+    assert set(ds.read(S.SYNTHETIC)[S.EPISODE_ID]) == {"success/ep_000"}
+    assert "success/ep_001" in set(ds.read(S.SUBTASKS)[S.EPISODE_ID])
