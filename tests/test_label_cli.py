@@ -193,7 +193,8 @@ def test_episode_without_success_label_gets_subtasks_only(tmp_path):
     eps = ds.read(S.EPISODES)
     unknown = pl.when(pl.col(S.EPISODE_ID) == "success/ep_001").then(None).otherwise(pl.col(S.SUCCESS))
     ds.write(S.EPISODES, eps.with_columns(unknown.alias(S.SUCCESS)))
-    s = label_dataset(ds, LabelConfig(variants=1))
+    with pytest.warns(NoGripperChangeWarning, match="0 successful"):  # the failure never closes
+        s = label_dataset(ds, LabelConfig(variants=1))
     assert (s.labelled, s.failed, s.unknown) == (1, 1, 1)
     assert set(ds.read(S.LABELS)[S.EPISODE_ID]) == {"success/ep_000"}
     assert set(ds.read(S.SYNTHETIC)[S.EPISODE_ID]) == {"success/ep_000"}
