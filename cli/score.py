@@ -97,6 +97,8 @@ def register(app: typer.Typer) -> None:
         budget: Annotated[float, typer.Option(help="Largest false-alarm rate accepted for the recommended pair.")] =
         a.false_alarm_budget,
         out: Annotated[Path | None, typer.Option(help="Folder for report.md and the plots (default DS/audit).")] = None,
+        apply: Annotated[bool, typer.Option("--apply", help="Re-classify the scores with the recommended pair "
+                                                            "(one pair for all tasks; no retraining).")] = False,
     ) -> None:
         """Sweep tau1 and tau2: class fractions, held-out recall and false-alarm rate for each pair, a
         histogram of g per K, and a recommended pair under a false-alarm budget. Writes report.md + PNGs."""
@@ -108,6 +110,17 @@ def register(app: typer.Typer) -> None:
             result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, tau1_grid=a.tau1_grid,
                                                         tau2_grid=a.tau2_grid, bins=a.bins), out)
             _print_audit(ds, result, budget)
+            if apply:
+                from carf_data.errors import CarfError
+                from carf_data.score import apply_thresholds
+
+                pairs = {(r["tau1"], r["tau2"]) for r in result.recommended.values()}
+                if len(pairs) != 1:
+                    raise CarfError(f"the tasks have different recommended pairs ({len(pairs)})", path=str(ds),
+                                    hint="apply them one at a time with `carf score DS --tau1 .. --tau2 ..`")
+                tau1, tau2 = pairs.pop()
+                applied = apply_thresholds(dataset, tau1, tau2)
+                _print_score(ds, applied)
 
 
 def _print_score(path: Path, r) -> None:

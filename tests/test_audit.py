@@ -101,3 +101,26 @@ def test_audit_before_score_is_a_one_line_error(tmp_path):
     make_labelled(tmp_path / "ds", n_success=2, n_failed=1, num_steps=40)
     res = runner.invoke(app, ["audit", str(tmp_path / "ds")])
     assert res.exit_code == 2 and "carf score" in res.stderr and "\n" not in res.stderr.strip()
+
+
+def test_apply_reclassifies_with_the_recommended_pair_without_the_model(scored, tmp_path, monkeypatch):
+    import shutil
+
+    from carf_data import scorer
+
+    shutil.copytree(scored, tmp_path / "ds")
+
+    def boom(*a, **k):
+        raise AssertionError("the scorer was called")
+
+    for name in ("predict", "load", "train_scorer"):
+        monkeypatch.setattr(scorer, name, boom)
+    res = runner.invoke(app, ["audit", str(tmp_path / "ds"), "--apply"])
+    assert res.exit_code == 0, res.output
+    ds = Dataset.open(tmp_path / "ds")
+    rec = ds.manifest["metrics"]["audit"]["recommended"]["toy"]
+    cfg = ds.stage("score")["config"]
+    assert (cfg["tau1"], cfg["tau2"]) == (rec["tau1"], rec["tau2"])
+    assert cfg["scorer"]["epochs"] == 3  # the scorer settings it was trained with are kept
+    fc = ds.read(S.SCORES).filter(pl.col(S.SEGMENT_CLASS) == S.FAILURE_CRITICAL)
+    assert (fc[S.IMPORTANCE] <= rec["tau2"] + 1e-7).all()

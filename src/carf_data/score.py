@@ -320,6 +320,26 @@ def stored_thresholds(ds: Dataset) -> dict[str, dict[str, float]] | None:
     return None if st is None else st["config"].get("thresholds")
 
 
+def stored_config(ds: Dataset) -> ScoreConfig:
+    """The ScoreConfig `carf score` last ran with (its defaults if it never ran)."""
+    st = ds.stage(STAGE)
+    if st is None:
+        return ScoreConfig()
+    c = st["config"]
+    return ScoreConfig(scorer=scorer.ScorerConfig(**c["scorer"]), tau1=c.get("tau1_override"),
+                       tau2=c.get("tau2_override"), tau1_scale=c.get("tau1_scale", thresholds.TAU1_SCALE),
+                       tau2_scale=c.get("tau2_scale", thresholds.TAU2_SCALE), use_gripper=c.get("use_gripper", True),
+                       drop_ambiguous_synthetic=c.get("drop_ambiguous_synthetic", True))
+
+
+def apply_thresholds(ds: Dataset, tau1: float, tau2: float, progress: Any = None) -> ScoreResult:
+    """Re-run the stage with the scorer settings it last used and a new pair (for `carf audit --apply`):
+    a re-classification of the stored scores while the scorer's inputs are unchanged."""
+    from dataclasses import replace
+
+    return score_dataset(ds, replace(stored_config(ds), tau1=float(tau1), tau2=float(tau2)), progress=progress)
+
+
 def read_heldout(ds: Dataset) -> pl.DataFrame | None:
     path = ds.path / SCORER_DIR / HELDOUT_FILE
     return pl.read_parquet(path) if path.is_file() else None
