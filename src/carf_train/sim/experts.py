@@ -306,6 +306,11 @@ EXPERTS: dict[str, type[ScriptedExpert]] = {
 def make_expert(task_name: str, seed: int | np.random.Generator = 0, noise: float | None = None,
                 failure: str | None = None, failure_config: FailureConfig = FailureConfig()) -> ScriptedExpert:
     """The scripted expert of a task. ``failure``: a kind from ``failures.FAILURE_KINDS`` to inject."""
+    if task_name.startswith("metaworld/"):
+        from carf_train.sim.metaworld_tasks import MetaWorldExpert
+
+        return MetaWorldExpert(task_name.split("/", 1)[1], seed=seed, noise=noise, failure=failure,
+                               failure_config=failure_config)
     if task_name not in EXPERTS:
         raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(EXPERTS)}")
     return EXPERTS[task_name](seed=seed, noise=noise, failure=failure, failure_config=failure_config)

@@ -102,6 +102,11 @@ class Episode:
 
 
 def failure_kinds_for(task_name: str) -> tuple[str, ...]:
+    """The failure kinds a task's expert can suffer."""
+    if task_name.startswith("metaworld/"):
+        from carf_train.sim.metaworld_tasks import MetaWorldExpert
+
+        return MetaWorldExpert.failure_kinds
     from carf_train.sim.experts import EXPERTS
 
     return EXPERTS[task_name].failure_kinds
@@ -234,10 +239,11 @@ failure_pattern = "(^|/)fail(ure|ed)?/"
 """
 
 
-def write_mapping(out_dir: str | os.PathLike, images: bool = True) -> Path:
+def write_mapping(out_dir: str | os.PathLike, images: bool = True, gripper_open: float = mjcf.OPEN,
+                  gripper_closed: float = mjcf.CLOSED) -> Path:
     """Write ``mapping.toml`` beside the recordings (without [cameras] when there are no images)."""
     text = MAPPING_TOML.format(state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
-                               camera=CAMERA_TOPIC, meta=METADATA_NAME, open=mjcf.OPEN, closed=mjcf.CLOSED)
+                               camera=CAMERA_TOPIC, meta=METADATA_NAME, open=gripper_open, closed=gripper_closed)
     if not images:
         text = text.replace(f'[cameras]\nfront = "{CAMERA_TOPIC}"\n\n', "")
     path = Path(out_dir) / "mapping.toml"
@@ -298,5 +304,5 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
                 on_episode(path)
     finally:
         task.close()
-    write_mapping(out, images=config.images)
+    write_mapping(out, images=config.images, gripper_open=task.gripper_open, gripper_closed=task.gripper_closed)
     return summary

@@ -43,6 +43,8 @@ class CarriageTask:
     num_subtasks = 1
     max_steps = 200
     action_dim = 4
+    gripper_open = mjcf.OPEN  # raw opening (m) of the open and closed gripper, for the mapping file
+    gripper_closed = mjcf.CLOSED
 
     def __init__(self, blocks: list[tuple[str, str]], bins=(), markers=(), render: bool = False,
                  image_size: int | None = None, config: TaskConfig = TaskConfig()):

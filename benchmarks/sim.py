@@ -1,0 +1,84 @@
+"""Benchmark and measurements of the MuJoCo tasks (figures for docs/sim.md).
+
+    MUJOCO_GL=egl python benchmarks/sim.py speed     # control steps/s per task, with and without rendering
+    MUJOCO_GL=egl python benchmarks/sim.py record    # seconds to record 100 pick_lift episodes with images
+    python benchmarks/sim.py rates --seeds 100       # expert success and injected-failure fail rates
+
+Options: --tasks pick_lift,pick_place,sequence (default: all), --seeds N, --steps N (speed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from carf_train.sim import TASKS, make_task  # noqa: E402
+from carf_train.sim.failures import FailureConfig  # noqa: E402
+from carf_train.sim.recorder import RecordConfig, failure_kinds_for, record, run_episode  # noqa: E402
+
+
+def speed(tasks: list[str], steps: int) -> None:
+    print(f"{'task':12s} {'render':>7s} {'steps/s':>9s}")
+    for name in tasks:
+        for render in (False, True):
+            task = make_task(name, render=render, image_size=96)
+            task.reset(0)
+            rng = np.random.default_rng(0)
+            actions = rng.uniform(-0.01, 0.01, (steps, task.action_dim)).astype(np.float32)
+            t0 = time.perf_counter()
+            for a in actions:
+                task.step(a)
+                if render:
+                    task.render()
+            dt = time.perf_counter() - t0
+            task.close()
+            print(f"{name:12s} {str(render):>7s} {steps / dt:9.0f}")
+
+
+def record_time(n: int) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        s = record("pick_lift", n, 0, d, RecordConfig(images=True))
+        dt = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in s.paths)
+    print(f"recorded {n} pick_lift episodes with 96x96 images at 10 Hz in {dt:.1f} s "
+          f"({dt / n * 1000:.0f} ms/episode, {size / 1e6:.1f} MB)")
+
+
+def rates(tasks: list[str], seeds: int) -> None:
+    cfg = RecordConfig(images=False, failure=FailureConfig(mode="continue"))
+    print("| task | episodes | expert success | " + "failure kind: really failed |")
+    for name in tasks:
+        task = make_task(name)
+        ok = sum(run_episode(task, name, s, None, cfg).success for s in range(seeds))
+        cells = []
+        for kind in failure_kinds_for(name):
+            failed = sum(not run_episode(task, name, 100_000 + s, kind, cfg).success for s in range(seeds))
+            cells.append(f"{kind} {failed}/{seeds}")
+        print(f"| {name} | {seeds} | {ok}/{seeds} | {', '.join(cells)} |", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["speed", "record", "rates", "all"], nargs="?", default="all")
+    ap.add_argument("--tasks", default=",".join(TASKS))
+    ap.add_argument("--seeds", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=1000)
+    args = ap.parse_args()
+    tasks = [t for t in args.tasks.split(",") if t]
+    if args.what in ("speed", "all"):
+        speed(tasks, args.steps)
+    if args.what in ("record", "all"):
+        record_time(100)
+    if args.what in ("rates", "all"):
+        rates(tasks, args.seeds)
+
+
+if __name__ == "__main__":
+    main()
