@@ -11,8 +11,8 @@ from rich.markup import escape
 from rich.table import Table
 
 _HELP = {
-    "tau1": "Progressive if g >= tau1 (default: 0.25 / K of the task).",
-    "tau2": "Failure-critical if g <= tau2 (default: -0.25 / K of the task).",
+    "tau1": "Progressive if g >= tau1 (default: {c1:g} / K, K = subtasks of the task's successful episodes).",
+    "tau2": "Failure-critical if g <= tau2 (default: -{c2:g} / K).",
     "retrain": "Train the scorer even if the one in DS/scorer/ matches the inputs and config.",
     "epochs": "Scorer training epochs.",
     "lr": "AdamW learning rate.",
@@ -40,15 +40,18 @@ def register(app: typer.Typer) -> None:
     from carf_data.audit import AuditConfig
     from carf_data.score import ScoreConfig
     from carf_data.scorer import ScorerConfig
+    from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
 
     d = ScorerConfig()
+    help_tau1 = _HELP["tau1"].format(c1=TAU1_SCALE)
+    help_tau2 = _HELP["tau2"].format(c2=TAU2_SCALE)
     a = AuditConfig()
 
     @app.command("score")
     def score(
         ds: Annotated[Path, typer.Argument(help="The labelled dataset folder (see `carf label`).")],
-        tau1: Annotated[float | None, typer.Option(help=_HELP["tau1"])] = ScoreConfig.tau1,
-        tau2: Annotated[float | None, typer.Option(help=_HELP["tau2"])] = ScoreConfig.tau2,
+        tau1: Annotated[float | None, typer.Option(help=help_tau1)] = ScoreConfig.tau1,
+        tau2: Annotated[float | None, typer.Option(help=help_tau2)] = ScoreConfig.tau2,
         retrain: Annotated[bool, typer.Option("--retrain", help=_HELP["retrain"])] = False,
         epochs: Annotated[int, typer.Option(help=_HELP["epochs"])] = d.epochs,
         lr: Annotated[float, typer.Option(help=_HELP["lr"])] = d.lr,
