@@ -97,7 +97,7 @@ def _print_summary(path: Path, s) -> None:
     out.print(hist)
     if s.no_change:
         common.err_console.print(
-            f"[yellow]warning:[/] {len(s.no_change)} episode(s) ({s.no_change_successful} successful) have no "
+            f"[yellow]warning:[/] {s.no_change} episode(s) ({s.no_change_successful} successful) have no "
             "gripper change and get K = 1 "
-            f"(first: {escape(s.no_change[0])}); if they should have subtasks, check the gripper field or --min-swing",
+            f"(first: {escape(s.no_change_examples[0])}); if they should have subtasks, check the gripper field or --min-swing",
             highlight=False, soft_wrap=True)

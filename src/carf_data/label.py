@@ -85,8 +85,9 @@ class LabelSummary:
     steps: int = 0
     label_rows: int = 0
     k_histogram: dict[int, int] = field(default_factory=dict)
-    no_change: list[str] = field(default_factory=list)  # episodes with no gripper change (K = 1)
+    no_change: int = 0  # episodes with no gripper change (K = 1)
     no_change_successful: int = 0  # ... of which successful (a failed no-grasp episode is expected)
+    no_change_examples: list[str] = field(default_factory=list)  # the first few of them (carf.json stays small)
     variants: int = 0
     synthetic_rows: int = 0
     perturbed_steps: int = 0
@@ -235,21 +236,21 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
     synthetic, syn = _synthetic_table(ds, config, gripper_cfg, steps, ids, offsets, success, g, prog)
     done("synthetic")
 
-    no_change = ids.filter(pl.Series(k == 1)).to_list()
+    no_change = ids.filter(pl.Series(k == 1)).head(10).to_list()
     no_change_successful = int((success & (k == 1)).sum())
     summary = LabelSummary(
         episodes=len(k), labelled=int(success.sum()),
         failed=int(order[S.SUCCESS].not_().sum()),  # nulls stay null and are not counted
         unknown=int(order[S.SUCCESS].is_null().sum()), steps=int(offsets[-1]), label_rows=len(rows),
-        k_histogram=dict(sorted(Counter(k.tolist()).items())), no_change=no_change,
-        no_change_successful=no_change_successful,
+        k_histogram=dict(sorted(Counter(k.tolist()).items())), no_change=int((k == 1).sum()),
+        no_change_successful=no_change_successful, no_change_examples=no_change,
         variants=syn[0], synthetic_rows=syn[1], perturbed_steps=syn[2],
     )
     _publish(ds, {S.SUBTASKS: subtasks, S.LABELS: labels, S.SYNTHETIC: synthetic},
              dict(zip(ids.to_list(), k.tolist(), strict=True)), config, fp, summary)
     done("write")
     if no_change:
-        warnings.warn(f"{len(no_change)} episode(s) ({no_change_successful} successful) have no gripper change "
+        warnings.warn(f"{summary.no_change} episode(s) ({no_change_successful} successful) have no gripper change "
                       f"and get K = 1 (first: {no_change[0]}); check the gripper field or --min-swing if that "
                       "is wrong",
                       NoGripperChangeWarning, stacklevel=2)
