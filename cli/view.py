@@ -16,7 +16,7 @@ _HELP = {
     "tau1": "Re-classify from the stored g with this tau1 (g >= tau1: progressive); no scorer run.",
     "tau2": "Re-classify from the stored g with this tau2 (g <= tau2: failure-critical); no scorer run.",
     "episode": "Show only this episode (repeatable).",
-    "name": "Name of the view (folder DS/views/<name>/; default 'segments', or 'tau1=.._tau2=..' with thresholds).",
+    "name": "Name of the view: folder DS/views/<name>/ (default: from the thresholds, 'tau1=<tau1>_tau2=<tau2>').",
     "screenshot": "Also save a PNG of the default layout of the first episode (headless viewer; needs Vulkan).",
 }
 

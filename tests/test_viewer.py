@@ -196,10 +196,10 @@ def test_default_destination_without_display(scored, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     r = V.show(scored)
-    assert r.path == scored.path / "views" / "segments"
+    assert r.path == scored.path / "views" / f"tau1={TAU1:g}_tau2={TAU2:g}"
     assert r.message.endswith(f"open it with: rerun {r.path}")
     assert (r.path / V.DATASET_FILE).is_file() and r.pid is None
-    assert scored.stage("view")["config"]["name"] == "segments"
+    assert scored.stage("view")["config"]["name"] == f"tau1={TAU1:g}_tau2={TAU2:g}"
 
 
 def test_user_mistakes_are_one_line_errors(scored, tmp_path):

@@ -35,7 +35,7 @@ def _log_columns(timeline: str) -> rrb.TextLogColumns:
     )
 
 
-_HIST_BOUNDS = rrb.VisualBounds2D(x_range=[-4.0, V.HIST_WIDTH + 4.0], y_range=[-V.HIST_HEIGHT * 1.35, 9.0])
+_HIST_BOUNDS = rrb.VisualBounds2D(x_range=[-4.0, V.HIST_WIDTH + 4.0], y_range=[-V.HIST_HEIGHT * 1.42, 9.0])
 
 
 def _histogram_view() -> rrb.Spatial2DView:
@@ -52,7 +52,7 @@ def episode_blueprint(cameras: list[str], has_world: bool = True) -> rrb.Bluepri
         space.append(cams[0] if len(cams) == 1 else rrb.Tabs(*cams))
     series = rrb.Vertical(
         rrb.TimeSeriesView(origin=V.IMPORTANCE, name="importance g with τ1, τ2 (colour = class)", axis_x=_LINKED_X,
-                           plot_legend=rrb.PlotLegend(corner="LeftBottom")),
+                           plot_legend=rrb.PlotLegend(corner="RightBottom")),
         rrb.TimeSeriesView(origin=V.PROGRESS, name="progress", axis_x=_LINKED_X,
                            axis_y=rrb.ScalarAxis(range=[-0.05, 1.05]), plot_legend=rrb.PlotLegend(corner="LeftTop")),
         rrb.TimeSeriesView(origin=V.GRIPPER, name="gripper and subtask boundaries", axis_x=_LINKED_X,

@@ -107,7 +107,7 @@ class ViewConfig:
 
     application_id: str = "carf"
     dataset_application_id: str = "carf_dataset"
-    default_name: str = "segments"  # DS/views/<name>.rrd when no thresholds are overridden
+    default_name: str = "segments"  # DS/views/<name>/ when tasks have different thresholds
     views_dir: str = "views"
     arrow_every: int = 6  # one motion arrow in 3D every this many steps
     arrow_lookahead: int = 4  # an arrow points from ee[t] to ee[t + lookahead]
@@ -365,10 +365,9 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
 
             segments = segments_frame(scores)
     if name is None:
-        if reclassified:
-            name = "tau1={:g}_tau2={:g}".format(*next(iter(thresholds.values())))
-        else:
-            name = DEFAULTS.default_name
+        # Named after its thresholds, so two choices give two views side by side.
+        pairs = set(thresholds.values())
+        name = "tau1={:g}_tau2={:g}".format(*pairs.pop()) if len(pairs) == 1 else DEFAULTS.default_name
     steps = ds.scan(S.STEPS).filter(sel).select(S.EPISODE_ID, S.STEP, S.TIMESTAMP_NS, S.GRIPPER, S.EE_POS).collect()
     subtasks = ds.scan(S.SUBTASKS).filter(sel).collect() if ds.has(S.SUBTASKS) else None
     labels = ds.scan(S.LABELS).filter(sel).collect() if ds.has(S.LABELS) else None
@@ -521,14 +520,15 @@ def log_world_static(rec: rr.RecordingStream, ep: EpisodeData, code: np.ndarray,
     ends = np.concatenate([change, [n]])
     # Each run's strip also takes the next run's first point, so the path has no gaps.
     strips = [ee[a:min(b + 1, n)] for a, b in zip(starts, ends, strict=True)]
-    rec.log(WORLD_PATH, rr.LineStrips3D(strips, colors=_CODE_RGBA[cls[starts]], radii=-2.5), static=True)
+    rec.log(WORLD_PATH, rr.LineStrips3D(strips, colors=_CODE_RGBA[cls[starts]], radii=-3.0), static=True)
     idx = np.arange(0, n, max(1, cfg.arrow_every))
     # The motion the step's action commands, seen as where the end effector goes next.
     vec = ee[np.minimum(idx + cfg.arrow_lookahead, n - 1)] - ee[idx]
-    rec.log(WORLD_ARROWS, rr.Arrows3D(origins=ee[idx], vectors=vec, colors=_CODE_RGBA[cls[idx]], radii=-1.5),
+    rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot frames are z-up
+    rec.log(WORLD_ARROWS, rr.Arrows3D(origins=ee[idx], vectors=vec, colors=_CODE_RGBA[cls[idx]], radii=-2.0),
             static=True)
     if failure is not None:
-        rec.log(WORLD_FAILURE, rr.Points3D(ee[[failure]], colors=rgba(FAILURE_COLOR), radii=-9.0,
+        rec.log(WORLD_FAILURE, rr.Points3D(ee[[failure]], colors=rgba(FAILURE_COLOR), radii=-5.0,
                                            labels=f"failure @ {failure}", show_labels=True), static=True)
 
 
@@ -591,23 +591,27 @@ def histogram_drawing(h: Histogram) -> list[tuple[str, rr.AsComponents]]:
     if bars:
         parts.append((HISTOGRAM_BARS, rr.LineStrips2D(bars, colors=np.asarray(colors, np.uint32),
                                                      radii=np.asarray(radii, np.float32))))
-    strips, labels, cols = [], [], []
+    strips, labels, cols, tops = [], [], [], []
     for k, (t1, t2) in enumerate(h.thresholds):
-        for tau, name, color in ((t1, "τ1", TAU1_COLOR), (t2, "τ2", TAU2_COLOR)):
+        for tau, name, color, side in ((t1, "τ1", TAU1_COLOR, 1), (t2, "τ2", TAU2_COLOR, -1)):
             x = float(h.x(tau))
-            strips.append([[x, 2.0], [x, -HIST_HEIGHT * 1.15 + 4 * k]])
+            strips.append([[x, 2.0], [x, -HIST_HEIGHT * 1.1]])
             labels.append(f"{name} = {tau:+.3f}")
             cols.append(rgba(color))
+            # Label above the line, pushed outwards so that tau1's and tau2's never overlap.
+            tops.append([x + side * 7.0, -HIST_HEIGHT * 1.17 - 4.0 * k])
     if strips:
         parts.append((HISTOGRAM_THRESHOLDS, rr.LineStrips2D(strips, colors=cols, labels=labels, radii=-2.0,
-                                                           show_labels=True)))
+                                                           show_labels=False)))
+        parts.append((f"{HISTOGRAM_THRESHOLDS}/labels", rr.Points2D(tops, colors=cols, labels=labels, radii=-0.1,
+                                                                   show_labels=True)))
     ticks = np.array(sorted({h.lo + (h.hi - h.lo) * 0.02, 0.0 if h.lo < 0 < h.hi else h.lo, h.hi - (h.hi - h.lo) * 0.02}))
     parts.append((HISTOGRAM_AXIS, rr.LineStrips2D([[[0.0, 0.0], [HIST_WIDTH, 0.0]]], colors=rgba((200, 200, 200)),
                                                  radii=-1.0)))
     parts.append((f"{HISTOGRAM_AXIS}/ticks", rr.Points2D(np.stack([h.x(ticks), np.full(len(ticks), 4.0)], 1),
                                                    labels=[f"g = {t:+.2f}" for t in ticks], radii=-2.0,
                                                    colors=rgba((200, 200, 200)), show_labels=True)))
-    parts.append((f"{HISTOGRAM_AXIS}/title", rr.Points2D([[HIST_WIDTH / 2, -HIST_HEIGHT * 1.25]], radii=-0.1, show_labels=True,
+    parts.append((f"{HISTOGRAM_AXIS}/title", rr.Points2D([[HIST_WIDTH / 2, -HIST_HEIGHT * 1.32]], radii=-0.1, show_labels=True,
                                                    labels=f"g of {h.total} failed chunks · tallest bin "
                                                           f"{int(total.max()) if len(total) else 0}",
                                                    colors=rgba((200, 200, 200)))))
@@ -822,7 +826,7 @@ def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_s
     the folder there (and only write). ``serve``: also start the web viewer on 127.0.0.1. Otherwise a
     native viewer opens when a display is available, else the folder goes to DS/views/<name>/ and the
     message says how to open it. ``tau1``/``tau2`` re-classify the stored g (no scorer run); ``name``
-    defaults to "segments" or, with thresholds, "tau1=.._tau2=..".
+    defaults to "tau1=<tau1>_tau2=<tau2>" (the thresholds in effect; "segments" if tasks differ).
     """
     data = load_view(ds, include_success=include_success, name=name, tau1=tau1, tau2=tau2, episodes=episodes)
     path = Path(rrd) if rrd is not None else default_path(ds, data.name)
