@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 from carf_cli import common
+from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
 from rich.markup import escape
 from rich.table import Table
 
@@ -31,6 +32,11 @@ _HELP = {
 }
 
 
+# The formula's constants come from carf_data.thresholds (defined once there).
+_HELP["tau1"] = _HELP["tau1"].format(c1=TAU1_SCALE)
+_HELP["tau2"] = _HELP["tau2"].format(c2=TAU2_SCALE)
+
+
 def _f(v) -> str:
     return "–" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
 
@@ -40,18 +46,15 @@ def register(app: typer.Typer) -> None:
     from carf_data.audit import AuditConfig
     from carf_data.score import ScoreConfig
     from carf_data.scorer import ScorerConfig
-    from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
 
     d = ScorerConfig()
-    help_tau1 = _HELP["tau1"].format(c1=TAU1_SCALE)
-    help_tau2 = _HELP["tau2"].format(c2=TAU2_SCALE)
     a = AuditConfig()
 
     @app.command("score")
     def score(
         ds: Annotated[Path, typer.Argument(help="The labelled dataset folder (see `carf label`).")],
-        tau1: Annotated[float | None, typer.Option(help=help_tau1)] = ScoreConfig.tau1,
-        tau2: Annotated[float | None, typer.Option(help=help_tau2)] = ScoreConfig.tau2,
+        tau1: Annotated[float | None, typer.Option(help=_HELP["tau1"])] = ScoreConfig.tau1,
+        tau2: Annotated[float | None, typer.Option(help=_HELP["tau2"])] = ScoreConfig.tau2,
         retrain: Annotated[bool, typer.Option("--retrain", help=_HELP["retrain"])] = False,
         epochs: Annotated[int, typer.Option(help=_HELP["epochs"])] = d.epochs,
         lr: Annotated[float, typer.Option(help=_HELP["lr"])] = d.lr,
