@@ -7,9 +7,10 @@ from typing import Annotated
 
 import typer
 from carf_cli import common
-from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
 from rich.markup import escape
 from rich.table import Table
+
+from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
 
 _HELP = {
     "tau1": "Progressive if g >= tau1 (default: {c1:g} / K, K = subtasks of the task's successful episodes).",
