@@ -194,3 +194,29 @@ def test_held_out_split_is_per_task_seeded_and_never_takes_all():
     assert len(held & {f"e{i}" for i in range(9)}) == 2 and len(held & {"e10", "e11"}) == 1
     assert "e9" not in held and held == score._split(eps, 0.2, seed=0)
     assert score._split(eps, 0.0, seed=0) == set()
+
+
+@pytest.mark.slow
+def test_bundled_sample_end_to_end(tmp_path):
+    """ingest + label + score + audit --apply on samples/ (40 successes, 16 failures; ~30 s)."""
+    from pathlib import Path
+
+    samples = Path(__file__).resolve().parents[1] / "samples"
+    if not (samples / "mapping.toml").is_file():
+        pytest.skip("samples/ not recorded")
+    ds = tmp_path / "ds"
+    assert carf("ingest", samples, "--mapping", samples / "mapping.toml", "--out", ds).exit_code == 0
+    assert carf("label", ds).exit_code == 0
+    res = carf("score", ds)
+    assert res.exit_code == 0, res.output
+    m = Dataset.open(ds).manifest["metrics"]["score"]
+    # The scorer fits held-out successful episodes far better than a constant (measured: 0.0023 vs 0.155).
+    assert m["val_mse_success"] < 0.1 * m["constant_mse_success"]
+    assert m["false_alarm"] <= 0.05 and m["real_failures_with_step"] == 16
+    assert carf("audit", ds, "--apply").exit_code == 0
+    d = Dataset.open(ds)
+    rec = d.manifest["metrics"]["audit"]["recommended"]["pick_lift"]
+    m = d.manifest["metrics"]["score"]
+    assert rec["budget_met"] and m["false_alarm"] <= 0.05
+    assert m["recall"] >= d.manifest["metrics"]["audit"]["default"]["pick_lift"]["recall"]
+    assert m["real_recall"] >= 0.5  # measured 0.94
