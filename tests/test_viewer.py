@@ -68,6 +68,10 @@ def test_view_matches_the_tables(scored, view):
     assert result.path.is_dir() and result.message.endswith(f"open it with: rerun {result.path}")
     eps = _episode_files(recs)
     assert len(eps) == len(failed)  # failed episodes only by default
+    # The layout travels once, in the first episode's file (and as carf.rbl beside the recordings).
+    blueprints = [len(rr.chunk.RrdReader(result.path / name).blueprints()) for name in sorted(eps)]
+    assert blueprints == [1] + [0] * (len(eps) - 1)
+    assert (result.path / V.BLUEPRINT_FILE).is_file()
     scores = scored.read(S.SCORES)
     frames = scored.read(S.frames_table("front"))
     n_frames = 0
