@@ -387,6 +387,11 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         if v is not None and not np.isfinite(v):
             raise CarfError(f"thresholds must be finite numbers, got {v}")
     ths = _thresholds(episodes, ds, config.tau1, config.tau2, config.tau1_scale, config.tau2_scale)
+    lone = sorted(set(episodes[S.TASK].fill_null("")) - set(
+        episodes.filter(pl.col(S.SUCCESS).fill_null(False))[S.TASK].fill_null("")))
+    if lone:
+        notices.append(f"task(s) {', '.join(t or '(none)' for t in lone)} have no successful episode: K = 1 is "
+                       "assumed for their thresholds, and the scorer has seen none of their motions")
     horizon = config.scorer.horizon
     input_fp = ds.table_fingerprint(S.EPISODES, S.STEPS, S.LABELS, S.SYNTHETIC)
     scorer_fp = fingerprint({"inputs": input_fp, "scorer": asdict(config.scorer), "use_gripper": config.use_gripper,
