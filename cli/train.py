@@ -44,6 +44,8 @@ def register(app: typer.Typer) -> None:
         flow_steps: Annotated[int | None, typer.Option(help=f"Euler steps when sampling. {d(t.flow_steps)}")] = None,
         n_action_steps: Annotated[int | None, typer.Option(help=f"Actions run per plan. {d(t.n_action_steps)}")] = None,
         guidance_scale: Annotated[float | None, typer.Option(help=f"cgfm guidance. {d(t.guidance_scale)}")] = None,
+        threads: Annotated[int | None, typer.Option(help=f"torch CPU threads, 0: torch's default. "
+                                                    f"{d(t.threads)}")] = None,
     ) -> None:
         """Train a flow-matching policy on DS's curated chunks: weights, norm stats, config, metrics, curves."""
         from carf_train.config import make_config
@@ -52,7 +54,7 @@ def register(app: typer.Typer) -> None:
         cfg = make_config(preset, method=method, seed=seed, epochs=epochs, lr=lr, batch_size=batch_size,
                           n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
                           blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
-                          guidance_scale=guidance_scale)
+                          guidance_scale=guidance_scale, threads=threads)
         run = out or dataset / "runs" / method
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 draws and prints
             train(dataset, run, cfg)
@@ -82,12 +84,14 @@ def register(app: typer.Typer) -> None:
         guidance_scale: Annotated[float | None, typer.Option(help="cgfm only. (default: the run's)")] = None,
         out: Annotated[Path | None, typer.Option("--out", "-o", help="Result JSON. "
                                                  "(default: RUN/eval/<task>_seed<S>.json)")] = None,
+        threads: Annotated[int, typer.Option(help="torch CPU threads, 0: torch's default.")] = e.threads,
     ) -> None:
         """Roll a trained policy out in a MuJoCo task: success rate with a Wilson 95% interval, saved as JSON."""
         from carf_train.evaluate import evaluate
 
         cfg = EvalConfig(episodes=episodes, seed=seed, record=record, batch_envs=batch_envs, flow_steps=flow_steps,
-                         n_action_steps=n_action_steps, guidance_scale=guidance_scale, task=task)
+                         n_action_steps=n_action_steps, guidance_scale=guidance_scale, task=task,
+                         threads=threads)
         with progress_bar() as bar:
             r = evaluate(run, task, cfg, progress=bar, out=out)
         lo, hi = r.wilson95

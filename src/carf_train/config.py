@@ -63,6 +63,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema_decay: float = 0.995
     seed: int = 0
+    threads: int = 1  # torch CPU threads (0: torch's default); 1 measured fastest on a busy 2-core CPU
     # -- sampling / execution
     flow_steps: int = 10  # Euler steps from noise (t=0) to an action chunk (t=1)
     n_action_steps: int = 8  # receding horizon: execute this many of the H actions, then re-plan
@@ -111,6 +112,7 @@ class EvalConfig:
     n_action_steps: int | None = None  # None: the run's TrainConfig.n_action_steps
     guidance_scale: float | None = None  # cgfm only; None: the run's TrainConfig.guidance_scale
     task: str = "pick_lift"
+    threads: int = 1  # torch CPU threads (0: torch's default)
 
 
 # The paper's optimiser settings (section IV-A).

@@ -125,6 +125,8 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     cfg = cfg or EvalConfig()
     if cfg.episodes < 1:
         raise CarfError("--episodes must be >= 1")
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     run = Path(run)
     policy = Policy(run, cfg.flow_steps, cfg.guidance_scale)
     factory = task_factory or _default_factory(task)

@@ -50,7 +50,8 @@ class FiLMBlock(nn.Module):
 class VelocityNet(nn.Module):
     """v_theta(x_t, t, obs): an MLP over the flattened chunk, FiLM-conditioned on (obs, t).
 
-    Sized for a 2-core CPU: hidden 256 x 3 blocks is ~0.7 M parameters for H=16, 7-D actions."""
+    Sized for a 2-core CPU: hidden 256 x 3 blocks is ~0.9 M parameters for pick_lift (H=16, 4-D
+    actions, 2 x 14-D states), ~8 ms per AdamW step of batch 64 on one core."""
 
     def __init__(self, action_dim: int, horizon: int, obs_dim: int, hidden: int = 256, blocks: int = 3,
                  time_embed: int = 32):

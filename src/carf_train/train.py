@@ -113,6 +113,8 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
 
     ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks)."""
     rank, world = _init_distributed()
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     where = str(dataset)
     if data is None:
         data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad)
