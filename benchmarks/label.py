@@ -54,38 +54,43 @@ def make_signals(total: int, seed: int = 0, min_len: int = 300, max_len: int = 1
     return np.clip(g, 0, 1).astype(np.float32), off
 
 
-def measure(fn):
-    """Run fn twice: once timed (tracemalloc off, it slows allocation), once under tracemalloc for the
-    peak of numpy's allocations. Also the RSS growth of the timed run."""
+def measure(fn, repeat: int = 3):
+    """Time fn ``repeat`` times (tracemalloc off: it slows allocation), then run it once under
+    tracemalloc for the peak of numpy's allocations. Returns the output, (best, median) seconds, peak
+    bytes and the RSS growth over the timed runs. The machine is shared: the best run is the one
+    least disturbed by other processes, the median says how disturbed the others were."""
     proc = psutil.Process()
     rss0 = proc.memory_info().rss
-    t = time.perf_counter()
-    out = fn()
-    dt = time.perf_counter() - t
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+        del out
     rss = proc.memory_info().rss - rss0
-    del out
     tracemalloc.start()
     out = fn()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    return out, dt, peak, rss
+    return out, (min(times), float(np.median(times))), peak, rss
 
 
-def bench_label(g, off, cfg: LabelConfig):
+def bench_label(g, off, cfg: LabelConfig, repeat: int):
     def run():
         sub, k = ST.segment(g, off, cfg.close_threshold, cfg.open_threshold, cfg.min_dwell, cfg.rescale, cfg.min_swing)
         return sub, k, P.progress_labels(sub, off, cfg.beta, cfg.t0)
 
-    return measure(run)
+    return measure(run, repeat)
 
 
-def bench_synthetic(g, off, prog, cfg: LabelConfig, variants: int, action_dim: int):
+def bench_synthetic(g, off, prog, cfg: LabelConfig, variants: int, action_dim: int, repeat: int):
     action = np.zeros((len(g), action_dim), np.float32)
     action[:, -1] = g
     keys = np.arange(len(off) - 1, dtype=np.uint64)
     return measure(lambda: SY.make_synthetic(g, action, prog, off, keys, action_index=-1, action_open=0.0,
                                              action_closed=1.0, variants=variants,
-                                             perturbations=cfg.perturbations, width=cfg.width, seed=cfg.seed))
+                                             perturbations=cfg.perturbations, width=cfg.width, seed=cfg.seed),
+                   repeat)
 
 
 def bench_stage(total: int, cfg: LabelConfig, action_dim: int):
@@ -133,6 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=10_000_000)
     ap.add_argument("--variants", type=int, default=1, help="synthetic variants per successful episode (benchmark 2)")
     ap.add_argument("--action-dim", type=int, default=7)
+    ap.add_argument("--repeat", type=int, default=3, help="timed runs of benchmarks 1 and 2 (best and median shown)")
     ap.add_argument("--stage-steps", type=int, default=1_000_000, help="steps of the on-disk stage run (0: skip)")
     args = ap.parse_args(argv)
     cfg = LabelConfig()
@@ -140,14 +146,16 @@ def main(argv: list[str] | None = None) -> None:
 
     g, off = make_signals(args.steps)
     print(f"dataset: {args.steps:,} steps in {len(off) - 1:,} episodes; one core (POLARS_MAX_THREADS=1)")
-    (sub, k, prog), dt, peak, rss = bench_label(g, off, cfg)
-    print(f"1. labelling: {dt:.2f} s = {args.steps / dt / 1e6:.2f} M steps/s; peak traced memory "
+    (sub, k, prog), (dt, med), peak, rss = bench_label(g, off, cfg, args.repeat)
+    print(f"1. labelling: best {dt:.2f} s = {args.steps / dt / 1e6:.2f} M steps/s (median of {args.repeat}: "
+          f"{args.steps / med / 1e6:.2f} M steps/s); peak traced memory "
           f"{peak * mib:.0f} MiB ({peak / args.steps:.0f} B/step), RSS growth {rss * mib:.0f} MiB; "
           f"K histogram {dict(sorted(Counter(k.tolist()).items()))}")
-    syn, dt, peak, rss = bench_synthetic(g, off, prog, cfg, args.variants, args.action_dim)
+    syn, (dt, med), peak, rss = bench_synthetic(g, off, prog, cfg, args.variants, args.action_dim, args.repeat)
     rows = len(syn.row)
-    print(f"2. synthetic ({args.variants} variant(s)/episode, action dim {args.action_dim}): {rows:,} rows in "
-          f"{dt:.2f} s = {rows / dt / 1e6:.2f} M rows/s; peak traced memory {peak * mib:.0f} MiB")
+    print(f"2. synthetic ({args.variants} variant(s)/episode, action dim {args.action_dim}): {rows:,} rows, best "
+          f"{dt:.2f} s = {rows / dt / 1e6:.2f} M rows/s (median {rows / med / 1e6:.2f}); peak traced memory "
+          f"{peak * mib:.0f} MiB")
     del syn, sub, prog
     if args.stage_steps:
         summary, dt, rss = bench_stage(args.stage_steps, cfg, args.action_dim)
