@@ -7,7 +7,7 @@
 2. Rollout steps/s of ``carf_train.evaluate.evaluate`` in the pick_lift MuJoCo task, next to the
    task's own steps/s with a constant action (the simulator alone).
 
-    python benchmarks/train.py --dataset DS [--epochs 3] [--episodes 20] [--threads 1] [--json out.json]
+    python benchmarks/train.py --dataset DS [--epochs 2] [--rounds 3] [--episodes 20] [--threads 1] [--json out.json]
 
 Without --dataset it records a small pick_lift dataset with the sim's expert (tests/train_factory.py).
 """
@@ -49,8 +49,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path)
     ap.add_argument("--method", default="carf")
-    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -75,13 +76,16 @@ def main() -> None:
     data = load_chunks(ds, cfg.horizon, cfg.n_obs, cfg.pad)
     load_s = time.perf_counter() - t0
 
-    # Warm up both paths once (first-call allocations), then time them back to back.
-    bare_loop(data, cfg, 5)
+    # The machine is shared: interleave the two paths, several rounds, and compare best-of and
+    # median (contention only ever slows a round down).
+    bare_loop(data, cfg, 5)  # warm-up (first-call allocations)
     steps = args.epochs * -(-len(data) // cfg.batch_size)
-    r = train(ds, tmp / "run", cfg)  # the real path reloads the tables: measured as part of it
-    real_sps = r.samples_per_s
-    real_epoch_sps = float(np.median([m["samples_per_s"] for m in r.metrics]))
-    bare_sps = bare_loop(data, cfg, steps)
+    real, bare = [], []
+    for _ in range(args.rounds):
+        r = train(ds, tmp / "run", cfg)  # the real path: it reloads the tables (timed apart: load_chunks_s)
+        real.append(r.samples_per_s)
+        bare.append(bare_loop(data, cfg, steps))
+    real_sps, bare_sps = max(real), max(bare)
 
     ev = evaluate(tmp / "run", "pick_lift", EvalConfig(episodes=args.episodes, seed=0))
     task = make_task("pick_lift", render=False)
@@ -95,9 +99,10 @@ def main() -> None:
     out = {
         "dataset": str(ds), "chunks": len(data), "class_counts": data.class_counts(), "method": args.method,
         "batch_size": cfg.batch_size, "threads": args.threads, "load_chunks_s": load_s,
-        "train_samples_per_s": real_sps, "train_epoch_median_samples_per_s": real_epoch_sps,
-        "bare_loop_samples_per_s": bare_sps, "ratio": real_epoch_sps / bare_sps,
-        "ratio_including_load": real_sps / bare_sps,
+        "epochs_per_round": args.epochs, "rounds": args.rounds,
+        "train_samples_per_s_rounds": real, "bare_loop_samples_per_s_rounds": bare,
+        "train_samples_per_s_best": real_sps, "bare_loop_samples_per_s_best": bare_sps,
+        "ratio_best": real_sps / bare_sps, "ratio_median": float(np.median(real) / np.median(bare)),
         "eval_episodes": args.episodes, "eval_steps": ev.steps, "eval_steps_per_s": ev.steps_per_s,
         "sim_only_steps_per_s": sim_sps, "eval_success_rate": ev.success_rate,
     }
