@@ -138,7 +138,8 @@ def debounce(state: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL)
     A run is a maximal stretch of one state within an episode. Each short run takes the state of the
     last long run before it in its episode, or, before the episode's first long run, of that run. An
     episode with no run of ``min_dwell`` steps (shorter than the dwell and not constant) keeps its
-    first run's state throughout. Chatter inside a run thus leaves the boundaries where they were.
+    first run's state throughout. Chatter inside a run thus leaves the boundaries where they were;
+    chatter at a switch puts the boundary where the new state starts to last.
     """
     state = np.asarray(state, np.int8)
     n = len(state)
