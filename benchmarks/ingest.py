@@ -8,7 +8,8 @@ Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState,
 --data and reused. The baseline iterates and decodes every message of every file with
 ``mcap.reader`` + ``mcap_ros2.decoder.DecoderFactory`` in this process; ingest runs as the real CLI
 (``carf ingest --workers 1``) in a subprocess, so its time includes start-up, hashing, alignment,
-validation and Parquet writing. Each is run ``--repeat`` times, alternating, and the best time of each
+validation and Parquet writing; and once more through the Python API (``carf_data.ingest.ingest``) in
+a bare subprocess, to separate the CLI's start-up (it imports every stage's module) from ingest itself. Each is run ``--repeat`` times, alternating, and the best time of each
 is reported (the machine may be shared). Peak RSS is the ingest subprocess's ``ru_maxrss`` (``os.wait4``).
 Targets (issue 2): ingest / bare decode <= 1.5; RSS(2000) / RSS(200) <= 1.2.
 """
@@ -64,41 +65,50 @@ def generate(folder: Path, episodes: int, steps: int) -> Path:
     return folder
 
 
-def bare_decode(folder: Path) -> tuple[float, int]:
-    """Seconds to iterate and decode every message of every file with the bare mcap reader."""
+def bare_decode(folder: Path) -> tuple[float, float, int]:
+    """Wall and CPU seconds to iterate and decode every message of every file with the bare mcap reader."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
     files = sorted(folder.rglob("*.mcap"))
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     n = 0
     for p in files:
         with open(p, "rb") as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
             for _schema, _channel, _message, _decoded in reader.iter_decoded_messages():
                 n += 1
-    return time.perf_counter() - t, n
+    return time.perf_counter() - t, time.process_time() - c, n
 
 
-def run_ingest(folder: Path, out: Path, mapping: Path, workers: int) -> tuple[float, int]:
-    """Wall seconds and peak RSS (bytes) of `carf ingest` in a subprocess."""
+_API = ("import sys; from carf_data.ingest import IngestConfig, ingest; from carf_data.mapping import load_mapping; "
+        "r = ingest([sys.argv[1]], sys.argv[2], load_mapping(sys.argv[3]), IngestConfig(workers=int(sys.argv[4]))); "
+        "sys.exit(1 if r.bad else 0)")
+
+
+def run_ingest(folder: Path, out: Path, mapping: Path, workers: int, api: bool = False) -> tuple[float, float, int]:
+    """Wall seconds, CPU seconds (user + system, with its workers) and peak RSS (bytes) of `carf ingest`
+    (``api``: of ``carf_data.ingest.ingest`` in a bare Python subprocess, without the CLI's start-up)."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "carf_cli.app", "ingest", str(folder), "--out", str(out), "--mapping", str(mapping),
            "--workers", str(workers)]
+    if api:
+        cmd = [sys.executable, "-c", _API, str(folder), str(out), str(mapping), str(workers)]
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _pid, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"ingest failed: {proc.stderr.read().decode()[-2000:]}")
-    return wall, usage.ru_maxrss * 1024  # Linux reports KiB
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss * 1024  # Linux reports KiB
 
 
-def cli_startup() -> float:
-    """Seconds `carf --version` takes: the start-up every `carf` command pays (imports of all stages)."""
+def cli_startup() -> tuple[float, float]:
+    """Wall and CPU seconds of `carf --version`: the start-up every `carf` command pays (imports of all stages)."""
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "carf_cli.app", "--version"], check=True, capture_output=True)
-    return time.perf_counter() - t
+    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "--version"], stdout=subprocess.DEVNULL)
+    _pid, _status, usage = os.wait4(proc.pid, 0)
+    return time.perf_counter() - t, usage.ru_utime + usage.ru_stime
 
 
 def main() -> None:
@@ -115,23 +125,35 @@ def main() -> None:
     mapping.write_text(MAPPING)
 
     small = generate(args.data / f"rec_{args.episodes}", args.episodes, args.steps)
-    # Alternate the two and keep each one's best run: the machine is shared, and noise only ever adds time.
-    bare = wall = startup = float("inf")
+    # Alternate the two and keep each one's best run: the machine may be shared, and noise only adds time.
+    # CPU seconds are reported next to wall seconds: on a loaded machine they are the steadier measure.
+    best = {k: float("inf") for k in ("bare", "bare_cpu", "wall", "cpu", "start", "start_cpu", "api", "api_cpu")}
     rss = 0
     for _ in range(args.repeat):
-        b, messages = bare_decode(small)
-        w, r = run_ingest(small, args.data / "ds", mapping, args.workers)
-        bare, wall, rss, startup = min(bare, b), min(wall, w), max(rss, r), min(startup, cli_startup())
-    result = {"episodes": args.episodes, "steps": args.steps, "messages": messages, "bare_decode_s": round(bare, 2),
-              "ingest_s": round(wall, 2), "ratio": round(wall / bare, 3), "cli_startup_s": round(startup, 2),
-              "ratio_without_startup": round((wall - startup) / bare, 3), "peak_rss_mib": round(rss / 2**20, 1),
-              "workers": args.workers, "repeat": args.repeat}
-    print(f"bare decode: {bare:.2f} s for {messages} messages; carf ingest --workers {args.workers}: {wall:.2f} s; "
-          f"ratio {wall / bare:.2f} (target <= 1.5); of which CLI start-up {startup:.2f} s "
-          f"(ratio without it {(wall - startup) / bare:.2f}); peak RSS {rss / 2**20:.0f} MiB")
+        b, bc, messages = bare_decode(small)
+        w, wc, r = run_ingest(small, args.data / "ds", mapping, args.workers)
+        st, stc = cli_startup()
+        a, ac, _ = run_ingest(small, args.data / "ds_api", mapping, args.workers, api=True)
+        for k, v in zip(best, (b, bc, w, wc, st, stc, a, ac), strict=True):
+            best[k] = min(best[k], v)
+        rss = max(rss, r)
+    bare, wall, startup = best["bare"], best["wall"], best["start"]
+    result = {"episodes": args.episodes, "steps": args.steps, "messages": messages, "workers": args.workers,
+              "repeat": args.repeat, **{f"{k}_s": round(v, 2) for k, v in best.items()},
+              "ratio_wall": round(wall / bare, 3), "ratio_cpu": round(best["cpu"] / best["bare_cpu"], 3),
+              "ratio_cpu_without_startup": round((best["cpu"] - best["start_cpu"]) / best["bare_cpu"], 3),
+              "ratio_api_wall": round(best["api"] / bare, 3), "ratio_api_cpu": round(best["api_cpu"] / best["bare_cpu"], 3),
+              "peak_rss_mib": round(rss / 2**20, 1)}
+    print(f"bare decode: {bare:.2f} s wall / {best['bare_cpu']:.2f} s CPU for {messages} messages")
+    print(f"carf ingest --workers {args.workers}: {wall:.2f} s wall / {best['cpu']:.2f} s CPU "
+          f"(CLI start-up alone {startup:.2f} s / {best['start_cpu']:.2f} s CPU); peak RSS {rss / 2**20:.0f} MiB")
+    print(f"ingest through the Python API (no CLI start-up): {best['api']:.2f} s wall / {best['api_cpu']:.2f} s CPU")
+    print(f"ratio ingest / bare decode: CLI wall {result['ratio_wall']:.2f}, CLI CPU {result['ratio_cpu']:.2f}, "
+          f"CLI CPU without start-up {result['ratio_cpu_without_startup']:.2f}, API wall {result['ratio_api_wall']:.2f}, "
+          f"API CPU {result['ratio_api_cpu']:.2f} (target <= 1.5)")
     if args.rss_episodes:
         big = generate(args.data / f"rec_{args.rss_episodes}", args.rss_episodes, args.steps)
-        wall_big, rss_big = run_ingest(big, args.data / "ds_big", mapping, args.workers)
+        wall_big, _cpu_big, rss_big = run_ingest(big, args.data / "ds_big", mapping, args.workers)
         result.update({"rss_episodes": args.rss_episodes, "ingest_big_s": round(wall_big, 1),
                        "peak_rss_big_mib": round(rss_big / 2**20, 1), "rss_ratio": round(rss_big / rss, 3)})
         print(f"peak RSS: {rss / 2**20:.0f} MiB at {args.episodes} episodes, {rss_big / 2**20:.0f} MiB at "
