@@ -40,6 +40,13 @@ def test_chatter_at_episode_start_takes_the_first_lasting_state():
     assert np.flatnonzero(np.diff(sub)).tolist() == [12]  # the boundary at the 0 -> 1 change, step 13
 
 
+def test_chatter_at_a_switch_puts_the_boundary_where_the_new_state_lasts():
+    state = np.array([0] * 10 + [1, 0] + [1] * 10, np.int8)
+    off = offsets_of([len(state)])
+    sub, k = ST.boundaries(ST.debounce(state, off, DWELL), off)
+    assert k.tolist() == [2] and np.flatnonzero(np.diff(sub)).tolist() == [11]  # new subtask from step 12
+
+
 def test_a_wide_grasp_needs_the_per_episode_rescale():
     # The gripper stops at 0.45 on a wide object: below the close threshold until rescaled.
     g = np.concatenate([np.zeros(20), np.full(20, 0.45), np.zeros(20)])
