@@ -79,16 +79,16 @@ def inspect_cmd(
         for c in ("topic", "schema", "encoding", "messages"):
             t.add_column(c)
         for tp in info["topics"]:
-            t.add_row(tp["topic"], tp["schema"], tp["encoding"], str(tp["messages"]))
+            t.add_row(escape(tp["topic"]), escape(tp["schema"]), tp["encoding"], str(tp["messages"]))
         console.print(t)
         f = Table(title="field paths (of a sample message)")
         f.add_column("path")
         f.add_column("type")
         for tp in info["topics"]:
             for p, d in tp["fields"]:
-                f.add_row(p, d)
+                f.add_row(escape(p), escape(d))
             if tp["note"]:
-                f.add_row(tp["topic"], f"({tp['note']})")
+                f.add_row(escape(tp["topic"]), escape(f"({tp['note']})"))
         console.print(f)
         for name, meta in info["metadata"].items():
             console.print(f"metadata {name!r}: {meta}", highlight=False)
@@ -97,7 +97,7 @@ def inspect_cmd(
         t.add_column("path")
         t.add_column("type")
         for p, d in info["fields"]:
-            t.add_row(p, d)
+            t.add_row(escape(p), escape(d))
         console.print(t)
         for k, v in info.get("notes", {}).items():
             console.print(f"{k}: {v}", highlight=False)
@@ -123,7 +123,7 @@ def info_cmd(
             continue
         if isinstance(v, dict):
             v = ", ".join(f"{a}: {b}" for a, b in v.items()) or "-"
-        t.add_row(k, str(v))
+        t.add_row(k, escape(str(v)))
     console.print(t)
 
 
