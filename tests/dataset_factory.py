@@ -72,7 +72,7 @@ def make_dataset(path, n_success: int = 6, n_failed: int = 3, num_steps: int = 1
         ep_rows.append({
             S.EPISODE_ID: eid, S.SOURCE: f"{eid}.mcap", S.SOURCE_SHA256: fingerprint(eid), S.TASK: task,
             S.SUCCESS: success, S.NUM_STEPS: num_steps, S.FPS: 20.0,
-            S.FAILURE_MODE: None if success else "no_grasp", S.FAILURE_STEP: None if success else int(changes[-1]),
+            S.FAILURE_MODE: None if success else "no_grasp", S.FAILURE_STEP: None if success or not changes else int(changes[-1]),
             S.CAMERAS: [camera] if camera else [], S.NUM_SUBTASKS: None,
         })
     ds.write(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]))
