@@ -9,12 +9,40 @@ import sys
 import time
 
 import pyarrow.parquet as pq
+import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
 from carf_data import schema as S
+from carf_data.errors import CarfError
 from carf_data.ingest import ingest
 from carf_data.mapping import load_mapping
 from carf_data.store import Dataset
+
+
+def kill_mid_ingest(cwd, out: str, parts_before: int) -> None:
+    """Run `carf ingest rec --out OUT` and SIGKILL it once 5 new steps parts are on disk."""
+    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "ingest", "rec", "--out", out, "--mapping",
+                             "rig.toml"], cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    steps_dir = cwd / out / S.STEPS
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(list(steps_dir.glob("*.parquet"))) >= parts_before + 5:  # new parts landed, the manifest not yet
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "ingest finished before it could be killed: make the recordings larger"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+
+
+def test_kill_9_during_the_first_ingest_leaves_no_dataset(tmp_path):
+    (tmp_path / "rig.toml").write_text(RIG_MAPPING)
+    for i in range(40):
+        write_rig_mcap(tmp_path / "rec" / f"ep_{i:04d}.mcap", ep=i, n=60, camera_every=60)
+    kill_mid_ingest(tmp_path, "ds", parts_before=0)
+    assert not (tmp_path / "ds" / "carf.json").exists()
+    with pytest.raises(CarfError, match="not a carf dataset"):
+        Dataset.open(tmp_path / "ds")
 
 
 def test_kill_9_mid_ingest_keeps_previous_version(tmp_path):
@@ -28,18 +56,8 @@ def test_kill_9_mid_ingest_keeps_previous_version(tmp_path):
 
     for i in range(3, 60):
         write_rig_mcap(rec / "failure" / f"ep_{i:04d}.mcap", ep=i, n=60, camera_every=60)
-    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "ingest", "rec", "--out", "ds", "--mapping",
-                             "rig.toml"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     steps_dir = tmp_path / "ds" / S.STEPS
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and proc.poll() is None:
-        if len(list(steps_dir.glob("*.parquet"))) >= 3 + 5:  # some new parts landed, the manifest not yet
-            break
-        time.sleep(0.005)
-    assert proc.poll() is None, "ingest finished before it could be killed: make the recordings larger"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    kill_mid_ingest(tmp_path, "ds", parts_before=3)
 
     # The previous version, exactly: same manifest bytes, same rows; every listed part is whole.
     assert (tmp_path / "ds" / "carf.json").read_bytes() == manifest
