@@ -3,6 +3,7 @@ pick_lift MuJoCo task and in a point mass, the Rerun recording, and one-line err
 
 import csv
 import json
+import os
 import subprocess
 
 import numpy as np
@@ -18,6 +19,7 @@ from carf_train.config import EvalConfig, TrainConfig, make_config
 from carf_train.evaluate import evaluate
 from carf_train.train import train
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco's first import: the recording renders frames
 torch.set_num_threads(1)
 TINY = ["--epochs", "2", "--hidden", "32", "--blocks", "1", "--batch-size", "32"]
 
@@ -60,6 +62,7 @@ def test_train_then_eval_on_pick_lift(pick_lift_ds, tmp_path):
     reader = RrdReader(res["recording"])
     entities = {str(c.entity_path) for c in reader.stream().to_chunks()}
     assert "/rollouts/episode_000/state" in entities and "/rollouts/episode_000/action" in entities
+    assert "/rollouts/episode_000/camera" in entities and "/rollouts/episode_000/ee" in entities
     rows = sum(c.num_rows for c in reader.stream().to_chunks() if str(c.entity_path).endswith("/action"))
     assert rows == res["episode_steps"][0]
 
@@ -85,6 +88,16 @@ def test_every_method_trains_and_evaluates_on_the_same_initial_conditions(tmp_pa
                 starts.add(tuple(np.round(first[0]["Scalars:scalars"], 6)))
     assert len(starts) == 1
     assert results["cgfm"].method == "cgfm"
+
+
+def test_an_episode_does_not_depend_on_its_batch(tmp_path):
+    ds = make_train_dataset(tmp_path / "pm", n_success=4, n_failed=2)
+    train(ds.path, tmp_path / "run", make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32))
+    a = evaluate(tmp_path / "run", "pm", EvalConfig(episodes=5, seed=2, batch_envs=5), task_factory=PointMass,
+                 out=tmp_path / "a.json")
+    b = evaluate(tmp_path / "run", "pm", EvalConfig(episodes=5, seed=2, batch_envs=2), task_factory=PointMass,
+                 out=tmp_path / "b.json")
+    assert a.episode_steps == b.episode_steps and a.per_episode == b.per_episode
 
 
 def test_same_seed_same_weights(tmp_path):

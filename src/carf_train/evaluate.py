@@ -3,7 +3,8 @@ MuJoCo task, success rate with a Wilson 95% interval.
 
 Same initial conditions for every method: episode i of seed S starts from ``task.reset(s_i)``
 with ``s_i = SeedSequence(S).generate_state(N)[i]``, which depends on (S, i) only, never on the
-run; the policy's sampling noise comes from one generator seeded with S as well.
+run; the policy's sampling noise comes from a generator per episode seeded with s_i as well, so
+an episode's rollout does not depend on the batch it runs in, and all methods share the noise.
 
 Episodes run side by side in groups of ``batch_envs`` task instances so that the policy samples
 one batch of chunks for all of them at each re-plan (receding horizon: ``n_action_steps`` of the H
@@ -16,6 +17,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -77,9 +79,11 @@ class Policy:
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(seed)
 
-    def plan(self, history: torch.Tensor) -> torch.Tensor:
+    def plan(self, history: torch.Tensor, x0: torch.Tensor | None = None) -> torch.Tensor:
+        """Chunks for a batch of raw state histories; ``x0``: the initial noise (drawn if None)."""
         obs = self.norm.norm_state(history.float()).flatten(1)
-        x = euler_sample(self.velocity, obs, (self.cfg.horizon, self.action_dim), self.flow_steps, self.generator)
+        x = euler_sample(self.velocity, obs, (self.cfg.horizon, self.action_dim), self.flow_steps, self.generator,
+                         x0=x0)
         return self.norm.denorm_action(x)
 
 
@@ -106,21 +110,22 @@ class EvalResult:
         return json.dumps(asdict(self), indent=2)
 
 
-def _default_factory(task: str) -> Callable[[], Any]:
+def _default_factory(task: str) -> Callable[[bool], Any]:
     from carf_train.sim import make_task
 
     try:
         make_task(task, render=False)  # fail now, with the list of tasks, rather than inside the loop
     except (ValueError, KeyError, ImportError) as e:
         raise CarfError(f"cannot make task {task!r}: {e}") from None
-    return lambda: make_task(task, render=False)
+    return lambda render=False: make_task(task, render=render)
 
 
 def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, progress=None,
              task_factory: Callable[[], Any] | None = None, out: str | os.PathLike | None = None) -> EvalResult:
     """Roll the run's policy out in ``task`` for ``cfg.episodes`` episodes; save and return the result.
 
-    ``task_factory`` builds one task instance (default: ``carf_train.sim.make_task(task)``);
+    ``task_factory(render)`` builds one task instance (default: ``carf_train.sim.make_task``); the
+    recorded episodes run in instances made with ``render=True`` and log their camera frames;
     the JSON goes to ``out`` (default ``RUN/eval/<task>_seed<S>.json``)."""
     cfg = cfg or EvalConfig()
     if cfg.episodes < 1:
@@ -129,26 +134,36 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
         torch.set_num_threads(cfg.threads)
     run = Path(run)
     policy = Policy(run, cfg.flow_steps, cfg.guidance_scale)
+    if cfg.record > 0:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
     factory = task_factory or _default_factory(task)
     n_act = cfg.n_action_steps or policy.cfg.n_action_steps
     seeds = episode_seeds(cfg.seed, cfg.episodes)
-    policy.seed(cfg.seed)
     success = np.zeros(cfg.episodes, bool)
     ep_steps = np.zeros(cfg.episodes, np.int64)
     recorded: list[dict[str, np.ndarray]] = []
-    envs = [factory() for _ in range(min(cfg.batch_envs, cfg.episodes))]
+    envs = [factory(False) for _ in range(min(cfg.batch_envs, cfg.episodes))]
+    rec_envs = [_render_env(factory) for _ in range(min(cfg.record, cfg.episodes))]
     _check_dims(envs[0], policy, task, run)
     bar = progress.add_task(f"eval {policy.cfg.method} on {task}", total=cfg.episodes) if progress else None
     start = time.perf_counter()
     for g0 in range(0, cfg.episodes, len(envs)):
         ids = list(range(g0, min(g0 + len(envs), cfg.episodes)))
-        group = envs[: len(ids)]
+        group = [rec_envs[i] if i < len(rec_envs) else envs[k] for k, i in enumerate(ids)]
         states = torch.from_numpy(np.stack([env.reset(seeds[i]) for env, i in zip(group, ids, strict=True)]).astype(np.float32))
-        rh = RecedingHorizon(policy.plan, policy.cfg.n_obs, n_act)
+        # Each episode draws its sampling noise from its own generator: its rollout does not depend on
+        # which episodes share its batch, and every method sees the same noise (common random numbers).
+        gens = [torch.Generator().manual_seed(seeds[i]) for i in ids]
+        shape = (policy.cfg.horizon, policy.action_dim)
+
+        def plan(history: torch.Tensor, gens=gens, shape=shape) -> torch.Tensor:
+            return policy.plan(history, torch.stack([torch.randn(shape, generator=g) for g in gens]))
+
+        rh = RecedingHorizon(plan, policy.cfg.n_obs, n_act)
         rh.reset(states)
         done = np.zeros(len(ids), bool)
         keep = [k for k, i in enumerate(ids) if i < cfg.record]
-        traj = {k: ([states[k].numpy().copy()], []) for k in keep}  # states is updated in place
+        traj = {k: ([states[k].numpy().copy()], [], [_frame(group[k])], [_ee(group[k])]) for k in keep}  # states is updated in place
         max_steps = int(group[0].max_steps)
         for _ in range(max_steps):
             actions = rh.act(states).numpy()
@@ -160,14 +175,19 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
                 if k in traj:
                     traj[k][0].append(states[k].numpy().copy())
                     traj[k][1].append(actions[k].copy())
+                    traj[k][2].append(_frame(env))
+                    traj[k][3].append(_ee(env))
                 if env.success():
                     done[k] = True
             if done.all():
                 break
         success[ids] = done
         for k in keep:
-            recorded.append({"episode": ids[k], "states": np.stack(traj[k][0][:-1]) if traj[k][1] else np.stack(traj[k][0]),
-                             "actions": np.stack(traj[k][1]) if traj[k][1] else np.zeros((0, policy.action_dim)),
+            st, ac, frames, ee = traj[k]
+            n = len(ac)  # state_t, frame_t, ee_t pair with action_t; the final state closes the list
+            recorded.append({"episode": ids[k], "states": np.stack(st[:n]) if n else np.stack(st),
+                             "actions": np.stack(ac) if n else np.zeros((0, policy.action_dim)),
+                             "frames": [f for f in frames[:max(n, 1)]], "ee": [e for e in ee[:max(n, 1)]],
                              "success": bool(done[k])})
         if bar is not None:
             progress.advance(bar, len(ids))
@@ -188,6 +208,33 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     return result
 
 
+def _render_env(factory: Callable[[bool], Any]) -> Any:
+    """A task instance that renders, or one that does not if no OpenGL context can be made here."""
+    try:
+        return factory(True)
+    except Exception as e:  # noqa: BLE001 - mujoco raises FatalError without GL: record without frames
+        warnings.warn(f"cannot render ({e}); recording rollouts without camera frames "
+                      "(set MUJOCO_GL=egl or osmesa before starting)", stacklevel=3)
+        return factory(False)
+
+
+def _frame(env: Any) -> bytes | None:
+    """The task camera's current frame as JPEG, if the task renders (``render()``, made with render=True)."""
+    if getattr(env, "_renderer", None) is None or not hasattr(env, "render"):
+        return None
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(env.render())).save(buf, format="JPEG", quality=80)
+    return buf.getvalue()
+
+
+def _ee(env: Any) -> np.ndarray | None:
+    return np.asarray(env.ee_pos(), np.float32) if hasattr(env, "ee_pos") else None
+
+
 def _check_dims(env: Any, policy: Policy, task: str, run: Path) -> None:
     if int(env.state_dim) != policy.state_dim or int(env.action_dim) != policy.action_dim:
         raise CarfError(f"task {task} has state/action dims {env.state_dim}/{env.action_dim} but the policy was "
@@ -196,8 +243,9 @@ def _check_dims(env: Any, policy: Policy, task: str, run: Path) -> None:
 
 
 def write_recording(path: Path, rollouts: list[dict[str, Any]], method: str, task: str, control_hz: float) -> None:
-    """Write rollouts as a Rerun recording: per episode, the state and action vectors as scalar
-    series on a ``step`` timeline (and ``time``, in seconds at the task's control rate)."""
+    """Write rollouts as a Rerun recording, per episode on a ``step`` timeline (and ``time``, in
+    seconds at the task's control rate): the state and action vectors as scalar series, the camera
+    frames (JPEG) and the end-effector position and path in 3-D, where the task provides them."""
     import rerun as rr
 
     rec = rr.RecordingStream("carf_eval", recording_id=f"{method}-{task}-{path.stem}")
@@ -213,6 +261,19 @@ def write_recording(path: Path, rollouts: list[dict[str, Any]], method: str, tas
                              indexes=[rr.TimeColumn("step", sequence=steps),
                                       rr.TimeColumn("time", duration=steps / control_hz)],
                              columns=rr.Scalars.columns(scalars=x.reshape(-1)).partition([x.shape[1]] * len(x)))
+        n = len(r["actions"])
+        steps = np.arange(n)
+        index = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=steps / control_hz)]
+        frames = r["frames"][:n]
+        if n and all(f is not None for f in frames):
+            rec.send_columns(f"{base}/camera", indexes=index,
+                             columns=rr.EncodedImage.columns(blob=frames, media_type=["image/jpeg"] * n))
+        ee = r["ee"][:n]
+        if n and all(e is not None for e in ee):
+            ee = np.stack(ee)
+            rec.send_columns(f"{base}/ee", indexes=index,
+                             columns=rr.Points3D.columns(positions=ee).partition([1] * n))
+            rec.log(f"{base}/ee_path", rr.LineStrips3D([ee]), static=True)
         rec.log(f"{base}/success", rr.TextDocument(f"success: {r['success']}"), static=True)
     rec.flush()
     rec.disconnect()
