@@ -53,11 +53,17 @@ def test_action_moves_the_end_effector_and_closes_the_gripper():
 
 
 @pytest.mark.parametrize("name", TASKS)
-def test_expert_succeeds(name):
+def test_expert_succeeds_with_k_long_subtasks(name):
+    """The expert succeeds; its gripper changes split the episode into the task's K subtasks, each
+    well over the labeler's t0 = 30 steps."""
     for seed in range(3):
         task, ep = _rollout(name, seed)
         assert ep.success, f"{name} expert failed on seed {seed}"
         assert ep.num_steps < task.max_steps
+        closed = ep.gripper < mjcf.OPEN / 2
+        edges = np.flatnonzero(np.diff(closed.astype(int))) + 1
+        assert len(edges) + 1 == task.num_subtasks
+        assert np.diff(np.concatenate([[0], edges, [ep.num_steps]])).min() > 35
 
 
 @pytest.mark.parametrize("name,kind", [(n, k) for n in TASKS for k in failure_kinds_for(n)])
@@ -72,16 +78,6 @@ def test_stop_mode_ends_soon_after_the_failure():
     task, ep = _rollout("pick_lift", 5, "slip", mode="stop")
     assert ep.num_steps == ep.failure_step + FailureConfig().stop_after
     assert not ep.success
-
-
-def test_subtasks_are_long_enough_for_the_labeler():
-    """Each gripper-delimited subtask of an expert episode lasts well over t0 = 30 steps."""
-    for seed in range(3):
-        _, ep = _rollout("pick_lift", seed)
-        closed = ep.gripper < mjcf.OPEN / 2
-        edges = np.flatnonzero(np.diff(closed.astype(int))) + 1
-        assert len(edges) == 1  # one close: K = 2
-        assert np.diff(np.concatenate([[0], edges, [ep.num_steps]])).min() > 35
 
 
 def test_recording_reads_back_and_is_deterministic(tmp_path):
@@ -192,3 +188,16 @@ def test_recording_ingests_with_the_shipped_mapping(tmp_path):
     assert got[S.GRIPPER].max() > 0.5  # the grasp shows up as "closed" for the labeler
     frames = ds.read(S.frames_table("front"))
     assert frames.height == sum(len(range(0, n, 2)) for n in eps[S.NUM_STEPS].to_list())
+
+
+def test_wrong_order_stacks_in_another_order():
+    from carf_train.sim.sequence import ORDER
+
+    task, ep = _rollout("sequence", 11, "wrong_order")
+    z = [task.block_pos(i)[2] for i in range(3)]
+    assert tuple(np.argsort(z)) != ORDER and max(z) > 0.05  # a stack, but not red-green-blue
+
+
+def test_wrong_object_carries_a_distractor_to_the_bin():
+    task, ep = _rollout("pick_place", 11, "wrong_object")
+    assert not task.in_bin(0, task.goal) and (task.in_bin(1, task.goal) or task.in_bin(2, task.goal))

@@ -269,9 +269,12 @@ class SequenceExpert(ScriptedExpert):
 
     def plan(self, task, choice):
         phases: list[Phase] = []
-        for level, i in enumerate(choice["order"]):
+        order = choice["order"]
+        for level, i in enumerate(order):
             z = task.level_z(level) + GRASP_DZ + self.CLEARANCE
-            phases += pick_phases(i) + place_phases(i, lambda t: t.pad, z)
+            # aim at the block below, not the pad, so placement errors do not add up the stack
+            below = (lambda t: t.pad) if level == 0 else (lambda t, j=order[level - 1]: t.block_pos(j))
+            phases += pick_phases(i) + place_phases(i, below, z)
         return phases + [home_phase()]
 
     def _slot_of_phase(self, i: int) -> int:

@@ -54,7 +54,7 @@ class MetaWorldTask:
         self.name = f"metaworld/{env_name}"
         self.num_subtasks = _SUBTASKS[env_name]
         bench = metaworld.MT1(env_name, seed=0)
-        kwargs = dict(render_mode="rgb_array", camera_name="corner2", width=image_size, height=image_size) if render else {}
+        kwargs = dict(render_mode="rgb_array", camera_name="corner", width=image_size, height=image_size) if render else {}
         self.env = bench.train_classes[env_name](**kwargs)
         self.env.set_task(bench.train_tasks[0])
         self.env.max_path_length = max(self.env.max_path_length, self.max_steps + 1)
@@ -106,7 +106,8 @@ class MetaWorldTask:
     def render(self) -> np.ndarray:
         if not self._render:
             raise RuntimeError(f"{self.name}: made with render=False; use make_task(..., render=True)")
-        return np.ascontiguousarray(self.env.render())
+        # gymnasium's offscreen renderer hands MetaWorld's cameras back bottom row first
+        return np.ascontiguousarray(np.flipud(self.env.render()))
 
     def close(self) -> None:
         self.env.close()
