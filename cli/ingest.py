@@ -40,6 +40,9 @@ def ingest_cmd(
     else:
         raise CarfError("a mapping file is needed for MCAP and HDF5 recordings",
                         hint="pass --mapping rig.toml; `carf inspect FILE` lists the field paths (docs/mapping.md)")
+    if not m.fields.action and m.source.format != "lerobot":
+        err_console.print("[yellow]warning:[/] the mapping names no action: steps.action will be empty "
+                          "(fine for viewing, not for training)", highlight=False)
     cfg = IngestConfig(workers=workers, skip_bad=skip_bad)
     with progress_bar() as bar:
         task = bar.add_task("ingest", total=None)

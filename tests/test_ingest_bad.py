@@ -110,7 +110,7 @@ def test_unknown_format(tmp_path):
      r"unknown key `griper` in \[fields\]; valid keys: state, action, gripper, ee_pos.*did you mean `gripper`"),
     ('[fields]\nstate = "/a.b"\naction = "/a.c"\n[clock]\nmax_stalenes_ms = 5\n', r"unknown key `max_stalenes_ms` in \[clock\]"),
     ('[fields]\nstate = "/a.b"\naction = "/a.c"\n[labels]\nsuccess = ["metdata"]\n', r"unknown key `metdata` in \[labels\] success"),
-    ('[fields]\nstate = "/a.b"\n', r"\[fields\] action is missing"),
+    ('[fields]\naction = "/a.b"\n', r"\[fields\] state is missing"),
     ('[fields]\nstate = "/a.b"\naction = "/a.c"\n[gripper]\nopen = "wide"\n', r"\[gripper\] open must be a number"),
     ('[fields\nstate = 1', r"not valid TOML"),
 ])

@@ -231,6 +231,13 @@ def test_fixture_cdr_test_0_gives_four_steps_of_3d_state(tmp_path):
     st = Dataset.open(tmp_path / "ds").read(S.STEPS)
     assert st.height == 4 and st[S.STATE].list.len().to_list() == [3, 3, 3, 3]
     assert Dataset.open(tmp_path / "ds").read(S.EPISODES)[S.EPISODE_ID].to_list() == ["cdr_test_0"]
+    # state alone is enough (the clock is its topic); steps.action is then an empty vector.
+    only_state = parse_mapping({"fields": {"state": "/array_topic.float64_values"}})
+    r = ingest([FIXTURES / "cdr_test_0.mcap"], tmp_path / "ds2", only_state)
+    st = Dataset.open(tmp_path / "ds2").read(S.STEPS)
+    assert r.bad == [] and st.height == 4 and st[S.STATE].list.len().to_list() == [3] * 4
+    assert st[S.ACTION].list.len().to_list() == [0] * 4
+    np.testing.assert_array_equal(_list(st[S.STATE]), np.zeros((4, 3)))  # the fixture's float64_values
 
 
 @pytest.mark.skipif(not (FIXTURES / "talker.mcap").is_file(), reason="shared fixtures absent")

@@ -64,7 +64,7 @@ def f32_list_array(a: np.ndarray) -> pa.Array:
     """(n, d) array -> list<float32> column of n rows, built from one flat buffer and an offsets array."""
     a = np.ascontiguousarray(a, np.float32)
     n, d = a.shape
-    offsets = pa.array(np.arange(0, (n + 1) * d, d, dtype=np.int32) if n else np.zeros(1, np.int32))
+    offsets = pa.array(np.arange(n + 1, dtype=np.int32) * d)
     return pa.ListArray.from_arrays(offsets, pa.array(a.reshape(-1)))
 
 
@@ -89,8 +89,8 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
     if len(ep.state) != n or len(ep.action) != n:
         raise CarfError(f"state has {len(ep.state)} rows and action {len(ep.action)}, but there are {n} steps",
                         path=ep.source, episode=ep.episode_id)
-    if ep.state.shape[1] == 0 or ep.action.shape[1] == 0:
-        raise CarfError("state or action has no dimensions", path=ep.source, episode=ep.episode_id)
+    if ep.state.shape[1] == 0:
+        raise CarfError("state has no dimensions", path=ep.source, episode=ep.episode_id)
     _check_finite(ep.state, "state", ep)
     _check_finite(ep.action, "action", ep)
     if np.any(np.diff(ep.timestamps_ns) < 0):

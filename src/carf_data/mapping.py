@@ -169,10 +169,10 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
         m = replace(m, gripper=GripperSection())
     if m.gripper is not None and m.gripper.open == m.gripper.closed:
         raise CarfError("[gripper] open and closed must differ", path=path)
-    for name in ("state", "action"):
-        if not getattr(m.fields, name) and src.format != "lerobot":
-            raise CarfError(f"[fields] {name} is missing", path=path,
-                            hint=f'add e.g. {name} = "/topic.field" (list fields with `carf inspect FILE`)')
+    # state is required; a mapping without action stores empty actions (a recording to look at, not to train on).
+    if not m.fields.state and src.format != "lerobot":
+        raise CarfError("[fields] state is missing", path=path,
+                        hint='add e.g. state = "/topic.field" (list fields with `carf inspect FILE`)')
     return m
 
 

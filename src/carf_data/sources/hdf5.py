@@ -105,6 +105,8 @@ class Hdf5Source:
         fm = mapping.fields
 
         def column(specs: tuple[str, ...]) -> np.ndarray:
+            if not specs:  # nothing mapped (action may be left out): zero dimensions
+                return np.zeros((n_steps, 0))
             parts = []
             for spec in specs:
                 split = F.split_topic(spec, list(keys))
@@ -120,8 +122,10 @@ class Hdf5Source:
                                 episode=episode)
             return np.concatenate(parts, axis=1)
 
-        state, action = column(fm.state), column(fm.action)
-        n = len(state)
+        n_steps = 0
+        state = column(fm.state)
+        n = n_steps = len(state)
+        action = column(fm.action)
         if len(action) != n:
             raise CarfError(f"state has {n} steps but action {len(action)}", path=path, episode=episode)
         gripper = column((fm.gripper,)) if fm.gripper else None

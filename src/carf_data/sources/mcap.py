@@ -297,6 +297,8 @@ class McapSource:
         index_of: dict[str, np.ndarray] = {}
 
         def column(col: str) -> np.ndarray:
+            if not resolved[col]:  # nothing mapped (action may be left out): zero dimensions
+                return np.zeros((len(step_t), 0))
             parts = []
             for (topic, _), spec in zip(resolved[col], specs[col], strict=True):
                 if topic not in index_of:
