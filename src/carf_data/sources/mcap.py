@@ -13,6 +13,7 @@ import io
 import json
 import struct
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +60,18 @@ def _read_errors() -> tuple[type[BaseException], ...]:
     except ImportError:  # pragma: no cover
         pass
     return tuple(errs)
+
+
+@contextmanager
+def _corrupt(path: Path, episode: str) -> Iterator[None]:
+    """Turn what a truncated or corrupt file raises inside the reader and decoders into a CarfError."""
+    try:
+        yield
+    except CarfError:
+        raise
+    except _read_errors() as e:
+        raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(path), episode=episode,
+                        hint="the file is truncated or corrupt; pass --skip-bad to go on without it") from None
 
 
 class _File:
@@ -205,18 +218,10 @@ class McapSource:
 
     def read(self, unit: Unit, mapping: Any) -> Iterator[EpisodeData]:
         episode = episode_stem(unit.rel)
+        with _corrupt(unit.path, episode):
+            file = _File(unit.path)
         try:
-            yield self._read(unit, mapping, episode)
-        except CarfError:
-            raise
-        except _read_errors() as e:
-            raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(unit.path),
-                            episode=episode, hint="the file is truncated or corrupt; pass --skip-bad to go on without it") from None
-
-    def _read(self, unit: Unit, mapping: Any, episode: str) -> EpisodeData:
-        file = _File(unit.path)
-        try:
-            return self._read_open(file, unit, mapping, episode)
+            yield self._read_open(file, unit, mapping, episode)
         finally:
             file.close()
 
@@ -253,38 +258,40 @@ class McapSource:
         image_of = {t: _image_reader(file.schema_name(t), path=path, topic=t) for t in cam_topics}
         use_publish = mapping.clock.time == "publish_time"
 
-        # The one loop over messages: decode, then pick the mapped fields (no per-step work after this).
-        # File order, not log-time order: the reader's merge heap costs as much as decoding; topics are
-        # sorted by time afterwards with one argsort each.
-        fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
-        decoders: dict[int, Callable[[bytes], Any]] = {}
-        for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
-                                                                   log_time_order=False):
-            topic = channel.topic
-            dec = decoders.get(channel.id)
-            if dec is None:
-                dec = decoders[channel.id] = file.decoder(channel.id)
-            msg = dec(message.data)
-            t = message.publish_time if use_publish else message.log_time
-            if topic in cam_topics:
-                data, media = image_of[topic](msg)
-                cam_times[topic].append(t)
-                cam_data[topic].append(data)
-                cam_media[topic].append(media)
-                if topic not in uniq:
-                    continue
-            times[topic].append(t)
-            pairs = fast.get(topic)
-            if pairs is None:  # first message of this topic: check every path, with errors that list fields
-                for segs, spec in uniq[topic]:
-                    F.check_path(msg, segs, spec=spec, path=path, topic=topic)
-                pairs = fast[topic] = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in uniq[topic]]
-            try:
-                for get, out in pairs:
-                    out.append(get(msg))
-            except (AttributeError, KeyError, IndexError, TypeError) as e:
-                raise CarfError(f"topic {topic}: message {len(times[topic]) - 1} lacks a mapped field ({e})",
-                                path=path, episode=episode) from None
+        with _corrupt(unit.path, episode):
+            # The one loop over messages: decode, then pick the mapped fields (no per-step work after this).
+            # File order, not log-time order: the reader's merge heap costs as much as decoding; topics are
+            # sorted by time afterwards with one argsort each.
+            fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
+            decoders: dict[int, Callable[[bytes], Any]] = {}
+            for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
+                                                                       log_time_order=False):
+                topic = channel.topic
+                dec = decoders.get(channel.id)
+                if dec is None:
+                    dec = decoders[channel.id] = file.decoder(channel.id)
+                msg = dec(message.data)
+                t = message.publish_time if use_publish else message.log_time
+                if topic in cam_topics:
+                    data, media = image_of[topic](msg)
+                    cam_times[topic].append(t)
+                    cam_data[topic].append(data)
+                    cam_media[topic].append(media)
+                    if topic not in uniq:
+                        continue
+                times[topic].append(t)
+                pairs = fast.get(topic)
+                if pairs is None:  # first message of this topic: check every path, with errors that list fields
+                    for segs, spec in uniq[topic]:
+                        F.check_path(msg, segs, spec=spec, path=path, topic=topic)
+                    pairs = fast[topic] = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in uniq[topic]]
+                try:
+                    for get, out in pairs:
+                        out.append(get(msg))
+                except (AttributeError, KeyError, IndexError, TypeError) as e:
+                    raise CarfError(f"topic {topic}: message {len(times[topic]) - 1} lacks a mapped field ({e})",
+                                    path=path, episode=episode) from None
+            meta = _metadata(file.reader, mapping.labels.metadata_name)
 
         step_t = np.asarray(times[clock], np.int64)
         if len(step_t) == 0:
@@ -345,7 +352,6 @@ class McapSource:
                          gripper_raw=gripper, ee_pos=ee_pos, frames=frames)
         if len(step_t) > 1 and step_t[-1] > step_t[0]:
             ep.fps = float((len(step_t) - 1) / ((step_t[-1] - step_t[0]) / 1e9))
-        meta = _metadata(file.reader, mapping.labels.metadata_name)
         if meta:
             key = f"metadata {mapping.labels.metadata_name!r}"
             if "success" in meta:
