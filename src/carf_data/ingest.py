@@ -196,6 +196,9 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
            on_start: Callable[[int], None] | None = None, on_unit: Callable[[str], None] | None = None) -> IngestReport:
     """Ingest every recording under ``srcs`` into the dataset at ``out`` (created if absent).
 
+    ``on_start(n)`` is called once with the number of units found, ``on_unit(path)`` once per unit
+    (skipped or read), for a progress bar.
+
     Bad units are reported in the returned report, never half-written; the caller decides the exit status."""
     units = sources.discover(list(srcs), mapping.source.format)
     ds = Dataset(out)
@@ -210,6 +213,9 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
             units.append(Unit(Path(p), Path(rec.get("root", Path(p).parent)), rec.get("format", "mcap")))
     report = IngestReport(units=len(units))
 
+    # One progress step per unit: unchanged ones advance as soon as their hash matches.
+    if on_start:
+        on_start(len(units))
     todo: list[tuple[Unit, str]] = []
     listed_parts = {t: set(ds.parts(t)) for t in ds.tables()}
     for u in units:
@@ -217,10 +223,10 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         rec = recorded.get(str(u.path))
         if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp and _parts_present(listed_parts, rec):
             report.unchanged += 1
+            if on_unit:
+                on_unit(str(u.path))
         else:
             todo.append((u, sha))
-    if on_start:
-        on_start(len(todo))
 
     results: dict[str, dict[str, Any]] = {}
     args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp)) for u, sha in todo]
