@@ -176,9 +176,14 @@ def run_loop(data: V.ViewData, out: Path, limit: int, rows: bool) -> dict:
     for i, ep in enumerate(data.iter_episodes()):
         if i >= limit:
             break
-        rec, mem = V._recording("carf_bench", f"{ep.episode_id}@{'rows' if rows else 'columns'}", ep.episode_id)
-        if i == 0:
-            rec.send_blueprint(bp)
+        rid, path = f"{ep.episode_id}@{'rows' if rows else 'columns'}", out / V.episode_file(i, ep.episode_id)
+        # Per row needs a stream (set_time is its state); columns go to chunks, as in `write_view`.
+        if rows or i == 0:
+            rec, mem = V._recording("carf_bench", rid, ep.episode_id)
+            if i == 0:
+                rec.send_blueprint(bp)
+        else:
+            rec = V.ChunkRecording(ep.episode_id)
         V.log_static(rec, drawing)
         t1 = time.perf_counter()
         if rows:
@@ -186,7 +191,10 @@ def run_loop(data: V.ViewData, out: Path, limit: int, rows: bool) -> dict:
         else:
             V.log_episode(rec, ep)
         t_log += time.perf_counter() - t1
-        (out / V.episode_file(i, ep.episode_id)).write_bytes(mem.drain_as_bytes())
+        if isinstance(rec, V.ChunkRecording):
+            rec.write(path, "carf_bench", rid)
+        else:
+            path.write_bytes(mem.drain_as_bytes())
         n += 1
     return {"total_s": time.perf_counter() - t0, "log_s": t_log, "episodes": n, "log_calls": calls}
 

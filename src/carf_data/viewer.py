@@ -198,8 +198,9 @@ class ViewData:
     steps: pl.DataFrame
     subtasks: pl.DataFrame | None
     labels: pl.DataFrame | None
-    frames: dict[str, pl.DataFrame]
+    frames: dict[str, pl.LazyFrame]  # camera -> its frames, read a batch of episodes at a time
     reclassified: bool
+    frame_batch: int = 64  # episodes whose frames are in memory at once
 
     @property
     def cameras(self) -> list[str]:
@@ -239,14 +240,17 @@ class ViewData:
             lab_at, lab_p = _slices(lab[by]), lab[S.PROGRESS].to_numpy().astype(np.float32)
         else:
             lab_at, lab_p = {}, np.zeros(0, np.float32)
-        cams = {}
-        for cam, df in self.frames.items():
-            df = df.sort(by, S.STEP)
-            cams[cam] = (_slices(df[by]), df[S.STEP].to_numpy().astype(np.int64),
-                         df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_list(), df[S.IMAGE].to_list())
+        batch: list[str] = []
+        cams: dict = {}
         none = slice(0, 0)
-        for row in self.episodes.iter_rows(named=True):
+        ids = self.episodes[S.EPISODE_ID].to_list()
+        for i, row in enumerate(self.episodes.iter_rows(named=True)):
             eid = row[S.EPISODE_ID]
+            if i % self.frame_batch == 0:
+                # Frames are the bulk of the data: hold one batch of episodes' frames at a time.
+                batch = ids[i:i + self.frame_batch]
+                cams = {cam: _frames_arrays(lf.filter(pl.col(by).is_in(batch)).collect())
+                        for cam, lf in self.frames.items()}
             if eid not in st_at:
                 raise CarfError("has no steps", episode=eid, hint="re-run `carf ingest`")
             s, c, r = st_at[eid], sc_at.get(eid, none), sg_at.get(eid, none)
@@ -267,6 +271,12 @@ class ViewData:
                 frames={cam: Frames(fs[f], ft[f], fm[f], fi[f]) for cam, (at, fs, ft, fm, fi) in cams.items()
                         if (f := at.get(eid)) is not None},
             )
+
+
+def _frames_arrays(df: pl.DataFrame) -> tuple:
+    df = df.sort(S.EPISODE_ID, S.STEP)
+    return (_slices(df[S.EPISODE_ID]), df[S.STEP].to_numpy().astype(np.int64),
+            df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_list(), df[S.IMAGE].to_list())
 
 
 def _slices(ids: pl.Series) -> dict[str, slice]:
@@ -371,9 +381,11 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
     steps = ds.scan(S.STEPS).filter(sel).select(S.EPISODE_ID, S.STEP, S.TIMESTAMP_NS, S.GRIPPER, S.EE_POS).collect()
     subtasks = ds.scan(S.SUBTASKS).filter(sel).collect() if ds.has(S.SUBTASKS) else None
     labels = ds.scan(S.LABELS).filter(sel).collect() if ds.has(S.LABELS) else None
-    frames = {cam: ds.scan(S.frames_table(cam)).filter(sel).collect() for cam in ds.cameras()}
+    frames = {cam: ds.scan(S.frames_table(cam)).filter(sel) for cam in ds.cameras()}
+    # Cameras with no frame in the shown episodes get no panel.
+    frames = {c: lf for c, lf in frames.items() if lf.select(pl.len()).collect().item()}
     return ViewData(name=name, episodes=eps, thresholds=thresholds, scores=scores, segments=segments, steps=steps,
-                    subtasks=subtasks, labels=labels, frames={c: f for c, f in frames.items() if len(f)},
+                    subtasks=subtasks, labels=labels, frames=frames,
                     reclassified=reclassified)
 
 
@@ -691,6 +703,34 @@ def _recording(app: str, recording_id: str, name: str) -> tuple[rr.RecordingStre
     return rec, mem
 
 
+class ChunkRecording:
+    """A recording built as chunks and written with `ChunkStore.write_rrd`: the two calls of
+    `RecordingStream` that the viewer uses (`send_columns`, static `log`), without a stream.
+
+    Why: each `RecordingStream` keeps about as much memory as it was sent until the process exits
+    (1.7 MB per sample-sized episode), so a thousand episodes would hold gigabytes. Chunks go away
+    with the file written."""
+
+    def __init__(self, name: str):
+        self.chunks: list[rr.chunk.Chunk] = []
+        self.log("/__properties", rr.archetypes.RecordingInfo(name=name), static=True)
+
+    def send_columns(self, entity_path: str, indexes, columns) -> None:
+        self.chunks.append(rr.chunk.Chunk.from_columns(entity_path, indexes, list(columns)))
+
+    def log(self, entity_path: str, archetype: rr.AsComponents, static: bool = True) -> None:
+        if not static:
+            raise ValueError("ChunkRecording logs static data only; use send_columns for the rest")
+        batches = archetype.as_component_batches()
+        # One row holding all instances of each component.
+        self.chunks.append(rr.chunk.Chunk.from_columns(
+            entity_path, [], [b.partition([len(b.as_arrow_array())]) for b in batches]))
+
+    def write(self, path: Path, application_id: str, recording_id: str) -> None:
+        rr.chunk.ChunkStore.from_chunks(self.chunks).write_rrd(path, application_id=application_id,
+                                                               recording_id=recording_id)
+
+
 DATASET_FILE = "dataset.rrd"
 BLUEPRINT_FILE = "carf.rbl"
 
@@ -729,13 +769,19 @@ def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
         # applies to every recording of the application, and as a .rbl for opening single files.
         ep_bp.save(cfg.application_id, tmp / BLUEPRINT_FILE)
         for i, ep in enumerate(data.iter_episodes()):
-            rec, mem = _recording(cfg.application_id, f"{ep.episode_id}@{data.name}", f"{ep.episode_id} · {data.name}")
-            if i == 0:
+            rid, title = f"{ep.episode_id}@{data.name}", f"{ep.episode_id} · {data.name}"
+            files.append(episode_file(i, ep.episode_id))
+            if i == 0:  # a stream: the blueprint can only be sent through one
+                rec, mem = _recording(cfg.application_id, rid, title)
                 rec.send_blueprint(ep_bp)
+            else:
+                rec = ChunkRecording(title)
             log_static(rec, drawing)
             log_episode(rec, ep, cfg)
-            files.append(episode_file(i, ep.episode_id))
-            (tmp / files[-1]).write_bytes(mem.drain_as_bytes())
+            if i == 0:
+                (tmp / files[-1]).write_bytes(mem.drain_as_bytes())
+            else:
+                rec.write(tmp / files[-1], cfg.application_id, rid)
             if on_episode is not None:
                 on_episode(i + 1, n_eps)
         _replace_dir(tmp, out_dir)
