@@ -25,6 +25,8 @@ def ingest_cmd(
     workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Parallel reader processes.")] = _DEFAULTS.workers,
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Exit 0 even if some recordings are bad (they are "
                                            "reported and left out either way).")] = _DEFAULTS.skip_bad,
+    prune: Annotated[bool, typer.Option("--prune", help="Drop the episodes of recordings that are no longer under "
+                                        "SRC.")] = _DEFAULTS.prune,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")] = False,
 ) -> None:
     """Turn recordings into a Parquet dataset; re-running ingests only new or changed files."""
@@ -43,7 +45,7 @@ def ingest_cmd(
     if not m.fields.action and m.source.format != "lerobot":
         err_console.print("[yellow]warning:[/] the mapping names no action: steps.action will be empty "
                           "(fine for viewing, not for training)", highlight=False)
-    cfg = IngestConfig(workers=workers, skip_bad=skip_bad)
+    cfg = IngestConfig(workers=workers, skip_bad=skip_bad, prune=prune)
     with progress_bar() as bar:
         task = bar.add_task("ingest", total=None)
         report = ingest(src, out, m, cfg, on_start=lambda n: bar.update(task, total=n),
@@ -53,7 +55,8 @@ def ingest_cmd(
     else:
         console.print(
             f"ingested {len(report.ingested)} file(s) ({report.episodes_added} episodes, {report.steps_added} steps), "
-            f"{report.unchanged} unchanged, {len(report.bad)} bad -> {out}"
+            f"{report.unchanged} unchanged, {len(report.bad)} bad"
+            + (f", {len(report.removed)} removed" if report.removed else "") + f" -> {out}"
             + ("" if report.changed else " (dataset unchanged)")
         )
         if report.unlabeled:

@@ -295,3 +295,21 @@ def test_publish_time_clock(tmp_path):
     assert ds.read(S.STEPS).sort(S.STEP)[S.TIMESTAMP_NS].to_list() == [T0 - 7_000_000 + i * int(1e9 / 30)
                                                                        for i in range(6)]
     assert ds.stage("ingest")["config"]["mapping"]["clock"]["time"] == "publish_time"
+
+
+def test_prune_drops_recordings_no_longer_there(tmp_path):
+    from carf_data.ingest import IngestConfig
+
+    rec = tmp_path / "rec"
+    for i in range(3):
+        write_rig_mcap(rec / "success" / f"ep_{i:04d}.mcap", ep=i, n=6)
+    m = load_mapping(rig(tmp_path))
+    ingest([rec], tmp_path / "ds", m)
+    (rec / "success" / "ep_0001.mcap").unlink()
+    assert not ingest([rec], tmp_path / "ds", m).changed  # without --prune, episodes stay
+    r = ingest([rec], tmp_path / "ds", m, IngestConfig(prune=True))
+    assert r.changed and [p.rsplit("/", 1)[-1] for p in r.removed] == ["ep_0001.mcap"]
+    ds = Dataset.open(tmp_path / "ds")
+    assert sorted(ds.read(S.EPISODES)[S.EPISODE_ID].to_list()) == ["success/ep_0000", "success/ep_0002"]
+    assert ds.read(S.STEPS)[S.EPISODE_ID].unique().sort().to_list() == ["success/ep_0000", "success/ep_0002"]
+    assert len(list((tmp_path / "ds" / S.STEPS).glob("*.parquet"))) == 2

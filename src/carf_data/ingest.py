@@ -42,6 +42,7 @@ class IngestConfig:
 
     workers: int = 1  # processes reading units in parallel
     skip_bad: bool = False  # a bad unit is reported either way; with skip_bad the run still succeeds
+    prune: bool = False  # drop episodes of sources not found under this run's SRC paths
 
 
 @dataclass
@@ -53,6 +54,7 @@ class IngestReport:
     episodes_added: int = 0
     steps_added: int = 0
     unlabeled: list[str] = field(default_factory=list)  # episode ids with success null
+    removed: list[str] = field(default_factory=list)  # sources dropped by prune
     changed: bool = False  # the dataset was rewritten
 
     def to_dict(self) -> dict[str, Any]:
@@ -208,10 +210,16 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     mfp = mapping.fingerprint()
     # Sources ingested earlier under another mapping are re-read with this one (one mapping per dataset).
     listed = {str(u.path) for u in units}
+    if config.prune:
+        report_removed = sorted(p for p in recorded if p not in listed)
+        for p in report_removed:
+            recorded.pop(p)
+    else:
+        report_removed = []
     for p, rec in recorded.items():
         if p not in listed and rec.get("mapping") != mfp and Path(p).is_file():
             units.append(Unit(Path(p), Path(rec.get("root", Path(p).parent)), rec.get("format", "mcap")))
-    report = IngestReport(units=len(units))
+    report = IngestReport(units=len(units), removed=report_removed)
 
     # One progress step per unit: unchanged ones advance as soon as their hash matches.
     if on_start:
@@ -273,7 +281,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         report.steps_added += res["num_steps"]
     report.unlabeled = sorted(e for r in recorded.values() for e in r.get("unlabeled", []))
 
-    if not report.ingested and existed and ds.has(S.EPISODES):
+    if not report.ingested and not report.removed and existed and ds.has(S.EPISODES):
         return report  # nothing changed: leave the dataset exactly as it was
     _publish(ds, recorded, mapping)
     report.changed = True
