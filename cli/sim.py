@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
             job = bar.add_task(f"recording {task}", total=total)
             try:
                 summary = run_record(task, success, failures, out, cfg, on_episode=lambda p: bar.advance(job))
-            except ValueError as e:
+            except (ValueError, ImportError) as e:  # a task/failure that does not fit, a missing extra
                 raise CarfError(str(e), path=str(out)) from e
         common.console.print(
             f"wrote {len(summary.paths)} episodes to {out} ({success} success, {failures} failure) + mapping.toml; "
