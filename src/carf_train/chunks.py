@@ -160,8 +160,8 @@ def load_tables(path: str | os.PathLike) -> tuple[pl.DataFrame, pl.DataFrame]:
         raise CarfError(f"`curated` has class {bad[S.CLASS][0]!r}", path=str(path), episode=bad[S.EPISODE_ID][0],
                         hint=f"classes must be {', '.join(S.CURATED_CLASSES)}")
     episodes = curated.select(S.EPISODE_ID).unique()
-    steps = (ds.scan(S.STEPS).select([S.EPISODE_ID, S.STEP, S.STATE, S.ACTION])
-             .join(episodes.lazy(), on=S.EPISODE_ID, how="semi").sort([S.EPISODE_ID, S.STEP]).collect())
+    steps = (ds.read(S.STEPS, [S.EPISODE_ID, S.STEP, S.STATE, S.ACTION])
+             .join(episodes, on=S.EPISODE_ID, how="semi").sort([S.EPISODE_ID, S.STEP]))
     return curated, steps
 
 
