@@ -450,7 +450,7 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFA
     send = rec.send_columns
 
     def static(path: str, value: float | None = None) -> None:
-        rec.log(path, _style(path, value), static=True)
+        _log_shared(rec, path, _style(path, value))
 
     step_t = _times(ep.step, ep.time_ns)
     if len(ep.chunk_step):
@@ -632,7 +632,7 @@ def histogram_drawing(h: Histogram) -> list[tuple[str, rr.AsComponents]]:
 
 def log_static(rec: rr.RecordingStream, parts: list[tuple[str, rr.AsComponents]]) -> None:
     for path, archetype in parts:
-        rec.log(path, archetype, static=True)
+        _log_shared(rec, path, archetype)
 
 
 # ---- the dataset recording ----------------------------------------------------------------------
@@ -703,6 +703,16 @@ def _recording(app: str, recording_id: str, name: str) -> tuple[rr.RecordingStre
     return rec, mem
 
 
+_SHARED_CHUNKS: dict[tuple[str, int], tuple[rr.AsComponents, rr.chunk.Chunk]] = {}
+
+
+def _log_shared(rec, entity_path: str, archetype: rr.AsComponents) -> None:
+    if isinstance(rec, ChunkRecording):
+        rec.log_shared(entity_path, archetype)
+    else:
+        rec.log(entity_path, archetype, static=True)
+
+
 class ChunkRecording:
     """A recording built as chunks and written with `ChunkStore.write_rrd`: the two calls of
     `RecordingStream` that the viewer uses (`send_columns`, static `log`), without a stream.
@@ -725,6 +735,15 @@ class ChunkRecording:
         # One row holding all instances of each component.
         self.chunks.append(rr.chunk.Chunk.from_columns(
             entity_path, [], [b.partition([len(b.as_arrow_array())]) for b in batches]))
+
+    def log_shared(self, entity_path: str, archetype: rr.AsComponents) -> None:
+        """Static data that every recording of a view shares (styles, histogram): built into a chunk once."""
+        key = (entity_path, id(archetype))
+        hit = _SHARED_CHUNKS.get(key)
+        if hit is None or hit[0] is not archetype:
+            self.log(entity_path, archetype)
+            _SHARED_CHUNKS[key] = hit = (archetype, self.chunks.pop())
+        self.chunks.append(hit[1])
 
     def write(self, path: Path, application_id: str, recording_id: str) -> None:
         rr.chunk.ChunkStore.from_chunks(self.chunks).write_rrd(path, application_id=application_id,
