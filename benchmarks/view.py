@@ -157,6 +157,10 @@ def log_episode_rows(rec: rr.RecordingStream, ep: V.EpisodeData, cfg: V.ViewConf
     return calls
 
 
+def data_ids(ds: Dataset, n: int) -> list[str]:
+    return ds.read(S.EPISODES, [S.EPISODE_ID])[S.EPISODE_ID].sort().head(n).to_list()
+
+
 def run_loop(data: V.ViewData, out: Path, limit: int, rows: bool) -> dict:
     """Log the first ``limit`` episodes into one .rrd each, per row or by columns, like `write_view`.
 
@@ -207,6 +211,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--camera-hz", type=float, default=10.0)
     p.add_argument("--image-size", type=int, default=64, help="side of the square JPEG frames (pixels)")
     p.add_argument("--baseline-episodes", type=int, default=50, help="episodes the per-row loop runs on")
+    p.add_argument("--repeat", type=int, default=3, help="alternating repetitions of the logging comparison")
     p.add_argument("--workdir", type=Path, default=None, help="where to build the dataset (default: a temp dir)")
     a = p.parse_args(argv)
 
@@ -220,9 +225,15 @@ def main(argv: list[str] | None = None) -> dict:
         result = V.show(ds, rrd=work / "columns")  # the real thing, end to end: read, log, write
         columns_s = time.perf_counter() - t0
 
-        data = V.load_view(ds)
-        cols = run_loop(data, work / "columns_loop", a.episodes, rows=False)
-        rows = run_loop(data, work / "rows", a.baseline_episodes, rows=True)
+        # Logging alone, on the same episodes, alternating the two ways (best of --repeat, the
+        # machine is shared); the per-row total is then scaled to all episodes.
+        data = V.load_view(ds, episodes=data_ids(ds, a.baseline_episodes))
+        cols, rows = None, None
+        for r in range(a.repeat):
+            c = run_loop(data, work / f"columns_loop{r}", a.baseline_episodes, rows=False)
+            w = run_loop(data, work / f"rows{r}", a.baseline_episodes, rows=True)
+            cols = c if cols is None or c["log_s"] < cols["log_s"] else cols
+            rows = w if rows is None or w["total_s"] < rows["total_s"] else rows
         scale = a.episodes / rows["episodes"]
         rows_total, rows_log = rows["total_s"] * scale, rows["log_s"] * scale
         frames = ds.read(S.frames_table("front"), [S.STEP]).height
@@ -231,13 +242,13 @@ def main(argv: list[str] | None = None) -> dict:
             "episodes": a.episodes, "steps": a.steps, "frames": frames, "fps": a.fps, "camera_hz": a.camera_hz,
             "dataset_build_s": round(build, 2),
             "columns_show_s": round(columns_s, 2), "columns_mb": round(size / 2**20, 1),
-            "columns_loop_s": round(cols["total_s"], 2), "columns_logging_s": round(cols["log_s"], 2),
+            "columns_logging_s_timed": round(cols["log_s"], 3),
             "rows_episodes_timed": rows["episodes"], "rows_log_calls_timed": rows["log_calls"],
             "rows_s_timed": round(rows["total_s"], 2), "rows_logging_s_timed": round(rows["log_s"], 2),
             "rows_s_for_all": round(rows_total, 1), "rows_logging_s_for_all": round(rows_log, 1),
             "extrapolated": rows["episodes"] < a.episodes,
             "speedup_end_to_end": round(rows_total / columns_s, 1),
-            "speedup_logging": round(rows_log / cols["log_s"], 1),
+            "speedup_logging": round(rows["log_s"] / cols["log_s"], 1),
         }
         print(json.dumps(out, indent=2))
         return out
