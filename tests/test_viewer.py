@@ -251,3 +251,34 @@ def test_serve_starts_the_web_viewer_on_localhost(view):
         assert b"<html" in urllib.request.urlopen(f"http://127.0.0.1:{ports[0]}/", timeout=5).read().lower()
     finally:
         os.kill(pid, signal.SIGTERM)
+
+
+def test_live_viewer_when_a_display_exists(scored, tmp_path, monkeypatch):
+    monkeypatch.setenv("DISPLAY", ":0")
+    opened = []
+    # Our own launcher is replaced (a test machine has no screen); the recordings are real.
+    monkeypatch.setattr(V, "spawn_viewer", lambda path: opened.append(path) or 4242)
+    r = V.show(scored)
+    assert opened == [r.path] and r.pid == 4242 and r.message.endswith("opened it in the Rerun viewer")
+    r = V.show(scored, rrd=tmp_path / "only-write")  # --rrd writes and opens nothing
+    assert opened == [scored.path / "views" / f"tau1={TAU1:g}_tau2={TAU2:g}"] and r.pid is None
+
+
+def _has_vulkan() -> bool:
+    icd = Path("/usr/share/vulkan/icd.d")
+    return icd.is_dir() and any(icd.glob("*.json"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _has_vulkan(), reason="needs a Vulkan driver (apt-get install mesa-vulkan-drivers)")
+def test_screenshot_of_the_default_layout(view, tmp_path):
+    from PIL import Image
+
+    result, _ = view
+    png = V.screenshot(result.path, tmp_path / "shot.png")
+    img = Image.open(png)
+    assert img.size[0] >= 1280 and img.size[1] >= 720
+    # Not a blank window: the class colours of the g series are on screen.
+    rgb = np.asarray(img.convert("RGB")).reshape(-1, 3)
+    for c in (S.PROGRESSIVE, S.FAILURE_CRITICAL):
+        assert (np.abs(rgb.astype(int) - V.CLASS_COLORS[c]).sum(1) < 30).sum() > 200, c
