@@ -214,7 +214,7 @@ def test_user_mistakes_are_one_line_errors(scored, tmp_path):
     from dataset_factory import make_dataset
 
     unscored = make_dataset(tmp_path / "raw", n_success=1, n_failed=1, num_steps=20)
-    with pytest.raises(CarfError, match="recorded no thresholds|has no `scores`"):
+    with pytest.raises(CarfError, match="has no scores yet.*carf score"):
         V.show(unscored)
     from carf_cli.app import app
 

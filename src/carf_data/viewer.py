@@ -5,7 +5,8 @@ viewer's recording list steps through a hundred failed episodes with one click e
 default layout (``blueprint.py``) applies to every one of them. A second application
 (``ViewConfig.dataset_application_id``) holds one recording of the dataset-level view: the
 histogram of g with the thresholds, class counts per episode and the list of all segments, each
-naming the episode (= the recording) it leads to. Everything goes into one .rrd file.
+naming the episode (= the recording) it leads to. A view is a folder with one .rrd per recording
+(``dataset.rrd``, ``0000_<episode>.rrd``, ...): the Rerun 0.41 viewer shows one recording per file.
 
 Each episode recording has two timelines, ``step`` (sequence) and ``time`` (duration since the
 episode's first step), and these entities:
@@ -26,7 +27,7 @@ episode's first step), and these entities:
     histogram/...           the dataset's histogram of g (static, the same in every recording)
 
 Speed: every time-varying entity is sent with one ``send_columns`` call per episode (never one
-``rr.log`` per step); ``benchmarks/view.py`` measures the difference.
+``rr.log`` per step); ``benchmarks/view.py`` measures the difference. See ``docs/viewer.md``.
 """
 
 from __future__ import annotations
@@ -122,7 +123,7 @@ DEFAULTS = ViewConfig()
 
 @dataclass
 class ViewResult:
-    """What `show` did: ``message`` is the line to print, ``path`` the .rrd written."""
+    """What `show` did: ``message`` is the line to print, ``path`` the folder of .rrd written."""
 
     message: str
     path: Path | None
@@ -339,6 +340,8 @@ def resolve_thresholds(ds: Dataset, tau1: float | None, tau2: float | None) -> d
 def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = None, tau1: float | None = None,
               tau2: float | None = None, episodes: list[str] | None = None) -> ViewData:
     """Read and filter the tables a view shows; re-classify from stored g when thresholds are given."""
+    if not ds.has(S.SCORES):
+        raise CarfError("has no scores yet", path=str(ds.path), hint="run `carf score DS` first")
     eps = ds.read(S.EPISODES)
     if episodes:
         known = set(eps[S.EPISODE_ID].to_list())
