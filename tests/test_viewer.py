@@ -287,7 +287,7 @@ def test_screenshot_of_the_default_layout(view, tmp_path):
 def test_every_camera_is_logged(tmp_path):
     ds = make_scored_dataset(tmp_path / "ds", n_success=1, n_failed=1, num_steps=30)
     front = ds.read(S.frames_table("front"))
-    ds.write(S.frames_table("wrist"), front.with_columns(pl.col(S.STEP)))  # a second camera, same frames
+    ds.write(S.frames_table("wrist"), front)  # a second camera, with the same frames
     V.show(ds, rrd=tmp_path / "v")
     rec = read_rrd(tmp_path / "v" / V.episode_file(0, "failure/ep_001"))
     n = front.filter(pl.col(S.EPISODE_ID) == "failure/ep_001").height

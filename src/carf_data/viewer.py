@@ -744,6 +744,8 @@ class ChunkRecording:
         key = (entity_path, id(archetype))
         hit = _SHARED_CHUNKS.get(key)
         if hit is None or hit[0] is not archetype:
+            if len(_SHARED_CHUNKS) > 512:  # a long-lived process making many views: start over
+                _SHARED_CHUNKS.clear()
             self.log(entity_path, archetype)
             _SHARED_CHUNKS[key] = hit = (archetype, self.chunks.pop())
         self.chunks.append(hit[1])
