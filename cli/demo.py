@@ -100,7 +100,7 @@ def register(app: typer.Typer) -> None:
             table.add_row("audit", f"{task}: recommended tau1 {rec['tau1']:.3f}, tau2 {rec['tau2']:.3f} "
                           f"(recall {rec['recall']:.2f}, false alarm {rec['false_alarm']:.3f}); "
                           f"report {audit.get('report')}", f"{times['audit']:.1f}")
-        table.add_row("view", f"open with: rerun {views}/*.rrd", f"{times['view']:.1f}")
+        table.add_row("view", f"open with: rerun {views}", f"{times['view']:.1f}")
         if run is not None:
             result = json.loads((run / "eval" / "pick_lift_seed0.json").read_text())
             lo, hi = result["wilson95"]

@@ -26,7 +26,7 @@ _HELP = {
     "drop_ambiguous": "Leave out of scorer training the synthetic chunks after a flipped window, whose inputs equal "
                       "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
     "view": "After scoring, open the segments in the Rerun viewer.",
-    "rrd": "After scoring, write the Rerun recording to this file.",
+    "rrd": "After scoring, write the Rerun recordings (one .rrd per episode + dataset.rrd) to this folder.",
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
     "include_success": "Include the successful episodes in the view.",
     "name": "Name of the recording (default: from the thresholds).",
@@ -96,7 +96,7 @@ def register(app: typer.Typer) -> None:
 
                 shown = viewer.show(dataset, rrd=rrd, serve=serve, include_success=include_success, name=name,
                                     tau1=None, tau2=None)
-                common.console.print(shown.message, highlight=False)
+                common.console.print(shown.message, highlight=False, soft_wrap=True)
 
     @app.command("audit")
     def audit(
