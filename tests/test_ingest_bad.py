@@ -7,13 +7,12 @@ import sys
 from pathlib import Path
 
 import pytest
-import tomllib
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.ingest import ingest
-from carf_data.mapping import load_mapping, parse_mapping
+from carf_data.mapping import load_mapping, loads_mapping
 from carf_data.store import Dataset
 
 
@@ -21,7 +20,7 @@ def rig(**replace: str):
     text = RIG_MAPPING
     for a, b in replace.items():
         text = text.replace(a, b)
-    return parse_mapping(tomllib.loads(text), "rig.toml")
+    return loads_mapping(text, "rig.toml")
 
 
 def only_bad(report) -> str:

@@ -22,7 +22,7 @@ from ingest_fixtures import (
 
 from carf_data import schema as S
 from carf_data.ingest import ingest
-from carf_data.mapping import load_mapping, parse_mapping
+from carf_data.mapping import load_mapping, loads_mapping, parse_mapping
 from carf_data.store import Dataset, file_sha256
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "mcap"
@@ -129,7 +129,7 @@ def test_raw_image_is_encoded_to_jpeg(tmp_path):
 
     write_rig_mcap(tmp_path / "rec" / "ep.mcap", n=9, raw_camera=True, image_size=8)
     text = RIG_MAPPING.replace('front = "/camera/front/image/compressed"', 'front = "/camera/front/image"')
-    ingest([tmp_path / "rec"], tmp_path / "ds", parse_mapping(__import__("tomllib").loads(text)))
+    ingest([tmp_path / "rec"], tmp_path / "ds", loads_mapping(text))
     fr = Dataset.open(tmp_path / "ds").read(S.frames_table("front")).sort(S.STEP)
     assert fr[S.STEP].to_list() == [0, 3, 6]
     img = np.asarray(Image.open(io.BytesIO(fr[S.IMAGE][1])))
@@ -150,7 +150,7 @@ def test_csv_sidecar_labels(tmp_path):
     write_rig_mcap(rec / "runs" / "b.mcap", n=8)
     (rec / "labels.csv").write_text("file,success\nruns/a.mcap,true\nruns/b.mcap,false\n")
     text = RIG_MAPPING.replace('success = ["metadata", "path"]', 'success = ["metadata", "csv", "path"]')
-    ingest([rec], tmp_path / "ds", parse_mapping(__import__("tomllib").loads(text)))
+    ingest([rec], tmp_path / "ds", loads_mapping(text))
     ep = Dataset.open(tmp_path / "ds").read(S.EPISODES).sort(S.EPISODE_ID)
     assert ep[S.SUCCESS].to_list() == [True, False]
 
@@ -251,8 +251,6 @@ def test_fixture_talker_with_robot_mapping_lists_its_topics(tmp_path):
 
 
 def test_mapping_change_rereads_and_downstream_goes_stale_only_on_change(tmp_path):
-    import tomllib
-
     rec = tmp_path / "rec"
     for i in range(2):
         write_rig_mcap(rec / "success" / f"ep_{i:04d}.mcap", ep=i, n=8)
@@ -264,7 +262,7 @@ def test_mapping_change_rereads_and_downstream_goes_stale_only_on_change(tmp_pat
     assert Dataset.open(tmp_path / "ds").stage("label")["status"] == "current"
 
     text = RIG_MAPPING.replace('ee_pos = ["/ee_pose.pose.position.x", "/ee_pose.pose.position.y", "/ee_pose.pose.position.z"]', "")
-    r = ingest([rec], tmp_path / "ds", parse_mapping(tomllib.loads(text)))
+    r = ingest([rec], tmp_path / "ds", loads_mapping(text))
     assert len(r.ingested) == 2 and r.unchanged == 0
     ds = Dataset.open(tmp_path / "ds")
     assert ds.read(S.STEPS)[S.EE_POS].null_count() == 16
@@ -290,7 +288,7 @@ def test_publish_time_clock(tmp_path):
     src = write_rig_mcap(tmp_path / "src" / "ep.mcap", n=6)
     _drop_after(src, tmp_path / "rec" / "ep.mcap", "/none", 0, publish_shift_ns=-7_000_000)
     text = RIG_MAPPING.replace("max_staleness_ms = 200", 'max_staleness_ms = 200\ntime = "publish_time"')
-    ingest([tmp_path / "rec"], tmp_path / "ds", parse_mapping(__import__("tomllib").loads(text)))
+    ingest([tmp_path / "rec"], tmp_path / "ds", loads_mapping(text))
     ds = Dataset.open(tmp_path / "ds")
     assert ds.read(S.STEPS).sort(S.STEP)[S.TIMESTAMP_NS].to_list() == [T0 - 7_000_000 + i * int(1e9 / 30)
                                                                        for i in range(6)]

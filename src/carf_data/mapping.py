@@ -8,14 +8,18 @@ The defaults below are the one place they are defined; ``docs/mapping.md`` and t
 from __future__ import annotations
 
 import difflib
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
 from carf_data.errors import CarfError
 from carf_data.store import fingerprint
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 
 FORMATS = ("mcap", "hdf5", "lerobot")
 LABEL_SOURCES = ("metadata", "next.success", "mask", "csv", "path")
@@ -176,17 +180,22 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     return m
 
 
+def loads_mapping(text: str, path: str | None = None) -> Mapping:
+    """Parse and validate a mapping from TOML text (``path`` only names it in messages)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CarfError(f"not valid TOML ({e})", path=path) from None
+    return parse_mapping(data, path)
+
+
 def load_mapping(path: str | Path) -> Mapping:
     p = Path(path)
     try:
         text = p.read_text()
     except FileNotFoundError:
         raise CarfError("mapping file not found", path=str(p)) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise CarfError(f"not valid TOML ({e})", path=str(p)) from None
-    return parse_mapping(data, str(p))
+    return loads_mapping(text, str(p))
 
 
 def lerobot_default() -> Mapping:
