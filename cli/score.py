@@ -6,10 +6,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from carf_cli import common
 from rich.markup import escape
 from rich.table import Table
 
+from carf_cli import common
 from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
 
 _HELP = {
@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
     """Add `score` and `audit` to the carf app."""
     from carf_data.audit import AuditConfig
     from carf_data.score import ScoreConfig
-    from carf_data.scorer import ScorerConfig
+    from carf_data.scorer_config import ScorerConfig
 
     d = ScorerConfig()
     a = AuditConfig()

@@ -27,9 +27,10 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from carf_data import chunks, detection, scorer, segments, thresholds
+from carf_data import chunks, detection, segments, thresholds
 from carf_data import schema as S
 from carf_data.errors import CarfError
+from carf_data.scorer_config import ScorerConfig
 from carf_data.store import Dataset, atomic_write_bytes, fingerprint
 
 SCORER_DIR = "scorer"
@@ -42,7 +43,7 @@ SCORER_FORMAT = 2  # bump when what the scorer is trained or validated on change
 class ScoreConfig:
     """Everything `carf score` runs with; the CLI reads its defaults from here."""
 
-    scorer: scorer.ScorerConfig = field(default_factory=scorer.ScorerConfig)
+    scorer: ScorerConfig = field(default_factory=ScorerConfig)
     tau1: float | None = None  # None: the default formula tau1 = c1 / K
     tau2: float | None = None  # None: the default formula tau2 = -c2 / K
     tau1_scale: float = thresholds.TAU1_SCALE
@@ -123,7 +124,9 @@ class _Bank:
     start: np.ndarray  # per chunk
     index: np.ndarray  # per chunk, (N, H)
 
-    def data(self, mask: np.ndarray) -> scorer.ChunkData:
+    def data(self, mask: np.ndarray) -> "scorer.ChunkData":  # noqa: F821,UP037
+        from carf_data import scorer  # torch: imported only when the model is needed
+
         return scorer.ChunkData(self.obs, self.actions, self.index[mask], self.progress)
 
 
@@ -326,7 +329,7 @@ def stored_config(ds: Dataset) -> ScoreConfig:
     if st is None:
         return ScoreConfig()
     c = st["config"]
-    return ScoreConfig(scorer=scorer.ScorerConfig(**c["scorer"]), tau1=c.get("tau1_override"),
+    return ScoreConfig(scorer=ScorerConfig(**c["scorer"]), tau1=c.get("tau1_override"),
                        tau2=c.get("tau2_override"), tau1_scale=c.get("tau1_scale", thresholds.TAU1_SCALE),
                        tau2_scale=c.get("tau2_scale", thresholds.TAU2_SCALE), use_gripper=c.get("use_gripper", True),
                        drop_ambiguous_synthetic=c.get("drop_ambiguous_synthetic", True))
@@ -368,6 +371,8 @@ def reclassify(ds: Dataset, tau1: float | None = None, tau2: float | None = None
 def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: bool = False,
                   progress: Any = None) -> ScoreResult:
     """Run the score stage on ``ds``; ``progress`` is an optional rich Progress for the long parts."""
+    from carf_data import scorer  # torch: imported only when the stage runs
+
     t_start = time.perf_counter()
     _require_labels(ds)
     episodes = ds.read(S.EPISODES)

@@ -24,25 +24,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from carf_data import defaults
 from carf_data.errors import CarfError
+from carf_data.scorer_config import ScorerConfig  # noqa: F401  (defined there, torch-free)
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
-
-
-@dataclass(frozen=True)
-class ScorerConfig:
-    """Scorer hyper-parameters (paper section IV-A where it gives them)."""
-
-    horizon: int = defaults.CHUNK_HORIZON  # H actions in, H progress values out
-    hidden: int = 256  # width of the two hidden layers (the paper does not give it)
-    lr: float = 3e-4  # AdamW learning rate (paper)
-    weight_decay: float = 0.01  # AdamW default
-    batch_size: int = 64  # paper
-    epochs: int = 10  # paper
-    val_share: float = 0.2  # share of successful episodes (with their synthetic variants) held out
-    seed: int = 0
 
 
 class ProgressScorer(nn.Module):
