@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
 from carf_cli.common import console, err_console, progress_bar
 
 
@@ -69,6 +70,10 @@ def register(app: typer.Typer) -> None:
         console.print(f"trained {cfg.method} on chunks: {counts} ({procs}, {r.seconds:.1f} s, "
                       f"{r.samples_per_s:.0f} samples/s)")
         console.print(f"last epoch: {terms}")
+        rep = [m["repulsion"] for m in r.metrics if m.get("repulsion") is not None]
+        if cfg.method in ("carf", "repel_only") and rep and max(rep) == 0.0:
+            err_console.print("note: the repulsion was 0 in every batch (L_fail|fail stayed above "
+                              "L_suc|fail): on this data carf trained like attract_only", highlight=False)
         console.print(f"run: {run}")
 
     @app.command("eval")

@@ -9,12 +9,12 @@ import subprocess
 import numpy as np
 import pytest
 import torch
-from carf_cli.app import app
 from PIL import Image
 from safetensors.torch import load_file
 from train_factory import PointMass, make_pick_lift_dataset, make_train_dataset
 from typer.testing import CliRunner
 
+from carf_cli.app import app
 from carf_train.config import EvalConfig, TrainConfig, make_config
 from carf_train.evaluate import evaluate
 from carf_train.train import train
@@ -109,6 +109,19 @@ def test_same_seed_same_weights(tmp_path):
         w.append(load_file(str(tmp_path / f"r{k}" / "model.safetensors")))
     assert all(torch.equal(w[0][k], w[1][k]) for k in w[0])
     assert not all(torch.equal(w[0][k], w[2][k]) for k in w[0])
+
+
+@pytest.mark.parametrize("options", [{"pad": "drop"}, {"n_obs": 1, "balance": "uniform"},
+                                     {"method": "repel_only", "balance": "quota", "n_action_steps": 16}])
+def test_data_and_execution_options_train_and_run(tmp_path, options):
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
+    cfg = make_config(**{"method": "carf", "epochs": 1, "hidden": 32, "blocks": 1, "batch_size": 32, **options})
+    r = train(ds.path, tmp_path / "run", cfg)
+    assert np.isfinite(r.metrics[0]["loss"])
+    e = evaluate(tmp_path / "run", "pm", EvalConfig(episodes=2), task_factory=PointMass)
+    assert e.steps > 0
+    saved = TrainConfig.from_dict(json.loads((tmp_path / "run" / "config.json").read_text()))
+    assert all(getattr(saved, k) == v for k, v in options.items())
 
 
 def test_paper_preset_and_overrides():
