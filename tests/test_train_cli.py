@@ -67,6 +67,31 @@ def test_train_then_eval_on_pick_lift(pick_lift_ds, tmp_path):
     assert rows == res["episode_steps"][0]
 
 
+def test_the_whole_pipeline_on_part_of_the_bundled_sample(tmp_path):
+    """samples/ MCAP -> carf ingest -> label -> score -> train -> eval, a few episodes of each kind."""
+    import shutil
+    from pathlib import Path
+
+    samples = Path(__file__).resolve().parents[1] / "samples"
+    src = tmp_path / "src"
+    for kind, n in (("success", 6), ("failure", 4)):
+        (src / kind).mkdir(parents=True)
+        for f in sorted((samples / kind).glob("*.mcap"))[:n]:
+            shutil.copy(f, src / kind / f.name)
+    ds, run = tmp_path / "ds", tmp_path / "run"
+    runner = CliRunner()
+    for args in (["ingest", str(src), "--mapping", str(samples / "mapping.toml"), "--out", str(ds)],
+                 ["label", str(ds)], ["score", str(ds)],
+                 ["train", str(ds), "--method", "carf", "--out", str(run), *TINY],
+                 ["eval", str(run), "--task", "pick_lift", "--episodes", "2"]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0, (args[0], r.output, r.exception)
+    res = json.loads((run / "eval" / "pick_lift_seed0.json").read_text())
+    assert res["episodes"] == 2 and res["method"] == "carf"
+    counts = json.loads((run / "config.json").read_text())["extra"]["class_counts"]
+    assert counts["success"] > 0 and counts["progressive"] + counts["failure_critical"] > 0
+
+
 def test_every_method_trains_and_evaluates_on_the_same_initial_conditions(tmp_path):
     ds = make_train_dataset(tmp_path / "pm", n_success=6, n_failed=3)
     results = {}
