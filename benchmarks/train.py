@@ -3,7 +3,8 @@
 1. Training samples/s through ``carf_train.train.train`` (the real data path: chunk gather indices,
    class-balanced batch sampler, EMA, metrics) against a bare PyTorch loop over the same model,
    optimiser and batch size on pre-materialised in-memory tensors, in the same process.
-   Target: ratio >= 0.8 (loading is not the bottleneck).
+   Target: ratio >= 0.8 (loading is not the bottleneck). A second bare loop adds the gradient
+   clipping and EMA update that `carf train` does, so that its ratio isolates the data path.
 2. Rollout steps/s of ``carf_train.evaluate.evaluate`` in the pick_lift MuJoCo task, next to the
    task's own steps/s with a constant action (the simulator alone).
 
@@ -25,13 +26,16 @@ import numpy as np
 import torch
 
 
-def bare_loop(data, cfg, steps: int) -> float:
-    """Samples/s of forward + backward + AdamW step on contiguous in-memory tensors, nothing else."""
+def bare_loop(data, cfg, steps: int, extras: bool = False) -> float:
+    """Samples/s of forward + backward + AdamW step on contiguous in-memory tensors, nothing else
+    (``extras``: plus the gradient clipping and EMA update `carf train` does, to isolate its data path)."""
+    from carf_train.ema import EMA
     from carf_train.train import FlowModel
 
     torch.manual_seed(cfg.seed)
     model = FlowModel(cfg, data.n_obs * data.state_dim, data.action_dim)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = EMA(model, cfg.ema_decay) if extras else None
     allb = data.batch(torch.arange(len(data)))  # materialised once, outside the timing
     obs, act, cls, suc = (allb[k].contiguous() for k in ("obs", "actions", "cls", "success"))
     n, b = len(data), cfg.batch_size
@@ -41,7 +45,11 @@ def bare_loop(data, cfg, steps: int) -> float:
         loss, _, _ = model(obs[s:s + b], act[s:s + b], cls[s:s + b], suc[s:s + b])
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if ema is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
+        if ema is not None:
+            ema.update(model)
     return steps * b / (time.perf_counter() - t0)
 
 
@@ -80,11 +88,12 @@ def main() -> None:
     # median (contention only ever slows a round down).
     bare_loop(data, cfg, 5)  # warm-up (first-call allocations)
     steps = args.epochs * -(-len(data) // cfg.batch_size)
-    real, bare = [], []
+    real, bare, bare_x = [], [], []
     for _ in range(args.rounds):
         r = train(ds, tmp / "run", cfg)  # the real path: it reloads the tables (timed apart: load_chunks_s)
         real.append(r.samples_per_s)
         bare.append(bare_loop(data, cfg, steps))
+        bare_x.append(bare_loop(data, cfg, steps, extras=True))
     real_sps, bare_sps = max(real), max(bare)
 
     ev = evaluate(tmp / "run", "pick_lift", EvalConfig(episodes=args.episodes, seed=0))
@@ -103,6 +112,9 @@ def main() -> None:
         "train_samples_per_s_rounds": real, "bare_loop_samples_per_s_rounds": bare,
         "train_samples_per_s_best": real_sps, "bare_loop_samples_per_s_best": bare_sps,
         "ratio_best": real_sps / bare_sps, "ratio_median": float(np.median(real) / np.median(bare)),
+        "bare_with_clip_and_ema_samples_per_s_rounds": bare_x,
+        "data_path_ratio_best": real_sps / max(bare_x),
+        "data_path_ratio_median": float(np.median(real) / np.median(bare_x)),
         "eval_episodes": args.episodes, "eval_steps": ev.steps, "eval_steps_per_s": ev.steps_per_s,
         "sim_only_steps_per_s": sim_sps, "eval_success_rate": ev.success_rate,
     }
