@@ -74,10 +74,7 @@ class Policy:
         self.velocity = self.model.velocity
         if self.cfg.method == CGFM:
             self.velocity = guided_velocity(self.model.velocity, self.model.classifier, scale)
-        self.generator = torch.Generator().manual_seed(0)
-
-    def seed(self, seed: int) -> None:
-        self.generator.manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(0)  # only used when plan() is given no noise
 
     def plan(self, history: torch.Tensor, x0: torch.Tensor | None = None) -> torch.Tensor:
         """Chunks for a batch of raw state histories; ``x0``: the initial noise (drawn if None)."""
@@ -150,7 +147,8 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     for g0 in range(0, cfg.episodes, len(envs)):
         ids = list(range(g0, min(g0 + len(envs), cfg.episodes)))
         group = [rec_envs[i] if i < len(rec_envs) else envs[k] for k, i in enumerate(ids)]
-        states = torch.from_numpy(np.stack([env.reset(seeds[i]) for env, i in zip(group, ids, strict=True)]).astype(np.float32))
+        first = [env.reset(seeds[i]) for env, i in zip(group, ids, strict=True)]
+        states = torch.from_numpy(np.stack(first).astype(np.float32))
         # Each episode draws its sampling noise from its own generator: its rollout does not depend on
         # which episodes share its batch, and every method sees the same noise (common random numbers).
         gens = [torch.Generator().manual_seed(seeds[i]) for i in ids]
@@ -163,7 +161,8 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
         rh.reset(states)
         done = np.zeros(len(ids), bool)
         keep = [k for k, i in enumerate(ids) if i < cfg.record]
-        traj = {k: ([states[k].numpy().copy()], [], [_frame(group[k])], [_ee(group[k])]) for k in keep}  # states is updated in place
+        # per recorded episode: states, actions, frames, ee positions (copies: `states` is updated in place)
+        traj = {k: ([states[k].numpy().copy()], [], [_frame(group[k])], [_ee(group[k])]) for k in keep}
         max_steps = int(group[0].max_steps)
         for _ in range(max_steps):
             actions = rh.act(states).numpy()
@@ -187,7 +186,7 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
             n = len(ac)  # state_t, frame_t, ee_t pair with action_t; the final state closes the list
             recorded.append({"episode": ids[k], "states": np.stack(st[:n]) if n else np.stack(st),
                              "actions": np.stack(ac) if n else np.zeros((0, policy.action_dim)),
-                             "frames": [f for f in frames[:max(n, 1)]], "ee": [e for e in ee[:max(n, 1)]],
+                             "frames": frames[:max(n, 1)], "ee": ee[:max(n, 1)],
                              "success": bool(done[k])})
         if bar is not None:
             progress.advance(bar, len(ids))
