@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import gc
 import json
 import os
 import time
@@ -183,6 +184,10 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         write_run(Path(out), cfg, model, ema.model, data, metrics)
     if world > 1:
         dist.barrier()
+        # The DDP wrapper's reducer holds the process group: drop it first so that the group (and its
+        # gloo threads) is torn down here and not during interpreter exit, which can abort the process.
+        del net
+        gc.collect()
         dist.destroy_process_group()
     return result
 
