@@ -18,8 +18,9 @@ from carf_cli.common import console
 
 # The bundled sample lives beside the package folders in the repository (`pip install -e .`).
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
-DEMO_EPOCHS = 5  # enough for the pipeline to show a policy that moves; see docs/method.md for real runs
-DEMO_ROLLOUTS = 10
+DEMO_EPOCHS = 10  # ~6 s on the sample, ~80% success on pick_lift; the default of `carf train` is 30
+DEMO_ROLLOUTS = 20
+DEMO_RECORDED = 2  # rollouts written as a Rerun recording
 
 
 def _run(app: typer.Typer, title: str, args: list[str]) -> float:
@@ -69,7 +70,7 @@ def register(app: typer.Typer) -> None:
             times["train"] = _run(app, "train", ["train", str(ds), "--method", "carf", "--epochs", str(epochs),
                                                  "--out", str(run)])
             times["eval"] = _run(app, "eval", ["eval", str(run), "--task", "pick_lift", "--episodes", str(rollouts),
-                                               "--seed", "0"])
+                                               "--seed", "0", "--record", str(min(DEMO_RECORDED, rollouts))])
         _summary(ds, run if train else None, views, times)
 
     def _summary(ds: Path, run: Path | None, views: Path, times: dict[str, float]) -> None:
@@ -107,4 +108,6 @@ def register(app: typer.Typer) -> None:
             table.add_row("train", f"carf policy -> {run}", f"{times['train']:.1f}")
             table.add_row("eval", f"pick_lift: {result['successes']}/{result['episodes']} "
                           f"({result['success_rate']:.0%}, Wilson 95% {lo:.0%}-{hi:.0%})", f"{times['eval']:.1f}")
+            if result.get("recording"):
+                table.add_row("  rollouts", f"watch: rerun {result['recording']}", "")
         console.print(table)
