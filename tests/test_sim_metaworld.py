@@ -37,6 +37,12 @@ def test_interface(task):
     assert 0.05 < task.gripper() <= 0.11 and task.control_hz == 80.0
 
 
+def test_every_seed_resets(task):
+    """MetaWorld re-draws a scene whose object and goal are too close; a seed must never hang that."""
+    starts = {task.reset(s).tobytes() for s in range(40)}
+    assert len(starts) == 40
+
+
 def test_expert_succeeds(task):
     for seed in range(3):
         ep = run_episode(task, task.name, seed, None, RecordConfig(images=False))

@@ -9,10 +9,12 @@ own reset space), so every seed is a new scene. The expert is MetaWorld's own sc
 with the carf failure injections:
 
 - ``no_grasp``: from the policy's first close, the gripper is held open (it never closes);
-- ``slip``: once the object has risen ``LIFTED`` m, ``delay`` steps later the gripper opens for good;
-- ``offset``: the object and goal positions the policy sees are shifted horizontally, from a step
-  drawn in the approach or in the transport stage (the policy then acts on a wrong scene);
-- ``wrong_target``: in the transport stage, the goal the policy sees moves elsewhere.
+- ``slip``: once transport has begun (the object has risen ``LIFTED`` m, or ``SETTLE`` steps since the
+  close), ``delay`` steps later the gripper opens for good;
+- ``offset``: the object and goal positions the policy sees are shifted horizontally (by the
+  configured range + ``EXTRA_OFFSET``), from a step drawn in the approach or in the transport stage
+  (the policy then acts on a wrong scene);
+- ``wrong_target``: in the transport stage, the goal the policy sees moves twice that far away.
 """
 
 from __future__ import annotations
@@ -22,9 +24,12 @@ import numpy as np
 from carf_train.sim.failures import FailureConfig
 
 SUPPORTED = ("pick-place-v3", "assembly-v3")
+EXTRA_OFFSET = 0.04  # m
 HOLD = 15  # steps of success before the expert calls it done
-LIFTED = 0.02  # m above its start height: the object is being carried
+LIFTED = 0.02  # m above its start height: the object is being carried ...
+SETTLE = 12  # ... or this many steps have passed since the gripper closed
 _POLICIES = {"pick-place-v3": "SawyerPickPlaceV3Policy", "assembly-v3": "SawyerAssemblyV3Policy"}
+_MIN_SEPARATION = {"pick-place-v3": 0.15, "assembly-v3": 0.1}  # object-goal distance MetaWorld's reset demands
 _SUBTASKS = {"pick-place-v3": 2, "assembly-v3": 3}  # grasp; carry (+ release over the peg)
 
 
@@ -69,7 +74,13 @@ class MetaWorldTask:
         env = self.env
         rng = np.random.default_rng(seed)
         space = env._random_reset_space
-        env._last_rand_vec = rng.uniform(space.low, space.high, size=space.low.size)
+        # MetaWorld's reset re-draws until object and goal are far enough apart; with the vector frozen
+        # (so the seed decides the scene) it would loop for ever, so that rejection happens here
+        while True:
+            v = rng.uniform(space.low, space.high, size=space.low.size)
+            if np.linalg.norm(v[:2] - v[-3:-1]) >= _MIN_SEPARATION[self.env_name]:
+                break
+        env._last_rand_vec = v
         env._freeze_rand_vec = True
         self._obs, _ = env.reset()
         self._info = {}
@@ -144,7 +155,8 @@ class MetaWorldExpert:
         self._shift = np.zeros(3)
         self._goal_shift = np.zeros(3)
         angle = self.rng.uniform(0, 2 * np.pi)
-        r = self.rng.uniform(failure_config.offset_min, failure_config.offset_max)
+        # MetaWorld counts a success within 7 cm of the goal: its offsets are EXTRA_OFFSET longer
+        r = self.rng.uniform(failure_config.offset_min, failure_config.offset_max) + EXTRA_OFFSET
         self._offset = np.array([r * np.cos(angle), r * np.sin(angle), 0.0])
         self._delay = int(self.rng.integers(0, failure_config.slip_delay_max + 1))
         self._offset_stage = str(self.rng.choice(["approach", "transport"]))
@@ -158,8 +170,9 @@ class MetaWorldExpert:
         self.done = self._held >= HOLD
         obs = task.observation().copy()
         t = self.steps
-        if self._lifted_at is None and self._first_close is not None and obs[6] > task.obj_start[2] + LIFTED:
-            self._lifted_at = t
+        if self._lifted_at is None and self._first_close is not None and (
+                obs[6] > task.obj_start[2] + LIFTED or t >= self._first_close + SETTLE):
+            self._lifted_at = t  # transport has begun (a low goal may never see the object rise LIFTED)
         kind = self.failure_kind
         if kind == "offset" and self.failure_step is None:
             start = self._delay if self._offset_stage == "approach" else (
@@ -169,7 +182,7 @@ class MetaWorldExpert:
                 self._mark()
         if kind == "wrong_target" and self.failure_step is None and self._lifted_at is not None \
                 and t >= self._lifted_at + self._delay:
-            self._goal_shift = 1.5 * self._offset
+            self._goal_shift = 2.0 * self._offset
             self._mark()
         seen = obs.copy()
         seen[4:7] += self._shift
