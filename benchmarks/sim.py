@@ -33,6 +33,8 @@ def speed(tasks: list[str], steps: int) -> None:
             actions = rng.uniform(-0.01, 0.01, (steps, task.action_dim)).astype(np.float32)
             t0 = time.perf_counter()
             for a in actions:
+                if task.steps >= task.max_steps:
+                    task.reset(task.steps)  # MetaWorld refuses steps past its time limit
                 task.step(a)
                 if render:
                     task.render()

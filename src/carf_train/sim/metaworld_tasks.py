@@ -29,6 +29,7 @@ HOLD = 15  # steps of success before the expert calls it done
 LIFTED = 0.02  # m above its start height: the object is being carried ...
 SETTLE = 12  # ... or this many steps have passed since the gripper closed
 _POLICIES = {"pick-place-v3": "SawyerPickPlaceV3Policy", "assembly-v3": "SawyerAssemblyV3Policy"}
+CAMERA = "corner"
 _MIN_SEPARATION = {"pick-place-v3": 0.15, "assembly-v3": 0.1}  # object-goal distance MetaWorld's reset demands
 _SUBTASKS = {"pick-place-v3": 2, "assembly-v3": 3}  # grasp; carry (+ release over the peg)
 
@@ -59,11 +60,16 @@ class MetaWorldTask:
         self.name = f"metaworld/{env_name}"
         self.num_subtasks = _SUBTASKS[env_name]
         bench = metaworld.MT1(env_name, seed=0)
-        kwargs = dict(render_mode="rgb_array", camera_name="corner", width=image_size, height=image_size) if render else {}
-        self.env = bench.train_classes[env_name](**kwargs)
+        self.env = bench.train_classes[env_name]()
         self.env.set_task(bench.train_tasks[0])
         self.env.max_path_length = max(self.env.max_path_length, self.max_steps + 1)
-        self._render = render
+        self._renderer = None
+        if render:
+            import mujoco
+
+            # our own renderer with shadows and reflections off: ~10x faster than gymnasium's on a CPU
+            self.env.model.vis.quality.offsamples = 0  # no multisampling: rendering only, physics unchanged
+            self._renderer = mujoco.Renderer(self.env.model, image_size, image_size)
         self.control_hz = float(1.0 / (self.env.model.opt.timestep * self.env.frame_skip))
         self.gripper_open = 0.1  # MetaWorld's own normalisation of the claw distance
         self._info: dict = {}
@@ -115,12 +121,21 @@ class MetaWorldTask:
         return float(np.linalg.norm(d.body("rightclaw").xpos - d.body("leftclaw").xpos))
 
     def render(self) -> np.ndarray:
-        if not self._render:
+        if self._renderer is None:
             raise RuntimeError(f"{self.name}: made with render=False; use make_task(..., render=True)")
-        # gymnasium's offscreen renderer hands MetaWorld's cameras back bottom row first
-        return np.ascontiguousarray(np.flipud(self.env.render()))
+        import mujoco
+
+        r = self._renderer
+        r.update_scene(self.env.data, camera=CAMERA)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        # MetaWorld's corner camera is mounted rolled by 180 degrees: turn the picture upright
+        return np.ascontiguousarray(np.rot90(r.render(), 2))
 
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self.env.close()
 
 
