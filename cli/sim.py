@@ -8,6 +8,7 @@ import typer
 
 from carf_cli import common
 
+
 def register(app: typer.Typer) -> None:
     """Add `carf sim ...` to the carf app."""
     from carf_train.sim.failures import FailureConfig

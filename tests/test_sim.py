@@ -9,12 +9,23 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from carf_train.sim import TASKS, make_expert, make_task  # noqa: E402
-from carf_train.sim import mjcf  # noqa: E402
+from carf_train.sim import (  # noqa: E402
+    TASKS,
+    make_task,
+    mjcf,  # noqa: E402
+)
 from carf_train.sim.failures import FailureConfig  # noqa: E402
 from carf_train.sim.recorder import (  # noqa: E402
-    ACTION_TOPIC, CAMERA_TOPIC, EE_TOPIC, GRIPPER_TOPIC, STATE_TOPIC, RecordConfig, failure_kinds_for, record,
-    run_episode, write_mcap,
+    ACTION_TOPIC,
+    CAMERA_TOPIC,
+    EE_TOPIC,
+    GRIPPER_TOPIC,
+    STATE_TOPIC,
+    RecordConfig,
+    failure_kinds_for,
+    record,
+    run_episode,
+    write_mcap,
 )
 
 

@@ -31,7 +31,7 @@ SETTLE = 12  # ... or this many steps have passed since the gripper closed
 _POLICIES = {"pick-place-v3": "SawyerPickPlaceV3Policy", "assembly-v3": "SawyerAssemblyV3Policy"}
 CAMERA = "corner"
 _MIN_SEPARATION = {"pick-place-v3": 0.15, "assembly-v3": 0.1}  # object-goal distance MetaWorld's reset demands
-_SUBTASKS = {"pick-place-v3": 2, "assembly-v3": 3}  # grasp; carry (+ release over the peg)
+_SUBTASKS = {"pick-place-v3": 2, "assembly-v3": 2}  # reach-and-grasp; carry (the policies never let go)
 
 
 def _require():

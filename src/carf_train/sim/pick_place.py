@@ -35,7 +35,7 @@ class PickPlace(CarriageTask):
 
     def _randomise(self, rng: np.random.Generator) -> None:
         self.goal = int(rng.integers(0, 2))
-        for b, xy in zip(BIN, BIN_XY):
+        for b, xy in zip(BIN, BIN_XY, strict=True):
             self._place_mocap(b.name, [*xy, 0.0])
         pts = sample_separated(rng, 3, [-0.15, -0.12], [0.15, 0.0], min_dist=0.085)  # clear of the bins
         for i, xy in enumerate(pts):
