@@ -202,7 +202,8 @@ def place_phases(i: int, goal: Callable[[CarriageTask], np.ndarray], release_z: 
     """Lift block i, carry it over ``goal`` (xy), lower it to ``release_z``, release and retreat."""
     return [
         Phase("lift", _lift_to(CLEAR_Z), CLOSE_CMD, obj=i, tol=0.01, max_steps=40, relative=True),
-        Phase("transport", lambda t: np.array([*goal(t)[:2], CLEAR_Z]), CLOSE_CMD, obj=i, tol=0.006, min_steps=4),
+        # a steadying pause over the goal (min_steps) also keeps short carries well over t0 = 30 steps
+        Phase("transport", lambda t: np.array([*goal(t)[:2], CLEAR_Z]), CLOSE_CMD, obj=i, tol=0.006, min_steps=16),
         Phase("place", lambda t: np.array([*goal(t)[:2], release_z]), CLOSE_CMD, obj=i, tol=0.004, min_steps=4,
               vmax=0.005),
         Phase("release", _here(), OPEN_CMD, obj=i, min_steps=8, max_steps=8, tol=1.0, relative=True),
@@ -214,7 +215,7 @@ HOME = np.array([0.0, -0.10, 0.15])
 
 
 def home_phase() -> Phase:
-    return Phase("home", lambda t: HOME, OPEN_CMD, tol=0.01, min_steps=12, max_steps=50, relative=True)
+    return Phase("home", lambda t: HOME, OPEN_CMD, tol=0.01, min_steps=30, max_steps=60, relative=True)
 
 
 class PickLiftExpert(ScriptedExpert):

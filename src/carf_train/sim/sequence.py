@@ -21,7 +21,7 @@ Z_TOL = 0.008
 class Sequence(CarriageTask):
     name = "sequence"
     num_subtasks = 2 * len(ORDER) + 1
-    max_steps = 520
+    max_steps = 600
 
     def __init__(self, render: bool = False, image_size: int | None = None, config: TaskConfig = TaskConfig()):
         self.pad = np.zeros(3)
