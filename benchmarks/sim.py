@@ -3,6 +3,7 @@
     MUJOCO_GL=egl python benchmarks/sim.py speed     # control steps/s per task, with and without rendering
     MUJOCO_GL=egl python benchmarks/sim.py record    # seconds to record 100 pick_lift episodes with images
     python benchmarks/sim.py rates --seeds 100       # expert success and injected-failure fail rates
+                                                     # (--mode stop: failures end 1 s after the failure)
 
 Options: --tasks pick_lift,pick_place,sequence (default: all), --seeds N, --steps N (speed).
 """
@@ -53,8 +54,9 @@ def record_time(n: int) -> None:
           f"({dt / n * 1000:.0f} ms/episode, {size / 1e6:.1f} MB)")
 
 
-def rates(tasks: list[str], seeds: int) -> None:
-    cfg = RecordConfig(images=False, failure=FailureConfig(mode="continue"))
+def rates(tasks: list[str], seeds: int, mode: str = "continue") -> None:
+    cfg = RecordConfig(images=False, failure=FailureConfig(mode=mode))
+    print(f"mode: {mode}")
     print("| task | episodes | expert success | " + "failure kind: really failed |")
     for name in tasks:
         task = make_task(name)
@@ -72,6 +74,7 @@ def main() -> None:
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--seeds", type=int, default=100)
     ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--mode", choices=["continue", "stop"], default="continue", help="episode mode of the failures (rates)")
     args = ap.parse_args()
     tasks = [t for t in args.tasks.split(",") if t]
     if args.what in ("speed", "all"):
@@ -79,7 +82,7 @@ def main() -> None:
     if args.what in ("record", "all"):
         record_time(100)
     if args.what in ("rates", "all"):
-        rates(tasks, args.seeds)
+        rates(tasks, args.seeds, args.mode)
 
 
 if __name__ == "__main__":
