@@ -7,10 +7,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from carf_cli.common import console, err_console, progress_bar
 from rich.markup import escape
 from rich.table import Table
 
+from carf_cli.common import console, err_console, progress_bar
 from carf_data.ingest import IngestConfig
 
 _DEFAULTS = IngestConfig()

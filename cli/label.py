@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from carf_cli import common
 from rich.markup import escape
 from rich.table import Table
+
+from carf_cli import common
 
 _HELP = {
     "beta": "Curvature of the progress ramp, phi(r) = (e^(beta r) - 1)/(e^beta - 1), eq. (3).",

@@ -6,8 +6,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from carf_cli import common
 from rich.markup import escape
+
+from carf_cli import common
 
 _HELP = {
     "rrd": "Write the view's recordings to this folder (one .rrd per episode + dataset.rrd) and open nothing.",

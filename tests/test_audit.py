@@ -6,11 +6,11 @@ import numpy as np
 import polars as pl
 import pytest
 import torch
-from carf_cli.app import app
 from PIL import Image
 from score_factory import make_labelled
 from typer.testing import CliRunner
 
+from carf_cli.app import app
 from carf_data import audit, detection
 from carf_data import schema as S
 from carf_data.score import ScoreConfig, score_dataset

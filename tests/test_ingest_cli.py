@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 
-from carf_cli.app import app
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 from test_lerobot_ingest import write_lerobot
 from typer.testing import CliRunner
+
+from carf_cli.app import app
 
 runner = CliRunner()
 

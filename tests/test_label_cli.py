@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-from carf_cli.app import app
 from dataset_factory import make_dataset
 from typer.testing import CliRunner
 
+from carf_cli.app import app
 from carf_data import schema as S
 from carf_data.label import LabelConfig, NoGripperChangeWarning, label_dataset
 from carf_data.store import Dataset

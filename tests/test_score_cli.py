@@ -9,11 +9,11 @@ import numpy as np
 import polars as pl
 import pytest
 import torch
-from carf_cli.app import app
 from dataset_factory import make_dataset
 from score_factory import make_labelled
 from typer.testing import CliRunner
 
+from carf_cli.app import app
 from carf_data import chunks, score, scorer, segments
 from carf_data import schema as S
 from carf_data.errors import CarfError

@@ -207,7 +207,7 @@ def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
     os.replace(tmp, path)
 
 
-MAPPING_TOML = """# How `carf ingest` reads the recordings of `carf sim record` (see docs/mapping-contract.md).
+MAPPING_TOML = """# How `carf ingest` reads the recordings of `carf sim record` (see docs/mapping.md).
 [source]
 format = "mcap"
 
