@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import rerun as rr
 
 from carf_data import schema as S
@@ -116,6 +117,7 @@ class ViewConfig:
     web_port: int = 9090
     grpc_port: int = 9876
     serve_wait_s: float = 20.0  # how long to wait for the web viewer's port to open
+    write_threads: int = 2  # episode files encoded and written beside the logging (rerun releases the GIL)
 
 
 DEFAULTS = ViewConfig()
@@ -139,8 +141,16 @@ class Frames:
 
     step: np.ndarray  # (F,) int64
     timestamp_ns: np.ndarray  # (F,) int64
-    media_type: list[str]
-    image: list[bytes]
+    media: pa.Array  # (F,) utf8
+    blob: pa.Array  # (F,) binary, the encoded bytes as stored
+
+    @property
+    def media_type(self) -> list[str]:
+        return self.media.to_pylist()
+
+    @property
+    def image(self) -> list[bytes]:
+        return self.blob.to_pylist()
 
 
 @dataclass
@@ -269,15 +279,16 @@ class ViewData:
                 label=lab_p[lab_s] if lab_s.stop - lab_s.start == s.stop - s.start else None,
                 subtask_start=sub_start[sub_at.get(eid, none)],
                 seg_start=sg_cols[0][r], seg_end=sg_cols[1][r], seg_code=sg_cols[2][r], seg_mean=sg_cols[3][r],
-                frames={cam: Frames(fs[f], ft[f], fm[f], fi[f]) for cam, (at, fs, ft, fm, fi) in cams.items()
-                        if (f := at.get(eid)) is not None},
+                frames={cam: Frames(fs[f], ft[f], fm[f.start:f.stop], fi[f.start:f.stop])
+                        for cam, (at, fs, ft, fm, fi) in cams.items() if (f := at.get(eid)) is not None},
             )
 
 
 def _frames_arrays(df: pl.DataFrame) -> tuple:
     df = df.sort(S.EPISODE_ID, S.STEP)
     return (_slices(df[S.EPISODE_ID]), df[S.STEP].to_numpy().astype(np.int64),
-            df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_list(), df[S.IMAGE].to_list())
+            df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_arrow().cast(pa.utf8()),
+            df[S.IMAGE].to_arrow().cast(pa.binary()))
 
 
 def _slices(ids: pl.Series) -> dict[str, slice]:
@@ -423,6 +434,103 @@ def _times(step: np.ndarray, time_ns: np.ndarray) -> list[rr.TimeColumn]:
             rr.TimeColumn(TIME_TIMELINE, duration=np.asarray(time_ns, "timedelta64[ns]"))]
 
 
+# ---- component columns straight from Arrow --------------------------------------------------------
+# Rerun's archetype constructors and `Archetype.columns` convert their inputs in Python (a list
+# comprehension per blob or strip, validators per field): at 150 frames and a dozen entities per
+# episode that was most of the logging time. These helpers build the same Arrow arrays from numpy
+# in a few vectorised calls and hand them over with the archetype's own component descriptors, so
+# the chunks written are the ones `rr.<Archetype>.columns(...)` would have made.
+class _Column:
+    """A component column (one list of values per row), in the shape `send_columns` takes."""
+
+    __slots__ = ("array", "descriptor")
+
+    def __init__(self, descriptor: rr.ComponentDescriptor, array: pa.Array):
+        self.descriptor, self.array = descriptor, array
+
+    def component_descriptor(self) -> rr.ComponentDescriptor:
+        return self.descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+class _Batch:
+    """One component batch (all instances of one static row)."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: pa.Array):
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+class _Static:
+    """A static row of an archetype from Arrow batches: what `rec.log(path, rr.<Archetype>(...), static=True)` logs."""
+
+    def __init__(self, archetype: type, **values):
+        self.batches = [rr.DescribedComponentBatch(_Batch(_arrow(archetype, k, v)), _component(archetype, k)[0])
+                        for k, v in values.items()]
+
+    def as_component_batches(self) -> list:
+        return self.batches
+
+
+@functools.cache
+def _component(archetype: type, name: str) -> tuple[rr.ComponentDescriptor, pa.DataType]:
+    """Descriptor and Arrow type of field ``name`` of ``archetype``, as rerun's own logging names them."""
+    batch = next(f for f in archetype.__attrs_attrs__ if f.name == name).converter.__self__
+    descr = rr.ComponentDescriptor(f"{archetype.archetype_short_name()}:{name}", component_type=batch._COMPONENT_TYPE,
+                                   archetype=archetype.archetype())
+    return descr, batch._ARROW_DATATYPE
+
+
+def _arrow(archetype: type, name: str, values) -> pa.Array:
+    """``values`` (numpy, a list, or Arrow already) as the component's Arrow type."""
+    typ = _component(archetype, name)[1]
+    if isinstance(values, pa.Array):
+        return values if values.type == typ else values.cast(typ)
+    if pa.types.is_fixed_size_list(typ):  # Vec3D-like: (N, 3) floats
+        flat = np.ascontiguousarray(values, dtype=typ.value_type.to_pandas_dtype()).reshape(-1)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat, typ.value_type), type=typ)
+    if pa.types.is_list(typ) and pa.types.is_fixed_size_list(typ.value_type):  # line strips: a list of (n_i, 3)
+        pts = [np.asarray(v, np.float32).reshape(-1, 3) for v in values]
+        offsets = np.zeros(len(pts) + 1, np.int32)
+        np.cumsum([len(v) for v in pts], out=offsets[1:])
+        inner = _arrow_vec3(np.concatenate(pts) if pts else np.zeros((0, 3), np.float32), typ.value_type)
+        return pa.ListArray.from_arrays(pa.array(offsets), inner, type=typ)
+    if isinstance(values, np.ndarray):
+        return pa.array(values.astype(typ.to_pandas_dtype(), copy=False), typ)
+    return pa.array(values if isinstance(values, (list, tuple)) else [values], typ)
+
+
+def _arrow_vec3(points: np.ndarray, typ: pa.DataType) -> pa.Array:
+    flat = np.ascontiguousarray(points, np.float32).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), type=typ)
+
+
+def _col(archetype: type, name: str, values, offsets: np.ndarray | None = None) -> _Column:
+    """A column of ``archetype.name``: one value per row, or rows split at ``offsets`` (int32, leading 0)."""
+    arr = _arrow(archetype, name, values)
+    if offsets is None:
+        offsets = np.arange(len(arr) + 1, dtype=np.int32)
+    return _Column(_component(archetype, name)[0], pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), arr))
+
+
+def _blobs(binary: pa.Array) -> pa.Array:
+    """Arrow binary values as rerun blobs (list<uint8>), sharing the bytes (no per-blob Python)."""
+    binary = binary.cast(pa.binary()) if binary.type != pa.binary() else binary
+    if binary.null_count:
+        raise ValueError("a frame has no image bytes")
+    _, offsets, data = binary.buffers()
+    n, off = len(binary), binary.offset
+    offs = pa.Array.from_buffers(pa.int32(), n + 1, [None, offsets], offset=off)
+    values = pa.Array.from_buffers(pa.uint8(), len(data), [None, data])
+    return pa.ListArray.from_arrays(offs, values, type=_component(rr.EncodedImage, "blob")[1])
+
+
 def _span(a: int, b: int) -> str:
     return f"steps {a}–{b - 1} ({b - a})"
 
@@ -460,41 +568,44 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFA
         chunk_ns = ep.chunk_time_ns()
         ct = _times(ep.chunk_step, chunk_ns)
         static(IMPORTANCE_G)
-        send(IMPORTANCE_G, ct, [*rr.Scalars.columns(scalars=ep.g),
-                                *rr.SeriesLines.columns(colors=_CODE_RGBA[ep.chunk_code])])
+        send(IMPORTANCE_G, ct, [_scalars(ep.g), _col(rr.SeriesLines, "colors", _CODE_RGBA[ep.chunk_code])])
         end_t = _times(ep.chunk_step[[0, -1]], chunk_ns[[0, -1]])
         for path, tau in ((TAU1_LINE, ep.tau1), (TAU2_LINE, ep.tau2)):
             static(path, tau)
-            send(path, end_t, rr.Scalars.columns(scalars=np.full(2, tau)))
+            send(path, end_t, [_scalars(np.full(2, tau))])
         static(PROGRESS_PREDICTED)
-        send(PROGRESS_PREDICTED, ct, rr.Scalars.columns(scalars=ep.predicted))
+        send(PROGRESS_PREDICTED, ct, [_scalars(ep.predicted)])
     if ep.label is not None:
         static(PROGRESS_LABEL)
-        send(PROGRESS_LABEL, step_t, rr.Scalars.columns(scalars=ep.label))
+        send(PROGRESS_LABEL, step_t, [_scalars(ep.label)])
     if ep.gripper is not None:
         static(GRIPPER_STATE)
-        send(GRIPPER_STATE, step_t, rr.Scalars.columns(scalars=ep.gripper))
+        send(GRIPPER_STATE, step_t, [_scalars(ep.gripper)])
     in_ep = ep.subtask_start[(ep.subtask_start > 0) & (ep.subtask_start < len(ep.step))]
     if len(in_ep):
         static(SUBTASK_START)
-        send(SUBTASK_START, _times(in_ep, ep.time_ns[in_ep]), rr.Scalars.columns(scalars=np.full(len(in_ep), 1.1)))
+        send(SUBTASK_START, _times(in_ep, ep.time_ns[in_ep]), [_scalars(np.full(len(in_ep), 1.1))])
 
     failure = ep.failure_step if ep.failure_step is not None and 0 <= ep.failure_step < len(ep.step) else None
     if failure is not None and len(ep.chunk_step):
         i = int(np.clip(np.searchsorted(ep.chunk_step, failure, side="right") - 1, 0, len(ep.g) - 1))
         static(FAILURE_MARKER)
-        send(FAILURE_MARKER, _times(np.array([failure]), ep.time_ns[[failure]]), rr.Scalars.columns(scalars=ep.g[[i]]))
+        send(FAILURE_MARKER, _times(np.array([failure]), ep.time_ns[[failure]]), [_scalars(ep.g[[i]])])
 
     _log_events(rec, ep, failure)
     for cam, fr in ep.frames.items():
         # Frames keep their own timestamps, put on the episode's clock (since its first step).
         send(camera_entity(cam), _times(fr.step, fr.timestamp_ns - ep.time0_ns),
-             rr.EncodedImage.columns(blob=fr.image, media_type=fr.media_type))
+             [_col(rr.EncodedImage, "blob", _blobs(fr.blob)), _col(rr.EncodedImage, "media_type", fr.media)])
     if ep.ee is not None:
         code = ep.step_code()
         log_world_static(rec, ep, code, failure, cfg)
-        send(WORLD_EE, step_t, rr.Points3D.columns(positions=ep.ee, colors=_CODE_RGBA[code],
-                                                   radii=np.full(len(code), -7.0, np.float32)))
+        send(WORLD_EE, step_t, [_col(rr.Points3D, "positions", ep.ee), _col(rr.Points3D, "colors", _CODE_RGBA[code]),
+                                _col(rr.Points3D, "radii", np.full(len(code), -7.0, np.float32))])
+
+
+def _scalars(values: np.ndarray) -> _Column:
+    return _col(rr.Scalars, "scalars", np.asarray(values, np.float64))
 
 
 def _log_events(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None) -> None:
@@ -521,8 +632,9 @@ def _log_events(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None) -
     order = np.argsort(steps_a, kind="stable")
     steps_a = steps_a[order]
     t = ep.time_ns[np.clip(steps_a, 0, len(ep.time_ns) - 1)]
-    rec.send_columns(EVENTS, _times(steps_a, t), rr.TextLog.columns(
-        text=[text[i] for i in order], level=[level[i] for i in order], color=np.concatenate(color)[order]))
+    rec.send_columns(EVENTS, _times(steps_a, t), [
+        _col(rr.TextLog, "text", [text[i] for i in order]), _col(rr.TextLog, "level", [level[i] for i in order]),
+        _col(rr.TextLog, "color", np.concatenate(color)[order])])
 
 
 def log_world_static(rec: rr.RecordingStream, ep: EpisodeData, code: np.ndarray, failure: int | None,
@@ -533,18 +645,29 @@ def log_world_static(rec: rr.RecordingStream, ep: EpisodeData, code: np.ndarray,
     change = np.flatnonzero(cls[1:] != cls[:-1]) + 1
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [n]])
-    # Each run's strip also takes the next run's first point, so the path has no gaps.
-    strips = [ee[a:min(b + 1, n)] for a, b in zip(starts, ends, strict=True)]
-    rec.log(WORLD_PATH, rr.LineStrips3D(strips, colors=_CODE_RGBA[cls[starts]], radii=-3.0), static=True)
+    # Each run's strip also takes the next run's first point, so the path has no gaps: strip k is
+    # ee[starts[k] : min(ends[k] + 1, n)], gathered with one index array (no Python per strip).
+    lengths = np.minimum(ends + 1, n) - starts
+    offsets = np.zeros(len(starts) + 1, np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    gather = np.arange(offsets[-1]) - np.repeat(offsets[:-1] - starts, lengths)
+    strip_t = _component(rr.LineStrips3D, "strips")[1]
+    strips = pa.ListArray.from_arrays(pa.array(offsets), _arrow_vec3(ee[gather], strip_t.value_type), type=strip_t)
+    rec.log(WORLD_PATH, _Static(rr.LineStrips3D, strips=strips, colors=_CODE_RGBA[cls[starts]],
+                                radii=np.array([-3.0], np.float32)), static=True)
     idx = np.arange(0, n, max(1, cfg.arrow_every))
     # The motion the step's action commands, seen as where the end effector goes next.
     vec = ee[np.minimum(idx + cfg.arrow_lookahead, n - 1)] - ee[idx]
-    rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot frames are z-up
-    rec.log(WORLD_ARROWS, rr.Arrows3D(origins=ee[idx], vectors=vec, colors=_CODE_RGBA[cls[idx]], radii=-2.0),
-            static=True)
+    _log_shared(rec, WORLD, _Z_UP)  # robot frames are z-up
+    rec.log(WORLD_ARROWS, _Static(rr.Arrows3D, vectors=vec, origins=ee[idx], colors=_CODE_RGBA[cls[idx]],
+                                  radii=np.array([-2.0], np.float32)), static=True)
     if failure is not None:
-        rec.log(WORLD_FAILURE, rr.Points3D(ee[[failure]], colors=rgba(FAILURE_COLOR), radii=-5.0,
-                                           labels=f"failure @ {failure}", show_labels=True), static=True)
+        rec.log(WORLD_FAILURE, _Static(rr.Points3D, positions=ee[[failure]], radii=np.array([-5.0], np.float32),
+                                       colors=np.array([rgba(FAILURE_COLOR)], np.uint32),
+                                       labels=[f"failure @ {failure}"], show_labels=[True]), static=True)
+
+
+_Z_UP = rr.ViewCoordinates.RIGHT_HAND_Z_UP
 
 
 # ---- the histogram of g (drawn in 2D so the thresholds can be drawn in) ---------------------------
@@ -792,27 +915,63 @@ def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
         # The layout once per folder (~100 kB): in the first episode's recording, which the viewer
         # applies to every recording of the application, and as a .rbl for opening single files.
         ep_bp.save(cfg.application_id, tmp / BLUEPRINT_FILE)
-        for i, ep in enumerate(data.iter_episodes()):
-            rid, title = f"{ep.episode_id}@{data.name}", f"{ep.episode_id} · {data.name}"
-            files.append(episode_file(i, ep.episode_id))
-            if i == 0:  # a stream: the blueprint can only be sent through one
-                rec, mem = _recording(cfg.application_id, rid, title)
-                rec.send_blueprint(ep_bp)
-            else:
-                rec = ChunkRecording(title)
-            log_static(rec, drawing)
-            log_episode(rec, ep, cfg)
-            if i == 0:
-                (tmp / files[-1]).write_bytes(mem.drain_as_bytes())
-            else:
-                rec.write(tmp / files[-1], cfg.application_id, rid)
-            if on_episode is not None:
-                on_episode(i + 1, n_eps)
+        with _Writer(cfg.write_threads) as writer:
+            for i, ep in enumerate(data.iter_episodes()):
+                rid, title = f"{ep.episode_id}@{data.name}", f"{ep.episode_id} · {data.name}"
+                files.append(episode_file(i, ep.episode_id))
+                if i == 0:  # a stream: the blueprint can only be sent through one
+                    rec, mem = _recording(cfg.application_id, rid, title)
+                    rec.send_blueprint(ep_bp)
+                else:
+                    rec = ChunkRecording(title)
+                log_static(rec, drawing)
+                log_episode(rec, ep, cfg)
+                if i == 0:
+                    (tmp / files[-1]).write_bytes(mem.drain_as_bytes())
+                else:
+                    writer.submit(rec.write, tmp / files[-1], cfg.application_id, rid)
+                if on_episode is not None:
+                    on_episode(i + 1, n_eps)
         _replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return [out_dir / f for f in files]
+
+
+class _Writer:
+    """Runs the episode files' `write_rrd` on worker threads while the next episodes are logged.
+
+    Encoding and writing a file (~2 ms per episode, in rerun's Rust code, which releases the GIL)
+    was as long as logging it; overlapped, the view takes about the longer of the two. At most
+    two files per thread wait, so memory stays that of a few episodes. The first error is raised
+    on leaving the block, after every submitted write has finished."""
+
+    def __init__(self, threads: int):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.pool = ThreadPoolExecutor(max(1, threads), thread_name_prefix="carf-rrd") if threads > 0 else None
+        self.limit = 2 * max(1, threads)
+        self.pending: list = []
+
+    def submit(self, fn: Callable, *args) -> None:
+        if self.pool is None:
+            fn(*args)
+            return
+        if len(self.pending) >= self.limit:
+            self.pending.pop(0).result()
+        self.pending.append(self.pool.submit(fn, *args))
+
+    def __enter__(self) -> _Writer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            for f in self.pending:
+                f.result() if exc[0] is None else f.exception()
+        finally:
+            if self.pool is not None:
+                self.pool.shutdown(wait=True)
 
 
 def _replace_dir(new: Path, target: Path) -> None:
