@@ -27,7 +27,9 @@ episode's first step), and these entities:
     histogram/...           the dataset's histogram of g (static, the same in every recording)
 
 Speed: every time-varying entity is sent with one ``send_columns`` call per episode (never one
-``rr.log`` per step); ``benchmarks/view.py`` measures the difference. See ``docs/viewer.md``.
+``rr.log`` per step), its columns built straight from Arrow, and the episode files are written on
+worker threads while the next episodes are logged; ``benchmarks/view.py`` measures the difference.
+See ``docs/viewer.md``.
 """
 
 from __future__ import annotations
@@ -493,14 +495,7 @@ def _arrow(archetype: type, name: str, values) -> pa.Array:
     if isinstance(values, pa.Array):
         return values if values.type == typ else values.cast(typ)
     if pa.types.is_fixed_size_list(typ):  # Vec3D-like: (N, 3) floats
-        flat = np.ascontiguousarray(values, dtype=typ.value_type.to_pandas_dtype()).reshape(-1)
-        return pa.FixedSizeListArray.from_arrays(pa.array(flat, typ.value_type), type=typ)
-    if pa.types.is_list(typ) and pa.types.is_fixed_size_list(typ.value_type):  # line strips: a list of (n_i, 3)
-        pts = [np.asarray(v, np.float32).reshape(-1, 3) for v in values]
-        offsets = np.zeros(len(pts) + 1, np.int32)
-        np.cumsum([len(v) for v in pts], out=offsets[1:])
-        inner = _arrow_vec3(np.concatenate(pts) if pts else np.zeros((0, 3), np.float32), typ.value_type)
-        return pa.ListArray.from_arrays(pa.array(offsets), inner, type=typ)
+        return _arrow_vec3(np.asarray(values), typ)
     if isinstance(values, np.ndarray):
         return pa.array(values.astype(typ.to_pandas_dtype(), copy=False), typ)
     return pa.array(values if isinstance(values, (list, tuple)) else [values], typ)
