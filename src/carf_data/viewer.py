@@ -144,7 +144,7 @@ class Frames:
     step: np.ndarray  # (F,) int64
     timestamp_ns: np.ndarray  # (F,) int64
     media: pa.Array  # (F,) utf8
-    blob: pa.Array  # (F,) binary, the encoded bytes as stored
+    blob: pa.Array  # (F,) large_binary, the encoded bytes as stored
 
     @property
     def media_type(self) -> list[str]:
@@ -290,7 +290,7 @@ def _frames_arrays(df: pl.DataFrame) -> tuple:
     df = df.sort(S.EPISODE_ID, S.STEP)
     return (_slices(df[S.EPISODE_ID]), df[S.STEP].to_numpy().astype(np.int64),
             df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_arrow().cast(pa.utf8()),
-            df[S.IMAGE].to_arrow().cast(pa.binary()))
+            df[S.IMAGE].to_arrow().cast(pa.large_binary()))  # 64-bit offsets: a batch may pass 2 GiB
 
 
 def _slices(ids: pl.Series) -> dict[str, slice]:
@@ -514,16 +514,23 @@ def _col(archetype: type, name: str, values, offsets: np.ndarray | None = None) 
     return _Column(_component(archetype, name)[0], pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), arr))
 
 
-def _blobs(binary: pa.Array) -> pa.Array:
-    """Arrow binary values as rerun blobs (list<uint8>), sharing the bytes (no per-blob Python)."""
-    binary = binary.cast(pa.binary()) if binary.type != pa.binary() else binary
+def _blobs(binary: pa.Array, episode_id: str) -> pa.Array:
+    """One episode's frames (Arrow large_binary, maybe a slice of a batch's) as rerun blobs
+    (list<uint8>, int32 offsets), sharing the bytes: no copy and no Python per blob."""
+    if binary.type != pa.large_binary():
+        binary = binary.cast(pa.large_binary())
     if binary.null_count:
-        raise ValueError("a frame has no image bytes")
+        raise CarfError(f"{binary.null_count} frame(s) have no image bytes", episode=episode_id,
+                        hint="re-run `carf ingest`")
     _, offsets, data = binary.buffers()
-    n, off = len(binary), binary.offset
-    offs = pa.Array.from_buffers(pa.int32(), n + 1, [None, offsets], offset=off)
-    values = pa.Array.from_buffers(pa.uint8(), len(data), [None, data])
-    return pa.ListArray.from_arrays(offs, values, type=_component(rr.EncodedImage, "blob")[1])
+    off = np.frombuffer(offsets, np.int64, count=len(binary) + 1, offset=binary.offset * 8)
+    start, size = int(off[0]), int(off[-1] - off[0])
+    if size >= 2**31:  # rerun's blobs have 32-bit offsets
+        raise CarfError(f"a camera's frames of this episode take {size / 2**30:.1f} GiB (rerun's limit is 2 GiB)",
+                        episode=episode_id, hint="pass fewer --episode or ingest smaller frames")
+    values = pa.Array.from_buffers(pa.uint8(), size, [None, data.slice(start, size)])
+    return pa.ListArray.from_arrays(pa.array((off - start).astype(np.int32)), values,
+                                    type=_component(rr.EncodedImage, "blob")[1])
 
 
 def _span(a: int, b: int) -> str:
@@ -591,7 +598,7 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFA
     for cam, fr in ep.frames.items():
         # Frames keep their own timestamps, put on the episode's clock (since its first step).
         send(camera_entity(cam), _times(fr.step, fr.timestamp_ns - ep.time0_ns),
-             [_col(rr.EncodedImage, "blob", _blobs(fr.blob)), _col(rr.EncodedImage, "media_type", fr.media)])
+             [_col(rr.EncodedImage, "blob", _blobs(fr.blob, ep.episode_id)), _col(rr.EncodedImage, "media_type", fr.media)])
     if ep.ee is not None:
         code = ep.step_code()
         log_world_static(rec, ep, code, failure, cfg)
