@@ -289,7 +289,7 @@ class ViewData:
 def _frames_arrays(df: pl.DataFrame) -> tuple:
     df = df.sort(S.EPISODE_ID, S.STEP)
     return (_slices(df[S.EPISODE_ID]), df[S.STEP].to_numpy().astype(np.int64),
-            df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), df[S.MEDIA_TYPE].to_arrow().cast(pa.utf8()),
+            df[S.TIMESTAMP_NS].to_numpy().astype(np.int64), pa.array(df[S.MEDIA_TYPE].to_list(), pa.utf8()),
             df[S.IMAGE].to_arrow().cast(pa.large_binary()))  # 64-bit offsets: a batch may pass 2 GiB
 
 
