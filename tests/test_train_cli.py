@@ -164,3 +164,18 @@ def test_user_errors_are_one_line(tmp_path):
     assert out.returncode == 2 and "not a training run" in out.stderr and "Traceback" not in out.stderr
     r = CliRunner().invoke(app, ["train", str(ds.path), "--method", "nonsense"])
     assert r.exit_code != 0 and "unknown method" in str(r.exception)
+
+
+def test_out_of_range_options_are_one_line_errors(tmp_path):
+    """Zero epochs, an empty env batch, zero Euler steps or more executed actions than H: CarfError, no traceback."""
+    from carf_data.errors import CarfError
+
+    with pytest.raises(CarfError, match="epochs must be >= 1"):
+        make_config(epochs=0)
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
+    train(ds.path, tmp_path / "run", make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32))
+    for bad, match in (({"batch_envs": 0}, "batch-envs"), ({"flow_steps": 0}, "flow-steps"),
+                       ({"n_action_steps": 17}, "must be in 1..H=16"), ({"n_action_steps": 0}, "must be in 1..H")):
+        with pytest.raises(CarfError, match=match):
+            evaluate(tmp_path / "run", "pm", EvalConfig(episodes=2, **bad), task_factory=PointMass,
+                     out=tmp_path / "e.json")

@@ -82,8 +82,8 @@ class TrainConfig:
             raise CarfError(f"unknown batch balancing {self.balance!r}", hint="use quota or uniform")
         if not 0 < self.n_action_steps <= self.horizon:
             raise CarfError(f"n_action_steps={self.n_action_steps} must be in 1..H={self.horizon}")
-        if self.n_obs < 1 or self.horizon < 1 or self.flow_steps < 1 or self.batch_size < 1:
-            raise CarfError("n_obs, horizon, flow_steps and batch_size must be >= 1")
+        if min(self.n_obs, self.horizon, self.flow_steps, self.batch_size, self.epochs) < 1:
+            raise CarfError("n_obs, horizon, flow_steps, batch_size and epochs must be >= 1")
 
     @property
     def balance_mode(self) -> str:

@@ -69,7 +69,7 @@ class Policy:
         self.model = FlowModel(self.cfg, self.cfg.n_obs * self.state_dim, self.action_dim)
         self.model.load_state_dict(load_file(str(run / weights)))
         self.model.eval().requires_grad_(False)
-        self.flow_steps = flow_steps or self.cfg.flow_steps
+        self.flow_steps = self.cfg.flow_steps if flow_steps is None else flow_steps
         scale = self.cfg.guidance_scale if guidance_scale is None else guidance_scale
         self.velocity = self.model.velocity
         if self.cfg.method == CGFM:
@@ -125,8 +125,8 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     recorded episodes run in instances made with ``render=True`` and log their camera frames;
     the JSON goes to ``out`` (default ``RUN/eval/<task>_seed<S>.json``)."""
     cfg = cfg or EvalConfig()
-    if cfg.episodes < 1:
-        raise CarfError("--episodes must be >= 1")
+    if min(cfg.episodes, cfg.batch_envs, 1 if cfg.flow_steps is None else cfg.flow_steps) < 1:
+        raise CarfError("--episodes, --batch-envs and --flow-steps must be >= 1")
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     run = Path(run)
@@ -134,7 +134,9 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     if cfg.record > 0:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
     factory = task_factory or _default_factory(task)
-    n_act = cfg.n_action_steps or policy.cfg.n_action_steps
+    n_act = policy.cfg.n_action_steps if cfg.n_action_steps is None else cfg.n_action_steps
+    if not 0 < n_act <= policy.cfg.horizon:
+        raise CarfError(f"--n-action-steps {n_act} must be in 1..H={policy.cfg.horizon}", path=str(run))
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     success = np.zeros(cfg.episodes, bool)
     ep_steps = np.zeros(cfg.episodes, np.int64)
