@@ -270,6 +270,32 @@ def test_mapping_change_rereads_and_downstream_goes_stale_only_on_change(tmp_pat
     assert ds.stage("ingest")["config"]["mapping"]["fields"]["ee_pos"] is None
 
 
+def test_mapping_that_changes_dimensions_rereads_every_file(tmp_path):
+    rec = tmp_path / "rec"
+    for i in range(3):
+        write_rig_mcap(rec / "success" / f"ep_{i:04d}.mcap", ep=i, n=8)
+    ingest([rec], tmp_path / "ds", load_mapping(rig(tmp_path)))
+    # The new mapping's state is 4-D: the re-read files are not held to the old mapping's 10 dimensions.
+    text = RIG_MAPPING.replace('state  = "/carf/state.data"', 'state  = "/carf/state.data[0:4]"')
+    r = ingest([rec], tmp_path / "ds", loads_mapping(text))
+    assert r.bad == [] and len(r.ingested) == 3
+    st = Dataset.open(tmp_path / "ds").read(S.STEPS).sort(S.EPISODE_ID, S.STEP)
+    assert st[S.STATE].list.len().unique().to_list() == [4]
+    np.testing.assert_array_equal(_list(st[S.STATE])[:8], state_of(0, 8, 10)[:, :4])
+
+
+def test_file_with_other_dimensions_than_the_dataset_is_bad(tmp_path):
+    rec = tmp_path / "rec"
+    write_rig_mcap(rec / "success" / "ep_0000.mcap", ep=0, n=8)
+    m = load_mapping(rig(tmp_path))
+    ingest([rec], tmp_path / "ds", m)
+    write_rig_mcap(rec / "success" / "ep_0001.mcap", ep=1, n=8, state_dim=9)
+    r = ingest([rec], tmp_path / "ds", m)
+    (path, cause), = r.bad
+    assert path.endswith("ep_0001.mcap") and "state/action have 9/7 dimensions but the dataset has 10/7" in cause
+    assert Dataset.open(tmp_path / "ds").read(S.EPISODES)[S.EPISODE_ID].to_list() == ["success/ep_0000"]
+
+
 def test_out_of_order_file_and_json_foxglove_images(tmp_path):
     # Messages written newest first in one chunk: steps still come out in time order.
     write_json_mcap(tmp_path / "rec" / "j.mcap", n=10, dim=3, reverse=True, camera=True)

@@ -254,7 +254,11 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
     owner = {eid: p for p, rec in recorded.items() for eid in rec.get("episodes", [])}
-    dims = next(((r["state_dim"], r["action_dim"]) for r in recorded.values() if "state_dim" in r), None)
+    # The dimensions to match are those of the sources this run keeps as they are: a source being re-read
+    # (changed, or under a new mapping that may change the dimensions) does not hold the others to its old ones.
+    rereading = {str(u.path) for u, _sha in todo}
+    dims = next(((r["state_dim"], r["action_dim"]) for p, r in recorded.items()
+                 if p not in rereading and "state_dim" in r), None)
     for u, _sha in todo:
         p = str(u.path)
         res = results[p]
@@ -263,7 +267,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
             if clash:
                 res = {"error": f"{p}: episode id {clash[0]} is already taken by {owner[clash[0]]} "
                                 f"(rename the file or ingest the folders into separate datasets)"}
-            elif dims is not None and (res["state_dim"], res["action_dim"]) != dims and _others(recorded, p):
+            elif dims is not None and (res["state_dim"], res["action_dim"]) != dims:
                 res = {"error": f"{p}: state/action have {res['state_dim']}/{res['action_dim']} dimensions but the "
                                 f"dataset has {dims[0]}/{dims[1]} (same rig, same mapping: one dataset)"}
         if "error" in res:
@@ -286,10 +290,6 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     _publish(ds, recorded, mapping)
     report.changed = True
     return report
-
-
-def _others(recorded: dict[str, dict[str, Any]], p: str) -> bool:
-    return any(k != p for k in recorded)
 
 
 def _parts_present(listed: dict[str, set[str]], rec: dict[str, Any]) -> bool:
