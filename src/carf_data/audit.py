@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from carf_data import detection, score, thresholds
+from carf_data import defaults, detection, score, thresholds
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.store import Dataset, atomic_write_bytes, fingerprint
@@ -116,11 +116,11 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     if st is None or not ds.has(S.SCORES):
         raise CarfError("has no scores to audit", path=str(ds.path), hint="run `carf score DS` first")
     if not 0 <= config.false_alarm_budget <= 1:
-        raise CarfError(f"the false-alarm budget must lie in [0, 1], got {config.false_alarm_budget}")
+        raise CarfError(f"--budget (the false-alarm budget) must lie in [0, 1], got {config.false_alarm_budget}")
     notices = []
     if st.get("status") == "stale":
         notices.append("the scores are stale (labels changed since `carf score`): re-run `carf score DS`")
-    horizon = int(st["config"].get("horizon", 16))
+    horizon = int(st["config"].get("horizon", defaults.CHUNK_HORIZON))
     current = score.stored_thresholds(ds) or {}
     episodes = ds.read(S.EPISODES).select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS)
     failed = ds.read(S.SCORES, [S.EPISODE_ID, S.IMPORTANCE]).join(
@@ -161,7 +161,7 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
 
     out = Path(out) if out is not None else ds.path / AUDIT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    plots = _plots(out, failed, heldout, current, recommended, table, config, horizon)
+    plots = _plots(out, failed, current, recommended, table, config, horizon)
     report = out / REPORT
     atomic_write_bytes(report, _markdown(ds, table, current, {"default": at_default, "in use": at_current,
                                                               "recommended": recommended}, plots, config, notices,
@@ -175,7 +175,7 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     return AuditResult(table, recommended, at_current, report, plots, notices)
 
 
-def _plots(out: Path, failed: pl.DataFrame, heldout, current, recommended, table: pl.DataFrame,
+def _plots(out: Path, failed: pl.DataFrame, current, recommended, table: pl.DataFrame,
            config: AuditConfig, horizon: int) -> list[Path]:
     import matplotlib
 

@@ -17,7 +17,7 @@ import json
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -219,7 +219,3 @@ def load(folder: Path) -> tuple[ProgressScorer, dict]:
     model.load_state_dict(load_file(str(folder / WEIGHTS_FILE)))
     model.eval()
     return model, cfg
-
-
-def config_dict(config: ScorerConfig) -> dict:
-    return asdict(config)
