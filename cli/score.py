@@ -96,7 +96,7 @@ def register(app: typer.Typer) -> None:
 
                 shown = viewer.show(dataset, rrd=rrd, serve=serve, include_success=include_success, name=name,
                                     tau1=None, tau2=None)
-                common.console.print(shown.message, highlight=False, soft_wrap=True)
+                common.console.print(escape(shown.message), highlight=False, soft_wrap=True)
 
     @app.command("audit")
     def audit(

@@ -388,9 +388,6 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                         hint="add successful demonstrations (or fix the `success` field of the mapping)")
     if n_failed == 0:
         notices.append("no failed episodes: the scorer is trained, but there is nothing to classify")
-    for v in (config.tau1, config.tau2):
-        if v is not None and not np.isfinite(v):
-            raise CarfError(f"thresholds must be finite numbers, got {v}")
     ths = _thresholds(episodes, ds, config.tau1, config.tau2, config.tau1_scale, config.tau2_scale)
     lone = sorted(set(episodes[S.TASK].fill_null("")) - set(
         episodes.filter(pl.col(S.SUCCESS).fill_null(False))[S.TASK].fill_null("")))
