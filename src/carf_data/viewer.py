@@ -52,6 +52,7 @@ import rerun as rr
 
 from carf_data import schema as S
 from carf_data.errors import CarfError
+from carf_data.segments import CODE as CLASS_CODE  # the score stage's class codes (index into schema.CLASSES)
 from carf_data.store import Dataset
 
 # The one class -> colour map (RGB): green progressive, red failure-critical, grey indeterminate.
@@ -343,10 +344,10 @@ def resolve_thresholds(ds: Dataset, tau1: float | None, tau2: float | None) -> d
                         hint="pass both --tau1 and --tau2")
     base = stored or {"": (tau1, tau2)}
     out = {k: (float(v[0] if tau1 is None else tau1), float(v[1] if tau2 is None else tau2)) for k, v in base.items()}
-    for k, (a, b) in out.items():
-        if not (np.isfinite(a) and np.isfinite(b)) or not b < a:
-            raise CarfError(f"tau2 ({b:g}) must be below tau1 ({a:g}){f' for task {k}' if k else ''}",
-                            hint="pass e.g. --tau1 0.1 --tau2 -0.1")
+    from carf_data.thresholds import check_pair
+
+    for a, b in out.values():
+        check_pair(a, b)  # the score stage's own rule: finite, tau2 < tau1
     return out
 
 
@@ -415,7 +416,6 @@ def rgba(rgb: tuple[int, int, int], alpha: int = 255) -> int:
 _CLASS_RGBA = {c: rgba(v) for c, v in CLASS_COLORS.items()}
 
 
-CLASS_CODE = {c: i for i, c in enumerate(S.CLASSES)}
 _CLASS_NAMES = np.asarray(S.CLASSES, dtype=object)
 _CODE_RGBA = np.array([_CLASS_RGBA[c] for c in S.CLASSES], np.uint32)
 
@@ -899,6 +899,8 @@ def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
     from carf_data import blueprint
 
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():  # say so before logging every episode, not after
+        raise CarfError("exists and is not a folder", path=str(out_dir), hint="pass another --rrd folder")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     tmp.mkdir()
@@ -977,9 +979,7 @@ class _Writer:
 
 
 def _replace_dir(new: Path, target: Path) -> None:
-    """Put folder ``new`` at ``target``; a previous view there is removed after the rename."""
-    if target.exists() and not target.is_dir():
-        raise CarfError("exists and is not a folder", path=str(target), hint="pass another --rrd folder")
+    """Put folder ``new`` at ``target`` (a folder or nothing); a previous view there is removed after the rename."""
     old = None
     if target.exists():
         old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
