@@ -79,10 +79,6 @@ class Mapping:
     labels: LabelsSection = field(default_factory=LabelsSection)
     path: str | None = None  # the file it came from (for messages)
 
-    @property
-    def clock_topic(self) -> str | None:
-        return self.clock.topic
-
     def to_config(self) -> dict[str, Any]:
         """JSON form recorded in carf.json (stages.ingest.config)."""
         d = asdict(self)
@@ -164,6 +160,8 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     src = m.source
     if src.format is not None and src.format not in FORMATS:
         raise CarfError(f"[source] format `{src.format}` is not one of {', '.join(FORMATS)}", path=path)
+    if src.fps is not None and src.fps <= 0:
+        raise CarfError(f"[source] fps must be positive, got {src.fps:g}", path=path)
     if m.clock.time not in ("log_time", "publish_time"):
         raise CarfError(f"[clock] time must be log_time or publish_time, got {m.clock.time!r}", path=path)
     if m.clock.max_staleness_ms <= 0:

@@ -216,7 +216,7 @@ def describe(v: Any) -> str:
     return type(v).__name__
 
 
-def stack_values(values: list[Any], *, spec: str, path: str, episode: str, times: np.ndarray | None = None) -> np.ndarray:
+def stack_values(values: list[Any], *, spec: str, path: str, episode: str) -> np.ndarray:
     """Stack the per-message values of one field into a float64 array (n, d); scalars give d = 1.
 
     One numpy call over all messages; a vector whose length changes is a CarfError naming the step."""
