@@ -103,6 +103,7 @@ class Hdf5Source:
                  ok_mask: set[str] | None, bad_mask: set[str] | None) -> EpisodeData:
         keys = _datasets(g)
         fm = mapping.fields
+        arrays: dict[str, np.ndarray] = {}  # one read per key: "actions" and "actions[-1]" share it
 
         def column(specs: tuple[str, ...]) -> np.ndarray:
             if not specs:  # nothing mapped (action may be left out): zero dimensions
@@ -114,7 +115,9 @@ class Hdf5Source:
                     raise CarfError(f"key {spec!r} is not in data/{demo}; keys: {', '.join(sorted(keys))}", path=path,
                                     episode=episode, hint="fix the mapping (see `carf inspect FILE`)")
                 key, rest = split
-                parts.append(F.select_columns(keys[key][()], F.parse_indices(rest, spec), spec=spec, path=path,
+                if key not in arrays:
+                    arrays[key] = keys[key][()]
+                parts.append(F.select_columns(arrays[key], F.parse_indices(rest, spec), spec=spec, path=path,
                                               episode=episode))
             lengths = {len(p) for p in parts}
             if len(lengths) > 1:
