@@ -14,7 +14,7 @@ from carf_cli.common import console, err_console, progress_bar
 
 def register(app: typer.Typer) -> None:
     """Add `train` and `eval` to the carf app."""
-    from carf_train.config import METHODS, PRESETS, EvalConfig, TrainConfig
+    from carf_train.config import CARF, METHODS, PRESETS, REPEL_ONLY, EvalConfig, TrainConfig
 
     t = TrainConfig()
     e = EvalConfig()
@@ -71,7 +71,7 @@ def register(app: typer.Typer) -> None:
                       f"{r.samples_per_s:.0f} samples/s)")
         console.print(f"last epoch: {terms}")
         rep = [m["repulsion"] for m in r.metrics if m.get("repulsion") is not None]
-        if cfg.method in ("carf", "repel_only") and rep and max(rep) == 0.0:
+        if cfg.method in (CARF, REPEL_ONLY) and rep and max(rep) == 0.0:
             err_console.print("note: the repulsion was 0 in every batch (L_fail|fail stayed above "
                               "L_suc|fail): on this data carf trained like attract_only", highlight=False)
         console.print(f"run: {run}")

@@ -23,9 +23,7 @@ metrics are all-reduced, and rank 0 writes the run folder.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import gc
-import json
 import os
 import time
 from dataclasses import dataclass
@@ -96,10 +94,10 @@ def _init_distributed() -> tuple[int, int]:
 
 def check_data(data: ChunkData, method: str, where: str) -> ChunkData:
     """The chunks a method trains on, or a CarfError if the data cannot support it."""
-    counts = data.class_counts()
+    has_success = bool((data.cls == SUC).any())
     if method == SUCCESS_ONLY:
         data = data.subset(data.cls == SUC)
-    if counts["success"] == 0 and method != CGFM:
+    if not has_success and method != CGFM:
         raise CarfError(f"`curated` has no success chunks, which method {method} needs", path=where,
                         hint="add successful episodes, or use --method all_data")
     if method == CGFM and (data.success.min() == data.success.max()):
@@ -220,7 +218,7 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
     _save_weights(ema_model, out / "model.safetensors")
     _save_weights(model, out / "model_last.safetensors")
     data.norm.save(out / "norm.safetensors")
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2, sort_keys=True))
+    (out / "config.json").write_text(cfg.to_json())
     with open(out / "metrics.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
         w.writeheader()
