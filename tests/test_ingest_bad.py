@@ -129,3 +129,10 @@ def test_cli_prints_one_line_for_a_mapping_typo(tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "unknown key `camera` in the mapping" in res.stderr and "did you mean `cameras`?" in res.stderr
     assert not (tmp_path / "ds").exists()
+
+
+def test_output_that_is_a_file(tmp_path):
+    write_rig_mcap(tmp_path / "rec" / "ep.mcap", n=4)
+    (tmp_path / "ds").write_text("not a folder")
+    with pytest.raises(CarfError, match=r"ds: the output is a file, not a dataset folder \(pass --out a folder"):
+        ingest([tmp_path / "rec"], tmp_path / "ds", rig())

@@ -204,6 +204,9 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     Bad units are reported in the returned report, never half-written; the caller decides the exit status."""
     units = sources.discover(list(srcs), mapping.source.format)
     ds = Dataset(out)
+    if ds.path.exists() and not ds.path.is_dir():
+        raise CarfError("the output is a file, not a dataset folder", path=str(ds.path),
+                        hint="pass --out a folder; it is created if absent")
     ds.path.mkdir(parents=True, exist_ok=True)
     existed = ds.exists()
     recorded: dict[str, dict[str, Any]] = dict(ds.manifest["sources"])
