@@ -206,6 +206,19 @@ def test_default_destination_without_display(scored, monkeypatch):
     assert scored.stage("view")["config"]["name"] == f"tau1={TAU1:g}_tau2={TAU2:g}"
 
 
+def test_stale_scores_are_shown_with_a_note(scored, tmp_path):
+    import shutil
+
+    from carf_data.store import Dataset
+
+    shutil.copytree(scored.path, tmp_path / "ds")
+    ds = Dataset.open(tmp_path / "ds")
+    assert "the scores are stale" not in V.show(ds, rrd=tmp_path / "fresh").message
+    ds.manifest["stages"]["score"]["status"] = "stale"  # what `carf label` does to it
+    ds.save_manifest()
+    assert "the scores are stale" in V.show(ds, rrd=tmp_path / "old").message
+
+
 def test_user_mistakes_are_one_line_errors(scored, tmp_path):
     with pytest.raises(CarfError, match="no episode 'nope'"):
         V.show(scored, episodes=["nope"])

@@ -1067,13 +1067,16 @@ def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_s
                              "episodes": len(data.episodes)},
                     ds.table_fingerprint(S.SCORES, S.SEGMENTS), outputs_changed=False)
     what = f"{path}/ ({len(files) - 1} episode recordings + {DATASET_FILE})"
+    note = ""
+    if (ds.stage("score") or {}).get("status") == "stale":  # shown anyway, but not silently
+        note = " (note: the scores are stale, the labels changed since `carf score`; re-run `carf score DS`)"
     if serve:
         pid, url = serve_web(files)
-        return ViewResult(f"wrote {what}; web viewer at {url} (stop it with `kill {pid}`)", path, url, len(files), pid)
+        return ViewResult(f"wrote {what}; web viewer at {url} (stop it with `kill {pid}`){note}", path, url, len(files), pid)
     if rrd is None and can_spawn_viewer():
         pid = spawn_viewer(path)
-        return ViewResult(f"wrote {what}; opened it in the Rerun viewer", path, None, len(files), pid)
-    return ViewResult(f"wrote {what}; open it with: rerun {path}", path, None, len(files))
+        return ViewResult(f"wrote {what}; opened it in the Rerun viewer{note}", path, None, len(files), pid)
+    return ViewResult(f"wrote {what}; open it with: rerun {path}{note}", path, None, len(files))
 
 
 def screenshot(folder: Path, png: Path, *, episode: int = 0, step: int | None = None, port: int = 9877,
