@@ -114,8 +114,7 @@ def register(app: typer.Typer) -> None:
 
         with common.user_errors():
             dataset = Dataset.open(ds)
-            result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, tau1_grid=a.tau1_grid,
-                                                        tau2_grid=a.tau2_grid, bins=a.bins), out)
+            result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget), out)
             _print_audit(ds, result, budget)
             if apply:
                 from carf_data.errors import CarfError
