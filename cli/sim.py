@@ -24,7 +24,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", "-o", help="Output folder (success/, failure/, mapping.toml)."),
         success: int = typer.Option(10, "--success", "-s", min=0, help="Successful expert episodes to record."),
         failures: int = typer.Option(0, "--failures", "-f", min=0, help="Episodes with an injected failure."),
-        seed: int = typer.Option(d.seed, "--seed", help="Base seed (episode i uses seed+i)."),
+        seed: int = typer.Option(d.seed, "--seed", help="Base seed (success i uses seed+i, failure j seed+100000+j)."),
         mode: str = typer.Option(fd.mode, "--mode", help="After a failure: 'continue' to the time limit or 'stop' soon after."),
         stop_after: int = typer.Option(fd.stop_after, "--stop-after", min=1, help="Steps kept after a failure in stop mode."),
         kinds: str = typer.Option("", "--failure-kinds", help="Comma-separated failure kinds (default: all the task supports, in turn)."),
@@ -32,7 +32,8 @@ def register(app: typer.Typer) -> None:
         image_size: int = typer.Option(d.image_size, "--image-size", min=16, help="Camera image side (pixels)."),
         image_hz: float = typer.Option(d.image_hz, "--image-hz", min=0.1, help="Camera rate (Hz), at most the control rate."),
         jpeg_quality: int = typer.Option(d.jpeg_quality, "--jpeg-quality", min=1, max=95, help="JPEG quality."),
-        noise: float = typer.Option(-1.0, "--noise", help="Expert action noise std in m (default: the expert's own)."),
+        noise: float | None = typer.Option(d.noise, "--noise", min=0.0,
+                                           help="Expert action noise std in m. (default: the expert's own)"),
     ) -> None:
         """Record N successful and M failed episodes of a task, one MCAP per episode, plus mapping.toml."""
         from dataclasses import replace
@@ -50,7 +51,7 @@ def register(app: typer.Typer) -> None:
         if bad:
             raise CarfError(f"unknown failure kind(s) {', '.join(bad)}", hint=f"choose from {', '.join(FAILURE_KINDS)}")
         cfg = replace(d, seed=seed, images=images, image_size=image_size, image_hz=image_hz, jpeg_quality=jpeg_quality,
-                      noise=None if noise < 0 else noise, failure_kinds=kind_list,
+                      noise=noise, failure_kinds=kind_list,
                       failure=replace(fd, mode=mode, stop_after=stop_after))
         total = success + failures
         with common.progress_bar() as bar:

@@ -212,3 +212,12 @@ def test_wrong_order_stacks_in_another_order():
 def test_wrong_object_carries_a_distractor_to_the_bin():
     task, ep = _rollout("pick_place", 11, "wrong_object")
     assert not task.in_bin(0, task.goal) and (task.in_bin(1, task.goal) or task.in_bin(2, task.goal))
+
+
+def test_no_kept_episode_in_max_tries_is_a_user_error(tmp_path):
+    """An expert that cannot succeed (here: far too much action noise) ends in a CarfError naming the fix."""
+    from carf_data.errors import CarfError
+
+    with pytest.raises(CarfError, match="no successful episode in 2 seeds") as e:
+        record("pick_lift", 1, 0, tmp_path, RecordConfig(images=False, noise=0.05, max_tries=2))
+    assert "--noise" in str(e.value)

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from carf_data.errors import CarfError
 from carf_train.sim import mjcf
 from carf_train.sim.failures import EPISODE_MODES, FailureConfig
 
@@ -295,8 +296,10 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
                 else:
                     summary.failures_that_succeeded += 1
             else:
-                raise RuntimeError(f"{task_name}: no {'successful' if kind is None else kind} episode in "
-                                   f"{config.max_tries} seeds from {seed0}")
+                want = "successful" if kind is None else f"failing {kind}"
+                raise CarfError(f"{task_name}: no {want} episode in {config.max_tries} seeds from {seed0}",
+                                path=str(out / rel), hint="lower --noise" if kind is None else
+                                "use --mode stop or other --failure-kinds")
             path = out / rel
             write_mcap(path, ep)
             summary.paths.append(path)
