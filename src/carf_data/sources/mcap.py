@@ -82,11 +82,15 @@ class _File:
 
         self.path = path
         self._f = open(path, "rb")
-        self.reader = make_reader(self._f)
-        self.summary = self.reader.get_summary()
-        if self.summary is None:
-            raise CarfError("MCAP file has no summary section (truncated, or still being written)", path=str(path),
-                            hint="re-record it or recover it with `mcap recover`")
+        try:
+            self.reader = make_reader(self._f)
+            self.summary = self.reader.get_summary()
+            if self.summary is None:
+                raise CarfError("MCAP file has no summary section (truncated, or still being written)",
+                                path=str(path), hint="re-record it or recover it with `mcap recover`")
+        except BaseException:
+            self._f.close()  # a corrupt file among thousands must not leave its handle open
+            raise
         self.factories = _factories()
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
         self.topics = {c.topic: c for c in self.summary.channels.values()}
