@@ -13,6 +13,7 @@ from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.ingest import ingest
 from carf_data.mapping import load_mapping, loads_mapping
+from carf_data.sources import inspect_path
 from carf_data.store import Dataset
 
 
@@ -136,3 +137,9 @@ def test_output_that_is_a_file(tmp_path):
     (tmp_path / "ds").write_text("not a folder")
     with pytest.raises(CarfError, match=r"ds: the output is a file, not a dataset folder \(pass --out a folder"):
         ingest([tmp_path / "rec"], tmp_path / "ds", rig())
+
+
+def test_inspect_of_a_folder_of_recordings_says_to_pick_one(tmp_path):
+    write_rig_mcap(tmp_path / "rec" / "ep.mcap", n=4)
+    with pytest.raises(CarfError, match=r"rec: a folder that is not a LeRobot v3 dataset \(give one recording in it"):
+        inspect_path(tmp_path / "rec")

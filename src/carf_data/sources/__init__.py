@@ -152,5 +152,8 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
         raise CarfError("no such file or folder", path=str(p))
     fmt = detect(p)
     if fmt is None:
-        raise CarfError("unknown format", path=str(p), hint="carf reads .mcap, .hdf5/.h5 and LeRobot v3 folders")
+        hint = ("give one recording in it, e.g. `carf inspect FOLDER/ep_0001.mcap`" if p.is_dir()
+                else "carf reads .mcap, .hdf5/.h5 and LeRobot v3 folders")
+        raise CarfError("a folder that is not a LeRobot v3 dataset" if p.is_dir() else "unknown format", path=str(p),
+                        hint=hint)
     return get(fmt).inspect(p)
