@@ -108,8 +108,10 @@ def test_chatter_shorter_than_the_dwell_moves_no_boundary(episodes, data):
             length = data.draw(st.integers(1, DWELL - 1))
             at = data.draw(st.integers(a + DWELL, b - DWELL - length))
             g[at:at + length] = 1.0 - g[at:at + length]
-            # Not right after the burst, where holding the flipped state would lengthen it.
-            band = data.draw(st.sampled_from([p for p in range(a + 1, b) if not at <= p <= at + length]))
+            # Not right after the burst, where holding the flipped state would lengthen it, nor right
+            # before it: there the per-episode rescale reads the band value as part of the burst (the
+            # signal then holds >= 0.5 for burst + 1 steps) and can lengthen it to the dwell.
+            band = data.draw(st.sampled_from([p for p in range(a + 1, b) if not at - 1 <= p <= at + length]))
             g[band] = 0.5
         noisy.append(g)
         lengths.append(n)
