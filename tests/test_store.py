@@ -45,3 +45,15 @@ def test_recording_a_stage_marks_descendants_stale(tmp_path):
 def test_open_missing_dataset_is_a_user_error(tmp_path):
     with pytest.raises(CarfError, match="carf ingest"):
         Dataset.open(tmp_path / "nothing")
+
+
+def test_sweep_deletes_temporary_files_even_of_a_kept_part(tmp_path):
+    ds = make_dataset(tmp_path / "ds", n_success=1, n_failed=0, num_steps=10)
+    (part,) = ds.parts(S.STEPS)
+    folder = tmp_path / "ds" / S.STEPS
+    orphan = folder / f"{part}.parquet.tmp-123-abcdef12"  # a run killed while writing this same part name
+    orphan.write_bytes(b"half a parquet file")
+    (folder / "0123456789abcdef.parquet").write_bytes(b"an unlisted part")
+    ds.sweep(S.STEPS, keep=[part])
+    assert sorted(p.name for p in folder.iterdir()) == [f"{part}.parquet"]
+    assert Dataset.open(tmp_path / "ds").read(S.STEPS).height == 10

@@ -225,10 +225,10 @@ class Dataset:
         if not folder.is_dir():
             return
         for f in folder.iterdir():
-            if f.is_file() and (f.suffix == ".parquet" or ".tmp-" in f.name):
-                stem = f.name.split(".parquet")[0]
-                if stem not in keep:
-                    f.unlink(missing_ok=True)
+            # A temporary file is always an orphan here, even one named after a kept part: part names are
+            # deterministic, so a run killed mid-write leaves "<part>.parquet.tmp-..." of a part the next run keeps.
+            if f.is_file() and (".tmp-" in f.name or (f.suffix == ".parquet" and f.stem not in keep)):
+                f.unlink(missing_ok=True)
 
     # ---- stages --------------------------------------------------------------------------------
     def stage(self, name: str) -> dict[str, Any] | None:
