@@ -165,7 +165,7 @@ def _header(t_ns: int, frame: str) -> dict:
 
 def _multiarray(v: np.ndarray, label: str) -> dict:
     return {"layout": {"dim": [{"label": label, "size": len(v), "stride": len(v)}], "data_offset": 0},
-            "data": [float(x) for x in v]}
+            "data": v.tolist()}
 
 
 def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
