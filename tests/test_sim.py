@@ -221,3 +221,16 @@ def test_no_kept_episode_in_max_tries_is_a_user_error(tmp_path):
     with pytest.raises(CarfError, match="no successful episode in 2 seeds") as e:
         record("pick_lift", 1, 0, tmp_path, RecordConfig(images=False, noise=0.05, max_tries=2))
     assert "--noise" in str(e.value)
+
+
+def test_rendering_works_without_mujoco_gl_in_the_environment():
+    """carf sets MUJOCO_GL itself (README): a task made with render=True renders in a process started without it."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    code = ("from carf_train.sim import make_task; t = make_task('pick_lift', render=True, image_size=16); "
+            "t.reset(0); print(t.render().shape)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "(16, 16, 3)"

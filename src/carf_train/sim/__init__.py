@@ -11,6 +11,15 @@ See ``docs/sim.md`` for the state and action layouts, the experts and the failur
 
 from __future__ import annotations
 
+import os
+import sys
+
+# Offscreen rendering. mujoco reads MUJOCO_GL once, when it is first imported, and every module of this
+# package that imports mujoco (or metaworld) is imported after this line: setting it in a task's
+# constructor would come too late.
+if sys.platform.startswith("linux"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
 from carf_train.sim.failures import EPISODE_MODES, FAILURE_KINDS, FailureConfig
 
 TASKS = ("pick_lift", "pick_place", "sequence")

@@ -16,7 +16,6 @@ Each control step runs ``round(1 / (control_hz * TIMESTEP))`` physics steps.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import mujoco
@@ -65,7 +64,6 @@ class CarriageTask:
         self.rng = np.random.default_rng(0)
         self._renderer = None
         if render:
-            os.environ.setdefault("MUJOCO_GL", "egl")
             size = int(image_size or config.image_size)
             self._renderer = mujoco.Renderer(self.model, size, size)
         self.steps = 0
