@@ -317,18 +317,10 @@ def _thresholds_for(thresholds: dict[str, tuple[float, float]], task: str | None
 
 
 def stored_thresholds(ds: Dataset) -> dict[str, tuple[float, float]]:
-    """The effective (tau1, tau2) per task that `carf score` recorded ({} if none).
+    """The effective (tau1, tau2) per task that `carf score` recorded ({} if none), as pairs."""
+    from carf_data.score import stored_thresholds as recorded  # the score stage reads its own record
 
-    Read from the stage config: ``thresholds`` ({task: {"tau1", "tau2", ...}}), else plain
-    ``tau1``/``tau2`` numbers (key "" = every task)."""
-    cfg = (ds.stage("score") or {}).get("config", {})
-    per_task = cfg.get("thresholds")
-    if isinstance(per_task, dict) and per_task:
-        return {t: (float(v["tau1"]), float(v["tau2"])) for t, v in per_task.items()}
-    t1, t2 = cfg.get("tau1"), cfg.get("tau2")
-    if isinstance(t1, (int, float)) and isinstance(t2, (int, float)):
-        return {"": (float(t1), float(t2))}
-    return {}
+    return {t: (float(v["tau1"]), float(v["tau2"])) for t, v in (recorded(ds) or {}).items()}
 
 
 def resolve_thresholds(ds: Dataset, tau1: float | None, tau2: float | None) -> dict[str, tuple[float, float]]:
