@@ -112,6 +112,19 @@ def test_lerobot_missing_column_lists_columns(tmp_path):
     assert len(bad) == 2 and "column 'observation.joints' is not in the data; columns: observation.state" in bad[0][1]
 
 
+def test_lerobot_column_whose_length_changes_is_bad(tmp_path):
+    write_lerobot(tmp_path / "koch")
+    # Rows of 2, 4 and 3 values: 9 in all, divisible by the 3 rows, so only a per-row check catches it.
+    root = tmp_path / "koch" / "data" / "chunk-000"
+    pq.write_table(pa.table({"observation.state": pa.array([[0.0, 1.0], [2.0, 3.0, 4.0, 5.0], [6.0, 7.0, 8.0]]),
+                             "action": pa.array([[0.0]] * 3), "frame_index": [0, 1, 2], "episode_index": [0, 0, 0]}),
+                   root / "file-001.parquet")
+    bad = ingest([tmp_path / "koch"], tmp_path / "ds", lerobot_default()).bad
+    (path, cause), = bad
+    assert path.endswith("file-001.parquet")
+    assert "column 'observation.state' changes length between frames: 2 at row 0, 4 at row 1" in cause
+
+
 def test_inspect_lerobot(tmp_path):
     write_lerobot(tmp_path / "koch")
     info = inspect_path(tmp_path / "koch")

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from carf_data.errors import CarfError
@@ -57,10 +58,17 @@ def _matrix(col: pa.ChunkedArray, spec: str, path: str) -> np.ndarray:
     """A (fixed-size) list column as an (n, d) array, or a scalar column as (n,)."""
     arr = col.combine_chunks()
     if pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
-        flat = arr.flatten().to_numpy(zero_copy_only=False)
         n = len(arr)
-        if n and len(flat) % n:
-            raise CarfError(f"column {spec!r} changes length between frames", path=path)
+        if arr.null_count:
+            row = int(np.flatnonzero(arr.is_null().to_numpy(zero_copy_only=False))[0])
+            raise CarfError(f"column {spec!r} is null at row {row}", path=path)
+        # Every row must have the same length: a total that merely divides by n would reshape into shifted rows.
+        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
+        if n and (lengths != lengths[0]).any():
+            row = int(np.argmax(lengths != lengths[0]))
+            raise CarfError(f"column {spec!r} changes length between frames: {lengths[0]} at row 0, "
+                            f"{lengths[row]} at row {row}", path=path, hint="map a fixed slice, e.g. column[0:N]")
+        flat = arr.flatten().to_numpy(zero_copy_only=False)
         return flat.reshape(n, -1) if n else flat.reshape(0, 0)
     return arr.to_numpy(zero_copy_only=False)
 
