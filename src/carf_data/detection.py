@@ -29,6 +29,8 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
+from carf_data import schema as S
+
 # Columns of the held-out table the score stage keeps with the scorer (DS/scorer/heldout.parquet).
 KIND = "kind"  # "success" (a held-out successful episode) or "synthetic" (one of its variants)
 SEQUENCE = "sequence"  # episode_id or variant_id
@@ -61,8 +63,6 @@ def _share(mask: np.ndarray) -> float | None:
 def heldout_metrics(heldout: pl.DataFrame, tau1, tau2, horizon: int) -> dict[str, float | None]:
     """All held-out measures above for one pair (scalars, or arrays with one value per row of
     ``heldout``). A measure with nothing to measure is None."""
-    from carf_data import schema as S
-
     g = heldout[S.IMPORTANCE].to_numpy()
     gain = heldout[LABEL_GAIN].to_numpy()
     tau1 = np.broadcast_to(np.asarray(tau1, np.float64), g.shape)
@@ -91,8 +91,6 @@ def heldout_metrics(heldout: pl.DataFrame, tau1, tau2, horizon: int) -> dict[str
 
 def real_recall(scores: pl.DataFrame, episodes: pl.DataFrame, horizon: int) -> tuple[float | None, int]:
     """Recall on real failed episodes that record a ``failure_step``: (share detected, how many)."""
-    from carf_data import schema as S
-
     eps = episodes.filter((pl.col(S.SUCCESS) == False) & pl.col(S.FAILURE_STEP).is_not_null())  # noqa: E712
     if not len(eps):
         return None, 0
