@@ -74,6 +74,13 @@ def test_index_out_of_range(tmp_path):
     assert "index [3] out of range for /gripper/joint_states.position (length 1)" in cause
 
 
+def test_gripper_that_is_a_vector(tmp_path):
+    write_rig_mcap(tmp_path / "rec" / "ep.mcap", n=6)
+    m = rig(**{'gripper = "/gripper/joint_states.position[0]"': 'gripper = "/carf/state.data[0:2]"'})
+    cause = only_bad(ingest([tmp_path / "rec"], tmp_path / "ds", m))
+    assert "episode ep: gripper '/carf/state.data[0:2]' is a vector of 2, not one value (index one element" in cause
+
+
 def test_nan_in_a_vector(tmp_path):
     write_rig_mcap(tmp_path / "rec" / "ep.mcap", n=8, state_nan_at=5)
     cause = only_bad(ingest([tmp_path / "rec"], tmp_path / "ds", rig()))

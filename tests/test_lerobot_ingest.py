@@ -125,6 +125,14 @@ def test_lerobot_column_whose_length_changes_is_bad(tmp_path):
     assert "column 'observation.state' changes length between frames: 2 at row 0, 4 at row 1" in cause
 
 
+def test_lerobot_gripper_must_be_one_value(tmp_path):
+    write_lerobot(tmp_path / "koch")
+    m = parse_mapping({"source": {"format": "lerobot"}, "fields": {"state": "observation.state", "action": "action",
+                                                                    "gripper": "action[0:2]"}})
+    bad = ingest([tmp_path / "koch"], tmp_path / "ds", m).bad
+    assert len(bad) == 2 and "gripper 'action[0:2]' is a vector of 2, not one value" in bad[0][1]
+
+
 def test_inspect_lerobot(tmp_path):
     write_lerobot(tmp_path / "koch")
     info = inspect_path(tmp_path / "koch")

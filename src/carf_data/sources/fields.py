@@ -300,3 +300,11 @@ def select_columns(arr: np.ndarray, indices: tuple[Index, ...], *, spec: str, pa
         return np.asarray(out, np.float64).reshape(len(arr), -1)
     except (TypeError, ValueError):
         raise CarfError(f"field {spec!r} is not numeric (dtype {arr.dtype})", path=path, episode=episode) from None
+
+
+def gripper_values(arr: np.ndarray, *, spec: str, path: str, episode: str, hint: str) -> np.ndarray:
+    """The mapped gripper column (n, 1) as (n,); a vector per step is a CarfError (steps.gripper is one value)."""
+    if arr.shape[1] != 1:
+        raise CarfError(f"gripper {spec!r} is a vector of {arr.shape[1]}, not one value", path=path, episode=episode,
+                        hint=hint)
+    return arr[:, 0]

@@ -131,10 +131,10 @@ class Hdf5Source:
         action = column(fm.action)
         if len(action) != n:
             raise CarfError(f"state has {n} steps but action {len(action)}", path=path, episode=episode)
-        gripper = column((fm.gripper,)) if fm.gripper else None
-        if gripper is not None and gripper.shape[1] != 1:
-            raise CarfError(f"gripper {fm.gripper!r} is a vector of {gripper.shape[1]}, not one value", path=path,
-                            episode=episode, hint='select one dimension, e.g. "actions[-1]"')
+        gripper = None
+        if fm.gripper:
+            gripper = F.gripper_values(column((fm.gripper,)), spec=fm.gripper, path=path, episode=episode,
+                                       hint='select one dimension, e.g. "actions[-1]"')
         ee = column(fm.ee_pos) if fm.ee_pos else None
         t = (np.arange(n) * (1e9 / fps)).astype(np.int64)
         frames = {}
@@ -148,7 +148,7 @@ class Hdf5Source:
                                 path=path, episode=episode)
             frames[cam] = Frames(t[: len(px)], [_jpeg(p) for p in px], "image/jpeg")
         ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=t, state=state, action=action,
-                         gripper_raw=None if gripper is None else gripper[:, 0], ee_pos=ee, frames=frames, fps=fps)
+                         gripper_raw=gripper, ee_pos=ee, frames=frames, fps=fps)
         if bad_mask is not None and demo in bad_mask:
             ep.labels["mask"] = False
         elif ok_mask is not None and demo in ok_mask:

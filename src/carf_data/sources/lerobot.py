@@ -135,6 +135,9 @@ class LeRobotSource:
             return np.concatenate(parts, axis=1)
 
         data = {c: column(c) for c in specs}
+        if "gripper" in data:
+            data["gripper"] = F.gripper_values(data["gripper"], spec=fm.gripper, path=path, episode="",
+                                               hint='select one dimension, e.g. "action[-1]"')
         ts = table["timestamp"].to_numpy() if "timestamp" in cols else None
         succ = table["next.success"].to_numpy(zero_copy_only=False) if "next.success" in cols else None
         task_idx = table["task_index"].to_numpy() if "task_index" in cols else None
@@ -151,7 +154,7 @@ class LeRobotSource:
                 t = (np.arange(b - a) * (1e9 / (fps or 30.0))).astype(np.int64)
             ep = EpisodeData(
                 episode_id=episode, source=path, timestamps_ns=t, state=data["state"][a:b], action=data["action"][a:b],
-                gripper_raw=data["gripper"][a:b, 0] if "gripper" in data else None,
+                gripper_raw=data["gripper"][a:b] if "gripper" in data else None,
                 ee_pos=data["ee_pos"][a:b] if "ee_pos" in data else None, fps=fps,
             )
             if succ is not None:

@@ -334,11 +334,8 @@ class McapSource:
         action = column("action")
         gripper = None
         if "gripper" in resolved:
-            g = column("gripper")
-            if g.shape[1] != 1:
-                raise CarfError(f"gripper {fm.gripper!r} is a vector of {g.shape[1]}, not one value", path=path,
-                                episode=episode, hint="index one element, e.g. .position[0]")
-            gripper = g[:, 0]
+            gripper = F.gripper_values(column("gripper"), spec=fm.gripper, path=path, episode=episode,
+                                       hint="index one element, e.g. .position[0]")
         ee_pos = column("ee_pos") if "ee_pos" in resolved else None
 
         frames = {}
