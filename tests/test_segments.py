@@ -118,3 +118,19 @@ def test_detection_counts_the_first_failure_critical_chunk_only():
     fc = np.array([True, True, True, True, False, True])
     hit = detection.detected(group, start, fc, np.array([20, 40, 0, 40]), horizon=16)
     assert hit.tolist() == [True, False, False, False]
+
+
+def test_default_tau_scale_sits_between_flat_and_in_ramp_chunk_gains():
+    """The reason given for c = 0.25 (thresholds.py): with the paper's labels, every H-chunk wholly inside a
+    ramp gains 0.39 .. 0.62 of a subtask, every chunk in a flat part gains 0."""
+    from carf_data import progress
+    from carf_data.defaults import CHUNK_HORIZON as H
+
+    sub = np.repeat([0, 1], 100)
+    p = progress.progress_labels(sub, np.array([0, 200])).astype(np.float64) * 2  # K = 2: in subtasks
+    _, _, idx = chunks.chunk_index(np.array([200]), H)
+    g = chunks.importance(p[idx])
+    ramp = g[100 - progress.T0:100 - H + 1]  # chunks whose steps all lie in the first ramp
+    assert ramp.min() == pytest.approx(0.3903, abs=1e-4) and ramp.max() == pytest.approx(0.6225, abs=1e-4)
+    assert ramp.min() > thresholds.TAU1_SCALE
+    assert np.all(g[:100 - progress.T0 - H + 1] == 0)  # chunks wholly in the flat start

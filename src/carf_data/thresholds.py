@@ -7,8 +7,9 @@ subtasks" without giving numbers. carf's formula:
 
 Why 1/K: each subtask carries exactly 1/K of the progress (b_k = k/K), so every progress increment a
 chunk can make scales with 1/K. Why 0.25: with the paper's labels (t0 = 30, beta = 1) a chunk of H = 16
-actions lying wholly inside a ramp gains between phi(16/30) = 0.41 and 1 - phi(14/30) = 0.65 of a
-subtask, and a chunk in a flat part gains 0. A quarter of a subtask sits below every in-ramp chunk and
+actions lying wholly inside a ramp gains g = p_{t+15} - p_t (15 steps of it) between
+phi(16/30) - phi(1/30) = 0.39 and 1 - phi(15/30) = 0.62 of a subtask, and a chunk in a flat part
+gains 0. A quarter of a subtask sits below every in-ramp chunk and
 far enough above the flat parts that scorer noise does not promote them; symmetrically a chunk that
 loses a quarter of a subtask or more is failure-critical (a synthetic failure drops the progress to 0,
 i.e. by at least one whole subtask once the first is done). ``carf audit`` calibrates the pair on
