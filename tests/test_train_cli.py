@@ -179,3 +179,16 @@ def test_out_of_range_options_are_one_line_errors(tmp_path):
         with pytest.raises(CarfError, match=match):
             evaluate(tmp_path / "run", "pm", EvalConfig(episodes=2, **bad), task_factory=PointMass,
                      out=tmp_path / "e.json")
+
+
+def test_stale_curated_chunks_are_refused(tmp_path):
+    """Labels re-run after `carf score` leave `curated` stale: training on it is a one-line error, as scoring
+    stale labels is."""
+    from carf_data.errors import CarfError
+
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
+    ds.record_stage("score", {}, "scored")
+    train(ds.path, tmp_path / "ok", make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32))
+    ds.record_stage("label", {}, "relabelled")  # marks score (and so curated) stale
+    with pytest.raises(CarfError, match="stale"):
+        train(ds.path, tmp_path / "run", make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32))
