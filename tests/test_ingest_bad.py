@@ -119,6 +119,7 @@ def test_unknown_format(tmp_path):
     ('[fields]\nstate = "/a.b"\naction = "/a.c"\n[labels]\nsuccess = ["metdata"]\n', r"unknown key `metdata` in \[labels\] success"),
     ('[fields]\naction = "/a.b"\n', r"\[fields\] state is missing"),
     ('[fields]\nstate = "/a.b"\naction = "/a.c"\n[gripper]\nopen = "wide"\n', r"\[gripper\] open must be a number"),
+    ('[fields]\nstate = "a"\n[labels]\nsuccess = 5\n', r"\[labels\] success must be a label source or a list of them, got 5"),
     ('[source]\nfps = 0\n[fields]\nstate = "a"\n', r"\[source\] fps must be positive, got 0"),
     ('[fields\nstate = 1', r"not valid TOML"),
 ])

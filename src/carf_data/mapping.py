@@ -100,12 +100,12 @@ def _unknown(key: str, where: str, valid: tuple[str, ...] | list[str], path: str
     return CarfError(f"unknown key `{key}` in {where}; valid keys: {', '.join(valid)}", path=path, hint=hint)
 
 
-def _as_tuple(v: Any, key: str, path: str | None) -> tuple[str, ...]:
+def _as_tuple(v: Any, key: str, path: str | None, where: str = "[fields]", what: str = "a field path") -> tuple[str, ...]:
     if isinstance(v, str):
         return (v,)
     if isinstance(v, list) and v and all(isinstance(x, str) for x in v):
         return tuple(v)
-    raise CarfError(f"[fields] {key} must be a field path or a list of them, got {v!r}", path=path)
+    raise CarfError(f"{where} {key} must be {what} or a list of them, got {v!r}", path=path)
 
 
 def _section(cls: type, table: Any, name: str, path: str | None) -> Any:
@@ -123,7 +123,7 @@ def _section(cls: type, table: Any, name: str, path: str | None) -> Any:
             if k == "gripper" and not isinstance(v, str):
                 raise CarfError("[fields] gripper must be one field path (a scalar)", path=path)
         elif name == "labels" and k == "success":
-            srcs = _as_tuple(v, k, path) if v else ()
+            srcs = _as_tuple(v, k, path, "[labels]", "a label source") if v else ()
             for s in srcs:
                 if s not in LABEL_SOURCES:
                     raise _unknown(s, "[labels] success", LABEL_SOURCES, path)
