@@ -219,7 +219,10 @@ class Dataset:
         self.sweep(table, keep=[], also=old)
 
     def sweep(self, table: str, keep: Iterable[str], also: Iterable[str] = ()) -> None:
-        """Delete part files of ``table`` that are not in ``keep`` (orphans of a crash, replaced parts)."""
+        """Delete part files of ``table`` that are not in ``keep`` (orphans of a crash, replaced parts).
+
+        ``also`` (the parts being replaced) adds nothing: every part not in ``keep`` goes. It is kept for
+        the callers that pass it."""
         keep = set(keep)
         folder = self.path / table
         if not folder.is_dir():
