@@ -478,7 +478,8 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         scorer.save(model, scorer_dir, {"fingerprint": scorer_fp, "scorer": asdict(config.scorer),
                                         "use_gripper": config.use_gripper, "metrics": scorer_metrics,
                                         "held_out_episodes": sorted(held)})
-    heldout = read_heldout(ds)
+    else:
+        heldout = read_heldout(ds)  # the reused scorer's, written when it was trained
     metrics = _metrics(scores, episodes, heldout, ths, horizon, scorer_metrics)
     _write(ds, scores, stage_cfg, stage_fp, metrics, scorer_fingerprint=scorer_fp, trained=trained)
     return result("scored", trained, scores, metrics)
