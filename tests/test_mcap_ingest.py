@@ -154,6 +154,14 @@ def test_csv_sidecar_labels(tmp_path):
     ep = Dataset.open(tmp_path / "ds").read(S.EPISODES).sort(S.EPISODE_ID)
     assert ep[S.SUCCESS].to_list() == [True, False]
 
+    # An edited CSV relabels the files it names, though the recordings themselves did not change.
+    (rec / "labels.csv").write_text("file,success\nruns/a.mcap,false\nruns/b.mcap,false\n")
+    r = ingest([rec], tmp_path / "ds", loads_mapping(text))
+    assert r.changed and len(r.ingested) == 2
+    ep = Dataset.open(tmp_path / "ds").read(S.EPISODES).sort(S.EPISODE_ID)
+    assert ep[S.SUCCESS].to_list() == [False, False]
+    assert not ingest([rec], tmp_path / "ds", loads_mapping(text)).changed
+
 
 def test_json_channels(tmp_path):
     write_json_mcap(tmp_path / "rec" / "success" / "j.mcap", n=12, dim=4)

@@ -1,7 +1,7 @@
 """The ingest stage: recordings (MCAP / HDF5 / LeRobot v3) -> the `episodes`, `steps`, `frames/<camera>` tables.
 
 Incremental and crash-safe:
-- every unit (a file) is hashed (sha256); a unit whose content and mapping are unchanged is skipped, and
+- every unit (a file) is hashed (sha256); a unit whose content, mapping and labels CSV are unchanged is skipped, and
   a run where nothing changed does not touch the dataset at all (not even ``carf.json``);
 - each changed unit is read, validated and written as one part per table (``Dataset.write_part``,
   atomic rename), so memory is bounded by the largest single unit, with ``--workers`` processes in parallel;
@@ -181,11 +181,19 @@ def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> 
         parts[S.frames_table(cam)] = ds.write_part(S.frames_table(cam), pa.concat_tables(ts), part, durable=False)
     return {
         "size": unit.path.stat().st_size, "sha256": sha, "format": unit.format, "root": str(unit.root),
-        "rel": unit.rel, "mapping": mapping.fingerprint(), "episodes": [r[S.EPISODE_ID] for r in rows],
+        "rel": unit.rel, "mapping": read_fingerprint(mapping, unit.root), "episodes": [r[S.EPISODE_ID] for r in rows],
         "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
         "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1], "parts": parts,
     }
+
+
+def read_fingerprint(mapping: Mapping, root: Path) -> str:
+    """Identity of how a unit under ``root`` is read: the mapping and, with ``[labels] csv``, that CSV's content
+    (an edited CSV changes labels while the recordings' own sha256 stay the same)."""
+    mfp = mapping.fingerprint()
+    csv = labels_source.csv_path(root, mapping.labels)
+    return fingerprint([mfp, file_sha256(csv)]) if csv is not None else mfp
 
 
 def _part_name(unit: Unit, sha: str, mapping_fp: str) -> str:
@@ -210,7 +218,13 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     ds.path.mkdir(parents=True, exist_ok=True)
     existed = ds.exists()
     recorded: dict[str, dict[str, Any]] = dict(ds.manifest["sources"])
-    mfp = mapping.fingerprint()
+    root_fps: dict[Path, str] = {}
+
+    def mfp(root: Path) -> str:
+        if root not in root_fps:
+            root_fps[root] = read_fingerprint(mapping, root)
+        return root_fps[root]
+
     # Sources ingested earlier under another mapping are re-read with this one (one mapping per dataset).
     listed = {str(u.path) for u in units}
     if config.prune:
@@ -220,8 +234,9 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     else:
         report_removed = []
     for p, rec in recorded.items():
-        if p not in listed and rec.get("mapping") != mfp and Path(p).is_file():
-            units.append(Unit(Path(p), Path(rec.get("root", Path(p).parent)), rec.get("format", "mcap")))
+        root = Path(rec.get("root", Path(p).parent))
+        if p not in listed and Path(p).is_file() and rec.get("mapping") != mfp(root):
+            units.append(Unit(Path(p), root, rec.get("format", "mcap")))
     report = IngestReport(units=len(units), removed=report_removed)
 
     # One progress step per unit: unchanged ones advance as soon as their hash matches.
@@ -232,7 +247,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     for u in units:
         sha = file_sha256(u.path)
         rec = recorded.get(str(u.path))
-        if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp and _parts_present(listed_parts, rec):
+        if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp(u.root) and _parts_present(listed_parts, rec):
             report.unchanged += 1
             if on_unit:
                 on_unit(str(u.path))
@@ -240,7 +255,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
             todo.append((u, sha))
 
     results: dict[str, dict[str, Any]] = {}
-    args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp)) for u, sha in todo]
+    args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp(u.root))) for u, sha in todo]
     if config.workers > 1 and len(args) > 1:
         # spawn, not fork: polars/pyarrow thread pools do not survive a fork.
         with ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn")) as pool:

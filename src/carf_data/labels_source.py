@@ -41,13 +41,19 @@ def parse_label(v: object, *, path: str, where: str) -> bool | None:
     raise CarfError(f"{where}: success = {v!r} is not a boolean", path=path, hint='write "true" or "false"')
 
 
-def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
-    """The sidecar CSV's labels, keyed by file (relative to the root, as written) and by episode id."""
+def csv_path(root: Path, cfg: LabelsSection) -> Path | None:
+    """The sidecar CSV of the recordings under ``root`` (``[labels] csv``), or None when none is mapped or there."""
     if not cfg.csv:
-        return {}
+        return None
     p = Path(cfg.csv)
     p = p if p.is_absolute() else root / p
-    if not p.is_file():
+    return p if p.is_file() else None
+
+
+def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
+    """The sidecar CSV's labels, keyed by file (relative to the root, as written) and by episode id."""
+    p = csv_path(root, cfg)
+    if p is None:
         return {}
     try:
         df = pl.read_csv(p, infer_schema=False)
