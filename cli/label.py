@@ -76,8 +76,9 @@ def register(app: typer.Typer) -> None:
 def _print_summary(path: Path, s) -> None:
     out = common.console
     if s.skipped:
-        out.print(f"labels of {path} are current (same config and inputs): nothing written; --force relabels")
-    table = Table(title=f"carf label {path}", show_header=False)
+        out.print(f"labels of {escape(str(path))} are current (same config and inputs): nothing written; --force relabels",
+                  highlight=False)
+    table = Table(title=f"carf label {escape(str(path))}", show_header=False)
     table.add_column("", style="bold")
     table.add_column("", justify="right")
     table.add_row("episodes", str(s.episodes))

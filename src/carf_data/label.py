@@ -310,7 +310,7 @@ def _fill_num_subtasks(ds: Dataset, k_by_id: dict[str, int]) -> None:
     paths = ds.part_paths(S.EPISODES)
     if not paths:
         return
-    current = pl.scan_parquet([str(p) for p in paths], include_file_paths="_path").collect()
+    current = pl.scan_parquet([str(p) for p in paths], include_file_paths="_path", glob=False).collect()
     want = current[S.EPISODE_ID].replace_strict(k_by_id, return_dtype=pl.Int16)
     stale = set(current.filter(current[S.NUM_SUBTASKS].ne_missing(want))["_path"].to_list())
     if not stale:

@@ -345,7 +345,7 @@ def apply_thresholds(ds: Dataset, tau1: float, tau2: float, progress: Any = None
 
 def read_heldout(ds: Dataset) -> pl.DataFrame | None:
     path = ds.path / SCORER_DIR / HELDOUT_FILE
-    return pl.read_parquet(path) if path.is_file() else None
+    return pl.read_parquet(path, glob=False) if path.is_file() else None  # a DS path may hold [ ] * ?
 
 
 def reclassify(ds: Dataset, tau1: float | None = None, tau2: float | None = None) -> tuple[pl.DataFrame, pl.DataFrame]:
