@@ -41,6 +41,7 @@ from safetensors.numpy import load_file, save_file
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.store import Dataset
+from carf_train.config import BALANCE_UNIFORM
 
 # Class indices used in tensors (order of schema.CURATED_CLASSES).
 CLASS_INDEX = {name: i for i, name in enumerate(S.CURATED_CLASSES)}
@@ -240,7 +241,7 @@ def epoch_batches(cls: torch.Tensor, batch_size: int, mode: str, min_share: floa
     """(num_batches, B) chunk indices for one epoch (see the module docstring: quota / uniform)."""
     n = int(cls.shape[0])
     num_batches = max(1, math.ceil(n / batch_size))
-    if mode == "uniform":
+    if mode == BALANCE_UNIFORM:
         reps = math.ceil(num_batches * batch_size / n)
         perm = torch.cat([torch.randperm(n, generator=generator) for _ in range(reps)])
         return perm[: num_batches * batch_size].reshape(num_batches, batch_size)

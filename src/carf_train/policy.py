@@ -20,7 +20,8 @@ from torch import nn
 
 
 def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
-    """Sinusoidal features of the flow time t in [0, 1]: [sin(w_k t), cos(w_k t)], w_k = 1000^(k/(dim/2)) ...
+    """Sinusoidal features of the flow time t in [0, 1]: [sin(w_k t), cos(w_k t)], w_k = 1000^(k/(dim/2 - 1)),
+    k = 0 .. dim/2 - 1 (``dim`` even).
 
     Frequencies span 1 .. 1000 on a log scale so both coarse and fine changes of t are visible."""
     half = dim // 2
