@@ -57,3 +57,8 @@ def test_sweep_deletes_temporary_files_even_of_a_kept_part(tmp_path):
     ds.sweep(S.STEPS, keep=[part])
     assert sorted(p.name for p in folder.iterdir()) == [f"{part}.parquet"]
     assert Dataset.open(tmp_path / "ds").read(S.STEPS).height == 10
+
+
+def test_a_dataset_path_with_glob_characters_reads(tmp_path):
+    ds = make_dataset(tmp_path / "d[red]*x?", n_success=1, n_failed=0, num_steps=10)
+    assert Dataset.open(ds.path).read(S.STEPS).height == 10

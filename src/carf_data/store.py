@@ -163,7 +163,7 @@ class Dataset:
         paths = self.part_paths(table)
         if not paths:
             return pl.LazyFrame(pl.from_arrow(S.schema_for(table).empty_table()))
-        return pl.scan_parquet([str(p) for p in paths])
+        return pl.scan_parquet([str(p) for p in paths], glob=False)  # a path may hold [ * ?
 
     def read(self, table: str, columns: list[str] | None = None) -> pl.DataFrame:
         lf = self.scan(table)
