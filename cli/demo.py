@@ -79,7 +79,7 @@ def register(app: typer.Typer) -> None:
         audit = manifest.get("metrics", {}).get("audit", {})
         table = Table(title="carf demo: the bundled pick-and-lift sample", show_header=True)
         table.add_column("stage")
-        table.add_column("result")
+        table.add_column("result", overflow="fold")  # paths must stay whole to be copied
         table.add_column("seconds", justify="right")
         classes = score.get("classes", {})
 

@@ -118,7 +118,7 @@ def _default_factory(task: str) -> Callable[[bool], Any]:
 
 
 def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, progress=None,
-             task_factory: Callable[[], Any] | None = None, out: str | os.PathLike | None = None) -> EvalResult:
+             task_factory: Callable[[bool], Any] | None = None, out: str | os.PathLike | None = None) -> EvalResult:
     """Roll the run's policy out in ``task`` for ``cfg.episodes`` episodes; save and return the result.
 
     ``task_factory(render)`` builds one task instance (default: ``carf_train.sim.make_task``); the
