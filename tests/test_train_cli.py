@@ -192,3 +192,18 @@ def test_stale_curated_chunks_are_refused(tmp_path):
     ds.record_stage("label", {}, "relabelled")  # marks score (and so curated) stale
     with pytest.raises(CarfError, match="stale"):
         train(ds.path, tmp_path / "run", make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32))
+
+
+def test_an_out_path_that_cannot_be_written_fails_before_the_work(tmp_path):
+    from carf_data.errors import CarfError
+
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
+    (tmp_path / "afile").write_text("")
+    cfg = make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32)
+    with pytest.raises(CarfError, match="run folder is a file"):
+        train(ds.path, tmp_path / "afile", cfg)
+    train(ds.path, tmp_path / "run", cfg)
+    with pytest.raises(CarfError, match="is a file"):
+        evaluate(tmp_path / "run", "pm", EvalConfig(episodes=1), task_factory=PointMass, out=tmp_path / "afile" / "e.json")
+    with pytest.raises(CarfError, match="is a folder"):
+        evaluate(tmp_path / "run", "pm", EvalConfig(episodes=1), task_factory=PointMass, out=tmp_path / "run")

@@ -130,6 +130,13 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     run = Path(run)
+    out = Path(out) if out else run / "eval" / f"{task}_seed{cfg.seed}.json"
+    blocked = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocked is not None:  # checked before the rollouts, not after them
+        raise CarfError("is a file, so the result JSON cannot go inside it", path=str(blocked),
+                        hint="pass another --out")
+    if out.is_dir():
+        raise CarfError("is a folder; --out names the result JSON file", path=str(out), hint="e.g. --out RUN/eval.json")
     policy = Policy(run, cfg.flow_steps, cfg.guidance_scale)
     if cfg.record > 0:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
@@ -198,7 +205,6 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     total = int(ep_steps.sum())
     result = EvalResult(str(run), policy.cfg.method, task, cfg.seed, cfg.episodes, k, k / cfg.episodes, (lo, hi),
                         total, seconds, total / max(seconds, 1e-9), success.tolist(), ep_steps.tolist(), seeds)
-    out = Path(out) if out else run / "eval" / f"{task}_seed{cfg.seed}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     if recorded:
         rrd = out.with_suffix(".rrd")

@@ -111,6 +111,8 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     """Train ``cfg.method`` on a dataset's curated chunks and write the run folder ``out``.
 
     ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks)."""
+    if Path(out).exists() and not Path(out).is_dir():  # before the training time is spent, not after
+        raise CarfError("the run folder is a file", path=str(out), hint="pass another --out")
     rank, world = _init_distributed()
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
