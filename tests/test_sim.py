@@ -221,6 +221,9 @@ def test_no_kept_episode_in_max_tries_is_a_user_error(tmp_path):
     with pytest.raises(CarfError, match="no successful episode in 2 seeds") as e:
         record("pick_lift", 1, 0, tmp_path, RecordConfig(images=False, noise=0.05, max_tries=2))
     assert "--noise" in str(e.value)
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(CarfError, match="is a file"):
+        record("pick_lift", 1, 0, tmp_path / "afile", RecordConfig(images=False))
 
 
 def test_rendering_works_without_mujoco_gl_in_the_environment():

@@ -278,6 +278,8 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
         raise ValueError(f"task {task_name!r} has no failure {sorted(unsupported)}; it supports "
                          f"{', '.join(failure_kinds_for(task_name))}")
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise CarfError("is a file, not a folder for the recordings", path=str(out), hint="pass another --out")
     task = make_task(task_name, render=config.images, image_size=config.image_size)
     summary = RecordSummary(paths=[])
     jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
