@@ -326,7 +326,6 @@ def _publish(ds: Dataset, tables: dict[str, pa.Table], k_by_id: dict[str, int], 
              summary: LabelSummary) -> None:
     """Write the new parts, fill episodes.num_subtasks, then switch the three tables and the stage
     record in one manifest save (a crash before it leaves the previous labels listed)."""
-    old = {t: ds.parts(t) for t in tables}
     new = {t: ds.write_part(t, data) for t, data in tables.items()}
     _fill_num_subtasks(ds, k_by_id)
     for t, part in new.items():
@@ -336,4 +335,4 @@ def _publish(ds: Dataset, tables: dict[str, pa.Table], k_by_id: dict[str, int], 
     ds.record_stage(STAGE, asdict(config), fp, outputs_changed=True, save=False, summary=summary.to_json())
     ds.save_manifest()
     for t in tables:
-        ds.sweep(t, keep=[new[t]], also=old[t])
+        ds.sweep(t, keep=[new[t]])

@@ -292,14 +292,13 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
 def _write(ds: Dataset, scores: pl.DataFrame, config: dict, fp: str, metrics: dict, **extra) -> None:
     """Publish scores, segments and curated in one manifest save, with the stage record and metrics."""
     tables = {S.SCORES: scores, S.SEGMENTS: segments.segments_frame(scores), S.CURATED: segments.curated_frame(scores)}
-    old = {t: ds.parts(t) for t in tables}
     new = {t: ds.write_part(t, df) for t, df in tables.items()}
     for t, part in new.items():
         ds.set_parts(t, [part])
     ds.manifest.setdefault("metrics", {})[STAGE] = metrics
     ds.record_stage(STAGE, config, fp, **extra)
     for t, part in new.items():
-        ds.sweep(t, keep=[part], also=old[t])
+        ds.sweep(t, keep=[part])
 
 
 def _stage_config(config: ScoreConfig, ths: dict) -> dict[str, Any]:

@@ -206,23 +206,18 @@ class Dataset:
 
     def write(self, table: str, data: pa.Table | pl.DataFrame, meta: Mapping[str, Any] | None = None) -> None:
         """Replace ``table`` with ``data`` atomically (one part), then delete the parts it replaced."""
-        old = self.parts(table)
         part = self.write_part(table, data)
         self.set_parts(table, [part], meta)
         self.save_manifest()
-        self.sweep(table, keep=[part], also=old)
+        self.sweep(table, keep=[part])
 
     def drop(self, table: str) -> None:
-        old = self.parts(table)
         self.manifest["tables"].pop(table, None)
         self.save_manifest()
-        self.sweep(table, keep=[], also=old)
+        self.sweep(table, keep=[])
 
-    def sweep(self, table: str, keep: Iterable[str], also: Iterable[str] = ()) -> None:
-        """Delete part files of ``table`` that are not in ``keep`` (orphans of a crash, replaced parts).
-
-        ``also`` (the parts being replaced) adds nothing: every part not in ``keep`` goes. It is kept for
-        the callers that pass it."""
+    def sweep(self, table: str, keep: Iterable[str]) -> None:
+        """Delete part files of ``table`` that are not in ``keep`` (orphans of a crash, replaced parts)."""
         keep = set(keep)
         folder = self.path / table
         if not folder.is_dir():
