@@ -18,7 +18,7 @@ from carf_cli.common import console
 
 # The bundled sample lives beside the package folders in the repository (`pip install -e .`).
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
-DEMO_EPOCHS = 10  # ~6 s on the sample, ~80% success on pick_lift; the default of `carf train` is 30
+DEMO_EPOCHS = 10  # ~6 s on the sample, ~80% success on pick_lift; `carf train` defaults to 2500 steps (~30 epochs here)
 DEMO_ROLLOUTS = 20
 DEMO_RECORDED = 2  # rollouts written as a Rerun recording
 

@@ -14,7 +14,7 @@ from carf_cli.common import console, err_console, progress_bar
 
 def register(app: typer.Typer) -> None:
     """Add `train` and `eval` to the carf app."""
-    from carf_train.config import CARF, METHODS, PRESETS, REPEL_ONLY, EvalConfig, TrainConfig
+    from carf_train.config import METHODS, PRESETS, REPELLING, EvalConfig, TrainConfig
 
     t = TrainConfig()
     e = EvalConfig()
@@ -30,7 +30,10 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option(help="Seed of weights, batches and noise: same seed, same run.")] = t.seed,
         preset: Annotated[str, typer.Option(help=f"One of: {', '.join(PRESETS)} (paper: AdamW lr 1e-5, "
                                             "batch 64, 50 epochs).")] = "default",
-        epochs: Annotated[int | None, typer.Option(help=d(t.epochs))] = None,
+        steps: Annotated[int | None, typer.Option(help=f"Optimiser steps, the same for every method. "
+                                                  f"{d(t.steps)}")] = None,
+        epochs: Annotated[int | None, typer.Option(help="Passes over the method's chunks instead of --steps "
+                                                   "(the budget then grows with the data).")] = None,
         lr: Annotated[float | None, typer.Option(help=d(t.lr))] = None,
         batch_size: Annotated[int | None, typer.Option(help=f"Per process. {d(t.batch_size)}")] = None,
         n_obs: Annotated[int | None, typer.Option(help=f"Observed steps: t and those before. {d(t.n_obs)}")] = None,
@@ -52,7 +55,7 @@ def register(app: typer.Typer) -> None:
         from carf_train.config import make_config
         from carf_train.train import train
 
-        cfg = make_config(preset, method=method, seed=seed, epochs=epochs, lr=lr, batch_size=batch_size,
+        cfg = make_config(preset, method=method, seed=seed, steps=steps, epochs=epochs, lr=lr, batch_size=batch_size,
                           n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
                           blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
                           guidance_scale=guidance_scale, threads=threads)
@@ -67,13 +70,17 @@ def register(app: typer.Typer) -> None:
                                                           "classifier") if last.get(k) is not None)
         counts = ", ".join(f"{k} {v}" for k, v in r.class_counts.items())
         procs = f"{r.world_size} processes" if r.world_size > 1 else "1 process"
-        console.print(f"trained {cfg.method} on chunks: {counts} ({procs}, {r.seconds:.1f} s, "
-                      f"{r.samples_per_s:.0f} samples/s)")
+        console.print(f"trained {cfg.method} on chunks: {counts} ({r.steps} steps = {r.epochs:.1f} epochs, {procs}, "
+                      f"{r.seconds:.1f} s, {r.samples_per_s:.0f} samples/s)")
         console.print(f"last epoch: {terms}")
-        rep = [m["repulsion"] for m in r.metrics if m.get("repulsion") is not None]
-        if cfg.method in (CARF, REPEL_ONLY) and rep and max(rep) == 0.0:
-            err_console.print("note: the repulsion was 0 in every batch (L_fail|fail stayed above "
-                              "L_suc|fail): on this data carf trained like attract_only", highlight=False)
+        if cfg.method in REPELLING and r.repulsion_active is not None:
+            if r.repulsion_active == 0.0:
+                err_console.print("note: the repulsion was 0 in every batch (L_fail|fail stayed above "
+                                  "L_suc|fail): on this data it trained like its attraction-only twin",
+                                  highlight=False)
+            else:
+                console.print(f"repulsion active in {100 * r.repulsion_active:.1f}% of batches, "
+                              f"mean lambda2 R / L_suc {r.repulsion_ratio:.2e}")
         console.print(f"run: {run}")
 
     @app.command("eval")

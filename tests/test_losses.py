@@ -57,7 +57,8 @@ def test_a_missing_class_contributes_nothing_and_no_nan(method, classes):
     w = torch.tensor(2.0, requires_grad=True)
     err = w * torch.tensor([1.0, 3.0])
     cls = torch.tensor(classes)
-    loss, terms, present = method_loss(method, err, cls, LAMBDA1, LAMBDA2)
+    w_att, w_rep = (cls == P).float(), (cls == F).float()  # carf_soft: the hard classes as weights
+    loss, terms, present = method_loss(method, err, cls, LAMBDA1, LAMBDA2, w_att, w_rep)
     assert torch.isfinite(loss)
     for name, value in terms.items():
         assert torch.isfinite(value)
@@ -129,3 +130,41 @@ def test_stopgrad_reference_in_the_full_carf_loss():
 def test_repulsion_is_relu_of_the_margin():
     assert repulsion(torch.tensor(2.0), torch.tensor(0.5)).item() == 1.5
     assert repulsion(torch.tensor(0.5), torch.tensor(2.0)).item() == 0.0
+
+
+def test_carf_chunk_repels_each_failure_chunk_below_the_progressive_mean():
+    """Per-chunk margin by hand: L_suc|fail = (3 + 4) / 2 = 3.5; fc errors 0.5 and 5.0 ->
+    R = (ReLU(3.5 - 0.5) + ReLU(3.5 - 5.0)) / 2 = 1.5, while the batch margin ReLU(3.5 - 2.75) = 0.75."""
+    err = torch.tensor([1.0, 2.0, 3.0, 4.0, 0.5, 5.0])
+    cls = torch.tensor([S, S, P, P, F, F])
+    loss, terms, _ = method_loss("carf_chunk", err, cls, LAMBDA1, LAMBDA2)
+    assert terms["repulsion"].item() == pytest.approx(1.5)
+    assert loss.item() == pytest.approx(1.5 + LAMBDA1 * 3.5 + LAMBDA2 * 1.5)
+    _, carf_terms, _ = method_loss("carf", err, cls, LAMBDA1, LAMBDA2)
+    assert carf_terms["repulsion"].item() == pytest.approx(0.75)
+
+
+def test_carf_chunk_gradient_reaches_only_the_chunks_below_the_reference():
+    e = torch.tensor([3.0, 4.0, 0.5, 5.0], requires_grad=True)
+    cls = torch.tensor([P, P, F, F])
+    _, terms, _ = method_loss("carf_chunk", e, cls, LAMBDA1, LAMBDA2)
+    (g,) = torch.autograd.grad(terms["repulsion"], e)
+    assert g.tolist() == pytest.approx([0.0, 0.0, -0.5, 0.0])  # stopgrad reference; 5.0 is above it
+
+
+def test_carf_soft_weights_the_failed_chunks():
+    """Weighted means by hand: w_att = (1, 0.5, 0), w_rep = (0, 0.5, 1) over errors (2, 4, 1):
+    L_suc|fail = (2 + 2) / 1.5, L_fail|fail = (2 + 1) / 1.5, R = ReLU(8/3 - 2) = 2/3."""
+    err = torch.tensor([1.0, 2.0, 4.0, 1.0])
+    cls = torch.tensor([S, P, P, P])
+    w_att = torch.tensor([0.0, 1.0, 0.5, 0.0])
+    w_rep = torch.tensor([0.0, 0.0, 0.5, 1.0])
+    loss, terms, present = method_loss("carf_soft", err, cls, LAMBDA1, LAMBDA2, w_att, w_rep)
+    assert terms["L_suc"].item() == pytest.approx(1.0)
+    assert terms["L_suc|fail"].item() == pytest.approx(4 / 1.5)
+    assert terms["L_fail|fail"].item() == pytest.approx(3 / 1.5)
+    assert terms["repulsion"].item() == pytest.approx(4 / 1.5 - 2.0)
+    assert loss.item() == pytest.approx(1.0 + LAMBDA1 * 4 / 1.5 + LAMBDA2 * (4 / 1.5 - 2.0))
+    assert all(present.values())
+    with pytest.raises(ValueError):
+        method_loss("carf_soft", err, cls, LAMBDA1, LAMBDA2)

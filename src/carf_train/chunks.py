@@ -9,8 +9,17 @@ A chunk is one row of ``curated``: ``(episode_id, start_step=t, class)``.
   repeats the last action (the convention of Diffusion Policy / LeRobot: a policy near the end of an
   episode learns to keep doing what ends it); ``pad="drop"`` drops chunks that would need padding.
 - **Normalisation**: every state and action dimension is standardised, (x - mean) / std, with the
-  mean and std of the steps of the episodes used for training; a constant dimension gets std 1.
-  The statistics are saved in the run folder (``norm.safetensors``) and used again by ``carf eval``.
+  mean and std of the steps of the dataset's *successful* episodes (all episodes only if there is
+  none); a constant dimension gets std 1. Every method trained on a dataset gets the same statistics,
+  whichever chunks it trains on, so that no method's input scaling depends on which failed episodes
+  sit beside the successes (before, success_only on the same 30 successes scored 32..58 of 100
+  depending on the failures in the dataset: docs/method.md section 3). The statistics are saved in
+  the run folder (``norm.safetensors``) and used again by ``carf eval``.
+- **carf_soft** trains on every chunk of a failed episode (from ``scores``, indeterminate ones
+  included) with weights from its importance g: ``w_att = sigmoid((g - tau1) / s)``,
+  ``w_rep = sigmoid((tau2 - g) / s)``, ``s = soft_width * (tau1 - tau2)``, with the per-task
+  thresholds ``carf score`` stored in ``carf.json``; for batching, all its failed-episode chunks
+  form one class (``progressive``).
 
 The chunks are not materialised: the states and actions of the used episodes sit in two flat
 float32 tensors and a chunk is two rows of gather indices (``obs_index`` (N, n_obs) and
@@ -97,6 +106,8 @@ class ChunkData:
     cls: torch.Tensor  # (N,) int64 class index (CLASS_INDEX)
     success: torch.Tensor  # (N,) float32: 1 if the chunk's episode succeeded (trajectory-level label)
     norm: NormStats
+    w_att: torch.Tensor | None = None  # (N,) carf_soft's attraction weights (None for other methods)
+    w_rep: torch.Tensor | None = None  # (N,) carf_soft's repulsion weights
 
     def __len__(self) -> int:
         return int(self.cls.shape[0])
@@ -125,11 +136,15 @@ class ChunkData:
         """The chunks at ``idx``: obs (B, n_obs*state_dim), actions (B, H, action_dim), cls, success."""
         obs = self.states[self.obs_index[idx].reshape(-1)].reshape(len(idx), -1)
         act = self.actions[self.act_index[idx].reshape(-1)].reshape(len(idx), self.horizon, -1)
-        return {"obs": obs, "actions": act, "cls": self.cls[idx], "success": self.success[idx]}
+        out = {"obs": obs, "actions": act, "cls": self.cls[idx], "success": self.success[idx]}
+        if self.w_att is not None and self.w_rep is not None:
+            out["w_att"], out["w_rep"] = self.w_att[idx], self.w_rep[idx]
+        return out
 
     def subset(self, mask: torch.Tensor) -> ChunkData:
+        w = (None, None) if self.w_att is None or self.w_rep is None else (self.w_att[mask], self.w_rep[mask])
         return ChunkData(self.states, self.actions, self.obs_index[mask], self.act_index[mask], self.cls[mask],
-                         self.success[mask], self.norm)
+                         self.success[mask], self.norm, *w)
 
 
 def _flat(df: pl.DataFrame, column: str, where: str) -> np.ndarray:
@@ -204,7 +219,7 @@ def build_chunks(curated: pl.DataFrame, steps: pl.DataFrame, horizon: int, n_obs
     # Trajectory-level label: an episode is successful iff its chunks are of class success.
     success = (cls == SUC).astype(np.float32)
     if norm is None:
-        norm = NormStats.fit(states, actions)
+        norm = fit_norm(curated, steps, states, actions)
     return ChunkData(
         states=torch.from_numpy(norm.norm_state(states).astype(np.float32)),
         actions=torch.from_numpy(norm.norm_action(actions).astype(np.float32)),
@@ -212,9 +227,77 @@ def build_chunks(curated: pl.DataFrame, steps: pl.DataFrame, horizon: int, n_obs
         cls=torch.from_numpy(cls), success=torch.from_numpy(success), norm=norm)
 
 
-def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "repeat_last") -> ChunkData:
+def fit_norm(curated: pl.DataFrame, steps: pl.DataFrame, states: np.ndarray | None = None,
+             actions: np.ndarray | None = None) -> NormStats:
+    """The normalisation of a dataset: fitted on the steps of its successful episodes (the episodes with
+    chunks of class success), or on all steps if there is none. ``steps`` sorted by (episode, step);
+    ``states``/``actions``: its flattened columns, if already at hand."""
+    steps = steps.sort([S.EPISODE_ID, S.STEP])
+    states = _flat(steps, S.STATE, "dataset") if states is None else states
+    actions = _flat(steps, S.ACTION, "dataset") if actions is None else actions
+    ok = curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).get_column(S.EPISODE_ID).unique()
+    mask = steps.get_column(S.EPISODE_ID).is_in(ok.implode()).to_numpy() if len(ok) else np.ones(len(steps), bool)
+    return NormStats.fit(states[mask], actions[mask])
+
+
+def dataset_norm(path: str | os.PathLike) -> NormStats:
+    """``fit_norm`` of a dataset's `curated` and `steps` tables: the statistics every method shares."""
     curated, steps = load_tables(path)
-    return build_chunks(curated, steps, horizon, n_obs, pad, where=str(Path(path)))
+    return fit_norm(curated, steps)
+
+
+def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "repeat_last",
+                norm: NormStats | None = None, soft_width: float | None = None) -> ChunkData:
+    """The training chunks of a dataset; ``soft_width``: carf_soft's chunks and weights (see above)."""
+    curated, steps = load_tables(path)
+    if soft_width is None:
+        return build_chunks(curated, steps, horizon, n_obs, pad, norm=norm, where=str(Path(path)))
+    norm = norm or fit_norm(curated, steps)  # the statistics of the curated successes, as for every method
+    rows = soft_rows(path, curated, soft_width)
+    steps_all = _steps_of(path, rows)
+    data = build_chunks(rows.select(S.EPISODE_ID, S.START_STEP, S.CLASS), steps_all, horizon, n_obs, pad, norm=norm,
+                        where=str(Path(path)))
+    if pad == "drop":  # build_chunks dropped chunks that need padding: keep the weights in step
+        n = steps_all.group_by(S.EPISODE_ID).len()
+        rows = rows.join(n, on=S.EPISODE_ID).filter(pl.col(S.START_STEP) + horizon <= pl.col("len")).drop("len")
+    data.w_att = torch.from_numpy(rows["w_att"].to_numpy().astype(np.float32))
+    data.w_rep = torch.from_numpy(rows["w_rep"].to_numpy().astype(np.float32))
+    return data
+
+
+def soft_rows(path: str | os.PathLike, curated: pl.DataFrame, soft_width: float) -> pl.DataFrame:
+    """carf_soft's chunks: the success rows of `curated` (weights 0) and every `scores` row of a failed
+    episode, as class progressive with w_att = sigmoid((g - tau1)/s), w_rep = sigmoid((tau2 - g)/s)."""
+    ds = Dataset.open(path)
+    ths = ((ds.stage("score") or {}).get("config") or {}).get("thresholds")
+    if not ds.has(S.SCORES) or not ths:
+        raise CarfError("carf_soft needs the `scores` table and the thresholds of `carf score`", path=str(path),
+                        hint="run `carf score DS` first")
+    eps = ds.read(S.EPISODES, [S.EPISODE_ID, S.TASK, S.SUCCESS])
+    scores = (ds.read(S.SCORES, [S.EPISODE_ID, S.START_STEP, S.IMPORTANCE])
+              .join(eps.filter(pl.col(S.SUCCESS) == False), on=S.EPISODE_ID, how="inner"))  # noqa: E712
+    missing = set(scores[S.TASK].unique().to_list()) - set(ths)
+    if missing:
+        raise CarfError(f"no stored thresholds for task {sorted(missing)[0]!r}", path=str(path),
+                        hint="run `carf score DS` again")
+    tau = pl.DataFrame({S.TASK: list(ths), "tau1": [float(ths[t]["tau1"]) for t in ths],
+                        "tau2": [float(ths[t]["tau2"]) for t in ths]})
+    width = soft_width * (pl.col("tau1") - pl.col("tau2"))
+    g = pl.col(S.IMPORTANCE)
+    fail = (scores.join(tau, on=S.TASK, how="left")
+            .with_columns(w_att=1 / (1 + ((pl.col("tau1") - g) / width).exp()),
+                          w_rep=1 / (1 + ((g - pl.col("tau2")) / width).exp()),
+                          **{S.CLASS: pl.lit(S.PROGRESSIVE)})
+            .select(S.EPISODE_ID, S.START_STEP, S.CLASS, "w_att", "w_rep"))
+    ok = (curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).select(S.EPISODE_ID, S.START_STEP, S.CLASS)
+          .with_columns(w_att=pl.lit(0.0), w_rep=pl.lit(0.0)))
+    return pl.concat([ok, fail.cast({"w_att": pl.Float64, "w_rep": pl.Float64})]).sort([S.EPISODE_ID, S.START_STEP])
+
+
+def _steps_of(path: str | os.PathLike, rows: pl.DataFrame) -> pl.DataFrame:
+    episodes = rows.select(S.EPISODE_ID).unique()
+    return (Dataset.open(path).read(S.STEPS, [S.EPISODE_ID, S.STEP, S.STATE, S.ACTION])
+            .join(episodes, on=S.EPISODE_ID, how="semi").sort([S.EPISODE_ID, S.STEP]))
 
 
 def quota_counts(present: np.ndarray, freq: np.ndarray, batch_size: int, min_share: float) -> np.ndarray:

@@ -24,13 +24,26 @@ ALL_DATA = "all_data"  # one flow-matching loss over every chunk, failures treat
 CGFM = "cgfm"  # all-data velocity + a success/failure classifier that guides sampling
 ATTRACT_ONLY = "attract_only"  # L_suc + l1 L_suc|fail (ablation: no repulsion)
 REPEL_ONLY = "repel_only"  # L_suc + l2 ReLU(sg(L_suc|fail) - L_fail|fail) (ablation: no attraction)
-METHODS = (CARF, SUCCESS_ONLY, ALL_DATA, CGFM, ATTRACT_ONLY, REPEL_ONLY)
+PAPER_METHODS = (CARF, SUCCESS_ONLY, ALL_DATA, CGFM, ATTRACT_ONLY, REPEL_ONLY)
+# carf's extensions beyond the paper (docs/method.md section 3, "Extensions"):
+CARF_CHUNK = "carf_chunk"  # carf with a per-chunk margin: R = mean_{i in fc} ReLU(sg(L_suc|fail) - e_i)
+CARF_SOFT = "carf_soft"  # every chunk of a failed episode, weighted by smooth functions of its importance g
+EXTENSIONS = (CARF_CHUNK, CARF_SOFT)
+METHODS = PAPER_METHODS + EXTENSIONS
 
 # Methods whose loss treats the three classes differently: their batches are class-balanced.
-CLASS_AWARE = (CARF, ATTRACT_ONLY, REPEL_ONLY)
+CLASS_AWARE = (CARF, ATTRACT_ONLY, REPEL_ONLY, CARF_CHUNK, CARF_SOFT)
+# Methods with a repulsion term (their runs report how often it is active).
+REPELLING = (CARF, REPEL_ONLY, CARF_CHUNK, CARF_SOFT)
 
 LAMBDA1 = 0.05  # attraction weight (paper, shared across tasks)
 LAMBDA2 = 0.01  # repulsion weight (paper, shared across tasks)
+
+SOFT_WIDTH = 0.25  # carf_soft: w_att = sigmoid((g - tau1) / s), w_rep = sigmoid((tau2 - g) / s), s = 0.25 (tau1 - tau2)
+
+# The optimiser budget: a fixed number of steps, the same for every method (epochs are derived from
+# it and the data size). 2500 is about the 30 epochs of the bundled sample's 84 batches before it.
+STEPS = 2500
 
 BALANCE_QUOTA = "quota"
 BALANCE_UNIFORM = "uniform"
@@ -50,6 +63,7 @@ class TrainConfig:
     # -- loss
     lambda1: float = LAMBDA1
     lambda2: float = LAMBDA2
+    soft_width: float = SOFT_WIDTH  # carf_soft: sigmoid width as a fraction of tau1 - tau2
     # -- model (an MLP with FiLM conditioning, sized for a 2-core CPU)
     hidden: int = 256
     blocks: int = 3
@@ -59,7 +73,8 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     batch_size: int = 64
-    epochs: int = 30
+    steps: int | None = STEPS  # optimiser steps (None: ``epochs`` passes over the method's chunks instead)
+    epochs: int | None = None  # only when steps is None (the paper's preset): the budget then depends on N
     grad_clip: float = 1.0
     ema_decay: float = 0.995
     seed: int = 0
@@ -82,8 +97,13 @@ class TrainConfig:
             raise CarfError(f"unknown batch balancing {self.balance!r}", hint="use quota or uniform")
         if not 0 < self.n_action_steps <= self.horizon:
             raise CarfError(f"n_action_steps={self.n_action_steps} must be in 1..H={self.horizon}")
-        if min(self.n_obs, self.horizon, self.flow_steps, self.batch_size, self.epochs) < 1:
-            raise CarfError("n_obs, horizon, flow_steps, batch_size and epochs must be >= 1")
+        if (self.steps is None) == (self.epochs is None):
+            raise CarfError("give the training budget as steps or as epochs, not both (or neither)")
+        budget = self.steps if self.steps is not None else self.epochs
+        if min(self.n_obs, self.horizon, self.flow_steps, self.batch_size, budget) < 1:
+            raise CarfError("n_obs, horizon, flow_steps, batch_size and steps/epochs must be >= 1")
+        if self.soft_width <= 0:
+            raise CarfError(f"soft_width={self.soft_width} must be > 0")
 
     @property
     def balance_mode(self) -> str:
@@ -97,7 +117,10 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        values = {k: v for k, v in d.items() if k in known}
+        if values.get("epochs") is not None and "steps" not in values:  # a run folder from before steps
+            values["steps"] = None
+        return cls(**values)
 
 
 @dataclass
@@ -115,18 +138,26 @@ class EvalConfig:
     threads: int = 1  # torch CPU threads (0: torch's default)
 
 
-# The paper's optimiser settings (section IV-A).
+# The paper's optimiser settings (section IV-A): a budget in epochs, so its step count grows with the data.
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {"lr": 1e-5, "batch_size": 64, "epochs": 50, "weight_decay": 1e-2},
+    "paper": {"lr": 1e-5, "batch_size": 64, "epochs": 50, "steps": None, "weight_decay": 1e-2},
     "default": {},
 }
 
 
 def make_config(preset: str = "default", **overrides: Any) -> TrainConfig:
-    """The defaults, then a preset's values, then explicit overrides (None means "not given")."""
+    """The defaults, then a preset's values, then explicit overrides (None means "not given").
+
+    The budget is steps or epochs: an explicit ``epochs`` without ``steps`` switches to epochs, an
+    explicit ``steps`` to steps."""
     if preset not in PRESETS:
         raise CarfError(f"unknown preset {preset!r}", hint=f"use one of {', '.join(PRESETS)}")
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    given = {k: v for k, v in overrides.items() if v is not None}
+    values = {**PRESETS[preset], **given}
+    if "epochs" in given and "steps" not in given:
+        values["steps"] = None
+    elif "steps" in given and "epochs" not in given:
+        values["epochs"] = None
     cfg = TrainConfig(**values)
     cfg.extra = {**cfg.extra, "preset": preset}
     return cfg

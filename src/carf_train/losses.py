@@ -24,6 +24,20 @@ an empty sum), and a term that needs it is switched off::
 Away from the ReLU's kink, dR/dtheta = -dL_fail|fail/dtheta while L_fail|fail < stopgrad(L_suc|fail)
 and 0 once above: the repulsion pushes failure-critical errors up only to the level of the
 progressive ones, so the objective stays bounded below.
+
+carf's extensions (not in the paper; docs/method.md section 3)::
+
+    carf_chunk:  L = L_suc + lambda1 L_suc|fail + lambda2 R_chunk,
+                 R_chunk = mean_{i in failure_critical} ReLU(stopgrad(L_suc|fail) - e_i)
+    carf_soft:   every chunk i of a failed episode has weights a_i = sigmoid((g_i - tau1) / s) and
+                 r_i = sigmoid((tau2 - g_i) / s), s = soft_width (tau1 - tau2), and
+                 L_suc|fail = sum a_i e_i / sum a_i,  L_fail|fail = sum r_i e_i / sum r_i,
+                 L = L_suc + lambda1 L_suc|fail + lambda2 ReLU(stopgrad(L_suc|fail) - L_fail|fail)
+
+The batch margin binds only when the *mean* failure-critical error falls below the progressive
+one; the per-chunk margin repels each failure-critical chunk that is fitted better than the
+progressive mean, even while the mean is above it. The soft weights replace the two hard
+thresholds: no chunk is dropped, and a chunk's role fades in with its distance past a threshold.
 """
 
 from __future__ import annotations
@@ -31,7 +45,7 @@ from __future__ import annotations
 import torch
 
 from carf_train.chunks import FAIL_FAIL, SUC, SUC_FAIL
-from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CGFM, REPEL_ONLY, SUCCESS_ONLY
+from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CARF_CHUNK, CARF_SOFT, CGFM, REPEL_ONLY, SUCCESS_ONLY
 
 TERMS = ("L_suc", "L_suc|fail", "L_fail|fail", "repulsion")
 
@@ -52,6 +66,30 @@ def repulsion(l_suc_fail: torch.Tensor, l_fail_fail: torch.Tensor) -> torch.Tens
     return torch.relu(l_suc_fail.detach() - l_fail_fail)
 
 
+def weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """sum_i w_i v_i / sum_i w_i (0 if every weight is 0)."""
+    return (values * weights).sum() / weights.sum().clamp(min=1e-12)
+
+
+def chunk_repulsion(err: torch.Tensor, cls: torch.Tensor, l_suc_fail: torch.Tensor) -> torch.Tensor:
+    """R_chunk = mean over failure-critical chunks i of ReLU(stopgrad(L_suc|fail) - e_i)."""
+    return masked_mean(torch.relu(l_suc_fail.detach() - err), cls == FAIL_FAIL)
+
+
+def soft_terms(err: torch.Tensor, cls: torch.Tensor, w_att: torch.Tensor, w_rep: torch.Tensor
+               ) -> tuple[dict[str, torch.Tensor], dict[str, bool]]:
+    """carf_soft's terms: the failed-episode chunks (cls != success) weighted by w_att / w_rep."""
+    fail = (cls != SUC).to(err.dtype)
+    wa, wr = w_att * fail, w_rep * fail
+    l_sf, l_ff = weighted_mean(err, wa), weighted_mean(err, wr)
+    both = bool(wa.sum() > 0) and bool(wr.sum() > 0)
+    terms = {"L_suc": masked_mean(err, cls == SUC), "L_suc|fail": l_sf, "L_fail|fail": l_ff,
+             "repulsion": repulsion(l_sf, l_ff) * float(both)}
+    present = {"L_suc": bool((cls == SUC).any()), "L_suc|fail": bool(wa.sum() > 0),
+               "L_fail|fail": bool(wr.sum() > 0), "repulsion": both}
+    return terms, present
+
+
 def class_terms(err: torch.Tensor, cls: torch.Tensor) -> tuple[dict[str, torch.Tensor], dict[str, bool]]:
     """The four terms of the batch and which of them are defined (their classes are present)."""
     has = {c: bool((cls == c).any()) for c in (SUC, SUC_FAIL, FAIL_FAIL)}
@@ -65,14 +103,25 @@ def class_terms(err: torch.Tensor, cls: torch.Tensor) -> tuple[dict[str, torch.T
     return terms, present
 
 
-def method_loss(method: str, err: torch.Tensor, cls: torch.Tensor, lambda1: float, lambda2: float
+def method_loss(method: str, err: torch.Tensor, cls: torch.Tensor, lambda1: float, lambda2: float,
+                w_att: torch.Tensor | None = None, w_rep: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, bool]]:
-    """The training loss of ``method`` from per-chunk errors ``err`` (B,) and classes ``cls`` (B,).
+    """The training loss of ``method`` from per-chunk errors ``err`` (B,) and classes ``cls`` (B,)
+    (carf_soft: and the chunks' attraction / repulsion weights ``w_att``, ``w_rep`` (B,)).
 
     Returns (loss, terms, present): the terms are always computed, for the metrics, whether or not
     the method's loss uses them."""
+    if method == CARF_SOFT:
+        if w_att is None or w_rep is None:
+            raise ValueError("carf_soft needs the chunks' soft weights")
+        terms, present = soft_terms(err, cls, w_att, w_rep)
+        loss = terms["L_suc"] + lambda1 * terms["L_suc|fail"] + lambda2 * terms["repulsion"]
+        return loss, terms, present
     terms, present = class_terms(err, cls)
-    if method == CARF:
+    if method == CARF_CHUNK:
+        terms["repulsion"] = chunk_repulsion(err, cls, terms["L_suc|fail"]) * float(present["repulsion"])
+        loss = terms["L_suc"] + lambda1 * terms["L_suc|fail"] + lambda2 * terms["repulsion"]
+    elif method == CARF:
         loss = terms["L_suc"] + lambda1 * terms["L_suc|fail"] + lambda2 * terms["repulsion"]
     elif method == ATTRACT_ONLY:
         loss = terms["L_suc"] + lambda1 * terms["L_suc|fail"]

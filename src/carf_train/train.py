@@ -2,9 +2,11 @@
 
 1. read the ``curated`` chunks and the ``steps`` they point at (``chunks.load_chunks``);
 2. build the model: the velocity network (+ the classifier for ``cgfm``), and an EMA copy;
-3. each epoch: draw ceil(N / B) batches (class-balanced for the class-aware methods), and for each
-   batch sample t ~ U(0, 1) and x0 ~ N(0, I), compute the method's loss (``losses.method_loss``),
-   step AdamW, update the EMA;
+3. run ``cfg.steps`` optimiser steps, the same number for every method (``cfg.epochs`` passes
+   instead only when steps is None, as in the paper's preset): the batches come in epochs of
+   ceil(N / B) (class-balanced for the class-aware methods; the last epoch is cut where the budget
+   ends), and for each batch sample t ~ U(0, 1) and x0 ~ N(0, I), compute the method's loss
+   (``losses.method_loss``), step AdamW, update the EMA;
 4. write the run folder::
 
        RUN/model.safetensors       EMA weights (what `carf eval` runs)
@@ -12,6 +14,7 @@
        RUN/norm.safetensors        state/action mean and std
        RUN/config.json             the full TrainConfig (+ dataset, dims, class counts in `extra`)
        RUN/metrics.csv             per epoch: loss and each term (L_suc, L_suc|fail, L_fail|fail, repulsion)
+       RUN/summary.json            steps, epochs, seconds, class counts and the repulsion's activity
        RUN/curves.png              the same, plotted
 
 Under ``torchrun --nproc-per-node N`` the loop runs data-parallel (DDP, gloo backend, CPU): every
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import gc
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -37,8 +41,8 @@ from torch import nn
 
 from carf_data.errors import CarfError
 from carf_train.cgfm import ChunkClassifier, classifier_loss
-from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, epoch_batches, load_chunks
-from carf_train.config import CGFM, SUCCESS_ONLY, TrainConfig
+from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, NormStats, epoch_batches, load_chunks
+from carf_train.config import CARF_SOFT, CGFM, REPELLING, SUCCESS_ONLY, TrainConfig
 from carf_train.ema import EMA
 from carf_train.losses import TERMS, method_loss, per_chunk_error
 from carf_train.policy import VelocityNet, flow_path
@@ -58,13 +62,14 @@ class FlowModel(nn.Module):
         self.classifier = (ChunkClassifier(action_dim, cfg.horizon, obs_dim, cfg.cls_hidden, cfg.time_embed)
                            if cfg.method == CGFM else None)
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor, cls: torch.Tensor, success: torch.Tensor):
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, cls: torch.Tensor, success: torch.Tensor,
+                w_att: torch.Tensor | None = None, w_rep: torch.Tensor | None = None):
         x1 = actions
         x0 = torch.randn_like(x1)
         t = torch.rand(x1.shape[0], dtype=x1.dtype)  # uniform flow time
         x_t, v_star = flow_path(x0, x1, t)
         err = per_chunk_error(self.velocity(x_t, t, obs), v_star)
-        loss, terms, present = method_loss(self.method, err, cls, self.lambda1, self.lambda2)
+        loss, terms, present = method_loss(self.method, err, cls, self.lambda1, self.lambda2, w_att, w_rep)
         if self.classifier is not None:
             c_loss = classifier_loss(self.classifier(x_t.detach(), t, obs), success)
             loss = loss + c_loss  # separate parameters: the sum trains both independently
@@ -80,6 +85,10 @@ class RunResult:
     seconds: float
     samples_per_s: float
     world_size: int
+    steps: int = 0  # optimiser steps taken
+    epochs: float = 0.0  # steps / batches per epoch: the derived figure
+    repulsion_active: float | None = None  # share of batches with R > 0 (None: the method has no R)
+    repulsion_ratio: float | None = None  # mean over batches of lambda2 R / L_suc
 
 
 def _init_distributed() -> tuple[int, int]:
@@ -107,10 +116,11 @@ def check_data(data: ChunkData, method: str, where: str) -> ChunkData:
 
 
 def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, progress=None,
-          data: ChunkData | None = None) -> RunResult:
+          data: ChunkData | None = None, norm: NormStats | None = None) -> RunResult:
     """Train ``cfg.method`` on a dataset's curated chunks and write the run folder ``out``.
 
-    ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks)."""
+    ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks);
+    ``norm``: the dataset's normalisation (default: fitted on its successful episodes)."""
     if Path(out).exists() and not Path(out).is_dir():  # before the training time is spent, not after
         raise CarfError("the run folder is a file", path=str(out), hint="pass another --out")
     rank, world = _init_distributed()
@@ -118,7 +128,8 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         torch.set_num_threads(cfg.threads)
     where = str(dataset)
     if data is None:
-        data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad)
+        data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad, norm=norm,
+                           soft_width=cfg.soft_width if cfg.method == CARF_SOFT else None)
     class_counts = data.class_counts()
     data = check_data(data, cfg.method, where)
     obs_dim = data.n_obs * data.state_dim
@@ -134,18 +145,26 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     batch_gen = torch.Generator().manual_seed(cfg.seed)
     task = None
     start = time.perf_counter()
-    seen = 0
+    seen = step = 0
+    rep_batches = rep_active = 0
+    rep_ratio = 0.0
     names = (*TERMS, "classifier")
-    for epoch in range(cfg.epochs):
+    epoch = 0
+    while True:
         t0 = time.perf_counter()
         batches = _my_batches(data, cfg, batch_gen, rank, world)
+        per_epoch = len(batches)
+        total = cfg.steps if cfg.steps is not None else cfg.epochs * len(batches)
+        if step >= total:
+            break
+        batches = batches[: total - step]  # the last epoch ends with the budget
         if task is None and progress is not None and rank == 0:
-            task = progress.add_task(f"train {cfg.method}", total=cfg.epochs * len(batches))
+            task = progress.add_task(f"train {cfg.method}", total=total)
         sums = torch.zeros(1 + len(names), dtype=torch.float64)  # loss, then each term
         counts = torch.zeros(1 + len(names), dtype=torch.float64)
         for idx in batches:
             b = data.batch(idx)
-            loss, terms, present = net(b["obs"], b["actions"], b["cls"], b["success"])
+            loss, terms, present = net(b["obs"], b["actions"], b["cls"], b["success"], b.get("w_att"), b.get("w_rep"))
             if not torch.isfinite(loss):
                 raise CarfError(f"the loss became {loss.item()} at epoch {epoch}", path=where,
                                 hint="lower --lr or check the dataset for extreme values")
@@ -161,7 +180,13 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
                 if present.get(name, False):
                     sums[j] += terms[name].item()
                     counts[j] += 1
+            if present.get("repulsion", False):  # the repulsion's activity: how often and how strongly
+                r = terms["repulsion"].item()
+                rep_batches += 1
+                rep_active += r > 0
+                rep_ratio += cfg.lambda2 * r / max(terms["L_suc"].item(), 1e-12)
             seen += len(idx)
+            step += 1
             if task is not None:
                 progress.advance(task)
         if world > 1:
@@ -174,14 +199,23 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         row["seconds"] = dt
         row["samples_per_s"] = len(batches) * cfg.batch_size * world / dt
         metrics.append(row)
+        epoch += 1
     seconds = time.perf_counter() - start
     spread = _replica_spread(model) if world > 1 else 0.0
-    result = RunResult(Path(out), metrics, class_counts, seconds, seen * world / max(seconds, 1e-9), world)
+    has_r = cfg.method in REPELLING
+    result = RunResult(Path(out), metrics, class_counts, seconds, seen * world / max(seconds, 1e-9), world,
+                       steps=step, epochs=step / max(per_epoch, 1),
+                       repulsion_active=(rep_active / rep_batches if rep_batches else 0.0) if has_r else None,
+                       repulsion_ratio=(rep_ratio / rep_batches if rep_batches else 0.0) if has_r else None)
     if rank == 0:
         cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
                      "class_index": CLASS_INDEX, "replica_spread": spread}
         write_run(Path(out), cfg, model, ema.model, data, metrics)
+        (Path(out) / "summary.json").write_text(json.dumps(
+            {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": seconds,
+             "class_counts": class_counts, "repulsion_active": result.repulsion_active,
+             "repulsion_ratio": result.repulsion_ratio, "world_size": world}, indent=2))
     if world > 1:
         dist.barrier()
         # The DDP wrapper's reducer holds the process group: drop it first so that the group (and its
