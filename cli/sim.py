@@ -24,7 +24,12 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", "-o", help="Output folder (success/, failure/, mapping.toml)."),
         success: int = typer.Option(10, "--success", "-s", min=0, help="Successful expert episodes to record."),
         failures: int = typer.Option(0, "--failures", "-f", min=0, help="Episodes with an injected failure."),
-        seed: int = typer.Option(d.seed, "--seed", help="Base seed (success i uses seed+i, failure j seed+100000+j)."),
+        natural: int = typer.Option(0, "--natural", min=0, help="Natural failures: episodes a near-miss expert "
+                                    "(grasp and place points off by --natural-sigma) fails by itself."),
+        natural_sigma: float = typer.Option(d.natural_grasp_sigma, "--natural-sigma", min=0.0,
+                                            help="The near-miss expert's grasp-point error, m (std per axis)."),
+        seed: int = typer.Option(d.seed, "--seed", help="Base seed (success i uses seed+i, failure j seed+100000+j, "
+                                 "natural failure k seed+200000+k)."),
         mode: str = typer.Option(fd.mode, "--mode", help="After a failure: 'continue' to the time limit or 'stop' soon after."),
         stop_after: int = typer.Option(fd.stop_after, "--stop-after", min=1, help="Steps kept after a failure in stop mode."),
         kinds: str = typer.Option("", "--failure-kinds", help="Comma-separated failure kinds (default: all the task supports, in turn)."),
@@ -51,19 +56,27 @@ def register(app: typer.Typer) -> None:
         if bad:
             raise CarfError(f"unknown failure kind(s) {', '.join(bad)}", hint=f"choose from {', '.join(FAILURE_KINDS)}")
         cfg = replace(d, seed=seed, images=images, image_size=image_size, image_hz=image_hz, jpeg_quality=jpeg_quality,
-                      noise=noise, failure_kinds=kind_list,
+                      noise=noise, failure_kinds=kind_list, natural_grasp_sigma=natural_sigma,
                       failure=replace(fd, mode=mode, stop_after=stop_after))
-        total = success + failures
+        if natural and natural_sigma == 0:
+            raise CarfError("--natural needs a near-miss expert", hint="give --natural-sigma > 0 (e.g. 0.012)")
+        total = success + failures + natural
         with common.progress_bar() as bar:
             job = bar.add_task(f"recording {task}", total=total)
             try:
-                summary = run_record(task, success, failures, out, cfg, on_episode=lambda p: bar.advance(job))
+                summary = run_record(task, success, failures, out, cfg, on_episode=lambda p: bar.advance(job),
+                                     n_natural=natural)
             except (ValueError, ImportError) as e:  # a task/failure that does not fit, a missing extra
                 raise CarfError(str(e), path=str(out)) from e
         common.console.print(
-            f"wrote {len(summary.paths)} episodes to {out} ({success} success, {failures} failure) + mapping.toml; "
+            f"wrote {len(summary.paths)} episodes to {out} ({success} success, {failures} failure"
+            f"{f', {natural} natural failure' if natural else ''}) + mapping.toml; "
             f"simulated {summary.tried}: {summary.expert_misses} expert misses and "
             f"{summary.failures_that_succeeded} failures that still succeeded were dropped"
         )
+        if natural:
+            common.console.print(
+                f"natural failures: {summary.natural_kept} of {summary.natural_tried} near-miss episodes failed "
+                f"({summary.natural_with_step} with a detected failure step)")
 
     app.add_typer(sim, name="sim")

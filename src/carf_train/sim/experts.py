@@ -35,6 +35,13 @@ class ExpertConfig:
     waypoint_jitter: float = 0.002  # uniform jitter of each horizontal waypoint (m)
     gain: float = 0.5
     vmax: float = 0.007  # m per control step (0.14 m/s at 20 Hz)
+    # A "natural" (near-miss) expert, as a hurried teleoperator: each pick cycle's grasp point and
+    # each place point are off by N(0, sigma^2) per horizontal axis (0: the precise expert).
+    grasp_sigma: float = 0.0
+    place_sigma: float = 0.0
+
+
+HOLDING_STAGES = ("lift", "transport", "place")  # the object must be in the gripper in these stages
 
 
 @dataclass
@@ -102,6 +109,8 @@ class ScriptedExpert:
         self.steps = 0
         self._forced_open = False
         self._offset = np.zeros(3)
+        self._grasp_err = np.zeros(2)
+        self._place_err = np.zeros(2)
         self._enter(0)
 
     @property
@@ -125,7 +134,30 @@ class ScriptedExpert:
         target = np.asarray(p.target(self._task), dtype=float) + (0.0 if p.relative else self._offset)
         if p.stage in ("approach", "align", "transport", "place"):
             target[:2] += self.rng.uniform(-1, 1, 2) * self.config.waypoint_jitter
+        target[:2] += self._natural_error(p.stage)
         self.target = np.clip(target, mjcf.WORKSPACE_LO, mjcf.WORKSPACE_HI)
+
+    def _natural_error(self, stage: str) -> np.ndarray:
+        """The near-miss expert's error of this phase's target (drawn once per pick / place; never drawn,
+        so no random number is used, when the sigmas are 0: the precise expert's episodes are unchanged)."""
+        c = self.config
+        if stage == "approach" and c.grasp_sigma > 0:
+            self._grasp_err = self.rng.normal(0.0, c.grasp_sigma, 2)
+        if stage == "transport" and c.place_sigma > 0:
+            self._place_err = self.rng.normal(0.0, c.place_sigma, 2)
+        if stage in ("align", "descend"):
+            return self._grasp_err
+        if stage in ("transport", "place"):
+            return self._place_err
+        return np.zeros(2)
+
+    def holding(self) -> int | None:
+        """The object the plan expects in the gripper now (lift, transport, place with the gripper
+        closed), or None."""
+        if self.done or self._forced_open:
+            return None
+        p = self.phases[self.index]
+        return p.obj if p.stage in HOLDING_STAGES and p.grip == CLOSE_CMD else None
 
     def _inject_at_phase_start(self, f: Failure) -> None:
         if f.kind == "no_grasp":
@@ -308,13 +340,16 @@ EXPERTS: dict[str, type[ScriptedExpert]] = {
 
 
 def make_expert(task_name: str, seed: int | np.random.Generator = 0, noise: float | None = None,
-                failure: str | None = None, failure_config: FailureConfig = FailureConfig()) -> ScriptedExpert:
-    """The scripted expert of a task. ``failure``: a kind from ``failures.FAILURE_KINDS`` to inject."""
+                failure: str | None = None, failure_config: FailureConfig = FailureConfig(),
+                config: ExpertConfig | None = None) -> ScriptedExpert:
+    """The scripted expert of a task. ``failure``: a kind from ``failures.FAILURE_KINDS`` to inject;
+    ``config``: the expert's settings (the near-miss expert's sigmas; default ExpertConfig())."""
     if task_name.startswith("metaworld/"):
         from carf_train.sim.metaworld_tasks import MetaWorldExpert
 
         return MetaWorldExpert(task_name.split("/", 1)[1], seed=seed, noise=noise, failure=failure,
-                               failure_config=failure_config)
+                               failure_config=failure_config, config=config)
     if task_name not in EXPERTS:
         raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(EXPERTS)}")
-    return EXPERTS[task_name](seed=seed, noise=noise, failure=failure, failure_config=failure_config)
+    return EXPERTS[task_name](seed=seed, noise=noise, failure=failure, failure_config=failure_config,
+                              config=config or ExpertConfig())

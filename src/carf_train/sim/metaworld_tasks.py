@@ -149,7 +149,7 @@ class MetaWorldExpert:
     failure_kinds = ("no_grasp", "slip", "offset", "wrong_target")
 
     def __init__(self, env_name: str, seed: int | np.random.Generator = 0, noise: float | None = None,
-                 failure: str | None = None, failure_config: FailureConfig = FailureConfig()):
+                 failure: str | None = None, failure_config: FailureConfig = FailureConfig(), config=None):
         _require()
         from metaworld import policies
 
@@ -175,6 +175,15 @@ class MetaWorldExpert:
         self._offset = np.array([r * np.cos(angle), r * np.sin(angle), 0.0])
         self._delay = int(self.rng.integers(0, failure_config.slip_delay_max + 1))
         self._offset_stage = str(self.rng.choice(["approach", "transport"]))
+        # the near-miss expert (ExpertConfig.grasp_sigma): the policy sees the object this far off, all episode
+        sigma = 0.0 if config is None else float(config.grasp_sigma)
+        self._natural_shift = np.zeros(3)
+        if sigma > 0:
+            self._natural_shift[:2] = self.rng.normal(0.0, sigma, 2)
+
+    def holding(self) -> int | None:
+        """MetaWorld's policies are reactive (no plan to compare with): natural failures get no failure step."""
+        return None
 
     def _mark(self) -> None:
         if self.failure_step is None:
@@ -200,7 +209,7 @@ class MetaWorldExpert:
             self._goal_shift = 2.0 * self._offset
             self._mark()
         seen = obs.copy()
-        seen[4:7] += self._shift
+        seen[4:7] += self._shift + self._natural_shift
         seen[-3:] += self._goal_shift
         a = np.asarray(self.policy.get_action(seen), dtype=np.float64)
         # open is -1 as in carf; a close keeps the policy's own effort (assembly's 0.6: a full +1 crushes

@@ -14,6 +14,15 @@ One file per episode, written with ``mcap_ros2.writer``; per control step, all a
 and a metadata record ``carf`` with task, success, failure_mode, failure_step, seed (strings).
 Successes go to ``DIR/success/``, failures to ``DIR/failure/``; ``DIR/mapping.toml`` tells
 ``carf ingest`` how to read them.
+
+**Natural failures** (``record(..., n_natural=N)``, ``carf sim record --natural N``): episodes of a
+near-miss expert (``ExpertConfig.grasp_sigma`` / ``place_sigma``: each grasp and place point off by
+a Gaussian error, as a hurried teleoperator) that fail by themselves; only the failing ones are kept,
+with failure_mode ``natural``. Their failure step is detected where it can be: the first of
+``LOST_HOLD_STEPS`` consecutive steps in which the plan expects the object in the gripper (lift,
+transport, place) and the object is not held (a grasp that missed or slipped); a failure that shows
+no such step (a placement that misses the goal) is kept with no failure step. MetaWorld's reactive
+policies have no plan to compare with: their natural failures carry no failure step.
 """
 
 from __future__ import annotations
@@ -29,6 +38,9 @@ import numpy as np
 from carf_data.errors import CarfError
 from carf_train.sim import mjcf
 from carf_train.sim.failures import EPISODE_MODES, FailureConfig
+
+NATURAL = "natural"  # failure_mode of a near-miss expert's own failures
+LOST_HOLD_STEPS = 3  # consecutive steps without the expected object in the gripper that mark a natural failure
 
 BASE_TIME_NS = 1_700_000_000_000_000_000  # a fixed epoch for every recording (2023-11-14)
 METADATA_NAME = "carf"
@@ -79,6 +91,9 @@ class RecordConfig:
     failure_kinds: tuple[str, ...] = ()  # empty: every kind the task supports, in turn
     failure: FailureConfig = FailureConfig()
     max_tries: int = 5  # seeds tried per episode before giving up (expert miss / failure that succeeded)
+    natural_grasp_sigma: float = 0.012  # m: the near-miss expert's grasp-point error (std per horizontal axis)
+    natural_place_sigma: float = 0.02  # m: its place-point error
+    natural_max_tries: int = 50  # seeds tried per natural failure (most near-miss episodes still succeed)
 
 
 @dataclass
@@ -118,14 +133,21 @@ def run_episode(task, task_name: str, seed: int, failure: str | None = None, con
     """Run the scripted expert (with ``failure`` injected, if given) from the scene of ``seed``.
 
     Without a failure the episode ends when the expert's plan is done; with one it runs to the
-    task's time limit (``continue``) or ``stop_after`` steps past the failure (``stop``)."""
-    from carf_train.sim.experts import make_expert
+    task's time limit (``continue``) or ``stop_after`` steps past the failure (``stop``).
+    ``failure="natural"``: the near-miss expert, nothing injected; in ``continue`` mode it runs to the
+    time limit, in ``stop`` mode until ``stop_after`` steps past a detected failure (or its plan's end)."""
+    from carf_train.sim.experts import ExpertConfig, make_expert
 
     fc = config.failure
     if fc.mode not in EPISODE_MODES:
         raise ValueError(f"unknown episode mode {fc.mode!r}; choose from {', '.join(EPISODE_MODES)}")
-    expert = make_expert(task_name, np.random.default_rng([seed, 1]), noise=config.noise, failure=failure,
-                         failure_config=fc)
+    natural = failure == NATURAL
+    ec = ExpertConfig(grasp_sigma=config.natural_grasp_sigma, place_sigma=config.natural_place_sigma) \
+        if natural else None
+    expert = make_expert(task_name, np.random.default_rng([seed, 1]), noise=config.noise,
+                         failure=None if natural else failure, failure_config=fc, config=ec)
+    lost = 0  # natural: consecutive steps without the object the plan expects in the gripper
+    natural_step: int | None = None
     every = max(1, round(task.control_hz / config.image_hz))
     states, actions, grip, ee, images = [], [], [], [], {}
     state = task.reset(seed)
@@ -138,16 +160,23 @@ def run_episode(task, task_name: str, seed: int, failure: str | None = None, con
         grip.append(task.gripper())
         ee.append(task.ee_pos())
         state = task.step(action)
-        if failure is None and expert.done:
-            break
-        if failure is not None and fc.mode == "stop" and expert.failure_step is not None \
-                and t + 1 >= expert.failure_step + fc.stop_after:
+        if natural and natural_step is None:
+            obj = expert.holding()
+            lost = lost + 1 if obj is not None and not task._held(obj) else 0
+            if lost >= LOST_HOLD_STEPS:
+                natural_step = t + 1 - LOST_HOLD_STEPS
+        failure_step = natural_step if natural else expert.failure_step
+        if expert.done and (failure is None or natural and fc.mode == "stop"):
+            break  # a success ends with the plan; a natural failure in stop mode with no step detected too
+        if failure is not None and fc.mode == "stop" and failure_step is not None \
+                and t + 1 >= failure_step + fc.stop_after:
             break
     return Episode(
         task=task_name, seed=seed, control_hz=task.control_hz,
         states=np.asarray(states, np.float32), actions=np.asarray(actions, np.float32),
         gripper=np.asarray(grip, np.float64), ee_pos=np.asarray(ee, np.float64),
-        success=task.success(), failure_mode=failure, failure_step=expert.failure_step, images=images,
+        success=task.success(), failure_mode=failure, failure_step=natural_step if natural else expert.failure_step,
+        images=images,
     )
 
 
@@ -259,16 +288,22 @@ class RecordSummary:
     tried: int = 0  # episodes simulated
     expert_misses: int = 0  # expert episodes that failed the success check (not kept)
     failures_that_succeeded: int = 0  # injected failures that still passed (not kept)
+    natural_tried: int = 0  # near-miss episodes simulated
+    natural_kept: int = 0  # ... that failed (kept)
+    natural_with_step: int = 0  # ... of which a failure step was detected
 
 
 def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.PathLike,
-           config: RecordConfig = RecordConfig(), on_episode: Callable[[Path], None] | None = None) -> RecordSummary:
-    """Record ``n_success`` expert episodes and ``n_failures`` injected failures of a task.
+           config: RecordConfig = RecordConfig(), on_episode: Callable[[Path], None] | None = None,
+           n_natural: int = 0) -> RecordSummary:
+    """Record ``n_success`` expert episodes, ``n_failures`` injected failures and ``n_natural`` natural
+    failures (the near-miss expert's own, see the module docstring) of a task.
 
     Kept episodes really pass / fail the success check (their labels are ground truth): an expert
     miss or a failure that succeeded anyway is dropped and the next seed is tried, at most
-    ``max_tries`` per episode. Success i uses seeds from ``seed + i``, failure j from
-    ``seed + 100_000 + j`` (then ``+ 1_000_000`` per retry), so adding episodes keeps earlier files.
+    ``max_tries`` per episode (``natural_max_tries`` for a natural failure). Success i uses seeds from
+    ``seed + i``, failure j from ``seed + 100_000 + j``, natural failure k from ``seed + 200_000 + k``
+    (then ``+ 1_000_000`` per retry), so adding episodes keeps earlier files.
     """
     from carf_train.sim import make_task
 
@@ -285,23 +320,31 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
     jobs += [(f"failure/{task_name}_{j:04d}_{kinds[j % len(kinds)]}.mcap", config.seed + 100_000 + j, kinds[j % len(kinds)])
              for j in range(n_failures)]
+    jobs += [(f"failure/{task_name}_{k:04d}_{NATURAL}.mcap", config.seed + 200_000 + k, NATURAL)
+             for k in range(n_natural)]
     try:
         for rel, seed0, kind in jobs:
-            for attempt in range(config.max_tries):
+            tries = config.natural_max_tries if kind == NATURAL else config.max_tries
+            for attempt in range(tries):
                 seed = seed0 + attempt * 1_000_000
                 ep = run_episode(task, task_name, seed, kind, config, render=config.images)
                 summary.tried += 1
+                summary.natural_tried += kind == NATURAL
                 if ep.success == (kind is None):
                     break
                 if kind is None:
                     summary.expert_misses += 1
-                else:
+                elif kind != NATURAL:
                     summary.failures_that_succeeded += 1
             else:
                 want = "successful" if kind is None else f"failing {kind}"
-                raise CarfError(f"{task_name}: no {want} episode in {config.max_tries} seeds from {seed0}",
-                                path=str(out / rel), hint="lower --noise" if kind is None else
-                                "use --mode stop or other --failure-kinds")
+                hint = ("lower --noise" if kind is None else "raise the near-miss sigmas" if kind == NATURAL
+                        else "use --mode stop or other --failure-kinds")
+                raise CarfError(f"{task_name}: no {want} episode in {tries} seeds from {seed0}",
+                                path=str(out / rel), hint=hint)
+            if kind == NATURAL:
+                summary.natural_kept += 1
+                summary.natural_with_step += ep.failure_step is not None
             path = out / rel
             write_mcap(path, ep)
             summary.paths.append(path)
