@@ -1,0 +1,66 @@
+"""`carf experiment run|calibrate|report CONFIG`: the paper's comparison as one resumable command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from carf_cli import common
+
+
+def register(app: typer.Typer) -> None:
+    """Add `carf experiment ...` to the carf app."""
+    exp_app = typer.Typer(name="experiment", no_args_is_help=True,
+                          help="Fair, resumable comparisons of the training methods (the paper's Table II / III).")
+
+    def _run(config: Path, jobs: int, what: str, limit: int | None) -> None:
+        from carf_train.experiment.config import load
+        from carf_train.experiment.runner import run_experiment
+
+        exp = load(config)
+        with common.progress_bar() as bar:
+            out = run_experiment(exp, jobs=jobs, what=what, progress=bar,
+                                 say=lambda s: bar.console.print(s, highlight=False), limit=limit)
+        common.console.print(f"{len(out.done)} job(s) done, {len(out.skipped)} skipped (finished), "
+                             f"{len(out.failed)} failed, in {out.seconds:.0f} s; records under {exp.results}")
+        if out.failed:
+            for label, msg in out.failed:
+                common.err_console.print(f"failed: {label}: {msg}", highlight=False)
+            raise typer.Exit(1)
+
+    @exp_app.command("run")
+    def run_cmd(
+        config: Annotated[Path, typer.Argument(help="The experiment file (TOML), e.g. experiments/pick_place.toml.")],
+        jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel (one CPU core each).")] = 1,
+        limit: Annotated[int | None, typer.Option(min=1, help="Run at most this many unfinished jobs.")] = None,
+    ) -> None:
+        """Record, label and score every dataset, train every method at every seed and evaluate it; finished
+        records are skipped, so a killed run continues where it stopped."""
+        _run(config, jobs, "runs", limit)
+
+    @exp_app.command("calibrate")
+    def calibrate_cmd(
+        config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
+        jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel.")] = 1,
+    ) -> None:
+        """success_only at each of a task's `calibrate` success counts (seed 0): choose the regime."""
+        _run(config, jobs, "calibration", None)
+
+    @exp_app.command("report")
+    def report_cmd(
+        config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Markdown file. (default: <results>/report.md)")] = None,
+    ) -> None:
+        """The tables (success rates, relative change, Wilson intervals, seed spread, paired tests, repulsion
+        activity) as Markdown, and the figure as PNG, from the records."""
+        from carf_train.experiment.config import load
+        from carf_train.experiment.report import write_report
+
+        exp = load(config)
+        md, png = write_report(exp, out)
+        typer.echo(md.read_text())  # plain: Markdown that a terminal's width must not fold
+        common.console.print(f"wrote {md} and {png}")
+
+    app.add_typer(exp_app, name="experiment")

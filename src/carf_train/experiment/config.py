@@ -1,0 +1,170 @@
+"""The experiment file: one TOML that says everything an experiment runs.
+
+```toml
+[experiment]
+name = "pick_place"                 # the results go to <results>/ (relative to this file)
+results = "results/pick_place"
+methods = ["success_only", "all_data", "cgfm", "carf", "attract_only", "repel_only", "carf_chunk", "carf_soft"]
+seeds = [0, 1, 2]                   # training seeds: every method trains once per seed
+scenes = 200                        # evaluation rollouts per run, the same scenes for every run
+eval_seed = 1000                    # the scenes: carf eval's --seed
+steps = 2000                        # optimiser steps per run, the same for every method
+record_seed = 0                     # carf sim record's --seed
+
+[[task]]
+name = "pick_place"                 # a carf sim task (or metaworld/<env>-v3)
+successes = 20                      # successful demonstrations
+injected = 20                       # injected (FailGen-style) failures, every kind in turn
+natural = 20                        # natural failures of the near-miss expert
+settings = ["continue", "stop"]     # the failure settings: one dataset each
+calibrate = [10, 20, 30]            # success counts `carf experiment calibrate` tries (success_only)
+```
+
+``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike.
+A key that is not known is one error line naming the file, the table and the key, with the nearest
+known key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from carf_data.errors import CarfError
+from carf_train.config import METHODS, SUCCESS_ONLY, TrainConfig
+from carf_train.sim.failures import EPISODE_MODES
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    successes: int
+    injected: int = 0
+    natural: int = 0
+    settings: tuple[str, ...] = EPISODE_MODES
+    calibrate: tuple[int, ...] = ()
+    natural_sigma: float = 0.012  # the near-miss expert's grasp-point error (m)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    path: Path  # the experiment file
+    name: str
+    results: Path  # absolute
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    scenes: int
+    eval_seed: int
+    steps: int
+    record_seed: int = 0
+    tasks: tuple[TaskSpec, ...] = ()
+    train: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def baseline(self) -> str:
+        return SUCCESS_ONLY
+
+
+_EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list, "scenes": int, "eval_seed": int,
+                    "steps": int, "record_seed": int}
+_REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
+_TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
+              "natural_sigma": float}
+_TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
+
+
+def _err(path: Path, msg: str, hint: str | None = None) -> CarfError:
+    return CarfError(msg, path=str(path), hint=hint)
+
+
+def _check_keys(path: Path, where: str, table: dict[str, Any], known) -> None:
+    for key in table:
+        if key not in known:
+            near = difflib.get_close_matches(key, list(known), n=1)
+            raise _err(path, f"unknown key {key!r} in {where}",
+                       f"did you mean {near[0]!r}?" if near else f"known keys: {', '.join(sorted(known))}")
+
+
+def _typed(path: Path, where: str, key: str, value: Any, kind: type) -> Any:
+    ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if not ok:
+        raise _err(path, f"{where} {key} = {value!r} must be a {kind.__name__}")
+    return value
+
+
+def load(path: str | Path) -> ExperimentConfig:
+    """Read and validate an experiment file (every mistake is one CarfError naming the key)."""
+    path = Path(path)
+    if not path.is_file():
+        raise _err(path, "no such experiment file", "pass the path of a TOML file, e.g. experiments/pick_place.toml")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise _err(path, f"is not valid TOML: {e}") from None
+    _check_keys(path, "the file", doc, ("experiment", "task", "train"))
+    exp = doc.get("experiment")
+    if not isinstance(exp, dict):
+        raise _err(path, "has no [experiment] table", "see docs/results.md for an example")
+    _check_keys(path, "[experiment]", exp, _EXPERIMENT_KEYS)
+    for key in _REQUIRED:
+        if key not in exp:
+            raise _err(path, f"[experiment] has no {key!r}")
+    e = {k: _typed(path, "[experiment]", k, v, _EXPERIMENT_KEYS[k]) for k, v in exp.items()}
+    methods = tuple(e["methods"])
+    for m in methods:
+        if m not in METHODS:
+            near = difflib.get_close_matches(str(m), METHODS, n=1)
+            raise _err(path, f"[experiment] methods: unknown method {m!r}",
+                       f"did you mean {near[0]!r}?" if near else f"use {', '.join(METHODS)}")
+    if SUCCESS_ONLY not in methods:
+        raise _err(path, "[experiment] methods must include success_only (every comparison is against it)")
+    if len(set(methods)) != len(methods):
+        raise _err(path, "[experiment] methods lists a method twice")
+    seeds = tuple(e["seeds"])
+    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) != len(seeds):
+        raise _err(path, "[experiment] seeds must be distinct integers")
+    for key in ("scenes", "steps"):
+        if e[key] < 1:
+            raise _err(path, f"[experiment] {key} must be >= 1")
+    tasks_doc = doc.get("task", [])
+    if not isinstance(tasks_doc, list) or not tasks_doc:
+        raise _err(path, "has no [[task]]", "add at least one [[task]] table")
+    tasks = []
+    for i, t in enumerate(tasks_doc):
+        where = f"[[task]] #{i + 1}"
+        _check_keys(path, where, t, _TASK_KEYS)
+        if "name" not in t or "successes" not in t:
+            raise _err(path, f"{where} needs name and successes")
+        v = {k: _typed(path, where, k, x, _TASK_KEYS[k]) for k, x in t.items()}
+        settings = tuple(v.get("settings", EPISODE_MODES))
+        bad = [s for s in settings if s not in EPISODE_MODES]
+        if bad or not settings:
+            raise _err(path, f"{where} settings: unknown setting {bad[0] if bad else '(none)'!r}",
+                       f"use {' and/or '.join(EPISODE_MODES)}")
+        counts = [v["successes"], v.get("injected", 0), v.get("natural", 0), *v.get("calibrate", [])]
+        if any(not isinstance(c, int) or c < 0 for c in counts) or v["successes"] < 1:
+            raise _err(path, f"{where}: successes must be >= 1 and injected, natural, calibrate >= 0")
+        if v.get("injected", 0) + v.get("natural", 0) < 1:
+            raise _err(path, f"{where} has no failed episodes", "give injected and/or natural > 0")
+        tasks.append(TaskSpec(name=v["name"], successes=v["successes"], injected=v.get("injected", 0),
+                              natural=v.get("natural", 0), settings=settings,
+                              calibrate=tuple(v.get("calibrate", ())),
+                              natural_sigma=v.get("natural_sigma", TaskSpec.natural_sigma)))
+    names = [(t.name) for t in tasks]
+    if len(set(names)) != len(names):
+        raise _err(path, "a task is listed twice")
+    train = doc.get("train", {})
+    _check_keys(path, "[train]", train, _TRAIN_KEYS)
+    try:
+        TrainConfig(**train)  # the values themselves: TrainConfig's own checks
+    except (TypeError, CarfError) as ex:
+        raise _err(path, f"[train]: {ex}") from None
+    results = path.parent / e.get("results", f"results/{e['name']}")
+    return ExperimentConfig(path=path, name=e["name"], results=results.resolve(), methods=methods, seeds=seeds,
+                            scenes=e["scenes"], eval_seed=e["eval_seed"], steps=e["steps"],
+                            record_seed=e.get("record_seed", 0), tasks=tuple(tasks), train=dict(train))

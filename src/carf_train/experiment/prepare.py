@@ -1,0 +1,136 @@
+"""One dataset per (task, setting), prepared as a user would: ``carf sim record``'s recorder, then the
+``carf ingest``, ``carf label`` and ``carf score`` commands (run as subprocesses, their output in
+``data/<cell>/logs/``), then the normalisation every method of the cell shares: fitted once on the
+dataset's successful episodes and saved as ``norm.safetensors``.
+
+Each step is skipped when its output is current (the recordings carry a marker with the cell's
+fingerprint; ingest, label and score are incremental and idempotent themselves), so a killed
+preparation continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from carf_data.errors import CarfError
+from carf_train.experiment.plan import Calibration, Cell, write_record
+
+MARKER = ".experiment.json"
+
+
+def _carf(args: list[str], log: Path) -> None:
+    """Run one carf command; its output goes to ``log``; a failure is a CarfError naming the log."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "COLUMNS": "120", "OMP_NUM_THREADS": "1"}
+    with open(log, "a") as f:
+        f.write(f"$ carf {' '.join(args)}\n")
+        f.flush()
+        rc = subprocess.call([sys.executable, "-m", "carf_cli.app", *args], stdout=f, stderr=subprocess.STDOUT,
+                             env=env, stdin=subprocess.DEVNULL)
+    if rc != 0:
+        tail = log.read_text().strip().splitlines()[-1:] or [""]
+        raise CarfError(f"`carf {args[0]}` failed (exit {rc}): {tail[0]}", path=str(log))
+
+
+def record_cell(cell: Cell) -> Path:
+    """The cell's recordings: recorded again when the marker's fingerprint differs, or extended when more
+    successes are needed (the first ones come out byte-identical: success i has seed + i)."""
+    from carf_train.sim.failures import FailureConfig
+    from carf_train.sim.recorder import RecordConfig, record
+
+    rec = cell.recordings
+    marker = rec / MARKER
+    fp = cell.data_fingerprint()
+    try:
+        m = json.loads(marker.read_text())
+        if m.get("fingerprint") == fp and m.get("successes", 0) >= cell.recorded_successes:
+            return rec
+        stale = m.get("fingerprint") != fp
+    except (OSError, ValueError):
+        stale = True
+    if stale and rec.exists():
+        shutil.rmtree(rec)  # inside the experiment's own results folder, made by this function
+    t = cell.task
+    cfg = replace(RecordConfig(), seed=cell.exp.record_seed, images=False, natural_grasp_sigma=t.natural_sigma,
+                  failure=replace(FailureConfig(), mode=cell.setting))
+    summary = record(t.name, cell.recorded_successes, t.injected, rec, cfg, n_natural=t.natural)
+    marker.write_text(json.dumps({"fingerprint": fp, "successes": cell.recorded_successes, "tried": summary.tried, "expert_misses": summary.expert_misses,
+                                  "failures_that_succeeded": summary.failures_that_succeeded,
+                                  "natural_tried": summary.natural_tried, "natural_kept": summary.natural_kept,
+                                  "natural_with_step": summary.natural_with_step}))
+    return rec
+
+
+def sources(cell: Cell, successes: int) -> list[str]:
+    """The files of a dataset: the first ``successes`` successes and every failure."""
+    ok = sorted((cell.recordings / "success").glob("*.mcap"))[:successes]
+    bad = sorted((cell.recordings / "failure").glob("*.mcap"))
+    return [str(p) for p in ok + bad]
+
+
+def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path) -> None:
+    _carf(["ingest", *files, "--out", str(dataset), "--mapping", str(cell.recordings / "mapping.toml")],
+          logs / "ingest.log")
+    _carf(["label", str(dataset)], logs / "label.log")
+    _carf(["score", str(dataset)], logs / "score.log")
+
+
+def prepare_cell(cell: Cell) -> dict[str, Any]:
+    """Record, ingest, label and score the cell's dataset; fit and save its shared normalisation; write
+    and return ``dataset.json``."""
+    from carf_train.chunks import dataset_norm
+
+    record_cell(cell)
+    build_dataset(cell, sources(cell, cell.task.successes), cell.dataset, cell.data_dir / "logs")
+    norm = dataset_norm(cell.dataset)
+    norm.save(cell.norm_path)
+    rec = {"fingerprint": cell.fingerprint(), "task": cell.task.name, "setting": cell.setting,
+           **describe(cell.dataset), "recording": json.loads((cell.recordings / MARKER).read_text())}
+    write_record(cell.dataset_record, rec)
+    return rec
+
+
+def prepare_calibration(cal: Calibration) -> Path:
+    """The calibration dataset: the first ``successes`` demonstrations and the cell's failures."""
+    record_cell(cal.cell)
+    ds = cal.data_dir / "dataset"
+    build_dataset(cal.cell, sources(cal.cell, cal.successes), ds, cal.data_dir / "logs")
+    return ds
+
+
+def describe(dataset: Path) -> dict[str, Any]:
+    """What a dataset holds: episodes by outcome and failure mode, chunks by class, and the score stage's
+    record (held-out recall, false alarms, thresholds, and its failure-position shares where present)."""
+    import polars as pl
+
+    from carf_data import schema as S
+    from carf_data.store import Dataset
+
+    ds = Dataset.open(dataset)
+    eps = ds.read(S.EPISODES, [S.EPISODE_ID, S.SUCCESS, S.FAILURE_MODE, S.FAILURE_STEP, S.NUM_STEPS])
+    fail = eps.filter(~pl.col(S.SUCCESS))
+    modes = fail.group_by(S.FAILURE_MODE).len().sort(S.FAILURE_MODE)
+    scores = ds.read(S.SCORES, [S.SEGMENT_CLASS]).get_column(S.SEGMENT_CLASS).value_counts()
+    curated = ds.read(S.CURATED, [S.CLASS]).get_column(S.CLASS).value_counts()
+    stage = ds.stage("score") or {}
+    manifest = json.loads((Path(dataset) / "carf.json").read_text())
+    metrics = (manifest.get("metrics") or {}).get("score") or {}
+    position = stage.get("failure_position", metrics.get("failure_position"))
+    return {
+        "episodes": {"success": int(eps[S.SUCCESS].sum()), "failed": len(fail),
+                     "failure_modes": {str(m): int(n) for m, n in modes.iter_rows()},
+                     "failed_with_failure_step": int(fail[S.FAILURE_STEP].is_not_null().sum()),
+                     "steps": int(eps[S.NUM_STEPS].sum())},
+        "scored_chunks": {str(c): int(n) for c, n in scores.iter_rows()},
+        "curated_chunks": {str(c): int(n) for c, n in curated.iter_rows()},
+        "score_metrics": metrics,  # held-out recall, false alarms, validation MSE, ...
+        "failure_position": position,  # class shares before / spanning / after the failure, where recorded
+        "score_stage": {k: v for k, v in stage.items() if k not in ("inputs", "fingerprint")},
+    }

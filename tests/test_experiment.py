@@ -1,0 +1,221 @@
+"""`carf experiment`: the config's validation, a tiny experiment end to end, resuming after a kill, the
+paired statistics against hand-computed cases, and the fairness of what every method gets."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from train_factory import make_train_dataset
+
+from carf_data.errors import CarfError
+from carf_train.experiment import config as exp_config
+from carf_train.experiment.plan import runs
+from carf_train.experiment.stats import mcnemar_exact, paired_bootstrap, paired_test
+
+TINY = """
+[experiment]
+name = "tiny"
+results = "results"
+methods = ["success_only", "carf"]
+seeds = [0]
+scenes = 3
+eval_seed = 5
+steps = 8
+[train]
+hidden = 32
+blocks = 1
+batch_size = 32
+[[task]]
+name = "pick_lift"
+successes = 3
+injected = 2
+natural = 1
+settings = ["stop"]
+"""
+
+
+def carf(*args, timeout=600, **kw):
+    env = {**os.environ, "MUJOCO_GL": "egl", "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "carf_cli.app", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, **kw)
+
+
+def write(tmp_path: Path, text: str = TINY) -> Path:
+    p = tmp_path / "exp.toml"
+    p.write_text(text)
+    return p
+
+
+# ---- the experiment file -------------------------------------------------------------------------
+@pytest.mark.parametrize("edit,needle", [
+    (("methods =", "method ="), "unknown key 'method' in [experiment] (did you mean 'methods'?)"),
+    (('"carf"]', '"crf"]'), "unknown method 'crf' (did you mean 'carf'?)"),
+    (("successes = 3", "sucesses = 3"), "unknown key 'sucesses' in [[task]] #1 (did you mean 'successes'?)"),
+    (('settings = ["stop"]', 'settings = ["halt"]'), "unknown setting 'halt'"),
+    (("hidden = 32", "hiden = 32"), "unknown key 'hiden' in [train] (did you mean 'hidden'?)"),
+    (('"success_only", ', ""), "must include success_only"),
+    (("scenes = 3", 'scenes = "3"'), "[experiment] scenes = '3' must be a int"),
+    (("injected = 2\nnatural = 1", "injected = 0\nnatural = 0"), "has no failed episodes"),
+])
+def test_a_mistake_in_the_experiment_file_is_one_line_naming_the_key(tmp_path, edit, needle):
+    path = write(tmp_path, TINY.replace(*edit))
+    with pytest.raises(CarfError) as e:
+        exp_config.load(path)
+    assert needle in str(e.value) and str(path) in str(e.value)
+    res = carf("experiment", "run", path)
+    assert res.returncode == 2 and needle in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_the_experiment_file_in_the_repository_is_valid():
+    exp = exp_config.load(Path(__file__).resolve().parents[1] / "experiments" / "pick_place.toml")
+    assert len(runs(exp)) == 2 * 8 * 3 and exp.scenes == 200
+
+
+# ---- statistics against hand-computed cases ----------------------------------------------------------
+def test_mcnemar_exact_by_hand():
+    # b = 1, c = 6: P(X <= 1 | n = 7) = (1 + 7) / 128, two-sided 16 / 128
+    assert mcnemar_exact(1, 6) == pytest.approx(16 / 128)
+    assert mcnemar_exact(6, 1) == pytest.approx(16 / 128)
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(3, 3) == 1.0  # capped at 1
+    assert mcnemar_exact(0, 10) == pytest.approx(2 / 1024)
+
+
+def test_paired_test_counts_the_discordant_pairs_and_bootstraps_the_difference():
+    a = np.array([1, 1, 1, 0, 0, 1, 1, 0, 1, 1])
+    b = np.array([1, 0, 0, 0, 1, 0, 1, 0, 0, 1])
+    t = paired_test(a, b, rounds=4000)
+    assert (t.a_only, t.b_only, t.pairs) == (4, 1, 10)
+    assert t.diff == pytest.approx(0.7 - 0.4)
+    assert t.p_mcnemar == pytest.approx(2 * (1 + 5) / 32)
+    assert t.ci95[0] < t.diff < t.ci95[1]
+    assert paired_bootstrap(a, a) == (0.0, 0.0)  # identical outcomes: no difference in any resample
+    with pytest.raises(ValueError):
+        paired_test(a, b[:5])
+
+
+# ---- fairness ----------------------------------------------------------------------------------------
+def test_success_only_does_not_depend_on_the_failed_episodes_beside_the_successes(tmp_path):
+    """The same successes with and without failures beside them: the same normalisation, the same weights
+    (before, NormStats were fitted on every curated episode, so the failures moved success_only)."""
+    from carf_train.chunks import dataset_norm
+    from carf_train.config import make_config
+    from carf_train.train import train
+
+    with_fail = make_train_dataset(tmp_path / "a", n_success=6, n_failed=4)
+    alone = make_train_dataset(tmp_path / "b", n_success=6, n_failed=0)
+    na, nb = dataset_norm(with_fail.path), dataset_norm(alone.path)
+    assert np.array_equal(na.state_mean, nb.state_mean) and np.array_equal(na.action_std, nb.action_std)
+    cfg = dict(method="success_only", steps=6, hidden=32, blocks=1, batch_size=32, seed=3)
+    train(with_fail.path, tmp_path / "ra", make_config(**cfg))
+    train(alone.path, tmp_path / "rb", make_config(**cfg))
+    wa, wb = load_file(str(tmp_path / "ra" / "model.safetensors")), load_file(str(tmp_path / "rb" / "model.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_every_method_takes_the_same_number_of_optimiser_steps(tmp_path):
+    from carf_train.config import make_config
+    from carf_train.train import train
+
+    ds = make_train_dataset(tmp_path / "ds", n_success=6, n_failed=4)
+    got = {}
+    for m in ("success_only", "carf", "all_data", "carf_chunk"):
+        r = train(ds.path, tmp_path / m, make_config(method=m, steps=7, hidden=16, blocks=1, batch_size=16))
+        got[m] = (r.steps, round(r.epochs, 3))
+        assert json.loads((tmp_path / m / "summary.json").read_text())["steps"] == 7
+    assert {s for s, _ in got.values()} == {7}
+    assert got["success_only"][1] > got["carf"][1]  # fewer chunks: more passes over them in the same steps
+
+
+def test_carf_soft_needs_scores(tmp_path):
+    from carf_train.config import make_config
+    from carf_train.train import train
+
+    ds = make_train_dataset(tmp_path / "ds", n_success=3, n_failed=2)
+    with pytest.raises(CarfError, match="carf_soft needs the `scores` table"):
+        train(ds.path, tmp_path / "r", make_config(method="carf_soft", steps=2, hidden=16, blocks=1))
+
+
+# ---- a tiny experiment end to end, resumed after a kill ------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiment")
+    path = write(root)
+    res = carf("experiment", "run", path, "--jobs", "2")
+    assert res.returncode == 0, res.stdout + res.stderr
+    return path
+
+
+def _records(path: Path) -> dict[str, tuple[float, str]]:
+    rec = path.parent / "results" / "records"
+    return {str(p.relative_to(rec)): (p.stat().st_mtime_ns, p.read_text()) for p in sorted(rec.rglob("*.json"))}
+
+
+def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
+    recs = _records(tiny)
+    assert set(recs) == {"pick_lift-stop/dataset.json", "pick_lift-stop/success_only-s0.json",
+                         "pick_lift-stop/carf-s0.json"}
+    so = json.loads(recs["pick_lift-stop/success_only-s0.json"][1])
+    cf = json.loads(recs["pick_lift-stop/carf-s0.json"][1])
+    assert so["steps"] == cf["steps"] == 8 and len(so["outcomes"]) == so["scenes"] == 3
+    assert so["initial_seeds_digest"] == cf["initial_seeds_digest"]  # the same scenes
+    assert cf["repulsion_active"] is not None and so["repulsion_active"] is None
+    ds = json.loads(recs["pick_lift-stop/dataset.json"][1])
+    assert ds["episodes"]["success"] == 3 and ds["episodes"]["failed"] == 3
+    assert ds["episodes"]["failure_modes"].get("natural") == 1
+    # every method of the cell trained with the very same normalisation file
+    runs_dir = tiny.parent / "results" / "runs" / "pick_lift-stop"
+    norms = {(runs_dir / r / "norm.safetensors").read_bytes() for r in ("success_only-s0", "carf-s0")}
+    assert len(norms) == 1 and norms == {(tiny.parent / "results" / "data" / "pick_lift-stop" /
+                                          "norm.safetensors").read_bytes()}
+    res = carf("experiment", "report", tiny)
+    assert res.returncode == 0, res.stderr
+    md = (tiny.parent / "results" / "report.md").read_text()
+    assert "## Table II" in md and "## Table III" in md and "| CARF |" in md and "McNemar" in md
+    assert f"{so['successes']} / 3" in md
+    assert (tiny.parent / "results" / "table.png").stat().st_size > 5000
+
+
+def test_a_rerun_does_nothing_and_a_killed_run_resumes_without_redoing_finished_runs(tiny):
+    before = _records(tiny)
+    res = carf("experiment", "run", tiny)
+    assert res.returncode == 0 and "nothing to do" in res.stdout + res.stderr
+    assert _records(tiny) == before
+    # lose one record, start again and kill the run while it works on it
+    lost = tiny.parent / "results" / "records" / "pick_lift-stop" / "carf-s0.json"
+    lost.unlink()
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "experiment", "run", str(tiny)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            start_new_session=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "job(s) to run" in line:
+            break
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert "0 dataset(s) to prepare, 1 job(s) to run" in "".join(lines)  # the dataset is not made again
+    assert not lost.exists()
+    res = carf("experiment", "run", tiny)
+    assert res.returncode == 0, res.stdout + res.stderr
+    said = res.stdout + res.stderr
+    assert "1 finished record(s) skipped" in said and "1 job(s) done" in said
+    after = _records(tiny)
+    for name, value in before.items():
+        if name != "pick_lift-stop/carf-s0.json":
+            assert after[name] == value  # untouched: same bytes, same mtime
+    assert json.loads(after["pick_lift-stop/carf-s0.json"][1])["outcomes"] == \
+        json.loads(before["pick_lift-stop/carf-s0.json"][1])["outcomes"]  # and the redone run is the same run
