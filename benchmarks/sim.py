@@ -4,6 +4,8 @@
     MUJOCO_GL=egl python benchmarks/sim.py record    # seconds to record 100 pick_lift episodes with images
     python benchmarks/sim.py rates --seeds 100       # expert success and injected-failure fail rates
                                                      # (--mode stop: failures end 1 s after the failure)
+    python benchmarks/sim.py natural --seeds 100     # how often the near-miss expert fails by itself, and
+                                                     # how many of those failures get a detected failure step
 
 Options: --tasks pick_lift,pick_place,sequence (default: all), --seeds N, --steps N (speed).
 """
@@ -68,9 +70,29 @@ def rates(tasks: list[str], seeds: int, mode: str = "continue") -> None:
         print(f"| {name} | {seeds} | {ok}/{seeds} | {', '.join(cells)} |", flush=True)
 
 
+def natural(tasks: list[str], seeds: int, sigmas: list[float]) -> None:
+    from dataclasses import replace
+
+    from carf_train.sim.recorder import NATURAL
+
+    print("| task | grasp sigma (m) | episodes | failed | with a detected failure step | median failure step |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name in tasks:
+        task = make_task(name)
+        for sigma in sigmas:
+            cfg = replace(RecordConfig(images=False), natural_grasp_sigma=sigma)
+            eps = [run_episode(task, name, 200_000 + s, NATURAL, cfg) for s in range(seeds)]
+            failed = [e for e in eps if not e.success]
+            steps = [e.failure_step for e in failed if e.failure_step is not None]
+            med = f"{np.median(steps):.0f}" if steps else "–"
+            print(f"| {name} | {sigma} | {seeds} | {len(failed)} | {len(steps)} | {med} |", flush=True)
+        task.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["speed", "record", "rates", "all"], nargs="?", default="all")
+    ap.add_argument("what", choices=["speed", "record", "rates", "natural", "all"], nargs="?", default="all")
+    ap.add_argument("--sigmas", default="0.008,0.012,0.016", help="near-miss grasp errors, m (natural)")
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--seeds", type=int, default=100)
     ap.add_argument("--steps", type=int, default=1000)
@@ -83,6 +105,8 @@ def main() -> None:
         record_time(100)
     if args.what in ("rates", "all"):
         rates(tasks, args.seeds, args.mode)
+    if args.what in ("natural", "all"):
+        natural(tasks, args.seeds, [float(x) for x in args.sigmas.split(",")])
 
 
 if __name__ == "__main__":

@@ -15,14 +15,16 @@ def register(app: typer.Typer) -> None:
     exp_app = typer.Typer(name="experiment", no_args_is_help=True,
                           help="Fair, resumable comparisons of the training methods (the paper's Table II / III).")
 
-    def _run(config: Path, jobs: int, what: str, limit: int | None) -> None:
+    def _run(config: Path, jobs: int, what: str, limit: int | None, task: list[str] | None = None,
+             setting: list[str] | None = None) -> None:
         from carf_train.experiment.config import load
         from carf_train.experiment.runner import run_experiment
 
         exp = load(config)
         with common.progress_bar() as bar:
             out = run_experiment(exp, jobs=jobs, what=what, progress=bar,
-                                 say=lambda s: bar.console.print(s, highlight=False), limit=limit)
+                                 say=lambda s: bar.console.print(s, highlight=False), limit=limit,
+                                 tasks=tuple(task or ()), settings=tuple(setting or ()))
         common.console.print(f"{len(out.done)} job(s) done, {len(out.skipped)} skipped (finished), "
                              f"{len(out.failed)} failed, in {out.seconds:.0f} s; records under {exp.results}")
         if out.failed:
@@ -35,23 +37,27 @@ def register(app: typer.Typer) -> None:
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML), e.g. experiments/pick_place.toml.")],
         jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel (one CPU core each).")] = 1,
         limit: Annotated[int | None, typer.Option(min=1, help="Run at most this many unfinished jobs.")] = None,
+        task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable), e.g. the MetaWorld "
+                                                       "tasks from the environment that has MetaWorld.")] = None,
+        setting: Annotated[list[str] | None, typer.Option(help="Only this setting: continue or stop (repeatable).")] = None,
     ) -> None:
         """Record, label and score every dataset, train every method at every seed and evaluate it; finished
         records are skipped, so a killed run continues where it stopped."""
-        _run(config, jobs, "runs", limit)
+        _run(config, jobs, "runs", limit, task, setting)
 
     @exp_app.command("calibrate")
     def calibrate_cmd(
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
         jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel.")] = 1,
+        task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable).")] = None,
     ) -> None:
         """success_only at each of a task's `calibrate` success counts (seed 0): choose the regime."""
-        _run(config, jobs, "calibration", None)
+        _run(config, jobs, "calibration", None, task)
 
     @exp_app.command("report")
     def report_cmd(
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
-        out: Annotated[Path | None, typer.Option("--out", "-o", help="Markdown file. (default: <results>/report.md)")] = None,
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Markdown file. (default: <results>/<name>.md)")] = None,
     ) -> None:
         """The tables (success rates, relative change, Wilson intervals, seed spread, paired tests, repulsion
         activity) as Markdown, and the figure as PNG, from the records."""

@@ -181,10 +181,10 @@ def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
                                           "norm.safetensors").read_bytes()}
     res = carf("experiment", "report", tiny)
     assert res.returncode == 0, res.stderr
-    md = (tiny.parent / "results" / "report.md").read_text()
+    md = (tiny.parent / "results" / "tiny.md").read_text()
     assert "## Table II" in md and "## Table III" in md and "| CARF |" in md and "McNemar" in md
     assert f"{so['successes']} / 3" in md
-    assert (tiny.parent / "results" / "table.png").stat().st_size > 5000
+    assert (tiny.parent / "results" / "tiny.png").stat().st_size > 5000
 
 
 def test_a_rerun_does_nothing_and_a_killed_run_resumes_without_redoing_finished_runs(tiny):

@@ -37,6 +37,8 @@ from carf_data.errors import CarfError
 from carf_train.config import METHODS, SUCCESS_ONLY, TrainConfig
 from carf_train.sim.failures import EPISODE_MODES
 
+__all__ = ["EPISODE_MODES", "ExperimentConfig", "TaskSpec", "load"]
+
 
 @dataclass(frozen=True)
 class TaskSpec:

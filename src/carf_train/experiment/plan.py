@@ -3,13 +3,15 @@
     <results>/records/<task>-<setting>/dataset.json         what the dataset held (committed)
     <results>/records/<task>-<setting>/<method>-s<seed>.json one run's result (committed)
     <results>/calibration/<task>/n<successes>.json          success_only at another success count (committed)
-    <results>/report.md, table.png                          `carf experiment report` (committed)
+    <results>/<name>.md, <name>.png, <name>.json            `carf experiment report` (committed)
     <results>/data/<task>-<setting>/                        recordings, dataset, norm (not committed)
     <results>/runs/<task>-<setting>/<method>-s<seed>/       run folders (not committed)
 
 A record is finished when it exists with the fingerprint of what it was made from (the task's
 data counts, the setting, the method, the seed, the budget, the scenes): a re-run skips it; a
-changed experiment file makes exactly the records it touches stale.
+changed experiment file makes exactly the records it touches stale. Several experiment files can
+share one results folder (a cell's records serve every file that has the same cell), each with a
+report of its own.
 """
 
 from __future__ import annotations

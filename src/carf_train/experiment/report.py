@@ -267,9 +267,9 @@ def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
 
 def write_report(exp: ExperimentConfig, out: Path | None = None) -> tuple[Path, Path]:
     md, numbers = build(exp)
-    out = Path(out) if out else exp.results / "report.md"
+    out = Path(out) if out else exp.results / f"{exp.name}.md"  # named by experiment: several share a folder
     out.parent.mkdir(parents=True, exist_ok=True)
-    png = out.with_name("table.png") if out.name == "report.md" else out.with_suffix(".png")
+    png = out.with_suffix(".png")
     plot(exp, numbers, png)
     out.write_text(md + f"\n![the success rates per cell]({png.name})\n")
     (out.with_name(out.stem + ".json")).write_text(json.dumps(numbers, indent=1, default=float) + "\n")

@@ -141,26 +141,42 @@ def _describe(rec: dict[str, Any]) -> str:
 
 
 def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = "runs", progress=None,
-                   say: Callable[[str], None] = print, limit: int | None = None) -> Outcome:
+                   say: Callable[[str], None] = print, limit: int | None = None,
+                   tasks: tuple[str, ...] = (), settings: tuple[str, ...] = ()) -> Outcome:
     """Do every unfinished job of ``exp`` (``what``: "runs" or "calibration"), ``jobs`` in parallel.
 
-    ``limit``: stop submitting after this many jobs (for a quick look)."""
+    ``limit``: stop submitting after this many jobs (for a quick look); ``tasks`` / ``settings``: only
+    these (e.g. the MetaWorld tasks, from the environment that has MetaWorld)."""
     if jobs < 1:
         raise CarfError("--jobs must be >= 1")
+    known = {t.name for t in exp.tasks}
+    for t in tasks:
+        if t not in known:
+            raise CarfError(f"--task {t!r} is not a task of the experiment", path=str(exp.path),
+                            hint=f"use one of {', '.join(sorted(known))}")
+    for s_ in settings:
+        if s_ not in config_mod.EPISODE_MODES:
+            raise CarfError(f"unknown --setting {s_!r}", hint=f"use {' or '.join(config_mod.EPISODE_MODES)}")
+
+    def wanted(cell: Cell) -> bool:
+        return (not tasks or cell.task.name in tasks) and (not settings or cell.setting in settings)
+
     path = str(exp.path)
     out = Outcome()
     start = time.perf_counter()
     if what == "calibration":
         from carf_train.experiment.prepare import record_cell
 
-        todo_runs: list[Any] = [c for c in calibrations(exp) if read_record(c.record, c.fingerprint()) is None]
-        out.skipped = [str(c.record) for c in calibrations(exp) if c not in todo_runs]
+        mine = [c for c in calibrations(exp) if wanted(c.cell)]
+        todo_runs: list[Any] = [c for c in mine if read_record(c.record, c.fingerprint()) is None]
+        out.skipped = [str(c.record) for c in mine if c not in todo_runs]
         needs_cell: dict[str, Cell] = {}
         for key in dict.fromkeys(c.cell.key for c in todo_runs):  # recorded once, before the parallel jobs
             record_cell(next(c.cell for c in todo_runs if c.cell.key == key))
     else:
-        todo_runs = [r for r in runs(exp) if read_record(r.record, r.fingerprint()) is None]
-        out.skipped = [str(r.record) for r in runs(exp) if r not in todo_runs]
+        mine_runs = [r for r in runs(exp) if wanted(r.cell)]
+        todo_runs = [r for r in mine_runs if read_record(r.record, r.fingerprint()) is None]
+        out.skipped = [str(r.record) for r in mine_runs if r not in todo_runs]
         needs_cell = {r.cell.key: r.cell for r in todo_runs}
     if limit is not None:
         todo_runs = todo_runs[:limit]
