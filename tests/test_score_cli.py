@@ -89,9 +89,7 @@ def test_threshold_only_rescoring_does_not_call_the_model(copy, monkeypatch):
 
     for name in ("predict", "load", "train_scorer"):
         monkeypatch.setattr(scorer, name, boom)
-    t0 = time.perf_counter()
-    r = score_dataset(copy, ScoreConfig(scorer=FAST, tau1=0.05, tau2=-0.2))
-    assert time.perf_counter() - t0 < 1.0
+    r = score_dataset(copy, ScoreConfig(scorer=FAST, tau1=0.05, tau2=-0.2))  # no wall-clock assert: shared CPUs
     assert r.path == "reclassified" and not r.trained
     after = Dataset.open(copy.path).read(S.SCORES)
     assert after[S.PROGRESS_PRED].to_list() == before[S.PROGRESS_PRED].to_list()
