@@ -147,30 +147,60 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
 def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> dict[str, Any]:
     """Read one unit and write its parts; returns the source record, or {"error": message} for a bad unit."""
     try:
-        fmt = sources.get(unit.format)
-        csv = labels_source.load_csv(unit.root, mapping.labels)
-        rows, steps, frames = [], [], {}
-        dims: tuple[int, int] | None = None
-        for ep in fmt.read(unit, mapping):
-            row, st, fr = episode_tables(ep, mapping)
-            ep_dims = (ep.state.shape[1], ep.action.shape[1])
-            if dims is not None and ep_dims != dims:
-                raise CarfError(f"state/action have {ep_dims[0]}/{ep_dims[1]} dimensions, other episodes of the "
-                                f"file {dims[0]}/{dims[1]}", path=str(unit.path), episode=ep.episode_id)
-            dims = ep_dims
-            success, origin = labels_source.resolve(ep.episode_id, unit.rel, ep.labels, mapping.labels, csv)
-            row[S.SUCCESS] = success
-            row[S.SOURCE_SHA256] = sha
-            row["_label_source"] = origin
-            rows.append(row)
-            steps.append(st)
-            for cam, t in fr.items():
-                frames.setdefault(cam, []).append(t)
-        if not rows:
-            raise CarfError("no episodes in this file", path=str(unit.path), hint="drop it or check the format")
+        rows, steps, frames, dims = read_unit(unit, sha, mapping)
     except CarfError as e:
         return {"error": str(e)}
     ds = Dataset(out)
+    try:
+        return _write_unit(ds, unit, sha, mapping, part, rows, steps, frames, dims)
+    except CarfError as e:  # a name the store refuses (a camera that would leave the dataset)
+        return {"error": str(e)}
+
+
+def read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, Any]], list[pa.Table],
+                                                                dict[str, list[pa.Table]], tuple[int, int]]:
+    """One unit's episode rows, steps tables and frames tables, validated; CarfError for a bad unit.
+
+    Whatever the file makes a reader library raise becomes a CarfError naming the file, so one corrupt file
+    among thousands is reported and skipped like any other bad file instead of aborting the run."""
+    try:
+        return _read_unit(unit, sha, mapping)
+    except CarfError:
+        raise
+    except Exception as e:  # noqa: BLE001 - the boundary of untrusted bytes: report the file, never abort the run
+        raise CarfError(f"carf could not read this file ({type(e).__name__}: {e})", path=str(unit.path),
+                        hint="it is probably corrupt; pass --skip-bad to go on without it, and report it if the "
+                             "file is sound") from None
+
+
+def _read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, Any]], list[pa.Table],
+                                                                 dict[str, list[pa.Table]], tuple[int, int]]:
+    fmt = sources.get(unit.format)
+    csv = labels_source.load_csv(unit.root, mapping.labels)
+    rows, steps, frames = [], [], {}
+    dims: tuple[int, int] | None = None
+    for ep in fmt.read(unit, mapping):
+        row, st, fr = episode_tables(ep, mapping)
+        ep_dims = (ep.state.shape[1], ep.action.shape[1])
+        if dims is not None and ep_dims != dims:
+            raise CarfError(f"state/action have {ep_dims[0]}/{ep_dims[1]} dimensions, other episodes of the "
+                            f"file {dims[0]}/{dims[1]}", path=str(unit.path), episode=ep.episode_id)
+        dims = ep_dims
+        success, origin = labels_source.resolve(ep.episode_id, unit.rel, ep.labels, mapping.labels, csv)
+        row[S.SUCCESS] = success
+        row[S.SOURCE_SHA256] = sha
+        row["_label_source"] = origin
+        rows.append(row)
+        steps.append(st)
+        for cam, t in fr.items():
+            frames.setdefault(cam, []).append(t)
+    if not rows or dims is None:
+        raise CarfError("no episodes in this file", path=str(unit.path), hint="drop it or check the format")
+    return rows, steps, frames, dims
+
+
+def _write_unit(ds: Dataset, unit: Unit, sha: str, mapping: Mapping, part: str, rows: list[dict[str, Any]],
+                steps: list[pa.Table], frames: dict[str, list[pa.Table]], dims: tuple[int, int]) -> dict[str, Any]:
     ep_table = pa.Table.from_pylist([{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
                                     schema=S.SCHEMAS[S.EPISODES])
     # No fsync per part (three per episode would dominate small files): _publish syncs once before
@@ -215,6 +245,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     if ds.path.exists() and not ds.path.is_dir():
         raise CarfError("the output is a file, not a dataset folder", path=str(ds.path),
                         hint="pass --out a folder; it is created if absent")
+    created = _missing_dirs(ds.path)  # removed again if this run leaves no dataset behind
     ds.path.mkdir(parents=True, exist_ok=True)
     existed = ds.exists()
     recorded: dict[str, dict[str, Any]] = dict(ds.manifest["sources"])
@@ -303,11 +334,59 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         report.steps_added += res["num_steps"]
     report.unlabeled = sorted(e for r in recorded.values() for e in r.get("unlabeled", []))
 
+    # Parts this run wrote that will not be listed (bad units, clashes, dimension mismatches) go now, not on the
+    # next success; so do the folders of a new --out that ends up holding no dataset.
+    _discard(ds, [a[4] for a in args if str(a[0].path) not in report.ingested],
+             keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
+    if not report.ingested and not existed:
+        _remove_empty(ds, created)
+        return report
     if not report.ingested and not report.removed and existed and ds.has(S.EPISODES):
         return report  # nothing changed: leave the dataset exactly as it was
     _publish(ds, recorded, mapping)
     report.changed = True
     return report
+
+
+def _missing_dirs(path: Path) -> list[Path]:
+    """``path`` and those of its parents that do not exist yet, deepest first."""
+    out = []
+    p = path.absolute()
+    while not p.exists():
+        out.append(p)
+        p = p.parent
+    return out
+
+
+def _table_dirs(ds: Dataset) -> list[Path]:
+    """The folders that may hold ingest's parts: episodes, steps and every frames/<camera>."""
+    dirs = [ds.path / S.EPISODES, ds.path / S.STEPS]
+    frames = ds.path / S.FRAMES
+    if frames.is_dir() and not frames.is_symlink():
+        dirs += sorted(p for p in frames.iterdir() if p.is_dir() and not p.is_symlink())
+    return [d for d in dirs if d.is_dir() and not d.is_symlink()]
+
+
+def _discard(ds: Dataset, parts: list[str], keep: set[str]) -> None:
+    """Delete the part files (and their temporaries) of ``parts`` that no source record lists."""
+    drop = set(parts) - keep
+    if not drop:
+        return
+    for folder in _table_dirs(ds):
+        for f in folder.iterdir():
+            if f.is_file() and f.name.split(".", 1)[0] in drop:
+                f.unlink(missing_ok=True)
+
+
+def _remove_empty(ds: Dataset, created: list[Path]) -> None:
+    """Remove the empty table folders of a failed first ingest, and the folders this run created for it."""
+    frames = ds.path / S.FRAMES
+    for d in [*(p for p in _table_dirs(ds) if p.parent == frames), frames, ds.path / S.EPISODES, ds.path / S.STEPS,
+              *created]:
+        try:
+            d.rmdir()  # only ever an empty folder
+        except OSError:
+            pass
 
 
 def _parts_present(listed: dict[str, set[str]], rec: dict[str, Any]) -> bool:

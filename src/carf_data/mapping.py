@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from carf_data.errors import CarfError
-from carf_data.store import fingerprint
+from carf_data.store import check_name, fingerprint
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -155,6 +155,8 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     cams = data.get("cameras", {})
     if not isinstance(cams, dict) or not all(isinstance(v, str) for v in cams.values()):
         raise CarfError("[cameras] maps a camera name to a topic (string)", path=path)
+    for cam in cams:  # a camera name becomes the folder frames/<camera> inside the dataset
+        check_name(cam, "[cameras] camera name", path, hint='name it like "front" or "wrist_left"')
     kw["cameras"] = dict(cams)
     m = Mapping(**kw)
     src = m.source

@@ -34,6 +34,11 @@ def frames_table(camera: str) -> str:
     return f"{FRAMES}/{camera}"
 
 
+# A name that becomes one folder or file name inside the dataset (a camera, each component of a table name,
+# a part): letters, digits, ``_ . -``, not starting with a dot, so it can never climb out (``..``) or hide.
+NAME_PATTERN = r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}"
+
+
 # ---- column names ------------------------------------------------------------------------------
 EPISODE_ID = "episode_id"
 SOURCE = "source"

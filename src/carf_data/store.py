@@ -11,6 +11,11 @@ parts that make up each table, is then replaced atomically. Readers go through t
 crash at any point leaves the previous version readable. Parts no longer listed are deleted after
 the manifest that drops them has landed (and swept on the next write after a crash).
 
+Confinement: every path is built from a name that may come from outside (a camera name in the mapping, a
+table or part name read back from ``carf.json``), so each name is checked against ``schema.NAME_PATTERN``
+and the path it makes must resolve inside the dataset folder; anything else is a CarfError, never a write
+or a delete elsewhere.
+
 Stages (ingest, label, score, ...) record the config they ran with and a fingerprint of their
 inputs; recording a stage whose outputs changed marks every downstream stage stale.
 """
@@ -21,6 +26,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import re
 import uuid
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -71,6 +77,54 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+_NAME = re.compile(S.NAME_PATTERN)
+
+
+def check_name(name: Any, what: str, path: str | os.PathLike | None = None, hint: str | None = None) -> str:
+    """``name`` if it is safe as one folder or file name inside a dataset, else a CarfError."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise CarfError(f"{what} {name!r} is not a safe name (letters, digits, _ . -; not starting with a dot)",
+                        path=None if path is None else str(path), hint=hint)
+    return name
+
+
+def check_table_name(table: Any, path: str | os.PathLike | None = None, hint: str | None = None) -> str:
+    """A table name is one or two safe names joined by ``/`` (``steps``, ``frames/front``)."""
+    comps = table.split("/") if isinstance(table, str) else [table]
+    if not 1 <= len(comps) <= 2:
+        raise CarfError(f"table name {table!r} is not a safe name", path=None if path is None else str(path), hint=hint)
+    for c in comps:
+        check_name(c, "table name" if len(comps) == 1 else f"table name {table!r}: component", path, hint)
+    return table
+
+
+def _check_manifest(m: Any, path: Path) -> dict[str, Any]:
+    """The manifest's shape and every name in it that becomes a path (a crafted carf.json must not steer writes)."""
+    hint = "carf.json was edited or is corrupt; restore it or re-ingest into a new --out"
+    if not isinstance(m, dict):
+        raise CarfError(f"carf.json is not a JSON object (it holds a {type(m).__name__})", path=str(path), hint=hint)
+    for key in ("sources", "tables", "stages", "metrics"):
+        if key in m and not isinstance(m[key], dict):
+            raise CarfError(f"carf.json: `{key}` is not an object", path=str(path), hint=hint)
+    if "format_version" in m and (isinstance(m["format_version"], bool) or not isinstance(m["format_version"], int)):
+        raise CarfError(f"carf.json: format_version {m['format_version']!r} is not an integer", path=str(path),
+                        hint=hint)
+    for table, entry in m.get("tables", {}).items():
+        check_table_name(table, path, hint)
+        parts = entry.get("parts") if isinstance(entry, dict) else None
+        if not isinstance(parts, list):
+            raise CarfError(f"carf.json: table {table!r} has no list of parts", path=str(path), hint=hint)
+        for part in parts:
+            check_name(part, f"table {table!r}: part", path, hint)
+    for src, rec in m.get("sources", {}).items():
+        if not isinstance(rec, dict) or not isinstance(rec.get("parts", {}), dict):
+            raise CarfError(f"carf.json: source {src!r} is not a source record", path=str(path), hint=hint)
+        for table, part in rec.get("parts", {}).items():
+            check_table_name(table, path, hint)
+            check_name(part, f"source {src!r}: table {table!r}: part", path, hint)
+    return m
+
+
 def _empty_manifest() -> dict[str, Any]:
     return {"format_version": S.FORMAT_VERSION, "created": _now(), "sources": {}, "tables": {}, "stages": {}, "metrics": {}}
 
@@ -118,8 +172,9 @@ class Dataset:
                 m = json.loads(self.manifest_path.read_text())
             except FileNotFoundError:
                 m = _empty_manifest()
-            except json.JSONDecodeError as e:
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise CarfError(f"carf.json is not valid JSON ({e})", path=str(self.manifest_path)) from None
+            _check_manifest(m, self.manifest_path)
             if m.get("format_version", 0) > S.FORMAT_VERSION:
                 raise CarfError(
                     f"dataset format {m.get('format_version')} is newer than this carf ({S.FORMAT_VERSION})",
@@ -149,8 +204,21 @@ class Dataset:
         """The part names (file stems) that make up ``table`` now."""
         return list(self.manifest["tables"].get(table, {}).get("parts", []))
 
+    def table_dir(self, table: str) -> Path:
+        """The folder of ``table``'s parts: refused unless the name is safe and the folder lies inside the dataset
+        (a symlinked folder that leads out is refused too)."""
+        check_table_name(table, self.path)
+        folder = self.path / table
+        if not folder.resolve().is_relative_to(self.path.resolve()):
+            raise CarfError(f"table {table!r} resolves outside the dataset (to {folder.resolve()})", path=str(self.path),
+                            hint="remove the symlink inside the dataset folder")
+        return folder
+
+    def part_path(self, table: str, part: str) -> Path:
+        return self.table_dir(table) / f"{check_name(part, f'table {table!r}: part', self.path)}.parquet"
+
     def part_paths(self, table: str) -> list[Path]:
-        return [self.path / table / f"{p}.parquet" for p in self.parts(table)]
+        return [self.part_path(table, p) for p in self.parts(table)]
 
     def cameras(self) -> list[str]:
         prefix = S.FRAMES + "/"
@@ -187,7 +255,7 @@ class Dataset:
         ``durable=False`` skips the per-file fsync; the caller must ``os.sync()`` before publishing."""
         arrow = _to_arrow(table, data)
         part = part or uuid.uuid4().hex[:16]
-        path = self.path / table / f"{part}.parquet"
+        path = self.part_path(table, part)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         pq.write_table(arrow, tmp, compression="zstd")
@@ -219,7 +287,7 @@ class Dataset:
     def sweep(self, table: str, keep: Iterable[str]) -> None:
         """Delete part files of ``table`` that are not in ``keep`` (orphans of a crash, replaced parts)."""
         keep = set(keep)
-        folder = self.path / table
+        folder = self.table_dir(table)
         if not folder.is_dir():
             return
         for f in folder.iterdir():
