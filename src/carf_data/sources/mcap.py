@@ -23,6 +23,7 @@ from carf_data.errors import CarfError
 from carf_data.labels_source import parse_label
 from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem
 from carf_data.sources import fields as F
+from carf_data.sources import mcap_check
 
 SUFFIXES = (".mcap",)
 
@@ -45,8 +46,9 @@ def _read_errors() -> tuple[type[BaseException], ...]:
     """What a corrupt or truncated file raises inside the mcap reader and decoders."""
     from mcap.exceptions import McapError
 
+    # KeyError: a message naming a channel the summary lacks; OverflowError / MemoryError: a mangled length.
     errs: list[type[BaseException]] = [McapError, struct.error, EOFError, ValueError, IndexError, OSError,
-                                       UnicodeDecodeError]
+                                       UnicodeDecodeError, KeyError, OverflowError, MemoryError]
     try:
         import zstandard
 
@@ -83,11 +85,14 @@ class _File:
         self.path = path
         self._f = open(path, "rb")
         try:
-            self.reader = make_reader(self._f)
+            mcap_check.check_crcs(self._f, path)  # before parsing anything: corrupt bytes never reach a table
+            self._f.seek(0)
+            self.reader = make_reader(self._f, validate_crcs=True)  # each chunk's CRC, as it is read
             self.summary = self.reader.get_summary()
             if self.summary is None:
                 raise CarfError("MCAP file has no summary section (truncated, or still being written)",
                                 path=str(path), hint="re-record it or recover it with `mcap recover`")
+            mcap_check.check_chunk_index(self.summary, path)
         except BaseException:
             self._f.close()  # a corrupt file among thousands must not leave its handle open
             raise
@@ -115,7 +120,11 @@ class _File:
             ch = self.summary.channels[channel_id]
             schema = self.summary.schemas.get(ch.schema_id)
             for fac in self.factories:
-                dec = fac.decoder_for(ch.message_encoding, schema)
+                try:
+                    dec = fac.decoder_for(ch.message_encoding, schema)
+                except Exception as e:  # noqa: BLE001 - a schema's text is the file's bytes; parsers raise many types
+                    raise CarfError(f"topic {ch.topic}: its schema {schema.name if schema else None!r} does not parse "
+                                    f"({type(e).__name__}: {e})", path=str(self.path), hint=mcap_check.HINT) from None
                 if dec is not None:
                     break
             if dec is None:
@@ -268,9 +277,16 @@ class McapSource:
             # sorted by time afterwards with one argsort each.
             fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
             decoders: dict[int, Callable[[bytes], Any]] = {}
+            seen: set[tuple[int, int, int, int, int]] = set()
             for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
                                                                        log_time_order=False):
                 topic = channel.topic
+                # A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step.
+                key = (channel.id, message.log_time, message.publish_time, message.sequence, hash(message.data))
+                if key in seen:
+                    raise CarfError(f"topic {topic}: a message at log time {message.log_time} is stored twice",
+                                    path=path, episode=episode, hint=mcap_check.HINT)
+                seen.add(key)
                 dec = decoders.get(channel.id)
                 if dec is None:
                     dec = decoders[channel.id] = file.decoder(channel.id)
