@@ -14,6 +14,7 @@ from carf_cli.common import console, err_console, progress_bar
 from carf_data.ingest import IngestConfig
 
 _DEFAULTS = IngestConfig()
+_SHOWN = 10  # warning lines printed (--json lists them all)
 
 
 def ingest_cmd(
@@ -63,6 +64,11 @@ def ingest_cmd(
             shown = ", ".join(report.unlabeled[:5]) + (" ..." if len(report.unlabeled) > 5 else "")
             err_console.print(f"[yellow]warning:[/] {len(report.unlabeled)} episode(s) have no success label "
                               f"(success = null): {escape(shown)}", highlight=False)
+    for w in report.warnings[:_SHOWN]:
+        err_console.print(f"[yellow]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
+    if len(report.warnings) > _SHOWN:
+        err_console.print(f"[yellow]warning:[/] ... and {len(report.warnings) - _SHOWN} more (--json lists them all)",
+                          highlight=False)
     for _path, cause in report.bad:
         err_console.print(f"[bold red]bad:[/] {escape(cause)}", highlight=False, soft_wrap=True)
     if report.bad and not skip_bad:

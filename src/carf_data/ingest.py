@@ -55,6 +55,7 @@ class IngestReport:
     steps_added: int = 0
     unlabeled: list[str] = field(default_factory=list)  # episode ids with success null
     removed: list[str] = field(default_factory=list)  # sources dropped by prune
+    warnings: list[str] = field(default_factory=list)  # probably-wrong input that was ingested (one line each)
     changed: bool = False  # the dataset was rewritten
 
     def to_dict(self) -> dict[str, Any]:
@@ -95,8 +96,16 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
         raise CarfError("state has no dimensions", path=ep.source, episode=ep.episode_id)
     _check_finite(ep.state, "state", ep)
     _check_finite(ep.action, "action", ep)
-    if np.any(np.diff(ep.timestamps_ns) < 0):
+    dt = np.diff(ep.timestamps_ns)
+    if np.any(dt < 0):
         raise CarfError("step times go backwards", path=ep.source, episode=ep.episode_id)
+    if n > 1 and not np.any(dt):
+        raise CarfError(f"all {n} steps have the same time ({int(ep.timestamps_ns[0])} ns)", path=ep.source,
+                        episode=ep.episode_id, hint="the clock is broken: map another [clock] topic or time")
+    if n == 1:
+        ep.warnings.append("1 step only (one message on the clock topic?)")
+    elif dup := int(np.count_nonzero(dt == 0)):
+        ep.warnings.append(f"{dup} of {n} steps have the same time as the step before (duplicate timestamps)")
     cols: dict[str, Any] = {
         S.EPISODE_ID: pa.array(np.full(n, ep.episode_id, dtype=object), pa.string()),
         S.STEP: pa.array(np.arange(n, dtype=np.int32)),
@@ -190,6 +199,7 @@ def _read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, A
         row[S.SUCCESS] = success
         row[S.SOURCE_SHA256] = sha
         row["_label_source"] = origin
+        row["_warnings"] = [f"{ep.source}: episode {ep.episode_id}: {w}" for w in ep.warnings]
         rows.append(row)
         steps.append(st)
         for cam, t in fr.items():
@@ -215,6 +225,7 @@ def _write_unit(ds: Dataset, unit: Unit, sha: str, mapping: Mapping, part: str, 
         "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
         "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1], "parts": parts,
+        "warnings": [w for r in rows for w in r["_warnings"]],  # for the report; not kept in carf.json
     }
 
 
@@ -240,7 +251,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     (skipped or read), for a progress bar.
 
     Bad units are reported in the returned report, never half-written; the caller decides the exit status."""
-    units = sources.discover(list(srcs), mapping.source.format)
+    skipped: list[str] = []
+    units = sources.discover(list(srcs), mapping.source.format, skipped)
     ds = Dataset(out)
     if ds.path.exists() and not ds.path.is_dir():
         raise CarfError("the output is a file, not a dataset folder", path=str(ds.path),
@@ -268,7 +280,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         root = Path(rec.get("root", Path(p).parent))
         if p not in listed and Path(p).is_file() and rec.get("mapping") != mfp(root):
             units.append(Unit(Path(p), root, rec.get("format", "mcap")))
-    report = IngestReport(units=len(units), removed=report_removed)
+    report = IngestReport(units=len(units), removed=report_removed, warnings=skipped)
 
     # One progress step per unit: unchanged ones advance as soon as their hash matches.
     if on_start:
@@ -322,6 +334,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         if "error" in res:
             report.bad.append((p, res["error"]))
             continue
+        report.warnings.extend(res.pop("warnings", []))
         dims = dims or (res["state_dim"], res["action_dim"])
         old = recorded.get(p)
         for e in (old or {}).get("episodes", []):

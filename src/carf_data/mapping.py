@@ -8,6 +8,7 @@ The defaults below are the one place they are defined; ``docs/mapping.md`` and t
 from __future__ import annotations
 
 import difflib
+import re
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -171,6 +172,12 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     if m.gripper is None and m.fields.gripper is not None:
         # A gripper without a convention: the raw value is taken as already 0 open .. 1 closed.
         m = replace(m, gripper=GripperSection())
+    for key in ("success_pattern", "failure_pattern"):
+        try:
+            re.compile(getattr(m.labels, key))
+        except re.error as e:
+            raise CarfError(f"[labels] {key} {getattr(m.labels, key)!r} is not a regular expression ({e})",
+                            path=path, hint='e.g. "(^|/)success/" (Python re syntax)') from None
     if m.gripper is not None and m.gripper.open == m.gripper.closed:
         raise CarfError("[gripper] open and closed must differ", path=path)
     # state is required; a mapping without action stores empty actions (a recording to look at, not to train on).

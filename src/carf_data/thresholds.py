@@ -42,9 +42,14 @@ def default_thresholds(num_subtasks: int, tau1_scale: float = TAU1_SCALE,
 
 
 def check_pair(tau1: float, tau2: float) -> None:
-    """A usable pair has tau2 < tau1 (else a chunk could be both progressive and failure-critical)."""
+    """A usable pair has tau2 < tau1 (else a chunk could be both progressive and failure-critical), both within
+    [-1, 1]: g = p_{t+H-1} - p_t of progress in [0, 1] never leaves it (tau1 = 1.5 made no chunk progressive)."""
     if not (math.isfinite(tau1) and math.isfinite(tau2)):
         raise CarfError(f"thresholds must be finite numbers, got tau1={tau1}, tau2={tau2}")
+    for name, v in (("tau1", tau1), ("tau2", tau2)):
+        if not -1.0 <= v <= 1.0:
+            raise CarfError(f"{name} = {v:g} is outside [-1, 1], where the importance g (a difference of two "
+                            f"progress values in [0, 1]) lies", hint="pass e.g. --tau1 0.1 --tau2 -0.1")
     if not tau2 < tau1:
         raise CarfError(f"tau2 ({tau2:g}) must be below tau1 ({tau1:g})",
                         hint="pass e.g. --tau1 0.1 --tau2 -0.1")

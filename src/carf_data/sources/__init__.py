@@ -9,6 +9,7 @@ records: numpy arrays per column, already aligned to the step clock. Ingest does
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +49,7 @@ class EpisodeData:
     failure_mode: str | None = None
     failure_step: int | None = None
     fps: float | None = None
+    warnings: list[str] = field(default_factory=list)  # what the reader did that the user should hear about
 
 
 @dataclass(frozen=True)
@@ -103,10 +105,11 @@ def detect(path: Path) -> str | None:
     return None
 
 
-def discover(srcs: list[str | Path], forced: str | None = None) -> list[Unit]:
+def discover(srcs: list[str | Path], forced: str | None = None, skipped: list[str] | None = None) -> list[Unit]:
     """All units under the SRC paths (files or folders, searched recursively), in a stable order.
 
-    A file of an unknown format given explicitly is an error; inside folders, unknown files are ignored."""
+    A file of an unknown format given explicitly is an error; inside folders, unknown files are ignored, and a
+    dangling symlink (a recording that is not there) is appended to ``skipped`` as a warning line."""
     units: list[Unit] = []
     for src in srcs:
         p = Path(src)
@@ -122,6 +125,9 @@ def discover(srcs: list[str | Path], forced: str | None = None) -> list[Unit]:
                 )
             units.append(Unit(p, p.parent, fmt))
             continue
+        if skipped is not None:
+            skipped.extend(f"{q}: a symlink to {os.readlink(q)}, which does not exist; skipped"
+                           for q in sorted(p.rglob("*")) if q.is_symlink() and not q.exists())
         found = 0
         for name in ((forced,) if forced else names()):
             fmt = get(name)

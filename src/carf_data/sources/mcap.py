@@ -318,6 +318,7 @@ class McapSource:
             raise CarfError(f"empty episode: clock topic {clock} has no messages", path=path, episode=episode,
                             hint="drop the file or map another clock topic")
         order = {t: o for t, ts in times.items() if (o := _sort_order(ts)) is not None}
+        warnings = [f"topic {t}: messages are out of time order in the file; sorted by time" for t in sorted(order)]
         if clock in order:
             step_t = step_t[order[clock]]
         staleness_ns = int(mapping.clock.max_staleness_ms * 1e6)
@@ -366,7 +367,7 @@ class McapSource:
             frames[cam] = Frames(ft, cam_data[topic], media[0] if media and len(set(media)) == 1 else media)
 
         ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=step_t, state=state, action=action,
-                         gripper_raw=gripper, ee_pos=ee_pos, frames=frames)
+                         gripper_raw=gripper, ee_pos=ee_pos, frames=frames, warnings=warnings)
         if len(step_t) > 1 and step_t[-1] > step_t[0]:
             ep.fps = float((len(step_t) - 1) / ((step_t[-1] - step_t[0]) / 1e9))
         if meta:
