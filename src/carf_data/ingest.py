@@ -31,7 +31,7 @@ from carf_data.errors import CarfError
 from carf_data.mapping import Mapping
 from carf_data.sources import EpisodeData, Unit
 from carf_data.sources import fields as F
-from carf_data.store import Dataset, file_sha256, fingerprint
+from carf_data.store import Dataset, file_sha256, fingerprint, part_problem
 
 STAGE = "ingest"
 
@@ -290,7 +290,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     for u in units:
         sha = file_sha256(u.path)
         rec = recorded.get(str(u.path))
-        if rec and rec.get("sha256") == sha and rec.get("mapping") == mfp(u.root) and _parts_present(listed_parts, rec):
+        if (rec and rec.get("sha256") == sha and rec.get("mapping") == mfp(u.root)
+                and _parts_present(ds, listed_parts, rec)):
             report.unchanged += 1
             if on_unit:
                 on_unit(str(u.path))
@@ -402,8 +403,10 @@ def _remove_empty(ds: Dataset, created: list[Path]) -> None:
             pass
 
 
-def _parts_present(listed: dict[str, set[str]], rec: dict[str, Any]) -> bool:
-    return all(part in listed.get(table, ()) for table, part in rec.get("parts", {}).items())
+def _parts_present(ds: Dataset, listed: dict[str, set[str]], rec: dict[str, Any]) -> bool:
+    """The source's parts are listed and whole on disk (a part deleted or cut short outside carf is re-read)."""
+    return all(part in listed.get(table, ()) and part_problem(ds.part_path(table, part)) is None
+               for table, part in rec.get("parts", {}).items())
 
 
 def _publish(ds: Dataset, recorded: dict[str, dict[str, Any]], mapping: Mapping) -> None:

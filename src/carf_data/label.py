@@ -307,7 +307,7 @@ def _fill_num_subtasks(ds: Dataset, k_by_id: dict[str, int]) -> None:
     Keeping the part names keeps the table as `carf ingest` laid it out (one part per source, which
     it checks to skip unchanged sources); each file is replaced atomically. One scan finds the parts
     to rewrite, so a relabel that leaves K unchanged rewrites none."""
-    paths = ds.part_paths(S.EPISODES)
+    paths = ds.checked_part_paths(S.EPISODES)
     if not paths:
         return
     current = pl.scan_parquet([str(p) for p in paths], include_file_paths="_path", glob=False).collect()

@@ -224,11 +224,24 @@ class Dataset:
         prefix = S.FRAMES + "/"
         return sorted(t[len(prefix):] for t in self.tables() if t.startswith(prefix))
 
+    def checked_part_paths(self, table: str) -> list[Path]:
+        """The part paths of ``table``, each checked to be there and to end in Parquet's footer magic: a part
+        deleted or cut short outside carf is one CarfError naming it, not a reader's traceback later."""
+        paths = self.part_paths(table)
+        for p in paths:
+            problem = part_problem(p)
+            if problem:
+                hint = ("run `carf ingest` again with the same sources: it re-reads those whose parts are gone"
+                        if _WRITTEN_BY.get(table.split("/")[0], "ingest") == "ingest"
+                        else f"{_which_stage_writes(table).replace(' first', '')} --force to rewrite it")
+                raise CarfError(f"table `{table}`: part {p.name} {problem}", path=str(self.path), hint=hint)
+        return paths
+
     def scan(self, table: str) -> pl.LazyFrame:
         """A lazy polars scan of a table (empty, with the table's schema, if it has no parts)."""
         if not self.has(table):
             raise CarfError(f"has no `{table}` table", path=str(self.path), hint=_which_stage_writes(table))
-        paths = self.part_paths(table)
+        paths = self.checked_part_paths(table)
         if not paths:
             return pl.LazyFrame(pl.from_arrow(S.schema_for(table).empty_table()))
         return pl.scan_parquet([str(p) for p in paths], glob=False)  # a path may hold [ * ?
@@ -242,7 +255,7 @@ class Dataset:
     def read_arrow(self, table: str, columns: list[str] | None = None) -> pa.Table:
         if not self.has(table):
             raise CarfError(f"has no `{table}` table", path=str(self.path), hint=_which_stage_writes(table))
-        paths = self.part_paths(table)
+        paths = self.checked_part_paths(table)
         if not paths:
             t = S.schema_for(table).empty_table()
             return t.select(columns) if columns else t
@@ -320,6 +333,26 @@ class Dataset:
     def table_fingerprint(self, *tables: str) -> str:
         """Identity of the current content of ``tables`` (their part names change with every write)."""
         return fingerprint({t: self.parts(t) for t in tables})
+
+
+_PARQUET_MAGIC = b"PAR1"
+
+
+def part_problem(path: Path) -> str | None:
+    """Why the part file at ``path`` cannot be read (missing, or cut short), or None. Reads 4 bytes."""
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, 2)
+            if size < 12:
+                return f"is truncated ({size} bytes)"
+            f.seek(size - 4)
+            if f.read(4) != _PARQUET_MAGIC:
+                return "is truncated or corrupt (no Parquet footer)"
+    except FileNotFoundError:
+        return "is missing (deleted outside carf?)"
+    except IsADirectoryError:
+        return "is a folder, not a file"
+    return None
 
 
 def descendants(stage: str) -> list[str]:

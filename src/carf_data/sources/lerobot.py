@@ -29,9 +29,23 @@ INFO = Path("meta") / "info.json"
 
 def _info(root: Path) -> dict[str, Any]:
     try:
-        return json.loads((root / INFO).read_text())
-    except json.JSONDecodeError as e:
+        info = json.loads((root / INFO).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CarfError(f"meta/info.json is not valid JSON ({e})", path=str(root)) from None
+    if not isinstance(info, dict):
+        raise CarfError(f"meta/info.json is not a JSON object (it holds a {type(info).__name__})", path=str(root),
+                        hint="restore the dataset's meta/info.json")
+    return info
+
+
+def _fps(info: dict[str, Any], root: Path) -> float | None:
+    fps = info.get("fps")
+    if fps is None:
+        return None
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
+        raise CarfError(f"meta/info.json: fps {fps!r} is not a positive number", path=str(root),
+                        hint='write e.g. "fps": 30')
+    return float(fps)
 
 
 def _is_root(path: Path) -> bool:
@@ -46,7 +60,11 @@ def _tasks(root: Path) -> dict[int, str]:
     p = root / "meta" / "tasks.parquet"
     if not p.is_file():
         return {}
-    t = pq.read_table(p)
+    try:
+        t = pq.read_table(p)
+    except (pa.ArrowException, OSError) as e:
+        raise CarfError(f"meta/tasks.parquet is not a readable Parquet file ({e})", path=str(root),
+                        hint="restore it, or delete it to ingest without task names") from None
     names = t.column_names
     text = "task" if "task" in names else next((c for c in names if c != "task_index"), None)
     if "task_index" not in names or text is None:
@@ -97,10 +115,10 @@ class LeRobotSource:
         path = str(unit.path)
         root = _root_of(unit.path)
         info = _info(root)
-        fps = float(info["fps"]) if info.get("fps") else None
+        fps = _fps(info, root)
         try:
             table = pq.read_table(unit.path)
-        except (pa.ArrowInvalid, OSError) as e:
+        except (pa.ArrowException, OSError) as e:
             raise CarfError(f"not a readable Parquet file ({e})", path=path) from None
         cols = table.column_names
         for need in ("episode_index", "frame_index"):
