@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Annotated
 
@@ -69,10 +70,25 @@ def ingest_cmd(
     if len(report.warnings) > _SHOWN:
         err_console.print(f"[yellow]warning:[/] ... and {len(report.warnings) - _SHOWN} more (--json lists them all)",
                           highlight=False)
-    for _path, cause in report.bad:
-        err_console.print(f"[bold red]bad:[/] {escape(cause)}", highlight=False, soft_wrap=True)
+    for cause, others in _grouped(report.bad):
+        more = f" (the same in {len(others)} more file(s): {', '.join(others[:3])}{' ...' if len(others) > 3 else ''})"
+        err_console.print(f"[bold red]bad:[/] {escape(cause)}{escape(more) if others else ''}", highlight=False,
+                          soft_wrap=True)
     if report.bad and not skip_bad:
         raise typer.Exit(1)
+
+
+def _grouped(bad: list[tuple[str, str]]) -> list[tuple[str, list[str]]]:
+    """Bad files whose causes are the same but for the file and episode: one line each cause, the others named."""
+    groups: dict[str, tuple[str, list[str]]] = {}
+    for path, cause in bad:
+        rest = cause[len(path):] if cause.startswith(path) else cause
+        key = re.sub(r"^: episode [^:]*: ", ": ", rest)
+        if key in groups:
+            groups[key][1].append(path)
+        else:
+            groups[key] = (cause, [])
+    return list(groups.values())
 
 
 def inspect_cmd(

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from carf_data import schema as S
+from carf_data.errors import CarfError
 from carf_data.ingest import ingest
 from carf_data.mapping import parse_mapping
 from carf_data.sources import inspect_path
@@ -118,9 +119,11 @@ def test_inspect_hdf5(tmp_path):
     assert "success (2)" in info["notes"]["masks"]
 
 
-@pytest.mark.parametrize("spec", ["actions[0:2", "actions.x"])
-def test_bad_selector(tmp_path, spec):
+def test_bad_selector(tmp_path):
     write_robomimic(tmp_path / "x.hdf5", lengths=(5,), success=(), failed=())
-    m = parse_mapping({"fields": {"state": "states", "action": spec}})
+    m = parse_mapping({"fields": {"state": "states", "action": "actions.x"}})
     (_p, cause), = ingest([tmp_path / "x.hdf5"], tmp_path / "ds", m).bad
-    assert f"bad field path {spec!r}: after the key only [i] or [start:stop] may follow" in cause
+    assert "bad field path 'actions.x': after the key only [i] or [start:stop] may follow" in cause
+    # An unbalanced selector is the mapping's mistake whatever the file: refused when the mapping is read.
+    with pytest.raises(CarfError, match=r"\[fields\] action: bad field path 'actions\[0:2': unbalanced"):
+        parse_mapping({"fields": {"state": "states", "action": "actions[0:2"}})

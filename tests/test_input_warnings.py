@@ -93,3 +93,29 @@ def test_a_threshold_outside_the_range_of_g_is_refused(tau1, tau2):
     with pytest.raises(CarfError, match=r"outside \[-1, 1\]"):
         task_thresholds({"t": 2}, tau1, tau2)
     check_pair(1.0, -1.0)  # the ends are usable
+
+
+def test_a_field_that_no_file_has_is_one_mapping_error_not_a_line_per_file(tmp_path):
+    for i in range(4):
+        write_rig_mcap(tmp_path / "rec" / "success" / f"ep_{i}.mcap", ep=i, n=6)
+    (tmp_path / "rig.toml").write_text(RIG_MAPPING.replace('"/ee_pose.pose.position.z"', '"/ee_pose.pose.positon.z"'))
+    res = carf("ingest", "rec", "--out", "ds", "--mapping", "rig.toml", cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert "rig.toml: the mapping fits none of the 4 files: field 'positon' not found" in " ".join(res.stderr.split())
+    assert "bad:" not in res.stderr and not (tmp_path / "ds").exists()
+
+
+def test_the_same_cause_in_many_files_is_one_line(tmp_path):
+    write_rig_mcap(tmp_path / "rec" / "success" / "ok.mcap", n=6)
+    for i in range(3):  # three files with a NaN, one without: the files are at fault, not the mapping
+        write_rig_mcap(tmp_path / "rec" / "success" / f"ep_{i}.mcap", ep=i, n=6, state_nan_at=2)
+    (tmp_path / "rig.toml").write_text(RIG_MAPPING)
+    res = carf("ingest", "rec", "--out", "ds", "--mapping", "rig.toml", cwd=tmp_path)
+    assert res.returncode == 1, res.stderr
+    bad = [ln for ln in res.stderr.splitlines() if ln.startswith("bad:")]
+    assert len(bad) == 1 and "the same in 2 more file(s)" in " ".join(res.stderr.split()), res.stderr
+
+
+def test_a_bad_index_in_a_field_path_is_a_mapping_error():
+    with pytest.raises(CarfError, match=r"\[fields\] state: bad index \[x\]"):
+        loads_mapping(RIG_MAPPING.replace('state  = "/carf/state.data"', 'state  = "/carf/state.data[x]"'), "rig.toml")

@@ -11,6 +11,7 @@ class CarfError(Exception):
     """A user-facing error: one line that names what is wrong, where, and the fix."""
 
     def __init__(self, message: str, *, path: str | None = None, episode: str | None = None, hint: str | None = None):
+        self.message = message  # without the file, episode and hint (to compare the causes of many files)
         self.path = path
         self.episode = episode
         self.hint = hint
@@ -24,3 +25,8 @@ class CarfError(Exception):
         if hint:
             text = f"{text} ({hint})"
         super().__init__(text)
+
+
+class MappingMismatch(CarfError):
+    """The mapping names a topic, field or index a file does not have. When every file of a run fails with the
+    same one, the mapping is wrong, not the files: ingest then reports it once, as a mapping error."""

@@ -27,7 +27,7 @@ import pyarrow as pa
 
 from carf_data import labels_source, sources
 from carf_data import schema as S
-from carf_data.errors import CarfError
+from carf_data.errors import CarfError, MappingMismatch
 from carf_data.mapping import Mapping
 from carf_data.sources import EpisodeData, Unit
 from carf_data.sources import fields as F
@@ -157,6 +157,8 @@ def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> 
     """Read one unit and write its parts; returns the source record, or {"error": message} for a bad unit."""
     try:
         rows, steps, frames, dims = read_unit(unit, sha, mapping)
+    except MappingMismatch as e:
+        return {"error": str(e), "mismatch": e.message}
     except CarfError as e:
         return {"error": str(e)}
     ds = Dataset(out)
@@ -354,6 +356,12 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
              keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
     if not report.ingested and not existed:
         _remove_empty(ds, created)
+    causes = {results[str(u.path)].get("mismatch") for u, _sha in todo}
+    if len(todo) > 1 and not report.ingested and len(report.bad) == len(todo) and len(causes) == 1 and None not in causes:
+        # Every file lacks the same mapped topic or field: the mapping is wrong, say so once (not once per file).
+        raise CarfError(f"the mapping fits none of the {len(todo)} files: {causes.pop()}", path=mapping.path,
+                        hint="fix the mapping; `carf inspect FILE` lists the topics and field paths")
+    if not report.ingested and not existed:
         return report
     if not report.ingested and not report.removed and existed and ds.has(S.EPISODES):
         return report  # nothing changed: leave the dataset exactly as it was

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from carf_data.errors import CarfError
+from carf_data.sources.fields import check_indices
 from carf_data.store import check_name, fingerprint
 
 if sys.version_info >= (3, 11):
@@ -123,6 +124,11 @@ def _section(cls: type, table: Any, name: str, path: str | None) -> Any:
             kw[k] = v if k == "gripper" else _as_tuple(v, k, path)
             if k == "gripper" and not isinstance(v, str):
                 raise CarfError("[fields] gripper must be one field path (a scalar)", path=path)
+            for spec in (kw[k],) if k == "gripper" else kw[k]:
+                try:
+                    check_indices(spec)
+                except CarfError as e:
+                    raise CarfError(f"[fields] {k}: {e}", path=path) from None
         elif name == "labels" and k == "success":
             srcs = _as_tuple(v, k, path, "[labels]", "a label source") if v else ()
             for s in srcs:

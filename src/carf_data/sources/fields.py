@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from carf_data.errors import CarfError
+from carf_data.errors import CarfError, MappingMismatch
 
 _SEGMENT = re.compile(r"([A-Za-z_][\w-]*)((?:\[[^\]]*\])*)")
 _INDEX = re.compile(r"\[([^\]]*)\]")
@@ -65,6 +65,15 @@ def _parse_index(text: str, spec: str) -> Index:
         return Index(int(text))
     except ValueError:
         raise CarfError(f"bad index [{text}] in field path {spec!r}", hint="use [i] or [start:stop] with integers") from None
+
+
+def check_indices(spec: str) -> None:
+    """The ``[...]`` selectors of a field path parse (checked once, when the mapping is read, rather than failing
+    the same way in every file)."""
+    if spec.count("[") != spec.count("]"):
+        raise CarfError(f"bad field path {spec!r}: unbalanced [ ]", hint="write e.g. /topic.field.sub[0:3]")
+    for text in re.findall(r"\[([^\[\]]*)\]", spec):
+        _parse_index(text, spec)
 
 
 def parse_path(path: str, spec: str | None = None) -> tuple[Segment, ...]:
@@ -152,7 +161,7 @@ def check_path(sample: Any, segments: tuple[Segment, ...], *, spec: str, path: s
             v = _get(v, seg.name)
         except (KeyError, AttributeError, TypeError):
             fields = _field_names(v)
-            raise CarfError(
+            raise MappingMismatch(
                 f"field {seg.name!r} not found in {walked} (mapping {spec!r}); fields there: "
                 f"{', '.join(fields) if fields else '(none: not a message)'}",
                 path=path,
@@ -164,7 +173,7 @@ def check_path(sample: Any, segments: tuple[Segment, ...], *, spec: str, path: s
                 v = ix.apply(v)
             except (IndexError, TypeError, KeyError):
                 n = len(v) if hasattr(v, "__len__") else None
-                raise CarfError(
+                raise MappingMismatch(
                     f"index {ix} out of range for {walked} (length {n}) in mapping {spec!r}",
                     path=path, hint="check the index against `carf inspect FILE`",
                 ) from None

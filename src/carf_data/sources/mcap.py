@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from carf_data.errors import CarfError
+from carf_data.errors import CarfError, MappingMismatch
 from carf_data.labels_source import parse_label
 from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem
 from carf_data.sources import fields as F
@@ -143,7 +143,7 @@ class _File:
 def _resolve(spec: str, file: _File, episode: str) -> tuple[str, tuple[F.Segment, ...]]:
     split = F.split_topic(spec, list(file.topics))
     if split is None:
-        raise CarfError(
+        raise MappingMismatch(
             f"mapped topic {F.guess_topic(spec)} (from {spec!r}) is not in the file; topics: {file.topic_list()}",
             path=str(file.path), episode=episode, hint="fix the mapping (see `carf inspect FILE`)",
         )
