@@ -2,6 +2,7 @@
 
     python benchmarks/ingest.py                       # 200 episodes: time ratio + peak RSS
     python benchmarks/ingest.py --rss-episodes 2000   # also peak RSS at 2000 episodes (generated once)
+    python benchmarks/ingest.py --crc                 # only the cost of MCAP CRC validation (issue 13)
 
 Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState, one 96x96 JPEG camera at
 10 Hz, as ROS 2 MCAP written with mcap_ros2's writer (tests/ingest_fixtures.py). Generated once under
@@ -103,6 +104,38 @@ def run_ingest(folder: Path, out: Path, mapping: Path, workers: int, api: bool =
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss * 1024  # Linux reports KiB
 
 
+def crc_cost(folder: Path, repeat: int) -> dict[str, float]:
+    """Best CPU seconds to decode every message of every file with the bare reader without CRC checks, and with
+    the checks carf runs (summary + data-section CRC in ``mcap_check``, each chunk's CRC in the reader). CPU
+    time, not wall: on a shared machine it is the steadier measure of work done in this process."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from carf_data.sources import mcap_check
+
+    files = sorted(folder.rglob("*.mcap"))
+
+    def decode(check: bool) -> float:
+        t = time.process_time()
+        for p in files:
+            with open(p, "rb") as f:
+                if check:
+                    mcap_check.check_crcs(f, p)
+                    f.seek(0)
+                reader = make_reader(f, validate_crcs=check, decoder_factories=[DecoderFactory()])
+                if check:
+                    mcap_check.check_chunk_index(reader.get_summary(), p)
+                for _item in reader.iter_decoded_messages(log_time_order=False):
+                    pass
+        return time.process_time() - t
+
+    best = {"off": float("inf"), "on": float("inf")}
+    for _ in range(repeat):  # alternate, keep each one's best (the machine may be shared)
+        best["off"] = min(best["off"], decode(False))
+        best["on"] = min(best["on"], decode(True))
+    return best
+
+
 def cli_startup() -> tuple[float, float]:
     """Wall and CPU seconds of `carf --version`: the start-up every `carf` command pays (imports of all stages)."""
     t = time.perf_counter()
@@ -119,12 +152,20 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=2, help="runs of each; the best time of each is reported")
     ap.add_argument("--data", type=Path, default=Path("/tmp/carf_bench_ingest"))
+    ap.add_argument("--crc", action="store_true", help="only measure CRC validation's cost against decoding")
     args = ap.parse_args()
     mapping = args.data / "bench.toml"
     args.data.mkdir(parents=True, exist_ok=True)
     mapping.write_text(MAPPING)
 
     small = generate(args.data / f"rec_{args.episodes}", args.episodes, args.steps)
+    if args.crc:
+        c = crc_cost(small, max(args.repeat, 3))
+        print(f"decode every message of {args.episodes} episodes: {c['off']:.2f} s CPU without CRC checks, "
+              f"{c['on']:.2f} s CPU with carf's (summary, data section, every chunk); ratio {c['on'] / c['off']:.3f}")
+        print(json.dumps({"episodes": args.episodes, "steps": args.steps, "decode_cpu_s": round(c["off"], 3),
+                          "decode_with_crc_cpu_s": round(c["on"], 3), "crc_ratio": round(c["on"] / c["off"], 3)}))
+        return
     # Alternate the two and keep each one's best run: the machine may be shared, and noise only adds time.
     # CPU seconds are reported next to wall seconds: on a loaded machine they are the steadier measure.
     best = {k: float("inf") for k in ("bare", "bare_cpu", "wall", "cpu", "start", "start_cpu", "api", "api_cpu")}
