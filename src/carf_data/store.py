@@ -135,6 +135,7 @@ class Dataset:
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self._manifest: dict[str, Any] | None = None
+        self._checked: set[tuple[str, ...]] = set()  # part lists already found whole (checked once per instance)
 
     # ---- manifest ------------------------------------------------------------------------------
     @property
@@ -228,6 +229,9 @@ class Dataset:
         """The part paths of ``table``, each checked to be there and to end in Parquet's footer magic: a part
         deleted or cut short outside carf is one CarfError naming it, not a reader's traceback later."""
         paths = self.part_paths(table)
+        key = (table, *self.parts(table))
+        if key in self._checked:
+            return paths
         for p in paths:
             problem = part_problem(p)
             if problem:
@@ -235,6 +239,7 @@ class Dataset:
                         if _WRITTEN_BY.get(table.split("/")[0], "ingest") == "ingest"
                         else f"{_which_stage_writes(table).replace(' first', '')} --force to rewrite it")
                 raise CarfError(f"table `{table}`: part {p.name} {problem}", path=str(self.path), hint=hint)
+        self._checked.add(key)
         return paths
 
     def scan(self, table: str) -> pl.LazyFrame:
