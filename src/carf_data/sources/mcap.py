@@ -21,9 +21,8 @@ import numpy as np
 
 from carf_data.errors import CarfError, MappingMismatch
 from carf_data.labels_source import parse_label
-from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem
+from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem, mcap_check
 from carf_data.sources import fields as F
-from carf_data.sources import mcap_check
 
 SUFFIXES = (".mcap",)
 
