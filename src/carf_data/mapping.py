@@ -8,13 +8,15 @@ The defaults below are the one place they are defined; ``docs/mapping.md`` and t
 from __future__ import annotations
 
 import difflib
+import re
 import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from carf_data.errors import CarfError
-from carf_data.store import fingerprint
+from carf_data.sources.fields import check_indices
+from carf_data.store import check_name, fingerprint
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -122,6 +124,11 @@ def _section(cls: type, table: Any, name: str, path: str | None) -> Any:
             kw[k] = v if k == "gripper" else _as_tuple(v, k, path)
             if k == "gripper" and not isinstance(v, str):
                 raise CarfError("[fields] gripper must be one field path (a scalar)", path=path)
+            for spec in (kw[k],) if k == "gripper" else kw[k]:
+                try:
+                    check_indices(spec)
+                except CarfError as e:
+                    raise CarfError(f"[fields] {k}: {e}", path=path) from None
         elif name == "labels" and k == "success":
             srcs = _as_tuple(v, k, path, "[labels]", "a label source") if v else ()
             for s in srcs:
@@ -155,6 +162,8 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     cams = data.get("cameras", {})
     if not isinstance(cams, dict) or not all(isinstance(v, str) for v in cams.values()):
         raise CarfError("[cameras] maps a camera name to a topic (string)", path=path)
+    for cam in cams:  # a camera name becomes the folder frames/<camera> inside the dataset
+        check_name(cam, "[cameras] camera name", path, hint='name it like "front" or "wrist_left"')
     kw["cameras"] = dict(cams)
     m = Mapping(**kw)
     src = m.source
@@ -169,6 +178,12 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     if m.gripper is None and m.fields.gripper is not None:
         # A gripper without a convention: the raw value is taken as already 0 open .. 1 closed.
         m = replace(m, gripper=GripperSection())
+    for key in ("success_pattern", "failure_pattern"):
+        try:
+            re.compile(getattr(m.labels, key))
+        except re.error as e:
+            raise CarfError(f"[labels] {key} {getattr(m.labels, key)!r} is not a regular expression ({e})",
+                            path=path, hint='e.g. "(^|/)success/" (Python re syntax)') from None
     if m.gripper is not None and m.gripper.open == m.gripper.closed:
         raise CarfError("[gripper] open and closed must differ", path=path)
     # state is required; a mapping without action stores empty actions (a recording to look at, not to train on).
