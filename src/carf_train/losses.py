@@ -45,7 +45,16 @@ from __future__ import annotations
 import torch
 
 from carf_train.chunks import FAIL_FAIL, SUC, SUC_FAIL
-from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CARF_CHUNK, CARF_SOFT, CGFM, REPEL_ONLY, SUCCESS_ONLY
+from carf_train.config import (
+    ALL_DATA,
+    ATTRACT_ONLY,
+    CARF,
+    CARF_CHUNK,
+    CARF_SOFT,
+    CGFM,
+    REPEL_ONLY,
+    SUCCESS_ONLY,
+)
 
 TERMS = ("L_suc", "L_suc|fail", "L_fail|fail", "repulsion")
 

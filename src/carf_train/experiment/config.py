@@ -28,10 +28,11 @@ known key.
 from __future__ import annotations
 
 import difflib
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from carf_data.errors import CarfError
 from carf_train.config import METHODS, SUCCESS_ONLY, TrainConfig

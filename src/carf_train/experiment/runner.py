@@ -31,8 +31,15 @@ from typing import Any
 
 from carf_data.errors import CarfError
 from carf_train.experiment import config as config_mod
-from carf_train.experiment.plan import (Calibration, Cell, Run, calibrations, cells, read_record, runs,
-                                        write_record)
+from carf_train.experiment.plan import (
+    Cell,
+    Run,
+    calibrations,
+    cells,
+    read_record,
+    runs,
+    write_record,
+)
 
 
 def _die_with_parent() -> None:
