@@ -18,6 +18,8 @@ injected = 20                       # injected (FailGen-style) failures, every k
 natural = 20                        # natural failures of the near-miss expert
 settings = ["continue", "stop"]     # the failure settings: one dataset each
 calibrate = [10, 20, 30]            # success counts `carf experiment calibrate` tries (success_only)
+label_args = []                     # extra options for `carf label` / `carf score` on this task's datasets
+score_args = []                     # (part of the datasets' fingerprint)
 ```
 
 ``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike.
@@ -50,6 +52,8 @@ class TaskSpec:
     settings: tuple[str, ...] = EPISODE_MODES
     calibrate: tuple[int, ...] = ()
     natural_sigma: float = 0.012  # the near-miss expert's grasp-point error (m)
+    label_args: tuple[str, ...] = ()  # extra `carf label` options for this task's datasets
+    score_args: tuple[str, ...] = ()  # extra `carf score` options (e.g. a scorer remedy)
 
 
 @dataclass(frozen=True)
@@ -75,7 +79,7 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
                     "steps": int, "record_seed": int}
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
-              "natural_sigma": float}
+              "natural_sigma": float, "label_args": list, "score_args": list}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -157,10 +161,16 @@ def load(path: str | Path) -> ExperimentConfig:
         tasks.append(TaskSpec(name=v["name"], successes=v["successes"], injected=v.get("injected", 0),
                               natural=v.get("natural", 0), settings=settings,
                               calibrate=tuple(v.get("calibrate", ())),
-                              natural_sigma=v.get("natural_sigma", TaskSpec.natural_sigma)))
+                              natural_sigma=v.get("natural_sigma", TaskSpec.natural_sigma),
+                              label_args=tuple(str(a) for a in v.get("label_args", ())),
+                              score_args=tuple(str(a) for a in v.get("score_args", ()))))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")
+    for t in tasks:
+        for a in (*t.label_args, *t.score_args):
+            if a.startswith("--") and a.split("=")[0] in ("--out", "--force", "--retrain", "--view", "--serve", "--rrd"):
+                raise _err(path, f"task {t.name}: {a} is set by the experiment itself", "leave it out")
     train = doc.get("train", {})
     _check_keys(path, "[train]", train, _TRAIN_KEYS)
     try:

@@ -82,6 +82,9 @@ class Cell:
         t = asdict(self.task)
         for key in ("calibrate", "successes"):
             t.pop(key)
+        for key in ("label_args", "score_args"):  # only when given: files without them keep their records
+            if not t[key]:
+                t.pop(key)
         return digest({"format": FORMAT, "task": t, "setting": self.setting, "record_seed": self.exp.record_seed})
 
     def fingerprint(self) -> str:

@@ -78,8 +78,8 @@ def sources(cell: Cell, successes: int) -> list[str]:
 def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path) -> None:
     _carf(["ingest", *files, "--out", str(dataset), "--mapping", str(cell.recordings / "mapping.toml")],
           logs / "ingest.log")
-    _carf(["label", str(dataset)], logs / "label.log")
-    _carf(["score", str(dataset)], logs / "score.log")
+    _carf(["label", str(dataset), *cell.task.label_args], logs / "label.log")
+    _carf(["score", str(dataset), *cell.task.score_args], logs / "score.log")
 
 
 def prepare_cell(cell: Cell) -> dict[str, Any]:
