@@ -157,12 +157,31 @@ def _print_score(path: Path, r) -> None:
               f"held-out recall {_f(m.get('recall'))}, false alarm {_f(m.get('false_alarm'))}; "
               f"recall on real failures with a failure_step {_f(m.get('real_recall'))} "
               f"({m.get('real_failures_with_step', 0)} episodes)", highlight=False)
+    _print_position(r.failure_position, f"carf score {path}: classes before / spanning / after the failure_step")
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     o = r.outputs
     out.print(f"wrote {escape(o['scores'])}, {escape(o['segments'])}, {escape(o['curated'])}; scorer in "
               f"{escape(o['scorer'])}; metrics in carf.json; calibrate with `carf audit {escape(str(path))}`",
               highlight=False)
+
+
+def _print_position(summary: dict | None, title: str) -> None:
+    """The failure-position table (carf_data.failure_position) and its headline line."""
+    from carf_data import failure_position as fp
+
+    out = common.console
+    if summary:
+        table = Table(title=escape(title))
+        for c in ("failure mode", "position", "chunks", "progressive", "failure-critical", "indeterminate", "recall"):
+            table.add_column(c, justify="left" if c in ("failure mode", "position") else "right")
+        for mode, per in summary["modes"].items():
+            for i, pos in enumerate(p for p in fp.POSITIONS if p in per):
+                v = per[pos]
+                table.add_row(escape(mode) if i == 0 else "", pos, str(v["chunks"]),
+                              *[_f(v[c]) for c in fp.FAILED_CLASSES], _f(per.get("recall")) if i == 0 else "")
+        out.print(table)
+    out.print(escape(fp.headline(summary)), highlight=False)
 
 
 def _print_audit(path: Path, r, budget: float) -> None:
@@ -187,6 +206,9 @@ def _print_audit(path: Path, r, budget: float) -> None:
                   f"false alarm {_f(cur.get('false_alarm'))})", highlight=False)
         out.print(f"★ recommended (false-alarm budget {budget:g}): tau1 {_f(rec['tau1'])}, tau2 {_f(rec['tau2'])} "
                   f"(recall {_f(rec.get('recall'))}, false alarm {_f(rec.get('false_alarm'))})", highlight=False)
+    if any(r.failure_position.values()):
+        for name, summ in r.failure_position.items():
+            _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     out.print(f"report: {escape(str(r.report))} with {len(r.plots)} plot(s)", highlight=False)

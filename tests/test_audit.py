@@ -11,7 +11,7 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import audit, detection
+from carf_data import audit, detection, failure_position
 from carf_data import schema as S
 from carf_data.score import ScoreConfig, score_dataset
 from carf_data.scorer import ScorerConfig
@@ -95,6 +95,12 @@ def test_audit_writes_report_and_plots_and_prints_the_table(scored, tmp_path):
     n1 = len(set(np.round(np.array(audit.GRID) / 2, 6)) | {0.125})
     assert f"| {0.125:.3f} | {-0.125:.3f} |" in report
     assert report.count("\n| 0.") >= n1
+    # Failure-position shares at the pair in use are the score stage's; the recommended pair's are reported too.
+    pos = m[failure_position.KEY]
+    assert pos["in use"] == ds.stage("score")[failure_position.KEY]
+    assert pos["recommended"][failure_position.HEADLINE] is not None
+    assert "## Classes before / spanning / after" in report and "| recommended | no_grasp | after |" in report
+    assert "post-failure progressive rate" in res.output
 
 
 def test_audit_before_score_is_a_one_line_error(tmp_path):

@@ -13,7 +13,7 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import chunks, score, scorer, segments
+from carf_data import chunks, failure_position, score, scorer, segments
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.score import ScoreConfig, reclassify, score_dataset
@@ -76,8 +76,13 @@ def test_score_writes_scores_segments_curated_per_schema(scored):
     assert m["real_failures_with_step"] == 3 and m["real_recall"] is not None
     assert sum(m["class_fractions"].values()) == pytest.approx(1.0)
     assert (path / "scorer" / "model.safetensors").is_file() and (path / "scorer" / "config.json").is_file()
-    for word in ("progressive", "failure_critical", "indeterminate", "validation MSE", "scores"):
+    for word in ("progressive", "failure_critical", "indeterminate", "validation MSE", "scores",
+                 "post-failure progressive rate"):
         assert word in res.output
+    # The failure-position shares in the stage record, as failure_position.summary computes them.
+    pos = st[failure_position.KEY]
+    assert pos == failure_position.summary(sc, eps, 16) and pos["episodes"] == 3
+    assert failure_position.HEADLINE in pos and set(pos["modes"]) >= {failure_position.ALL_MODES}
 
 
 def test_threshold_only_rescoring_does_not_call_the_model(copy, monkeypatch):
@@ -95,7 +100,11 @@ def test_threshold_only_rescoring_does_not_call_the_model(copy, monkeypatch):
     failed = ~after[S.EPISODE_ID].str.starts_with("success").to_numpy()
     want = segments.classify(after[S.IMPORTANCE].to_numpy()[failed], 0.05, -0.2)
     assert after[S.SEGMENT_CLASS].to_numpy()[failed].tolist() == want.tolist()
-    assert Dataset.open(copy.path).stage("score")["config"]["tau1"] == 0.05
+    st = Dataset.open(copy.path).stage("score")
+    assert st["config"]["tau1"] == 0.05
+    # The failure-position shares follow the new classes.
+    assert st[failure_position.KEY] == r.failure_position == failure_position.summary(
+        after, copy.read(S.EPISODES), 16)
 
 
 def test_same_inputs_twice_writes_nothing_and_reclassify_is_pure(copy):

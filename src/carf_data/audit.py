@@ -13,6 +13,11 @@ and the held-out detection measures of ``carf_data.detection``. The recommended 
 If no value meets the budget, the one with the lowest rate is taken and the report says so. Recall and
 false alarm depend on tau2 only, the progressive measures on tau1 only; class fractions on both.
 
+Where failed episodes record a ``failure_step``, the report also gives the class shares before /
+spanning / after the failure per failure mode (``carf_data.failure_position``) at the pair in use and
+at the recommended one: a pair can meet the false-alarm budget and still call post-failure chunks
+progressive.
+
 Writes ``report.md`` with PNG plots (matplotlib, Agg): a histogram of g over all failed chunks per K
 with the thresholds in use (solid) and recommended (dashed), and recall / false alarm against tau2.
 Reads stored scores and the held-out table only: no model call.
@@ -27,7 +32,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from carf_data import defaults, detection, score, thresholds
+from carf_data import defaults, detection, failure_position, score, segments, thresholds
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.store import Dataset, atomic_write_bytes, fingerprint
@@ -54,6 +59,8 @@ class AuditResult:
     report: Path
     plots: list[Path] = field(default_factory=list)
     notices: list[str] = field(default_factory=list)
+    # "in use" / "recommended" -> failure_position.summary at that pair (None: no failure_step recorded)
+    failure_position: dict[str, dict[str, Any] | None] = field(default_factory=dict)
 
 
 def _grid(k: int, grid: tuple[float, ...], sign: float, extra: list[float]) -> list[float]:
@@ -122,8 +129,9 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         notices.append("the scores are stale (labels changed since `carf score`): re-run `carf score DS`")
     horizon = int(st["config"].get("horizon", defaults.CHUNK_HORIZON))
     current = score.stored_thresholds(ds) or {}
-    episodes = ds.read(S.EPISODES).select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS)
-    failed = ds.read(S.SCORES, [S.EPISODE_ID, S.IMPORTANCE]).join(
+    episodes = ds.read(S.EPISODES).select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS, S.FAILURE_MODE,
+                                          S.FAILURE_STEP)
+    failed = ds.read(S.SCORES, [S.EPISODE_ID, S.START_STEP, S.IMPORTANCE]).join(
         episodes.filter(pl.col(S.SUCCESS) == False), on=S.EPISODE_ID)  # noqa: E712
     heldout = score.read_heldout(ds)
     if heldout is None or not len(heldout):
@@ -158,6 +166,8 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         tables.append(t.with_columns(pl.lit(task).alias(S.TASK), pl.lit(k).alias("K")).select(
             S.TASK, "K", *t.columns))
     table = pl.concat(tables) if tables else pl.DataFrame()
+    position = {name: _position(failed, episodes, pairs, horizon)
+                for name, pairs in (("in use", at_current), ("recommended", recommended))}
 
     out = Path(out) if out is not None else ds.path / AUDIT_DIR
     out.mkdir(parents=True, exist_ok=True)
@@ -165,14 +175,26 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     report = out / REPORT
     atomic_write_bytes(report, _markdown(ds, table, current, {"default": at_default, "in use": at_current,
                                                               "recommended": recommended}, plots, config, notices,
-                                         out).encode())
+                                         out, position).encode())
     ds.manifest.setdefault("metrics", {})[STAGE] = {"recommended": recommended, "current": at_current,
                                                     "default": at_default,
                                                     "false_alarm_budget": config.false_alarm_budget,
-                                                    "report": str(report)}
+                                                    failure_position.KEY: position, "report": str(report)}
     ds.record_stage(STAGE, asdict(config), fingerprint({"score": st.get("fingerprint"), "audit": asdict(config)}),
                     outputs_changed=False)
-    return AuditResult(table, recommended, at_current, report, plots, notices)
+    return AuditResult(table, recommended, at_current, report, plots, notices, position)
+
+
+def _position(failed: pl.DataFrame, episodes: pl.DataFrame, pairs: dict[str, dict[str, Any]],
+              horizon: int) -> dict[str, Any] | None:
+    """failure_position.summary of the failed chunks classified with each task's pair in ``pairs``."""
+    t1 = failed[S.TASK].replace_strict({t: v["tau1"] for t, v in pairs.items()}, default=np.inf,
+                                       return_dtype=pl.Float64).to_numpy()
+    t2 = failed[S.TASK].replace_strict({t: v["tau2"] for t, v in pairs.items()}, default=-np.inf,
+                                       return_dtype=pl.Float64).to_numpy()
+    scores = failed.with_columns(pl.Series(S.SEGMENT_CLASS, segments.classify(failed[S.IMPORTANCE].to_numpy(), t1, t2),
+                                           dtype=pl.String))
+    return failure_position.summary(scores, episodes, horizon)
 
 
 def _plots(out: Path, failed: pl.DataFrame, current, recommended, table: pl.DataFrame,
@@ -230,7 +252,27 @@ def _fmt(v) -> str:
     return "–" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
 
 
-def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices, out: Path) -> str:
+def _position_markdown(position: dict[str, dict[str, Any] | None]) -> list[str]:
+    lines = ["", "## Classes before / spanning / after the recorded failure_step", "",
+             "Chunks of failed episodes that record a `failure_step` f, by where they lie: before (ends before f), "
+             "spans (contains f), after (starts at or after f). Recall: share of episodes whose first "
+             "failure-critical chunk starts within H steps of f.", ""]
+    for name, summ in position.items():
+        lines.append(f"- {name}: {failure_position.headline(summ)}")
+    lines += ["", "| pair | failure mode | position | chunks | progressive | failure-critical | indeterminate | recall |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, summ in position.items():
+        for mode, per in (summ or {}).get("modes", {}).items():
+            for pos in failure_position.POSITIONS:
+                if pos in per:
+                    v = per[pos]
+                    lines.append(f"| {name} | {mode} | {pos} | {v['chunks']} | " + " | ".join(
+                        _fmt(v[c]) for c in failure_position.FAILED_CLASSES) + f" | {_fmt(per.get('recall'))} |")
+    return lines
+
+
+def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices, out: Path,
+              position: dict[str, dict[str, Any] | None]) -> str:
     cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "recall_drop",
             "false_alarm", "progressive_false_alarm", "progressive_recall"]
     lines = [f"# Threshold audit: `{ds.path}`", "",
@@ -251,6 +293,8 @@ def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices
         r = next(iter(pairs["recommended"].values()))
         lines += ["", f"Apply: `carf score {ds.path} --tau1 {r['tau1']:g} --tau2 {r['tau2']:g}` "
                       "(re-classifies from the stored scores; no retraining)."]
+    if any(position.values()):
+        lines += _position_markdown(position)
     lines += [""] + [f"![{p.stem}]({p.relative_to(out)})" for p in plots]
     for task in sorted(current):
         t = table.filter(pl.col(S.TASK) == task)

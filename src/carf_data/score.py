@@ -27,7 +27,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from carf_data import chunks, detection, segments, thresholds
+from carf_data import chunks, detection, failure_position, segments, thresholds
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.scorer_config import ScorerConfig
@@ -64,6 +64,9 @@ class ScoreResult:
     notices: list[str]
     seconds: float
     outputs: dict[str, str]
+    # Class shares before / spanning / after each recorded failure_step (failure_position.summary);
+    # None when no failed episode records one. Stored in the stage record under failure_position.KEY.
+    failure_position: dict[str, Any] | None = None
 
 
 # ---- inputs ------------------------------------------------------------------------------------
@@ -289,14 +292,16 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
     return out
 
 
-def _write(ds: Dataset, scores: pl.DataFrame, config: dict, fp: str, metrics: dict, **extra) -> None:
-    """Publish scores, segments and curated in one manifest save, with the stage record and metrics."""
+def _write(ds: Dataset, scores: pl.DataFrame, config: dict, fp: str, metrics: dict, position: dict | None,
+           **extra) -> None:
+    """Publish scores, segments and curated in one manifest save, with the stage record (holding the
+    failure-position shares under failure_position.KEY) and metrics."""
     tables = {S.SCORES: scores, S.SEGMENTS: segments.segments_frame(scores), S.CURATED: segments.curated_frame(scores)}
     new = {t: ds.write_part(t, df) for t, df in tables.items()}
     for t, part in new.items():
         ds.set_parts(t, [part])
     ds.manifest.setdefault("metrics", {})[STAGE] = metrics
-    ds.record_stage(STAGE, config, fp, **extra)
+    ds.record_stage(STAGE, config, fp, **{failure_position.KEY: position}, **extra)
     for t, part in new.items():
         ds.sweep(t, keep=[part])
 
@@ -406,18 +411,20 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     scorer_cfg = scorer.read_config(scorer_dir)
     stored = dict(ds.manifest.get("metrics", {}).get(STAGE, {}))
 
-    def result(path: str, trained: bool, scores: pl.DataFrame, metrics: dict) -> ScoreResult:
+    def result(path: str, trained: bool, scores: pl.DataFrame, metrics: dict, position: dict | None) -> ScoreResult:
         return ScoreResult(path, trained, ths, metrics, _summary(scores), notices, time.perf_counter() - t_start,
-                           outputs)
+                           outputs, position)
 
     if not retrain and have_tables and prev and prev.get("scorer_fingerprint") == scorer_fp:
-        if ds.is_current(STAGE, stage_fp):
-            return result("unchanged", False, ds.read(S.SCORES, [S.EPISODE_ID, S.SEGMENT_CLASS]), stored)
+        if ds.is_current(STAGE, stage_fp) and failure_position.KEY in prev:
+            return result("unchanged", False, ds.read(S.SCORES, [S.EPISODE_ID, S.SEGMENT_CLASS]), stored,
+                          prev[failure_position.KEY])
         # Only the thresholds changed: re-classify the stored importances (no model, no steps).
         scores = _classified(ds.read(S.SCORES), episodes, ths)
         metrics = _metrics(scores, episodes, read_heldout(ds), ths, horizon, stored)
-        _write(ds, scores, stage_cfg, stage_fp, metrics, scorer_fingerprint=scorer_fp)
-        return result("reclassified", False, scores, metrics)
+        position = failure_position.summary(scores, episodes, horizon)
+        _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp)
+        return result("reclassified", False, scores, metrics, position)
 
     bank, more = _bank(ds, episodes, config.use_gripper, horizon)
     notices += more
@@ -480,8 +487,9 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     else:
         heldout = read_heldout(ds)  # the reused scorer's, written when it was trained
     metrics = _metrics(scores, episodes, heldout, ths, horizon, scorer_metrics)
-    _write(ds, scores, stage_cfg, stage_fp, metrics, scorer_fingerprint=scorer_fp, trained=trained)
-    return result("scored", trained, scores, metrics)
+    position = failure_position.summary(scores, episodes, horizon)
+    _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp, trained=trained)
+    return result("scored", trained, scores, metrics, position)
 
 
 def _split_mse(bank: _Bank, score_mask, val_mask, train_mask, pred) -> dict[str, float | None]:
