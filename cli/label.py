@@ -12,6 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli import common
+from carf_data.synthetic_kinds import KINDS
 
 _HELP = {
     "beta": "Curvature of the progress ramp, phi(r) = (e^(beta r) - 1)/(e^beta - 1), eq. (3).",
@@ -25,13 +26,16 @@ _HELP = {
     "perturbations": "Flipped gripper windows per synthetic variant.",
     "width": "Steps per flipped window.",
     "seed": "Seed of the synthetic perturbations.",
+    "kinds": "Comma-separated synthetic failure kinds, --variants of each: " + ", ".join(KINDS) + " (flip: the "
+             "paper's gripper flips; object_offset needs --objects); see docs/method.md §1.",
+    "objects": "Comma-separated state index of each object's x (x, y, z follow), e.g. 4 or 4,11,18: for the "
+               "object_offset kind and `carf score --object-state`.",
 }
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the carf app."""
     from carf_data.label import LabelConfig
-
     d = LabelConfig()
 
     @app.command("label")
@@ -48,18 +52,28 @@ def register(app: typer.Typer) -> None:
         perturbations: Annotated[int, typer.Option(help=_HELP["perturbations"])] = d.perturbations,
         width: Annotated[int, typer.Option(help=_HELP["width"])] = d.width,
         seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
+        kinds: Annotated[str, typer.Option(help=_HELP["kinds"])] = ",".join(d.kinds),
+        objects: Annotated[str, typer.Option(help=_HELP["objects"])] = ",".join(map(str, d.objects)),
         force: Annotated[bool, typer.Option("--force", help="Relabel even if the labels are current.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout.")] = False,
     ) -> None:
         """Split every episode into subtasks at gripper changes, label the progress of successful ones
         (equations (1)-(3) of the paper) and make synthetic failures from them."""
+        from carf_data.errors import CarfError
         from carf_data.label import PHASES, LabelConfig, NoGripperChangeWarning, label_dataset
         from carf_data.store import Dataset
+        from carf_data.synthetic_kinds import parse_kinds
 
         with common.user_errors():
+            try:
+                kind_names = parse_kinds(kinds)
+                object_idx = tuple(int(x) for x in objects.split(",") if x.strip())
+            except ValueError as e:
+                raise CarfError(f"--kinds / --objects: {e}", hint="see `carf label --help`") from None
             config = LabelConfig(beta=beta, t0=t0, close_threshold=close_threshold, open_threshold=open_threshold,
                                  min_dwell=min_dwell, rescale=rescale, min_swing=min_swing, variants=variants,
-                                 perturbations=perturbations, width=width, seed=seed)
+                                 perturbations=perturbations, width=width, seed=seed, kinds=kind_names,
+                                 objects=object_idx)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar, warnings.catch_warnings():
                 # The K = 1 warning is printed below from the summary, in one line.

@@ -23,6 +23,8 @@ _HELP = {
     "val_share": "Share of successful episodes (with their synthetic variants) held out for validation and detection.",
     "seed": "Seed of the held-out split and of training.",
     "gripper": "Append the gripper state to the observation (so the scorer sees synthetic gripper flips).",
+    "object_state": "Append each object's position minus the end effector's to the observation (the objects "
+                    "`carf label --objects` names; needs ee_pos).",
     "drop_ambiguous": "Leave out of scorer training the synthetic chunks after a flipped window, whose inputs equal "
                       "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
     "view": "After scoring, open the segments in the Rerun viewer.",
@@ -66,6 +68,8 @@ def register(app: typer.Typer) -> None:
         gripper: Annotated[bool, typer.Option("--gripper/--no-gripper", help=_HELP["gripper"])] = ScoreConfig.use_gripper,
         drop_ambiguous: Annotated[bool, typer.Option("--drop-ambiguous/--keep-ambiguous", help=_HELP["drop_ambiguous"])] = (
             ScoreConfig.drop_ambiguous_synthetic),
+        object_state: Annotated[bool, typer.Option("--object-state/--no-object-state", help=_HELP["object_state"])] = (
+            ScoreConfig.object_state),
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
         serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
@@ -86,7 +90,8 @@ def register(app: typer.Typer) -> None:
                 raise CarfError(f"--val-share must lie in [0, 1), got {val_share}")
             config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
                                                      batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
-                                 tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous)
+                                 tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous,
+                                 object_state=object_state)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
@@ -173,8 +178,9 @@ def _print_position(summary: dict | None, title: str) -> None:
     out = common.console
     if summary:
         table = Table(title=escape(title))
-        for c in ("failure mode", "position", "chunks", "progressive", "failure-critical", "indeterminate", "recall"):
-            table.add_column(c, justify="left" if c in ("failure mode", "position") else "right")
+        for c in ("failure mode", "position", "chunks", "progressive", "failure-crit.", "indet.", "recall"):
+            table.add_column(c, justify="left" if c in ("failure mode", "position") else "right",
+                             no_wrap=c == "failure mode")
         for mode, per in summary["modes"].items():
             for i, pos in enumerate(p for p in fp.POSITIONS if p in per):
                 v = per[pos]

@@ -30,6 +30,7 @@ from carf_data import progress as P
 from carf_data import schema as S
 from carf_data import subtasks as ST
 from carf_data import synthetic as SY
+from carf_data import synthetic_kinds as SK
 from carf_data.errors import CarfError
 from carf_data.store import Dataset, fingerprint
 
@@ -50,8 +51,13 @@ class LabelConfig:
     min_swing: float = ST.MIN_SWING  # an episode whose gripper moves less than this has K = 1
     variants: int = SY.VARIANTS  # synthetic failures per successful episode
     perturbations: int = SY.PERTURBATIONS  # flipped windows per variant
-    width: int = SY.WIDTH  # steps per flipped window
+    width: int = SY.WIDTH  # steps per flipped window (and per window of the action kinds)
     seed: int = 0
+    # Which synthetic failures, `variants` of each (carf_data.synthetic_kinds.KINDS); the paper's: flips only.
+    kinds: tuple[str, ...] = (SK.FLIP,)
+    # State index of each object's position x (x, y, z follow): for the object_offset kind and the
+    # scorer's object-aware state (`carf score --object-state`). Empty: the state names no object.
+    objects: tuple[int, ...] = ()
 
     def validate(self) -> None:
         def bad(flag: str, why: str) -> CarfError:
@@ -74,6 +80,14 @@ class LabelConfig:
             raise bad("perturbations", f"must be >= 1 (got {self.perturbations})")
         if self.width < 1:
             raise bad("width", f"must be >= 1 (got {self.width})")
+        try:
+            SK.parse_kinds(",".join(self.kinds))
+        except ValueError as e:
+            raise bad("kinds", str(e)) from None
+        if any(k in SK.NEEDS_OBJECTS for k in self.kinds) and not self.objects:
+            raise bad("kinds", "object_offset needs the state index of at least one object position (--objects 4)")
+        if any(i < 0 for i in self.objects):
+            raise bad("objects", f"are state indices and must be >= 0 (got {list(self.objects)})")
 
 
 @dataclass
@@ -122,9 +136,11 @@ def _fingerprint(ds: Dataset, config: LabelConfig, gripper: dict[str, Any]) -> s
                         "inputs": {t: ds.parts(t) for t in (S.EPISODES, S.STEPS)}})
 
 
-def _read_steps(ds: Dataset, episodes: pl.DataFrame) -> tuple[pl.DataFrame, np.ndarray]:
-    """Steps sorted by (episode, step) in the order of ``episodes`` (sorted by id), and the offsets."""
-    steps = ds.scan(S.STEPS).select(S.EPISODE_ID, S.STEP, S.GRIPPER, S.ACTION).sort(S.EPISODE_ID, S.STEP).collect()
+def _read_steps(ds: Dataset, episodes: pl.DataFrame, state: bool = False) -> tuple[pl.DataFrame, np.ndarray]:
+    """Steps sorted by (episode, step) in the order of ``episodes`` (sorted by id), and the offsets
+    (``state``: read the state column too)."""
+    cols = [S.EPISODE_ID, S.STEP, S.GRIPPER, S.ACTION] + ([S.STATE] if state else [])
+    steps = ds.scan(S.STEPS).select(cols).sort(S.EPISODE_ID, S.STEP).collect()
     counts = steps.group_by(S.EPISODE_ID, maintain_order=True).len()
     ids = episodes[S.EPISODE_ID]
     if counts.height != ids.len() or not (counts[S.EPISODE_ID] == ids).all():
@@ -207,7 +223,7 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
 
     order = ds.read(S.EPISODES).sort(S.EPISODE_ID)
     ids = order[S.EPISODE_ID]
-    steps, offsets = _read_steps(ds, order)
+    steps, offsets = _read_steps(ds, order, state=any(k in SK.NEEDS_OBJECTS for k in config.kinds))
     g = _gripper_array(ds, steps, ids, offsets)
     done("read")
 
@@ -273,6 +289,7 @@ def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, An
                              "re-run `carf ingest`, or pass --variants 0")
     lens = np.diff(offsets)
     sel = np.flatnonzero(success[ST.episode_ids(offsets)])  # the steps of successful episodes, in order
+    tables, rows, perturbed = [], 0, 0
     sub_offsets = np.concatenate([[0], np.cumsum(lens[ep_idx])])
     eids = [ids[int(e)] for e in ep_idx]
     action = _action_matrix(ds, steps[S.ACTION].gather(sel), eids, sub_offsets)
@@ -281,19 +298,55 @@ def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, An
         raise CarfError(f"gripper action_index {index} is outside the action vector (dimension {action.shape[1]})",
                         path=str(ds.path), hint="fix [gripper] action_index in the mapping and re-run `carf ingest`")
     keys = np.array([SY.episode_key(e) for e in eids], np.uint64)
-    out = SY.make_synthetic(g[sel], action, prog[sel], sub_offsets, keys, action_index=index,
-                            action_open=float(gripper_cfg["action_open"]),
-                            action_closed=float(gripper_cfg["action_closed"]), variants=config.variants,
-                            perturbations=config.perturbations, width=config.width, seed=config.seed)
-    variant_ids = pa.array([f"{e}#syn{v}" for e in eids for v in range(config.variants)])
-    pair = pa.array(out.episode * config.variants + out.variant)
-    table = pa.table({
+    state = None
+    if any(k in SK.NEEDS_OBJECTS for k in config.kinds):
+        state = _action_matrix(ds, steps[S.STATE].gather(sel), eids, sub_offsets)
+        if max(config.objects) + 2 >= state.shape[1]:
+            raise CarfError(f"--objects {max(config.objects)}: an object's x, y, z do not fit in the state "
+                            f"(dimension {state.shape[1]})", path=str(ds.path),
+                            hint="give the index of each object's x in `state`")
+    for kind in config.kinds:
+        if kind == SK.FLIP:
+            out = SY.make_synthetic(g[sel], action, prog[sel], sub_offsets, keys, action_index=index,
+                                    action_open=float(gripper_cfg["action_open"]),
+                                    action_closed=float(gripper_cfg["action_closed"]), variants=config.variants,
+                                    perturbations=config.perturbations, width=config.width, seed=config.seed)
+            grip, out_state, name = out.gripper, None, "syn"  # variant ids <episode>#syn<v>, as before kinds
+        else:
+            out = SK.make_kind(kind, action, prog[sel], sub_offsets, keys, action_index=index,
+                               variants=config.variants, width=config.width, seed=config.seed, state=state,
+                               objects=config.objects)
+            grip, out_state, name = g[sel][out.row], out.state, kind
+        tables.append(_variant_table(eids, config.variants, name, out, grip, out_state))
+        rows += len(out.step)
+        perturbed += int(out.perturbed.sum())
+    return pa.concat_tables(tables), (len(eids) * config.variants * len(config.kinds), rows, perturbed)
+
+
+def _variant_table(eids: list[str], variants: int, name: str, out, gripper: np.ndarray,
+                   state: np.ndarray | None) -> pa.Table:
+    """The `synthetic` rows of one kind's variants (ids <episode>#<name><v>)."""
+    variant_ids = pa.array([f"{e}#{name}{v}" for e in eids for v in range(variants)])
+    pair = pa.array(out.episode * variants + out.variant)
+    n = len(out.step)
+    return pa.table({
         S.VARIANT_ID: variant_ids.take(pair), S.EPISODE_ID: pa.array(eids).take(pa.array(out.episode)),
-        S.STEP: pa.array(out.step, pa.int32()), S.GRIPPER: pa.array(out.gripper, pa.float32()),
+        S.STEP: pa.array(out.step, pa.int32()), S.GRIPPER: pa.array(gripper, pa.float32()),
         S.ACTION: _list_column(out.action), S.PERTURBED: pa.array(out.perturbed),
         S.PROGRESS: pa.array(out.progress, pa.float32()),
-    })
-    return table, (len(eids) * config.variants, len(out.step), int(out.perturbed.sum()))
+        S.STATE: _state_column(n, out.perturbed, state),
+    }, schema=S.SCHEMAS[S.SYNTHETIC])
+
+
+def _state_column(n: int, perturbed: np.ndarray, state: np.ndarray | None) -> pa.Array:
+    """The synthetic `state` column: ``state`` (the perturbed rows' states, in order) on the perturbed
+    rows, null elsewhere (the source's state); all null when the kind leaves the state alone."""
+    kind = S.SCHEMAS[S.SYNTHETIC].field(S.STATE).type
+    if state is None:
+        return pa.nulls(n, kind)
+    counts = np.where(perturbed, state.shape[1], 0).astype(np.int32)
+    offsets = pa.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32))
+    return pa.ListArray.from_arrays(offsets, pa.array(state.reshape(-1), pa.float32()), mask=pa.array(~perturbed))
 
 
 def _num_subtasks_filled(ds: Dataset) -> bool:

@@ -148,6 +148,7 @@ SCHEMAS: dict[str, pa.Schema] = {
             pa.field(ACTION, _f32_list, nullable=False),  # action with the gripper command perturbed
             pa.field(PERTURBED, pa.bool_(), nullable=False),  # this step was flipped
             pa.field(PROGRESS, pa.float32(), nullable=False),
+            pa.field(STATE, _f32_list),  # perturbed state (object_offset); null: the source's state
         ]
     ),
     SCORES: pa.schema(

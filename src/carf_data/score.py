@@ -49,6 +49,9 @@ class ScoreConfig:
     tau1_scale: float = thresholds.TAU1_SCALE
     tau2_scale: float = thresholds.TAU2_SCALE
     use_gripper: bool = True  # append `gripper` to the observation
+    # Object-aware state: append, for each object `carf label --objects` names, its position minus the
+    # end effector's (`ee_pos`), so "the object is in the hand" is one feature away (issue 16).
+    object_state: bool = False
     # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
     # (after a flipped window ends): see _unambiguous.
     drop_ambiguous_synthetic: bool = True
@@ -122,6 +125,7 @@ class _Bank:
     actions: np.ndarray
     progress: np.ndarray  # NaN where unlabelled (failed episodes)
     perturbed: np.ndarray  # per step: flipped by a synthetic variant (False for real episodes)
+    state_moved: np.ndarray  # per step: the perturbation is in the state (object_offset), not the action
     seqs: pl.DataFrame  # one row per sequence: seq, kind, name, episode_id, task, success, length, onset, onset_label
     seq: np.ndarray  # per chunk
     start: np.ndarray  # per chunk
@@ -133,10 +137,24 @@ class _Bank:
         return scorer.ChunkData(self.obs, self.actions, self.index[mask], self.progress)
 
 
-def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) -> tuple[_Bank, list[str]]:
+def _objects(ds: Dataset) -> tuple[int, ...]:
+    """The state index of each object's x, as `carf label --objects` recorded them."""
+    st = ds.stage("label") or {}
+    return tuple(int(i) for i in st.get("config", {}).get("objects") or ())
+
+
+def _object_features(state: np.ndarray, ee: np.ndarray, objects: tuple[int, ...]) -> np.ndarray:
+    """(N, 3 * objects): each object's position minus the end effector's."""
+    return np.concatenate([state[:, i:i + 3] - ee for i in objects], 1).astype(np.float32)
+
+
+def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int,
+          objects: tuple[int, ...] = ()) -> tuple[_Bank, list[str]]:
+    """``objects`` non-empty: append the object-aware features (ScoreConfig.object_state)."""
     path, notices = str(ds.path), []
     eps = episodes.filter(pl.col(S.SUCCESS).is_not_null()).sort(S.EPISODE_ID)
-    steps = ds.scan(S.STEPS).select(S.EPISODE_ID, S.STEP, S.STATE, S.ACTION, S.GRIPPER).join(
+    cols = [S.EPISODE_ID, S.STEP, S.STATE, S.ACTION, S.GRIPPER] + ([S.EE_POS] if objects else [])
+    steps = ds.scan(S.STEPS).select(cols).join(
         eps.lazy().select(S.EPISODE_ID), on=S.EPISODE_ID, how="semi").sort(S.EPISODE_ID, S.STEP).collect()
     _check_contiguous(steps, S.EPISODE_ID, path, S.STEPS)
     state = _flat(steps[S.STATE], "the observation (`state`)", steps, S.EPISODE_ID, path)
@@ -150,6 +168,17 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) 
         raise CarfError("`gripper` is missing at some steps", path=path, episode=str(steps[S.EPISODE_ID][row]),
                         hint="map the gripper for every episode, or pass --no-gripper")
     obs = np.concatenate([state, grip.to_numpy().astype(np.float32)[:, None]], 1) if use_gripper else state
+    ee = None
+    if objects:
+        if steps[S.EE_POS].null_count():
+            row = int(np.flatnonzero(steps[S.EE_POS].is_null().to_numpy())[0])
+            raise CarfError("--object-state needs the end-effector position, but `ee_pos` is missing", path=path,
+                            episode=str(steps[S.EPISODE_ID][row]),
+                            hint="map ee_pos under [fields] and re-ingest, or leave out --object-state")
+        ee = _flat(steps[S.EE_POS], "the end-effector position (`ee_pos`)", steps, S.EPISODE_ID, path)
+        if max(objects) + 3 > state.shape[1]:
+            raise CarfError(f"`carf label --objects` names state index {max(objects)}, but the state has "
+                            f"{state.shape[1]} values", path=path, hint="relabel with the right --objects")
     _check_finite(obs, steps, S.EPISODE_ID, "the observation", path)
     _check_finite(actions, steps, S.EPISODE_ID, "the action", path)
 
@@ -163,6 +192,7 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) 
                         episode=str(missing[S.EPISODE_ID][0]), hint="run `carf label DS` again")
     progress = lab[S.PROGRESS].fill_null(float("nan")).to_numpy().astype(np.float32)
     perturbed = np.zeros(len(progress), bool)
+    state_moved = np.zeros(len(progress), bool)
 
     lengths = steps.group_by(S.EPISODE_ID, maintain_order=True).len()
     seqs = eps.select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS).join(
@@ -188,10 +218,22 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) 
         if s_act.shape[1] != actions.shape[1]:
             raise CarfError(f"synthetic actions have {s_act.shape[1]} values, `steps` {actions.shape[1]}",
                             path=path, episode=str(syn[S.EPISODE_ID][0]), hint="run `carf label DS` again")
-        s_obs = obs[syn["_row"].to_numpy()]
+        s_rows = syn["_row"].to_numpy()
+        s_obs = obs[s_rows]  # a copy: fancy indexing
         if use_gripper:
-            s_obs = s_obs.copy()
             s_obs[:, -1] = syn[S.GRIPPER].to_numpy()
+        s_state = state[s_rows]
+        has_state = ~syn[S.STATE].is_null().to_numpy() if S.STATE in syn.columns else np.zeros(len(syn), bool)
+        if has_state.any():  # object_offset variants carry their perturbed state
+            moved = _flat(syn[S.STATE].filter(pl.Series(has_state)), "the synthetic state",
+                          syn.filter(pl.Series(has_state)), S.EPISODE_ID, path)
+            if moved.shape[1] != state.shape[1]:
+                raise CarfError(f"synthetic states have {moved.shape[1]} values, `steps` {state.shape[1]}",
+                                path=path, episode=str(syn[S.EPISODE_ID][0]), hint="run `carf label DS` again")
+            s_state[has_state] = moved
+            s_obs[has_state, :state.shape[1]] = moved
+        if objects:
+            s_obs = np.concatenate([s_obs, _object_features(s_state, ee[s_rows], objects)], 1)
         s_prog = syn[S.PROGRESS].to_numpy().astype(np.float32)
         # Onset = first perturbed step; the label just before it says whether progress drops there.
         per = syn.with_columns(pl.col(S.PROGRESS).shift(1, fill_value=0.0).over(S.VARIANT_ID).alias("_prev")).group_by(
@@ -203,25 +245,37 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int) 
             S.EPISODE_ID, S.TASK, pl.lit(False).alias(S.SUCCESS), pl.col("len").cast(lengths["len"].dtype),
             pl.lit("synthetic").alias("kind"), pl.col(S.VARIANT_ID).alias("name"), detection.ONSET,
             detection.ONSET_LABEL)
+        if objects:
+            obs = np.concatenate([obs, _object_features(state, ee, objects)], 1)
         obs, actions = np.concatenate([obs, s_obs]), np.concatenate([actions, s_act])
         progress = np.concatenate([progress, s_prog])
         perturbed = np.concatenate([perturbed, syn[S.PERTURBED].to_numpy()])
+        state_moved = np.concatenate([state_moved, has_state])
         seqs = pl.concat([seqs.select(syn_seqs.columns), syn_seqs])
     else:
+        if objects:
+            obs = np.concatenate([obs, _object_features(state, ee, objects)], 1)
         notices.append("no synthetic failures in `synthetic`: the scorer learns from successful episodes only")
     seqs = seqs.with_row_index("seq")
     seq, start, index = chunks.chunk_index(seqs["len"].to_numpy(), horizon)
-    return _Bank(obs, actions, progress, perturbed, seqs, seq, start, index), notices
+    return _Bank(obs, actions, progress, perturbed, state_moved, seqs, seq, start, index), notices
 
 
 def _unambiguous(bank: _Bank) -> np.ndarray:
-    """Per chunk: False for a synthetic chunk that starts after its variant's onset and holds no
-    flipped step. Such a chunk has exactly the inputs of its source episode's chunk (state from
-    `steps`, gripper and actions restored after the window) but the label 0, a contradiction an MLP
-    can only average. Chunks of real episodes, chunks before the onset and chunks holding a flip stay."""
+    """Per chunk: False for a synthetic chunk whose inputs are exactly its source episode's chunk's
+    but whose labels are not (they drop at the onset): a contradiction an MLP can only average.
+
+    The scorer sees the observation at the chunk's start and its H actions, so a synthetic chunk's
+    inputs differ from its source's iff one of its actions is perturbed (flips and the action kinds
+    perturb the action, flips the gripper too) or its start step's state is (object_offset). Kept:
+    chunks of real episodes, chunks that end before the onset (the source's labels), and chunks with
+    a perturbed input. Dropped: chunks after a flipped window ends, and object_offset chunks that start
+    before the onset but reach past it."""
     syn = (bank.seqs["kind"] == "synthetic").to_numpy()[bank.seq]
     onset = bank.seqs[detection.ONSET].fill_null(np.iinfo(np.int32).max).to_numpy()[bank.seq]
-    return ~syn | (bank.start < onset) | bank.perturbed[bank.index].any(1)
+    action_moved = bank.perturbed & ~bank.state_moved
+    changed = action_moved[bank.index].any(1) | bank.state_moved[bank.index[:, 0]]
+    return ~syn | (bank.start + bank.index.shape[1] - 1 < onset) | changed
 
 
 def _split(episodes: pl.DataFrame, share: float, seed: int) -> set[str]:
@@ -311,6 +365,7 @@ def _stage_config(config: ScoreConfig, ths: dict) -> dict[str, Any]:
     tau2 = {v["tau2"] for v in ths.values()}
     return {
         "scorer": asdict(config.scorer), "use_gripper": config.use_gripper, "horizon": config.scorer.horizon,
+        "object_state": config.object_state,
         "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic,
         "tau1_scale": config.tau1_scale, "tau2_scale": config.tau2_scale,
         "tau1_override": config.tau1, "tau2_override": config.tau2,
@@ -336,6 +391,7 @@ def stored_config(ds: Dataset) -> ScoreConfig:
     return ScoreConfig(scorer=ScorerConfig(**c["scorer"]), tau1=c.get("tau1_override"),
                        tau2=c.get("tau2_override"), tau1_scale=c.get("tau1_scale", thresholds.TAU1_SCALE),
                        tau2_scale=c.get("tau2_scale", thresholds.TAU2_SCALE), use_gripper=c.get("use_gripper", True),
+                       object_state=c.get("object_state", False),
                        drop_ambiguous_synthetic=c.get("drop_ambiguous_synthetic", True))
 
 
@@ -399,9 +455,14 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         notices.append(f"task(s) {', '.join(t or '(none)' for t in lone)} have no successful episode: K = 1 is "
                        "assumed for their thresholds, and the scorer has seen none of their motions")
     horizon = config.scorer.horizon
+    objects = _objects(ds) if config.object_state else ()
+    if config.object_state and not objects:
+        raise CarfError("--object-state needs the objects' state indices, and `carf label` was given none",
+                        path=str(ds.path), hint="run `carf label DS --objects I,..` (the index of each object's x)")
     input_fp = ds.table_fingerprint(S.EPISODES, S.STEPS, S.LABELS, S.SYNTHETIC)
     scorer_fp = fingerprint({"inputs": input_fp, "scorer": asdict(config.scorer), "use_gripper": config.use_gripper,
-                             "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic, "format": SCORER_FORMAT})
+                             "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic, "format": SCORER_FORMAT,
+                             **({"objects": list(objects)} if objects else {})})
     stage_cfg = _stage_config(config, ths)
     stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths})
     outputs = {"scorer": str(ds.path / SCORER_DIR), **{t: str(ds.path / t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
@@ -426,7 +487,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp)
         return result("reclassified", False, scores, metrics, position)
 
-    bank, more = _bank(ds, episodes, config.use_gripper, horizon)
+    bank, more = _bank(ds, episodes, config.use_gripper, horizon, objects)
     notices += more
     held = _split(episodes, config.scorer.val_share, config.scorer.seed)
     if not held:
@@ -482,7 +543,8 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         pq.write_table(heldout.to_arrow(), buf, compression="zstd")
         atomic_write_bytes(scorer_dir / HELDOUT_FILE, buf.getvalue().to_pybytes())
         scorer.save(model, scorer_dir, {"fingerprint": scorer_fp, "scorer": asdict(config.scorer),
-                                        "use_gripper": config.use_gripper, "metrics": scorer_metrics,
+                                        "use_gripper": config.use_gripper, "objects": list(objects),
+                                        "metrics": scorer_metrics,
                                         "held_out_episodes": sorted(held)})
     else:
         heldout = read_heldout(ds)  # the reused scorer's, written when it was trained

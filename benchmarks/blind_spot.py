@@ -1,0 +1,198 @@
+"""The scorer's blind spot (issue 16) and its remedies, measured on held-out failures.
+
+For each task (pick_lift, pick_place, sequence) the script records successful episodes and failures
+of every injected mode with `carf sim record` (continue mode), ingests them once, and then, per
+remedy, relabels a copy (`carf_data.label.label_dataset`) and scores it with the default thresholds
+(`carf_data.score.score_dataset`), then audits it (`carf_data.audit.audit_dataset`). The scorer
+never sees a real failure: every failed episode is held out, and its recorded ``failure_step`` is
+the truth. Reported per remedy, relative to the baseline (flips only) measured in the same run:
+
+- post-failure progressive rate (``failure_position``): all modes, per mode, and pooled over the
+  *held-out modes* (every (task, mode) except pick_lift / offset, the case the remedies were designed
+  on, as measured in the issue);
+- failure-critical recall per mode (first failure-critical chunk within H steps of the failure step);
+- false alarms on the held-out successful episodes (g <= tau2; the audit's budget is 0.05), and the
+  progressive false alarm of held-out chunks;
+- the same post-failure rate at the pair `carf audit` recommends;
+- scorer training time (seconds, on this machine, in this run).
+
+    python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence]
+                                    [--remedies baseline,...] [--seeds 0]
+
+Recordings and ingested datasets are cached under --work (delete it to re-record).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from carf_data import failure_position as fp
+from carf_data import synthetic_kinds as SK
+from carf_data.audit import audit_dataset
+from carf_data.label import LabelConfig, label_dataset
+from carf_data.score import ScoreConfig, score_dataset
+from carf_data.scorer_config import ScorerConfig
+from carf_data.store import Dataset
+
+# Episodes per task: successes, failures (split evenly over the task's modes by the recorder), seed.
+RECORD = {"pick_lift": (40, 30, 1000), "pick_place": (30, 30, 2000), "sequence": (20, 24, 3000)}
+# The state index of each task-relevant object's x (docs/sim.md: [ee xyz, opening, block_i (x y z q), goals]);
+# pick_place's green and blue blocks are distractors, so only the red block (block 0) is named.
+OBJECTS = {"pick_lift": (4,), "pick_place": (4,), "sequence": (4, 11, 18)}
+DESIGN = {("pick_lift", "offset")}  # the case the remedies were designed on; every other (task, mode) is held out
+ACTIONS = (SK.FLIP, SK.ACTION_OFFSET, SK.TIME_SHIFT, SK.REPLAY)
+# remedy -> (synthetic kinds, object-aware state)
+REMEDIES = {
+    "baseline": ((SK.FLIP,), False),
+    "action_kinds": (ACTIONS, False),
+    "object_offset": ((SK.FLIP, SK.OBJECT_OFFSET), False),
+    "object_state": ((SK.FLIP,), True),
+    "object_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True),
+    "all": (ACTIONS + (SK.OBJECT_OFFSET,), True),
+}
+
+
+def _carf(*args: str) -> None:
+    carf = Path(sys.executable).with_name("carf")  # the console script of this environment
+    subprocess.run([str(carf), *args], check=True, stdout=subprocess.DEVNULL)
+
+
+def prepare(work: Path, task: str) -> Path:
+    """Record (once) and ingest (once) a task's episodes; returns the ingested dataset folder."""
+    rec, base = work / "rec" / task, work / "ingested" / task
+    n_ok, n_fail, seed = RECORD[task]
+    if not (rec / "mapping.toml").is_file():
+        _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--seed", str(seed),
+              "--no-images", "--out", str(rec))
+    if not (base / "carf.json").is_file():
+        _carf("ingest", str(rec), "--mapping", str(rec / "mapping.toml"), "--out", str(base))
+    return base
+
+
+def run(base: Path, work: Path, task: str, remedy: str, seed: int) -> dict:
+    kinds, object_state = REMEDIES[remedy]
+    path = work / "runs" / task / f"{remedy}_s{seed}"
+    if path.exists():
+        shutil.rmtree(path)
+    shutil.copytree(base, path)
+    ds = Dataset.open(path)
+    objects = OBJECTS[task] if (object_state or SK.OBJECT_OFFSET in kinds) else ()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        label_dataset(ds, LabelConfig(kinds=kinds, objects=objects))
+    ds = Dataset.open(path)
+    r = score_dataset(ds, ScoreConfig(scorer=replace(ScorerConfig(), seed=seed), object_state=object_state))
+    a = audit_dataset(Dataset.open(path), out=path / "audit")
+    m = r.metrics
+    return {"task": task, "remedy": remedy, "seed": seed, "position": r.failure_position,
+            "position_recommended": a.failure_position.get("recommended"),
+            "false_alarm": m.get("false_alarm"), "progressive_false_alarm": m.get("progressive_false_alarm"),
+            "recall_synthetic": m.get("recall"), "val_mse_success": m.get("val_mse_success"),
+            "train_seconds": m.get("train_seconds"), "train_chunks": m.get("train_chunks"),
+            "false_alarm_recommended": next(iter(a.recommended.values())).get("false_alarm")}
+
+
+def _after(position: dict | None, mode: str) -> tuple[float | None, int]:
+    per = (position or {}).get("modes", {}).get(mode, {}).get(fp.AFTER)
+    return (None, 0) if per is None else (per["progressive"], per["chunks"])
+
+
+def _held_out_rate(rows: list[dict], key: str = "position") -> float | None:
+    """Post-failure progressive rate pooled (chunk-weighted) over the held-out (task, mode) pairs."""
+    num = den = 0.0
+    for r in rows:
+        for mode in (r[key] or {}).get("modes", {}):
+            if mode == fp.ALL_MODES or (r["task"], mode) in DESIGN:
+                continue
+            rate, n = _after(r[key], mode)
+            if rate is not None:
+                num, den = num + rate * n, den + n
+    return num / den if den else None
+
+
+def _f(v, digits: int = 2) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def report(results: list[dict]) -> str:
+    remedies = list(dict.fromkeys(r["remedy"] for r in results))
+    tasks = list(dict.fromkeys(r["task"] for r in results))
+    lines = ["## Post-failure progressive rate (lower is better) and failure-critical recall per mode", "",
+             "| task | mode | " + " | ".join(remedies) + " |", "| --- | --- |" + " --- |" * len(remedies)]
+    by = {(r["task"], r["remedy"]): [x for x in results if x["task"] == r["task"] and x["remedy"] == r["remedy"]]
+          for r in results}
+
+    def mean(vals):
+        vals = [v for v in vals if v is not None]
+        return float(np.mean(vals)) if vals else None
+
+    for task in tasks:
+        modes = sorted({m for r in results if r["task"] == task for m in (r["position"] or {}).get("modes", {})},
+                       key=lambda m: (m == fp.ALL_MODES, m))
+        for mode in modes:
+            cells = []
+            for rem in remedies:
+                rs = by.get((task, rem), [])
+                rate = mean([_after(r["position"], mode)[0] for r in rs])
+                rec = mean([(r["position"] or {}).get("modes", {}).get(mode, {}).get("recall") for r in rs])
+                cells.append(f"{_f(rate)} / {_f(rec)}")
+            tag = " (design)" if (task, mode) in DESIGN else ""
+            lines.append(f"| {task} | {mode}{tag} | " + " | ".join(cells) + " |")
+    lines += ["", "Cells: post-failure progressive rate / failure-critical recall, at the default thresholds.", "",
+              "## Summary per remedy", "",
+              "| remedy | held-out modes: post-failure progressive | same at the audit's pair | false alarm "
+              "(max over tasks; budget 0.05) | progressive false alarm (max) | scorer training s (sum over tasks) | "
+              "vs baseline |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    base_rate = _held_out_rate([r for r in results if r["remedy"] == "baseline"])
+    for rem in remedies:
+        rs = [r for r in results if r["remedy"] == rem]
+        rate = _held_out_rate(rs)
+        rate_rec = _held_out_rate(rs, "position_recommended")
+        fa = max((r["false_alarm"] or 0.0) for r in rs)
+        pfa = max((r["progressive_false_alarm"] or 0.0) for r in rs)
+        secs = sum(r["train_seconds"] or 0.0 for r in rs) / max(len({r["seed"] for r in rs}), 1)
+        ratio = f"{rate / base_rate:.2f}x" if rate is not None and base_rate else "–"
+        lines.append(f"| {rem} | {_f(rate, 3)} | {_f(rate_rec, 3)} | {_f(fa, 3)} | {_f(pfa, 3)} | {secs:.1f} | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, default=Path("/tmp/blind_spot"))
+    ap.add_argument("--tasks", default=",".join(RECORD))
+    ap.add_argument("--remedies", default=",".join(REMEDIES))
+    ap.add_argument("--seeds", default="0", help="scorer seeds, comma-separated")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    work = args.work
+    results = []
+    t0 = time.perf_counter()
+    for task in args.tasks.split(","):
+        base = prepare(work, task)
+        for remedy in args.remedies.split(","):
+            for seed in (int(s) for s in args.seeds.split(",")):
+                r = run(base, work, task, remedy, seed)
+                results.append(r)
+                print(f"{task} {remedy} seed {seed}: post-failure progressive "
+                      f"{_f((r['position'] or {}).get(fp.HEADLINE), 3)}, false alarm {_f(r['false_alarm'], 3)}, "
+                      f"train {_f(r['train_seconds'], 1)} s", flush=True)
+    (work / "results.json").write_text(json.dumps(results, indent=1))
+    print()
+    print(report(results))
+    print(f"(whole run {time.perf_counter() - t0:.0f} s; results in {work / 'results.json'})")
+
+
+if __name__ == "__main__":
+    main()
