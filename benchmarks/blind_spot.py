@@ -52,14 +52,17 @@ RECORD = {"pick_lift": (40, 30, 1000), "pick_place": (30, 30, 2000), "sequence":
 OBJECTS = {"pick_lift": (4,), "pick_place": (4,), "sequence": (4, 11, 18)}
 DESIGN = {("pick_lift", "offset")}  # the case the remedies were designed on; every other (task, mode) is held out
 ACTIONS = (SK.FLIP, SK.ACTION_OFFSET, SK.TIME_SHIFT, SK.REPLAY)
-# remedy -> (synthetic kinds, object-aware state)
+CAMERA = "front"  # the sim's camera (96 x 96 JPEG at 10 Hz)
+# remedy -> (synthetic kinds, object-aware state, camera)
 REMEDIES = {
-    "baseline": ((SK.FLIP,), False),
-    "action_kinds": (ACTIONS, False),
-    "object_offset": ((SK.FLIP, SK.OBJECT_OFFSET), False),
-    "object_state": ((SK.FLIP,), True),
-    "object_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True),
-    "all": (ACTIONS + (SK.OBJECT_OFFSET,), True),
+    "baseline": ((SK.FLIP,), False, None),
+    "action_kinds": (ACTIONS, False, None),
+    "object_offset": ((SK.FLIP, SK.OBJECT_OFFSET), False, None),
+    "object_state": ((SK.FLIP,), True, None),
+    "object_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True, None),
+    "all": (ACTIONS + (SK.OBJECT_OFFSET,), True, None),
+    "camera": ((SK.FLIP,), False, CAMERA),
+    "all+camera": (ACTIONS + (SK.OBJECT_OFFSET,), True, CAMERA),
 }
 
 
@@ -74,14 +77,14 @@ def prepare(work: Path, task: str) -> Path:
     n_ok, n_fail, seed = RECORD[task]
     if not (rec / "mapping.toml").is_file():
         _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--seed", str(seed),
-              "--no-images", "--out", str(rec))
+              "--out", str(rec))
     if not (base / "carf.json").is_file():
         _carf("ingest", str(rec), "--mapping", str(rec / "mapping.toml"), "--out", str(base))
     return base
 
 
 def run(base: Path, work: Path, task: str, remedy: str, seed: int) -> dict:
-    kinds, object_state = REMEDIES[remedy]
+    kinds, object_state, cam = REMEDIES[remedy]
     path = work / "runs" / task / f"{remedy}_s{seed}"
     if path.exists():
         shutil.rmtree(path)
@@ -92,7 +95,8 @@ def run(base: Path, work: Path, task: str, remedy: str, seed: int) -> dict:
         warnings.simplefilter("ignore")
         label_dataset(ds, LabelConfig(kinds=kinds, objects=objects))
     ds = Dataset.open(path)
-    r = score_dataset(ds, ScoreConfig(scorer=replace(ScorerConfig(), seed=seed), object_state=object_state))
+    r = score_dataset(ds, ScoreConfig(scorer=replace(ScorerConfig(), seed=seed), object_state=object_state,
+                                      camera=cam))
     a = audit_dataset(Dataset.open(path), out=path / "audit")
     m = r.metrics
     return {"task": task, "remedy": remedy, "seed": seed, "position": r.failure_position,

@@ -27,6 +27,8 @@ _HELP = {
                     "`carf label --objects` names; needs ee_pos).",
     "drop_ambiguous": "Leave out of scorer training the synthetic chunks after a flipped window, whose inputs equal "
                       "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
+    "camera": "The scorer also sees this camera's frames, through a small image encoder trained with it "
+              "(decoded to 32 x 32; see docs/method.md §2).",
     "view": "After scoring, open the segments in the Rerun viewer.",
     "rrd": "After scoring, write the Rerun recordings (one .rrd per episode + dataset.rrd) to this folder.",
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
@@ -70,6 +72,7 @@ def register(app: typer.Typer) -> None:
             ScoreConfig.drop_ambiguous_synthetic),
         object_state: Annotated[bool, typer.Option("--object-state/--no-object-state", help=_HELP["object_state"])] = (
             ScoreConfig.object_state),
+        camera: Annotated[str | None, typer.Option(help=_HELP["camera"])] = ScoreConfig.camera,
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
         serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
@@ -91,7 +94,7 @@ def register(app: typer.Typer) -> None:
             config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
                                                      batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
                                  tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous,
-                                 object_state=object_state)
+                                 object_state=object_state, camera=camera)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)

@@ -27,7 +27,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from carf_data import chunks, detection, failure_position, segments, thresholds
+from carf_data import camera, chunks, detection, failure_position, segments, thresholds
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.scorer_config import ScorerConfig
@@ -52,6 +52,8 @@ class ScoreConfig:
     # Object-aware state: append, for each object `carf label --objects` names, its position minus the
     # end effector's (`ee_pos`), so "the object is in the hand" is one feature away (issue 16).
     object_state: bool = False
+    # The scorer also sees this camera's frame of o_t through a small image encoder (scorer.ImageEncoder).
+    camera: str | None = None
     # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
     # (after a flipped window ends): see _unambiguous.
     drop_ambiguous_synthetic: bool = True
@@ -130,11 +132,13 @@ class _Bank:
     seq: np.ndarray  # per chunk
     start: np.ndarray  # per chunk
     index: np.ndarray  # per chunk, (N, H)
+    images: np.ndarray | None = None  # decoded camera frames (ScoreConfig.camera), (N_frames, 3, S, S)
+    image_row: np.ndarray | None = None  # per step: the frame it sees
 
     def data(self, mask: np.ndarray) -> "scorer.ChunkData":  # noqa: F821,UP037
         from carf_data import scorer  # torch: imported only when the model is needed
 
-        return scorer.ChunkData(self.obs, self.actions, self.index[mask], self.progress)
+        return scorer.ChunkData(self.obs, self.actions, self.index[mask], self.progress, self.images, self.image_row)
 
 
 def _objects(ds: Dataset) -> tuple[int, ...]:
@@ -148,9 +152,21 @@ def _object_features(state: np.ndarray, ee: np.ndarray, objects: tuple[int, ...]
     return np.concatenate([state[:, i:i + 3] - ee for i in objects], 1).astype(np.float32)
 
 
+def _frames(ds: Dataset, steps: pl.DataFrame, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(decoded frames, per row of ``steps`` the frame it sees) of camera ``name``."""
+    if name not in ds.cameras():
+        raise CarfError(f"has no camera {name!r} (cameras: {', '.join(ds.cameras()) or 'none'})",
+                        path=str(ds.path), hint="name a recorded camera with --camera, or leave it out")
+    frames = ds.scan(S.frames_table(name)).select(S.EPISODE_ID, S.STEP, S.IMAGE).join(
+        steps.select(S.EPISODE_ID).unique().lazy(), on=S.EPISODE_ID, how="semi").collect()
+    row = camera.step_frames(steps, frames, path=str(ds.path))
+    return camera.decode(frames[S.IMAGE].to_list()), row
+
+
 def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int,
-          objects: tuple[int, ...] = ()) -> tuple[_Bank, list[str]]:
-    """``objects`` non-empty: append the object-aware features (ScoreConfig.object_state)."""
+          objects: tuple[int, ...] = (), camera_name: str | None = None) -> tuple[_Bank, list[str]]:
+    """``objects`` non-empty: append the object-aware features (ScoreConfig.object_state); ``camera_name``:
+    decode its frames for the image encoder."""
     path, notices = str(ds.path), []
     eps = episodes.filter(pl.col(S.SUCCESS).is_not_null()).sort(S.EPISODE_ID)
     cols = [S.EPISODE_ID, S.STEP, S.STATE, S.ACTION, S.GRIPPER] + ([S.EE_POS] if objects else [])
@@ -180,6 +196,7 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int,
             raise CarfError(f"`carf label --objects` names state index {max(objects)}, but the state has "
                             f"{state.shape[1]} values", path=path, hint="relabel with the right --objects")
     _check_finite(obs, steps, S.EPISODE_ID, "the observation", path)
+    images, image_row = _frames(ds, steps, camera_name) if camera_name else (None, None)
     _check_finite(actions, steps, S.EPISODE_ID, "the action", path)
 
     labels = ds.scan(S.LABELS).select(S.EPISODE_ID, S.STEP, S.PROGRESS).collect()
@@ -251,6 +268,8 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int,
         progress = np.concatenate([progress, s_prog])
         perturbed = np.concatenate([perturbed, syn[S.PERTURBED].to_numpy()])
         state_moved = np.concatenate([state_moved, has_state])
+        if image_row is not None:
+            image_row = np.concatenate([image_row, image_row[s_rows]])  # a variant sees its source's frames
         seqs = pl.concat([seqs.select(syn_seqs.columns), syn_seqs])
     else:
         if objects:
@@ -258,7 +277,7 @@ def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int,
         notices.append("no synthetic failures in `synthetic`: the scorer learns from successful episodes only")
     seqs = seqs.with_row_index("seq")
     seq, start, index = chunks.chunk_index(seqs["len"].to_numpy(), horizon)
-    return _Bank(obs, actions, progress, perturbed, state_moved, seqs, seq, start, index), notices
+    return _Bank(obs, actions, progress, perturbed, state_moved, seqs, seq, start, index, images, image_row), notices
 
 
 def _unambiguous(bank: _Bank) -> np.ndarray:
@@ -365,7 +384,7 @@ def _stage_config(config: ScoreConfig, ths: dict) -> dict[str, Any]:
     tau2 = {v["tau2"] for v in ths.values()}
     return {
         "scorer": asdict(config.scorer), "use_gripper": config.use_gripper, "horizon": config.scorer.horizon,
-        "object_state": config.object_state,
+        "object_state": config.object_state, "camera": config.camera,
         "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic,
         "tau1_scale": config.tau1_scale, "tau2_scale": config.tau2_scale,
         "tau1_override": config.tau1, "tau2_override": config.tau2,
@@ -391,7 +410,7 @@ def stored_config(ds: Dataset) -> ScoreConfig:
     return ScoreConfig(scorer=ScorerConfig(**c["scorer"]), tau1=c.get("tau1_override"),
                        tau2=c.get("tau2_override"), tau1_scale=c.get("tau1_scale", thresholds.TAU1_SCALE),
                        tau2_scale=c.get("tau2_scale", thresholds.TAU2_SCALE), use_gripper=c.get("use_gripper", True),
-                       object_state=c.get("object_state", False),
+                       object_state=c.get("object_state", False), camera=c.get("camera"),
                        drop_ambiguous_synthetic=c.get("drop_ambiguous_synthetic", True))
 
 
@@ -462,7 +481,9 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     input_fp = ds.table_fingerprint(S.EPISODES, S.STEPS, S.LABELS, S.SYNTHETIC)
     scorer_fp = fingerprint({"inputs": input_fp, "scorer": asdict(config.scorer), "use_gripper": config.use_gripper,
                              "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic, "format": SCORER_FORMAT,
-                             **({"objects": list(objects)} if objects else {})})
+                             **({"objects": list(objects)} if objects else {}),
+                             **({"camera": config.camera, "frames": ds.table_fingerprint(S.frames_table(config.camera)),
+                                 "image_size": camera.IMAGE_SIZE} if config.camera else {})})
     stage_cfg = _stage_config(config, ths)
     stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths})
     outputs = {"scorer": str(ds.path / SCORER_DIR), **{t: str(ds.path / t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
@@ -487,7 +508,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp)
         return result("reclassified", False, scores, metrics, position)
 
-    bank, more = _bank(ds, episodes, config.use_gripper, horizon, objects)
+    bank, more = _bank(ds, episodes, config.use_gripper, horizon, objects, config.camera)
     notices += more
     held = _split(episodes, config.scorer.val_share, config.scorer.seed)
     if not held:
@@ -544,6 +565,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         atomic_write_bytes(scorer_dir / HELDOUT_FILE, buf.getvalue().to_pybytes())
         scorer.save(model, scorer_dir, {"fingerprint": scorer_fp, "scorer": asdict(config.scorer),
                                         "use_gripper": config.use_gripper, "objects": list(objects),
+                                        "camera": config.camera,
                                         "metrics": scorer_metrics,
                                         "held_out_episodes": sorted(held)})
     else:

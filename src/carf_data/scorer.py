@@ -9,6 +9,11 @@ buffers so a checkpoint is self-contained:
 
 The data stay as step arrays plus an (N, H) chunk index (``chunks.chunk_index``); each batch gathers its
 chunks, so memory grows with steps, not with steps x H.
+
+Optionally (``carf score --camera CAM``, issue 16) the scorer also sees the camera frame of o_t through
+a small convolutional encoder trained with it, sized for a CPU: three strided 3x3/5x5 convolutions
+(8, 16, 32 channels) on a 32 x 32 frame, a global average and a linear layer to IMAGE_FEATURES values
+appended to x (about 0.3 M multiply-adds per frame; ``camera.py`` decodes the frames).
 """
 
 from __future__ import annotations
@@ -29,20 +34,41 @@ from carf_data.scorer_config import ScorerConfig  # noqa: F401  (defined there, 
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
+IMAGE_FEATURES = 32  # features the image encoder adds to the scorer's input
+
+
+class ImageEncoder(nn.Module):
+    """(B, 3, S, S) uint8 -> (B, IMAGE_FEATURES): conv 5x5/2 -> conv 3x3/2 -> conv 3x3/2, ReLUs,
+    global average, linear + ReLU."""
+
+    def __init__(self, features: int = IMAGE_FEATURES):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 8, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(8, 16, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+            nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(32, features), nn.ReLU(),
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(images.float() / 255.0 - 0.5)
 
 
 class ProgressScorer(nn.Module):
     """Linear -> ReLU -> Linear -> ReLU -> Linear: (obs, H actions) -> H progress values."""
 
-    def __init__(self, obs_dim: int, action_dim: int, horizon: int, hidden: int):
+    def __init__(self, obs_dim: int, action_dim: int, horizon: int, hidden: int, image_size: int = 0):
         super().__init__()
         self.obs_dim, self.action_dim, self.horizon, self.hidden = obs_dim, action_dim, horizon, hidden
+        self.image_size = image_size  # 0: no camera
+        self.encoder = ImageEncoder() if image_size else None
+        extra = IMAGE_FEATURES if image_size else 0
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.register_buffer("action_mean", torch.zeros(action_dim))
         self.register_buffer("action_std", torch.ones(action_dim))
         self.net = nn.Sequential(
-            nn.Linear(obs_dim + horizon * action_dim, hidden), nn.ReLU(),
+            nn.Linear(obs_dim + horizon * action_dim + extra, hidden), nn.ReLU(),
             nn.Linear(hidden, hidden), nn.ReLU(),
             nn.Linear(hidden, horizon),
         )
@@ -56,15 +82,16 @@ class ProgressScorer(nn.Module):
             getattr(self, f"{name}_mean").copy_(x.mean(0))
             getattr(self, f"{name}_std").copy_(std)
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """obs (B, D_o), actions (B, H, D_a) -> progress (B, H)."""
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, images: torch.Tensor | None = None) -> torch.Tensor:
+        """obs (B, D_o), actions (B, H, D_a) (, images (B, 3, S, S) uint8) -> progress (B, H)."""
         o = (obs - self.obs_mean) / self.obs_std
         a = ((actions - self.action_mean) / self.action_std).flatten(1)
-        return self.net(torch.cat([o, a], 1))
+        parts = [o, a] + ([self.encoder(images)] if self.encoder is not None else [])
+        return self.net(torch.cat(parts, 1))
 
     def dims(self) -> dict[str, int]:
         return {"obs_dim": self.obs_dim, "action_dim": self.action_dim, "horizon": self.horizon,
-                "hidden": self.hidden}
+                "hidden": self.hidden, "image_size": self.image_size}
 
 
 @dataclass
@@ -75,15 +102,11 @@ class ChunkData:
     actions: np.ndarray  # (N_steps, D_a) float32
     index: np.ndarray  # (N_chunks, H) int64 rows into the step arrays; chunk i starts at row index[i, 0]
     progress: np.ndarray | None = None  # (N_steps,) float32 targets
+    images: np.ndarray | None = None  # (N_frames, 3, S, S) uint8 decoded frames (camera.decode)
+    image_row: np.ndarray | None = None  # (N_steps,) int64: the frame each step sees
 
     def __len__(self) -> int:
         return len(self.index)
-
-    def gather(self, rows: np.ndarray | torch.Tensor, obs: torch.Tensor, actions: torch.Tensor,
-               progress: torch.Tensor | None = None):
-        idx = torch.as_tensor(self.index[rows]) if isinstance(rows, np.ndarray) else rows
-        batch = (obs[idx[:, 0]], actions[idx])
-        return batch + ((progress[idx],) if progress is not None else ())
 
 
 def _tensors(data: ChunkData):
@@ -92,6 +115,15 @@ def _tensors(data: ChunkData):
          torch.from_numpy(np.ascontiguousarray(data.index, np.int64)))
     p = None if data.progress is None else torch.from_numpy(np.ascontiguousarray(data.progress, np.float32))
     return t + (p,)
+
+
+def _frames(data: ChunkData):
+    """A function from a batch's chunk index rows to its start frames (None without a camera)."""
+    if data.images is None:
+        return lambda idx: None
+    images = torch.from_numpy(np.ascontiguousarray(data.images))
+    row = torch.from_numpy(np.ascontiguousarray(data.image_row, np.int64))
+    return lambda idx: images[row[idx[:, 0]]]
 
 
 @contextmanager
@@ -118,10 +150,13 @@ def predict(model: ProgressScorer, data: ChunkData, batch_size: int = 65536, thr
 def _predict(model: ProgressScorer, data: ChunkData, batch_size: int) -> np.ndarray:
     model.eval()
     obs, actions, index, _ = _tensors(data)
+    frames = _frames(data)
+    if data.images is not None:
+        batch_size = min(batch_size, 4096)  # frames cost 3 KB each in a batch
     out = torch.empty((len(index), model.horizon), dtype=torch.float32)
     for s in range(0, len(index), batch_size):
         idx = index[s:s + batch_size]
-        out[s:s + batch_size] = model(obs[idx[:, 0]], actions[idx])
+        out[s:s + batch_size] = model(obs[idx[:, 0]], actions[idx], frames(idx))
     return out.numpy()
 
 
@@ -148,10 +183,12 @@ def _train(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
            on_batch: Callable[[int, int], None] | None) -> tuple[ProgressScorer, dict]:
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
-    model = ProgressScorer(train.obs.shape[1], train.actions.shape[1], config.horizon, config.hidden)
+    image_size = 0 if train.images is None else int(train.images.shape[-1])
+    model = ProgressScorer(train.obs.shape[1], train.actions.shape[1], config.horizon, config.hidden, image_size)
     model.set_normalisation(train.obs, train.actions)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     obs, actions, index, progress = _tensors(train)
+    frames = _frames(train)
     n = len(index)
     per_epoch = (n + config.batch_size - 1) // config.batch_size
     total = per_epoch * config.epochs
@@ -162,7 +199,7 @@ def _train(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
         running = 0.0
         for s in range(0, n, config.batch_size):
             idx = index[order[s:s + config.batch_size]]
-            pred = model(obs[idx[:, 0]], actions[idx])
+            pred = model(obs[idx[:, 0]], actions[idx], frames(idx))
             loss = torch.mean((pred - progress[idx]) ** 2)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -215,7 +252,8 @@ def load(folder: Path) -> tuple[ProgressScorer, dict]:
     cfg = read_config(folder)
     if cfg is None or not (folder / WEIGHTS_FILE).is_file():
         raise CarfError("no trained scorer here", path=str(folder), hint="run `carf score DS --retrain`")
-    model = ProgressScorer(int(cfg["obs_dim"]), int(cfg["action_dim"]), int(cfg["horizon"]), int(cfg["hidden"]))
+    model = ProgressScorer(int(cfg["obs_dim"]), int(cfg["action_dim"]), int(cfg["horizon"]), int(cfg["hidden"]),
+                           int(cfg.get("image_size", 0)))
     model.load_state_dict(load_file(str(folder / WEIGHTS_FILE)))
     model.eval()
     return model, cfg
