@@ -76,3 +76,12 @@ def test_a_failure_without_a_mode_is_counted_as_unknown():
     eps = _episodes().with_columns(pl.lit(None, pl.String).alias(S.FAILURE_MODE))
     d = fp.summary(_scores(), eps, H)
     assert set(d["modes"]) == {fp.UNKNOWN_MODE, fp.ALL_MODES} and d[fp.HEADLINE] == pytest.approx(0.3)
+
+
+def test_markdown_has_the_headline_and_one_row_per_mode_and_position():
+    lines = fp.markdown(fp.summary(_scores(), _episodes(), H))
+    assert lines[0].startswith("post-failure progressive rate 0.30")
+    rows = [x for x in lines if x.startswith("| ") and not x.startswith(("| failure mode", "| ---"))]
+    assert len(rows) == 9 and rows[0] == "| offset | before | 25 | 1.00 | 0.00 | 0.00 | 1.00 |"
+    assert rows[2] == "|  | after | 60 | 0.50 | 0.00 | 0.50 |  |"
+    assert fp.markdown(None) == [fp.headline(None)]

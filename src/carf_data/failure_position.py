@@ -121,3 +121,19 @@ def headline(summary_dict: dict[str, Any] | None) -> str:
     return (f"post-failure progressive rate {rate_s} (share of chunks starting at or after the recorded "
             f"failure_step called progressive; {summary_dict['episodes']} failed episodes), failure-critical "
             f"recall {'–' if rec is None else f'{rec:.2f}'}")
+
+
+def markdown(summary_dict: dict[str, Any] | None) -> list[str]:
+    """The headline and the per-mode table as Markdown lines (the viewer's dataset summary)."""
+    lines = [headline(summary_dict)]
+    if not summary_dict:
+        return lines
+    lines += ["", "| failure mode | position | chunks | progressive | failure-critical | indeterminate | recall |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for mode, per in summary_dict["modes"].items():
+        for i, pos in enumerate(p for p in POSITIONS if p in per):
+            v = per[pos]
+            rec = per.get("recall")
+            lines.append(f"| {mode if i == 0 else ''} | {pos} | {v['chunks']} | " + " | ".join(
+                f"{v[c]:.2f}" for c in FAILED_CLASSES) + f" | {'' if i or rec is None else f'{rec:.2f}'} |")
+    return lines
