@@ -1,7 +1,8 @@
 """The scorer's blind spot (issue 16) and its remedies, measured on held-out failures.
 
-For each task (pick_lift, pick_place, sequence) the script records successful episodes and failures
-of every injected mode with `carf sim record` (continue mode), ingests them once, and then, per
+For each task (pick_lift, pick_place, sequence) the script records successful episodes, failures
+of every injected mode and natural failures of a near-miss expert with `carf sim record` (continue
+mode, `--natural`; camera frames 96 x 96 at 10 Hz), ingests them once, and then, per
 remedy, relabels a copy (`carf_data.label.label_dataset`) and scores it with the default thresholds
 (`carf_data.score.score_dataset`), then audits it (`carf_data.audit.audit_dataset`). The scorer
 never sees a real failure: every failed episode is held out, and its recorded ``failure_step`` is
@@ -16,10 +17,15 @@ the truth. Reported per remedy, relative to the baseline (flips only) measured i
 - the same post-failure rate at the pair `carf audit` recommends;
 - scorer training time (seconds, on this machine, in this run).
 
+Remedies (REMEDIES below): the paper's flips (baseline); the action kinds of `carf label --kinds`;
+object_offset; the object-aware state (`carf score --object-state`); both; all of them; the camera
+encoder (`carf score --camera front`) alone and with all the others.
+
     python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence]
                                     [--remedies baseline,...] [--seeds 0]
 
-Recordings and ingested datasets are cached under --work (delete it to re-record).
+Recordings and ingested datasets are cached under --work (delete it to re-record). The tasks are
+independent: run them side by side with one --work each and print one report with --merge.
 """
 
 from __future__ import annotations
@@ -45,8 +51,9 @@ from carf_data.score import ScoreConfig, score_dataset
 from carf_data.scorer_config import ScorerConfig
 from carf_data.store import Dataset
 
-# Episodes per task: successes, failures (split evenly over the task's modes by the recorder), seed.
-RECORD = {"pick_lift": (40, 30, 1000), "pick_place": (30, 30, 2000), "sequence": (20, 24, 3000)}
+# Episodes per task: successes, injected failures (split evenly over the task's modes by the recorder),
+# natural failures (a near-miss expert's own, `--natural`), seed.
+RECORD = {"pick_lift": (40, 30, 10, 1000), "pick_place": (30, 30, 10, 2000), "sequence": (20, 24, 8, 3000)}
 # The state index of each task-relevant object's x (docs/sim.md: [ee xyz, opening, block_i (x y z q), goals]);
 # pick_place's green and blue blocks are distractors, so only the red block (block 0) is named.
 OBJECTS = {"pick_lift": (4,), "pick_place": (4,), "sequence": (4, 11, 18)}
@@ -74,10 +81,10 @@ def _carf(*args: str) -> None:
 def prepare(work: Path, task: str) -> Path:
     """Record (once) and ingest (once) a task's episodes; returns the ingested dataset folder."""
     rec, base = work / "rec" / task, work / "ingested" / task
-    n_ok, n_fail, seed = RECORD[task]
+    n_ok, n_fail, n_natural, seed = RECORD[task]
     if not (rec / "mapping.toml").is_file():
-        _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--seed", str(seed),
-              "--out", str(rec))
+        _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--natural",
+              str(n_natural), "--seed", str(seed), "--out", str(rec))
     if not (base / "carf.json").is_file():
         _carf("ingest", str(rec), "--mapping", str(rec / "mapping.toml"), "--out", str(base))
     return base
@@ -178,7 +185,12 @@ def main() -> None:
     ap.add_argument("--tasks", default=",".join(RECORD))
     ap.add_argument("--remedies", default=",".join(REMEDIES))
     ap.add_argument("--seeds", default="0", help="scorer seeds, comma-separated")
+    ap.add_argument("--merge", type=Path, nargs="*", help="only print the report of these results.json files "
+                                                           "(runs of different --tasks, e.g. run side by side)")
     args = ap.parse_args()
+    if args.merge:
+        print(report([r for p in args.merge for r in json.loads(p.read_text())]))
+        return
     torch.set_num_threads(1)
     work = args.work
     results = []

@@ -110,7 +110,10 @@ def test_threshold_only_rescoring_does_not_call_the_model(copy, monkeypatch):
 def test_same_inputs_twice_writes_nothing_and_reclassify_is_pure(copy):
     parts = {t: copy.parts(t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}
     cfg = ScoreConfig(scorer=FAST)
-    assert score_dataset(copy, cfg).path == "unchanged"
+    r = score_dataset(copy, cfg)
+    assert r.path == "unchanged"
+    stored = copy.stage("score")[failure_position.KEY]
+    assert stored is not None and r.failure_position == stored
     assert {t: copy.parts(t) for t in parts} == parts
     sc, seg = reclassify(copy, tau1=0.3)
     assert {t: copy.parts(t) for t in parts} == parts  # no writes
