@@ -201,6 +201,7 @@ def main() -> None:
             for seed in (int(s) for s in args.seeds.split(",")):
                 r = run(base, work, task, remedy, seed)
                 results.append(r)
+                (work / "results.json").write_text(json.dumps(results, indent=1))  # kept if the run is cut short
                 print(f"{task} {remedy} seed {seed}: post-failure progressive "
                       f"{_f((r['position'] or {}).get(fp.HEADLINE), 3)}, false alarm {_f(r['false_alarm'], 3)}, "
                       f"train {_f(r['train_seconds'], 1)} s", flush=True)
