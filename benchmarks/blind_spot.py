@@ -45,7 +45,7 @@ import torch
 
 from carf_data import failure_position as fp
 from carf_data import synthetic_kinds as SK
-from carf_data.audit import audit_dataset
+from carf_data.audit import AuditConfig, audit_dataset
 from carf_data.label import LabelConfig, label_dataset
 from carf_data.score import ScoreConfig, score_dataset
 from carf_data.scorer_config import ScorerConfig
@@ -57,6 +57,7 @@ RECORD = {"pick_lift": (40, 30, 10, 1000), "pick_place": (30, 30, 10, 2000), "se
 # The state index of each task-relevant object's x (docs/sim.md: [ee xyz, opening, block_i (x y z q), goals]);
 # pick_place's green and blue blocks are distractors, so only the red block (block 0) is named.
 OBJECTS = {"pick_lift": (4,), "pick_place": (4,), "sequence": (4, 11, 18)}
+BUDGET = AuditConfig().false_alarm_budget  # carf audit's default false-alarm budget
 DESIGN = {("pick_lift", "offset")}  # the case the remedies were designed on; every other (task, mode) is held out
 ACTIONS = (SK.FLIP, SK.ACTION_OFFSET, SK.TIME_SHIFT, SK.REPLAY)
 CAMERA = "front"  # the sim's camera (96 x 96 JPEG at 10 Hz)
@@ -161,21 +162,34 @@ def report(results: list[dict]) -> str:
             tag = " (design)" if (task, mode) in DESIGN else ""
             lines.append(f"| {task} | {mode}{tag} | " + " | ".join(cells) + " |")
     lines += ["", "Cells: post-failure progressive rate / failure-critical recall, at the default thresholds.", "",
-              "## Summary per remedy", "",
-              "| remedy | held-out modes: post-failure progressive | same at the audit's pair | false alarm "
-              "(max over tasks; budget 0.05) | progressive false alarm (max) | scorer training s (sum over tasks) | "
-              "vs baseline |",
+              "## Per task: held-out modes, false alarms, training time", "",
+              "| task | remedy | post-failure progressive, held-out modes (vs baseline) | same at the audit's pair | "
+              "false alarm on held-out successes (budget 0.05) | progressive false alarm | scorer training s |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
+    for task in tasks:
+        base = _held_out_rate(by.get((task, "baseline"), []))
+        for rem in remedies:
+            rs = by.get((task, rem), [])
+            if not rs:
+                continue
+            rate = _held_out_rate(rs)
+            ratio = f" ({rate / base:.2f}x)" if rate is not None and base else ""
+            lines.append(f"| {task} | {rem} | {_f(rate, 3)}{ratio} | {_f(_held_out_rate(rs, 'position_recommended'), 3)} "
+                         f"| {_f(mean([r['false_alarm'] for r in rs]), 3)} "
+                         f"| {_f(mean([r['progressive_false_alarm'] for r in rs]), 3)} "
+                         f"| {_f(mean([r['train_seconds'] for r in rs]), 1)} |")
+    lines += ["", "## Summary per remedy (all tasks)", "",
+              "| remedy | held-out modes: post-failure progressive (vs baseline) | same at the audit's pair | "
+              "worst false alarm over tasks (budget 0.05) | within budget on every task |",
+              "| --- | --- | --- | --- | --- |"]
     base_rate = _held_out_rate([r for r in results if r["remedy"] == "baseline"])
     for rem in remedies:
         rs = [r for r in results if r["remedy"] == rem]
         rate = _held_out_rate(rs)
-        rate_rec = _held_out_rate(rs, "position_recommended")
         fa = max((r["false_alarm"] or 0.0) for r in rs)
-        pfa = max((r["progressive_false_alarm"] or 0.0) for r in rs)
-        secs = sum(r["train_seconds"] or 0.0 for r in rs) / max(len({r["seed"] for r in rs}), 1)
-        ratio = f"{rate / base_rate:.2f}x" if rate is not None and base_rate else "–"
-        lines.append(f"| {rem} | {_f(rate, 3)} | {_f(rate_rec, 3)} | {_f(fa, 3)} | {_f(pfa, 3)} | {secs:.1f} | {ratio} |")
+        ratio = f" ({rate / base_rate:.2f}x)" if rate is not None and base_rate else ""
+        lines.append(f"| {rem} | {_f(rate, 3)}{ratio} | {_f(_held_out_rate(rs, 'position_recommended'), 3)} | "
+                     f"{_f(fa, 3)} | {'yes' if fa <= BUDGET else 'no'} |")
     return "\n".join(lines) + "\n"
 
 
