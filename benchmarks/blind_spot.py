@@ -115,6 +115,29 @@ def run(base: Path, work: Path, task: str, remedy: str, seed: int) -> dict:
             "false_alarm_recommended": next(iter(a.recommended.values())).get("false_alarm")}
 
 
+def collect(work: Path) -> list[dict]:
+    """The results of every finished run under ``work/runs`` (task/remedy_s<seed>), rebuilt from their
+    carf.json: for a run cut short before it wrote results.json."""
+    out = []
+    for task_dir in sorted((work / "runs").glob("*")):
+        for run_dir in sorted(task_dir.glob("*_s*")):
+            man = json.loads((run_dir / "carf.json").read_text())
+            audit = man.get("metrics", {}).get("audit")
+            if audit is None or man.get("stages", {}).get("score") is None:
+                continue  # not finished
+            remedy, seed = run_dir.name.rsplit("_s", 1)
+            m = man["metrics"]["score"]
+            out.append({"task": task_dir.name, "remedy": remedy, "seed": int(seed),
+                        "position": man["stages"]["score"].get(fp.KEY),
+                        "position_recommended": audit.get(fp.KEY, {}).get("recommended"),
+                        "false_alarm": m.get("false_alarm"), "progressive_false_alarm": m.get("progressive_false_alarm"),
+                        "recall_synthetic": m.get("recall"), "val_mse_success": m.get("val_mse_success"),
+                        "train_seconds": m.get("train_seconds"), "train_chunks": m.get("train_chunks"),
+                        "false_alarm_recommended": next(iter(audit["recommended"].values())).get("false_alarm")})
+    order = {r: i for i, r in enumerate(REMEDIES)}
+    return sorted(out, key=lambda r: (list(RECORD).index(r["task"]), order.get(r["remedy"], 99), r["seed"]))
+
+
 def _after(position: dict | None, mode: str) -> tuple[float | None, int]:
     per = (position or {}).get("modes", {}).get(mode, {}).get(fp.AFTER)
     return (None, 0) if per is None else (per["progressive"], per["chunks"])
@@ -201,7 +224,12 @@ def main() -> None:
     ap.add_argument("--seeds", default="0", help="scorer seeds, comma-separated")
     ap.add_argument("--merge", type=Path, nargs="*", help="only print the report of these results.json files "
                                                            "(runs of different --tasks, e.g. run side by side)")
+    ap.add_argument("--collect", action="store_true", help="only print the report of the finished runs under "
+                                                           "--work/runs (a run cut short)")
     args = ap.parse_args()
+    if args.collect:
+        print(report(collect(args.work)))
+        return
     if args.merge:
         print(report([r for p in args.merge for r in json.loads(p.read_text())]))
         return
