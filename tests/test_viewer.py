@@ -307,3 +307,14 @@ def test_every_camera_is_logged(tmp_path):
     for cam in ("front", "wrist"):
         steps, _ = column(rec[V.camera_entity(cam)]["temporal"], "EncodedImage:blob")
         assert len(steps) == n, cam
+
+
+def test_dataset_summary_shows_the_failure_position_shares(scored, view):
+    from carf_data import failure_position as fp
+
+    _, recs = view
+    (text,) = static_value(recs[V.DATASET_FILE][V.DATASET_SUMMARY]["static"], "TextDocument:text")
+    want = fp.summary(scored.read(S.SCORES), scored.read(S.EPISODES), 16)
+    assert want is not None
+    assert "\n".join(fp.markdown(want)) in text  # the headline and every mode / position row
+    assert "post-failure progressive rate" in text and "| no_grasp | before |" in text

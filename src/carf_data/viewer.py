@@ -799,7 +799,17 @@ def _summary_markdown(data: ViewData, counts: pl.DataFrame) -> str:
         lines.append(f"| {row[S.EPISODE_ID]} | " + " | ".join(str(row[c]) for c in cols) + " |")
     if len(worst) > 50:
         lines.append(f"| … {len(worst) - 50} more | " + " | ".join("" for _ in cols) + " |")
+    lines += ["", "## Classes before / spanning / after the recorded failure_step", ""] + _position_lines(data)
     return "\n".join(lines)
+
+
+def _position_lines(data: ViewData) -> list[str]:
+    """failure_position's headline and per-mode table for the shown (failed) episodes, as shown."""
+    from carf_data import failure_position
+
+    sc = data.scores
+    horizon = int(sc[S.PROGRESS_PRED].list.len()[0]) if len(sc) else 1
+    return failure_position.markdown(failure_position.summary(sc, data.episodes, horizon))
 
 
 # ---- writing, spawning, serving ------------------------------------------------------------------
