@@ -23,8 +23,12 @@ _HELP = {
     "val_share": "Share of successful episodes (with their synthetic variants) held out for validation and detection.",
     "seed": "Seed of the held-out split and of training.",
     "gripper": "Append the gripper state to the observation (so the scorer sees synthetic gripper flips).",
+    "object_state": "Append each object's position minus the end effector's to the observation (the objects "
+                    "`carf label --objects` names; needs ee_pos).",
     "drop_ambiguous": "Leave out of scorer training the synthetic chunks after a flipped window, whose inputs equal "
                       "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
+    "camera": "The scorer also sees this camera's frames, through a small image encoder trained with it "
+              "(decoded to 32 x 32; see docs/method.md §2).",
     "view": "After scoring, open the segments in the Rerun viewer.",
     "rrd": "After scoring, write the Rerun recordings (one .rrd per episode + dataset.rrd) to this folder.",
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
@@ -66,6 +70,9 @@ def register(app: typer.Typer) -> None:
         gripper: Annotated[bool, typer.Option("--gripper/--no-gripper", help=_HELP["gripper"])] = ScoreConfig.use_gripper,
         drop_ambiguous: Annotated[bool, typer.Option("--drop-ambiguous/--keep-ambiguous", help=_HELP["drop_ambiguous"])] = (
             ScoreConfig.drop_ambiguous_synthetic),
+        object_state: Annotated[bool, typer.Option("--object-state/--no-object-state", help=_HELP["object_state"])] = (
+            ScoreConfig.object_state),
+        camera: Annotated[str | None, typer.Option(help=_HELP["camera"])] = ScoreConfig.camera,
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
         serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
@@ -86,7 +93,8 @@ def register(app: typer.Typer) -> None:
                 raise CarfError(f"--val-share must lie in [0, 1), got {val_share}")
             config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
                                                      batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
-                                 tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous)
+                                 tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous,
+                                 object_state=object_state, camera=camera)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
@@ -157,12 +165,32 @@ def _print_score(path: Path, r) -> None:
               f"held-out recall {_f(m.get('recall'))}, false alarm {_f(m.get('false_alarm'))}; "
               f"recall on real failures with a failure_step {_f(m.get('real_recall'))} "
               f"({m.get('real_failures_with_step', 0)} episodes)", highlight=False)
+    _print_position(r.failure_position, f"carf score {path}: classes before / spanning / after the failure_step")
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     o = r.outputs
     out.print(f"wrote {escape(o['scores'])}, {escape(o['segments'])}, {escape(o['curated'])}; scorer in "
               f"{escape(o['scorer'])}; metrics in carf.json; calibrate with `carf audit {escape(str(path))}`",
               highlight=False)
+
+
+def _print_position(summary: dict | None, title: str) -> None:
+    """The failure-position table (carf_data.failure_position) and its headline line."""
+    from carf_data import failure_position as fp
+
+    out = common.console
+    if summary:
+        table = Table(title=escape(title))
+        for c in ("failure mode", "position", "chunks", "progressive", "failure-crit.", "indet.", "recall"):
+            table.add_column(c, justify="left" if c in ("failure mode", "position") else "right",
+                             no_wrap=c == "failure mode")
+        for mode, per in summary["modes"].items():
+            for i, pos in enumerate(p for p in fp.POSITIONS if p in per):
+                v = per[pos]
+                table.add_row(escape(mode) if i == 0 else "", pos, str(v["chunks"]),
+                              *[_f(v[c]) for c in fp.FAILED_CLASSES], _f(per.get("recall")) if i == 0 else "")
+        out.print(table)
+    out.print(escape(fp.headline(summary)), highlight=False)
 
 
 def _print_audit(path: Path, r, budget: float) -> None:
@@ -187,6 +215,9 @@ def _print_audit(path: Path, r, budget: float) -> None:
                   f"false alarm {_f(cur.get('false_alarm'))})", highlight=False)
         out.print(f"★ recommended (false-alarm budget {budget:g}): tau1 {_f(rec['tau1'])}, tau2 {_f(rec['tau2'])} "
                   f"(recall {_f(rec.get('recall'))}, false alarm {_f(rec.get('false_alarm'))})", highlight=False)
+    if any(r.failure_position.values()):
+        for name, summ in r.failure_position.items():
+            _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     out.print(f"report: {escape(str(r.report))} with {len(r.plots)} plot(s)", highlight=False)
