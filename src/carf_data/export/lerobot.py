@@ -1,0 +1,466 @@
+"""``carf export DS --format lerobot --out DIR``: the curated episodes as a LeRobot v3 dataset that LeRobot loads.
+
+    episodes, steps, scores ──selection──▶ exported episodes (runs of kept classes) ──▶ DIR/
+    frames/<camera> (JPEG/PNG bytes, as-of each step)                                 data/chunk-000/file-000.parquet
+                                                                                      meta/info.json, stats.json,
+                                                                                      tasks.parquet, episodes/...
+
+The layout, column types and statistics are those ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` of
+LeRobot 0.4.4 write (docs/export.md lists them), with these choices:
+
+- **frames**: one per step, ``frame_index`` 0..n-1 within the exported episode, ``timestamp = frame_index / fps``
+  (LeRobot's own rule when a recorder gives no timestamp), ``index`` running over the whole export;
+- **cameras** are ``image`` features (``observation.images.<camera>``): the encoded bytes carf keeps are embedded in
+  the data Parquet as they are (no decoding, no re-encoding; LeRobot decodes them on load). A step takes the
+  camera's latest image at or before it (the first image for steps before it). Videos would need an encoder
+  pass over every frame and are not written;
+- **carf's columns** per frame: ``carf.class`` (int64 code, the index into ``schema.CLASSES``), ``carf.importance``
+  (g of the chunk starting at the frame, from ``scores``), ``carf.weight`` (selection.frame_weights), ``carf.step``
+  (the step in the carf episode); ``next.success`` is true on the last frame of a successful episode;
+- provenance: ``meta/carf.json`` (what was kept, the class codes, the weights) and ``meta/carf_episodes.parquet``
+  (episode_index -> carf episode_id, start_step, end_step); LeRobot ignores both.
+
+The folder is written under a temporary name next to DIR and renamed into place, so an error or a kill leaves
+DIR as it was.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from carf_data import schema as S
+from carf_data.defaults import CHUNK_HORIZON
+from carf_data.errors import CarfError
+from carf_data.export import lerobot_stats as stats
+from carf_data.export import selection
+from carf_data.store import Dataset
+
+CODEBASE_VERSION = "v3.0"  # the LeRobot format version written (LeRobot 0.4.4 reads it)
+CHUNKS_SIZE = 1000  # LeRobot's DEFAULT_CHUNK_SIZE: files per chunk folder
+DATA_FILE_SIZE_MB = 100  # LeRobot's DEFAULT_DATA_FILE_SIZE_IN_MB: a new data file once one reaches this size
+VIDEO_FILE_SIZE_MB = 200  # recorded in info.json as LeRobot does (no videos are written)
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+CARF_META_PATH = "meta/carf.json"
+CARF_EPISODES_PATH = "meta/carf_episodes.parquet"
+
+# Feature keys (LeRobot's conventions for the first ones, carf's own after).
+STATE = "observation.state"
+ACTION = "action"
+GRIPPER = "observation.gripper"
+EE_POS = "observation.ee_pos"
+IMAGES = "observation.images."  # + camera name
+SUCCESS = "next.success"
+CLASS = "carf.class"
+IMPORTANCE = "carf.importance"
+WEIGHT = "carf.weight"
+STEP = "carf.step"
+TIMESTAMP, FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX = "timestamp", "frame_index", "episode_index", "index", "task_index"
+DEFAULT_FEATURES = {k: {"dtype": d, "shape": [1], "names": None} for k, d in (
+    (TIMESTAMP, "float32"), (FRAME_INDEX, "int64"), (EPISODE_INDEX, "int64"), (INDEX, "int64"), (TASK_INDEX, "int64"))}
+
+FPS_TOLERANCE = 0.02  # an episode whose own fps differs from the export's by more is reported
+
+
+def paper_lambda1() -> float:
+    """lambda1, the weight of L_suc|fail in the paper's loss; defined once, next to the loss (carf_train.config)."""
+    from carf_train.config import LAMBDA1
+
+    return LAMBDA1
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Everything `carf export --format lerobot` runs with; the CLI reads its defaults from here."""
+
+    keep: tuple[str, ...] = selection.DEFAULT_KEEP
+    progressive_weight: float | None = None  # lambda_progressive of the weights; None: the paper's lambda1
+    min_length: int = 1  # runs shorter than this many steps are left out
+    cameras: tuple[str, ...] | None = None  # None: every camera of the dataset; () none
+    fps: int | None = None  # None: the rounded median fps of the exported episodes
+    task: str | None = None  # the task of episodes that have none
+    robot_type: str | None = None
+    overwrite: bool = False  # replace DIR if it already holds a LeRobot dataset
+    data_file_size_mb: int = DATA_FILE_SIZE_MB
+
+    def class_weights(self) -> dict[str, float]:
+        w = paper_lambda1() if self.progressive_weight is None else self.progressive_weight
+        return {S.SUCCESS_CLASS: 1.0, S.PROGRESSIVE: float(w), S.FAILURE_CRITICAL: 0.0, S.INDETERMINATE: 0.0}
+
+
+@dataclass
+class ExportResult:
+    out: Path
+    episodes: int
+    frames: int
+    class_frames: dict[str, int]
+    tasks: list[str]
+    fps: int
+    cameras: list[str]
+    notices: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+# ---- inputs ------------------------------------------------------------------------------------
+def _require_scores(ds: Dataset) -> None:
+    st = ds.stage("score")
+    if st is None or not ds.has(S.SCORES):
+        raise CarfError("is not scored: the export needs every step's class", path=str(ds.path),
+                        hint="run `carf score DS` first")
+    if st.get("status") == "stale":
+        raise CarfError("scores are stale (the episodes or labels changed after `carf score`)", path=str(ds.path),
+                        hint="run `carf score DS` again")
+
+
+def _matrix(series: pl.Series, what: str, ids: pl.Series, path: str) -> np.ndarray:
+    lens = series.list.len().to_numpy()
+    if len(lens) and (lens != lens[0]).any():
+        row = int(np.argmax(lens != lens[0]))
+        raise CarfError(f"{what} has {lens[row]} values here but {lens[0]} elsewhere", path=path,
+                        episode=str(ids[row]), hint="export episodes ingested with one mapping")
+    d = int(lens[0]) if len(lens) else 0
+    x = series.explode().to_numpy().astype(np.float32).reshape(-1, d)
+    bad = ~np.isfinite(x).all(1)
+    if bad.any():
+        raise CarfError(f"{what} holds NaN or inf", path=path, episode=str(ids[int(np.argmax(bad))]),
+                        hint="fix or drop the episode, then re-ingest")
+    return x
+
+
+def _fps(runs: pl.DataFrame, episodes: pl.DataFrame, config: ExportConfig, notices: list[str], path: str) -> int:
+    own = runs.select(S.EPISODE_ID).unique().join(episodes.select(S.EPISODE_ID, S.FPS), on=S.EPISODE_ID)
+    values = own[S.FPS].drop_nulls().to_numpy()
+    if config.fps is not None:
+        if config.fps < 1:
+            raise CarfError(f"--fps must be >= 1, got {config.fps}")
+        fps = int(config.fps)
+    elif len(values):
+        fps = int(round(float(np.median(values))))
+    else:
+        raise CarfError("no exported episode records its fps", path=path, hint="pass --fps N")
+    off = own.filter((pl.col(S.FPS) - fps).abs() > FPS_TOLERANCE * fps)
+    if len(off):
+        notices.append(f"{len(off)} episode(s) were recorded at another rate than {fps} fps (e.g. "
+                       f"{off[S.EPISODE_ID][0]} at {off[S.FPS][0]:.4g} fps): LeRobot assumes one fps, so their "
+                       "timestamps and action horizons are off by that ratio")
+    return max(1, fps)
+
+
+class _Frames:
+    """One camera's images per episode, reading one part of `frames/<camera>` at a time (the part that
+    ingest wrote for the episode's source file; the whole table when the manifest does not say)."""
+
+    def __init__(self, ds: Dataset, camera: str):
+        self.ds, self.table = ds, S.frames_table(camera)
+        self.listed = set(ds.parts(self.table))
+        self.cached: tuple[str | None, dict[str, pl.DataFrame]] | None = None
+
+    def _part_of(self, source: str) -> str | None:
+        part = self.ds.manifest["sources"].get(source, {}).get("parts", {}).get(self.table)
+        return part if part in self.listed else None
+
+    def episode(self, episode_id: str, source: str) -> pl.DataFrame | None:
+        part = self._part_of(source)
+        if self.cached is None or self.cached[0] != part:
+            paths = [self.ds.path / self.table / f"{part}.parquet"] if part else self.ds.part_paths(self.table)
+            df = pl.read_parquet([str(p) for p in paths], columns=[S.EPISODE_ID, S.STEP, S.IMAGE]) if paths else None
+            by = {} if df is None else {k[0]: g.sort(S.STEP) for k, g in df.group_by(S.EPISODE_ID)}
+            self.cached = (part, by)
+        return self.cached[1].get(episode_id)
+
+
+def _images_at(frames: pl.DataFrame, steps: np.ndarray) -> list[bytes]:
+    """The latest image at or before each step (the first image for steps before it)."""
+    at = np.searchsorted(frames[S.STEP].to_numpy(), steps, side="right") - 1
+    imgs = frames[S.IMAGE].to_list()
+    return [imgs[i] for i in np.maximum(at, 0)]
+
+
+def _image_shape(data: bytes, camera: str, episode: str, path: str) -> tuple[int, int, int]:
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            w, h = img.size
+    except (UnidentifiedImageError, OSError) as e:
+        raise CarfError(f"camera {camera!r} holds an image that cannot be read ({e})", path=path, episode=episode,
+                        hint="re-ingest the recording, or leave the camera out with --no-cameras") from None
+    return h, w, 3
+
+
+# ---- the LeRobot files -------------------------------------------------------------------------
+def _hf_type(ft: dict[str, Any]) -> dict[str, Any]:
+    """The `datasets` feature spec LeRobot's writer stores in the Parquet metadata."""
+    if ft["dtype"] == "image":
+        return {"_type": "Image"}
+    value = {"dtype": ft["dtype"], "_type": "Value"}
+    return value if ft["shape"] == [1] else {"feature": value, "length": ft["shape"][0], "_type": "List"}
+
+
+def _arrow_type(ft: dict[str, Any]) -> pa.DataType:
+    if ft["dtype"] == "image":
+        return pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    t = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}[ft["dtype"]]
+    return t if ft["shape"] == [1] else pa.list_(t, ft["shape"][0])
+
+
+def _column(values: Any, ft: dict[str, Any]) -> pa.Array:
+    t = _arrow_type(ft)
+    if ft["dtype"] == "image":
+        return pa.array(values, t)
+    dtype = np.dtype("bool" if ft["dtype"] == "bool" else ft["dtype"])
+    flat = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
+    if ft["shape"] == [1]:
+        return pa.array(flat, t)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat, t.value_type), ft["shape"][0])
+
+
+# pandas' own metadata for a frame indexed by the task string (how LeRobot writes meta/tasks.parquet), so that
+# pandas.read_parquet restores the index LeRobot looks tasks up by.
+_TASKS_PANDAS_META = {
+    "index_columns": ["__index_level_0__"],
+    "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                        "metadata": {"encoding": "UTF-8"}}],
+    "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+                 "metadata": None},
+                {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object",
+                 "metadata": None}],
+    "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.0",
+}
+
+
+def _write_json(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=4, ensure_ascii=False)
+
+
+def _check_out(out: Path, ds: Dataset, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise CarfError("--out is a file, not a folder", path=str(out), hint="choose a folder name")
+    src = ds.path.resolve()
+    if out.resolve() == src or out.resolve() in src.parents:
+        raise CarfError("--out would contain the carf dataset itself", path=str(out), hint="choose another folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise CarfError("--out already exists and is not empty", path=str(out),
+                            hint="choose another folder, or pass --overwrite to replace an earlier export")
+        if not (out / INFO_PATH).is_file():
+            raise CarfError("--out holds files that are not a LeRobot dataset; not replacing them", path=str(out),
+                            hint="choose another folder")
+
+
+# ---- the stage ---------------------------------------------------------------------------------
+def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = ExportConfig(),
+                   on_episode: Callable[[int, int], None] | None = None) -> ExportResult:
+    """Write the export of ``ds`` to ``out``; ``on_episode(done, total)`` reports progress."""
+    t0 = time.perf_counter()
+    out, path, notices = Path(out), str(ds.path), []
+    _require_scores(ds)
+    _check_out(out, ds, config.overwrite)
+    episodes = ds.read(S.EPISODES)
+    sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), ds.read(S.SCORES), config.keep,
+                           config.class_weights(), config.min_length, path)
+    runs, frames = sel.runs, sel.frames
+    if sel.dropped_short:
+        notices.append(f"left out {sel.dropped_short} run(s) shorter than --min-length {config.min_length}")
+    if not len(runs):
+        raise CarfError(f"nothing to export: no step is of the kept class(es) {', '.join(config.keep)}", path=path,
+                        hint="keep more classes (--keep), or check `carf score DS`")
+    short = runs.filter(pl.col(S.END_STEP) - pl.col(S.START_STEP) < CHUNK_HORIZON)
+    if len(short):
+        notices.append(f"{len(short)} of {len(runs)} exported episodes are shorter than H = {CHUNK_HORIZON} steps (e.g. "
+                       f"{short[S.EPISODE_ID][0]} steps {short[S.START_STEP][0]}..{short[S.END_STEP][0]}): LeRobot pads "
+                       f"their action chunks; --min-length {CHUNK_HORIZON} leaves them out")
+    no_task = runs.filter(pl.col(S.TASK).is_null())
+    if len(no_task) and config.task is None:
+        raise CarfError("has no task (LeRobot needs one per frame)", path=path, episode=str(no_task[S.EPISODE_ID][0]),
+                        hint='pass --task "..." for episodes without one')
+    runs = runs.with_columns(pl.col(S.TASK).fill_null(config.task or ""))
+    fps = _fps(runs, episodes, config, notices, path)
+    cameras = list(ds.cameras() if config.cameras is None else config.cameras)
+    for cam in cameras:
+        if cam not in ds.cameras():
+            raise CarfError(f"has no camera {cam!r}; cameras: {', '.join(ds.cameras()) or '(none)'}", path=path,
+                            hint="name one of them with --camera, or pass --no-cameras")
+
+    # Step data of the exported frames, in export order.
+    used = frames.select(S.EPISODE_ID).unique()
+    st = ds.scan(S.STEPS).join(used.lazy(), on=S.EPISODE_ID, how="semi").collect()
+    st = frames.select(S.EPISODE_ID, S.STEP).join(st, on=[S.EPISODE_ID, S.STEP], how="left", maintain_order="left")
+    ids = st[S.EPISODE_ID]
+    state = _matrix(st[S.STATE], "the state", ids, path)
+    action = _matrix(st[S.ACTION], "the action", ids, path)
+    gripper = st[S.GRIPPER].to_numpy().astype(np.float32) if st[S.GRIPPER].null_count() == 0 and len(st) else None
+    ee = st[S.EE_POS]
+    ee_pos = _matrix(ee, "ee_pos", ids, path) if ee.null_count() == 0 and len(st) else None
+
+    # Features, in the order LeRobot keeps them (the user's, then its five defaults).
+    feats: dict[str, dict[str, Any]] = {
+        STATE: {"dtype": "float32", "shape": [state.shape[1]], "names": None},
+        ACTION: {"dtype": "float32", "shape": [action.shape[1]], "names": None}}
+    if gripper is not None:
+        feats[GRIPPER] = {"dtype": "float32", "shape": [1], "names": None}
+    if ee_pos is not None:
+        feats[EE_POS] = {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]}
+    sources = dict(zip(episodes[S.EPISODE_ID].to_list(), episodes[S.SOURCE].to_list(), strict=True))
+    readers = {cam: _Frames(ds, cam) for cam in cameras}
+    first = runs.row(0, named=True)
+    for cam in cameras:
+        f = readers[cam].episode(first[S.EPISODE_ID], sources[first[S.EPISODE_ID]])
+        if f is None or not len(f):
+            raise CarfError(f"has no images of camera {cam!r}", path=path, episode=first[S.EPISODE_ID],
+                            hint="leave the camera out with --no-cameras or another --camera")
+        shape = _image_shape(f[S.IMAGE][0], cam, first[S.EPISODE_ID], path)
+        feats[IMAGES + cam] = {"dtype": "image", "shape": list(shape), "names": ["height", "width", "channels"]}
+    feats[SUCCESS] = {"dtype": "bool", "shape": [1], "names": None}
+    feats[CLASS] = {"dtype": "int64", "shape": [1], "names": None}
+    feats[IMPORTANCE] = {"dtype": "float32", "shape": [1], "names": None}
+    feats[WEIGHT] = {"dtype": "float32", "shape": [1], "names": None}
+    feats[STEP] = {"dtype": "int64", "shape": [1], "names": None}
+    feats.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
+
+    tasks: dict[str, int] = {}
+    for t in runs[S.TASK].to_list():
+        tasks.setdefault(t, len(tasks))
+    class_code = frames[S.CLASS].replace_strict(selection.CLASS_CODE, return_dtype=pl.Int64).to_numpy()
+    importance = frames[S.IMPORTANCE].to_numpy().astype(np.float32)
+    weight = frames["weight"].to_numpy().astype(np.float32)
+    step = frames[S.STEP].to_numpy().astype(np.int64)
+    run_of = frames[selection.RUN].to_numpy()
+    bounds = np.searchsorted(run_of, np.arange(len(runs) + 1))  # frames are in run order
+    hf_meta = json.dumps({"info": {"features": {k: _hf_type(v) for k, v in feats.items()}}})
+    schema = pa.schema([pa.field(k, _arrow_type(v)) for k, v in feats.items()], metadata={"huggingface": hf_meta})
+
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        tmp.mkdir(parents=True)
+        ep_rows: list[dict[str, Any]] = []
+        total_stats = None
+        pending: list[pa.Table] = []
+        pending_bytes, chunk_idx, file_idx = 0, 0, 0
+
+        def flush() -> None:
+            nonlocal pending, pending_bytes
+            if pending:
+                p = tmp / DATA_PATH.format(chunk_index=chunk_idx, file_index=file_idx)
+                p.parent.mkdir(parents=True, exist_ok=True)
+                pq.write_table(pa.concat_tables(pending), p, compression="snappy")
+            pending, pending_bytes = [], 0
+
+        for e, run in enumerate(runs.iter_rows(named=True)):
+            a, b = int(bounds[e]), int(bounds[e + 1])
+            n = b - a
+            eid = run[S.EPISODE_ID]
+            frame_index = np.arange(n, dtype=np.int64)
+            cols: dict[str, Any] = {STATE: state[a:b], ACTION: action[a:b]}
+            if gripper is not None:
+                cols[GRIPPER] = gripper[a:b, None]
+            if ee_pos is not None:
+                cols[EE_POS] = ee_pos[a:b]
+            images: dict[str, list[bytes]] = {}
+            for cam in cameras:
+                f = readers[cam].episode(eid, sources[eid])
+                if f is None or not len(f):
+                    raise CarfError(f"has no images of camera {cam!r}", path=path, episode=eid,
+                                    hint="leave the camera out with --no-cameras or another --camera")
+                images[cam] = _images_at(f, step[a:b])
+                for data in {id(x): x for x in images[cam]}.values():
+                    if _image_shape(data, cam, eid, path) != tuple(feats[IMAGES + cam]["shape"]):
+                        raise CarfError(f"camera {cam!r} changes image size (LeRobot needs one size per camera)",
+                                        path=path, episode=eid, hint="leave the camera out with --no-cameras")
+                ext = "png" if images[cam][0][:4] == b"\x89PNG" else "jpg"
+                cols[IMAGES + cam] = [{"bytes": x, "path": f"frame-{i:06d}.{ext}"} for i, x in enumerate(images[cam])]
+            ok = np.zeros((n, 1), bool)
+            ok[-1, 0] = bool(run[S.SUCCESS])
+            cols[SUCCESS] = ok
+            cols[CLASS] = class_code[a:b, None]
+            cols[IMPORTANCE] = importance[a:b, None]
+            cols[WEIGHT] = weight[a:b, None]
+            cols[STEP] = step[a:b, None]
+            # LeRobot's dtypes for its defaults: timestamps as Python floats (float64) until written as float32.
+            cols[TIMESTAMP] = frame_index / fps
+            cols[FRAME_INDEX] = frame_index
+            cols[EPISODE_INDEX] = np.full(n, e, np.int64)
+            cols[INDEX] = np.arange(a, b, dtype=np.int64)
+            cols[TASK_INDEX] = np.full(n, tasks[run[S.TASK]], np.int64)
+
+            ep_stats = {k: stats.image_stats(images[k[len(IMAGES):]]) if feats[k]["dtype"] == "image"
+                        else stats.vector_stats(np.asarray(cols[k])) for k in feats}
+            total_stats = stats.aggregate(total_stats, ep_stats)
+            table = pa.Table.from_arrays([_column(cols[k], feats[k]) for k in feats], schema=schema)
+            if pending and pending_bytes + table.nbytes >= config.data_file_size_mb * 1024**2:
+                flush()
+                file_idx += 1
+                if file_idx == CHUNKS_SIZE:
+                    chunk_idx, file_idx = chunk_idx + 1, 0
+            meta = {"data/chunk_index": chunk_idx, "data/file_index": file_idx, "dataset_from_index": a,
+                    "dataset_to_index": b}
+            pending.append(table)
+            pending_bytes += table.nbytes
+            row = {EPISODE_INDEX: e, "tasks": [run[S.TASK]], "length": n, **meta}
+            row.update({f"stats/{k}/{s}": v.tolist() for k, ft in ep_stats.items() for s, v in ft.items()})
+            row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+            ep_rows.append(row)
+            if on_episode:
+                on_episode(e + 1, len(runs))
+        flush()
+
+        ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        ep_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(ep_rows), ep_path, compression="snappy")
+        task_table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()),
+                               "__index_level_0__": pa.array(list(tasks), pa.large_string())})
+        pq.write_table(task_table.replace_schema_metadata({"pandas": json.dumps(_TASKS_PANDAS_META)}), tmp / TASKS_PATH)
+        _write_json(stats.to_json(total_stats), tmp / STATS_PATH)
+        _write_json({
+            "codebase_version": CODEBASE_VERSION, "robot_type": config.robot_type, "total_episodes": len(runs),
+            "total_frames": len(frames), "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": config.data_file_size_mb, "video_files_size_in_mb": VIDEO_FILE_SIZE_MB,
+            "fps": fps, "splits": {"train": f"0:{len(runs)}"}, "data_path": DATA_PATH, "video_path": None,
+            "features": feats}, tmp / INFO_PATH)
+        _write_json({"source": str(ds.path.resolve()), "keep": list(selection.check_classes(config.keep)),
+                     "class_codes": selection.CLASS_CODE, "class_weights": config.class_weights(),
+                     "min_length": config.min_length}, tmp / CARF_META_PATH)
+        pq.write_table(pa.table({
+            EPISODE_INDEX: pa.array(np.arange(len(runs)), pa.int64()), S.EPISODE_ID: runs[S.EPISODE_ID].to_arrow(),
+            S.START_STEP: runs[S.START_STEP].to_arrow(), S.END_STEP: runs[S.END_STEP].to_arrow(),
+            S.SUCCESS: runs[S.SUCCESS].to_arrow()}), tmp / CARF_EPISODES_PATH)
+        _publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    counts = frames.group_by(S.CLASS).len()
+    return ExportResult(out=out, episodes=len(runs), frames=len(frames),
+                        class_frames=dict(zip(counts[S.CLASS].to_list(), counts["len"].to_list(), strict=True)),
+                        tasks=list(tasks), fps=fps, cameras=cameras, notices=notices,
+                        seconds=time.perf_counter() - t0)
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the finished folder into place; an earlier export there is replaced only after the new one is whole."""
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
