@@ -138,3 +138,15 @@ def test_inspect_lerobot(tmp_path):
     info = inspect_path(tmp_path / "koch")
     assert info["format"] == "lerobot" and ("observation.state", "float32[6]") in info["fields"]
     assert info["notes"]["data files"] == 2
+
+
+def test_lerobot_camera_must_be_an_embedded_image_feature(tmp_path):
+    write_lerobot(tmp_path / "koch")
+    m = parse_mapping({"source": {"format": "lerobot"}, "fields": {"state": "observation.state", "action": "action"},
+                       "cameras": {"front": "action"}})
+    bad = ingest([tmp_path / "koch"], tmp_path / "ds", m).bad
+    assert len(bad) == 2 and "camera column 'action' is not a LeRobot image feature" in bad[0][1]
+    m = parse_mapping({"source": {"format": "lerobot"}, "fields": {"state": "observation.state", "action": "action"},
+                       "cameras": {"front": "observation.images.front"}})
+    bad = ingest([tmp_path / "koch"], tmp_path / "ds2", m).bad
+    assert len(bad) == 2 and "camera column 'observation.images.front' is not in the data" in bad[0][1]

@@ -274,7 +274,15 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     """Write the export of ``ds`` to ``out``; ``on_episode(done, total)`` reports progress."""
     t0 = time.perf_counter()
     out, path, notices = Path(out), str(ds.path), []
+    selection.check_classes(config.keep)
+    if config.min_length < 1:
+        raise CarfError(f"--min-length must be >= 1, got {config.min_length}")
     _require_scores(ds)
+    cameras = list(ds.cameras() if config.cameras is None else config.cameras)
+    for cam in cameras:
+        if cam not in ds.cameras():
+            raise CarfError(f"has no camera {cam!r}; cameras: {', '.join(ds.cameras()) or '(none)'}", path=path,
+                            hint="name one of them with --camera, or pass --no-cameras")
     _check_out(out, ds, config.overwrite)
     episodes = ds.read(S.EPISODES)
     sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), ds.read(S.SCORES), config.keep,
@@ -296,11 +304,6 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
                         hint='pass --task "..." for episodes without one')
     runs = runs.with_columns(pl.col(S.TASK).fill_null(config.task or ""))
     fps = _fps(runs, episodes, config, notices, path)
-    cameras = list(ds.cameras() if config.cameras is None else config.cameras)
-    for cam in cameras:
-        if cam not in ds.cameras():
-            raise CarfError(f"has no camera {cam!r}; cameras: {', '.join(ds.cameras()) or '(none)'}", path=path,
-                            hint="name one of them with --camera, or pass --no-cameras")
 
     # Step data of the exported frames, in export order.
     used = frames.select(S.EPISODE_ID).unique()

@@ -5,7 +5,10 @@ carry ``episode_index``, ``frame_index``, ``timestamp`` (seconds), ``observation
 optionally ``next.success`` (the episode succeeded if any of its frames says so) and ``task_index``
 (resolved through ``meta/tasks.parquet``). Field paths are column names with optional selectors
 (``action[-1]``); the default mapping is ``state = "observation.state"``, ``action = "action"``.
-Video frames (``videos/``) are not ingested yet. Episode ids: "<folder name>/episode_000012".
+Cameras: ``[cameras] name = "observation.images.name"`` maps a LeRobot ``image`` feature (a column of
+``{bytes, path}`` structs, the encoded images embedded in the data Parquet, as ``carf export --format lerobot``
+writes them) to ``frames/<name>``, one image per frame at the frame's time, bytes kept as they are. Video
+features (``videos/``) are not ingested yet. Episode ids: "<folder name>/episode_000012".
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from carf_data.errors import CarfError
-from carf_data.sources import EpisodeData, Unit
+from carf_data.sources import EpisodeData, Frames, Unit
 from carf_data.sources import fields as F
 
 INFO = Path("meta") / "info.json"
@@ -70,6 +73,32 @@ def _tasks(root: Path) -> dict[int, str]:
     if "task_index" not in names or text is None:
         return {}
     return dict(zip(t["task_index"].to_pylist(), t[text].to_pylist(), strict=True))
+
+
+def _image_column(table: pa.Table, spec: str, info: dict[str, Any], path: str) -> pa.Array:
+    """The encoded images of an ``image`` feature column (struct ``{bytes, path}``)."""
+    dtype = info.get("features", {}).get(spec, {}).get("dtype")
+    if dtype == "video":
+        raise CarfError(f"camera column {spec!r} is a video feature: LeRobot videos are not ingested yet", path=path,
+                        hint="leave it out of [cameras]")
+    if spec not in table.column_names:
+        raise CarfError(f"camera column {spec!r} is not in the data; columns: {', '.join(table.column_names)}",
+                        path=path, hint="fix [cameras] in the mapping")
+    arr = table[spec].combine_chunks()
+    if not pa.types.is_struct(arr.type) or arr.type.get_field_index("bytes") < 0:
+        raise CarfError(f"camera column {spec!r} is not a LeRobot image feature ({arr.type})", path=path,
+                        hint="map an `image` feature in [cameras]")
+    images = arr.field("bytes")
+    if images.null_count or arr.null_count:
+        row = int(np.flatnonzero(images.is_null().to_numpy(zero_copy_only=False) |
+                                 arr.is_null().to_numpy(zero_copy_only=False))[0])
+        raise CarfError(f"camera column {spec!r} has no image bytes at row {row} (an image stored by path only)",
+                        path=path, hint="embed the images in the Parquet, or leave the camera out of [cameras]")
+    return images
+
+
+def _media_type(data: bytes) -> str:
+    return "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
 
 
 def _matrix(col: pa.ChunkedArray, spec: str, path: str) -> np.ndarray:
@@ -156,6 +185,7 @@ class LeRobotSource:
         if "gripper" in data:
             data["gripper"] = F.gripper_values(data["gripper"], spec=fm.gripper, path=path, episode="",
                                                hint='select one dimension, e.g. "action[-1]"')
+        cams = {name: _image_column(table, spec, info, path) for name, spec in mapping.cameras.items()}
         ts = table["timestamp"].to_numpy() if "timestamp" in cols else None
         succ = table["next.success"].to_numpy(zero_copy_only=False) if "next.success" in cols else None
         task_idx = table["task_index"].to_numpy() if "task_index" in cols else None
@@ -175,6 +205,9 @@ class LeRobotSource:
                 gripper_raw=data["gripper"][a:b] if "gripper" in data else None,
                 ee_pos=data["ee_pos"][a:b] if "ee_pos" in data else None, fps=fps,
             )
+            for name, images in cams.items():
+                blobs = images.slice(a, b - a).to_pylist()
+                ep.frames[name] = Frames(timestamps_ns=t, images=blobs, media_type=[_media_type(x) for x in blobs])
             if succ is not None:
                 ep.labels["next.success"] = bool(np.asarray(succ[a:b], bool).any())
             if task_idx is not None:
