@@ -181,15 +181,15 @@ class _Frames:
             paths = [self.ds.path / self.table / f"{part}.parquet"] if part else self.ds.part_paths(self.table)
             df = pl.read_parquet([str(p) for p in paths], columns=[S.EPISODE_ID, S.STEP, S.IMAGE]) if paths else None
             by = {} if df is None else {k[0]: g.sort(S.STEP) for k, g in df.group_by(S.EPISODE_ID)}
-            self.cached = (part, by)
+            self.cached = (part, {k: (g[S.STEP].to_numpy(), g[S.IMAGE].to_list()) for k, g in by.items() if len(g)})
+            self.checked: set[int] = set()  # ids of the cached images whose size was checked
         return self.cached[1].get(episode_id)
 
 
-def _images_at(frames: pl.DataFrame, steps: np.ndarray) -> list[bytes]:
+def _images_at(frames: tuple[np.ndarray, list[bytes]], steps: np.ndarray) -> list[bytes]:
     """The latest image at or before each step (the first image for steps before it)."""
-    at = np.searchsorted(frames[S.STEP].to_numpy(), steps, side="right") - 1
-    imgs = frames[S.IMAGE].to_list()
-    return [imgs[i] for i in np.maximum(at, 0)]
+    at = np.searchsorted(frames[0], steps, side="right") - 1
+    return [frames[1][i] for i in np.maximum(at, 0)]
 
 
 def _image_shape(data: bytes, camera: str, episode: str, path: str) -> tuple[int, int, int]:
@@ -225,7 +225,7 @@ def _arrow_type(ft: dict[str, Any]) -> pa.DataType:
 def _column(values: Any, ft: dict[str, Any]) -> pa.Array:
     t = _arrow_type(ft)
     if ft["dtype"] == "image":
-        return pa.array(values, t)
+        return values
     dtype = np.dtype("bool" if ft["dtype"] == "bool" else ft["dtype"])
     flat = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
     if ft["shape"] == [1]:
@@ -329,10 +329,10 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     first = runs.row(0, named=True)
     for cam in cameras:
         f = readers[cam].episode(first[S.EPISODE_ID], sources[first[S.EPISODE_ID]])
-        if f is None or not len(f):
+        if f is None:
             raise CarfError(f"has no images of camera {cam!r}", path=path, episode=first[S.EPISODE_ID],
                             hint="leave the camera out with --no-cameras or another --camera")
-        shape = _image_shape(f[S.IMAGE][0], cam, first[S.EPISODE_ID], path)
+        shape = _image_shape(f[1][0], cam, first[S.EPISODE_ID], path)
         feats[IMAGES + cam] = {"dtype": "image", "shape": list(shape), "names": ["height", "width", "channels"]}
     feats[SUCCESS] = {"dtype": "bool", "shape": [1], "names": None}
     feats[CLASS] = {"dtype": "int64", "shape": [1], "names": None}
@@ -382,16 +382,20 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
             images: dict[str, list[bytes]] = {}
             for cam in cameras:
                 f = readers[cam].episode(eid, sources[eid])
-                if f is None or not len(f):
+                if f is None:
                     raise CarfError(f"has no images of camera {cam!r}", path=path, episode=eid,
                                     hint="leave the camera out with --no-cameras or another --camera")
                 images[cam] = _images_at(f, step[a:b])
-                for data in {id(x): x for x in images[cam]}.values():
+                checked = readers[cam].checked
+                for data in {id(x): x for x in images[cam] if id(x) not in checked}.values():
                     if _image_shape(data, cam, eid, path) != tuple(feats[IMAGES + cam]["shape"]):
                         raise CarfError(f"camera {cam!r} changes image size (LeRobot needs one size per camera)",
                                         path=path, episode=eid, hint="leave the camera out with --no-cameras")
+                    checked.add(id(data))
                 ext = "png" if images[cam][0][:4] == b"\x89PNG" else "jpg"
-                cols[IMAGES + cam] = [{"bytes": x, "path": f"frame-{i:06d}.{ext}"} for i, x in enumerate(images[cam])]
+                cols[IMAGES + cam] = pa.StructArray.from_arrays(
+                    [pa.array(images[cam], pa.binary()), pa.array([f"frame-{i:06d}.{ext}" for i in range(n)], pa.string())],
+                    names=["bytes", "path"])
             ok = np.zeros((n, 1), bool)
             ok[-1, 0] = bool(run[S.SUCCESS])
             cols[SUCCESS] = ok

@@ -34,18 +34,21 @@ QUANTILE_KEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)
 NUM_BINS = 5000
 
 
-def _quantile(hist: np.ndarray, edges: np.ndarray, target: float):
+def _quantiles(hist: np.ndarray, edges: np.ndarray, targets: list[float]) -> list:
+    """LeRobot's ``_compute_single_quantile`` for each target count (the cumulative sum computed once)."""
     cumsum = np.cumsum(hist)
-    idx = np.searchsorted(cumsum, target)
-    if idx == 0:
-        return edges[0]
-    if idx >= len(cumsum):
-        return edges[-1]
-    before = cumsum[idx - 1]
-    in_bin = cumsum[idx] - before
-    if in_bin == 0:
-        return edges[idx]
-    return edges[idx] + (target - before) / in_bin * (edges[idx + 1] - edges[idx])
+    out = []
+    for target in targets:
+        idx = np.searchsorted(cumsum, target)
+        if idx == 0:
+            out.append(edges[0])
+        elif idx >= len(cumsum):
+            out.append(edges[-1])
+        else:
+            before = cumsum[idx - 1]
+            in_bin = cumsum[idx] - before
+            out.append(edges[idx] if in_bin == 0 else edges[idx] + (target - before) / in_bin * (edges[idx + 1] - edges[idx]))
+    return out
 
 
 def _running_stats(batch: np.ndarray) -> dict[str, np.ndarray]:
@@ -64,8 +67,9 @@ def _running_stats(batch: np.ndarray) -> dict[str, np.ndarray]:
         hists = [np.zeros(NUM_BINS) + np.histogram(batch[:, i], bins=edges[i])[0] for i in range(d)]
     stats = {"min": lo.copy(), "max": hi.copy(), "mean": mean.copy(),
              "std": np.sqrt(np.maximum(0, mean_sq - mean**2)), "count": np.array([n])}
-    for q, key in zip(QUANTILES, QUANTILE_KEYS, strict=True):
-        stats[key] = np.array([_quantile(h, e, q * n) for h, e in zip(hists, edges, strict=True)])
+    per_dim = [_quantiles(h, e, [q * n for q in QUANTILES]) for h, e in zip(hists, edges, strict=True)]
+    for j, key in enumerate(QUANTILE_KEYS):
+        stats[key] = np.array([v[j] for v in per_dim])
     return stats
 
 
