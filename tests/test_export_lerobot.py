@@ -5,6 +5,7 @@ loads and checks the export in tests/test_export_lerobot_judge.py (.ci/lerobot).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -211,3 +212,25 @@ def test_a_failure_mid_export_keeps_the_earlier_export(scored, tmp_path):
     # --overwrite with a good dataset replaces it.
     r = L.export_lerobot(scored, out, L.ExportConfig(overwrite=True, keep=S.CLASSES))
     assert json.loads((out / L.INFO_PATH).read_text())["total_frames"] == r.frames == 7 * 60
+
+
+def test_a_killed_export_is_cleaned_up_by_the_next(scored, tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "lr"
+    # A process that is gone: its pid is free once it has been waited for.
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    stale = tmp_path / f".lr.tmp-{pid}-deadbeef"
+    (stale / "data").mkdir(parents=True)
+    live = tmp_path / f".lr.tmp-{os.getpid()}-cafebabe"  # a run still going (this process): left alone
+    live.mkdir()
+    # Killed between the two renames of an --overwrite: the earlier export sits aside and DIR is missing.
+    L.export_lerobot(scored, tmp_path / "earlier", L.ExportConfig(cameras=()))
+    (tmp_path / "earlier").rename(tmp_path / f".lr.old-{pid}-0badf00d")
+    L.export_lerobot(scored, tmp_path / "probe", L.ExportConfig(cameras=()))  # another DIR: nothing of lr touched
+    assert stale.exists() and (tmp_path / f".lr.old-{pid}-0badf00d").exists()
+    with pytest.raises(CarfError, match="already exists"):  # the earlier export is back in place, so refused
+        L.export_lerobot(scored, out, L.ExportConfig())
+    assert (out / L.INFO_PATH).is_file() and not stale.exists() and live.exists()

@@ -21,7 +21,7 @@ LeRobot 0.4.4 write (docs/export.md lists them), with these choices:
   (episode_index -> carf episode_id, start_step, end_step); LeRobot ignores both.
 
 The folder is written under a temporary name next to DIR and renamed into place, so an error or a kill leaves
-DIR as it was.
+DIR as it was; the next export to DIR deletes a killed run's temporary folder.
 """
 
 from __future__ import annotations
@@ -283,6 +283,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
         if cam not in ds.cameras():
             raise CarfError(f"has no camera {cam!r}; cameras: {', '.join(ds.cameras()) or '(none)'}", path=path,
                             hint="name one of them with --camera, or pass --no-cameras")
+    _sweep_stale(out)  # before the check: an earlier export a killed run moved aside is put back first
     _check_out(out, ds, config.overwrite)
     episodes = ds.read(S.EPISODES)
     sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), ds.read(S.SCORES), config.keep,
@@ -460,6 +461,32 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
                         class_frames=dict(zip(counts[S.CLASS].to_list(), counts["len"].to_list(), strict=True)),
                         tasks=list(tasks), fps=fps, cameras=cameras, notices=notices,
                         seconds=time.perf_counter() - t0)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _sweep_stale(out: Path) -> None:
+    """Clean up after an export of ``out`` that was killed: its temporary folder is deleted; an earlier export
+    moved aside (killed between the two renames of _publish, so ``out`` is missing) is put back."""
+    if not out.parent.is_dir():
+        return
+    for p in sorted(out.parent.glob(f".{out.name}.*-*-*")):
+        kind, _, rest = p.name[len(out.name) + 2:].partition("-")
+        pid = rest.split("-")[0]
+        if kind not in ("tmp", "old") or not pid.isdigit() or _alive(int(pid)) or not p.is_dir():
+            continue
+        if kind == "old" and not out.exists():
+            os.replace(p, out)
+        else:
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def _publish(tmp: Path, out: Path) -> None:
