@@ -77,7 +77,8 @@ def measure(fn, repeat: int = 3):
 
 def bench_label(g, off, cfg: LabelConfig, repeat: int):
     def run():
-        sub, k = ST.segment(g, off, cfg.close_threshold, cfg.open_threshold, cfg.min_dwell, cfg.rescale, cfg.min_swing)
+        dwell = ST.dwell_steps(cfg.min_dwell, np.full(len(off) - 1, ST.FALLBACK_FPS))  # seconds -> steps, per episode
+        sub, k = ST.segment(g, off, cfg.close_threshold, cfg.open_threshold, dwell, cfg.rescale, cfg.min_swing)
         return sub, k, P.progress_labels(sub, off, cfg.beta, cfg.t0)
 
     return measure(run, repeat)

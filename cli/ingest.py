@@ -65,10 +65,12 @@ def ingest_cmd(
             shown = ", ".join(report.unlabeled[:5]) + (" ..." if len(report.unlabeled) > 5 else "")
             err_console.print(f"[yellow]warning:[/] {len(report.unlabeled)} episode(s) have no success label "
                               f"(success = null): {escape(shown)}", highlight=False)
-    for w in report.warnings[:_SHOWN]:
-        err_console.print(f"[yellow]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
-    if len(report.warnings) > _SHOWN:
-        err_console.print(f"[yellow]warning:[/] ... and {len(report.warnings) - _SHOWN} more (--json lists them all)",
+    warned = _grouped([(w.split(": ", 1)[0], w) for w in report.warnings])
+    for text, others in warned[:_SHOWN]:
+        more = f" (the same in {len(others)} more file(s))" if others else ""
+        err_console.print(f"[yellow]warning:[/] {escape(text + more)}", highlight=False, soft_wrap=True)
+    if len(warned) > _SHOWN:
+        err_console.print(f"[yellow]warning:[/] ... and {len(warned) - _SHOWN} more (--json lists them all)",
                           highlight=False)
     for cause, others in _grouped(report.bad):
         more = f" (the same in {len(others)} more file(s): {', '.join(others[:3])}{' ...' if len(others) > 3 else ''})"

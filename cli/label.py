@@ -19,7 +19,8 @@ _HELP = {
     "t0": "Length in steps of the ramp at the end of each subtask (shorter subtasks ramp over their whole length).",
     "close_threshold": "Hysteresis: the gripper counts as closed once its 0..1 signal reaches this.",
     "open_threshold": "Hysteresis: ... and as open again once it falls to this.",
-    "min_dwell": "A gripper state held for fewer steps is chatter and moves no boundary.",
+    "min_dwell": "Seconds: a gripper state held for less than this is chatter and moves no boundary (a state held at "
+                 "least this long stays); converted to steps with each episode's own step rate.",
     "rescale": "Stretch each episode's gripper range to 0..1 before thresholding (a grasp on a wide object reads as closed).",
     "min_swing": "An episode whose gripper moves less than this (0..1) has no state change: K = 1.",
     "variants": "Synthetic failures per successful episode (0: none).",
@@ -45,7 +46,7 @@ def register(app: typer.Typer) -> None:
         t0: Annotated[int, typer.Option("--t0", help=_HELP["t0"])] = d.t0,
         close_threshold: Annotated[float, typer.Option(help=_HELP["close_threshold"])] = d.close_threshold,
         open_threshold: Annotated[float, typer.Option(help=_HELP["open_threshold"])] = d.open_threshold,
-        min_dwell: Annotated[int, typer.Option(help=_HELP["min_dwell"])] = d.min_dwell,
+        min_dwell: Annotated[float, typer.Option(help=_HELP["min_dwell"])] = d.min_dwell,
         rescale: Annotated[bool, typer.Option("--rescale/--no-rescale", help=_HELP["rescale"])] = d.rescale,
         min_swing: Annotated[float, typer.Option(help=_HELP["min_swing"])] = d.min_swing,
         variants: Annotated[int, typer.Option(help=_HELP["variants"])] = d.variants,
@@ -60,7 +61,13 @@ def register(app: typer.Typer) -> None:
         """Split every episode into subtasks at gripper changes, label the progress of successful ones
         (equations (1)-(3) of the paper) and make synthetic failures from them."""
         from carf_data.errors import CarfError
-        from carf_data.label import PHASES, LabelConfig, NoGripperChangeWarning, label_dataset
+        from carf_data.label import (
+            PHASES,
+            LabelConfig,
+            NoGripperChangeWarning,
+            NoGripperWarning,
+            label_dataset,
+        )
         from carf_data.store import Dataset
         from carf_data.synthetic_kinds import parse_kinds
 
@@ -78,16 +85,19 @@ def register(app: typer.Typer) -> None:
             with common.progress_bar(transient=True) as bar, warnings.catch_warnings():
                 # The K = 1 warning is printed below from the summary, in one line.
                 warnings.simplefilter("ignore", NoGripperChangeWarning)
+                warnings.simplefilter("ignore", NoGripperWarning)
                 task = bar.add_task("label", total=len(PHASES))
                 summary = label_dataset(dataset, config, force=force,
                                         on_phase=lambda name: bar.update(task, advance=1, description=f"label: {name}"))
             if as_json:
                 common.console.print_json(json.dumps({**summary.to_json(), "skipped": summary.skipped}))
             else:
-                _print_summary(ds, summary)
+                _print_summary(ds, summary, config)
 
 
-def _print_summary(path: Path, s) -> None:
+def _print_summary(path: Path, s, config) -> None:
+    from carf_data.label import no_change_message, no_gripper_message
+
     out = common.console
     if s.skipped:
         out.print(f"labels of {escape(str(path))} are current (same config and inputs): nothing written; --force relabels",
@@ -111,9 +121,8 @@ def _print_summary(path: Path, s) -> None:
     for k, n in sorted(s.k_histogram.items()):
         hist.add_row(str(k), str(n))
     out.print(hist)
+    if s.no_gripper:
+        common.err_console.print(f"[yellow]warning:[/] {escape(no_gripper_message(s))}", highlight=False, soft_wrap=True)
     if s.no_change:
-        common.err_console.print(
-            f"[yellow]warning:[/] {s.no_change} episode(s) ({s.no_change_successful} successful) have no "
-            "gripper change and get K = 1 "
-            f"(first: {escape(s.no_change_examples[0])}); if they should have subtasks, check the gripper field or --min-swing",
-            highlight=False, soft_wrap=True)
+        common.err_console.print(f"[yellow]warning:[/] {escape(no_change_message(s, config))}", highlight=False,
+                                 soft_wrap=True)

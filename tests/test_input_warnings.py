@@ -42,7 +42,8 @@ def carf(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def warnings_of(tmp_path: Path, times: list[int]) -> list[str]:
     r = ingest([write_times(tmp_path / "rec" / "ep.mcap", times)], tmp_path / "ds", MAPPING)
     assert r.bad == [] and r.ingested
-    return r.warnings
+    assert sum("names no gripper" in w for w in r.warnings) == 1  # MAPPING has none: said once (issue 12)
+    return [w for w in r.warnings if "names no gripper" not in w]
 
 
 def test_a_one_message_episode_is_a_warning(tmp_path):

@@ -153,3 +153,33 @@ def test_after_debounce_every_inner_run_lasts_the_dwell(state, dwell):
 def test_bad_thresholds_are_rejected():
     with pytest.raises(ValueError, match="open_threshold"):
         ST.binarise(np.zeros(3), offsets_of([3]), close_threshold=0.4, open_threshold=0.6)
+
+
+def test_a_run_of_exactly_the_dwell_stays_and_one_step_shorter_is_chatter():
+    # The rule: a run is kept when it lasts at least min_dwell (run_len >= dwell steps).
+    for length, kept in ((DWELL, True), (DWELL - 1, False)):
+        state = np.array([0] * 10 + [1] * length + [0] * 10, np.int8)
+        off = offsets_of([len(state)])
+        assert ST.boundaries(ST.debounce(state, off, DWELL), off)[1].tolist() == [3 if kept else 1]
+
+
+def test_dwell_steps_converts_seconds_with_each_episodes_rate():
+    # 0.25 s: 5 steps at 20 Hz (exactly: no float round-up to 6), 8 at 31.25 Hz, 10 at 40 Hz; an episode
+    # with no rate takes the median of the others.
+    fps = np.array([20.0, 31.25, 40.0, np.nan])
+    assert ST.dwell_steps(0.25, fps).tolist() == [5, 8, 10, 8]
+    assert ST.dwell_steps(0.25, np.array([np.nan])).tolist() == [5]  # FALLBACK_FPS
+    assert ST.dwell_steps(0.001, np.array([20.0])).tolist() == [1]
+
+
+def test_one_dwell_per_episode_equals_each_episode_alone():
+    # The same 8-step glitch: chatter at a dwell of 10 steps (40 Hz), a real change at 5 (20 Hz).
+    g = np.concatenate([np.zeros(20), np.ones(8), np.zeros(20)])
+    off = offsets_of([48, 48])
+    dwell = np.array([10, 5])
+    sub, k = ST.segment(np.concatenate([g, g]), off, min_dwell=dwell)
+    assert k.tolist() == [1, 3]
+    for e, w in enumerate(dwell):
+        np.testing.assert_array_equal(sub[off[e]:off[e + 1]], ST.segment(g, offsets_of([48]), min_dwell=int(w))[0])
+    lo, hi = ST.held_range(np.concatenate([g, g]), off, dwell)
+    assert hi.tolist() == [0.0, 1.0]  # at 10 steps the glitch is not a held level

@@ -283,6 +283,9 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         if p not in listed and Path(p).is_file() and rec.get("mapping") != mfp(root):
             units.append(Unit(Path(p), root, rec.get("format", "mcap")))
     report = IngestReport(units=len(units), removed=report_removed, warnings=skipped)
+    if mapping.fields.gripper is None:
+        report.warnings.append("the mapping names no gripper: `carf label` gives every episode one subtask (K = 1) "
+                               "and makes no synthetic failures; map one under [fields] gripper if the robot has one")
 
     # One progress step per unit: unchanged ones advance as soon as their hash matches.
     if on_start:

@@ -46,7 +46,7 @@ class LabelConfig:
     t0: int = P.T0  # ramp length in steps; paper: 30
     close_threshold: float = ST.CLOSE_THRESHOLD  # hysteresis: closed once g >= this
     open_threshold: float = ST.OPEN_THRESHOLD  # ... open once g <= this
-    min_dwell: int = ST.MIN_DWELL  # a gripper state held fewer steps is chatter
+    min_dwell: float = ST.MIN_DWELL_S  # seconds: a gripper state held shorter is chatter (per-episode step rate)
     rescale: bool = True  # stretch each episode's gripper range to 0..1 before thresholding
     min_swing: float = ST.MIN_SWING  # an episode whose gripper moves less than this has K = 1
     variants: int = SY.VARIANTS  # synthetic failures per successful episode
@@ -70,8 +70,8 @@ class LabelConfig:
         if not 0.0 <= self.open_threshold < self.close_threshold <= 1.0:
             raise bad("open-threshold", f"must satisfy 0 <= open ({self.open_threshold}) < close "
                                         f"({self.close_threshold}) <= 1")
-        if self.min_dwell < 1:
-            raise bad("min-dwell", f"must be >= 1 (got {self.min_dwell})")
+        if not self.min_dwell > 0:
+            raise bad("min-dwell", f"must be > 0 seconds (got {self.min_dwell})")
         if not 0.0 < self.min_swing <= 1.0:
             raise bad("min-swing", f"must be in (0, 1] (got {self.min_swing})")
         if self.variants < 0:
@@ -102,6 +102,9 @@ class LabelSummary:
     no_change: int = 0  # episodes with no gripper change (K = 1)
     no_change_successful: int = 0  # ... of which successful (a failed no-grasp episode is expected)
     no_change_examples: list[str] = field(default_factory=list)  # the first few of them (carf.json stays small)
+    no_change_chatter: int = 0  # ... of which had gripper changes, all shorter than min_dwell (debounced as chatter)
+    no_gripper: int = 0  # episodes with no gripper signal at all (none mapped): K = 1, no synthetic variants
+    dwell_steps: list[int] = field(default_factory=list)  # min_dwell in steps: [fewest, most] over the episodes
     variants: int = 0
     synthetic_rows: int = 0
     perturbed_steps: int = 0
@@ -122,6 +125,10 @@ class LabelSummary:
 
 class NoGripperChangeWarning(UserWarning):
     """Episodes whose gripper never changes state get one subtask (K = 1)."""
+
+
+class NoGripperWarning(UserWarning):
+    """Episodes with no gripper signal (the mapping names none) get one subtask (K = 1) and no synthetic variants."""
 
 
 def _gripper_convention(ds: Dataset) -> dict[str, Any]:
@@ -168,25 +175,37 @@ def _read_steps(ds: Dataset, episodes: pl.DataFrame, state: bool = False) -> tup
     return steps, offsets
 
 
-def _gripper_array(ds: Dataset, steps: pl.DataFrame, ids: pl.Series, offsets: np.ndarray) -> np.ndarray:
+def _gripper_array(ds: Dataset, steps: pl.DataFrame, ids: pl.Series, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The gripper signal (0 open .. 1 closed) and, per episode, whether it has none at all.
+
+    A dataset without any gripper value (a robot without a gripper: the mapping names none) is held
+    open throughout, so every episode gets K = 1, as the paper's segmentation gives it. In a dataset
+    that has a gripper, an episode without one, or with some missing steps, is an error: the mapping
+    or the gripper topic was wrong for it."""
     g = steps[S.GRIPPER].cast(pl.Float32).fill_null(np.nan).to_numpy()
     missing = np.isnan(g)
+    none = np.zeros(len(ids), bool)
     if missing.any():
         eid_of = ST.episode_ids(offsets)
         per_ep = np.bincount(eid_of[missing], minlength=len(ids))
         lens = np.diff(offsets)
-        whole = np.flatnonzero(per_ep == lens)
-        if len(whole):
+        none = per_ep == lens
+        if none.any() and not none.all():
+            e = int(np.flatnonzero(none)[0])
             raise CarfError(
-                f"has no gripper signal ({len(whole)} episode(s) with steps.gripper empty), so it cannot be "
-                "split into subtasks", path=str(ds.path), episode=ids[int(whole[0])],
-                hint='add `gripper = "<topic>.<field>"` under [fields] in the mapping and re-run `carf ingest`')
-        first = int(np.flatnonzero(missing)[0])
-        e = int(eid_of[first])
-        raise CarfError(f"gripper is missing or NaN at {int(per_ep[e])} step(s), first at step {first - offsets[e]}",
-                        path=str(ds.path), episode=ids[e],
-                        hint="check the gripper topic's rate against [clock] max_staleness_ms and re-run `carf ingest`")
-    return np.clip(g, 0.0, 1.0)
+                f"has no gripper signal ({int(none.sum())} of {len(ids)} episode(s) with steps.gripper empty) while "
+                "the others have one, so it cannot be split into subtasks like them", path=str(ds.path),
+                episode=ids[e], hint='map the gripper for every file (`gripper = "<topic>.<field>"` under [fields]) '
+                                     "and re-run `carf ingest`")
+        partial = np.flatnonzero((per_ep > 0) & ~none)
+        if len(partial):
+            e = int(partial[0])
+            first = int(np.flatnonzero(missing[offsets[e]:offsets[e + 1]])[0])
+            raise CarfError(f"gripper is missing or NaN at {int(per_ep[e])} step(s), first at step {first}",
+                            path=str(ds.path), episode=ids[e],
+                            hint="check the gripper topic's rate against [clock] max_staleness_ms and re-run `carf ingest`")
+        g = np.where(missing, np.float32(0.0), g)
+    return np.clip(g, 0.0, 1.0), none
 
 
 def _action_matrix(ds: Dataset, col: pl.Series, ids: list[str], offsets: np.ndarray) -> np.ndarray:
@@ -224,11 +243,12 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
     order = ds.read(S.EPISODES).sort(S.EPISODE_ID)
     ids = order[S.EPISODE_ID]
     steps, offsets = _read_steps(ds, order, state=any(k in SK.NEEDS_OBJECTS for k in config.kinds))
-    g = _gripper_array(ds, steps, ids, offsets)
+    g, no_gripper = _gripper_array(ds, steps, ids, offsets)
     done("read")
 
-    subtask, k = ST.segment(g, offsets, config.close_threshold, config.open_threshold, config.min_dwell,
-                            config.rescale, config.min_swing)
+    dwell = ST.dwell_steps(config.min_dwell, order[S.FPS].cast(pl.Float64).fill_null(np.nan).to_numpy())
+    subtask, k, k_raw = ST.segment_detail(g, offsets, config.close_threshold, config.open_threshold, dwell,
+                                          config.rescale, config.min_swing)
     done("segment")
 
     success = order[S.SUCCESS].fill_null(False).to_numpy().astype(bool)
@@ -249,28 +269,46 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
     })
     done("label")
 
-    synthetic, syn = _synthetic_table(ds, config, gripper_cfg, steps, ids, offsets, success, g, prog)
+    # Synthetic failures flip the gripper: an episode without one has nothing to flip.
+    synthetic, syn = _synthetic_table(ds, config, gripper_cfg, steps, ids, offsets, success & ~no_gripper, g, prog)
     done("synthetic")
 
-    no_change = ids.filter(pl.Series(k == 1)).head(10).to_list()
-    no_change_successful = int((success & (k == 1)).sum())
+    changeless = (k == 1) & ~no_gripper
+    no_change = ids.filter(pl.Series(changeless)).head(10).to_list()
+    no_change_successful = int((success & changeless).sum())
     summary = LabelSummary(
         episodes=len(k), labelled=int(success.sum()),
         failed=int(order[S.SUCCESS].not_().sum()),  # nulls stay null and are not counted
         unknown=int(order[S.SUCCESS].is_null().sum()), steps=int(offsets[-1]), label_rows=len(rows),
-        k_histogram=dict(sorted(Counter(k.tolist()).items())), no_change=int((k == 1).sum()),
+        k_histogram=dict(sorted(Counter(k.tolist()).items())), no_change=int(changeless.sum()),
         no_change_successful=no_change_successful, no_change_examples=no_change,
+        no_change_chatter=int((changeless & (k_raw > 1)).sum()), no_gripper=int(no_gripper.sum()),
+        dwell_steps=[int(dwell.min()), int(dwell.max())] if len(dwell) else [],
         variants=syn[0], synthetic_rows=syn[1], perturbed_steps=syn[2],
     )
     _publish(ds, {S.SUBTASKS: subtasks, S.LABELS: labels, S.SYNTHETIC: synthetic},
              dict(zip(ids.to_list(), k.tolist(), strict=True)), config, fp, summary)
     done("write")
+    if summary.no_gripper:
+        warnings.warn(no_gripper_message(summary), NoGripperWarning, stacklevel=2)
     if no_change:
-        warnings.warn(f"{summary.no_change} episode(s) ({no_change_successful} successful) have no gripper change "
-                      f"and get K = 1 (first: {no_change[0]}); check the gripper field or --min-swing if that "
-                      "is wrong",
-                      NoGripperChangeWarning, stacklevel=2)
+        warnings.warn(no_change_message(summary, config), NoGripperChangeWarning, stacklevel=2)
     return summary
+
+
+def no_gripper_message(s: LabelSummary) -> str:
+    return (f"{s.no_gripper} episode(s) have no gripper signal (the mapping names none): one subtask each "
+            "(K = 1, a single progress ramp at the end) and no synthetic failures (they flip the gripper)")
+
+
+def no_change_message(s: LabelSummary, config: LabelConfig) -> str:
+    """The K = 1 warning, saying how many of them only had changes shorter than the dwell (debounced as chatter)."""
+    chatter = (f"; {s.no_change_chatter} of them had gripper changes, all shorter than --min-dwell "
+               f"{config.min_dwell:g} s and debounced as chatter (lower --min-dwell if they were real)"
+               if s.no_change_chatter else "")
+    return (f"{s.no_change} episode(s) ({s.no_change_successful} successful) have no gripper change and get K = 1 "
+            f"(first: {s.no_change_examples[0]}){chatter}; if they should have subtasks, check the gripper field or "
+            "--min-swing")
 
 
 def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, Any], steps: pl.DataFrame,

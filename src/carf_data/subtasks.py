@@ -14,8 +14,14 @@ switching point. So, per episode and vectorised over all steps of all episodes a
    the last run that lasted (or of the first one that does, at the start of an episode);
 4. **boundaries** at the remaining state changes; K = boundaries + 1.
 
+The dwell is a duration (``MIN_DWELL_S`` seconds): ``dwell_steps`` turns it into steps per episode
+with the episode's own step rate, so the same chatter is removed whichever topic clocks the steps.
+The rule: a run is kept when it lasts **at least** the dwell (``run_len >= dwell_steps``, i.e.
+``run_len / fps >= min_dwell`` up to float rounding); a run one step shorter is chatter.
+
 Every function takes flat arrays over the concatenation of episodes plus ``offsets`` (int64, length
-E + 1, ``offsets[e]:offsets[e+1]`` are the steps of episode e, every episode non-empty).
+E + 1, ``offsets[e]:offsets[e+1]`` are the steps of episode e, every episode non-empty). ``min_dwell``
+is a number of steps, one for all episodes or an int array with one per episode.
 """
 
 from __future__ import annotations
@@ -25,8 +31,28 @@ import numpy as np
 # Defaults live in LabelConfig (carf_data.label); these are the same values for direct array callers.
 CLOSE_THRESHOLD = 0.6
 OPEN_THRESHOLD = 0.4
-MIN_DWELL = 5
+MIN_DWELL_S = 0.25  # seconds: 5 steps at 20 Hz; a real grasp holds far longer, a double-click does not
+MIN_DWELL = 5  # MIN_DWELL_S at FALLBACK_FPS, for array callers that count in steps
 MIN_SWING = 0.15
+FALLBACK_FPS = 20.0  # the step rate of an episode that records none (a single step): robosuite's control rate
+
+
+def dwell_steps(min_dwell_s: float, fps: np.ndarray) -> np.ndarray:
+    """The dwell in steps for each episode: ceil(min_dwell_s * fps), at least 1.
+
+    ``fps`` is each episode's step rate (NaN where unknown: the median of the others, else
+    FALLBACK_FPS). A run of n steps at fps lasts n / fps seconds, so keeping runs with n >= this
+    keeps exactly those that last at least ``min_dwell_s`` (the 1e-9 absorbs 0.25 * 20 = 5.000000001)."""
+    fps = np.asarray(fps, np.float64)
+    known = np.isfinite(fps) & (fps > 0)
+    fill = float(np.median(fps[known])) if known.any() else FALLBACK_FPS
+    rate = np.where(known, fps, fill)
+    return np.maximum(1, np.ceil(min_dwell_s * rate - 1e-9)).astype(np.int64)
+
+
+def _dwell_of(min_dwell: int | np.ndarray, n_episodes: int) -> np.ndarray:
+    d = np.asarray(min_dwell, np.int64)
+    return np.full(n_episodes, int(d)) if d.ndim == 0 else d
 
 
 def normalise(raw: np.ndarray, open_value: float, closed_value: float) -> np.ndarray:
@@ -52,13 +78,32 @@ def episode_ids(offsets: np.ndarray) -> np.ndarray:
     return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
 
 
-def held_range(g: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -> tuple[np.ndarray, np.ndarray]:
+def held_range(g: np.ndarray, offsets: np.ndarray,
+               min_dwell: int | np.ndarray = MIN_DWELL) -> tuple[np.ndarray, np.ndarray]:
     """Per episode, the lowest and highest level the signal *held* for ``min_dwell`` steps.
 
     hi_e = max_t min(g[t : t + dwell]) and lo_e = min_t max(g[t : t + dwell]) over windows inside
     episode e: a chatter spike shorter than the dwell cannot set the range (a plain max would). An
-    episode shorter than the dwell falls back to its plain min and max.
+    episode shorter than the dwell falls back to its plain min and max. With one dwell per episode,
+    the episodes are processed in groups of equal dwell (a loop over distinct step rates, not episodes).
     """
+    offsets = np.asarray(offsets, np.int64)
+    dwell = _dwell_of(min_dwell, len(offsets) - 1)
+    values = np.unique(dwell)
+    if len(values) <= 1:
+        return _held_range(g, offsets, int(values[0]) if len(values) else MIN_DWELL)
+    g = _floats(g)
+    lo, hi = np.empty(len(dwell), g.dtype), np.empty(len(dwell), g.dtype)
+    lengths = np.diff(offsets)
+    step_ep = episode_ids(offsets)
+    for w in values:
+        eps = np.flatnonzero(dwell == w)
+        sub = np.concatenate([[0], np.cumsum(lengths[eps])])
+        lo[eps], hi[eps] = _held_range(g[np.isin(step_ep, eps)], sub, int(w))
+    return lo, hi
+
+
+def _held_range(g: np.ndarray, offsets: np.ndarray, min_dwell: int) -> tuple[np.ndarray, np.ndarray]:
     g = _floats(g)
     n = len(g)
     offsets = np.asarray(offsets, np.int64)
@@ -84,7 +129,7 @@ def held_range(g: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -
 
 
 def rescale_per_episode(g: np.ndarray, offsets: np.ndarray, min_swing: float = MIN_SWING,
-                        min_dwell: int = MIN_DWELL) -> np.ndarray:
+                        min_dwell: int | np.ndarray = MIN_DWELL) -> np.ndarray:
     """Stretch each episode's signal to its held range: (g - lo_e) / (hi_e - lo_e) (see held_range).
 
     An episode whose held range hi_e - lo_e is below ``min_swing`` has no gripper motion to speak of
@@ -132,8 +177,8 @@ def binarise(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_
     return state[idx]
 
 
-def debounce(state: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL) -> np.ndarray:
-    """Remove runs shorter than ``min_dwell`` steps (chatter).
+def debounce(state: np.ndarray, offsets: np.ndarray, min_dwell: int | np.ndarray = MIN_DWELL) -> np.ndarray:
+    """Remove runs shorter than ``min_dwell`` steps (chatter); a run of exactly ``min_dwell`` steps stays.
 
     A run is a maximal stretch of one state within an episode. Each short run takes the state of the
     last long run before it in its episode, or, before the episode's first long run, of that run. An
@@ -155,7 +200,7 @@ def debounce(state: np.ndarray, offsets: np.ndarray, min_dwell: int = MIN_DWELL)
     num_runs = len(run_start)
     run_ep = episode_ids(offsets)[run_start]
     first_run = np.searchsorted(run_start, starts)  # index of each episode's first run
-    long = run_len >= min_dwell
+    long = run_len >= _dwell_of(min_dwell, len(starts))[run_ep]
     has_long = np.bincount(run_ep, weights=long, minlength=len(starts)) > 0
     long[first_run[~has_long]] = True
     ridx = np.arange(num_runs)
@@ -204,10 +249,22 @@ def spans(subtask: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def segment(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_THRESHOLD,
-            open_threshold: float = OPEN_THRESHOLD, min_dwell: int = MIN_DWELL, rescale: bool = True,
+            open_threshold: float = OPEN_THRESHOLD, min_dwell: int | np.ndarray = MIN_DWELL, rescale: bool = True,
             min_swing: float = MIN_SWING) -> tuple[np.ndarray, np.ndarray]:
     """Normalised gripper signal -> (subtask per step, K per episode): rescale, binarise, debounce."""
     if rescale:
         g = rescale_per_episode(g, offsets, min_swing, min_dwell)
     state = debounce(binarise(g, offsets, close_threshold, open_threshold), offsets, min_dwell)
     return boundaries(state, offsets)
+
+
+def segment_detail(g: np.ndarray, offsets: np.ndarray, close_threshold: float = CLOSE_THRESHOLD,
+                   open_threshold: float = OPEN_THRESHOLD, min_dwell: int | np.ndarray = MIN_DWELL,
+                   rescale: bool = True, min_swing: float = MIN_SWING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """As :func:`segment`, plus K per episode *without* the dwell: K_raw > K means changes were removed as
+    chatter. K_raw thresholds the signal rescaled to its plain range (the held range also ignores a level
+    held for less than the dwell) and does not debounce."""
+    subtask, k = segment(g, offsets, close_threshold, open_threshold, min_dwell, rescale, min_swing)
+    plain = binarise(rescale_per_episode(g, offsets, min_swing, 1) if rescale else g, offsets, close_threshold,
+                     open_threshold)
+    return subtask, k, boundaries(plain, offsets)[1]

@@ -281,6 +281,31 @@ def align_asof(step_times: np.ndarray, topic_times: np.ndarray, max_staleness_ns
     return idx.astype(np.int64)
 
 
+CLOCK_RATE_TOLERANCE = 1.25  # a clock this much faster than the action topic repeats each command
+
+
+def rate_hz(times: Sequence[int] | np.ndarray) -> float | None:
+    """Messages per second over a topic's span ((n - 1) / (last - first)), None under two messages."""
+    t = np.asarray(times, np.int64)
+    if len(t) < 2:
+        return None
+    span = int(t.max()) - int(t.min())
+    return (len(t) - 1) / (span / 1e9) if span > 0 else None
+
+
+def clock_faster(clock: str, action_topic: str, times: dict[str, Any]) -> str | None:
+    """A warning when the clock topic runs faster than the action topic (each command then spans several
+    steps, and the defaults were chosen for one step per command), else None."""
+    if clock == action_topic:
+        return None
+    rc, ra = rate_hz(times.get(clock, ())), rate_hz(times.get(action_topic, ()))
+    if rc is None or ra is None or rc <= CLOCK_RATE_TOLERANCE * ra:
+        return None
+    return (f"clock topic {clock} runs at {rc:.1f} Hz, faster than the action topic {action_topic} ({ra:.1f} Hz): "
+            f"each command repeats over ~{rc / ra:.1f} steps (set [clock] topic = \"{action_topic}\" in the mapping "
+            "to take one step per command)")
+
+
 def frame_steps(step_times: np.ndarray, frame_times: np.ndarray) -> np.ndarray:
     """Step of each frame: the latest step at or before the frame time (-1 for frames before step 0)."""
     return np.searchsorted(step_times, frame_times, side="right").astype(np.int64) - 1

@@ -369,6 +369,10 @@ class McapSource:
                          gripper_raw=gripper, ee_pos=ee_pos, frames=frames, warnings=warnings)
         if len(step_t) > 1 and step_t[-1] > step_t[0]:
             ep.fps = float((len(step_t) - 1) / ((step_t[-1] - step_t[0]) / 1e9))
+        if resolved["action"]:
+            faster = F.clock_faster(clock, resolved["action"][0][0], times)
+            if faster:
+                ep.warnings.append(faster)
         if meta:
             key = f"metadata {mapping.labels.metadata_name!r}"
             if "success" in meta:
