@@ -63,8 +63,9 @@ def ingest_cmd(
         )
         if report.unlabeled:
             shown = ", ".join(report.unlabeled[:5]) + (" ..." if len(report.unlabeled) > 5 else "")
+            hint = f"; {report.unlabeled_hint}" if report.unlabeled_hint else ""
             err_console.print(f"[yellow]warning:[/] {len(report.unlabeled)} episode(s) have no success label "
-                              f"(success = null): {escape(shown)}", highlight=False)
+                              f"(success = null): {escape(shown + hint)}", highlight=False, soft_wrap=True)
     warned = _grouped([(w.split(": ", 1)[0], w) for w in report.warnings])
     for text, others in warned[:_SHOWN]:
         more = f" (the same in {len(others)} more file(s))" if others else ""

@@ -54,6 +54,7 @@ class IngestReport:
     episodes_added: int = 0
     steps_added: int = 0
     unlabeled: list[str] = field(default_factory=list)  # episode ids with success null
+    unlabeled_hint: str | None = None  # what the label sources found instead, for the first such file
     removed: list[str] = field(default_factory=list)  # sources dropped by prune
     warnings: list[str] = field(default_factory=list)  # probably-wrong input that was ingested (one line each)
     changed: bool = False  # the dataset was rewritten
@@ -202,6 +203,8 @@ def _read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, A
         row[S.SOURCE_SHA256] = sha
         row["_label_source"] = origin
         row["_warnings"] = [f"{ep.source}: episode {ep.episode_id}: {w}" for w in ep.warnings]
+        if success is None and ep.label_hint and "metadata" in mapping.labels.success:
+            row["_label_hint"] = f"{ep.episode_id}: {ep.label_hint}"
         rows.append(row)
         steps.append(st)
         for cam, t in fr.items():
@@ -228,6 +231,8 @@ def _write_unit(ds: Dataset, unit: Unit, sha: str, mapping: Mapping, part: str, 
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
         "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1], "parts": parts,
         "warnings": [w for r in rows for w in r["_warnings"]],  # for the report; not kept in carf.json
+        **({"label_hint": hint} if (hint := next((r["_label_hint"] for r in rows if r.get("_label_hint")), None))
+           else {}),
     }
 
 
@@ -352,6 +357,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         report.episodes_added += len(res["episodes"])
         report.steps_added += res["num_steps"]
     report.unlabeled = sorted(e for r in recorded.values() for e in r.get("unlabeled", []))
+    report.unlabeled_hint = next((r["label_hint"] for _p, r in sorted(recorded.items())
+                                  if r.get("unlabeled") and r.get("label_hint")), None)
 
     # Parts this run wrote that will not be listed (bad units, clashes, dimension mismatches) go now, not on the
     # next success; so do the folders of a new --out that ends up holding no dataset.

@@ -25,6 +25,7 @@ else:  # pragma: no cover - Python 3.10
 
 FORMATS = ("mcap", "hdf5", "lerobot")
 LABEL_SOURCES = ("metadata", "next.success", "mask", "csv", "path")
+ALL_LABELS = ("success", "failure")  # [labels] all: every episode of the source has this outcome
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,11 @@ class GripperSection:
 @dataclass(frozen=True)
 class LabelsSection:
     success: tuple[str, ...] = LABEL_SOURCES  # tried in order; the first that gives a label wins
+    all: str | None = None  # "success" / "failure": every episode has this outcome (no source is read)
     metadata_name: str = "carf"
+    metadata_key: str = "success"  # the key of that record holding the outcome
+    success_values: tuple[str, ...] = ()  # the values meaning success (case-insensitive); () = true/1/yes/success...
+    failure_values: tuple[str, ...] = ()  # ... and failure; with only one list given, any other value is the other
     success_pattern: str = r"(^|/)success(es|ful)?/"
     failure_pattern: str = r"(^|/)fail(ure|ures|ed)?/"
     csv: str | None = None  # relative to the SRC root (or absolute); columns: file or episode_id, success
@@ -135,6 +140,19 @@ def _section(cls: type, table: Any, name: str, path: str | None) -> Any:
                 if s not in LABEL_SOURCES:
                     raise _unknown(s, "[labels] success", LABEL_SOURCES, path)
             kw[k] = srcs
+        elif name == "labels" and k in ("success_values", "failure_values"):
+            vals = v if isinstance(v, list) else [v]
+            if not vals or not all(isinstance(x, (str, int)) and not isinstance(x, bool) for x in vals):
+                raise CarfError(f"[labels] {k} must be a list of strings, got {v!r}", path=path)
+            kw[k] = tuple(str(x).strip().lower() for x in vals)
+        elif name == "labels" and k == "all":
+            if v not in ALL_LABELS:
+                raise CarfError(f"[labels] all must be one of {', '.join(ALL_LABELS)}, got {v!r}", path=path,
+                                hint='e.g. all = "success" for simulator demonstrations that all succeeded')
+            if "success" in table:
+                raise CarfError("[labels] sets both `all` and `success`", path=path,
+                                hint="`all` labels every episode without reading a source: keep one of them")
+            kw[k] = v
         elif isinstance(default, float) or k in ("fps", "open", "closed", "action_open", "action_closed"):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise CarfError(f"[{name}] {k} must be a number, got {v!r}", path=path)
@@ -184,6 +202,9 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
         except re.error as e:
             raise CarfError(f"[labels] {key} {getattr(m.labels, key)!r} is not a regular expression ({e})",
                             path=path, hint='e.g. "(^|/)success/" (Python re syntax)') from None
+    both = set(m.labels.success_values) & set(m.labels.failure_values)
+    if both:
+        raise CarfError(f"[labels] {', '.join(sorted(both))} is in both success_values and failure_values", path=path)
     if m.gripper is not None and m.gripper.open == m.gripper.closed:
         raise CarfError("[gripper] open and closed must differ", path=path)
     # state is required; a mapping without action stores empty actions (a recording to look at, not to train on).

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from carf_data import labels_source
 from carf_data.errors import CarfError, MappingMismatch
 from carf_data.labels_source import parse_label
 from carf_data.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem, mcap_check
@@ -212,11 +213,12 @@ def _sort_order(times: list[int]) -> np.ndarray | None:
     return np.argsort(t, kind="stable")
 
 
-def _metadata(reader: Any, name: str) -> dict[str, str] | None:
+def _metadata(reader: Any) -> dict[str, dict[str, str]]:
+    """Every metadata record of the file by name (the first of a repeated name)."""
+    out: dict[str, dict[str, str]] = {}
     for rec in reader.iter_metadata():
-        if rec.name == name:
-            return dict(rec.metadata)
-    return None
+        out.setdefault(rec.name, dict(rec.metadata))
+    return out
 
 
 class McapSource:
@@ -310,7 +312,8 @@ class McapSource:
                 except (AttributeError, KeyError, IndexError, TypeError) as e:
                     raise CarfError(f"topic {topic}: message {len(times[topic]) - 1} lacks a mapped field ({e})",
                                     path=path, episode=episode) from None
-            meta = _metadata(file.reader, mapping.labels.metadata_name)
+            records = _metadata(file.reader)
+            meta = records.get(mapping.labels.metadata_name)
 
         step_t = np.asarray(times[clock], np.int64)
         if len(step_t) == 0:
@@ -373,10 +376,13 @@ class McapSource:
             faster = F.clock_faster(clock, resolved["action"][0][0], times)
             if faster:
                 ep.warnings.append(faster)
+        lab = mapping.labels
+        if meta is None or lab.metadata_key not in meta:
+            ep.label_hint = labels_source.metadata_hint(records, lab)
         if meta:
-            key = f"metadata {mapping.labels.metadata_name!r}"
-            if "success" in meta:
-                label = parse_label(meta["success"], path=path, where=key)
+            key = f"metadata {lab.metadata_name!r}"
+            if lab.metadata_key in meta:
+                label = parse_label(meta[lab.metadata_key], path=path, where=key, cfg=lab, key=lab.metadata_key)
                 if label is not None:
                     ep.labels["metadata"] = label
             ep.task = meta.get("task") or None
