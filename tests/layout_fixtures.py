@@ -3,7 +3,7 @@ mcap_protobuf's writer): three topics at unaligned rates, a gripper reported in 
 more open) that chatters at the grasp, the success label in a metadata record named ``outcome`` under the
 key ``result``, optionally no gripper at all, and a velocity array that can be empty.
 
-    /arm/state      {"position": [6], "velocity": [6] or []}   at ``state_hz``
+    /arm/state      {"position": [6], "velocity": [``velocity``] (6, or 0: empty)}   at ``state_hz``
     /arm/command    {"joints": [6], "gripper": -1 open | +1 close}   at ``action_hz``
     /gripper/width  {"width_mm": 85 open .. 40 on the block}    at ``gripper_hz``
 
@@ -58,15 +58,14 @@ def width_at(t_s: np.ndarray, bounce_s: float = 0.0, bounce_after_s: float = 0.2
 
 def write_layout_mcap(path: Path, *, state_hz: float = 40.0, action_hz: float = 20.0, gripper_hz: float = 20.0,
                       duration_s: float = 3.0, bounce_s: float = 0.0, bounce_after_s: float = 0.2,
-                      velocity: bool = True, gripper: bool = True,
+                      velocity: int = 6, gripper: bool = True,
                       outcome: str | None = "success", encoding: str = "json", ep: int = 0) -> Path:
     """One episode in the third-party layout (see the module docstring); ``encoding`` json or protobuf."""
     path.parent.mkdir(parents=True, exist_ok=True)
     streams: list[tuple[int, str, dict]] = []
     for i, t in enumerate(_times(state_hz, duration_s)):
         pos = [float(np.sin(0.1 * i + j + ep)) for j in range(6)]
-        streams.append((int(t), "/arm/state", {"position": pos, "velocity": [0.1 * j for j in range(6)] if velocity
-                                               else []}))
+        streams.append((int(t), "/arm/state", {"position": pos, "velocity": [0.1 * j for j in range(velocity)]}))
     for i, t in enumerate(_times(action_hz, duration_s)):
         ts = (t - T0) / 1e9
         cmd = 1.0 if CLOSE_S - 0.05 <= ts < OPEN_S - 0.05 else -1.0

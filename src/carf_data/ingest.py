@@ -196,8 +196,10 @@ def _read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, A
         ep_dims = (ep.state.shape[1], ep.action.shape[1])
         if dims is not None and ep_dims != dims:
             raise CarfError(f"state/action have {ep_dims[0]}/{ep_dims[1]} dimensions, other episodes of the "
-                            f"file {dims[0]}/{dims[1]}", path=str(unit.path), episode=ep.episode_id)
+                            f"file {dims[0]}/{dims[1]}{dims_clash(ep.field_dims, rows[-1]['_field_dims'], 'in them')}",
+                            path=str(unit.path), episode=ep.episode_id)
         dims = ep_dims
+        row["_field_dims"] = ep.field_dims
         success, origin = labels_source.resolve(ep.episode_id, unit.rel, ep.labels, mapping.labels, csv)
         row[S.SUCCESS] = success
         row[S.SOURCE_SHA256] = sha
@@ -230,10 +232,18 @@ def _write_unit(ds: Dataset, unit: Unit, sha: str, mapping: Mapping, part: str, 
         "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
         "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1], "parts": parts,
+        "field_dims": rows[-1]["_field_dims"],
         "warnings": [w for r in rows for w in r["_warnings"]],  # for the report; not kept in carf.json
         **({"label_hint": hint} if (hint := next((r["_label_hint"] for r in rows if r.get("_label_hint")), None))
            else {}),
     }
+
+
+def dims_clash(here: dict[str, int], there: dict[str, int], where: str) -> str:
+    """``: field 'x' has 6 values here and 0 <where>`` for the mapped fields whose lengths differ ('' if unknown)."""
+    diff = [f"{spec!r} has {here[spec]} values here and {there[spec]} {where}" for spec in here
+            if spec in there and here[spec] != there[spec]]
+    return f": field {'; field '.join(diff)}" if diff else ""
 
 
 def read_fingerprint(mapping: Mapping, root: Path) -> str:
@@ -331,6 +341,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     rereading = {str(u.path) for u, _sha in todo}
     dims = next(((r["state_dim"], r["action_dim"]) for p, r in recorded.items()
                  if p not in rereading and "state_dim" in r), None)
+    same_dims = [p for p, r in recorded.items() if p not in rereading and (r.get("state_dim"), r.get("action_dim")) == dims]
     for u, _sha in todo:
         p = str(u.path)
         res = results[p]
@@ -340,12 +351,18 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
                 res = {"error": f"{p}: episode id {clash[0]} is already taken by {owner[clash[0]]} "
                                 f"(rename the file or ingest the folders into separate datasets)"}
             elif dims is not None and (res["state_dim"], res["action_dim"]) != dims:
+                ref = (recorded.get(same_dims[0]) or results.get(same_dims[0]) or {}) if same_dims else {}
+                files = ", ".join(same_dims[:3]) + (f" and {len(same_dims) - 3} more" if len(same_dims) > 3 else "")
+                clash = dims_clash(res.get("field_dims", {}), ref.get("field_dims", {}), f"in {files}")
                 res = {"error": f"{p}: state/action have {res['state_dim']}/{res['action_dim']} dimensions but the "
-                                f"dataset has {dims[0]}/{dims[1]} (same rig, same mapping: one dataset)"}
+                                f"dataset has {dims[0]}/{dims[1]} ({files}){clash} (same rig, same mapping: one "
+                                "dataset; fix or drop the files on the wrong side, or map a fixed slice field[0:N])"}
         if "error" in res:
             report.bad.append((p, res["error"]))
             continue
         report.warnings.extend(res.pop("warnings", []))
+        if dims is None or (res["state_dim"], res["action_dim"]) == dims:
+            same_dims.append(p)
         dims = dims or (res["state_dim"], res["action_dim"])
         old = recorded.get(p)
         for e in (old or {}).get("episodes", []):

@@ -49,6 +49,7 @@ class EpisodeData:
     failure_mode: str | None = None
     failure_step: int | None = None
     fps: float | None = None
+    field_dims: dict[str, int] = field(default_factory=dict)  # values per step of each mapped state/action spec
     label_hint: str | None = None  # why a label source found nothing (shown when the episode stays unlabeled)
     warnings: list[str] = field(default_factory=list)  # what the reader did that the user should hear about
 

@@ -336,6 +336,16 @@ def select_columns(arr: np.ndarray, indices: tuple[Index, ...], *, spec: str, pa
         raise CarfError(f"field {spec!r} is not numeric (dtype {arr.dtype})", path=path, episode=episode) from None
 
 
+def require_values(arr: np.ndarray, *, spec: str, col: str, path: str, episode: str) -> np.ndarray:
+    """A mapped field that holds no values at all (an array empty in every message) is an error naming it:
+    it adds nothing, and taken as is it would fix the dataset's dimension without it."""
+    if arr.ndim == 2 and arr.shape[1] == 0 and len(arr):
+        raise CarfError(f"field {spec!r} ({col}) is empty in this file (0 values at every step)", path=path,
+                        episode=episode, hint="if other recordings carry it, this one lacks it: fix or drop it "
+                                              "(--skip-bad); if none does, remove it from the mapping")
+    return arr
+
+
 def gripper_values(arr: np.ndarray, *, spec: str, path: str, episode: str, hint: str) -> np.ndarray:
     """The mapped gripper column (n, 1) as (n,); a vector per step is a CarfError (steps.gripper is one value)."""
     if arr.shape[1] != 1:

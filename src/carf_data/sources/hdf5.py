@@ -104,6 +104,7 @@ class Hdf5Source:
         keys = _datasets(g)
         fm = mapping.fields
         arrays: dict[str, np.ndarray] = {}  # one read per key: "actions" and "actions[-1]" share it
+        dims: dict[str, int] = {}
 
         def column(specs: tuple[str, ...]) -> np.ndarray:
             if not specs:  # nothing mapped (action may be left out): zero dimensions
@@ -117,8 +118,11 @@ class Hdf5Source:
                 key, rest = split
                 if key not in arrays:
                     arrays[key] = keys[key][()]
-                parts.append(F.select_columns(arrays[key], F.parse_indices(rest, spec), spec=spec, path=path,
-                                              episode=episode))
+                part = F.select_columns(arrays[key], F.parse_indices(rest, spec), spec=spec, path=path, episode=episode)
+                if specs in (fm.state, fm.action):
+                    col = "state" if specs is fm.state else "action"
+                    dims[spec] = F.require_values(part, spec=spec, col=col, path=path, episode=episode).shape[1]
+                parts.append(part)
             lengths = {len(p) for p in parts}
             if len(lengths) > 1:
                 raise CarfError(f"fields {list(specs)} have different numbers of steps {sorted(lengths)}", path=path,
@@ -148,7 +152,7 @@ class Hdf5Source:
                                 path=path, episode=episode)
             frames[cam] = Frames(t[: len(px)], [_jpeg(p) for p in px], "image/jpeg")
         ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=t, state=state, action=action,
-                         gripper_raw=gripper, ee_pos=ee, frames=frames, fps=fps)
+                         gripper_raw=gripper, ee_pos=ee, frames=frames, fps=fps, field_dims=dims)
         if bad_mask is not None and demo in bad_mask:
             ep.labels["mask"] = False
         elif ok_mask is not None and demo in ok_mask:

@@ -325,6 +325,7 @@ class McapSource:
             step_t = step_t[order[clock]]
         staleness_ns = int(mapping.clock.max_staleness_ms * 1e6)
         index_of: dict[str, np.ndarray] = {}
+        dims: dict[str, int] = {}
 
         def column(col: str) -> np.ndarray:
             if not resolved[col]:  # nothing mapped (action may be left out): zero dimensions
@@ -344,6 +345,8 @@ class McapSource:
                         index_of[topic] = F.align_asof(step_t, tt, staleness_ns, topic=topic, path=path,
                                                        episode=episode)
                 arr = F.stack_values(values[(topic, spec)], spec=spec, path=path, episode=episode)
+                if col in ("state", "action"):
+                    dims[spec] = F.require_values(arr, spec=spec, col=col, path=path, episode=episode).shape[1]
                 if topic in order:
                     arr = arr[order[topic]]
                 parts.append(arr[index_of[topic]])
@@ -369,7 +372,8 @@ class McapSource:
             frames[cam] = Frames(ft, cam_data[topic], media[0] if media and len(set(media)) == 1 else media)
 
         ep = EpisodeData(episode_id=episode, source=path, timestamps_ns=step_t, state=state, action=action,
-                         gripper_raw=gripper, ee_pos=ee_pos, frames=frames, warnings=warnings)
+                         gripper_raw=gripper, ee_pos=ee_pos, frames=frames, warnings=warnings,
+                         field_dims=dims)
         if len(step_t) > 1 and step_t[-1] > step_t[0]:
             ep.fps = float((len(step_t) - 1) / ((step_t[-1] - step_t[0]) / 1e9))
         if resolved["action"]:
