@@ -168,6 +168,8 @@ def _print_score(path: Path, r) -> None:
     _print_position(r.failure_position, f"carf score {path}: classes before / spanning / after the failure_step")
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
+    for w in m.get("warnings") or []:
+        common.err_console.print(f"[bold red]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
     o = r.outputs
     out.print(f"wrote {escape(o['scores'])}, {escape(o['segments'])}, {escape(o['curated'])}; scorer in "
               f"{escape(o['scorer'])}; metrics in carf.json; calibrate with `carf audit {escape(str(path))}`",

@@ -27,7 +27,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from carf_data import camera, chunks, detection, failure_position, segments, thresholds
+from carf_data import camera, chunks, detection, failure_position, score_checks, segments, thresholds
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.scorer_config import ScorerConfig
@@ -362,6 +362,7 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
     out["classes"] = {r["class"]: {"chunks": r["chunks"], "episodes": r["episodes"]}
                       for r in _summary(scores).iter_rows(named=True)}
     out["thresholds"] = ths
+    out["warnings"] = score_checks.score_warnings(episodes, horizon, out)  # probably-wrong results, said out loud
     return out
 
 
@@ -464,7 +465,8 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     if not success_ids:
         raise CarfError("has no successful episodes: the scorer learns from successful episodes and their synthetic "
                         "variants, so it cannot be trained", path=str(ds.path),
-                        hint="add successful demonstrations (or fix the `success` field of the mapping)")
+                        hint="add successful demonstrations, or fix where labels come from ([labels] in the mapping, "
+                             "then re-run `carf ingest`)")
     if n_failed == 0:
         notices.append("no failed episodes: the scorer is trained, but there is nothing to classify")
     ths = _thresholds(episodes, ds, config.tau1, config.tau2, config.tau1_scale, config.tau2_scale)
