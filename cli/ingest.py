@@ -11,7 +11,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from carf_cli.common import console, err_console, progress_bar
+from carf_cli.common import console, err_console, progress_bar, user_errors
 from carf_data.ingest import IngestConfig
 
 _DEFAULTS = IngestConfig()
@@ -95,40 +95,86 @@ def _grouped(bad: list[tuple[str, str]]) -> list[tuple[str, list[str]]]:
 
 
 def inspect_cmd(
-    file: Annotated[Path, typer.Argument(help="An .mcap or .hdf5 file, or a LeRobot v3 folder.")],
+    files: Annotated[list[Path], typer.Argument(help="One or more .mcap or .hdf5 files, or a LeRobot v3 folder.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
+    draft_mapping: Annotated[Path | None, typer.Option(
+        "--draft-mapping", help="Write a commented draft mapping (TOML) guessed from the files to this path "
+                                "('-': stdout); check the lines marked CHECK before ingesting.")] = None,
 ) -> None:
-    """List topics (or keys), schema names, message counts and field paths, to write a mapping with."""
-    from carf_data.sources import inspect_path
+    """Per topic (or key): message count, rate and duration; per field of a sample of messages: type, min / max,
+    array length (flagging lengths that vary within or across the files); metadata records. To write a mapping with."""
+    with user_errors():
+        _inspect(files, as_json, draft_mapping)
 
-    info = inspect_path(file)
-    if as_json:
-        console.print_json(json.dumps(info, default=str))
+
+def _inspect(files: list[Path], as_json: bool, draft_mapping: Path | None) -> None:
+    from carf_data.draft import draft_mapping as make_draft
+    from carf_data.errors import CarfError
+    from carf_data.sources import inspect_paths
+    from carf_data.store import atomic_write_bytes
+
+    found = inspect_paths(files)
+    if draft_mapping is not None:
+        if len({i["format"] for i in found["files"]}) > 1:
+            raise CarfError("--draft-mapping needs files of one format", hint="inspect the MCAP and HDF5 files apart")
+        text = make_draft(found["files"], found["varying"])
+        if str(draft_mapping) == "-":
+            console.out(text, end="", highlight=False)
+            return
+        if draft_mapping.exists():
+            raise CarfError("already exists; the draft never overwrites a file", path=str(draft_mapping),
+                            hint="pass another path, or delete it first")
+        if not draft_mapping.parent.is_dir():
+            raise CarfError("the folder of --draft-mapping does not exist", path=str(draft_mapping))
+        atomic_write_bytes(draft_mapping, text.encode())
+        err_console.print(f"wrote the draft mapping {escape(str(draft_mapping))}; check the lines marked CHECK, then "
+                          f"`carf ingest SRC --mapping {escape(str(draft_mapping))} --out DS`", highlight=False)
         return
+    if as_json:
+        console.print_json(json.dumps(found, default=str))
+        return
+    for info in found["files"]:
+        _print_inspect(info)
+    for v in found["varying"]:
+        sides = "; ".join(f"length {n} in {', '.join(Path(f).name for f in fs[:4])}"
+                          + (f" and {len(fs) - 4} more" if len(fs) > 4 else "") for n, fs in v["lengths"].items())
+        err_console.print(f"[yellow]warning:[/] field {escape(v['field'])} varies in length: {escape(sides)}",
+                          highlight=False, soft_wrap=True)
+
+
+def _print_inspect(info: dict) -> None:
+    from carf_data.sources.field_stats import describe_range
+
     if info["format"] == "mcap":
-        t = Table(title=str(file))
-        for c in ("topic", "schema", "encoding", "messages"):
+        t = Table(title=info["path"])
+        for c in ("topic", "schema", "encoding", "messages", "rate (Hz)", "duration (s)"):
             t.add_column(c)
         for tp in info["topics"]:
-            t.add_row(escape(tp["topic"]), escape(tp["schema"]), tp["encoding"], str(tp["messages"]))
+            rate, dur = tp.get("rate_hz"), tp.get("duration_s")
+            t.add_row(escape(tp["topic"]), escape(tp["schema"]), tp["encoding"], str(tp["messages"]),
+                      f"{rate:.4g}" if rate else "-", f"{dur:.4g}" if dur is not None else "-")
         console.print(t)
-        f = Table(title="field paths (of a sample message)")
+        f = Table(title="field paths (ranges over a sample of messages)")
         f.add_column("path")
         f.add_column("type")
+        f.add_column("range")
         for tp in info["topics"]:
+            stats = {s["path"]: s for s in tp.get("stats", [])}
             for p, d in tp["fields"]:
-                f.add_row(escape(p), escape(d))
+                f.add_row(escape(p), escape(d), escape(describe_range(stats[p])) if p in stats else "")
             if tp["note"]:
-                f.add_row(escape(tp["topic"]), escape(f"({tp['note']})"))
+                f.add_row(escape(tp["topic"]), escape(f"({tp['note']})"), "")
         console.print(f)
         for name, meta in info["metadata"].items():
             console.print(f"metadata {name!r}: {meta}", highlight=False)
     else:
-        t = Table(title=f"{file} ({info['format']})")
+        t = Table(title=f"{info['path']} ({info['format']})")
         t.add_column("path")
         t.add_column("type")
+        t.add_column("range")
+        stats = {s["path"]: s for s in info.get("stats", [])}
         for p, d in info["fields"]:
-            t.add_row(escape(p), escape(d))
+            t.add_row(escape(p), escape(d), escape(describe_range(stats[p])) if p in stats else "")
         console.print(t)
         for k, v in info.get("notes", {}).items():
             console.print(f"{k}: {v}", highlight=False)

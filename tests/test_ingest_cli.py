@@ -33,11 +33,11 @@ def test_ingest_then_info_and_inspect(tmp_path):
     assert runner.invoke(app, ["info", str(tmp_path / "ds")]).exit_code == 0
 
     res = runner.invoke(app, ["inspect", str(rec / "success" / "ep_0000.mcap"), "--json"])
-    topics = {t["topic"]: t for t in json.loads(res.stdout)["topics"]}
+    topics = {t["topic"]: t for t in json.loads(res.stdout)["files"][0]["topics"]}
     assert topics["/carf/state"]["schema"] == "std_msgs/msg/Float32MultiArray" and topics["/carf/state"]["messages"] == 12
     assert ["/carf/state.data", "float[10]"] in topics["/carf/state"]["fields"]
     assert ["/gripper/joint_states.position", "float[1]"] in topics["/gripper/joint_states"]["fields"]
-    assert json.loads(res.stdout)["metadata"] == {"carf": {"task": "lift", "success": "true"}}
+    assert json.loads(res.stdout)["files"][0]["metadata"] == {"carf": {"task": "lift", "success": "true"}}
     plain = runner.invoke(app, ["inspect", str(rec / "success" / "ep_0000.mcap")])
     assert plain.exit_code == 0 and "/ee_pose.pose.position.x" in plain.stdout
 

@@ -153,6 +153,15 @@ def episode_stem(rel: str) -> str:
     return rel.rsplit(".", 1)[0] if "." in rel.rsplit("/", 1)[-1] else rel
 
 
+def inspect_paths(paths: list[str | Path]) -> dict[str, Any]:
+    """`carf inspect FILE...`: each file's :func:`inspect_path`, and the fields whose array length varies
+    within a file's sample or between the files (with the files of each length)."""
+    from carf_data.sources.field_stats import across_files
+
+    infos = [inspect_path(p) for p in paths]
+    return {"files": infos, "varying": across_files(infos)}
+
+
 def inspect_path(path: str | Path) -> dict[str, Any]:
     """What `carf inspect` shows for a file or folder: topics / keys / columns and their field paths."""
     p = Path(path)

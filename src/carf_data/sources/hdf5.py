@@ -162,16 +162,52 @@ class Hdf5Source:
         return ep
 
     def inspect(self, path: Path) -> dict[str, Any]:
+        """Keys of the first demo with dtype and shape, value ranges over a sample of demos and rows, demo
+        lengths, masks, and keys whose per-step shape differs between demos (metadata only: no full reads)."""
+        from carf_data.sources import field_stats as FS
+
         with self._open(path) as f:
             demos = _demos(f["data"]) if "data" in f else []
-            fields = []
+            fields, stats = [], []
+            notes: dict[str, Any] = {"demos": len(demos),
+                                     "layout": "data/demo_N/<key>; keys of " + (demos[0] if demos else "-")}
             if demos:
-                g = f["data"][demos[0]]
-                fields = [(k, f"{d.dtype}{list(d.shape)}") for k, d in sorted(_datasets(g).items())]
-            notes = {"demos": len(demos), "layout": "data/demo_N/<key>; keys of " + (demos[0] if demos else "-")}
+                keys0 = _datasets(f["data"][demos[0]])
+                fields = [(k, f"{d.dtype}{list(d.shape)}") for k, d in sorted(keys0.items())]
+                picked = [demos[int(i)] for i in np.unique(np.linspace(0, len(demos) - 1, min(16, len(demos))).round())]
+                shapes: dict[str, set[tuple[int, ...]]] = {}
+                lengths = []
+                for demo in demos:  # shapes are metadata: every demo, cheaply
+                    ks = _datasets(f["data"][demo])
+                    for k, d in ks.items():
+                        shapes.setdefault(k, set()).add(tuple(d.shape[1:]))
+                    first = ks.get("actions") or next(iter(ks.values()), None)
+                    if first is not None:
+                        lengths.append(first.shape[0])
+                if lengths:
+                    notes["steps per demo"] = f"{min(lengths)} .. {max(lengths)}"
+                for k, d in sorted(keys0.items()):
+                    if d.dtype.kind not in "biuf" or d.ndim > 2 or d.ndim == 0:
+                        continue
+                    rows = []
+                    for demo in picked:
+                        ds = _datasets(f["data"][demo]).get(k)
+                        if ds is not None and ds.ndim == d.ndim:
+                            stride = max(1, -(-ds.shape[0] // 256))
+                            rows.append(np.asarray(ds[::stride], np.float64).reshape(-1, 1 if ds.ndim == 1 else ds.shape[1]))
+                    values = [r for block in rows for r in block]
+                    stat = FS.field_stat(k, f"{d.dtype}{list(d.shape[1:])}", values if d.ndim == 2 else
+                                         [float(v[0]) for v in values])
+                    widths = sorted({int(np.prod(s)) if s else 1 for s in shapes.get(k, set())})
+                    if len(widths) > 1:  # a per-step width that differs between demos
+                        stat["len"] = [widths[0], widths[-1]]
+                    stat.pop("values", None)
+                    stats.append(stat)
+                notes["varying"] = ", ".join(f"{k} {sorted(v)}" for k, v in sorted(shapes.items()) if len(v) > 1) or "-"
+                if "env_args" in f["data"].attrs:
+                    notes["env_args"] = str(f["data"].attrs["env_args"])[:200]
             if "mask" in f:
                 notes["masks"] = ", ".join(f"{k} ({len(f['mask'][k])})" for k in f["mask"])
-            return {"format": "hdf5", "path": str(path), "fields": fields, "notes": notes}
-
+            return {"format": "hdf5", "path": str(path), "fields": fields, "stats": stats, "notes": notes}
 
 SOURCE = Hdf5Source()

@@ -401,41 +401,9 @@ class McapSource:
         return ep
 
     def inspect(self, path: Path) -> dict[str, Any]:
-        """Topics, schema names, encodings, message counts, and the field paths of one sample message each."""
-        try:
-            file = _File(path)
-        except _read_errors() as e:
-            raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(path)) from None
-        try:
-            topics = []
-            samples: dict[str, Any] = {}
-            wanted = set(file.topics)
-            try:
-                for _s, channel, message in file.reader.iter_messages():
-                    if channel.topic in wanted and channel.topic not in samples:
-                        try:
-                            samples[channel.topic] = file.decoder(channel.id)(message.data)
-                        except CarfError as e:
-                            samples[channel.topic] = e
-                        if len(samples) == len(wanted):
-                            break
-            except _read_errors() as e:
-                raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(path)) from None
-            for t in sorted(file.topics):
-                ch = file.topics[t]
-                sample = samples.get(t)
-                if isinstance(sample, CarfError):
-                    fields, note = [], str(sample)
-                elif sample is None:
-                    fields, note = [], "no messages"
-                else:
-                    fields, note = [(f"{t}.{p}" if p else t, d) for p, d in F.field_paths(sample)], None
-                topics.append({"topic": t, "schema": file.schema_name(t), "encoding": ch.message_encoding,
-                               "messages": file.count(t), "fields": fields, "note": note})
-            meta = {rec.name: dict(rec.metadata) for rec in file.reader.iter_metadata()}
-            return {"format": "mcap", "path": str(path), "topics": topics, "metadata": meta}
-        finally:
-            file.close()
+        """Topics with counts, rates, durations, field paths and value ranges (see ``mcap_inspect``)."""
+        from carf_data.sources.mcap_inspect import inspect_file
 
+        return inspect_file(path)
 
 SOURCE = McapSource()
