@@ -7,9 +7,11 @@ Cost stays small on big files:
 - the times come from the MessageIndex records after each chunk (16 bytes per message, read as one
   numpy buffer per chunk: no chunk is decompressed for them); an unindexed file is scanned once,
   records only, nothing decoded;
-- values come from at most ``MAX_CHUNKS`` chunks spread over the file (the ones holding non-image
-  topics), and in them from at most ``SAMPLE`` messages per topic, evenly strided; an image topic
-  has one message decoded, for its field list.
+- values come from at most ``SAMPLE`` messages per topic, evenly spread over at most ``MAX_CHUNKS``
+  chunks spread over the file (the ones holding non-image topics); the index gives each message's
+  offset in its chunk, so only those messages are sliced out of the decompressed chunk and decoded
+  (no record of the chunk is parsed in Python otherwise). An image topic has one message decoded,
+  for its field list.
 """
 
 from __future__ import annotations
@@ -31,14 +33,15 @@ def _is_image(schema: str) -> bool:
     return schema.endswith("Image") or "CompressedImage" in schema or schema.endswith("CompressedVideo")
 
 
-def _index_times(file: Any) -> dict[int, list[np.ndarray]] | None:
-    """Log times per channel id from the MessageIndex records, or None when the file has none."""
+def _message_index(file: Any) -> dict[int, np.ndarray] | None:
+    """Per channel id, an (n, 3) int64 array of (log time, offset in the chunk's records, chunk number)
+    from the MessageIndex records, or None when the file has none (then it is scanned)."""
     summary = file.summary
     if not summary.chunk_indexes or any(not ci.message_index_offsets for ci in summary.chunk_indexes):
         return None
-    out: dict[int, list[np.ndarray]] = {}
+    parts: dict[int, list[np.ndarray]] = {}
     f = file._f
-    for ci in summary.chunk_indexes:
+    for k, ci in enumerate(summary.chunk_indexes):
         start = ci.chunk_start_offset + ci.chunk_length
         f.seek(start)
         buf = f.read(ci.message_index_length)
@@ -47,41 +50,79 @@ def _index_times(file: Any) -> dict[int, list[np.ndarray]] | None:
             if pos < 0 or pos + 15 > len(buf):
                 return None
             n = int.from_bytes(buf[pos + 11:pos + 15], "little")
-            entries = np.frombuffer(buf, "<u8", count=n // 8, offset=pos + 15).reshape(-1, 2)
-            out.setdefault(channel_id, []).append(entries[:, 0].astype(np.int64))
+            if pos + 15 + n > len(buf):
+                return None
+            entries = np.frombuffer(buf, "<u8", count=n // 8, offset=pos + 15).reshape(-1, 2).astype(np.int64)
+            parts.setdefault(channel_id, []).append(np.column_stack([entries, np.full(len(entries), k)]))
+    out = {}
+    for cid, ps in parts.items():
+        a = np.concatenate(ps)
+        out[cid] = a[np.argsort(a[:, 0], kind="stable")]
     return out
 
 
-def _scan_times(file: Any) -> dict[int, list[np.ndarray]]:
-    times: dict[int, list[int]] = {}
-    for _s, channel, message in file.reader.iter_messages(log_time_order=False):
-        times.setdefault(channel.id, []).append(message.log_time)
-    return {c: [np.asarray(t, np.int64)] for c, t in times.items()}
-
-
-def _sample_records(file: Any, wanted: set[int]):
-    """(channel, message) records of up to MAX_CHUNKS chunks spread over the file, or of the whole file
-    when it has no chunk index."""
+def _chunk_records(file: Any, k: int) -> bytes:
+    """The uncompressed records of chunk number ``k``."""
     from mcap.data_stream import ReadDataStream
-    from mcap.records import Chunk, Message
-    from mcap.stream_reader import breakup_chunk
+    from mcap.records import Chunk
 
-    summary = file.summary
-    chunks = [ci for ci in summary.chunk_indexes
-              if not ci.message_index_offsets or wanted & set(ci.message_index_offsets)]
-    if not summary.chunk_indexes:
-        for _s, channel, message in file.reader.iter_messages(log_time_order=False):
-            yield channel, message
-        return
-    pick = np.unique(np.linspace(0, len(chunks) - 1, min(MAX_CHUNKS, len(chunks))).round().astype(int)) \
-        if chunks else []
-    for i in pick:
-        ci = chunks[int(i)]
-        file._f.seek(ci.chunk_start_offset + 1 + 8)
-        chunk = Chunk.read(ReadDataStream(file._f))
-        for record in breakup_chunk(chunk):
-            if isinstance(record, Message) and record.channel_id in summary.channels:
-                yield summary.channels[record.channel_id], record
+    ci = file.summary.chunk_indexes[k]
+    file._f.seek(ci.chunk_start_offset + 1 + 8)
+    chunk = Chunk.read(ReadDataStream(file._f))
+    if chunk.compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(chunk.data)
+    return bytes(chunk.data)
+
+
+def _sample_indexed(file: Any, index: dict[int, np.ndarray], images: set[int]) -> dict[int, list[tuple[int, bytes]]]:
+    """(log time, message data) of up to SAMPLE messages per channel (one for an image channel), evenly
+    spread over at most MAX_CHUNKS chunks spread over the file; only those messages are sliced out."""
+    data_chunks = sorted({int(c) for cid, a in index.items() if cid not in images for c in np.unique(a[:, 2])})
+    picked = {data_chunks[int(i)] for i in
+              np.unique(np.linspace(0, len(data_chunks) - 1, min(MAX_CHUNKS, len(data_chunks))).round())} \
+        if data_chunks else set()
+    wanted: dict[int, list[tuple[int, int, int]]] = {}  # chunk -> (channel, time, offset)
+    for cid, a in index.items():
+        if cid in images:
+            rows = a[:1]
+        else:
+            cand = a[np.isin(a[:, 2], list(picked))]
+            rows = cand[np.unique(np.linspace(0, len(cand) - 1, min(SAMPLE, len(cand))).round().astype(int))] \
+                if len(cand) else cand
+        for t, off, k in rows:
+            wanted.setdefault(int(k), []).append((cid, int(t), int(off)))
+    out: dict[int, list[tuple[int, bytes]]] = {}
+    for k in sorted(wanted):
+        buf = _chunk_records(file, k)
+        for cid, t, off in wanted[k]:
+            # Message record: opcode (1), length (8), channel id (2), sequence (4), log time (8), publish time (8), data.
+            length = int.from_bytes(buf[off + 1:off + 9], "little")
+            out.setdefault(cid, []).append((t, buf[off + 9 + 22:off + 9 + length]))
+    for v in out.values():
+        v.sort(key=lambda r: r[0])
+    return out
+
+
+def _scan(file: Any, images: set[int]) -> tuple[dict[int, np.ndarray], dict[int, list[tuple[int, bytes]]]]:
+    """An unindexed file: every record read once (nothing decoded); every stride-th message kept."""
+    times: dict[int, list[int]] = {}
+    kept: dict[int, list[tuple[int, bytes]]] = {}
+    counts = file.summary.statistics.channel_message_counts if file.summary.statistics else {}
+    for _s, channel, message in file.reader.iter_messages(log_time_order=False):
+        cid = channel.id
+        ts = times.setdefault(cid, [])
+        limit = 1 if cid in images else SAMPLE
+        stride = max(1, -(-counts.get(cid, 0) // limit))
+        if len(ts) % stride == 0 and len(kept.get(cid, ())) < limit:
+            kept.setdefault(cid, []).append((message.log_time, message.data))
+        ts.append(message.log_time)
+    return {c: np.sort(np.asarray(t, np.int64)) for c, t in times.items()}, kept
 
 
 def inspect_file(path: Path) -> dict[str, Any]:
@@ -105,39 +146,23 @@ def inspect_file(path: Path) -> dict[str, Any]:
 
 
 def _inspect_open(file: Any, path: Path) -> dict[str, Any]:
-    summary = file.summary
-    per_channel = _index_times(file)
-    if per_channel is None:
-        per_channel = _scan_times(file)
-    times = {cid: np.sort(np.concatenate(parts)) for cid, parts in per_channel.items()}
     schema_of = {t: file.schema_name(t) for t in file.topics}
     images = {file.topics[t].id for t in file.topics if _is_image(schema_of[t])}
-
-    # Per channel: how many messages the picked chunks hold, so the stride spreads SAMPLE over them.
+    index = _message_index(file)
+    if index is not None:
+        times = {cid: a[:, 0] for cid, a in index.items()}
+        raw = _sample_indexed(file, index, images)
+    else:
+        times, raw = _scan(file, images)
     decoded: dict[int, list[tuple[int, Any]]] = {}
     errors: dict[int, str] = {}
-    seen: dict[int, int] = {}
-    stride: dict[int, int] = {}
-    wanted = {c.id for c in summary.channels.values() if c.id not in images}
-    in_sample: dict[int, int] = {}
-    records = list(_sample_records(file, wanted | images))
-    for channel, _m in records:
-        in_sample[channel.id] = in_sample.get(channel.id, 0) + 1
-    for cid, n in in_sample.items():
-        stride[cid] = max(1, -(-n // SAMPLE))
-    for channel, message in records:
-        cid = channel.id
-        k = seen.get(cid, 0)
-        seen[cid] = k + 1
-        limit = 1 if cid in images else SAMPLE
-        if cid in errors or k % stride[cid] or len(decoded.get(cid, ())) >= limit:
-            continue
+    for cid, msgs in raw.items():
         try:
-            msg = file.decoder(cid)(message.data)
+            dec = file.decoder(cid)
         except CarfError as e:
             errors[cid] = str(e)
             continue
-        decoded.setdefault(cid, []).append((message.log_time, msg))
+        decoded[cid] = [(t, dec(data)) for t, data in msgs]
 
     topics = []
     for t in sorted(file.topics):
@@ -145,8 +170,8 @@ def _inspect_open(file: Any, path: Path) -> dict[str, Any]:
         tt = times.get(ch.id, np.zeros(0, np.int64))
         samples = decoded.get(ch.id, [])
         entry: dict[str, Any] = {"topic": t, "schema": schema_of[t], "encoding": ch.message_encoding,
-                                 "messages": int(len(tt)) if len(tt) or file.count(t) is None else file.count(t),
-                                 "rate_hz": F.rate_hz(tt), "duration_s": float((tt[-1] - tt[0]) / 1e9) if len(tt) else None,
+                                 "messages": int(len(tt)), "rate_hz": F.rate_hz(tt),
+                                 "duration_s": float((tt[-1] - tt[0]) / 1e9) if len(tt) else None,
                                  "sampled": len(samples), "image": ch.id in images, "fields": [], "stats": [],
                                  "note": errors.get(ch.id)}
         if samples:
