@@ -263,8 +263,17 @@ def segment_detail(g: np.ndarray, offsets: np.ndarray, close_threshold: float = 
                    rescale: bool = True, min_swing: float = MIN_SWING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """As :func:`segment`, plus K per episode *without* the dwell: K_raw > K means changes were removed as
     chatter. K_raw thresholds the signal rescaled to its plain range (the held range also ignores a level
-    held for less than the dwell) and does not debounce."""
+    held for less than the dwell) and does not debounce. Only the episodes with K = 1 are redone (the
+    ones a warning is about); the others keep K_raw = K."""
     subtask, k = segment(g, offsets, close_threshold, open_threshold, min_dwell, rescale, min_swing)
-    plain = binarise(rescale_per_episode(g, offsets, min_swing, 1) if rescale else g, offsets, close_threshold,
-                     open_threshold)
-    return subtask, k, boundaries(plain, offsets)[1]
+    k_raw = k.copy()
+    ones = np.flatnonzero(k == 1)
+    if len(ones):
+        offsets = np.asarray(offsets, np.int64)
+        lengths = np.diff(offsets)
+        sub = np.concatenate([[0], np.cumsum(lengths[ones])])
+        gs = np.asarray(g)[np.isin(episode_ids(offsets), ones)]
+        plain = binarise(rescale_per_episode(gs, sub, min_swing, 1) if rescale else gs, sub, close_threshold,
+                         open_threshold)
+        k_raw[ones] = boundaries(plain, sub)[1]
+    return subtask, k, k_raw
