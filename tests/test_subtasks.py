@@ -170,6 +170,7 @@ def test_dwell_steps_converts_seconds_with_each_episodes_rate():
     assert ST.dwell_steps(0.25, fps).tolist() == [5, 8, 10, 8]
     assert ST.dwell_steps(0.25, np.array([np.nan])).tolist() == [5]  # FALLBACK_FPS
     assert ST.dwell_steps(0.001, np.array([20.0])).tolist() == [1]
+    assert ST.dwell_steps(0.14, np.array([50.0])).tolist() == [7]  # 0.14 * 50 = 7.000000000000001 in floats
 
 
 def test_one_dwell_per_episode_equals_each_episode_alone():

@@ -42,7 +42,8 @@ def dwell_steps(min_dwell_s: float, fps: np.ndarray) -> np.ndarray:
 
     ``fps`` is each episode's step rate (NaN where unknown: the median of the others, else
     FALLBACK_FPS). A run of n steps at fps lasts n / fps seconds, so keeping runs with n >= this
-    keeps exactly those that last at least ``min_dwell_s`` (the 1e-9 absorbs 0.25 * 20 = 5.000000001)."""
+    keeps exactly those that last at least ``min_dwell_s`` (the 1e-9 absorbs float round-up: 0.14 s * 50 Hz
+    is 7.000000000000001 in floating point, which must stay 7 steps)."""
     fps = np.asarray(fps, np.float64)
     known = np.isfinite(fps) & (fps > 0)
     fill = float(np.median(fps[known])) if known.any() else FALLBACK_FPS
