@@ -16,6 +16,7 @@ Cost stays small on big files:
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -72,12 +73,16 @@ def _chunk_records(file: Any, k: int) -> bytes:
     if chunk.compression == "zstd":
         import zstandard
 
-        return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    if chunk.compression == "lz4":
+        buf = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(chunk.data)
-    return bytes(chunk.data)
+        buf = lz4.frame.decompress(chunk.data)
+    else:
+        buf = bytes(chunk.data)
+    if chunk.uncompressed_crc and zlib.crc32(buf) != chunk.uncompressed_crc:  # what the reader checks in ingest
+        raise CarfError(f"chunk {k} fails its CRC check", path=str(file.path), hint="the file is corrupt")
+    return buf
 
 
 def _sample_indexed(file: Any, index: dict[int, np.ndarray], images: set[int]) -> dict[int, list[tuple[int, bytes]]]:
