@@ -3,6 +3,7 @@
     python benchmarks/ingest.py                       # 200 episodes: time ratio + peak RSS
     python benchmarks/ingest.py --rss-episodes 2000   # also peak RSS at 2000 episodes (generated once)
     python benchmarks/ingest.py --crc                 # only the cost of MCAP CRC validation (issue 13)
+    python benchmarks/ingest.py --compare-workers 2   # also `carf ingest --workers 2` against --workers 1
 
 Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState, one 96x96 JPEG camera at
 10 Hz, as ROS 2 MCAP written with mcap_ros2's writer (tests/ingest_fixtures.py). Generated once under
@@ -13,6 +14,10 @@ validation and Parquet writing; and once more through the Python API (``carf_dat
 a bare subprocess, to separate the CLI's start-up (it imports every stage's module) from ingest itself. Each is run ``--repeat`` times, alternating, and the best time of each
 is reported (the machine may be shared). Peak RSS is the ingest subprocess's ``ru_maxrss`` (``os.wait4``).
 Targets (issue 2): ingest / bare decode <= 1.5; RSS(2000) / RSS(200) <= 1.2.
+With ``--compare-workers N`` the CLI also runs with ``--workers N`` in the same alternation, and the
+speed-up wall(1) / wall(N) and the CPU ratio cpu(N) / cpu(1) are printed with the load average before
+and after (issue 14: N = 2 must beat 1 on 2 otherwise quiet cores; on a loaded machine the wall times
+measure the neighbours, the CPU ratio is what the extra processes cost).
 """
 
 from __future__ import annotations
@@ -150,6 +155,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--rss-episodes", type=int, default=0, help="also measure peak RSS at this many episodes")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--compare-workers", type=int, default=0, metavar="N",
+                    help="also run `carf ingest --workers N` and report its speed-up over --workers 1")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each; the best time of each is reported")
     ap.add_argument("--data", type=Path, default=Path("/tmp/carf_bench_ingest"))
     ap.add_argument("--crc", action="store_true", help="only measure CRC validation's cost against decoding")
@@ -168,16 +175,23 @@ def main() -> None:
         return
     # Alternate the two and keep each one's best run: the machine may be shared, and noise only adds time.
     # CPU seconds are reported next to wall seconds: on a loaded machine they are the steadier measure.
-    best = {k: float("inf") for k in ("bare", "bare_cpu", "wall", "cpu", "start", "start_cpu", "api", "api_cpu")}
+    best = {k: float("inf") for k in ("bare", "bare_cpu", "wall", "cpu", "start", "start_cpu", "api", "api_cpu",
+                                      "wall_n", "cpu_n")}
     rss = 0
+    load_before = os.getloadavg()[0]
     for _ in range(args.repeat):
         b, bc, messages = bare_decode(small)
         w, wc, r = run_ingest(small, args.data / "ds", mapping, args.workers)
         st, stc = cli_startup()
         a, ac, _ = run_ingest(small, args.data / "ds_api", mapping, args.workers, api=True)
-        for k, v in zip(best, (b, bc, w, wc, st, stc, a, ac), strict=True):
+        wn, wnc = (run_ingest(small, args.data / "ds_n", mapping, args.compare_workers)[:2] if args.compare_workers
+                   else (float("inf"), float("inf")))
+        for k, v in zip(best, (b, bc, w, wc, st, stc, a, ac, wn, wnc), strict=True):
             best[k] = min(best[k], v)
         rss = max(rss, r)
+    load_after = os.getloadavg()[0]
+    if not args.compare_workers:
+        best.pop("wall_n"), best.pop("cpu_n")
     bare, wall, startup = best["bare"], best["wall"], best["start"]
     result = {"episodes": args.episodes, "steps": args.steps, "messages": messages, "workers": args.workers,
               "repeat": args.repeat, **{f"{k}_s": round(v, 2) for k, v in best.items()},
@@ -192,6 +206,15 @@ def main() -> None:
     print(f"ratio ingest / bare decode: CLI wall {result['ratio_wall']:.2f}, CLI CPU {result['ratio_cpu']:.2f}, "
           f"CLI CPU without start-up {result['ratio_cpu_without_startup']:.2f}, API wall {result['ratio_api_wall']:.2f}, "
           f"API CPU {result['ratio_api_cpu']:.2f} (target <= 1.5)")
+    if args.compare_workers:
+        n = args.compare_workers
+        result.update(compare_workers=n, speedup_wall=round(wall / best["wall_n"], 3),
+                      ratio_cpu_workers=round(best["cpu_n"] / best["cpu"], 3), load_before=round(load_before, 2),
+                      load_after=round(load_after, 2), cores=os.cpu_count())
+        print(f"carf ingest --workers {n}: {best['wall_n']:.2f} s wall / {best['cpu_n']:.2f} s CPU; speed-up over "
+              f"--workers {args.workers} {result['speedup_wall']:.2f}x wall (target > 1 on a quiet machine), CPU ratio "
+              f"{result['ratio_cpu_workers']:.2f}; load average {load_before:.1f} before, {load_after:.1f} after, "
+              f"{os.cpu_count()} cores")
     if args.rss_episodes:
         big = generate(args.data / f"rec_{args.rss_episodes}", args.rss_episodes, args.steps)
         wall_big, _cpu_big, rss_big = run_ingest(big, args.data / "ds_big", mapping, args.workers)

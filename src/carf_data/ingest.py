@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +30,7 @@ from carf_data.mapping import Mapping
 from carf_data.sources import EpisodeData, Unit
 from carf_data.sources import fields as F
 from carf_data.store import Dataset, file_sha256, fingerprint, part_problem
+from carf_data.workers import run_tasks
 
 STAGE = "ingest"
 
@@ -40,7 +39,7 @@ STAGE = "ingest"
 class IngestConfig:
     """Knobs of the ingest run (the mapping says what to read; this says how)."""
 
-    workers: int = 1  # processes reading units in parallel
+    workers: int = 1  # processes reading units in parallel (this one and workers - 1 helpers; carf_data.workers)
     skip_bad: bool = False  # a bad unit is reported either way; with skip_bad the run still succeeds
     prune: bool = False  # drop episodes of sources not found under this run's SRC paths
 
@@ -300,21 +299,10 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         else:
             todo.append((u, sha))
 
-    results: dict[str, dict[str, Any]] = {}
     args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp(u.root))) for u, sha in todo]
-    if config.workers > 1 and len(args) > 1:
-        # spawn, not fork: polars/pyarrow thread pools do not survive a fork.
-        with ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(ingest_unit, *a): str(a[0].path) for a in args}
-            for fut in as_completed(futures):
-                results[futures[fut]] = fut.result()
-                if on_unit:
-                    on_unit(futures[fut])
-    else:
-        for a in args:
-            results[str(a[0].path)] = ingest_unit(*a)
-            if on_unit:
-                on_unit(str(a[0].path))
+    out = run_tasks(ingest_unit, args, config.workers, on_done=(lambda i: on_unit(str(args[i][0].path))) if on_unit
+                    else None, cost=[u.path.stat().st_size for u, _sha in todo])
+    results = {str(a[0].path): r for a, r in zip(args, out, strict=True)}
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
     owner = {eid: p for p, rec in recorded.items() for eid in rec.get("episodes", [])}
