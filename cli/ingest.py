@@ -29,6 +29,11 @@ def ingest_cmd(
                                            "reported and left out either way).")] = _DEFAULTS.skip_bad,
     prune: Annotated[bool, typer.Option("--prune", help="Drop the episodes of recordings that are no longer under "
                                         "SRC.")] = _DEFAULTS.prune,
+    ray: Annotated[str | None, typer.Option("--ray", metavar="ADDRESS", help="Read the recordings as Ray tasks, "
+                                            "one per file: 'local' starts Ray on this machine (127.0.0.1 only), "
+                                            "'auto' joins this machine's cluster, or a cluster address (ray://head:"
+                                            "10001). Needs carf[ray]; SRC and --out must be paths every node sees "
+                                            "(docs/scale.md).")] = _DEFAULTS.ray,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")] = False,
 ) -> None:
     """Turn recordings into a Parquet dataset; re-running ingests only new or changed files."""
@@ -47,7 +52,7 @@ def ingest_cmd(
     if not m.fields.action and m.source.format != "lerobot":
         err_console.print("[yellow]warning:[/] the mapping names no action: steps.action will be empty "
                           "(fine for viewing, not for training)", highlight=False)
-    cfg = IngestConfig(workers=workers, skip_bad=skip_bad, prune=prune)
+    cfg = IngestConfig(workers=workers, skip_bad=skip_bad, prune=prune, ray=ray)
     with progress_bar() as bar:
         task = bar.add_task("ingest", total=None)
         report = ingest(src, out, m, cfg, on_start=lambda n: bar.update(task, total=n),

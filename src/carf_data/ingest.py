@@ -4,7 +4,8 @@ Incremental and crash-safe:
 - every unit (a file) is hashed (sha256); a unit whose content, mapping and labels CSV are unchanged is skipped, and
   a run where nothing changed does not touch the dataset at all (not even ``carf.json``);
 - each changed unit is read, validated and written as one part per table (``Dataset.write_part``,
-  atomic rename), so memory is bounded by the largest single unit, with ``--workers`` processes in parallel;
+  atomic rename), so memory is bounded by the largest single unit, with ``--workers`` processes in parallel
+  (carf_data.workers) or one Ray task per unit on a cluster (``--ray``, carf_data.cluster);
 - the manifest, which lists the parts, is replaced once at the end; a crash before that leaves the previous
   version readable and the orphan parts are swept by the next run.
 
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from carf_data import labels_source, sources
+from carf_data import cluster, labels_source, sources
 from carf_data import schema as S
 from carf_data.errors import CarfError, MappingMismatch
 from carf_data.mapping import Mapping
@@ -42,6 +43,8 @@ class IngestConfig:
     workers: int = 1  # processes reading units in parallel (this one and workers - 1 helpers; carf_data.workers)
     skip_bad: bool = False  # a bad unit is reported either way; with skip_bad the run still succeeds
     prune: bool = False  # drop episodes of sources not found under this run's SRC paths
+    ray: str | None = None  # a Ray address ("local", "auto", ray://...): one Ray task per unit (carf_data.cluster)
+    ray_retries: int = cluster.RETRIES  # re-runs of a Ray task whose worker died, before the run fails (nothing published)
 
 
 @dataclass
@@ -300,8 +303,12 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
             todo.append((u, sha))
 
     args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp(u.root))) for u, sha in todo]
-    out = run_tasks(ingest_unit, args, config.workers, on_done=(lambda i: on_unit(str(args[i][0].path))) if on_unit
-                    else None, cost=[u.path.stat().st_size for u, _sha in todo])
+    done = (lambda i: on_unit(str(args[i][0].path))) if on_unit else None
+    if config.ray is not None and args:
+        with cluster.connected(config.ray, num_cpus=config.workers if config.workers > 1 else None) as ray:
+            out = cluster.run_tasks(ray, ingest_unit, args, done, retries=config.ray_retries)
+    else:
+        out = run_tasks(ingest_unit, args, config.workers, done, cost=[u.path.stat().st_size for u, _sha in todo])
     results = {str(a[0].path): r for a, r in zip(args, out, strict=True)}
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
