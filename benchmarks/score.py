@@ -2,6 +2,7 @@
 
     python benchmarks/score.py                  # inference on 500k chunks + the bundled sample
     python benchmarks/score.py --chunks 100000 --no-sample
+    python benchmarks/score.py --no-sample --train-chunks 60000 --rss-episodes 200,2000   # issue 14 figures
 
 1. Inference (issue 5 target: >= 100,000 chunks/s on this CPU): the default scorer (hidden 256, H = 16)
    on random step arrays shaped like the sample's (obs 20-D = state 19 + gripper, action 8-D), chunks
@@ -12,12 +13,21 @@
    seconds, the whole stage's seconds, validation MSE, detection and class fractions. Without
    ``samples/`` a factory dataset of the same size (40 successes + 16 failures x 150 steps) is used.
 3. Threshold-only re-scoring (target: well under a second): ``score_dataset`` with a new tau1.
+4. Training overhead (issue 14 target: >= 0.8): samples/s of ``scorer.train_scorer`` (its own
+   ``train_seconds``, the loop alone) against a bare loop in this process over the same chunks gathered
+   once into in-memory tensors (same MLP, AdamW, batch 64, one shuffle per epoch), alternating, best of
+   ``--repeat``, on CPU seconds (steadier than wall seconds on a shared machine) and wall seconds.
+5. Peak RSS of the score stage (issue 14 target: RSS(largest) / RSS(smallest) <= 1.2): for each count in
+   ``--rss-episodes``, a factory dataset (2/3 successful, 300 steps, 4 synthetic variants per success,
+   `carf label`'s defaults otherwise) is scored in a fresh subprocess with ``--rss-epochs`` epochs (peak
+   memory does not depend on the number of epochs), and its ``ru_maxrss`` is reported.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -52,6 +62,67 @@ def bench_inference(n_chunks: int, obs_dim: int, action_dim: int, threads: int |
     return len(index) / best
 
 
+def bench_training(n_chunks: int, epochs: int, repeats: int) -> dict[str, float]:
+    """train_scorer's samples/s against a bare loop over pre-gathered tensors, best of ``repeats`` each."""
+    rng = np.random.default_rng(0)
+    _, _, index = chunks.chunk_index(np.full(max(1, n_chunks // 150), 150), 16)
+    n_steps = int(index.max()) + 1
+    data = scorer.ChunkData(rng.normal(size=(n_steps, 20)).astype(np.float32),
+                            rng.normal(size=(n_steps, 8)).astype(np.float32), index,
+                            rng.random(n_steps).astype(np.float32))
+    cfg = scorer.ScorerConfig(epochs=epochs)
+    best = {"carf_cpu": np.inf, "carf_wall": np.inf, "bare_cpu": np.inf, "bare_wall": np.inf}
+    with scorer.torch_threads(1):
+        x = torch.cat([torch.from_numpy(data.obs[index[:, 0]]), torch.from_numpy(data.actions[index]).flatten(1)], 1)
+        y = torch.from_numpy(data.progress[index])
+        for _ in range(repeats):
+            c0, t0 = time.process_time(), time.perf_counter()
+            _, m = scorer.train_scorer(data, None, cfg)
+            call_cpu, call_wall = time.process_time() - c0, time.perf_counter() - t0
+            # train_seconds is the loop alone (not the final MSE pass); its CPU is the call's, pro rata.
+            best["carf_wall"] = min(best["carf_wall"], m["train_seconds"])
+            best["carf_cpu"] = min(best["carf_cpu"], call_cpu * m["train_seconds"] / call_wall)
+            torch.manual_seed(0)
+            net = scorer.ProgressScorer(20, 8, 16, cfg.hidden).net
+            opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+            c0, t0 = time.process_time(), time.perf_counter()
+            for _e in range(epochs):
+                perm = torch.randperm(len(x))
+                for s in range(0, len(x), cfg.batch_size):
+                    b = perm[s:s + cfg.batch_size]
+                    loss = torch.mean((net(x[b]) - y[b]) ** 2)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+            best["bare_cpu"] = min(best["bare_cpu"], time.process_time() - c0)
+            best["bare_wall"] = min(best["bare_wall"], time.perf_counter() - t0)
+    n = len(index) * epochs
+    out = {f"train_samples_per_s_{k}": round(n / v) for k, v in best.items()}
+    out["train_ratio_cpu"] = round(best["bare_cpu"] / best["carf_cpu"], 3)
+    out["train_ratio_wall"] = round(best["bare_wall"] / best["carf_wall"], 3)
+    out["train_chunks"] = len(index)
+    return out
+
+
+_RSS = ("import sys, resource, warnings; sys.path.insert(0, sys.argv[3]); from score_factory import make_labelled; "
+        "from carf_data.score import ScoreConfig, score_dataset; from carf_data.scorer_config import ScorerConfig; "
+        "n = int(sys.argv[1]); ok = (2 * n) // 3; "
+        "ds = make_labelled(sys.argv[2], variants=4, n_success=ok, n_failed=n - ok, num_steps=300, state_dim=19, "
+        "action_dim=8, changes=(100, 200)); "
+        "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
+        "score_dataset(ds, ScoreConfig(scorer=ScorerConfig(epochs=int(sys.argv[4]))), retrain=True); "
+        "print(base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+
+
+def score_rss(episodes: int, epochs: int, tmp: Path) -> tuple[float, float]:
+    """Peak RSS (MiB) of a fresh process after building a factory dataset of ``episodes`` episodes, and after
+    scoring it (the stage's peak, if it exceeds the build's)."""
+    out = subprocess.run([sys.executable, "-c", _RSS, str(episodes), str(tmp / f"rss_{episodes}"),
+                          str(ROOT / "tests"), str(epochs)], check=True, capture_output=True, text=True)
+    before, after = (int(v) / 1024 for v in out.stdout.split()[-2:])  # Linux: KiB
+    return before, after
+
+
 def sample_dataset(tmp: Path) -> tuple[Dataset, str]:
     samples = ROOT / "samples"
     ds_path = tmp / "ds"
@@ -72,6 +143,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--chunks", type=int, default=500_000)
     ap.add_argument("--no-sample", action="store_true")
+    ap.add_argument("--train-chunks", type=int, default=0, help="also time training against a bare loop")
+    ap.add_argument("--train-epochs", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--rss-episodes", default="", help="comma-separated episode counts, e.g. 200,2000")
+    ap.add_argument("--rss-epochs", type=int, default=1)
     args = ap.parse_args()
     out = {"torch": torch.__version__, "default_threads": torch.get_num_threads()}
     for threads in (1, None):
@@ -80,6 +156,24 @@ def main() -> None:
         out[key] = round(cps)
         print(f"inference, {threads or torch.get_num_threads()} thread(s): {cps:,.0f} chunks/s "
               f"({args.chunks:,} chunks, hidden {scorer.ScorerConfig().hidden})", flush=True)
+    if args.train_chunks:
+        t = bench_training(args.train_chunks, args.train_epochs, args.repeat)
+        out.update(t)
+        print(f"training: carf {t['train_samples_per_s_carf_cpu']:,} samples/CPU-s ({t['train_samples_per_s_carf_wall']:,}"
+              f"/s wall), bare loop {t['train_samples_per_s_bare_cpu']:,} ({t['train_samples_per_s_bare_wall']:,}); "
+              f"ratio {t['train_ratio_cpu']:.2f} CPU, {t['train_ratio_wall']:.2f} wall (target >= 0.8; "
+              f"{t['train_chunks']:,} chunks x {args.train_epochs} epoch(s); load {os.getloadavg()[0]:.1f})", flush=True)
+    if args.rss_episodes:
+        counts = [int(c) for c in args.rss_episodes.split(",")]
+        with tempfile.TemporaryDirectory() as tmp:
+            rss = {n: score_rss(n, args.rss_epochs, Path(tmp)) for n in counts}
+        for n, (b, a) in rss.items():
+            out[f"peak_rss_mib_{n}"] = round(a, 1)
+            out[f"rss_before_score_mib_{n}"] = round(b, 1)
+            print(f"peak RSS scoring {n} episodes: {a:.0f} MiB ({b:.0f} MiB after building the dataset)", flush=True)
+        lo, hi = min(counts), max(counts)
+        out["rss_ratio"] = round(rss[hi][1] / rss[lo][1], 3)
+        print(f"RSS({hi}) / RSS({lo}) = {out['rss_ratio']:.2f} (target <= 1.2)")
     if not args.no_sample:
         with tempfile.TemporaryDirectory() as tmp:
             ds, what = sample_dataset(Path(tmp))

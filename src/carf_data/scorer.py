@@ -181,6 +181,10 @@ def train_scorer(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
 
 def _train(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
            on_batch: Callable[[int, int], None] | None) -> tuple[ProgressScorer, dict]:
+    """The paper's loop (AdamW, batch ``config.batch_size``, ``config.epochs`` shuffled epochs) with no work
+    per step beyond what a bare loop over in-memory tensors does: the inputs are normalised once (the
+    statistics are fixed before the first step, so (x - mu) / sigma per batch gave the same numbers), each
+    batch is two gathers and the MLP, and the running loss stays a tensor (no ``.item()`` sync per step)."""
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     image_size = 0 if train.images is None else int(train.images.shape[-1])
@@ -189,26 +193,33 @@ def _train(train: ChunkData, val: ChunkData | None, config: ScorerConfig,
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     obs, actions, index, progress = _tensors(train)
     frames = _frames(train)
+    with torch.no_grad():
+        obs = (obs - model.obs_mean) / model.obs_std
+        actions = (actions - model.action_mean) / model.action_std
+    net, encoder = model.net, model.encoder
     n = len(index)
     per_epoch = (n + config.batch_size - 1) // config.batch_size
     total = per_epoch * config.epochs
     history, done, t0 = [], 0, time.perf_counter()
     for _ in range(config.epochs):
         model.train()
-        order = torch.randperm(n, generator=gen)
-        running = 0.0
+        order = index[torch.randperm(n, generator=gen)]
+        running = torch.zeros((), dtype=torch.float64)
         for s in range(0, n, config.batch_size):
-            idx = index[order[s:s + config.batch_size]]
-            pred = model(obs[idx[:, 0]], actions[idx], frames(idx))
+            idx = order[s:s + config.batch_size]
+            parts = [obs[idx[:, 0]], actions[idx].flatten(1)]
+            if encoder is not None:  # as ProgressScorer.forward: the image features come last
+                parts.append(encoder(frames(idx)))
+            pred = net(torch.cat(parts, 1))
             loss = torch.mean((pred - progress[idx]) ** 2)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            running += loss.item() * len(idx)
+            running += loss.detach() * len(idx)
             done += 1
             if on_batch is not None:
                 on_batch(done, total)
-        history.append(running / n)
+        history.append(float(running) / n)
     seconds = time.perf_counter() - t0
     mean_label = float(train.progress[train.index].mean())  # the best constant predictor's value
     metrics = {"train_mse": mse(model, train), "epoch_loss": history, "train_seconds": seconds,
