@@ -19,20 +19,24 @@ def chunk_index(lengths: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarr
 
     Returns ``(seq, start, index)``, one entry per chunk (one chunk per step):
     ``seq[i]`` the sequence of chunk i, ``start[i]`` its start step within that sequence, and
-    ``index[i, j]`` the row of step min(start_i + j, T_s - 1) in the concatenated arrays.
+    ``index[i, j]`` the row of step min(start_i + j, T_s - 1) in the concatenated arrays. All three are
+    int32 while the rows fit in it, else int64.
     """
     lengths = np.asarray(lengths, np.int64)
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     if lengths.size and lengths.min() < 1:
         raise ValueError("every sequence needs at least one step")
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     n = int(lengths.sum())
-    seq = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
-    start = np.arange(n, dtype=np.int64) - offsets[seq]
+    # int32 while the rows fit: the (N, H) index is the stage's largest array (H x 4 bytes per chunk, not x 8).
+    dt = np.int32 if n < np.iinfo(np.int32).max else np.int64
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(dt)
+    seq = np.repeat(np.arange(len(lengths), dtype=dt), lengths)
+    start = np.arange(n, dtype=dt) - offsets[seq]
     # t + j clamped to T - 1: edge padding (see the module docstring).
-    local = np.minimum(start[:, None] + np.arange(horizon, dtype=np.int64)[None, :], (lengths[seq] - 1)[:, None])
-    return seq, start, local + offsets[seq][:, None]
+    index = np.minimum(start[:, None] + np.arange(horizon, dtype=dt)[None, :], (lengths.astype(dt) - 1)[seq][:, None])
+    index += offsets[seq][:, None]
+    return seq, start, index
 
 
 def importance(progress: np.ndarray) -> np.ndarray:

@@ -100,7 +100,7 @@ class ChunkData:
 
     obs: np.ndarray  # (N_steps, D_o) float32
     actions: np.ndarray  # (N_steps, D_a) float32
-    index: np.ndarray  # (N_chunks, H) int64 rows into the step arrays; chunk i starts at row index[i, 0]
+    index: np.ndarray  # (N_chunks, H) int32/int64 rows into the step arrays; chunk i starts at row index[i, 0]
     progress: np.ndarray | None = None  # (N_steps,) float32 targets
     images: np.ndarray | None = None  # (N_frames, 3, S, S) uint8 decoded frames (camera.decode)
     image_row: np.ndarray | None = None  # (N_steps,) int64: the frame each step sees
@@ -112,7 +112,7 @@ class ChunkData:
 def _tensors(data: ChunkData):
     t = (torch.from_numpy(np.ascontiguousarray(data.obs, np.float32)),
          torch.from_numpy(np.ascontiguousarray(data.actions, np.float32)),
-         torch.from_numpy(np.ascontiguousarray(data.index, np.int64)))
+         torch.from_numpy(np.ascontiguousarray(data.index)))  # int32 or int64 (chunks.chunk_index): both index
     p = None if data.progress is None else torch.from_numpy(np.ascontiguousarray(data.progress, np.float32))
     return t + (p,)
 
