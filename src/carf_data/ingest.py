@@ -304,11 +304,18 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
 
     args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp(u.root))) for u, sha in todo]
     done = (lambda i: on_unit(str(args[i][0].path))) if on_unit else None
-    if config.ray is not None and args:
-        with cluster.connected(config.ray, num_cpus=config.workers if config.workers > 1 else None) as ray:
-            out = cluster.run_tasks(ray, ingest_unit, args, done, retries=config.ray_retries)
-    else:
-        out = run_tasks(ingest_unit, args, config.workers, done, cost=[u.path.stat().st_size for u, _sha in todo])
+    try:
+        if config.ray is not None and args:
+            with cluster.connected(config.ray, num_cpus=config.workers if config.workers > 1 else None) as ray:
+                out = cluster.run_tasks(ray, ingest_unit, args, done, retries=config.ray_retries)
+        else:
+            out = run_tasks(ingest_unit, args, config.workers, done, cost=[u.path.stat().st_size for u, _sha in todo])
+    except CarfError:  # a worker died: nothing is published; the parts this run wrote go now
+        _discard(ds, [a[4] for a in args], keep={part for rec in recorded.values()
+                                                  for part in rec.get("parts", {}).values()})
+        if not existed:
+            _remove_empty(ds, created)
+        raise
     results = {str(a[0].path): r for a, r in zip(args, out, strict=True)}
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
