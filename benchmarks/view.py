@@ -3,7 +3,7 @@
 A synthetic scored dataset of N failed episodes x T steps (steps at --fps Hz, one camera at
 --camera-hz Hz, small real JPEGs) is written through the store. Then, in the same run:
 
-- columns: `carf_data.viewer.show(ds, rrd=...)`: read the tables, log every episode with one
+- columns: `carf_data.view.show(ds, rrd=...)`: read the tables, log every episode with one
   `send_columns` per entity, write one .rrd per episode;
 - per row: the same content (same entities, same values, same static parts, same files) logged the
   way `lerobot-dataset-viz` logs: `set_time` + one `rr.log` per entity per step / frame / event.
@@ -32,7 +32,7 @@ import polars as pl
 import rerun as rr
 
 from carf_data import schema as S
-from carf_data import viewer as V
+from carf_data import view as V
 from carf_data.defaults import CHUNK_HORIZON
 from carf_data.store import Dataset, fingerprint
 
@@ -112,7 +112,7 @@ def log_episode_rows(rec: rr.RecordingStream, ep: V.EpisodeData, cfg: V.ViewConf
     """What `viewer.log_episode` sends, logged row by row. Returns the number of rr.log calls."""
     calls = 0
     ct = ep.chunk_time_ns()
-    colors = V._CODE_RGBA[ep.chunk_code]
+    colors = V.CODE_RGBA[ep.chunk_code]
     rec.log(V.IMPORTANCE_G, rr.SeriesLines(names="g (line colour = class)", widths=3.0), static=True)
     for path, tau, color in ((V.TAU1_LINE, ep.tau1, V.TAU1_COLOR), (V.TAU2_LINE, ep.tau2, V.TAU2_COLOR)):
         rec.log(path, rr.SeriesLines(colors=V.rgba(color), names=f"{tau:+.3f}", widths=1.5), static=True)
@@ -127,7 +127,7 @@ def log_episode_rows(rec: rr.RecordingStream, ep: V.EpisodeData, cfg: V.ViewConf
         rec.log(V.PROGRESS_PREDICTED, rr.Scalars(float(ep.predicted[i])))
         calls += 2
     code = ep.step_code()
-    step_colors = V._CODE_RGBA[code]
+    step_colors = V.CODE_RGBA[code]
     rec.log(V.GRIPPER_STATE, rr.SeriesLines(colors=V.rgba(V.GRIPPER_COLOR), names="gripper"), static=True)
     for i in range(len(ep.step)):
         _row_time(rec, ep.step[i], ep.time_ns[i])
@@ -143,7 +143,7 @@ def log_episode_rows(rec: rr.RecordingStream, ep: V.EpisodeData, cfg: V.ViewConf
         _row_time(rec, ep.failure_step, ep.time_ns[ep.failure_step])
         rec.log(V.FAILURE_MARKER, rr.Scalars(float(ep.g[i])))
         calls += 1
-    for a, b, c, m in zip(ep.seg_start, ep.seg_end, V._CLASS_NAMES[ep.seg_code], ep.seg_mean, strict=True):
+    for a, b, c, m in zip(ep.seg_start, ep.seg_end, V.CLASS_NAMES[ep.seg_code], ep.seg_mean, strict=True):
         _row_time(rec, a, ep.time_ns[a])
         rec.log(V.EVENTS, rr.TextLog(f"{c} · steps {a}–{b - 1} ({b - a}) · mean g {m:+.3f}", level=c,
                                      color=V.rgba(V.CLASS_COLORS[c])))
@@ -166,7 +166,7 @@ def run_loop(data: V.ViewData, out: Path, limit: int, rows: bool) -> dict:
 
     Returns the wall time in total and inside the logging function alone (the part the two ways of
     logging differ in; recording creation and encoding are the same for both)."""
-    from carf_data import blueprint
+    from carf_data.view import blueprint
 
     out.mkdir(parents=True, exist_ok=True)
     failed = data.scores.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
@@ -183,7 +183,7 @@ def run_loop(data: V.ViewData, out: Path, limit: int, rows: bool) -> dict:
         rid, path = f"{ep.episode_id}@{'rows' if rows else 'columns'}", out / V.episode_file(i, ep.episode_id)
         # Per row needs a stream (set_time is its state); columns go to chunks, as in `write_view`.
         if rows or i == 0:
-            rec, mem = V._recording("carf_bench", rid, ep.episode_id)
+            rec, mem = V.stream_recording("carf_bench", rid, ep.episode_id)
             if i == 0:
                 rec.send_blueprint(bp)
         else:

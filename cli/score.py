@@ -100,7 +100,7 @@ def register(app: typer.Typer) -> None:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
             _print_score(ds, result)
             if view or rrd is not None or serve:
-                from carf_data import viewer
+                from carf_data import view as viewer
 
                 shown = viewer.show(dataset, rrd=rrd, serve=serve, include_success=include_success, name=name,
                                     tau1=None, tau2=None)

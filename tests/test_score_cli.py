@@ -175,7 +175,7 @@ def test_bad_threshold_flags_are_user_errors(scored, tmp_path):
 
 
 def test_rrd_flag_writes_the_view_after_scoring(scored, tmp_path):
-    pytest.importorskip("carf_data.viewer")  # the viewer is another stage's module
+    pytest.importorskip("carf_data.view")  # the viewer is another stage's module
     shutil.copytree(scored[0], tmp_path / "ds")
     rrd = tmp_path / "view.rrd"
     res = carf("score", tmp_path / "ds", "--epochs", 3, "--hidden", 64, "--tau1", 0.2, "--rrd", rrd)

@@ -14,8 +14,9 @@ from typer.testing import CliRunner
 from view_factory import TAU1, TAU2, make_scored_dataset
 
 from carf_data import schema as S
-from carf_data import viewer as V
+from carf_data import view as V
 from carf_data.errors import CarfError
+from carf_data.view import launch
 
 
 def read_rrd(path: Path) -> dict[str, dict[str, list]]:
@@ -270,7 +271,7 @@ def test_live_viewer_when_a_display_exists(scored, tmp_path, monkeypatch):
     monkeypatch.setenv("DISPLAY", ":0")
     opened = []
     # Our own launcher is replaced (a test machine has no screen); the recordings are real.
-    monkeypatch.setattr(V, "spawn_viewer", lambda path: opened.append(path) or 4242)
+    monkeypatch.setattr(launch, "spawn_viewer", lambda path: opened.append(path) or 4242)
     r = V.show(scored)
     assert opened == [r.path] and r.pid == 4242 and r.message.endswith("opened it in the Rerun viewer")
     r = V.show(scored, rrd=tmp_path / "only-write")  # --rrd writes and opens nothing

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import rerun.blueprint as rrb
 
-from carf_data import viewer as V
+from carf_data.view import paths as P
+from carf_data.view.hist import HIST_HEIGHT, HIST_WIDTH
 
 _LINKED_X = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
 
@@ -35,32 +36,32 @@ def _log_columns(timeline: str) -> rrb.TextLogColumns:
     )
 
 
-_HIST_BOUNDS = rrb.VisualBounds2D(x_range=[-4.0, V.HIST_WIDTH + 4.0], y_range=[-V.HIST_HEIGHT * 1.42, 9.0])
+_HIST_BOUNDS = rrb.VisualBounds2D(x_range=[-4.0, HIST_WIDTH + 4.0], y_range=[-HIST_HEIGHT * 1.42, 9.0])
 
 
 def _histogram_view() -> rrb.Spatial2DView:
-    return rrb.Spatial2DView(origin=V.HISTOGRAM, name="histogram of g (all failed chunks)", visual_bounds=_HIST_BOUNDS)
+    return rrb.Spatial2DView(origin=P.HISTOGRAM, name="histogram of g (all failed chunks)", visual_bounds=_HIST_BOUNDS)
 
 
 def episode_blueprint(cameras: list[str], has_world: bool = True) -> rrb.Blueprint:
     """3D path, camera, the stacked time series and the segment list, all visible at once."""
     space: list = []
     if has_world:
-        space.append(rrb.Spatial3DView(origin=V.WORLD, name="end-effector path (colour = class)"))
+        space.append(rrb.Spatial3DView(origin=P.WORLD, name="end-effector path (colour = class)"))
     if cameras:
-        cams = [rrb.Spatial2DView(origin=V.camera_entity(c), name=f"camera {c}") for c in cameras]
+        cams = [rrb.Spatial2DView(origin=P.camera_entity(c), name=f"camera {c}") for c in cameras]
         space.append(cams[0] if len(cams) == 1 else rrb.Tabs(*cams))
     series = rrb.Vertical(
-        rrb.TimeSeriesView(origin=V.IMPORTANCE, name="importance g with τ1, τ2 (colour = class)", axis_x=_LINKED_X,
+        rrb.TimeSeriesView(origin=P.IMPORTANCE, name="importance g with τ1, τ2 (colour = class)", axis_x=_LINKED_X,
                            plot_legend=rrb.PlotLegend(corner="RightBottom")),
-        rrb.TimeSeriesView(origin=V.PROGRESS, name="progress", axis_x=_LINKED_X,
+        rrb.TimeSeriesView(origin=P.PROGRESS, name="progress", axis_x=_LINKED_X,
                            axis_y=rrb.ScalarAxis(range=[-0.05, 1.05]), plot_legend=rrb.PlotLegend(corner="LeftTop")),
-        rrb.TimeSeriesView(origin=V.GRIPPER, name="gripper and subtask boundaries", axis_x=_LINKED_X,
+        rrb.TimeSeriesView(origin=P.GRIPPER, name="gripper and subtask boundaries", axis_x=_LINKED_X,
                            axis_y=rrb.ScalarAxis(range=[-0.1, 1.25]), plot_legend=rrb.PlotLegend(corner="LeftTop")),
         row_shares=[2.2, 1, 1],
     )
     side = rrb.Vertical(
-        rrb.TextLogView(origin=V.EVENTS, name="segments and events", columns=_log_columns(V.STEP_TIMELINE)),
+        rrb.TextLogView(origin=P.EVENTS, name="segments and events", columns=_log_columns(P.STEP_TIMELINE)),
         _histogram_view(),
         row_shares=[1, 1],
     )
@@ -70,7 +71,7 @@ def episode_blueprint(cameras: list[str], has_world: bool = True) -> rrb.Bluepri
         main,
         rrb.BlueprintPanel(state="expanded"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed", timeline=V.STEP_TIMELINE),
+        rrb.TimePanel(state="collapsed", timeline=P.STEP_TIMELINE),
         auto_views=False,
     )
 
@@ -81,20 +82,20 @@ def dataset_blueprint() -> rrb.Blueprint:
         rrb.Horizontal(
             rrb.Vertical(
                 _histogram_view(),
-                rrb.TimeSeriesView(origin=V.DATASET_COUNTS, name="chunks per class, per episode (x = episode)",
+                rrb.TimeSeriesView(origin=P.DATASET_COUNTS, name="chunks per class, per episode (x = episode)",
                                    plot_legend=rrb.PlotLegend(corner="LeftTop")),
                 row_shares=[1.2, 1],
             ),
             rrb.Vertical(
-                rrb.TextLogView(origin=V.DATASET_SEGMENTS, name="segments (episode = recording name)",
-                                columns=_log_columns(V.EPISODE_TIMELINE)),
-                rrb.TextDocumentView(origin=V.DATASET_SUMMARY, name="summary"),
+                rrb.TextLogView(origin=P.DATASET_SEGMENTS, name="segments (episode = recording name)",
+                                columns=_log_columns(P.EPISODE_TIMELINE)),
+                rrb.TextDocumentView(origin=P.DATASET_SUMMARY, name="summary"),
                 row_shares=[1.4, 1],
             ),
             column_shares=[1, 1.2],
         ),
         rrb.BlueprintPanel(state="expanded"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed", timeline=V.EPISODE_TIMELINE),
+        rrb.TimePanel(state="collapsed", timeline=P.EPISODE_TIMELINE),
         auto_views=False,
     )
