@@ -143,8 +143,8 @@ def _print_score(path: Path, r) -> None:
         out.print(f"scores of {escape(str(path))} are current (same inputs, scorer and thresholds): nothing written; "
                   "--retrain retrains", highlight=False)
     elif r.path == "reclassified":
-        out.print(f"thresholds changed: re-classified the stored scores in {r.seconds:.2f} s (scorer not run)",
-                  highlight=False)
+        out.print(f"thresholds or annotations changed: re-classified the stored scores in {r.seconds:.2f} s "
+                  "(scorer not run)", highlight=False)
     elif r.trained:
         out.print(f"trained the scorer in {_f(r.metrics.get('train_seconds'))} s", highlight=False)
     else:
@@ -170,6 +170,7 @@ def _print_score(path: Path, r) -> None:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     for w in m.get("warnings") or []:
         common.err_console.print(f"[bold red]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
+    _print_annotations(m.get("annotations") or {})
     o = r.outputs
     out.print(f"wrote {escape(o['scores'])}, {escape(o['segments'])}, {escape(o['curated'])}; scorer in "
               f"{escape(o['scorer'])}; metrics in carf.json; calibrate with `carf audit {escape(str(path))}`",
@@ -193,6 +194,18 @@ def _print_position(summary: dict | None, title: str) -> None:
                               *[_f(v[c]) for c in fp.FAILED_CLASSES], _f(per.get("recall")) if i == 0 else "")
         out.print(table)
     out.print(escape(fp.headline(summary)), highlight=False)
+
+
+def _print_annotations(a: dict) -> None:
+    """What `carf annotate`'s corrections did to `curated` (nothing printed without annotations)."""
+    if not a.get("annotations"):
+        return
+    common.console.print(f"annotations: {a['annotations']} applied to `curated`, {a['chunks']} chunk(s) labelled by a "
+                         f"person, {a['changed']} of them differ from the scorer", highlight=False)
+    if a.get("unmatched"):
+        ids = ", ".join(f"#{i}" for i in a["unmatched"][:10])
+        common.console.print(f"[yellow]warning:[/] annotation(s) {ids} name episodes that were not scored (re-ingested "
+                             "or removed?): check them with `carf annotate DS --list`", highlight=False)
 
 
 def _print_audit(path: Path, r, budget: float) -> None:

@@ -27,6 +27,7 @@ SYNTHETIC = "synthetic"
 SCORES = "scores"
 SEGMENTS = "segments"
 CURATED = "curated"
+ANNOTATIONS = "annotations"  # a person's classes for step ranges of failed episodes (`carf annotate`)
 
 
 def frames_table(camera: str) -> str:
@@ -75,6 +76,12 @@ IMPORTANCE = "importance"
 SEGMENT_CLASS = "segment_class"
 MEAN_IMPORTANCE = "mean_importance"
 CLASS = "class"
+LABEL_SOURCE = "label_source"  # curated: where a chunk's class came from (one of LABEL_SOURCES)
+
+ANNOTATION_ID = "annotation_id"
+AUTHOR = "author"
+NOTE = "note"
+TIME = "time"
 
 # ---- chunk classes -----------------------------------------------------------------------------
 SUCCESS_CLASS = "success"  # a chunk of a successful episode
@@ -83,6 +90,13 @@ FAILURE_CRITICAL = "failure_critical"  # g <= tau2 in a failed episode
 INDETERMINATE = "indeterminate"  # in between: dropped from `curated`
 CLASSES = (SUCCESS_CLASS, PROGRESSIVE, FAILURE_CRITICAL, INDETERMINATE)
 CURATED_CLASSES = (SUCCESS_CLASS, PROGRESSIVE, FAILURE_CRITICAL)
+ANNOTATION_CLASSES = (PROGRESSIVE, FAILURE_CRITICAL, INDETERMINATE)  # what a person may call a step range
+
+# ---- where a curated chunk's class came from ---------------------------------------------------
+FROM_EPISODE = "episode"  # a chunk of a successful episode
+FROM_SCORER = "scorer"  # the thresholds on g
+FROM_ANNOTATION = "annotation"  # a person's annotation (it overrides the scorer)
+LABEL_SOURCES = (FROM_EPISODE, FROM_SCORER, FROM_ANNOTATION)
 
 _f32_list = pa.list_(pa.float32())
 
@@ -175,6 +189,19 @@ SCHEMAS: dict[str, pa.Schema] = {
             pa.field(START_STEP, pa.int32(), nullable=False),
             pa.field(CLASS, pa.string(), nullable=False),  # one of CURATED_CLASSES
             pa.field(IMPORTANCE, pa.float32()),  # null for chunks of successful episodes
+            pa.field(LABEL_SOURCE, pa.string()),  # one of LABEL_SOURCES (null: scored before carf recorded it)
+        ]
+    ),
+    ANNOTATIONS: pa.schema(
+        [
+            pa.field(ANNOTATION_ID, pa.int64(), nullable=False),  # 1, 2, ...: in the order added, never reused
+            pa.field(EPISODE_ID, pa.string(), nullable=False),  # a failed episode
+            pa.field(START_STEP, pa.int32(), nullable=False),
+            pa.field(END_STEP, pa.int32(), nullable=False),  # exclusive
+            pa.field(CLASS, pa.string(), nullable=False),  # one of ANNOTATION_CLASSES
+            pa.field(AUTHOR, pa.string(), nullable=False),
+            pa.field(NOTE, pa.string()),
+            pa.field(TIME, pa.timestamp("us", tz="UTC"), nullable=False),  # when it was added
         ]
     ),
 }

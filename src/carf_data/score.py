@@ -27,7 +27,16 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from carf_data import camera, chunks, detection, failure_position, score_checks, segments, thresholds
+from carf_data import (
+    annotations,
+    camera,
+    chunks,
+    detection,
+    failure_position,
+    score_checks,
+    segments,
+    thresholds,
+)
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.scorer_config import ScorerConfig
@@ -370,7 +379,8 @@ def _write(ds: Dataset, scores: pl.DataFrame, config: dict, fp: str, metrics: di
            **extra) -> None:
     """Publish scores, segments and curated in one manifest save, with the stage record (holding the
     failure-position shares under failure_position.KEY) and metrics."""
-    tables = {S.SCORES: scores, S.SEGMENTS: segments.segments_frame(scores), S.CURATED: segments.curated_frame(scores)}
+    curated, metrics["annotations"] = annotations.curated(ds, scores)  # a person's classes override the scorer's
+    tables = {S.SCORES: scores, S.SEGMENTS: segments.segments_frame(scores), S.CURATED: curated}
     new = {t: ds.write_part(t, df) for t, df in tables.items()}
     for t, part in new.items():
         ds.set_parts(t, [part])
@@ -487,7 +497,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                              **({"camera": config.camera, "frames": ds.table_fingerprint(S.frames_table(config.camera)),
                                  "image_size": camera.IMAGE_SIZE} if config.camera else {})})
     stage_cfg = _stage_config(config, ths)
-    stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths})
+    stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths, "annotations": annotations.fingerprint(ds)})
     outputs = {"scorer": str(ds.path / SCORER_DIR), **{t: str(ds.path / t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
     prev = ds.stage(STAGE)
     have_tables = all(ds.has(t) for t in (S.SCORES, S.SEGMENTS, S.CURATED))

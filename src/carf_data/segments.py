@@ -77,7 +77,9 @@ def segments_frame(scores: pl.DataFrame) -> pl.DataFrame:
 
 def curated_frame(scores: pl.DataFrame) -> pl.DataFrame:
     """The `curated` table: chunks of successful episodes (importance null) plus the progressive and
-    failure-critical chunks of failed ones; indeterminate chunks are dropped."""
+    failure-critical chunks of failed ones; indeterminate chunks are dropped. ``label_source`` is
+    taken from ``scores`` when it has that column (see `annotations.overridden`), else it is
+    ``episode`` for success chunks and ``scorer`` for the others."""
     df = scores.filter(pl.col(S.SEGMENT_CLASS).is_in(list(S.CURATED_CLASSES))).sort(S.EPISODE_ID, S.START_STEP)
     return df.select(
         pl.col(S.EPISODE_ID),
@@ -85,4 +87,7 @@ def curated_frame(scores: pl.DataFrame) -> pl.DataFrame:
         pl.col(S.SEGMENT_CLASS).alias(S.CLASS),
         pl.when(pl.col(S.SEGMENT_CLASS) == S.SUCCESS_CLASS).then(None)
         .otherwise(pl.col(S.IMPORTANCE)).cast(pl.Float32).alias(S.IMPORTANCE),
+        (pl.col(S.LABEL_SOURCE) if S.LABEL_SOURCE in df.columns else
+         pl.when(pl.col(S.SEGMENT_CLASS) == S.SUCCESS_CLASS).then(pl.lit(S.FROM_EPISODE))
+         .otherwise(pl.lit(S.FROM_SCORER))).alias(S.LABEL_SOURCE),
     )

@@ -43,7 +43,8 @@ from carf_data.errors import CarfError
 STAGE_DEPENDS: dict[str, tuple[str, ...]] = {
     "ingest": (),
     "label": ("ingest",),
-    "score": ("label",),
+    "annotate": ("ingest",),
+    "score": ("label", "annotate"),  # curated applies the annotations
     "audit": ("score",),
     "view": ("score",),
 }
@@ -375,6 +376,7 @@ def descendants(stage: str) -> list[str]:
 _WRITTEN_BY = {
     S.EPISODES: "ingest", S.STEPS: "ingest", S.FRAMES: "ingest", S.SUBTASKS: "label", S.LABELS: "label",
     S.SYNTHETIC: "label", S.SCORES: "score", S.SEGMENTS: "score", S.CURATED: "score",
+    S.ANNOTATIONS: "annotate",
 }
 
 
