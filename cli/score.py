@@ -114,6 +114,9 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path | None, typer.Option(help="Folder for report.md and the plots (default DS/audit).")] = None,
         apply: Annotated[bool, typer.Option("--apply", help="Re-classify the scores with the recommended pair "
                                                             "(one pair for all tasks; no retraining).")] = False,
+        target: Annotated[str, typer.Option("--target", help="What the recommended pair optimises: detection "
+                                            "(held-out recall) or annotations (Cohen's kappa with `carf annotate`'s "
+                                            "classes), both under the false-alarm budget.")] = a.target,
     ) -> None:
         """Sweep tau1 and tau2: class fractions, held-out recall and false-alarm rate for each pair, a
         histogram of g per K, and a recommended pair under a false-alarm budget. Writes report.md + PNGs."""
@@ -122,7 +125,7 @@ def register(app: typer.Typer) -> None:
 
         with common.user_errors():
             dataset = Dataset.open(ds)
-            result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget), out)
+            result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, target=target), out)
             _print_audit(ds, result, budget)
             if apply:
                 from carf_data.errors import CarfError
@@ -230,6 +233,11 @@ def _print_audit(path: Path, r, budget: float) -> None:
                   f"false alarm {_f(cur.get('false_alarm'))})", highlight=False)
         out.print(f"★ recommended (false-alarm budget {budget:g}): tau1 {_f(rec['tau1'])}, tau2 {_f(rec['tau2'])} "
                   f"(recall {_f(rec.get('recall'))}, false alarm {_f(rec.get('false_alarm'))})", highlight=False)
+        n = r.annotated.get(task, {}).get("chunks", 0)
+        if n:
+            out.print(f"agreement with {n} annotated chunk(s) in {r.annotated[task]['episodes']} episode(s): kappa "
+                      f"{_f(cur.get('kappa'))} in use, {_f(rec.get('kappa'))} recommended (agreement "
+                      f"{_f(cur.get('agreement'))} / {_f(rec.get('agreement'))})", highlight=False)
     if any(r.failure_position.values()):
         for name, summ in r.failure_position.items():
             _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")

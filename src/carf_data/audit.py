@@ -18,6 +18,12 @@ spanning / after the failure per failure mode (``carf_data.failure_position``) a
 at the recommended one: a pair can meet the false-alarm budget and still call post-failure chunks
 progressive.
 
+With annotations (`carf annotate`), every pair is also scored by its agreement with them on the
+annotated chunks (Cohen's kappa, per-class precision / recall; ``agreement.py``), and
+``target="annotations"`` (`--target annotations`) recommends instead the pair of highest kappa
+within the false-alarm budget. The report says how many chunks were annotated and warns below
+``min_annotated_chunks``.
+
 Writes ``report.md`` with PNG plots (matplotlib, Agg): a histogram of g over all failed chunks per K
 with the thresholds in use (solid) and recommended (dashed), and recall / false alarm against tau2.
 Reads stored scores and the held-out table only: no model call.
@@ -32,7 +38,16 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from carf_data import defaults, detection, failure_position, score, segments, thresholds
+from carf_data import (
+    agreement,
+    annotations,
+    defaults,
+    detection,
+    failure_position,
+    score,
+    segments,
+    thresholds,
+)
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.store import Dataset, atomic_write_bytes, fingerprint
@@ -49,6 +64,11 @@ class AuditConfig:
     tau2_grid: tuple[float, ...] = GRID  # tau2 = -x / K
     false_alarm_budget: float = 0.05  # the most false alarms (and progressive false alarms) accepted
     bins: int = 60  # histogram bins
+    target: str = "detection"  # what the recommended pair optimises: "detection" or "annotations" (kappa)
+    min_annotated_chunks: int = 50  # fewer annotated chunks: the agreement is reported with a warning
+
+
+TARGETS = ("detection", "annotations")
 
 
 @dataclass
@@ -61,6 +81,7 @@ class AuditResult:
     notices: list[str] = field(default_factory=list)
     # "in use" / "recommended" -> failure_position.summary at that pair (None: no failure_step recorded)
     failure_position: dict[str, dict[str, Any] | None] = field(default_factory=dict)
+    annotated: dict[str, dict[str, int]] = field(default_factory=dict)  # task -> annotated chunks, episodes
 
 
 def _grid(k: int, grid: tuple[float, ...], sign: float, extra: list[float]) -> list[float]:
@@ -124,6 +145,8 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         raise CarfError("has no scores to audit", path=str(ds.path), hint="run `carf score DS` first")
     if not 0 <= config.false_alarm_budget <= 1:
         raise CarfError(f"--budget (the false-alarm budget) must lie in [0, 1], got {config.false_alarm_budget}")
+    if config.target not in TARGETS:
+        raise CarfError(f"--target must be one of {', '.join(TARGETS)}, got {config.target!r}")
     notices = []
     if st.get("status") == "stale":
         notices.append("the scores are stale (labels changed since `carf score`): re-run `carf score DS`")
@@ -140,7 +163,8 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     if not len(failed):
         notices.append("no failed episodes: class fractions are empty")
 
-    tables, recommended, at_current, at_default = [], {}, {}, {}
+    tables, recommended, at_current, at_default, annotated = [], {}, {}, {}, {}
+    ann = annotations.read(ds)
     for task, th in sorted(current.items()):
         k = int(th["K"])
         d1, d2 = thresholds.default_thresholds(k)
@@ -149,7 +173,14 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         h = None if heldout is None else heldout.filter(pl.col(S.TASK) == task)
         g = failed.filter(pl.col(S.TASK) == task)[S.IMPORTANCE].to_numpy()
         t = sweep(g, h, tau1s, tau2s, horizon)
+        chunks = agreement.annotated_chunks(failed.filter(pl.col(S.TASK) == task), ann)
+        t = t.join(agreement.sweep(chunks[S.IMPORTANCE].to_numpy(), agreement.person_codes(chunks), tau1s, tau2s),
+                   on=["tau1", "tau2"], how="left", maintain_order="left")
+        annotated[task] = {"chunks": len(chunks), "episodes": chunks[S.EPISODE_ID].n_unique()}
+        notices += _annotation_notices(task, len(chunks), config)
         rec = {"K": k, **recommend(t, config.false_alarm_budget)}
+        if config.target == "annotations" and (by_kappa := agreement.recommend(t, config.false_alarm_budget)):
+            rec = {"K": k, **by_kappa}
         if rec["tau1"] is None:
             rec.update(tau1=round(d1, 6), tau2=round(d2, 6))
             notices.append(f"task {task or '(none)'}: nothing held out, the recommendation is the default pair")
@@ -175,14 +206,16 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     report = out / REPORT
     atomic_write_bytes(report, _markdown(ds, table, current, {"default": at_default, "in use": at_current,
                                                               "recommended": recommended}, plots, config, notices,
-                                         out, position).encode())
+                                         out, position, annotated).encode())
     ds.manifest.setdefault("metrics", {})[STAGE] = {"recommended": recommended, "current": at_current,
                                                     "default": at_default,
                                                     "false_alarm_budget": config.false_alarm_budget,
-                                                    failure_position.KEY: position, "report": str(report)}
+                                                    failure_position.KEY: position,
+                                                    "target": config.target, "annotated": annotated,
+                                                    "report": str(report)}
     ds.record_stage(STAGE, asdict(config), fingerprint({"score": st.get("fingerprint"), "audit": asdict(config)}),
                     outputs_changed=False)
-    return AuditResult(table, recommended, at_current, report, plots, notices, position)
+    return AuditResult(table, recommended, at_current, report, plots, notices, position, annotated)
 
 
 def _position(failed: pl.DataFrame, episodes: pl.DataFrame, pairs: dict[str, dict[str, Any]],
@@ -195,6 +228,16 @@ def _position(failed: pl.DataFrame, episodes: pl.DataFrame, pairs: dict[str, dic
     scores = failed.with_columns(pl.Series(S.SEGMENT_CLASS, segments.classify(failed[S.IMPORTANCE].to_numpy(), t1, t2),
                                            dtype=pl.String))
     return failure_position.summary(scores, episodes, horizon)
+
+def _annotation_notices(task: str, n: int, config: AuditConfig) -> list[str]:
+    name = task or "(none)"
+    if n == 0:
+        return [f"task {name}: no annotated chunks, so the pairs are recommended by detection (annotate with "
+                "`carf annotate`)"] if config.target == "annotations" else []
+    if n < config.min_annotated_chunks:
+        return [f"task {name}: only {n} annotated chunk(s) (fewer than {config.min_annotated_chunks}): the agreement "
+                "with the annotations is too few to trust"]
+    return []
 
 
 def _plots(out: Path, failed: pl.DataFrame, current, recommended, table: pl.DataFrame,
@@ -272,23 +315,24 @@ def _position_markdown(position: dict[str, dict[str, Any] | None]) -> list[str]:
 
 
 def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices, out: Path,
-              position: dict[str, dict[str, Any] | None]) -> str:
+              position: dict[str, dict[str, Any] | None], annotated: dict[str, dict[str, int]]) -> str:
     cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "recall_drop",
-            "false_alarm", "progressive_false_alarm", "progressive_recall"]
+            "false_alarm", "progressive_false_alarm", "progressive_recall", *agreement.COLUMNS]
     lines = [f"# Threshold audit: `{ds.path}`", "",
              f"False-alarm budget: {config.false_alarm_budget:g}. Recall: share of held-out synthetic failures "
              "whose first failure-critical chunk starts within H steps of the first perturbation. False alarm: "
              "share of held-out successful chunks called failure-critical. Class fractions: over the chunks "
              "of failed episodes.", ""]
     lines += [f"> {n}" for n in notices] + ([""] if notices else [])
-    lines += ["| task | K | pair | tau1 | tau2 | recall | false alarm | progressive | failure-critical | indeterminate |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += _agreement_lines(config, annotated)
+    lines += ["| task | K | pair | tau1 | tau2 | recall | false alarm | progressive | failure-critical | indeterminate "
+              "| kappa |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for task in sorted(current):
         for name, per_task in pairs.items():
             r = per_task[task]
             lines.append(f"| {task or '(none)'} | {current[task]['K']} | {name} | " + " | ".join(
                 _fmt(r.get(c)) for c in ("tau1", "tau2", "recall", "false_alarm", "progressive",
-                                         "failure_critical", "indeterminate")) + " |")
+                                         "failure_critical", "indeterminate", "kappa")) + " |")
     if len(current) == 1:
         r = next(iter(pairs["recommended"].values()))
         lines += ["", f"Apply: `carf score {ds.path} --tau1 {r['tau1']:g} --tau2 {r['tau2']:g}` "
@@ -302,3 +346,17 @@ def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices
                   "| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
         lines += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in t.iter_rows(named=True)]
     return "\n".join(lines) + "\n"
+
+
+def _agreement_lines(config: AuditConfig, annotated: dict[str, dict[str, int]]) -> list[str]:
+    """How many chunks were annotated, and what the recommendation optimised."""
+    n = sum(a["chunks"] for a in annotated.values())
+    if not n:
+        return ["Annotations: none (`carf annotate` adds them; kappa below is then empty).", ""]
+    per = "; ".join(f"{task or '(none)'}: {a['chunks']} chunks in {a['episodes']} episodes"
+                    for task, a in sorted(annotated.items()))
+    aim = ("the recommended pair maximises kappa within the false-alarm budget (`--target annotations`)"
+           if config.target == "annotations" else "the recommendation is by detection (`--target annotations` "
+           "would maximise kappa)")
+    return [f"Annotations: {n} annotated chunks ({per}). Kappa: Cohen's kappa of the pair's classes against the "
+            f"person's on those chunks; {aim}. Per-class precision and recall are in the sweep tables.", ""]
