@@ -18,8 +18,10 @@ episode's first step), and these entities:
     progress/label          the progress label (successful episodes)
     gripper/state           the gripper signal, 0 open .. 1 closed
     gripper/subtask_start   a marker at each subtask boundary
-    events                  a text event at each segment start (class, span, mean g), subtask
-                            start and the recorded failure
+    classes/scorer, person  (with annotations) the scorer's class per chunk at y = 1, the person's
+                            class of each annotated chunk at y = 0
+    events                  a text event at each segment start (class, span, mean g), annotation
+                            (the person's class and note), subtask start and the recorded failure
     camera/<name>           the frames, logged encoded (never decoded)
     world/path, world/arrows, world/ee, world/failure
                             the end-effector path coloured by class, arrows for the motion,
@@ -67,6 +69,7 @@ from carf_data.view.paths import (
     CAMERA,
     DATASET,
     DATASET_COUNTS,
+    DATASET_DISAGREEMENTS,
     DATASET_SEGMENTS,
     DATASET_SUMMARY,
     EPISODE_TIMELINE,
@@ -80,6 +83,9 @@ from carf_data.view.paths import (
     HISTOGRAM_THRESHOLDS,
     IMPORTANCE,
     IMPORTANCE_G,
+    LANE_PERSON,
+    LANE_SCORER,
+    LANES,
     PROGRESS,
     PROGRESS_LABEL,
     PROGRESS_PREDICTED,
@@ -122,6 +128,7 @@ __all__ = [
     "ChunkRecording",
     "DATASET",
     "DATASET_COUNTS",
+    "DATASET_DISAGREEMENTS",
     "DATASET_FILE",
     "DATASET_SEGMENTS",
     "DATASET_SUMMARY",
@@ -145,6 +152,9 @@ __all__ = [
     "IMPORTANCE",
     "IMPORTANCE_G",
     "LABEL_COLOR",
+    "LANES",
+    "LANE_PERSON",
+    "LANE_SCORER",
     "PREDICTED_COLOR",
     "PROGRESS",
     "PROGRESS_LABEL",

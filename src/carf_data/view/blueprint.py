@@ -43,22 +43,27 @@ def _histogram_view() -> rrb.Spatial2DView:
     return rrb.Spatial2DView(origin=P.HISTOGRAM, name="histogram of g (all failed chunks)", visual_bounds=_HIST_BOUNDS)
 
 
-def episode_blueprint(cameras: list[str], has_world: bool = True) -> rrb.Blueprint:
-    """3D path, camera, the stacked time series and the segment list, all visible at once."""
+def episode_blueprint(cameras: list[str], has_world: bool = True, has_lanes: bool = False) -> rrb.Blueprint:
+    """3D path, camera, the stacked time series and the segment list, all visible at once;
+    ``has_lanes``: the class lanes (scorer over person) under g, when the view has annotations."""
     space: list = []
     if has_world:
         space.append(rrb.Spatial3DView(origin=P.WORLD, name="end-effector path (colour = class)"))
     if cameras:
         cams = [rrb.Spatial2DView(origin=P.camera_entity(c), name=f"camera {c}") for c in cameras]
         space.append(cams[0] if len(cams) == 1 else rrb.Tabs(*cams))
+    lanes = [rrb.TimeSeriesView(origin=P.LANES, name="class: scorer (top) · person (bottom)", axis_x=_LINKED_X,
+                                axis_y=rrb.ScalarAxis(range=[-0.6, 1.6]),
+                                plot_legend=rrb.PlotLegend(visible=False))] if has_lanes else []
     series = rrb.Vertical(
         rrb.TimeSeriesView(origin=P.IMPORTANCE, name="importance g with τ1, τ2 (colour = class)", axis_x=_LINKED_X,
                            plot_legend=rrb.PlotLegend(corner="RightBottom")),
+        *lanes,
         rrb.TimeSeriesView(origin=P.PROGRESS, name="progress", axis_x=_LINKED_X,
                            axis_y=rrb.ScalarAxis(range=[-0.05, 1.05]), plot_legend=rrb.PlotLegend(corner="LeftTop")),
         rrb.TimeSeriesView(origin=P.GRIPPER, name="gripper and subtask boundaries", axis_x=_LINKED_X,
                            axis_y=rrb.ScalarAxis(range=[-0.1, 1.25]), plot_legend=rrb.PlotLegend(corner="LeftTop")),
-        row_shares=[2.2, 1, 1],
+        row_shares=[2.2, *([0.6] if has_lanes else []), 1, 1],
     )
     side = rrb.Vertical(
         rrb.TextLogView(origin=P.EVENTS, name="segments and events", columns=_log_columns(P.STEP_TIMELINE)),
@@ -76,8 +81,12 @@ def episode_blueprint(cameras: list[str], has_world: bool = True) -> rrb.Bluepri
     )
 
 
-def dataset_blueprint() -> rrb.Blueprint:
-    """Histogram with thresholds, class counts per episode, the segment list, the summary."""
+def dataset_blueprint(has_annotations: bool = False) -> rrb.Blueprint:
+    """Histogram with thresholds, class counts per episode, the segment list, the summary (and,
+    with annotations, where person and scorer disagree)."""
+    docs = [rrb.TextDocumentView(origin=P.DATASET_SUMMARY, name="summary")]
+    if has_annotations:
+        docs.append(rrb.TextDocumentView(origin=P.DATASET_DISAGREEMENTS, name="person vs scorer, per episode"))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -89,7 +98,7 @@ def dataset_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TextLogView(origin=P.DATASET_SEGMENTS, name="segments (episode = recording name)",
                                 columns=_log_columns(P.EPISODE_TIMELINE)),
-                rrb.TextDocumentView(origin=P.DATASET_SUMMARY, name="summary"),
+                rrb.Tabs(*docs) if len(docs) > 1 else docs[0],
                 row_shares=[1.4, 1],
             ),
             column_shares=[1, 1.2],

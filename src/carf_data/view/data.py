@@ -60,6 +60,8 @@ class EpisodeData:
     seg_code: np.ndarray  # (R,) int8
     seg_mean: np.ndarray  # (R,) float32 mean g
     frames: dict[str, Frames] = field(default_factory=dict)
+    person_code: np.ndarray | None = None  # (C,) int8 the person's class of each chunk, -1 where none annotates it
+    annotations: pl.DataFrame | None = None  # this episode's rows of `annotations` (None: the view has none)
 
     @property
     def chunk_class(self) -> np.ndarray:
@@ -92,6 +94,11 @@ class ViewData:
     frames: dict[str, pl.LazyFrame]  # camera -> its frames, read a batch of episodes at a time
     reclassified: bool
     frame_batch: int = 64  # episodes whose frames are in memory at once
+    annotations: pl.DataFrame | None = None  # the shown episodes' rows of `annotations` (None: there are none)
+
+    @property
+    def has_annotations(self) -> bool:
+        return self.annotations is not None and len(self.annotations) > 0
 
     @property
     def cameras(self) -> list[str]:
@@ -117,6 +124,8 @@ class ViewData:
         sc_g = sc[S.IMPORTANCE].to_numpy().astype(np.float32)
         sc_code = class_codes(sc[S.SEGMENT_CLASS])
         sc_p0 = sc[S.PROGRESS_PRED].list.first().cast(pl.Float32).to_numpy()
+        sc_person = person_codes(sc) if PERSON_CLASS in sc.columns else None
+        ann_by = ({e: df for (e,), df in self.annotations.group_by(by)} if self.has_annotations else {})
         sg = self.segments.sort(by, S.START_STEP)
         sg_at = _slices(sg[by])
         sg_cols = (sg[S.START_STEP].to_numpy().astype(np.int64), sg[S.END_STEP].to_numpy().astype(np.int64),
@@ -156,12 +165,22 @@ class ViewData:
                 gripper=None if np.isnan(grip).all() else grip,
                 ee=None if np.isnan(ee).all() else ee,
                 chunk_step=sc_step[c], g=sc_g[c], chunk_code=sc_code[c], predicted=sc_p0[c],
+                person_code=None if sc_person is None else sc_person[c],
+                annotations=ann_by.get(eid, self.annotations.head(0)) if self.has_annotations else None,
                 label=lab_p[lab_s] if lab_s.stop - lab_s.start == s.stop - s.start else None,
                 subtask_start=sub_start[sub_at.get(eid, none)],
                 seg_start=sg_cols[0][r], seg_end=sg_cols[1][r], seg_code=sg_cols[2][r], seg_mean=sg_cols[3][r],
                 frames={cam: Frames(fs[f], ft[f], fm[f.start:f.stop], fi[f.start:f.stop])
                         for cam, (at, fs, ft, fm, fi) in cams.items() if (f := at.get(eid)) is not None},
             )
+
+
+PERSON_CLASS = "person_class"  # column the view adds to `scores`: the person's class of the chunk (or null)
+
+
+def person_codes(scores: pl.DataFrame) -> np.ndarray:
+    """int8 class code of the person's class per chunk (index into schema.CLASSES), -1 where none."""
+    return scores[PERSON_CLASS].replace_strict(CLASS_CODE, default=-1, return_dtype=pl.Int8).to_numpy()
 
 
 def _frames_arrays(df: pl.DataFrame) -> tuple:

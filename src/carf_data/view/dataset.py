@@ -7,8 +7,14 @@ import polars as pl
 import rerun as rr
 
 from carf_data import schema as S
-from carf_data.view.data import ViewData
-from carf_data.view.paths import DATASET_COUNTS, DATASET_SEGMENTS, DATASET_SUMMARY, EPISODE_TIMELINE
+from carf_data.view.data import PERSON_CLASS, ViewData
+from carf_data.view.paths import (
+    DATASET_COUNTS,
+    DATASET_DISAGREEMENTS,
+    DATASET_SEGMENTS,
+    DATASET_SUMMARY,
+    EPISODE_TIMELINE,
+)
 from carf_data.view.recording import log_static
 from carf_data.view.style import CLASS_RGBA, class_colors, span
 
@@ -37,6 +43,44 @@ def log_dataset(rec: rr.RecordingStream, data: ViewData, drawing: list[tuple[str
                          rr.TextLog.columns(text=text, level=c, color=class_colors(np.asarray(c, object))))
     rec.log(DATASET_SUMMARY, rr.TextDocument(_summary_markdown(data, counts), media_type="text/markdown"),
             static=True)
+    if data.has_annotations:
+        rec.log(DATASET_DISAGREEMENTS, rr.TextDocument(disagreement_markdown(data.scores), media_type="text/markdown"),
+                static=True)
+
+
+def disagreements(scores: pl.DataFrame) -> pl.DataFrame:
+    """Runs of consecutive annotated chunks whose person and scorer classes differ (one pair per run):
+    episode_id, start_step, end_step (exclusive), person, scorer, chunks."""
+    df = scores.filter(pl.col(PERSON_CLASS).is_not_null() & (pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
+                       & (pl.col(PERSON_CLASS) != pl.col(S.SEGMENT_CLASS))).sort(S.EPISODE_ID, S.START_STEP)
+    keys = (S.EPISODE_ID, PERSON_CLASS, S.SEGMENT_CLASS)
+    new = pl.any_horizontal([pl.col(k) != pl.col(k).shift(1) for k in keys] +
+                            [pl.col(S.START_STEP) != pl.col(S.START_STEP).shift(1) + 1]).fill_null(True)
+    return (df.with_columns(new.cum_sum().alias("_run")).group_by("_run", maintain_order=True)
+            .agg(pl.col(S.EPISODE_ID).first(), pl.col(S.START_STEP).min(), (pl.col(S.START_STEP).max() + 1)
+                 .alias(S.END_STEP), pl.col(PERSON_CLASS).first().alias("person"),
+                 pl.col(S.SEGMENT_CLASS).first().alias("scorer"), pl.len().alias("chunks")).drop("_run"))
+
+
+def disagreement_markdown(scores: pl.DataFrame, runs_per_episode: int = 6) -> str:
+    """The table of where person and scorer disagree, per annotated episode."""
+    mine = scores.filter(pl.col(PERSON_CLASS).is_not_null() & (pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS))
+    runs = disagreements(scores)
+    per = mine.group_by(S.EPISODE_ID).agg(pl.len().alias("annotated"), (pl.col(PERSON_CLASS) != pl.col(
+        S.SEGMENT_CLASS)).sum().alias("disagree")).sort(S.EPISODE_ID)
+    n, d = len(mine), int(per["disagree"].sum()) if len(per) else 0
+    lines = ["# Person vs scorer", "",
+             f"{n} chunks annotated in {len(per)} episodes; the scorer (at the thresholds shown) gives "
+             f"{d} of them ({d / max(n, 1):.0%}) another class. Each episode's class lanes show both.", "",
+             "| episode | annotated chunks | disagree | where (steps: person / scorer) |", "|---|---|---|---|"]
+    for row in per.iter_rows(named=True):
+        r = runs.filter(pl.col(S.EPISODE_ID) == row[S.EPISODE_ID])
+        where = "; ".join(f"{a}–{b - 1}: {p} / {s}" for a, b, p, s in
+                          r.select(S.START_STEP, S.END_STEP, "person", "scorer").head(runs_per_episode).iter_rows())
+        if len(r) > runs_per_episode:
+            where += f"; … {len(r) - runs_per_episode} more"
+        lines.append(f"| {row[S.EPISODE_ID]} | {row['annotated']} | {row['disagree']} | {where or '–'} |")
+    return "\n".join(lines)
 
 
 def _summary_markdown(data: ViewData, counts: pl.DataFrame) -> str:

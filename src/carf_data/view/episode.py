@@ -6,6 +6,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
+from carf_data import schema as S
 from carf_data.view.arrow import Static, arrow_vec3, blobs, col, component, scalars, times
 from carf_data.view.config import DEFAULTS, ViewConfig
 from carf_data.view.data import EpisodeData
@@ -14,6 +15,8 @@ from carf_data.view.paths import (
     FAILURE_MARKER,
     GRIPPER_STATE,
     IMPORTANCE_G,
+    LANE_PERSON,
+    LANE_SCORER,
     PROGRESS_LABEL,
     PROGRESS_PREDICTED,
     SUBTASK_START,
@@ -27,7 +30,7 @@ from carf_data.view.paths import (
     camera_entity,
 )
 from carf_data.view.recording import log_shared
-from carf_data.view.style import CLASS_NAMES, CODE_RGBA, FAILURE_COLOR, rgba, series_style, span
+from carf_data.view.style import CLASS_NAMES, CLASS_RGBA, CODE_RGBA, FAILURE_COLOR, rgba, series_style, span
 
 
 def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFAULTS) -> None:
@@ -49,6 +52,8 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFA
             send(path, end_t, [scalars(np.full(2, tau))])
         static(PROGRESS_PREDICTED)
         send(PROGRESS_PREDICTED, ct, [scalars(ep.predicted)])
+        if ep.person_code is not None:
+            _log_lanes(rec, ep, chunk_ns)
     if ep.label is not None:
         static(PROGRESS_LABEL)
         send(PROGRESS_LABEL, step_t, [scalars(ep.label)])
@@ -78,8 +83,30 @@ def log_episode(rec: rr.RecordingStream, ep: EpisodeData, cfg: ViewConfig = DEFA
                                 col(rr.Points3D, "radii", np.full(len(code), -7.0, np.float32))])
 
 
+def _log_lanes(rec: rr.RecordingStream, ep: EpisodeData, chunk_ns: np.ndarray) -> None:
+    """The class lanes (when the view has annotations): every chunk's scorer class at y = 1 and, under
+    it at y = 0, the person's class of each annotated chunk; one coloured square per chunk."""
+    log_shared(rec, LANE_SCORER, series_style(LANE_SCORER))
+    n = len(ep.chunk_step)
+    rec.send_columns(LANE_SCORER, times(ep.chunk_step, chunk_ns),
+                     [scalars(np.ones(n)), col(rr.SeriesPoints, "colors", CODE_RGBA[ep.chunk_code])])
+    mine = ep.person_code >= 0
+    if mine.any():
+        log_shared(rec, LANE_PERSON, series_style(LANE_PERSON))
+        rec.send_columns(LANE_PERSON, times(ep.chunk_step[mine], chunk_ns[mine]),
+                         [scalars(np.zeros(int(mine.sum()))), col(rr.SeriesPoints, "colors", CODE_RGBA[ep.person_code[mine]])])
+
+
+def annotation_text(row: dict) -> str:
+    """An annotation as an event line: class, span, id, author and note."""
+    note = f": {row[S.NOTE]}" if row.get(S.NOTE) else ""
+    return (f"person: {row[S.CLASS]} · {span(row[S.START_STEP], row[S.END_STEP])} · #{row[S.ANNOTATION_ID]} "
+            f"by {row[S.AUTHOR]}{note}")
+
+
 def _log_events(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None) -> None:
-    """One text event per segment start (class, span, mean g), subtask start and recorded failure."""
+    """One text event per segment start (class, span, mean g), annotation start (the person's class
+    and note), subtask start and recorded failure."""
     names = CLASS_NAMES[ep.seg_code]
     text = [f"{c} · {span(x, y)} · mean g {m:+.3f}"
             for x, y, c, m in zip(ep.seg_start.tolist(), ep.seg_end.tolist(), names, ep.seg_mean.tolist(), strict=True)]
@@ -91,6 +118,12 @@ def _log_events(rec: rr.RecordingStream, ep: EpisodeData, failure: int | None) -
     level += ["subtask"] * k
     color.append(np.full(k, rgba((255, 255, 255)), np.uint32))
     steps.append(ep.subtask_start)
+    if ep.annotations is not None and len(ep.annotations):
+        rows = ep.annotations.sort(S.ANNOTATION_ID).to_dicts()
+        text += [annotation_text(r) for r in rows]
+        level += ["annotation"] * len(rows)
+        color.append(np.array([CLASS_RGBA[r[S.CLASS]] for r in rows], np.uint32))
+        steps.append(np.array([r[S.START_STEP] for r in rows], np.int64))
     if failure is not None:
         text.append(f"recorded failure{f' ({ep.failure_mode})' if ep.failure_mode else ''}")
         level.append("failure")

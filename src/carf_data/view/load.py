@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import polars as pl
 
+from carf_data import annotations
 from carf_data import schema as S
 from carf_data.errors import CarfError
 from carf_data.store import Dataset
 from carf_data.view.config import DEFAULTS
-from carf_data.view.data import ViewData
+from carf_data.view.data import PERSON_CLASS, ViewData
 
 
 def stored_thresholds(ds: Dataset) -> dict[str, tuple[float, float]]:
@@ -82,6 +83,10 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
         # Named after its thresholds, so two choices give two views side by side.
         pairs = set(thresholds.values())
         name = "tau1={:g}_tau2={:g}".format(*pairs.pop()) if len(pairs) == 1 else DEFAULTS.default_name
+    # The person's lane reads the annotations, never the thresholds: --tau1/--tau2 leave it as it is.
+    ann = annotations.read(ds).filter(sel)
+    if len(ann):
+        scores = annotations.resolve(scores, ann).rename({S.CLASS: PERSON_CLASS}).drop(S.ANNOTATION_ID)
     steps = ds.scan(S.STEPS).filter(sel).select(S.EPISODE_ID, S.STEP, S.TIMESTAMP_NS, S.GRIPPER, S.EE_POS).collect()
     subtasks = ds.scan(S.SUBTASKS).filter(sel).collect() if ds.has(S.SUBTASKS) else None
     labels = ds.scan(S.LABELS).filter(sel).collect() if ds.has(S.LABELS) else None
@@ -90,4 +95,4 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
     frames = {c: lf for c, lf in frames.items() if lf.select(pl.len()).collect().item()}
     return ViewData(name=name, episodes=eps, thresholds=thresholds, scores=scores, segments=segments, steps=steps,
                     subtasks=subtasks, labels=labels, frames=frames,
-                    reclassified=reclassified)
+                    reclassified=reclassified, annotations=ann if len(ann) else None)

@@ -18,6 +18,9 @@ GRIPPER = "gripper"
 GRIPPER_STATE = "gripper/state"
 SUBTASK_START = "gripper/subtask_start"
 EVENTS = "events"
+LANES = "classes"  # the class lanes: the scorer's and, under it, the person's (annotations)
+LANE_SCORER = "classes/scorer"
+LANE_PERSON = "classes/person"
 CAMERA = "camera"
 WORLD = "world"
 WORLD_PATH = "world/path"
@@ -32,6 +35,7 @@ DATASET = "dataset"
 DATASET_COUNTS = "dataset/counts"  # dataset/counts/<class>
 DATASET_SEGMENTS = "dataset/segments"
 DATASET_SUMMARY = "dataset/summary"
+DATASET_DISAGREEMENTS = "dataset/disagreements"  # where person and scorer disagree, per episode
 
 
 def camera_entity(camera: str) -> str:

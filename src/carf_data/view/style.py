@@ -14,6 +14,8 @@ from carf_data.view.paths import (
     FAILURE_MARKER,
     GRIPPER_STATE,
     IMPORTANCE_G,
+    LANE_PERSON,
+    LANE_SCORER,
     PROGRESS_LABEL,
     PROGRESS_PREDICTED,
     SUBTASK_START,
@@ -82,4 +84,7 @@ def series_style(path: str, value: float | None = None) -> rr.AsComponents:
         return rr.SeriesPoints(colors=rgba((255, 255, 255)), markers="Down", marker_sizes=6.0, names="subtask boundary")
     if path == FAILURE_MARKER:
         return rr.SeriesPoints(colors=rgba(FAILURE_COLOR), markers="Cross", marker_sizes=8.0, names="recorded failure")
+    if path in (LANE_SCORER, LANE_PERSON):  # one square per chunk, coloured by class; the colours are per point
+        return rr.SeriesPoints(markers="Square", marker_sizes=3.0,
+                               names="scorer (y = 1)" if path == LANE_SCORER else "person (y = 0)")
     raise KeyError(path)

@@ -52,10 +52,10 @@ def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
     files = [DATASET_FILE]
     try:
         rec, mem = stream_recording(cfg.dataset_application_id, f"dataset@{data.name}", f"dataset · {data.name}")
-        rec.send_blueprint(blueprint.dataset_blueprint())
+        rec.send_blueprint(blueprint.dataset_blueprint(has_annotations=data.has_annotations))
         log_dataset(rec, data, drawing)
         (tmp / DATASET_FILE).write_bytes(mem.drain_as_bytes())
-        ep_bp = blueprint.episode_blueprint(cameras=data.cameras, has_world=data.has_ee)
+        ep_bp = blueprint.episode_blueprint(cameras=data.cameras, has_world=data.has_ee, has_lanes=data.has_annotations)
         # The layout once per folder (~100 kB): in the first episode's recording, which the viewer
         # applies to every recording of the application, and as a .rbl for opening single files.
         ep_bp.save(cfg.application_id, tmp / BLUEPRINT_FILE)
