@@ -1,7 +1,10 @@
 """`carf demo`: the whole pipeline on the bundled sample, end to end.
 
-It runs the very commands a user would type (ingest, info, label, score, audit, view, train, eval), in
-this process, so what the demo shows is what the commands do; then it prints one summary table.
+It runs the very commands a user would type (ingest, info, label, score, annotate, audit, view, train,
+eval), in this process, so what the demo shows is what the commands do; then it prints one summary table.
+The annotation is the one a person might add after looking at the first failed episode: the steps
+around its recorded failure are failure-critical; `carf score` then applies it and `carf audit` says how
+well the thresholds agree with it.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 DEMO_EPOCHS = 10  # ~6 s on the sample, ~80% success on pick_lift; `carf train` defaults to 2500 steps (~30 epochs here)
 DEMO_ROLLOUTS = 20
 DEMO_RECORDED = 2  # rollouts written as a Rerun recording
+DEMO_AUTHOR = "carf demo"  # the demo's annotation is added once per dataset, under this author
+DEMO_HALF_WIDTH = 10  # the annotation spans the recorded failure step +- this many steps
 
 
 def _run(app: typer.Typer, title: str, args: list[str]) -> float:
@@ -63,6 +68,10 @@ def register(app: typer.Typer) -> None:
         _run(app, "info", ["info", str(ds)])
         times["label"] = _run(app, "label", ["label", str(ds)])
         times["score"] = _run(app, "score", ["score", str(ds)])
+        note = _demo_annotation(ds)
+        if note is not None:
+            times["annotate"] = _run(app, "annotate", ["annotate", str(ds), *note, "--author", DEMO_AUTHOR])
+            times["score"] += _run(app, "score", ["score", str(ds)])  # applies it: a re-classification
         times["audit"] = _run(app, "audit", ["audit", str(ds)])
         views = out / "views"
         times["view"] = _run(app, "view", ["view", str(ds), "--rrd", str(views)])
@@ -73,10 +82,35 @@ def register(app: typer.Typer) -> None:
                                                "--seed", "0", "--record", str(min(DEMO_RECORDED, rollouts))])
         _summary(ds, run if train else None, views, times)
 
+    def _demo_annotation(ds: Path) -> list[str] | None:
+        """EPISODE START:END CLASS --note NOTE for the first failed episode, or None if the demo's
+        annotation is there already (a demo run again on its folder)."""
+        import polars as pl
+
+        from carf_data import annotations
+        from carf_data import schema as S
+        from carf_data.store import Dataset
+
+        dataset = Dataset.open(ds)
+        if (annotations.read(dataset)[S.AUTHOR] == DEMO_AUTHOR).any():
+            return None
+        failed = dataset.read(S.EPISODES).filter(pl.col(S.SUCCESS) == False).sort(S.EPISODE_ID)  # noqa: E712
+        if failed.is_empty():
+            return None
+        ep = failed.row(0, named=True)
+        n = int(ep[S.NUM_STEPS])
+        at = ep.get(S.FAILURE_STEP)
+        at = n // 2 if at is None or not 0 <= at < n else int(at)
+        a, b = max(0, at - DEMO_HALF_WIDTH), min(n, at + DEMO_HALF_WIDTH)
+        return [ep[S.EPISODE_ID], f"{a}:{b}", S.FAILURE_CRITICAL, "--note",
+                "the demo's correction: the steps around the recorded failure are failure-critical"]
+
     def _summary(ds: Path, run: Path | None, views: Path, times: dict[str, float]) -> None:
         manifest = json.loads((ds / "carf.json").read_text())
         score = manifest.get("metrics", {}).get("score", {})
         audit = manifest.get("metrics", {}).get("audit", {})
+        from carf_data.audit import AuditConfig
+
         table = Table(title="carf demo: the bundled pick-and-lift sample", show_header=True)
         table.add_column("stage")
         table.add_column("result", overflow="fold")  # paths must stay whole to be copied
@@ -97,10 +131,20 @@ def register(app: typer.Typer) -> None:
                           f"false alarm {score.get('false_alarm', float('nan')):.3f}", f"{times['score']:.1f}")
             for c in ("success", "progressive", "failure_critical", "indeterminate"):
                 table.add_row(f"  {c}", chunks(c), "")
+        ann = score.get("annotations") or {}
+        if ann.get("annotations"):
+            table.add_row("annotate", f"{ann['annotations']} annotation(s): {ann['chunks']} chunks labelled by a person, "
+                          f"{ann['changed']} of them differ from the scorer", f"{times.get('annotate', 0.0):.1f}")
         for task, rec in audit.get("recommended", {}).items():
             table.add_row("audit", f"{task}: recommended tau1 {rec['tau1']:.3f}, tau2 {rec['tau2']:.3f} "
                           f"(recall {rec['recall']:.2f}, false alarm {rec['false_alarm']:.3f}); "
                           f"report {audit.get('report')}", f"{times['audit']:.1f}")
+            n = audit.get("annotated", {}).get(task, {}).get("chunks", 0)
+            if n:
+                cur = audit.get("current", {}).get(task, {})
+                table.add_row("  agreement", f"{n} annotated chunks: {_num(cur.get('agreement'))} agreed with at the "
+                              f"pair in use, kappa {_num(cur.get('kappa'))} (kappa needs annotated chunks of several "
+                              f"classes, at least {AuditConfig().min_annotated_chunks}, to be trusted)", "")
         table.add_row("view", f"open with: rerun {views}", f"{times['view']:.1f}")
         if run is not None:
             result = json.loads((run / "eval" / "pick_lift_seed0.json").read_text())
@@ -111,3 +155,7 @@ def register(app: typer.Typer) -> None:
             if result.get("recording"):
                 table.add_row("  rollouts", f"watch: rerun {result['recording']}", "")
         console.print(table)
+
+
+def _num(v) -> str:
+    return "–" if v is None else f"{v:.2f}"

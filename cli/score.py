@@ -199,6 +199,11 @@ def _print_position(summary: dict | None, title: str) -> None:
     out.print(escape(fp.headline(summary)), highlight=False)
 
 
+def _kappa(v) -> str:
+    """Kappa, or why there is none: it is undefined when person and pair use one and the same class."""
+    return "– (one class on both sides)" if v is None else _f(v)
+
+
 def _print_annotations(a: dict) -> None:
     """What `carf annotate`'s corrections did to `curated` (nothing printed without annotations)."""
     if not a.get("annotations"):
@@ -236,8 +241,8 @@ def _print_audit(path: Path, r, budget: float) -> None:
         n = r.annotated.get(task, {}).get("chunks", 0)
         if n:
             out.print(f"agreement with {n} annotated chunk(s) in {r.annotated[task]['episodes']} episode(s): kappa "
-                      f"{_f(cur.get('kappa'))} in use, {_f(rec.get('kappa'))} recommended (agreement "
-                      f"{_f(cur.get('agreement'))} / {_f(rec.get('agreement'))})", highlight=False)
+                      f"{_kappa(cur.get('kappa'))} in use, {_kappa(rec.get('kappa'))} recommended (share of chunks "
+                      f"agreed: {_f(cur.get('agreement'))} / {_f(rec.get('agreement'))})", highlight=False)
     if any(r.failure_position.values()):
         for name, summ in r.failure_position.items():
             _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")

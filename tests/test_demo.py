@@ -30,6 +30,12 @@ def test_demo_runs_ingest_to_view_on_the_sample(tmp_path):
     assert sorted((out / "views").glob("*.rrd"))
     assert (out / "ds" / "audit" / "report.md").is_file()
     assert "carf demo: the bundled pick-and-lift sample" in stdout
+    # One annotation, applied by score, and the audit's agreement with it.
+    assert manifest["stages"]["annotate"]["status"] == "current"
+    ann = manifest["metrics"]["score"]["annotations"]
+    assert ann["annotations"] == 1 and ann["chunks"] > 0
+    assert f"agreement with {ann['chunks']} annotated chunk(s) in 1 episode(s): kappa" in stdout
+    assert manifest["metrics"]["audit"]["annotated"]
 
 
 @pytest.mark.slow
