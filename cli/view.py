@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -9,6 +10,7 @@ import typer
 from rich.markup import escape
 
 from carf_cli import common
+from carf_data.view.config import DEFAULTS as _CFG  # cheap: the package imports rerun only when used
 
 _HELP = {
     "rrd": "Write the view's recordings to this folder (one .rrd per episode + dataset.rrd) and open nothing.",
@@ -18,6 +20,8 @@ _HELP = {
     "tau2": "Re-classify from the stored g with this tau2 (g <= tau2: failure-critical); no scorer run.",
     "episode": "Show only this episode (repeatable).",
     "name": "Name of the view: folder DS/views/<name>/ (default: from the thresholds, 'tau1=<tau1>_tau2=<tau2>').",
+    "web_port": "With --serve: the web viewer's port on 127.0.0.1.",
+    "grpc_port": "With --serve: the port the recordings are served from (gRPC) on 127.0.0.1.",
     "screenshot": "Also save a PNG of the default layout of the first episode (headless viewer; needs Vulkan).",
 }
 
@@ -36,6 +40,8 @@ def register(app: typer.Typer) -> None:
         episode: Annotated[list[str] | None, typer.Option("--episode", help=_HELP["episode"])] = None,
         name: Annotated[str | None, typer.Option("--name", help=_HELP["name"])] = None,
         screenshot: Annotated[Path | None, typer.Option("--screenshot", help=_HELP["screenshot"])] = None,
+        web_port: Annotated[int, typer.Option("--web-port", help=_HELP["web_port"])] = _CFG.web_port,
+        grpc_port: Annotated[int, typer.Option("--grpc-port", help=_HELP["grpc_port"])] = _CFG.grpc_port,
     ) -> None:
         """Inspect the segments of failed episodes in Rerun: importance g with the thresholds, the
         class of every chunk, progress, gripper, camera and the 3D path; one recording per episode."""
@@ -48,7 +54,8 @@ def register(app: typer.Typer) -> None:
                 task = bar.add_task("view: episodes", total=None)
                 result = viewer.show(dataset, rrd=rrd, serve=serve, include_success=include_success, name=name,
                                      tau1=tau1, tau2=tau2, episodes=episode or None,
-                                     on_episode=lambda i, n: bar.update(task, completed=i, total=n))
+                                     on_episode=lambda i, n: bar.update(task, completed=i, total=n),
+                                     cfg=replace(_CFG, web_port=web_port, grpc_port=grpc_port))
             common.console.print(escape(result.message), highlight=False, soft_wrap=True)
             if screenshot is not None:
                 png = viewer.screenshot(result.path, screenshot)

@@ -52,149 +52,53 @@ The package, one idea per file, imports running one way (each file imports only 
     headless    screenshot: a PNG from a headless viewer (write, serve)
 
 No module is named like a function it holds (the package re-exports the functions).
-This module only re-exports the public names, so ``from carf_data import view`` gives all of them.
+This module only re-exports the public names, so ``from carf_data import view`` gives all of them; it
+imports a file on the first use of one of its names, so ``carf_data.view.config`` alone stays cheap (no rerun).
 """
 
 from __future__ import annotations
 
-from carf_data.view.config import DEFAULTS, ViewConfig
-from carf_data.view.data import EpisodeData, Frames, ViewData
-from carf_data.view.dataset import log_dataset
-from carf_data.view.episode import log_episode, log_world_static
-from carf_data.view.headless import screenshot
-from carf_data.view.hist import HIST_HEIGHT, HIST_WIDTH, Histogram, histogram, histogram_drawing
-from carf_data.view.launch import ViewResult, show
-from carf_data.view.load import load_view, resolve_thresholds, stored_thresholds
-from carf_data.view.paths import (
-    CAMERA,
-    DATASET,
-    DATASET_COUNTS,
-    DATASET_DISAGREEMENTS,
-    DATASET_SEGMENTS,
-    DATASET_SUMMARY,
-    EPISODE_TIMELINE,
-    EVENTS,
-    FAILURE_MARKER,
-    GRIPPER,
-    GRIPPER_STATE,
-    HISTOGRAM,
-    HISTOGRAM_AXIS,
-    HISTOGRAM_BARS,
-    HISTOGRAM_THRESHOLDS,
-    IMPORTANCE,
-    IMPORTANCE_G,
-    LANE_PERSON,
-    LANE_SCORER,
-    LANES,
-    PROGRESS,
-    PROGRESS_LABEL,
-    PROGRESS_PREDICTED,
-    STEP_TIMELINE,
-    SUBTASK_START,
-    TAU1_LINE,
-    TAU2_LINE,
-    TIME_TIMELINE,
-    WORLD,
-    WORLD_ARROWS,
-    WORLD_EE,
-    WORLD_FAILURE,
-    WORLD_PATH,
-    camera_entity,
-)
-from carf_data.view.recording import ChunkRecording, log_static, stream_recording
-from carf_data.view.serve import can_spawn_viewer, rerun_binary, serve_web, spawn_viewer
-from carf_data.view.style import (
-    CLASS_COLORS,
-    CLASS_NAMES,
-    CODE_RGBA,
-    FAILURE_COLOR,
-    GRIPPER_COLOR,
-    LABEL_COLOR,
-    PREDICTED_COLOR,
-    TAU1_COLOR,
-    TAU2_COLOR,
-    class_codes,
-    class_colors,
-    rgba,
-)
-from carf_data.view.write import BLUEPRINT_FILE, DATASET_FILE, default_path, episode_file, write_view
+import importlib
 
-__all__ = [
-    "BLUEPRINT_FILE",
-    "CAMERA",
-    "CLASS_COLORS",
-    "CLASS_NAMES",
-    "CODE_RGBA",
-    "ChunkRecording",
-    "DATASET",
-    "DATASET_COUNTS",
-    "DATASET_DISAGREEMENTS",
-    "DATASET_FILE",
-    "DATASET_SEGMENTS",
-    "DATASET_SUMMARY",
-    "DEFAULTS",
-    "EPISODE_TIMELINE",
-    "EVENTS",
-    "EpisodeData",
-    "FAILURE_COLOR",
-    "FAILURE_MARKER",
-    "Frames",
-    "GRIPPER",
-    "GRIPPER_COLOR",
-    "GRIPPER_STATE",
-    "HISTOGRAM",
-    "HISTOGRAM_AXIS",
-    "HISTOGRAM_BARS",
-    "HISTOGRAM_THRESHOLDS",
-    "HIST_HEIGHT",
-    "HIST_WIDTH",
-    "Histogram",
-    "IMPORTANCE",
-    "IMPORTANCE_G",
-    "LABEL_COLOR",
-    "LANES",
-    "LANE_PERSON",
-    "LANE_SCORER",
-    "PREDICTED_COLOR",
-    "PROGRESS",
-    "PROGRESS_LABEL",
-    "PROGRESS_PREDICTED",
-    "STEP_TIMELINE",
-    "SUBTASK_START",
-    "TAU1_COLOR",
-    "TAU1_LINE",
-    "TAU2_COLOR",
-    "TAU2_LINE",
-    "TIME_TIMELINE",
-    "ViewConfig",
-    "ViewData",
-    "ViewResult",
-    "WORLD",
-    "WORLD_ARROWS",
-    "WORLD_EE",
-    "WORLD_FAILURE",
-    "WORLD_PATH",
-    "camera_entity",
-    "can_spawn_viewer",
-    "class_codes",
-    "class_colors",
-    "default_path",
-    "episode_file",
-    "histogram",
-    "histogram_drawing",
-    "load_view",
-    "log_dataset",
-    "log_episode",
-    "log_static",
-    "log_world_static",
-    "rerun_binary",
-    "resolve_thresholds",
-    "rgba",
-    "screenshot",
-    "serve_web",
-    "show",
-    "spawn_viewer",
-    "stored_thresholds",
-    "stream_recording",
-    "write_view",
-]
+# name -> the file of the package that defines it
+_EXPORTS: dict[str, str] = {
+    "DEFAULTS": "config", "ViewConfig": "config",
+    "EpisodeData": "data", "Frames": "data", "ViewData": "data",
+    "log_dataset": "dataset",
+    "log_episode": "episode", "log_world_static": "episode",
+    "screenshot": "headless",
+    "HIST_HEIGHT": "hist", "HIST_WIDTH": "hist", "Histogram": "hist", "histogram": "hist",
+    "histogram_drawing": "hist",
+    "ViewResult": "launch", "show": "launch",
+    "load_view": "load", "resolve_thresholds": "load", "stored_thresholds": "load",
+    "CAMERA": "paths", "DATASET": "paths", "DATASET_COUNTS": "paths", "DATASET_DISAGREEMENTS": "paths",
+    "DATASET_SEGMENTS": "paths", "DATASET_SUMMARY": "paths", "EPISODE_TIMELINE": "paths", "EVENTS": "paths",
+    "FAILURE_MARKER": "paths", "GRIPPER": "paths", "GRIPPER_STATE": "paths", "HISTOGRAM": "paths",
+    "HISTOGRAM_AXIS": "paths", "HISTOGRAM_BARS": "paths", "HISTOGRAM_THRESHOLDS": "paths",
+    "IMPORTANCE": "paths", "IMPORTANCE_G": "paths", "LANES": "paths", "LANE_PERSON": "paths",
+    "LANE_SCORER": "paths", "PROGRESS": "paths", "PROGRESS_LABEL": "paths", "PROGRESS_PREDICTED": "paths",
+    "STEP_TIMELINE": "paths", "SUBTASK_START": "paths", "TAU1_LINE": "paths", "TAU2_LINE": "paths",
+    "TIME_TIMELINE": "paths", "WORLD": "paths", "WORLD_ARROWS": "paths", "WORLD_EE": "paths",
+    "WORLD_FAILURE": "paths", "WORLD_PATH": "paths", "camera_entity": "paths",
+    "ChunkRecording": "recording", "log_static": "recording", "stream_recording": "recording",
+    "can_spawn_viewer": "serve", "rerun_binary": "serve", "serve_web": "serve", "spawn_viewer": "serve",
+    "CLASS_COLORS": "style", "CLASS_NAMES": "style", "CODE_RGBA": "style", "FAILURE_COLOR": "style",
+    "GRIPPER_COLOR": "style", "LABEL_COLOR": "style", "PREDICTED_COLOR": "style", "TAU1_COLOR": "style",
+    "TAU2_COLOR": "style", "class_codes": "style", "class_colors": "style", "rgba": "style",
+    "BLUEPRINT_FILE": "write", "DATASET_FILE": "write", "default_path": "write", "episode_file": "write",
+    "write_view": "write",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value  # once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})

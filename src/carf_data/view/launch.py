@@ -8,6 +8,7 @@ from pathlib import Path
 
 from carf_data import schema as S
 from carf_data.store import Dataset
+from carf_data.view.config import DEFAULTS, ViewConfig
 from carf_data.view.load import load_view
 from carf_data.view.serve import can_spawn_viewer, serve_web, spawn_viewer
 from carf_data.view.write import DATASET_FILE, default_path, write_view
@@ -26,7 +27,8 @@ class ViewResult:
 
 def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_success: bool = False,
          name: str | None = None, tau1: float | None = None, tau2: float | None = None,
-         episodes: list[str] | None = None, on_episode: Callable[[int, int], None] | None = None) -> ViewResult:
+         episodes: list[str] | None = None, on_episode: Callable[[int, int], None] | None = None,
+         cfg: ViewConfig = DEFAULTS) -> ViewResult:
     """Write the segment view of ``ds`` and open it where it can be opened.
 
     The view is a folder of recordings (``dataset.rrd`` and one .rrd per episode). ``rrd``: write
@@ -47,7 +49,7 @@ def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_s
     if (ds.stage("score") or {}).get("status") == "stale":  # shown anyway, but not silently
         note = " (note: the scores are stale, the labels changed since `carf score`; re-run `carf score DS`)"
     if serve:
-        pid, url = serve_web(files)
+        pid, url = serve_web(files, cfg)
         return ViewResult(f"wrote {what}; web viewer at {url} (stop it with `kill {pid}`){note}", path, url, len(files), pid)
     if rrd is None and can_spawn_viewer():
         pid = spawn_viewer(path)
