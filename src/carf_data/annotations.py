@@ -225,7 +225,7 @@ def resolve(chunks: pl.DataFrame, annotations: pl.DataFrame) -> pl.DataFrame:
     the latest of those covering it)."""
     ann = annotations.select(S.EPISODE_ID, pl.col(S.START_STEP).alias("_a"), pl.col(S.END_STEP).alias("_b"),
                              S.CLASS, S.ANNOTATION_ID)
-    keys = chunks.select(S.EPISODE_ID, pl.col(S.START_STEP).cast(pl.Int32)).unique()
+    keys = chunks.select(S.EPISODE_ID, pl.col(S.START_STEP).cast(pl.Int32))  # the group_by below makes hits unique
     hits = (keys.join(ann, on=S.EPISODE_ID)
             .filter((pl.col(S.START_STEP) >= pl.col("_a")) & (pl.col(S.START_STEP) < pl.col("_b")))
             .sort(S.ANNOTATION_ID)
