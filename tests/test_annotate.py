@@ -206,3 +206,22 @@ def test_the_api_raises_carf_errors(ds):
     with pytest.raises(CarfError, match="unknown class"):
         annotations.add(ds, _failed(ds)[0], 0, 3, "nice")
     assert not Dataset.open(ds.path).has(S.ANNOTATIONS)
+
+
+def test_carf_soft_takes_the_persons_class_as_hard_weights(ds):
+    from carf_train.chunks import soft_rows
+
+    eid = _failed(ds)[0]
+    plain = soft_rows(ds.path, ds.read(S.CURATED), 0.25)
+    annotations.add(ds, eid, 0, 10, S.FAILURE_CRITICAL, author="t")
+    annotations.add(ds, eid, 10, 20, S.PROGRESSIVE, author="t")
+    annotations.add(ds, eid, 20, 25, S.INDETERMINATE, author="t")
+    got = soft_rows(ds.path, ds.read(S.CURATED), 0.25)
+    mine = got.filter(pl.col(S.EPISODE_ID) == eid).sort(S.START_STEP)
+    first = mine.filter(pl.col(S.START_STEP) < 25)
+    assert first[S.START_STEP].to_list() == list(range(20))  # the indeterminate 20..24 are left out
+    assert first["w_att"].to_list() == [0.0] * 10 + [1.0] * 10
+    assert first["w_rep"].to_list() == [1.0] * 10 + [0.0] * 10
+    # Every chunk no annotation covers keeps its soft weights from g.
+    rest = got.filter((pl.col(S.EPISODE_ID) != eid) | (pl.col(S.START_STEP) >= 25))
+    assert rest.equals(plain.filter((pl.col(S.EPISODE_ID) != eid) | (pl.col(S.START_STEP) >= 25)))

@@ -19,7 +19,8 @@ A chunk is one row of ``curated``: ``(episode_id, start_step=t, class)``.
   included) with weights from its importance g: ``w_att = sigmoid((g - tau1) / s)``,
   ``w_rep = sigmoid((tau2 - g) / s)``, ``s = soft_width * (tau1 - tau2)``, with the per-task
   thresholds ``carf score`` stored in ``carf.json``; for batching, all its failed-episode chunks
-  form one class (``progressive``).
+  form one class (``progressive``). A chunk a person annotated (``annotations``) gets the hard
+  weights of their class instead: progressive (1, 0), failure-critical (0, 1), indeterminate: left out.
 
 The chunks are not materialised: the states and actions of the used episodes sit in two flat
 float32 tensors and a chunk is two rows of gather indices (``obs_index`` (N, n_obs) and
@@ -290,9 +291,26 @@ def soft_rows(path: str | os.PathLike, curated: pl.DataFrame, soft_width: float)
                           w_rep=1 / (1 + ((g - pl.col("tau2")) / width).exp()),
                           **{S.CLASS: pl.lit(S.PROGRESSIVE)})
             .select(S.EPISODE_ID, S.START_STEP, S.CLASS, "w_att", "w_rep"))
+    fail = _annotated_weights(ds, fail)
     ok = (curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).select(S.EPISODE_ID, S.START_STEP, S.CLASS)
           .with_columns(w_att=pl.lit(0.0), w_rep=pl.lit(0.0)))
     return pl.concat([ok, fail.cast({"w_att": pl.Float64, "w_rep": pl.Float64})]).sort([S.EPISODE_ID, S.START_STEP])
+
+
+def _annotated_weights(ds: Dataset, fail: pl.DataFrame) -> pl.DataFrame:
+    """A person's class (`annotations`, docs/annotations.md) overrides g's soft weights: progressive
+    (1, 0), failure-critical (0, 1); a chunk annotated indeterminate is left out."""
+    from carf_data import annotations  # the one rule for which annotation covers a chunk (the latest wins)
+
+    ann = annotations.read(ds)
+    if ann.is_empty():
+        return fail
+    person = annotations.resolve(fail.select(S.EPISODE_ID, S.START_STEP), ann)[S.CLASS]
+    hard = person.is_not_null()
+    return fail.with_columns(
+        w_att=pl.when(hard).then((person == S.PROGRESSIVE).cast(pl.Float64)).otherwise(pl.col("w_att")),
+        w_rep=pl.when(hard).then((person == S.FAILURE_CRITICAL).cast(pl.Float64)).otherwise(pl.col("w_rep")),
+    ).filter(~hard | (person != S.INDETERMINATE))
 
 
 def _steps_of(path: str | os.PathLike, rows: pl.DataFrame) -> pl.DataFrame:
