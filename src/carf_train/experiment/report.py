@@ -232,16 +232,23 @@ def _score_metrics(stage: dict[str, Any]) -> dict[str, str]:
 
 
 def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
-    """Per cell, each method's pooled rate with its Wilson interval, and its per-seed rates as dots."""
+    """Per cell with records, each method's pooled rate with its Wilson interval, and its per-seed rates
+    as dots (four cells to a row)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cs = cells(exp)
+    import math
+
+    cs = [c for c in cells(exp) if numbers["cells"].get(c.key)] or cells(exp)[:1]  # cells with records only
     methods = _methods(exp)
-    fig, axes = plt.subplots(1, len(cs), figsize=(max(5.5, 4.8 * len(cs)), 4.2), squeeze=False)
-    for ax, c in zip(axes[0], cs, strict=True):
+    ncol = min(4, len(cs))
+    nrow = math.ceil(len(cs) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(max(5.5, 4.8 * ncol), 4.2 * nrow), squeeze=False)
+    for ax in axes.flat[len(cs):]:
+        ax.axis("off")
+    for ax, c in zip(axes.flat, cs, strict=False):
         cell = numbers["cells"].get(c.key, {})
         for i, m in enumerate(methods):
             v = cell.get(m)
