@@ -150,13 +150,13 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     rep_ratio = 0.0
     names = (*TERMS, "classifier")
     epoch = 0
-    while True:
+    total: int | None = None  # the budget in steps, known once the first epoch's batch count is
+    while total is None or step < total:
         t0 = time.perf_counter()
         batches = _my_batches(data, cfg, batch_gen, rank, world)
-        per_epoch = len(batches)
-        total = cfg.steps if cfg.steps is not None else cfg.epochs * len(batches)
-        if step >= total:
-            break
+        per_epoch = len(batches)  # the same every epoch
+        if total is None:
+            total = cfg.steps if cfg.steps is not None else cfg.epochs * per_epoch
         batches = batches[: total - step]  # the last epoch ends with the budget
         if task is None and progress is not None and rank == 0:
             task = progress.add_task(f"train {cfg.method}", total=total)
@@ -176,15 +176,15 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
             ema.update(model)
             sums[0] += loss.item()
             counts[0] += 1
+            values = {name: terms[name].item() for name in names if present.get(name, False)}  # one sync each
             for j, name in enumerate(names, 1):
-                if present.get(name, False):
-                    sums[j] += terms[name].item()
+                if name in values:
+                    sums[j] += values[name]
                     counts[j] += 1
-            if present.get("repulsion", False):  # the repulsion's activity: how often and how strongly
-                r = terms["repulsion"].item()
+            if "repulsion" in values:  # the repulsion's activity: how often and how strongly
                 rep_batches += 1
-                rep_active += r > 0
-                rep_ratio += cfg.lambda2 * r / max(terms["L_suc"].item(), 1e-12)
+                rep_active += values["repulsion"] > 0
+                rep_ratio += cfg.lambda2 * values["repulsion"] / max(values.get("L_suc", 0.0), 1e-12)
             seen += len(idx)
             step += 1
             if task is not None:
@@ -211,11 +211,7 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
                      "class_index": CLASS_INDEX, "replica_spread": spread}
-        write_run(Path(out), cfg, model, ema.model, data, metrics)
-        (Path(out) / "summary.json").write_text(json.dumps(
-            {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": seconds,
-             "class_counts": class_counts, "repulsion_active": result.repulsion_active,
-             "repulsion_ratio": result.repulsion_ratio, "world_size": world}, indent=2))
+        write_run(Path(out), cfg, model, ema.model, data, metrics, result)
     if world > 1:
         dist.barrier()
         # The DDP wrapper's reducer holds the process group: drop it first so that the group (and its
@@ -249,8 +245,13 @@ def _save_weights(module: nn.Module, path: Path) -> None:
 
 
 def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Module, data: ChunkData,
-              metrics: list[dict[str, Any]]) -> None:
+              metrics: list[dict[str, Any]], result: RunResult | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    if result is not None:  # steps, derived epochs and the repulsion's activity (rank 0's batches under DDP)
+        (out / "summary.json").write_text(json.dumps(
+            {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": result.seconds,
+             "class_counts": result.class_counts, "repulsion_active": result.repulsion_active,
+             "repulsion_ratio": result.repulsion_ratio, "world_size": result.world_size}, indent=2))
     _save_weights(ema_model, out / "model.safetensors")
     _save_weights(model, out / "model_last.safetensors")
     data.norm.save(out / "norm.safetensors")

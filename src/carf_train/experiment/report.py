@@ -16,6 +16,7 @@ Nothing here is typed by hand: every figure is computed from the records under `
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -238,8 +239,6 @@ def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    import math
 
     cs = [c for c in cells(exp) if numbers["cells"].get(c.key)] or cells(exp)[:1]  # cells with records only
     methods = _methods(exp)
