@@ -38,6 +38,22 @@ def episode_key(episode_id: str) -> int:
     return int.from_bytes(hashlib.sha256(episode_id.encode()).digest()[:8], "little")
 
 
+def variant_rows(offsets: np.ndarray, variants: int, dtype=np.int64):
+    """The rows of ``variants`` copies of each episode of ``offsets`` (E + 1), concatenated: per
+    (episode, variant) pair its length and first output row (``pair_len`` (P,), ``pair_row0`` (P + 1)),
+    and per output row its pair (``dtype``), its step in the episode and its source row. Returns
+    (lengths, pair_len, pair_row0, pair, step, row). Shared by every synthetic-failure kind."""
+    offsets = np.asarray(offsets, np.int64)
+    lengths = np.diff(offsets)
+    pair_len = np.repeat(lengths, variants)
+    pair_row0 = np.concatenate([[0], np.cumsum(pair_len)])
+    # np.repeat of per-pair values rather than gathers by a per-row pair index: sequential, faster.
+    pair = np.repeat(np.arange(len(lengths) * variants, dtype=dtype), pair_len)
+    step = np.arange(int(pair_row0[-1])) - np.repeat(pair_row0[:-1], pair_len)
+    row = step + np.repeat(np.repeat(offsets[:-1], variants), pair_len)
+    return lengths, pair_len, pair_row0, pair, step, row
+
+
 def perturbation_starts(keys: np.ndarray, lengths: np.ndarray, variants: int, perturbations: int,
                         seed: int) -> np.ndarray:
     """Start steps, shape (E * variants, perturbations): row e * variants + v is variant v of episode e,
@@ -85,16 +101,8 @@ def make_synthetic(gripper: np.ndarray, action: np.ndarray, progress: np.ndarray
         raise ValueError("variants must be >= 0, perturbations >= 1 and width >= 1")
     offsets = np.asarray(offsets, np.int64)
     action = np.asarray(action, np.float32)
-    lengths = np.diff(offsets)
-    num_eps = len(lengths)
-    pair_len = np.repeat(lengths, variants)
-    pair_off = np.repeat(offsets[:-1], variants)
-    pair_row0 = np.concatenate([[0], np.cumsum(pair_len)])  # first output row of each (episode, variant)
+    lengths, pair_len, pair_row0, pair, step, row = variant_rows(offsets, variants, np.int32)
     total = int(pair_row0[-1])
-    # np.repeat of per-pair values rather than gathers by a per-row pair index: sequential, faster.
-    pair = np.repeat(np.arange(num_eps * variants, dtype=np.int32), pair_len)
-    step = np.arange(total) - np.repeat(pair_row0[:-1], pair_len)
-    row = step + np.repeat(pair_off, pair_len)
 
     starts = perturbation_starts(keys, lengths, variants, perturbations, seed)
     ends = np.minimum(starts + width, pair_len[:, None])

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from carf_data.synthetic import perturbation_starts
+from carf_data.synthetic import perturbation_starts, variant_rows
 
 FLIP = "flip"  # the paper's gripper flips (carf_data.synthetic)
 ACTION_OFFSET, TIME_SHIFT, REPLAY, OBJECT_OFFSET = "action_offset", "time_shift", "replay", "object_offset"
@@ -103,14 +103,9 @@ def make_kind(kind: str, action: np.ndarray, progress: np.ndarray, offsets: np.n
         raise ValueError("variants and width must be >= 1")
     offsets = np.asarray(offsets, np.int64)
     action = np.asarray(action, np.float32)
-    lengths = np.diff(offsets)
+    lengths, pair_len, pair_row0, pair, step, row = variant_rows(offsets, variants)
     num_eps = len(lengths)
-    pair_len = np.repeat(lengths, variants)
-    pair_row0 = np.concatenate([[0], np.cumsum(pair_len)])
-    pair = np.repeat(np.arange(num_eps * variants, dtype=np.int64), pair_len)
-    step = np.arange(int(pair_row0[-1])) - pair_row0[:-1][pair]
     ep = pair // variants
-    row = step + offsets[:-1][ep]
     onset = perturbation_starts(keys, lengths, variants, 1, (seed ^ _salt(kind)) & 0xFFFFFFFFFFFFFFFF)[:, 0]
     s = onset[pair]
     window = (step >= s) & (step < s + width)
