@@ -148,7 +148,7 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     if config.target not in TARGETS:
         raise CarfError(f"--target must be one of {', '.join(TARGETS)}, got {config.target!r}")
     notices = []
-    if st.get("status") == "stale":
+    if ds.is_stale("score"):
         notices.append("the scores are stale (labels changed since `carf score`): re-run `carf score DS`")
     horizon = int(st["config"].get("horizon", defaults.CHUNK_HORIZON))
     current = score.stored_thresholds(ds) or {}

@@ -89,7 +89,7 @@ def _require_labels(ds: Dataset) -> None:
     if label is None or not ds.has(S.LABELS):
         raise CarfError("is not labelled: the scorer trains on progress labels", path=str(ds.path),
                         hint="run `carf label DS` first")
-    if label.get("status") == "stale":
+    if ds.is_stale("label"):
         raise CarfError("labels are stale (the episodes changed after `carf label`)", path=str(ds.path),
                         hint="run `carf label DS` again")
 

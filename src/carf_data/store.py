@@ -319,6 +319,10 @@ class Dataset:
     def stage(self, name: str) -> dict[str, Any] | None:
         return self.manifest["stages"].get(name)
 
+    def is_stale(self, name: str) -> bool:
+        """True if stage ``name`` ran but something upstream changed since (its outputs are out of date)."""
+        return (self.stage(name) or {}).get("status") == "stale"
+
     def is_current(self, name: str, fp: str) -> bool:
         """True if stage ``name`` last ran with fingerprint ``fp`` and nothing upstream changed since."""
         st = self.stage(name)

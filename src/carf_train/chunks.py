@@ -169,7 +169,7 @@ def load_tables(path: str | os.PathLike) -> tuple[pl.DataFrame, pl.DataFrame]:
     ds = Dataset.open(path)
     if not ds.has(S.CURATED):
         raise CarfError("has no `curated` table", path=str(path), hint="run `carf score DS` first")
-    if (ds.stage("score") or {}).get("status") == "stale":  # as `carf score` refuses stale labels
+    if ds.is_stale("score"):  # as `carf score` refuses stale labels
         raise CarfError("the `curated` chunks are stale (the labels, episodes or annotations changed after "
                         "`carf score`)",
                         path=str(path), hint="run `carf score DS` again")

@@ -123,7 +123,7 @@ def _require_scores(ds: Dataset) -> None:
     if st is None or not ds.has(S.SCORES):
         raise CarfError("is not scored: the export needs every step's class", path=str(ds.path),
                         hint="run `carf score DS` first")
-    if st.get("status") == "stale":
+    if ds.is_stale("score"):
         raise CarfError("scores are stale (the episodes or labels changed after `carf score`)", path=str(ds.path),
                         hint="run `carf score DS` again")
 

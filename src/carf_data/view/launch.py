@@ -46,7 +46,7 @@ def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_s
                     ds.table_fingerprint(S.SCORES, S.SEGMENTS), outputs_changed=False)
     what = f"{path}/ ({len(files) - 1} episode recordings + {DATASET_FILE})"
     note = ""
-    if (ds.stage("score") or {}).get("status") == "stale":  # shown anyway, but not silently
+    if ds.is_stale("score"):  # shown anyway, but not silently
         note = " (note: the scores are stale, the labels changed since `carf score`; re-run `carf score DS`)"
     if serve:
         pid, url = serve_web(files, cfg)
