@@ -219,3 +219,31 @@ def test_a_rerun_does_nothing_and_a_killed_run_resumes_without_redoing_finished_
             assert after[name] == value  # untouched: same bytes, same mtime
     assert json.loads(after["pick_lift-stop/carf-s0.json"][1])["outcomes"] == \
         json.loads(before["pick_lift-stop/carf-s0.json"][1])["outcomes"]  # and the redone run is the same run
+
+
+def test_sources_find_recordings_a_task_name_with_a_slash_puts_in_a_subfolder(tmp_path):
+    """`carf sim record metaworld/pick-place-v3` writes success/metaworld/pick-place-v3_0000.mcap: the
+    calibration and the cells must find those files (they found none, and `carf ingest` got no SRC)."""
+    from carf_train.experiment.plan import Cell
+    from carf_train.experiment.prepare import sources
+
+    cfg = exp_config.load(write(tmp_path, TINY.replace('"pick_lift"', '"metaworld/pick-place-v3"')))
+    cell = Cell(cfg, cfg.tasks[0], "stop")
+    for kind, names in (("success", ["a_0001", "a_0000", "a_0002"]), ("failure", ["a_0000_slip"])):
+        d = cell.recordings / kind / "metaworld"
+        d.mkdir(parents=True)
+        for n in names:
+            (d / f"{n}.mcap").write_bytes(b"")
+    got = [Path(p).relative_to(cell.recordings).as_posix() for p in sources(cell, 2)]
+    assert got == ["success/metaworld/a_0000.mcap", "success/metaworld/a_0001.mcap",
+                   "failure/metaworld/a_0000_slip.mcap"]
+
+
+def test_sources_without_recordings_is_one_clear_error(tmp_path):
+    from carf_train.experiment.plan import Cell
+    from carf_train.experiment.prepare import sources
+
+    cfg = exp_config.load(write(tmp_path))
+    cell = Cell(cfg, cfg.tasks[0], "stop")
+    with pytest.raises(CarfError, match="no successful recordings"):
+        sources(cell, 2)

@@ -69,10 +69,18 @@ def record_cell(cell: Cell) -> Path:
 
 
 def sources(cell: Cell, successes: int) -> list[str]:
-    """The files of a dataset: the first ``successes`` successes and every failure."""
-    ok = sorted((cell.recordings / "success").glob("*.mcap"))[:successes]
-    bad = sorted((cell.recordings / "failure").glob("*.mcap"))
-    return [str(p) for p in ok + bad]
+    """The files of a dataset: the first ``successes`` successes and every failure. A task name with a
+    slash (``metaworld/pick-place-v3``) records into a subfolder, so the files are searched recursively
+    and ordered by their path below ``success/`` (the recorder's numbering)."""
+    def found(kind: str) -> list[Path]:
+        root = cell.recordings / kind
+        return sorted(root.rglob("*.mcap"), key=lambda p: p.relative_to(root).as_posix())
+
+    ok = found("success")[:successes]
+    if not ok:
+        raise CarfError("no successful recordings to build the dataset from", path=str(cell.recordings / "success"),
+                        hint="remove the cell's recordings folder so that `carf experiment run` records them again")
+    return [str(p) for p in ok + found("failure")]
 
 
 def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path) -> None:
