@@ -14,13 +14,15 @@
    ``samples/`` a factory dataset of the same size (40 successes + 16 failures x 150 steps) is used.
 3. Threshold-only re-scoring (target: well under a second): ``score_dataset`` with a new tau1.
 4. Training overhead (issue 14 target: >= 0.8): samples/s of ``scorer.train_scorer`` (its own
-   ``train_seconds``, the loop alone) against a bare loop in this process over the same chunks gathered
-   once into in-memory tensors (same MLP, AdamW, batch 64, one shuffle per epoch), alternating, best of
+   ``train_seconds``, the loop alone), on in-memory step arrays and on the same arrays in mapped files
+   as the stage trains on them (``score_bank``), against a bare loop in this process over the same
+   chunks gathered once into in-memory tensors (same MLP, AdamW, batch 64, one shuffle per epoch), alternating, best of
    ``--repeat``, on CPU seconds (steadier than wall seconds on a shared machine) and wall seconds.
 5. Peak RSS of the score stage (issue 14 target: RSS(largest) / RSS(smallest) <= 1.2): for each count in
    ``--rss-episodes``, a factory dataset (2/3 successful, 300 steps, 4 synthetic variants per success,
-   `carf label`'s defaults otherwise) is scored in a fresh subprocess with ``--rss-epochs`` epochs (peak
-   memory does not depend on the number of epochs), and its ``ru_maxrss`` is reported.
+   `carf label`'s defaults otherwise) is built by one subprocess and scored by a fresh one with
+   ``--rss-epochs`` epochs (peak memory does not depend on the number of epochs); the scoring process's
+   ``ru_maxrss`` is reported.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from carf_data import chunks, scorer  # noqa: E402
+from carf_data import scorer  # noqa: E402
 from carf_data.score import ScoreConfig, score_dataset  # noqa: E402
 from carf_data.store import Dataset  # noqa: E402
 
@@ -48,40 +50,60 @@ from carf_data.store import Dataset  # noqa: E402
 def bench_inference(n_chunks: int, obs_dim: int, action_dim: int, threads: int | None, repeats: int = 3) -> float:
     rng = np.random.default_rng(0)
     lengths = np.full(n_chunks // 150, 150)
-    _, _, index = chunks.chunk_index(lengths, 16)
-    data = scorer.ChunkData(rng.normal(size=(len(index), obs_dim)).astype(np.float32),
-                            rng.normal(size=(len(index), action_dim)).astype(np.float32), index)
+    n = int(lengths.sum())
+    data = scorer.ChunkData.over(rng.normal(size=(n, obs_dim)).astype(np.float32),
+                                 rng.normal(size=(n, action_dim)).astype(np.float32), lengths, 16)
     model = scorer.ProgressScorer(obs_dim, action_dim, 16, scorer.ScorerConfig().hidden)
     with scorer.torch_threads(threads):
-        scorer.predict(model, scorer.ChunkData(data.obs, data.actions, index[:1000]))  # warm-up
+        scorer.predict(model, scorer.ChunkData(data.obs, data.actions, data.rows[:1000], data.last, 16))  # warm-up
         best = np.inf
         for _ in range(repeats):
             t0 = time.perf_counter()
             scorer.predict(model, data)
             best = min(best, time.perf_counter() - t0)
-    return len(index) / best
+    return len(data) / best
+
+
+def _mapped(data: scorer.ChunkData, folder: str) -> scorer.ChunkData:
+    """The same chunks over step arrays in mapped files, as `carf score` trains on them (score_bank)."""
+    from carf_data.score_bank import Scratch
+
+    scratch = Scratch(folder)
+    arrays = {}
+    for name in ("obs", "actions", "last", "progress"):
+        x = getattr(data, name)
+        arrays[name] = scratch.array(x.shape, x.dtype)
+        arrays[name][:] = x
+    scratch.release()
+    return scorer.ChunkData(arrays["obs"], arrays["actions"], data.rows, arrays["last"], data.horizon,
+                            arrays["progress"], release=scratch.release)
 
 
 def bench_training(n_chunks: int, epochs: int, repeats: int) -> dict[str, float]:
-    """train_scorer's samples/s against a bare loop over pre-gathered tensors, best of ``repeats`` each."""
+    """train_scorer's samples/s on in-memory and on mapped step arrays (the stage's), against a bare loop
+    over pre-gathered tensors, best of ``repeats`` each."""
     rng = np.random.default_rng(0)
-    _, _, index = chunks.chunk_index(np.full(max(1, n_chunks // 150), 150), 16)
-    n_steps = int(index.max()) + 1
-    data = scorer.ChunkData(rng.normal(size=(n_steps, 20)).astype(np.float32),
-                            rng.normal(size=(n_steps, 8)).astype(np.float32), index,
-                            rng.random(n_steps).astype(np.float32))
+    lengths = np.full(max(1, n_chunks // 150), 150)
+    n_steps = int(lengths.sum())
+    data = scorer.ChunkData.over(rng.normal(size=(n_steps, 20)).astype(np.float32),
+                                 rng.normal(size=(n_steps, 8)).astype(np.float32), lengths, 16,
+                                 rng.random(n_steps).astype(np.float32))
+    index = data.index()
     cfg = scorer.ScorerConfig(epochs=epochs)
-    best = {"carf_cpu": np.inf, "carf_wall": np.inf, "bare_cpu": np.inf, "bare_wall": np.inf}
+    best = {f"{k}_{c}": np.inf for k in ("carf", "mapped", "bare") for c in ("cpu", "wall")}
+    tmp = tempfile.mkdtemp(prefix="carf-bench-")
+    mapped = _mapped(data, tmp)
     with scorer.torch_threads(1):
         x = torch.cat([torch.from_numpy(data.obs[index[:, 0]]), torch.from_numpy(data.actions[index]).flatten(1)], 1)
         y = torch.from_numpy(data.progress[index])
         for _ in range(repeats):
-            c0, t0 = time.process_time(), time.perf_counter()
-            _, m = scorer.train_scorer(data, None, cfg)
-            call_cpu, call_wall = time.process_time() - c0, time.perf_counter() - t0
-            # train_seconds is the loop alone (not the final MSE pass); its CPU is the call's, pro rata.
-            best["carf_wall"] = min(best["carf_wall"], m["train_seconds"])
-            best["carf_cpu"] = min(best["carf_cpu"], call_cpu * m["train_seconds"] / call_wall)
+            for key, d in (("carf", data), ("mapped", mapped)):
+                c0, t0 = time.process_time(), time.perf_counter()
+                _, m = scorer.train_scorer(d, None, cfg)
+                call_cpu, call_wall = time.process_time() - c0, time.perf_counter() - t0
+                # train_seconds is the loop alone (not the final MSE pass); its CPU is the call's, pro rata.
+                best[f"{key}_wall"] = min(best[f"{key}_wall"], m["train_seconds"])
+                best[f"{key}_cpu"] = min(best[f"{key}_cpu"], call_cpu * m["train_seconds"] / call_wall)
             torch.manual_seed(0)
             net = scorer.ProgressScorer(20, 8, 16, cfg.hidden).net
             opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -98,29 +120,32 @@ def bench_training(n_chunks: int, epochs: int, repeats: int) -> dict[str, float]
             best["bare_wall"] = min(best["bare_wall"], time.perf_counter() - t0)
     n = len(index) * epochs
     out = {f"train_samples_per_s_{k}": round(n / v) for k, v in best.items()}
-    out["train_ratio_cpu"] = round(best["bare_cpu"] / best["carf_cpu"], 3)
-    out["train_ratio_wall"] = round(best["bare_wall"] / best["carf_wall"], 3)
+    for key in ("carf", "mapped"):
+        out[f"train_ratio_{key}_cpu"] = round(best["bare_cpu"] / best[f"{key}_cpu"], 3)
+        out[f"train_ratio_{key}_wall"] = round(best["bare_wall"] / best[f"{key}_wall"], 3)
     out["train_chunks"] = len(index)
     return out
 
 
-_RSS = ("import sys, resource, warnings; sys.path.insert(0, sys.argv[3]); from score_factory import make_labelled; "
-        "from carf_data.score import ScoreConfig, score_dataset; from carf_data.scorer_config import ScorerConfig; "
-        "n = int(sys.argv[1]); ok = (2 * n) // 3; "
-        "ds = make_labelled(sys.argv[2], variants=4, n_success=ok, n_failed=n - ok, num_steps=300, state_dim=19, "
-        "action_dim=8, changes=(100, 200)); "
-        "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; "
-        "score_dataset(ds, ScoreConfig(scorer=ScorerConfig(epochs=int(sys.argv[4]))), retrain=True); "
-        "print(base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+_BUILD = ("import sys, warnings; sys.path.insert(0, sys.argv[3]); from score_factory import make_labelled; "
+          "n = int(sys.argv[1]); ok = (2 * n) // 3; "
+          "make_labelled(sys.argv[2], variants=4, n_success=ok, n_failed=n - ok, num_steps=300, state_dim=19, "
+          "action_dim=8, changes=(100, 200))")
+_RSS = ("import sys, resource; from carf_data.score import ScoreConfig, score_dataset; "
+        "from carf_data.scorer_config import ScorerConfig; from carf_data.store import Dataset; "
+        "score_dataset(Dataset.open(sys.argv[1]), ScoreConfig(scorer=ScorerConfig(epochs=int(sys.argv[2]))), "
+        "retrain=True); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
 
 
-def score_rss(episodes: int, epochs: int, tmp: Path) -> tuple[float, float]:
-    """Peak RSS (MiB) of a fresh process after building a factory dataset of ``episodes`` episodes, and after
-    scoring it (the stage's peak, if it exceeds the build's)."""
-    out = subprocess.run([sys.executable, "-c", _RSS, str(episodes), str(tmp / f"rss_{episodes}"),
-                          str(ROOT / "tests"), str(epochs)], check=True, capture_output=True, text=True)
-    before, after = (int(v) / 1024 for v in out.stdout.split()[-2:])  # Linux: KiB
-    return before, after
+def score_rss(episodes: int, epochs: int, tmp: Path) -> float:
+    """Peak RSS (MiB) of a fresh process that scores a factory dataset of ``episodes`` episodes (2/3
+    successful, 300 steps, 4 synthetic variants each), built beforehand by another process."""
+    path = tmp / f"rss_{episodes}"
+    subprocess.run([sys.executable, "-c", _BUILD, str(episodes), str(path), str(ROOT / "tests")], check=True,
+                   capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", _RSS, str(path), str(epochs)], check=True, capture_output=True,
+                         text=True)
+    return int(out.stdout.split()[-1]) / 1024  # Linux: KiB
 
 
 def sample_dataset(tmp: Path) -> tuple[Dataset, str]:
@@ -159,20 +184,21 @@ def main() -> None:
     if args.train_chunks:
         t = bench_training(args.train_chunks, args.train_epochs, args.repeat)
         out.update(t)
-        print(f"training: carf {t['train_samples_per_s_carf_cpu']:,} samples/CPU-s ({t['train_samples_per_s_carf_wall']:,}"
-              f"/s wall), bare loop {t['train_samples_per_s_bare_cpu']:,} ({t['train_samples_per_s_bare_wall']:,}); "
-              f"ratio {t['train_ratio_cpu']:.2f} CPU, {t['train_ratio_wall']:.2f} wall (target >= 0.8; "
-              f"{t['train_chunks']:,} chunks x {args.train_epochs} epoch(s); load {os.getloadavg()[0]:.1f})", flush=True)
+        print(f"training: carf {t['train_samples_per_s_carf_cpu']:,} samples/CPU-s in memory, "
+              f"{t['train_samples_per_s_mapped_cpu']:,} on mapped arrays (the stage's), bare loop "
+              f"{t['train_samples_per_s_bare_cpu']:,}; ratio {t['train_ratio_carf_cpu']:.2f} in memory, "
+              f"{t['train_ratio_mapped_cpu']:.2f} mapped (CPU; wall {t['train_ratio_carf_wall']:.2f} / "
+              f"{t['train_ratio_mapped_wall']:.2f}; target >= 0.8; {t['train_chunks']:,} chunks x "
+              f"{args.train_epochs} epoch(s); load {os.getloadavg()[0]:.1f})", flush=True)
     if args.rss_episodes:
         counts = [int(c) for c in args.rss_episodes.split(",")]
         with tempfile.TemporaryDirectory() as tmp:
             rss = {n: score_rss(n, args.rss_epochs, Path(tmp)) for n in counts}
-        for n, (b, a) in rss.items():
+        for n, a in rss.items():
             out[f"peak_rss_mib_{n}"] = round(a, 1)
-            out[f"rss_before_score_mib_{n}"] = round(b, 1)
-            print(f"peak RSS scoring {n} episodes: {a:.0f} MiB ({b:.0f} MiB after building the dataset)", flush=True)
+            print(f"peak RSS of `carf score` on {n} episodes: {a:.0f} MiB", flush=True)
         lo, hi = min(counts), max(counts)
-        out["rss_ratio"] = round(rss[hi][1] / rss[lo][1], 3)
+        out["rss_ratio"] = round(rss[hi] / rss[lo], 3)
         print(f"RSS({hi}) / RSS({lo}) = {out['rss_ratio']:.2f} (target <= 1.2)")
     if not args.no_sample:
         with tempfile.TemporaryDirectory() as tmp:

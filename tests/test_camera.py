@@ -3,6 +3,7 @@ and a scorer with an image encoder trained, saved and reloaded from safetensors.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -51,11 +52,11 @@ def test_score_with_a_camera_trains_saves_and_reloads_the_encoder(tmp_path):
     ds = Dataset.open(path)
     assert ds.stage("score")["config"]["camera"] == "front"
     # The frames reach the prediction: other frames, other progress.
-    from carf_data import score
+    from carf_data import score_bank
 
-    bank, _ = score._bank(ds, ds.read(S.EPISODES), True, 16, camera_name="front")
+    bank, _ = score_bank.build(ds, ds.read(S.EPISODES), True, 16, camera_name="front")
     data = bank.data(np.arange(len(bank.seq)) < 50)
-    dark = scorer.ChunkData(data.obs, data.actions, data.index, None, np.zeros_like(data.images), data.image_row)
+    dark = dataclasses.replace(data, images=np.zeros_like(data.images))
     assert not np.allclose(scorer.predict(model, data), scorer.predict(model, dark))
     # Reused while nothing changed; a camera that is not there is one line.
     ds.drop(S.SCORES)

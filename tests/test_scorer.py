@@ -29,9 +29,8 @@ def _problem(n_seq: int, length: int = 100, seed: int = 0) -> scorer.ChunkData:
     for _ in range(n_seq):
         obs.append(np.stack([t / length + rng.normal(0, 0.01, length), grip, rng.normal(0, 1, length)], 1))
         act.append(np.concatenate([rng.normal(0, 0.1, (length, 2)), grip[:, None]], 1))
-    _, _, index = chunks.chunk_index(np.full(n_seq, length), 16)
-    return scorer.ChunkData(np.concatenate(obs).astype(np.float32), np.concatenate(act).astype(np.float32),
-                            index, np.tile(p, n_seq))
+    return scorer.ChunkData.over(np.concatenate(obs).astype(np.float32), np.concatenate(act).astype(np.float32),
+                                 np.full(n_seq, length), 16, np.tile(p, n_seq))
 
 
 def test_a_fixed_seed_scorer_learns_the_progress_labels():
@@ -40,7 +39,7 @@ def test_a_fixed_seed_scorer_learns_the_progress_labels():
     model, m = scorer.train_scorer(train, val, cfg)
     # The bound: a constant predictor (the mean label) has MSE = the label variance (~0.1 here); a scorer
     # that learned the clock-to-progress map must be at least 10x better on unseen sequences.
-    assert m["constant_mse"] == pytest.approx(np.var(val.progress[val.index]), rel=0.05)
+    assert m["constant_mse"] == pytest.approx(np.var(val.progress[val.index()]), rel=0.05)
     assert m["val_mse"] < 0.1 * m["constant_mse"], m
     assert m["epoch_loss"][-1] < m["epoch_loss"][0]
     # Fixed seed: training again gives the same weights.
@@ -75,3 +74,39 @@ def test_constant_dimensions_do_not_blow_up_normalisation():
 def test_loading_an_empty_folder_is_a_user_error(tmp_path):
     with pytest.raises(CarfError, match="no trained scorer"):
         scorer.load(tmp_path)
+
+
+def test_a_chunks_rows_are_chunk_index_without_the_n_by_h_array():
+    lengths = np.array([1, 5, 17, 3])
+    _, _, index = chunks.chunk_index(lengths, 4)
+    data = scorer.ChunkData.over(np.zeros((26, 1), np.float32), np.zeros((26, 1), np.float32), lengths, 4)
+    np.testing.assert_array_equal(data.index(), index)
+    np.testing.assert_array_equal(data.index(np.array([3, 25])), index[[3, 25]])
+    got = np.concatenate([idx for _, idx in data.blocks(size=7)])
+    np.testing.assert_array_equal(got, index)
+
+
+def test_training_and_scoring_read_memory_mapped_arrays_and_hand_their_pages_back(tmp_path):
+    """The step arrays of `carf score` are mapped files: the same weights as in-memory arrays, and every
+    pass over them calls release."""
+    import mmap
+
+    data = _problem(4)
+    mapped = {}
+    for name in ("obs", "actions", "progress"):
+        x = getattr(data, name)
+        f = open(tmp_path / name, "w+b")
+        f.truncate(x.nbytes)
+        m = mmap.mmap(f.fileno(), x.nbytes)
+        arr = np.frombuffer(m, x.dtype).reshape(x.shape)
+        arr[:] = x
+        mapped[name] = arr
+    calls = []
+    on_disk = scorer.ChunkData(mapped["obs"], mapped["actions"], data.rows, data.last, 16, mapped["progress"],
+                               release=lambda: calls.append(1))
+    cfg = scorer.ScorerConfig(hidden=16, epochs=2)
+    a, ma = scorer.train_scorer(data, None, cfg)
+    b, mb = scorer.train_scorer(on_disk, None, cfg)
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(b.state_dict()[k], v, rtol=0, atol=0)
+    assert ma["train_mse"] == mb["train_mse"] and len(calls) >= 2

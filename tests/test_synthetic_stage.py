@@ -13,7 +13,7 @@ from dataset_factory import make_dataset
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import detection, score
+from carf_data import detection, score_bank
 from carf_data import schema as S
 from carf_data import synthetic_kinds as SK
 from carf_data.store import Dataset
@@ -69,17 +69,17 @@ def test_bad_kinds_and_objects_are_one_line_errors(tmp_path):
 def test_score_trains_on_the_perturbed_state_and_drops_only_ambiguous_chunks(tmp_path):
     path = _labelled(tmp_path, "--kinds", "flip,object_offset", "--objects", 3)
     ds = Dataset.open(path)
-    bank, _ = score._bank(ds, ds.read(S.EPISODES), True, 16)
+    bank, _ = score_bank.build(ds, ds.read(S.EPISODES), True, 16)
     seqs = bank.seqs
     obj = seqs.with_row_index("_s").filter(pl.col("name").str.contains("#object_offset"))
     assert len(obj)
-    keep = score._unambiguous(bank)
+    keep = score_bank.unambiguous(bank)
     steps = Dataset.open(path).read(S.STEPS)
     for r in obj.iter_rows(named=True):
         m = bank.seq == r["_s"]
         start, onset = bank.start[m], r[detection.ONSET]
         # The observation carries the moved object from the onset on (the source's before it).
-        rows = bank.index[m][:, 0]
+        rows = np.flatnonzero(m)
         src = np.stack(steps.filter(pl.col(S.EPISODE_ID) == r[S.EPISODE_ID]).sort(S.STEP)[S.STATE].to_numpy())
         moved = (bank.obs[rows, :6] != src[start]).any(1)
         np.testing.assert_array_equal(moved, start >= onset)
@@ -89,7 +89,7 @@ def test_score_trains_on_the_perturbed_state_and_drops_only_ambiguous_chunks(tmp
     flips = seqs.with_row_index("_s").filter(pl.col("name").str.contains("#syn"))
     for r in flips.iter_rows(named=True):
         m = bank.seq == r["_s"]
-        want = (bank.start[m] < r[detection.ONSET]) | bank.perturbed[bank.index[m]].any(1)
+        want = (bank.start[m] < r[detection.ONSET]) | bank.perturbed[bank.index_of(np.flatnonzero(m))].any(1)
         np.testing.assert_array_equal(keep[m], want)
 
 
@@ -105,7 +105,7 @@ def test_object_state_adds_object_minus_ee_features(tmp_path):
     assert cfg["obs_dim"] == 6 + 1 + 3 and cfg["objects"] == [3]  # state, gripper, object - ee
     ds = Dataset.open(path)
     assert ds.stage("score")["config"]["object_state"] is True
-    bank, _ = score._bank(ds, ds.read(S.EPISODES), True, 16, (3,))
+    bank, _ = score_bank.build(ds, ds.read(S.EPISODES), True, 16, (3,))
     steps = ds.read(S.STEPS).sort(S.EPISODE_ID, S.STEP)
     state, ee = np.stack(steps[S.STATE].to_numpy()), np.stack(steps[S.EE_POS].to_numpy())
     np.testing.assert_allclose(bank.obs[:len(steps), 7:], state[:, 3:6] - ee, atol=1e-6)

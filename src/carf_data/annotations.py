@@ -246,11 +246,13 @@ def overridden(scores: pl.DataFrame, annotations: pl.DataFrame) -> pl.DataFrame:
     ).drop(S.CLASS, S.ANNOTATION_ID)
 
 
-def curated(ds: Dataset, scores: pl.DataFrame) -> tuple[pl.DataFrame, dict]:
-    """The `curated` table from the scorer's ``scores`` and the dataset's annotations, and a summary
-    for the score stage's metrics: chunks annotated, chunks whose class the annotations changed, and
-    the annotations that match no scored chunk (an episode re-ingested shorter, or not scored)."""
-    ann = read(ds)
+def curated(ds: Dataset, scores: pl.DataFrame, ann: pl.DataFrame | None = None) -> tuple[pl.DataFrame, dict]:
+    """The `curated` table from the scorer's ``scores`` and the dataset's annotations (``ann``: read here
+    when None), and a summary for the score stage's metrics: chunks annotated, chunks whose class the
+    annotations changed, and the annotations that match no scored chunk (an episode re-ingested shorter,
+    or not scored). Scores taken part by part (whole episodes each) give summaries that :func:`merged`
+    adds up to the whole's."""
+    ann = read(ds) if ann is None else ann
     if ann.is_empty():
         return segments.curated_frame(scores), {"annotations": 0, "chunks": 0, "changed": 0, "unmatched": []}
     df = overridden(scores, ann)
@@ -259,3 +261,15 @@ def curated(ds: Dataset, scores: pl.DataFrame) -> tuple[pl.DataFrame, dict]:
     unmatched = [int(i) for i, e in ann.select(S.ANNOTATION_ID, S.EPISODE_ID).iter_rows() if e not in scored]
     return segments.curated_frame(df), {"annotations": len(ann), "changed": changed, "unmatched": unmatched,
                                         "chunks": int((df[S.LABEL_SOURCE] == S.FROM_ANNOTATION).sum())}
+
+
+def merged(parts: list[dict]) -> dict:
+    """The summary of :func:`curated` over the whole from those of its parts: counts add up, and an
+    annotation is unmatched when no part matched it."""
+    if not parts:
+        return {"annotations": 0, "chunks": 0, "changed": 0, "unmatched": []}
+    unmatched = set(parts[0]["unmatched"])
+    for p in parts[1:]:
+        unmatched &= set(p["unmatched"])
+    return {"annotations": parts[0]["annotations"], "changed": sum(p["changed"] for p in parts),
+            "unmatched": sorted(unmatched), "chunks": sum(p["chunks"] for p in parts)}

@@ -39,6 +39,17 @@ def chunk_index(lengths: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarr
     return seq, start, index
 
 
+def sequence_rows(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of sequences stored back to back: ``(offset, last)``, the first and the last row of the row's
+    sequence. Chunk i starts at row i, and its step j is row min(i + j, last[i]): ``chunk_index`` without
+    the (N, H) array."""
+    lengths = np.asarray(lengths, np.int64)
+    if lengths.size and lengths.min() < 1:
+        raise ValueError("every sequence needs at least one step")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    return np.repeat(starts, lengths), np.repeat(starts + lengths - 1, lengths)
+
+
 def importance(progress: np.ndarray) -> np.ndarray:
     """g(x_{t:t+H-1}) = p_{t+H-1} - p_t (paper eq. 4) for each row of an (N, H) array of progress values.
 

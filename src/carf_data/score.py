@@ -30,10 +30,12 @@ import pyarrow.parquet as pq
 from carf_data import (
     annotations,
     camera,
-    chunks,
+    cluster,
     detection,
     failure_position,
+    score_bank,
     score_checks,
+    score_parts,
     segments,
     thresholds,
 )
@@ -64,8 +66,12 @@ class ScoreConfig:
     # The scorer also sees this camera's frame of o_t through a small image encoder (scorer.ImageEncoder).
     camera: str | None = None
     # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
-    # (after a flipped window ends): see _unambiguous.
+    # (after a flipped window ends): see score_bank.unambiguous.
     drop_ambiguous_synthetic: bool = True
+    # Run the inference as Ray tasks, one per group of episodes (an address as in carf_data.cluster); how the
+    # work runs, not what it computes: not part of any fingerprint.
+    ray: str | None = None
+    ray_retries: int = cluster.RETRIES  # re-runs of a task whose worker died, before the run fails (nothing published)
 
 
 @dataclass
@@ -94,216 +100,10 @@ def _require_labels(ds: Dataset) -> None:
                         hint="run `carf label DS` again")
 
 
-def _flat(series: pl.Series, what: str, frame: pl.DataFrame, ids: str, path: str) -> np.ndarray:
-    """(N, D) float32 from a list column, after checking every row has the same length D."""
-    lens = series.list.len()
-    if len(series) == 0:
-        return np.zeros((0, 0), np.float32)
-    sizes = frame.select(pl.col(ids), lens.alias("_d")).group_by("_d").agg(pl.col(ids).first(), pl.len())
-    if len(sizes) > 1:
-        sizes = sizes.sort("len", descending=True)
-        d0, (d1, eid) = sizes["_d"][0], (sizes["_d"][1], sizes[ids][1])
-        raise CarfError(f"{what} has {d1} values here but {d0} in the other episodes", path=path, episode=eid,
-                        hint="ingest every episode with the same mapping, or leave this one out")
-    d = int(lens[0])
-    if d == 0:
-        raise CarfError(f"{what} is empty", path=path, episode=str(frame[ids][0]), hint="check the mapping")
-    # astype copies: polars hands out read-only buffers, torch wants writable ones.
-    return series.explode().to_numpy().astype(np.float32).reshape(-1, d)
-
-
-def _check_finite(x: np.ndarray, frame: pl.DataFrame, ids: str, what: str, path: str) -> None:
-    bad = ~np.isfinite(x).all(1) if x.ndim == 2 else ~np.isfinite(x)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise CarfError(f"{what} holds NaN or inf at step {frame[S.STEP][row]}", path=path,
-                        episode=str(frame[ids][row]), hint="fix or drop the episode, then re-ingest")
-
-
-def _check_contiguous(frame: pl.DataFrame, ids: str, path: str, table: str) -> None:
-    bad = frame.select(pl.col(ids), pl.col(S.STEP), pl.int_range(pl.len()).over(ids).alias("_i")).filter(
-        pl.col(S.STEP) != pl.col("_i"))
-    if len(bad):
-        raise CarfError(f"`{table}` steps are not numbered 0..T-1 (gap at step {bad['_i'][0]})", path=path,
-                        episode=str(bad[ids][0]), hint="re-run the stage that wrote it")
-
-
-@dataclass
-class _Bank:
-    """Step arrays of every real episode followed by every synthetic variant, and the chunks over them."""
-
-    obs: np.ndarray
-    actions: np.ndarray
-    progress: np.ndarray  # NaN where unlabelled (failed episodes)
-    perturbed: np.ndarray  # per step: flipped by a synthetic variant (False for real episodes)
-    state_moved: np.ndarray  # per step: the perturbation is in the state (object_offset), not the action
-    seqs: pl.DataFrame  # one row per sequence: seq, kind, name, episode_id, task, success, length, onset, onset_label
-    seq: np.ndarray  # per chunk
-    start: np.ndarray  # per chunk
-    index: np.ndarray  # per chunk, (N, H)
-    images: np.ndarray | None = None  # decoded camera frames (ScoreConfig.camera), (N_frames, 3, S, S)
-    image_row: np.ndarray | None = None  # per step: the frame it sees
-
-    def data(self, mask: np.ndarray) -> "scorer.ChunkData":  # noqa: F821,UP037
-        from carf_data import scorer  # torch: imported only when the model is needed
-
-        return scorer.ChunkData(self.obs, self.actions, self.index[mask], self.progress, self.images, self.image_row)
-
-
 def _objects(ds: Dataset) -> tuple[int, ...]:
     """The state index of each object's x, as `carf label --objects` recorded them."""
     st = ds.stage("label") or {}
     return tuple(int(i) for i in st.get("config", {}).get("objects") or ())
-
-
-def _object_features(state: np.ndarray, ee: np.ndarray, objects: tuple[int, ...]) -> np.ndarray:
-    """(N, 3 * objects): each object's position minus the end effector's."""
-    return np.concatenate([state[:, i:i + 3] - ee for i in objects], 1).astype(np.float32)
-
-
-def _frames(ds: Dataset, steps: pl.DataFrame, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """(decoded frames, per row of ``steps`` the frame it sees) of camera ``name``."""
-    if name not in ds.cameras():
-        raise CarfError(f"has no camera {name!r} (cameras: {', '.join(ds.cameras()) or 'none'})",
-                        path=str(ds.path), hint="name a recorded camera with --camera, or leave it out")
-    frames = ds.scan(S.frames_table(name)).select(S.EPISODE_ID, S.STEP, S.IMAGE).join(
-        steps.select(S.EPISODE_ID).unique().lazy(), on=S.EPISODE_ID, how="semi").collect()
-    row = camera.step_frames(steps, frames, path=str(ds.path))
-    return camera.decode(frames[S.IMAGE].to_list()), row
-
-
-def _bank(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int,
-          objects: tuple[int, ...] = (), camera_name: str | None = None) -> tuple[_Bank, list[str]]:
-    """``objects`` non-empty: append the object-aware features (ScoreConfig.object_state); ``camera_name``:
-    decode its frames for the image encoder."""
-    path, notices = str(ds.path), []
-    eps = episodes.filter(pl.col(S.SUCCESS).is_not_null()).sort(S.EPISODE_ID)
-    cols = [S.EPISODE_ID, S.STEP, S.STATE, S.ACTION, S.GRIPPER] + ([S.EE_POS] if objects else [])
-    steps = ds.scan(S.STEPS).select(cols).join(
-        eps.lazy().select(S.EPISODE_ID), on=S.EPISODE_ID, how="semi").sort(S.EPISODE_ID, S.STEP).collect()
-    _check_contiguous(steps, S.EPISODE_ID, path, S.STEPS)
-    state = _flat(steps[S.STATE], "the observation (`state`)", steps, S.EPISODE_ID, path)
-    actions = _flat(steps[S.ACTION], "the action", steps, S.EPISODE_ID, path)
-    grip = steps[S.GRIPPER]
-    if use_gripper and grip.null_count() == len(grip):
-        use_gripper = False
-        notices.append("no gripper signal in `steps`: the scorer sees `state` only")
-    elif use_gripper and grip.null_count():
-        row = int(np.flatnonzero(grip.is_null().to_numpy())[0])
-        raise CarfError("`gripper` is missing at some steps", path=path, episode=str(steps[S.EPISODE_ID][row]),
-                        hint="map the gripper for every episode, or pass --no-gripper")
-    obs = np.concatenate([state, grip.to_numpy().astype(np.float32)[:, None]], 1) if use_gripper else state
-    ee = None
-    if objects:
-        if steps[S.EE_POS].null_count():
-            row = int(np.flatnonzero(steps[S.EE_POS].is_null().to_numpy())[0])
-            raise CarfError("--object-state needs the end-effector position, but `ee_pos` is missing", path=path,
-                            episode=str(steps[S.EPISODE_ID][row]),
-                            hint="map ee_pos under [fields] and re-ingest, or leave out --object-state")
-        ee = _flat(steps[S.EE_POS], "the end-effector position (`ee_pos`)", steps, S.EPISODE_ID, path)
-        if max(objects) + 3 > state.shape[1]:
-            raise CarfError(f"`carf label --objects` names state index {max(objects)}, but the state has "
-                            f"{state.shape[1]} values", path=path, hint="relabel with the right --objects")
-    _check_finite(obs, steps, S.EPISODE_ID, "the observation", path)
-    images, image_row = _frames(ds, steps, camera_name) if camera_name else (None, None)
-    _check_finite(actions, steps, S.EPISODE_ID, "the action", path)
-
-    labels = ds.scan(S.LABELS).select(S.EPISODE_ID, S.STEP, S.PROGRESS).collect()
-    lab = steps.select(S.EPISODE_ID, S.STEP).join(labels, on=[S.EPISODE_ID, S.STEP], how="left",
-                                                  maintain_order="left")
-    ok_ids = eps.filter(pl.col(S.SUCCESS))[S.EPISODE_ID]
-    missing = lab.filter(pl.col(S.EPISODE_ID).is_in(ok_ids.implode()) & pl.col(S.PROGRESS).is_null())
-    if len(missing):
-        raise CarfError(f"successful episode has no progress label at step {missing[S.STEP][0]}", path=path,
-                        episode=str(missing[S.EPISODE_ID][0]), hint="run `carf label DS` again")
-    progress = lab[S.PROGRESS].fill_null(float("nan")).to_numpy().astype(np.float32)
-    perturbed = np.zeros(len(progress), bool)
-    state_moved = np.zeros(len(progress), bool)
-
-    lengths = steps.group_by(S.EPISODE_ID, maintain_order=True).len()
-    seqs = eps.select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS).join(
-        lengths, on=S.EPISODE_ID, maintain_order="left").with_columns(
-        pl.lit("episode").alias("kind"), pl.col(S.EPISODE_ID).alias("name"),
-        pl.lit(None, pl.Int64).alias(detection.ONSET), pl.lit(None, pl.Float32).alias(detection.ONSET_LABEL))
-    no_steps = seqs.filter(pl.col("len").is_null())
-    if len(no_steps):
-        raise CarfError("episode has no steps", path=path, episode=str(no_steps[S.EPISODE_ID][0]),
-                        hint="re-ingest it or drop it")
-
-    syn = ds.scan(S.SYNTHETIC).join(ok_ids.to_frame().lazy(), on=S.EPISODE_ID, how="semi").sort(
-        S.VARIANT_ID, S.STEP).collect()
-    if len(syn):
-        _check_contiguous(syn, S.VARIANT_ID, path, S.SYNTHETIC)
-        rows = steps.select(S.EPISODE_ID, S.STEP).with_row_index("_row")
-        syn = syn.join(rows, on=[S.EPISODE_ID, S.STEP], how="left", maintain_order="left")
-        if syn["_row"].null_count():
-            bad = syn.filter(pl.col("_row").is_null())
-            raise CarfError("synthetic variant has steps its source episode lacks", path=path,
-                            episode=str(bad[S.EPISODE_ID][0]), hint="run `carf label DS` again")
-        s_act = _flat(syn[S.ACTION], "the synthetic action", syn, S.EPISODE_ID, path)
-        if s_act.shape[1] != actions.shape[1]:
-            raise CarfError(f"synthetic actions have {s_act.shape[1]} values, `steps` {actions.shape[1]}",
-                            path=path, episode=str(syn[S.EPISODE_ID][0]), hint="run `carf label DS` again")
-        s_rows = syn["_row"].to_numpy()
-        s_obs = obs[s_rows]  # a copy: fancy indexing
-        if use_gripper:
-            s_obs[:, -1] = syn[S.GRIPPER].to_numpy()
-        s_state = state[s_rows]
-        has_state = ~syn[S.STATE].is_null().to_numpy() if S.STATE in syn.columns else np.zeros(len(syn), bool)
-        if has_state.any():  # object_offset variants carry their perturbed state
-            moved = _flat(syn[S.STATE].filter(pl.Series(has_state)), "the synthetic state",
-                          syn.filter(pl.Series(has_state)), S.EPISODE_ID, path)
-            if moved.shape[1] != state.shape[1]:
-                raise CarfError(f"synthetic states have {moved.shape[1]} values, `steps` {state.shape[1]}",
-                                path=path, episode=str(syn[S.EPISODE_ID][0]), hint="run `carf label DS` again")
-            s_state[has_state] = moved
-            s_obs[has_state, :state.shape[1]] = moved
-        if objects:
-            s_obs = np.concatenate([s_obs, _object_features(s_state, ee[s_rows], objects)], 1)
-        s_prog = syn[S.PROGRESS].to_numpy().astype(np.float32)
-        # Onset = first perturbed step; the label just before it says whether progress drops there.
-        per = syn.with_columns(pl.col(S.PROGRESS).shift(1, fill_value=0.0).over(S.VARIANT_ID).alias("_prev")).group_by(
-            S.VARIANT_ID, maintain_order=True).agg(
-            pl.col(S.EPISODE_ID).first(), pl.len(),
-            pl.col(S.STEP).filter(pl.col(S.PERTURBED)).min().cast(pl.Int64).alias(detection.ONSET),
-            pl.col("_prev").filter(pl.col(S.PERTURBED)).first().cast(pl.Float32).alias(detection.ONSET_LABEL))
-        syn_seqs = per.join(seqs.select(S.EPISODE_ID, S.TASK), on=S.EPISODE_ID, maintain_order="left").select(
-            S.EPISODE_ID, S.TASK, pl.lit(False).alias(S.SUCCESS), pl.col("len").cast(lengths["len"].dtype),
-            pl.lit("synthetic").alias("kind"), pl.col(S.VARIANT_ID).alias("name"), detection.ONSET,
-            detection.ONSET_LABEL)
-        if objects:
-            obs = np.concatenate([obs, _object_features(state, ee, objects)], 1)
-        obs, actions = np.concatenate([obs, s_obs]), np.concatenate([actions, s_act])
-        progress = np.concatenate([progress, s_prog])
-        perturbed = np.concatenate([perturbed, syn[S.PERTURBED].to_numpy()])
-        state_moved = np.concatenate([state_moved, has_state])
-        if image_row is not None:
-            image_row = np.concatenate([image_row, image_row[s_rows]])  # a variant sees its source's frames
-        seqs = pl.concat([seqs.select(syn_seqs.columns), syn_seqs])
-    else:
-        if objects:
-            obs = np.concatenate([obs, _object_features(state, ee, objects)], 1)
-        notices.append("no synthetic failures in `synthetic`: the scorer learns from successful episodes only")
-    seqs = seqs.with_row_index("seq")
-    seq, start, index = chunks.chunk_index(seqs["len"].to_numpy(), horizon)
-    return _Bank(obs, actions, progress, perturbed, state_moved, seqs, seq, start, index, images, image_row), notices
-
-
-def _unambiguous(bank: _Bank) -> np.ndarray:
-    """Per chunk: False for a synthetic chunk whose inputs are exactly its source episode's chunk's
-    but whose labels are not (they drop at the onset): a contradiction an MLP can only average.
-
-    The scorer sees the observation at the chunk's start and its H actions, so a synthetic chunk's
-    inputs differ from its source's iff one of its actions is perturbed (flips and the action kinds
-    perturb the action, flips the gripper too) or its start step's state is (object_offset). Kept:
-    chunks of real episodes, chunks that end before the onset (the source's labels), and chunks with
-    a perturbed input. Dropped: chunks after a flipped window ends, and object_offset chunks that start
-    before the onset but reach past it."""
-    syn = (bank.seqs["kind"] == "synthetic").to_numpy()[bank.seq]
-    onset = bank.seqs[detection.ONSET].fill_null(np.iinfo(np.int32).max).to_numpy()[bank.seq]
-    action_moved = bank.perturbed & ~bank.state_moved
-    changed = action_moved[bank.index].any(1) | bank.state_moved[bank.index[:, 0]]
-    return ~syn | (bank.start + bank.index.shape[1] - 1 < onset) | changed
 
 
 def _split(episodes: pl.DataFrame, share: float, seed: int) -> set[str]:
@@ -333,31 +133,14 @@ def _thresholds(episodes: pl.DataFrame, ds: Dataset, tau1, tau2, c1, c2) -> dict
     return {t: {"K": ks.get(t, 1), "tau1": p[0], "tau2": p[1]} for t, p in sorted(pairs.items())}
 
 
-def _per_row(frame: pl.DataFrame, ths: dict[str, dict[str, float]], task_col: str = S.TASK):
-    task = frame[task_col].fill_null("")
-    t1 = task.replace_strict({t: v["tau1"] for t, v in ths.items()}, return_dtype=pl.Float64).to_numpy()
-    t2 = task.replace_strict({t: v["tau2"] for t, v in ths.items()}, return_dtype=pl.Float64).to_numpy()
-    return t1, t2
-
-
-def _classified(scores: pl.DataFrame, episodes: pl.DataFrame, ths) -> pl.DataFrame:
-    """`scores` with segment_class recomputed from importance and the per-task thresholds."""
-    meta = episodes.select(S.EPISODE_ID, pl.col(S.TASK).fill_null(""), S.SUCCESS)
-    df = scores.drop(S.SEGMENT_CLASS, strict=False).join(meta, on=S.EPISODE_ID, how="left", maintain_order="left")
-    t1, t2 = _per_row(df, ths)
-    codes = segments.classify_codes(df[S.IMPORTANCE].to_numpy(), t1, t2, df[S.SUCCESS].fill_null(False).to_numpy())
-    return df.with_columns(pl.Series(S.SEGMENT_CLASS, segments.class_names(codes), dtype=pl.String)).select(
-        S.SCHEMAS[S.SCORES].names)
-
-
-def _summary(scores: pl.DataFrame) -> pl.DataFrame:
-    agg = scores.group_by(S.SEGMENT_CLASS).agg(pl.len().alias("chunks"), pl.col(S.EPISODE_ID).n_unique().alias("episodes"))
-    order = pl.DataFrame({S.SEGMENT_CLASS: list(S.CLASSES)})
-    return order.join(agg, on=S.SEGMENT_CLASS, how="left").fill_null(0).rename({S.SEGMENT_CLASS: "class"})
+_per_row, _classified = score_parts.per_row, score_parts.classified
+_summary = score_parts.class_summary
 
 
 def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame | None, ths, horizon: int,
-             scorer_metrics: dict) -> dict[str, Any]:
+             scorer_metrics: dict, summary: pl.DataFrame | None = None) -> dict[str, Any]:
+    """The stage's metrics; ``scores`` may hold the failed episodes' chunks alone when ``summary`` (the
+    classes' chunks and episodes over every chunk) is given."""
     out: dict[str, Any] = {k: scorer_metrics.get(k) for k in (
         "val_mse", "constant_mse", "val_mse_success", "constant_mse_success", "val_mse_synthetic",
         "constant_mse_synthetic", "train_mse", "train_seconds", "train_chunks", "val_chunks")}
@@ -369,7 +152,7 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
     out["class_fractions"] = {c: (float((failed[S.SEGMENT_CLASS] == c).mean()) if len(failed) else None)
                               for c in (S.PROGRESSIVE, S.FAILURE_CRITICAL, S.INDETERMINATE)}
     out["classes"] = {r["class"]: {"chunks": r["chunks"], "episodes": r["episodes"]}
-                      for r in _summary(scores).iter_rows(named=True)}
+                      for r in (_summary(scores) if summary is None else summary).iter_rows(named=True)}
     out["thresholds"] = ths
     out["warnings"] = score_checks.score_warnings(episodes, horizon, out)  # probably-wrong results, said out loud
     return out
@@ -377,17 +160,23 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
 
 def _write(ds: Dataset, scores: pl.DataFrame, config: dict, fp: str, metrics: dict, position: dict | None,
            **extra) -> None:
-    """Publish scores, segments and curated in one manifest save, with the stage record (holding the
-    failure-position shares under failure_position.KEY) and metrics."""
+    """Publish scores, segments and curated (one part each) with the stage record and metrics."""
     curated, metrics["annotations"] = annotations.curated(ds, scores)  # a person's classes override the scorer's
     tables = {S.SCORES: scores, S.SEGMENTS: segments.segments_frame(scores), S.CURATED: curated}
-    new = {t: ds.write_part(t, df) for t, df in tables.items()}
-    for t, part in new.items():
-        ds.set_parts(t, [part])
+    _publish(ds, {t: [ds.write_part(t, df)] for t, df in tables.items()}, config, fp, metrics, position, **extra)
+
+
+def _publish(ds: Dataset, parts: dict[str, list[str]], config: dict, fp: str, metrics: dict, position: dict | None,
+             **extra) -> None:
+    """List the written ``parts`` of scores, segments and curated in one manifest save, with the stage
+    record (holding the failure-position shares under failure_position.KEY) and metrics; then delete
+    the parts they replaced."""
+    for t, names in parts.items():
+        ds.set_parts(t, names)
     ds.manifest.setdefault("metrics", {})[STAGE] = metrics
     ds.record_stage(STAGE, config, fp, **{failure_position.KEY: position}, **extra)
-    for t, part in new.items():
-        ds.sweep(t, keep=[part])
+    for t, names in parts.items():
+        ds.sweep(t, keep=names)
 
 
 def _stage_config(config: ScoreConfig, ths: dict) -> dict[str, Any]:
@@ -520,7 +309,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp)
         return result("reclassified", False, scores, metrics, position)
 
-    bank, more = _bank(ds, episodes, config.use_gripper, horizon, objects, config.camera)
+    bank, more = score_bank.build(ds, episodes, config.use_gripper, horizon, objects, config.camera)
     notices += more
     held = _split(episodes, config.scorer.val_share, config.scorer.seed)
     if not held:
@@ -530,11 +319,10 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     is_val_seq = seqs[S.EPISODE_ID].is_in(sorted(held)).to_numpy()
     is_train_seq = (seqs["kind"] == "synthetic").to_numpy() | seqs[S.SUCCESS].fill_null(False).to_numpy()
     is_train_seq &= ~is_val_seq
-    keep = _unambiguous(bank) if config.drop_ambiguous_synthetic else np.ones(len(bank.seq), bool)
-    is_real = (seqs["kind"] == "episode").to_numpy()
+    keep = score_bank.unambiguous(bank) if config.drop_ambiguous_synthetic else np.ones(len(bank), bool)
     # Validation MSE on the kept chunks (what training optimises); detection on every held-out chunk.
-    val_all = is_val_seq[bank.seq]
-    val_mask, train_mask = val_all & keep, is_train_seq[bank.seq] & keep
+    val_all = bank.per_row(is_val_seq)
+    val_mask, train_mask = val_all & keep, bank.per_row(is_train_seq) & keep
 
     trained = False
     reuse = (not retrain and scorer_cfg is not None and scorer_cfg.get("fingerprint") == scorer_fp
@@ -553,24 +341,14 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                                                     config.scorer, on_batch)
         trained = True
 
-    # Score every chunk of every real episode, and the held-out synthetic variants (for detection).
-    score_mask = is_real[bank.seq] | val_all
-    pred = scorer.predict(model, bank.data(score_mask))
-    g = chunks.importance(pred)
-    seq_ids, starts = bank.seq[score_mask], bank.start[score_mask]
-    real = is_real[seq_ids]
-    names = seqs["name"].to_numpy()
-    scores = pl.DataFrame({
-        S.EPISODE_ID: pl.Series(names[seq_ids[real]], dtype=pl.String),
-        S.START_STEP: pl.Series(starts[real], dtype=pl.Int32),
-        S.PROGRESS_PRED: pl.Series(pred[real]).cast(pl.List(pl.Float32)),
-        S.IMPORTANCE: pl.Series(g[real], dtype=pl.Float32),
-    }).with_columns(pl.lit("").alias(S.SEGMENT_CLASS))
-    scores = _classified(scores, episodes, ths)
-
+    # Score every chunk of every real episode, part by part, and the held-out synthetic variants (for detection).
+    scored = score_parts.score(ds, bank, model, episodes, ths, val_all, val_mask,
+                               scorer.mean_label(bank.data(train_mask)) if train_mask.any() else 0.0, progress,
+                               ray=config.ray, ray_retries=config.ray_retries, use_gripper=config.use_gripper,
+                               objects=objects, camera_name=config.camera)
     if trained:
-        heldout = _heldout_frame(bank, score_mask, val_all, g, keep)
-        scorer_metrics.update(_split_mse(bank, score_mask, val_mask, train_mask, pred))
+        heldout = score_parts.heldout_frame(bank, val_all, scored.g, keep)
+        scorer_metrics.update(scored.split_mse)
         scorer_dir.mkdir(parents=True, exist_ok=True)
         buf = pa.BufferOutputStream()
         pq.write_table(heldout.to_arrow(), buf, compression="zstd")
@@ -582,45 +360,11 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                                         "held_out_episodes": sorted(held)})
     else:
         heldout = read_heldout(ds)  # the reused scorer's, written when it was trained
-    metrics = _metrics(scores, episodes, heldout, ths, horizon, scorer_metrics)
-    position = failure_position.summary(scores, episodes, horizon)
-    _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp, trained=trained)
-    return result("scored", trained, scores, metrics, position)
-
-
-def _split_mse(bank: _Bank, score_mask, val_mask, train_mask, pred) -> dict[str, float | None]:
-    """Validation MSE of the held-out successful episodes and of their synthetic variants apart. After a
-    flipped window ends, a variant's inputs equal its source's while its label is 0: that part of the
-    synthetic error cannot be learned, so the success-only number says more about the scorer's fit."""
-    out: dict[str, float | None] = {}
-    sel = val_mask[score_mask]
-    syn = (bank.seqs["kind"] == "synthetic").to_numpy()[bank.seq[score_mask]]
-    target = bank.progress[bank.index[score_mask]]
-    mean = float(bank.progress[bank.index[train_mask]].mean()) if train_mask.any() else 0.0
-    for name, m in (("success", sel & ~syn), ("synthetic", sel & syn)):
-        out[f"val_mse_{name}"] = float(np.mean((pred[m] - target[m]) ** 2)) if m.any() else None
-        out[f"constant_mse_{name}"] = float(np.mean((target[m] - mean) ** 2)) if m.any() else None
-    return out
-
-
-def _heldout_frame(bank: _Bank, score_mask: np.ndarray, val_mask: np.ndarray, g_scored: np.ndarray,
-                   keep: np.ndarray) -> pl.DataFrame:
-    """One row per held-out chunk: predicted g and the label gain, for detection metrics and the audit."""
-    sel = val_mask[score_mask]
-    rows = np.flatnonzero(val_mask)
-    seq = bank.seq[rows]
-    idx = bank.index[rows]
-    seqs = bank.seqs
-    kind = pl.Series(np.where((seqs["kind"] == "synthetic").to_numpy(), detection.KIND_SYNTHETIC,
-                              detection.KIND_SUCCESS), dtype=pl.String)
-    return pl.DataFrame({
-        detection.KIND: kind.gather(seq),
-        detection.SEQUENCE: seqs["name"].gather(seq),
-        S.TASK: seqs[S.TASK].gather(seq),
-        S.START_STEP: pl.Series(bank.start[rows], dtype=pl.Int32),
-        S.IMPORTANCE: pl.Series(g_scored[sel], dtype=pl.Float32),
-        detection.LABEL_GAIN: pl.Series(chunks.importance(bank.progress[idx]), dtype=pl.Float32),
-        detection.ONSET: seqs[detection.ONSET].gather(seq),
-        detection.ONSET_LABEL: seqs[detection.ONSET_LABEL].gather(seq),
-        detection.AMBIGUOUS: pl.Series(~keep[rows], dtype=pl.Boolean),
-    })
+    del bank, keep, val_all, val_mask, train_mask
+    summary = score_parts.summary(scored)
+    metrics = _metrics(scored.failed, episodes, heldout, ths, horizon, scorer_metrics, summary)
+    metrics["annotations"] = scored.annotations
+    position = failure_position.summary(scored.failed, episodes, horizon)
+    _publish(ds, scored.parts, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp, trained=trained)
+    return ScoreResult("scored", trained, ths, metrics, summary, notices, time.perf_counter() - t_start, outputs,
+                       position)
