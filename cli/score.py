@@ -34,6 +34,9 @@ _HELP = {
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
     "include_success": "Include the successful episodes in the view.",
     "name": "Name of the recording (default: from the thresholds).",
+    "ray": "Run the scorer's inference as Ray tasks, one per group of episodes: 'local' starts Ray on this machine, "
+           "'auto' joins this machine's cluster, or a cluster address (ray://head:10001). Training stays here. "
+           "Needs carf[ray]; DS must be a path every node sees (docs/scale.md).",
 }
 
 
@@ -78,6 +81,7 @@ def register(app: typer.Typer) -> None:
         serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
         include_success: Annotated[bool, typer.Option("--include-success", help=_HELP["include_success"])] = False,
         name: Annotated[str | None, typer.Option(help=_HELP["name"])] = None,
+        ray: Annotated[str | None, typer.Option("--ray", metavar="ADDRESS", help=_HELP["ray"])] = ScoreConfig.ray,
     ) -> None:
         """Train (or reuse) the progress scorer, score every action chunk, and split failed episodes into
         progressive / failure-critical / indeterminate segments. Changing only --tau1/--tau2 re-classifies
@@ -94,7 +98,7 @@ def register(app: typer.Typer) -> None:
             config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
                                                      batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
                                  tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous,
-                                 object_state=object_state, camera=camera)
+                                 object_state=object_state, camera=camera, ray=ray)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)

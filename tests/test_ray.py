@@ -125,3 +125,88 @@ def test_a_killed_ray_worker_leaves_the_dataset_as_it_was_and_a_rerun_finishes(t
     assert r.bad == [] and r.unchanged == 3 and len(r.ingested) == 30
     ingest(more, tmp_path / "local", m)
     _same_bytes(Dataset.open(tmp_path / "local"), Dataset.open(out))
+
+
+# ---- carf score --ray: the inference as one Ray task per group of episodes ---------------------------------
+def _scored_tables(ds: Dataset) -> dict[str, object]:
+    return {t: ds.read(t).sort(S.EPISODE_ID, S.START_STEP) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}
+
+
+def _labelled(path: Path, n_success: int = 8, n_failed: int = 6, steps: int = 60):
+    from score_factory import make_labelled
+
+    return make_labelled(path, variants=2, n_success=n_success, n_failed=n_failed, num_steps=steps, changes=(30,))
+
+
+def test_ray_score_matches_the_local_path_bit_for_bit(tmp_path, ray_local, monkeypatch):
+    from carf_data import score_parts
+    from carf_data.score import ScoreConfig, score_dataset
+    from carf_data.scorer_config import ScorerConfig
+
+    monkeypatch.setattr(score_parts, "GROUP_ROWS", 200)  # several groups, so several tasks
+    local = _labelled(tmp_path / "local")
+    _labelled(tmp_path / "ray")
+    on_ray = Dataset.open(tmp_path / "ray")
+    cfg = ScoreConfig(scorer=ScorerConfig(epochs=1, hidden=16))
+    a = score_dataset(local, cfg)
+    b = score_dataset(on_ray, ScoreConfig(scorer=cfg.scorer, ray=cluster.LOCAL))
+    assert len(on_ray.parts(S.SCORES)) > 2 and len(on_ray.parts(S.SCORES)) == len(local.parts(S.SCORES))
+    ta, tb = _scored_tables(Dataset.open(tmp_path / "local")), _scored_tables(Dataset.open(tmp_path / "ray"))
+    for t in ta:
+        assert ta[t].equals(tb[t]), t
+    assert a.metrics["class_fractions"] == b.metrics["class_fractions"]
+    assert a.failure_position == b.failure_position and a.summary.equals(b.summary)
+    # the stage record does not depend on where the inference ran: nothing changed, nothing to do
+    assert score_dataset(on_ray, cfg).path == "unchanged"
+
+
+def _kill_a_scoring_worker(stop: threading.Event, killed: list[int]) -> None:
+    me = psutil.Process()
+    while not stop.is_set() and not killed:
+        for p in psutil.process_iter(["pid", "cmdline"]):
+            if "ray::score_group" in " ".join(p.info["cmdline"] or []) and p.pid != me.pid:
+                try:
+                    p.kill()
+                    killed.append(p.pid)
+                except psutil.NoSuchProcess:
+                    continue
+                return
+        time.sleep(0.01)
+
+
+@pytest.mark.slow
+def test_a_killed_ray_scoring_worker_leaves_the_dataset_as_it_was_and_a_rerun_finishes(tmp_path, ray_local,
+                                                                                        monkeypatch):
+    from carf_data import score_parts
+    from carf_data.score import ScoreConfig, score_dataset
+    from carf_data.scorer_config import ScorerConfig
+
+    monkeypatch.setattr(score_parts, "GROUP_ROWS", 2000)
+    ds = _labelled(tmp_path / "ds", n_success=30, n_failed=30, steps=300)
+    cfg = ScoreConfig(scorer=ScorerConfig(epochs=1, hidden=16))
+    score_dataset(ds, cfg)  # scored once here: the state a failed re-run must leave as it was
+    manifest = (tmp_path / "ds" / "carf.json").read_bytes()
+    files = sorted(p.relative_to(tmp_path) for p in (tmp_path / "ds").rglob("*"))
+
+    def run(retries: int):
+        stop, killed = threading.Event(), []
+        killer = threading.Thread(target=_kill_a_scoring_worker, args=(stop, killed))
+        killer.start()
+        try:
+            return score_dataset(Dataset.open(tmp_path / "ds"), ScoreConfig(
+                scorer=cfg.scorer, tau1=0.2, ray=cluster.LOCAL, ray_retries=retries), retrain=True), killed
+        finally:
+            stop.set()
+            killer.join()
+
+    with pytest.raises(CarfError, match="Ray worker died"):
+        run(retries=0)
+    assert (tmp_path / "ds" / "carf.json").read_bytes() == manifest
+    assert sorted(p.relative_to(tmp_path) for p in (tmp_path / "ds").rglob("*")) == files  # no part left behind
+    r, killed = run(retries=cluster.RETRIES)
+    assert killed, "no Ray worker was seen running score_group"
+    local = _labelled(tmp_path / "local", n_success=30, n_failed=30, steps=300)
+    score_dataset(local, ScoreConfig(scorer=cfg.scorer, tau1=0.2))
+    ta, tb = _scored_tables(Dataset.open(tmp_path / "local")), _scored_tables(Dataset.open(tmp_path / "ds"))
+    for t in ta:
+        assert ta[t].equals(tb[t]), t
