@@ -247,3 +247,22 @@ def test_sources_without_recordings_is_one_clear_error(tmp_path):
     cell = Cell(cfg, cfg.tasks[0], "stop")
     with pytest.raises(CarfError, match="no successful recordings"):
         sources(cell, 2)
+
+
+def test_a_task_can_have_its_own_budget_and_the_others_keep_their_records(tmp_path):
+    """steps under [[task]]: that task's runs (every method alike) train for it; the fingerprints of the
+    other tasks' runs, and every dataset's, are those of a file without the key."""
+    plain = exp_config.load(write(tmp_path))
+    two = TINY + TINY[TINY.index("[[task]]"):].replace('"pick_lift"', '"pick_place"')
+    (tmp_path / "b").mkdir()
+    longer = exp_config.load(write(tmp_path / "b", two.replace('name = "pick_place"',
+                                                               'name = "pick_place"\nsteps = 40')))
+    assert longer.tasks[1].steps == 40 and longer.tasks[0].steps is None
+    by_task = {(r.cell.task.name, r.method): r for r in runs(longer)}
+    assert by_task[("pick_place", "carf")].cell.steps == 40 and by_task[("pick_lift", "carf")].cell.steps == 8
+    base = {(r.cell.task.name, r.method): r for r in runs(plain)}
+    assert by_task[("pick_lift", "carf")].fingerprint() == base[("pick_lift", "carf")].fingerprint()
+    assert by_task[("pick_place", "carf")].cell.data_fingerprint() == dict(
+        (r.cell.task.name, r) for r in runs(exp_config.load(write(tmp_path / "b", two))))["pick_place"].cell.data_fingerprint()
+    with pytest.raises(CarfError, match="steps must be >= 1"):
+        exp_config.load(write(tmp_path, TINY.replace('name = "pick_lift"', 'name = "pick_lift"\nsteps = 0')))

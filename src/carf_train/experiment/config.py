@@ -20,6 +20,7 @@ settings = ["continue", "stop"]     # the failure settings: one dataset each
 calibrate = [10, 20, 30]            # success counts `carf experiment calibrate` tries (success_only)
 label_args = []                     # extra options for `carf label` / `carf score` on this task's datasets
 score_args = []                     # (part of the datasets' fingerprint)
+steps = 6000                        # optional: this task's budget (every method alike), else [experiment] steps
 ```
 
 ``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike.
@@ -54,6 +55,7 @@ class TaskSpec:
     natural_sigma: float = 0.012  # the near-miss expert's grasp-point error (m)
     label_args: tuple[str, ...] = ()  # extra `carf label` options for this task's datasets
     score_args: tuple[str, ...] = ()  # extra `carf score` options (e.g. a scorer remedy)
+    steps: int | None = None  # this task's optimiser steps per run (every method alike); None: [experiment] steps
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,7 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
                     "steps": int, "record_seed": int}
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
-              "natural_sigma": float, "label_args": list, "score_args": list}
+              "natural_sigma": float, "label_args": list, "score_args": list, "steps": int}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -156,6 +158,8 @@ def load(path: str | Path) -> ExperimentConfig:
         counts = [v["successes"], v.get("injected", 0), v.get("natural", 0), *v.get("calibrate", [])]
         if any(not isinstance(c, int) or c < 0 for c in counts) or v["successes"] < 1:
             raise _err(path, f"{where}: successes must be >= 1 and injected, natural, calibrate >= 0")
+        if v.get("steps", 1) < 1:
+            raise _err(path, f"{where} steps must be >= 1")
         if v.get("injected", 0) + v.get("natural", 0) < 1:
             raise _err(path, f"{where} has no failed episodes", "give injected and/or natural > 0")
         tasks.append(TaskSpec(name=v["name"], successes=v["successes"], injected=v.get("injected", 0),
@@ -163,7 +167,7 @@ def load(path: str | Path) -> ExperimentConfig:
                               calibrate=tuple(v.get("calibrate", ())),
                               natural_sigma=v.get("natural_sigma", TaskSpec.natural_sigma),
                               label_args=tuple(str(a) for a in v.get("label_args", ())),
-                              score_args=tuple(str(a) for a in v.get("score_args", ()))))
+                              score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps")))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")

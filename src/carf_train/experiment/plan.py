@@ -52,6 +52,11 @@ class Cell:
         return self.exp.results / "data" / self.key
 
     @property
+    def steps(self) -> int:
+        """Optimiser steps per run in this cell: the task's own budget, else the experiment's."""
+        return self.task.steps or self.exp.steps
+
+    @property
     def recordings(self) -> Path:
         return self.data_dir / "recordings"
 
@@ -80,7 +85,7 @@ class Cell:
         """What the recordings depend on: not the success count (success i always has seed + i, so the
         first n recordings do not change when more are recorded)."""
         t = asdict(self.task)
-        for key in ("calibrate", "successes"):
+        for key in ("calibrate", "successes", "steps"):  # steps: the runs' budget, not the data's
             t.pop(key)
         for key in ("label_args", "score_args"):  # only when given: files without them keep their records
             if not t[key]:
@@ -114,7 +119,7 @@ class Run:
 
     def fingerprint(self) -> str:
         e = self.cell.exp
-        return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed, "steps": e.steps,
+        return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed, "steps": self.cell.steps,
                        "train": e.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
 
 
@@ -135,7 +140,7 @@ class Calibration:
 
     def fingerprint(self) -> str:
         e = self.cell.exp
-        return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, "steps": e.steps,
+        return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, "steps": self.cell.steps,
                        "train": e.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
 
 
