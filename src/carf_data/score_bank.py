@@ -165,10 +165,10 @@ def _batches(ds: Dataset, table: str, columns: list[str]) -> Iterator[pl.DataFra
 
 
 def _flat(series: pl.Series, what: str, frame: pl.DataFrame, ids: str, path: str, d: int | None) -> np.ndarray:
-    """(n, D) float32 from a list column whose rows must all hold ``d`` values (``d`` None: those of the
-    first row)."""
+    """(n, D) float32 from a list column whose rows must all hold ``d`` values (``d`` None: the most common
+    length in this batch, so that the odd episode out is the one named)."""
     lens = series.list.len().fill_null(0).to_numpy()
-    d = int(lens[0]) if d is None and len(lens) else d
+    d = int(np.bincount(lens).argmax()) if d is None and len(lens) else d
     bad = np.flatnonzero(lens != d)
     if len(bad):
         raise CarfError(f"{what} has {lens[bad[0]]} values here but {d} in the other episodes", path=path,
