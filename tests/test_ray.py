@@ -75,13 +75,13 @@ def test_ray_ingest_matches_the_local_path_bit_for_bit(tmp_path, ray_local):
     assert (tmp_path / "ray" / "carf.json").read_bytes() == manifest
 
 
-def _kill_a_worker_mid_task(ray, stop: threading.Event, killed: list[int]) -> None:
-    """SIGKILL the first Ray worker seen running ingest_unit (its process title is ray::ingest_unit)."""
+def _kill_a_worker_mid_task(ray, stop: threading.Event, killed: list[int], task: str = "ingest_unit") -> None:
+    """SIGKILL the first Ray worker seen running ``task`` (its process title is ray::<task>)."""
     me = psutil.Process()
     while not stop.is_set() and not killed:
         for p in psutil.process_iter(["pid", "cmdline"]):
             cmd = " ".join(p.info["cmdline"] or [])
-            if "ray::ingest_unit" in cmd and p.pid != me.pid:
+            if f"ray::{task}" in cmd and p.pid != me.pid:
                 try:
                     p.kill()
                     killed.append(p.pid)
@@ -160,20 +160,6 @@ def test_ray_score_matches_the_local_path_bit_for_bit(tmp_path, ray_local, monke
     assert score_dataset(on_ray, cfg).path == "unchanged"
 
 
-def _kill_a_scoring_worker(stop: threading.Event, killed: list[int]) -> None:
-    me = psutil.Process()
-    while not stop.is_set() and not killed:
-        for p in psutil.process_iter(["pid", "cmdline"]):
-            if "ray::score_group" in " ".join(p.info["cmdline"] or []) and p.pid != me.pid:
-                try:
-                    p.kill()
-                    killed.append(p.pid)
-                except psutil.NoSuchProcess:
-                    continue
-                return
-        time.sleep(0.01)
-
-
 @pytest.mark.slow
 def test_a_killed_ray_scoring_worker_leaves_the_dataset_as_it_was_and_a_rerun_finishes(tmp_path, ray_local,
                                                                                         monkeypatch):
@@ -190,7 +176,7 @@ def test_a_killed_ray_scoring_worker_leaves_the_dataset_as_it_was_and_a_rerun_fi
 
     def run(retries: int):
         stop, killed = threading.Event(), []
-        killer = threading.Thread(target=_kill_a_scoring_worker, args=(stop, killed))
+        killer = threading.Thread(target=_kill_a_worker_mid_task, args=(ray_local, stop, killed, "score_group"))
         killer.start()
         try:
             return score_dataset(Dataset.open(tmp_path / "ds"), ScoreConfig(

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from carf_data import annotations, chunks, detection, score_bank, segments
+from carf_data import annotations, chunks, cluster, detection, score_bank, segments
 from carf_data import schema as S
 from carf_data.score_bank import Bank
 from carf_data.store import Dataset
@@ -163,7 +163,7 @@ def score_group(ds_path: str, episode_ids: list[str], weights: dict, use_gripper
 
 def score(ds: Dataset, bank: Bank, model: Any, episodes: pl.DataFrame, ths, val_all: np.ndarray,
           val_mask: np.ndarray, label_mean: float, progress: Any = None, ray: str | None = None,
-          ray_retries: int = 3, use_gripper: bool = True, objects: tuple[int, ...] = (),
+          ray_retries: int = cluster.RETRIES, use_gripper: bool = True, objects: tuple[int, ...] = (),
           camera_name: str | None = None) -> Scored:
     """The held-out chunks first (their g for detection, the split MSE), then every real chunk group by
     group, each group's parts written before the next: here from ``bank``, or (``ray``, an address as
@@ -192,8 +192,6 @@ def score(ds: Dataset, bank: Bank, model: Any, episodes: pl.DataFrame, ths, val_
     token = uuid.uuid4().hex[:8]  # this run's parts are <token>-<group>: a re-run task rewrites its own
     try:
         if ray is not None:
-            from carf_data import cluster
-
             names = bank.seqs["name"].to_numpy()
             weights = scorer.to_bytes(model)
             tasks = [(str(ds.path), names[bank.seq[a]:bank.seq[b - 1] + 1].tolist(), weights, use_gripper,
