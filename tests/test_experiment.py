@@ -187,6 +187,23 @@ def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
     assert (tiny.parent / "results" / "tiny.png").stat().st_size > 5000
 
 
+def test_calibration_shares_the_recordings_and_its_table_says_the_budget(tiny):
+    """A second file on the same results folder, with calibration counts and its own budget: the
+    calibration takes the recorded successes, and the report's table shows each record's steps and epochs
+    (a task's budget can change between calibrations, and the rates are not comparable without it)."""
+    cal = tiny.parent / "cal.toml"
+    cal.write_text(TINY.replace('name = "tiny"', 'name = "cal"').replace('settings = ["stop"]',
+                                                                         'settings = ["stop"]\ncalibrate = [2]\nsteps = 12'))
+    res = carf("experiment", "calibrate", cal)
+    assert res.returncode == 0, res.stdout + res.stderr
+    rec = json.loads((tiny.parent / "results" / "calibration" / "pick_lift" / "n2.json").read_text())
+    assert rec["steps"] == 12 and rec["calibration_successes"] == 2 and len(rec["outcomes"]) == 3
+    assert carf("experiment", "report", cal).returncode == 0
+    md = (tiny.parent / "results" / "cal.md").read_text()
+    assert "| task | successes | steps | epochs | success rate % (Wilson 95 %) |" in md
+    assert f"| pick_lift | 2 | 12 | {rec['epochs']:.1f} | {100 * rec['success_rate']:.1f} (" in md
+
+
 def test_a_rerun_does_nothing_and_a_killed_run_resumes_without_redoing_finished_runs(tiny):
     before = _records(tiny)
     res = carf("experiment", "run", tiny)

@@ -192,14 +192,14 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
     cal = [(c, read_record(c.record, c.fingerprint())) for c in calibrations(exp)]
     if cal:
         lines += ["## Calibration: success_only (seed 0) against the number of successful demonstrations", "",
-                  "| task | successes | success rate % (Wilson 95 %) |", "| --- | --- | --- |"]
+                  "| task | successes | steps | epochs | success rate % (Wilson 95 %) |", "| --- | --- | --- | --- | --- |"]
         for c, rec in cal:
             if rec is None:
-                lines.append(f"| {c.cell.task.name} | {c.successes} | – |")
+                lines.append(f"| {c.cell.task.name} | {c.successes} | {c.cell.steps} | – | – |")
                 continue
             lo, hi = rec["wilson95"]
-            lines.append(f"| {c.cell.task.name} | {c.successes} | {_pct(rec['success_rate'])} ({_pct(lo)} .. "
-                         f"{_pct(hi)}) |")
+            lines.append(f"| {c.cell.task.name} | {c.successes} | {rec['steps']} | {rec['epochs']:.1f} | "
+                         f"{_pct(rec['success_rate'])} ({_pct(lo)} .. {_pct(hi)}) |")
             numbers.setdefault("calibration", {}).setdefault(c.cell.task.name, {})[c.successes] = rec["success_rate"]
         lines.append("")
     machines = {json.dumps(r["machine"], sort_keys=True) for v in data.values() for r in v.values()}
