@@ -90,16 +90,6 @@ class ScoreResult:
 
 
 # ---- inputs ------------------------------------------------------------------------------------
-def _require_labels(ds: Dataset) -> None:
-    label = ds.stage("label")
-    if label is None or not ds.has(S.LABELS):
-        raise CarfError("is not labelled: the scorer trains on progress labels", path=str(ds.path),
-                        hint="run `carf label DS` first")
-    if ds.is_stale("label"):
-        raise CarfError("labels are stale (the episodes changed after `carf label`)", path=str(ds.path),
-                        hint="run `carf label DS` again")
-
-
 def _objects(ds: Dataset) -> tuple[int, ...]:
     """The state index of each object's x, as `carf label --objects` recorded them."""
     st = ds.stage("label") or {}
@@ -253,7 +243,8 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     from carf_data import scorer  # torch: imported only when the stage runs
 
     t_start = time.perf_counter()
-    _require_labels(ds)
+    ds.require_stage("label", S.LABELS, "labelled: the scorer trains on progress labels",
+                     "labels are stale (the episodes changed after `carf label`)")
     episodes = ds.read(S.EPISODES)
     notices: list[str] = []
     n_unknown = episodes[S.SUCCESS].null_count()

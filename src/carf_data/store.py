@@ -323,6 +323,16 @@ class Dataset:
         """True if stage ``name`` ran but something upstream changed since (its outputs are out of date)."""
         return (self.stage(name) or {}).get("status") == "stale"
 
+    def require_stage(self, name: str, table: str, missing: str, stale: str) -> dict[str, Any]:
+        """Stage ``name``'s record, for a command that reads its ``table``: one CarfError when the stage has not
+        run (``missing``: what the command needs it for) or is stale (``stale``: what changed since)."""
+        st = self.stage(name)
+        if st is None or not self.has(table):
+            raise CarfError(f"is not {missing}", path=str(self.path), hint=f"run `carf {name} DS` first")
+        if self.is_stale(name):
+            raise CarfError(stale, path=str(self.path), hint=f"run `carf {name} DS` again")
+        return st
+
     def is_current(self, name: str, fp: str) -> bool:
         """True if stage ``name`` last ran with fingerprint ``fp`` and nothing upstream changed since."""
         st = self.stage(name)

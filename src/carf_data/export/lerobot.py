@@ -118,16 +118,6 @@ class ExportResult:
 
 
 # ---- inputs ------------------------------------------------------------------------------------
-def _require_scores(ds: Dataset) -> None:
-    st = ds.stage("score")
-    if st is None or not ds.has(S.SCORES):
-        raise CarfError("is not scored: the export needs every step's class", path=str(ds.path),
-                        hint="run `carf score DS` first")
-    if ds.is_stale("score"):
-        raise CarfError("scores are stale (the episodes or labels changed after `carf score`)", path=str(ds.path),
-                        hint="run `carf score DS` again")
-
-
 def _matrix(series: pl.Series, what: str, ids: pl.Series, path: str) -> np.ndarray:
     lens = series.list.len().to_numpy()
     if len(lens) and (lens != lens[0]).any():
@@ -277,7 +267,8 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     selection.check_classes(config.keep)
     if config.min_length < 1:
         raise CarfError(f"--min-length must be >= 1, got {config.min_length}")
-    _require_scores(ds)
+    ds.require_stage("score", S.SCORES, "scored: the export needs every step's class",
+                     "scores are stale (the episodes or labels changed after `carf score`)")
     cameras = list(ds.cameras() if config.cameras is None else config.cameras)
     for cam in cameras:
         if cam not in ds.cameras():
