@@ -90,3 +90,19 @@ def test_the_bank_has_the_in_memory_layout(tmp_path):
     np.testing.assert_array_equal(idx[:, 0], [0, 40, 49, 50])
     assert idx[2].tolist() == [49] * 16 and idx[1, -1] == 49 and idx[3, -1] == 65
     assert pl.Series(bank.start[:100]).to_list() == list(range(50)) * 2
+
+
+@pytest.mark.parametrize("odd", ["success/ep_000", "failure/ep_008"])
+def test_an_episode_of_another_state_size_is_named_even_when_it_comes_first(tmp_path, odd):
+    """The bank takes the state size from the most common one, not from the first rows it reads: the first
+    episode of the file, when it is the odd one out, is named, not the nine others."""
+    from carf_data.errors import CarfError
+
+    ds = _ds(tmp_path / "ds")
+    steps = ds.read(S.STEPS)
+    wider = pl.when(pl.col(S.EPISODE_ID) == odd).then(pl.col(S.STATE).list.concat(pl.lit([0.0], pl.List(pl.Float32))))
+    ds.write(S.STEPS, steps.with_columns(wider.otherwise(pl.col(S.STATE)).alias(S.STATE)))
+    assert Dataset.open(tmp_path / "ds").read(S.STEPS)[S.EPISODE_ID][0] == "success/ep_000"  # first in the file
+    with pytest.raises(CarfError, match="has 7 values here but 6 in the other episodes") as e:
+        score_dataset(Dataset.open(tmp_path / "ds"), CFG)
+    assert e.value.episode == odd
