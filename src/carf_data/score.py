@@ -123,10 +123,6 @@ def _thresholds(episodes: pl.DataFrame, ds: Dataset, tau1, tau2, c1, c2) -> dict
     return {t: {"K": ks.get(t, 1), "tau1": p[0], "tau2": p[1]} for t, p in sorted(pairs.items())}
 
 
-_per_row, _classified = score_parts.per_row, score_parts.classified
-_summary = score_parts.class_summary
-
-
 def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame | None, ths, horizon: int,
              scorer_metrics: dict, summary: pl.DataFrame | None = None) -> dict[str, Any]:
     """The stage's metrics; ``scores`` may hold the failed episodes' chunks alone when ``summary`` (the
@@ -135,14 +131,14 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
         "val_mse", "constant_mse", "val_mse_success", "constant_mse_success", "val_mse_synthetic",
         "constant_mse_synthetic", "train_mse", "train_seconds", "train_chunks", "val_chunks")}
     if heldout is not None and len(heldout):
-        t1, t2 = _per_row(heldout, ths)
+        t1, t2 = score_parts.per_row(heldout, ths)
         out.update(detection.heldout_metrics(heldout, t1, t2, horizon))
     out["real_recall"], out["real_failures_with_step"] = detection.real_recall(scores, episodes, horizon)
     failed = scores.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
     out["class_fractions"] = {c: (float((failed[S.SEGMENT_CLASS] == c).mean()) if len(failed) else None)
                               for c in (S.PROGRESSIVE, S.FAILURE_CRITICAL, S.INDETERMINATE)}
     out["classes"] = {r["class"]: {"chunks": r["chunks"], "episodes": r["episodes"]}
-                      for r in (_summary(scores) if summary is None else summary).iter_rows(named=True)}
+                      for r in (score_parts.class_summary(scores) if summary is None else summary).iter_rows(named=True)}
     out["thresholds"] = ths
     out["warnings"] = score_checks.score_warnings(episodes, horizon, out)  # probably-wrong results, said out loud
     return out
@@ -232,7 +228,7 @@ def reclassify(ds: Dataset, tau1: float | None = None, tau2: float | None = None
         v["tau1"] = v["tau1"] if tau1 is None else float(tau1)
         v["tau2"] = v["tau2"] if tau2 is None else float(tau2)
         thresholds.check_pair(v["tau1"], v["tau2"])
-    scores = _classified(ds.read(S.SCORES), episodes, ths)
+    scores = score_parts.classified(ds.read(S.SCORES), episodes, ths)
     return scores, segments.segments_frame(scores)
 
 
@@ -286,7 +282,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     stored = dict(ds.manifest.get("metrics", {}).get(STAGE, {}))
 
     def result(path: str, trained: bool, scores: pl.DataFrame, metrics: dict, position: dict | None) -> ScoreResult:
-        return ScoreResult(path, trained, ths, metrics, _summary(scores), notices, time.perf_counter() - t_start,
+        return ScoreResult(path, trained, ths, metrics, score_parts.class_summary(scores), notices, time.perf_counter() - t_start,
                            outputs, position)
 
     if not retrain and have_tables and prev and prev.get("scorer_fingerprint") == scorer_fp:
@@ -294,7 +290,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
             return result("unchanged", False, ds.read(S.SCORES, [S.EPISODE_ID, S.SEGMENT_CLASS]), stored,
                           prev[failure_position.KEY])
         # Only the thresholds changed: re-classify the stored importances (no model, no steps).
-        scores = _classified(ds.read(S.SCORES), episodes, ths)
+        scores = score_parts.classified(ds.read(S.SCORES), episodes, ths)
         metrics = _metrics(scores, episodes, read_heldout(ds), ths, horizon, stored)
         position = failure_position.summary(scores, episodes, horizon)
         _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp)
