@@ -41,6 +41,7 @@ successes = 3
 injected = 2
 natural = 1
 settings = ["stop"]
+train = { batch_size = 16 }
 """
 
 
@@ -169,6 +170,8 @@ def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
     so = json.loads(recs["pick_lift-stop/success_only-s0.json"][1])
     cf = json.loads(recs["pick_lift-stop/carf-s0.json"][1])
     assert so["steps"] == cf["steps"] == 8 and len(so["outcomes"]) == so["scenes"] == 3
+    assert so["train_config"]["batch_size"] == cf["train_config"]["batch_size"] == 16  # the task's own train
+    assert so["train_config"]["hidden"] == 32  # and the file's [train] under it
     assert so["initial_seeds_digest"] == cf["initial_seeds_digest"]  # the same scenes
     assert cf["repulsion_active"] is not None and so["repulsion_active"] is None
     ds = json.loads(recs["pick_lift-stop/dataset.json"][1])
@@ -264,6 +267,28 @@ def test_sources_without_recordings_is_one_clear_error(tmp_path):
     cell = Cell(cfg, cfg.tasks[0], "stop")
     with pytest.raises(CarfError, match="no successful recordings"):
         sources(cell, 2)
+
+
+def test_a_task_can_have_its_own_training_options_and_the_others_keep_their_records(tmp_path):
+    """train = {...} under [[task]]: over the file's [train] for that task's runs (every method alike); the
+    other tasks' run fingerprints, and every dataset's, are those of a file without it."""
+    plain = TINY.replace("train = { batch_size = 16 }\n", "")
+    two = plain + plain[plain.index("[[task]]"):].replace('"pick_lift"', '"pick_place"')
+    base = {(r.cell.task.name, r.method): r for r in runs(exp_config.load(write(tmp_path, two)))}
+    (tmp_path / "b").mkdir()
+    own = exp_config.load(write(tmp_path / "b", two.replace('name = "pick_place"',
+                                                            'name = "pick_place"\ntrain = { batch_size = 256 }')))
+    by_task = {(r.cell.task.name, r.method): r for r in runs(own)}
+    assert by_task[("pick_place", "carf")].cell.train == {"hidden": 32, "blocks": 1, "batch_size": 256}
+    assert by_task[("pick_lift", "carf")].cell.train == {"hidden": 32, "blocks": 1, "batch_size": 32}
+    assert by_task[("pick_lift", "carf")].fingerprint() == base[("pick_lift", "carf")].fingerprint()
+    assert by_task[("pick_place", "carf")].fingerprint() != base[("pick_place", "carf")].fingerprint()
+    assert by_task[("pick_place", "carf")].cell.data_fingerprint() == base[("pick_place", "carf")].cell.data_fingerprint()
+    for bad, needle in (("train = { batch_sise = 8 }", "did you mean 'batch_size'"),
+                        ("train = { batch_size = 0 }", "batch_size and steps/epochs must be >= 1"),
+                        ("train = 3", "must be a table of training options")):
+        with pytest.raises(CarfError, match=needle):
+            exp_config.load(write(tmp_path, plain.replace('settings = ["stop"]', f'settings = ["stop"]\n{bad}')))
 
 
 def test_a_task_can_have_its_own_budget_and_the_others_keep_their_records(tmp_path):

@@ -21,9 +21,11 @@ calibrate = [10, 20, 30]            # success counts `carf experiment calibrate`
 label_args = []                     # extra options for `carf label` / `carf score` on this task's datasets
 score_args = []                     # (part of the datasets' fingerprint)
 steps = 6000                        # optional: this task's budget (every method alike), else [experiment] steps
+train = { batch_size = 256 }        # optional: TrainConfig fields for this task's runs (every method alike)
 ```
 
-``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike.
+``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike; a task's
+own ``train`` goes over it for that task's runs.
 A key that is not known is one error line naming the file, the table and the key, with the nearest
 known key.
 """
@@ -56,6 +58,7 @@ class TaskSpec:
     label_args: tuple[str, ...] = ()  # extra `carf label` options for this task's datasets
     score_args: tuple[str, ...] = ()  # extra `carf score` options (e.g. a scorer remedy)
     steps: int | None = None  # this task's optimiser steps per run (every method alike); None: [experiment] steps
+    train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields over [train], for this task's runs
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,7 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
                     "steps": int, "record_seed": int}
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
-              "natural_sigma": float, "label_args": list, "score_args": list, "steps": int}
+              "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -104,6 +107,19 @@ def _typed(path: Path, where: str, key: str, value: Any, kind: type) -> Any:
     if not ok:
         raise _err(path, f"{where} {key} = {value!r} must be a {kind.__name__}")
     return value
+
+
+def _train_table(path: Path, where: str, table: Any, under: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A table of TrainConfig fields, checked key by key and then (over ``under``, the file's [train]) by
+    TrainConfig itself."""
+    if not isinstance(table, dict):
+        raise _err(path, f"{where} must be a table of training options", "e.g. train = { batch_size = 256 }")
+    _check_keys(path, where, table, _TRAIN_KEYS)
+    try:
+        TrainConfig(**{**(under or {}), **table})  # the values themselves: TrainConfig's own checks
+    except (TypeError, CarfError) as ex:
+        raise _err(path, f"{where}: {ex}") from None
+    return dict(table)
 
 
 def load(path: str | Path) -> ExperimentConfig:
@@ -140,6 +156,7 @@ def load(path: str | Path) -> ExperimentConfig:
     for key in ("scenes", "steps"):
         if e[key] < 1:
             raise _err(path, f"[experiment] {key} must be >= 1")
+    train = _train_table(path, "[train]", doc.get("train", {}))
     tasks_doc = doc.get("task", [])
     if not isinstance(tasks_doc, list) or not tasks_doc:
         raise _err(path, "has no [[task]]", "add at least one [[task]] table")
@@ -167,7 +184,8 @@ def load(path: str | Path) -> ExperimentConfig:
                               calibrate=tuple(v.get("calibrate", ())),
                               natural_sigma=v.get("natural_sigma", TaskSpec.natural_sigma),
                               label_args=tuple(str(a) for a in v.get("label_args", ())),
-                              score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps")))
+                              score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps"),
+                              train=_train_table(path, f"{where} train", v.get("train", {}), train)))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")
@@ -175,12 +193,6 @@ def load(path: str | Path) -> ExperimentConfig:
         for a in (*t.label_args, *t.score_args):
             if a.startswith("--") and a.split("=")[0] in ("--out", "--force", "--retrain", "--view", "--serve", "--rrd"):
                 raise _err(path, f"task {t.name}: {a} is set by the experiment itself", "leave it out")
-    train = doc.get("train", {})
-    _check_keys(path, "[train]", train, _TRAIN_KEYS)
-    try:
-        TrainConfig(**train)  # the values themselves: TrainConfig's own checks
-    except (TypeError, CarfError) as ex:
-        raise _err(path, f"[train]: {ex}") from None
     results = path.parent / e.get("results", f"results/{e['name']}")
     return ExperimentConfig(path=path, name=e["name"], results=results.resolve(), methods=methods, seeds=seeds,
                             scenes=e["scenes"], eval_seed=e["eval_seed"], steps=e["steps"],

@@ -57,6 +57,11 @@ class Cell:
         return self.task.steps or self.exp.steps
 
     @property
+    def train(self) -> dict:
+        """TrainConfig fields for this cell's runs: the file's [train], then the task's own ``train``."""
+        return {**self.exp.train, **self.task.train}
+
+    @property
     def recordings(self) -> Path:
         return self.data_dir / "recordings"
 
@@ -85,7 +90,7 @@ class Cell:
         """What the recordings depend on: not the success count (success i always has seed + i, so the
         first n recordings do not change when more are recorded)."""
         t = asdict(self.task)
-        for key in ("calibrate", "successes", "steps"):  # steps: the runs' budget, not the data's
+        for key in ("calibrate", "successes", "steps", "train"):  # steps, train: the runs', not the data's
             t.pop(key)
         for key in ("label_args", "score_args"):  # only when given: files without them keep their records
             if not t[key]:
@@ -120,7 +125,7 @@ class Run:
     def fingerprint(self) -> str:
         e = self.cell.exp
         return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed, "steps": self.cell.steps,
-                       "train": e.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
+                       "train": self.cell.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
 
 
 @dataclass(frozen=True)
@@ -141,7 +146,7 @@ class Calibration:
     def fingerprint(self) -> str:
         e = self.cell.exp
         return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, "steps": self.cell.steps,
-                       "train": e.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
+                       "train": self.cell.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
 
 
 def cells(exp: ExperimentConfig) -> list[Cell]:

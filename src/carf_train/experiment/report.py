@@ -77,7 +77,9 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
     lines = [f"# Experiment `{exp.name}`", "",
              f"From `{exp.path.name}`: {len(exp.methods)} methods x {nseeds} training seeds x {exp.scenes} evaluation "
              f"scenes per cell, {exp.steps} optimiser steps per run for every method"
-             + "".join(f" ({t.name}: {t.steps})" for t in exp.tasks if t.steps) + ", normalisation fitted on the "
+             + "".join(f" ({t.name}: {t.steps})" for t in exp.tasks if t.steps)
+             + "".join(f"; {t.name} trains with {', '.join(f'{k} = {v}' for k, v in sorted(t.train.items()))}"
+                       for t in exp.tasks if t.train) + ", normalisation fitted on the "
              "successful episodes and shared by every method of a cell. Every figure below is computed by "
              "`carf experiment report` from the records in `records/`.", ""]
     done = sum(len(v) for v in data.values())

@@ -74,7 +74,7 @@ def _train_eval(cell: Cell, dataset: Path, norm_path: Path | None, method: str, 
 
     e = cell.exp
     norm = NormStats.load(norm_path) if norm_path is not None else None
-    cfg = make_config(method=method, seed=seed, steps=cell.steps, threads=1, **e.train)
+    cfg = make_config(method=method, seed=seed, steps=cell.steps, threads=1, **cell.train)
     t0 = time.perf_counter()
     r = train(dataset, run_dir, cfg, norm=norm)
     train_s = time.perf_counter() - t0
