@@ -61,6 +61,11 @@ class Cell:
         """TrainConfig fields for this cell's runs: the file's [train], then the task's own ``train``."""
         return {**self.exp.train, **self.task.train}
 
+    def run_settings(self) -> dict:
+        """What every run of this cell shares beyond its data: the budget, the training options, the scenes."""
+        e = self.exp
+        return {"steps": self.steps, "train": self.train, "scenes": e.scenes, "eval_seed": e.eval_seed}
+
     @property
     def recordings(self) -> Path:
         return self.data_dir / "recordings"
@@ -123,9 +128,8 @@ class Run:
         return self.cell.record_dir / f"{self.name}.json"
 
     def fingerprint(self) -> str:
-        e = self.cell.exp
-        return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed, "steps": self.cell.steps,
-                       "train": self.cell.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
+        return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed,
+                       **self.cell.run_settings()})
 
 
 @dataclass(frozen=True)
@@ -144,9 +148,7 @@ class Calibration:
         return self.cell.exp.results / "data" / "calibration" / f"{slug(self.cell.task.name)}-n{self.successes}"
 
     def fingerprint(self) -> str:
-        e = self.cell.exp
-        return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, "steps": self.cell.steps,
-                       "train": self.cell.train, "scenes": e.scenes, "eval_seed": e.eval_seed})
+        return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, **self.cell.run_settings()})
 
 
 def cells(exp: ExperimentConfig) -> list[Cell]:
