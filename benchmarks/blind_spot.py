@@ -3,8 +3,8 @@
 For each task (pick_lift, pick_place, sequence) the script records successful episodes, failures
 of every injected mode and natural failures of a near-miss expert with `carf sim record` (continue
 mode, `--natural`; camera frames 96 x 96 at 10 Hz), ingests them once, and then, per
-remedy, relabels a copy (`carf_data.label.label_dataset`) and scores it with the default thresholds
-(`carf_data.score.score_dataset`), then audits it (`carf_data.audit.audit_dataset`). The scorer
+remedy, relabels a copy (`carf_data.label.stage.label_dataset`) and scores it with the default thresholds
+(`carf_data.score.stage.score_dataset`), then audits it (`carf_data.audit.stage.audit_dataset`). The scorer
 never sees a real failure: every failed episode is held out, and its recorded ``failure_step`` is
 the truth. Reported per remedy, relative to the baseline (flips only) measured in the same run:
 
@@ -43,13 +43,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from carf_data import failure_position as fp
-from carf_data import synthetic_kinds as SK
-from carf_data.audit import AuditConfig, audit_dataset
-from carf_data.label import LabelConfig, label_dataset
-from carf_data.score import ScoreConfig, score_dataset
-from carf_data.scorer_config import ScorerConfig
-from carf_data.store import Dataset
+from carf_data.audit.stage import AuditConfig, audit_dataset
+from carf_data.core.store import Dataset
+from carf_data.label import synthetic_kinds as SK
+from carf_data.label.stage import LabelConfig, label_dataset
+from carf_data.score import failure_position as fp
+from carf_data.score.config import ScorerConfig
+from carf_data.score.stage import ScoreConfig, score_dataset
 
 # Episodes per task: successes, injected failures (split evenly over the task's modes by the recorder),
 # natural failures (a near-miss expert's own, `--natural`), seed.

@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from carf_data import schema as S  # noqa: E402
+from carf_data.core import schema as S  # noqa: E402
 from carf_data.export.lerobot import ExportConfig, export_lerobot  # noqa: E402
 
 

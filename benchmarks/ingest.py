@@ -10,7 +10,7 @@ Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState,
 --data and reused. The baseline iterates and decodes every message of every file with
 ``mcap.reader`` + ``mcap_ros2.decoder.DecoderFactory`` in this process; ingest runs as the real CLI
 (``carf ingest --workers 1``) in a subprocess, so its time includes start-up, hashing, alignment,
-validation and Parquet writing; and once more through the Python API (``carf_data.ingest.ingest``) in
+validation and Parquet writing; and once more through the Python API (``carf_data.ingest.stage.ingest``) in
 a bare subprocess, to separate the CLI's start-up (it imports every stage's module) from ingest itself. Each is run ``--repeat`` times, alternating, and the best time of each
 is reported (the machine may be shared). Peak RSS is the ingest subprocess's ``ru_maxrss`` (``os.wait4``).
 Targets (issue 2): ingest / bare decode <= 1.5; RSS(2000) / RSS(200) <= 1.2.
@@ -87,14 +87,14 @@ def bare_decode(folder: Path) -> tuple[float, float, int]:
     return time.perf_counter() - t, time.process_time() - c, n
 
 
-_API = ("import sys; from carf_data.ingest import IngestConfig, ingest; from carf_data.mapping import load_mapping; "
+_API = ("import sys; from carf_data.ingest.stage import IngestConfig, ingest; from carf_data.ingest.mapping import load_mapping; "
         "r = ingest([sys.argv[1]], sys.argv[2], load_mapping(sys.argv[3]), IngestConfig(workers=int(sys.argv[4]))); "
         "sys.exit(1 if r.bad else 0)")
 
 
 def run_ingest(folder: Path, out: Path, mapping: Path, workers: int, api: bool = False) -> tuple[float, float, int]:
     """Wall seconds, CPU seconds (user + system, with its workers) and peak RSS (bytes) of `carf ingest`
-    (``api``: of ``carf_data.ingest.ingest`` in a bare Python subprocess, without the CLI's start-up)."""
+    (``api``: of ``carf_data.ingest.stage.ingest`` in a bare Python subprocess, without the CLI's start-up)."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [sys.executable, "-m", "carf_cli.app", "ingest", str(folder), "--out", str(out), "--mapping", str(mapping),
            "--workers", str(workers)]
@@ -116,7 +116,7 @@ def crc_cost(folder: Path, repeat: int) -> dict[str, float]:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from carf_data.sources import mcap_check
+    from carf_data.ingest.sources import mcap_check
 
     files = sorted(folder.rglob("*.mcap"))
 

@@ -3,7 +3,7 @@
 Writes one ROS 2 recording with mcap_ros2's writer, the simulator contract's topics (state, action,
 gripper, pose at --hz, a JPEG camera at --camera-hz) for --seconds seconds, then, in the same run:
 
-- inspect: `carf_data.sources.inspect_path` (times from the message indexes, values from at most 16
+- inspect: `carf_data.ingest.sources.inspect_path` (times from the message indexes, values from at most 16
   chunks and 64 messages per topic);
 - baseline: decoding every message of the file once (mcap's `iter_decoded_messages`), which is what
   computing the same ranges over all messages would cost at the least.
@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from ingest_fixtures import MSGDEFS, jpeg  # noqa: E402  (real message definitions, shared with the tests)
 
-from carf_data.sources import inspect_path  # noqa: E402
+from carf_data.ingest.sources import inspect_path  # noqa: E402
 
 
 def write(path: Path, seconds: float, hz: float, camera_hz: float) -> int:

@@ -30,10 +30,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
 
-from carf_data import progress as P  # noqa: E402
-from carf_data import subtasks as ST  # noqa: E402
-from carf_data import synthetic as SY  # noqa: E402
-from carf_data.label import LabelConfig  # noqa: E402
+from carf_data.label import progress as P  # noqa: E402
+from carf_data.label import subtasks as ST  # noqa: E402
+from carf_data.label import synthetic as SY  # noqa: E402
+from carf_data.label.stage import LabelConfig  # noqa: E402
 
 
 def make_signals(total: int, seed: int = 0, min_len: int = 300, max_len: int = 1500):
@@ -97,9 +97,9 @@ def bench_synthetic(g, off, prog, cfg: LabelConfig, variants: int, action_dim: i
 def bench_stage(total: int, cfg: LabelConfig, action_dim: int):
     import pyarrow as pa
 
-    from carf_data import schema as S
-    from carf_data.label import label_dataset
-    from carf_data.store import Dataset
+    from carf_data.core import schema as S
+    from carf_data.core.store import Dataset
+    from carf_data.label.stage import label_dataset
 
     g, off = make_signals(total, seed=1)
     lengths = np.diff(off)

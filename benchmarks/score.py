@@ -42,9 +42,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from carf_data import scorer  # noqa: E402
-from carf_data.score import ScoreConfig, score_dataset  # noqa: E402
-from carf_data.store import Dataset  # noqa: E402
+from carf_data.core.store import Dataset  # noqa: E402
+from carf_data.score import scorer  # noqa: E402
+from carf_data.score.stage import ScoreConfig, score_dataset  # noqa: E402
 
 
 def bench_inference(n_chunks: int, obs_dim: int, action_dim: int, threads: int | None, repeats: int = 3) -> float:
@@ -66,7 +66,7 @@ def bench_inference(n_chunks: int, obs_dim: int, action_dim: int, threads: int |
 
 def _mapped(data: scorer.ChunkData, folder: str) -> scorer.ChunkData:
     """The same chunks over step arrays in mapped files, as `carf score` trains on them (score_bank)."""
-    from carf_data.score_bank import Scratch
+    from carf_data.score.bank import Scratch
 
     scratch = Scratch(folder)
     arrays = {}
@@ -131,8 +131,8 @@ _BUILD = ("import sys, warnings; sys.path.insert(0, sys.argv[3]); from score_fac
           "n = int(sys.argv[1]); ok = (2 * n) // 3; "
           "make_labelled(sys.argv[2], variants=4, n_success=ok, n_failed=n - ok, num_steps=300, state_dim=19, "
           "action_dim=8, changes=(100, 200))")
-_RSS = ("import sys, resource; from carf_data.score import ScoreConfig, score_dataset; "
-        "from carf_data.scorer_config import ScorerConfig; from carf_data.store import Dataset; "
+_RSS = ("import sys, resource; from carf_data.score.stage import ScoreConfig, score_dataset; "
+        "from carf_data.score.config import ScorerConfig; from carf_data.core.store import Dataset; "
         "score_dataset(Dataset.open(sys.argv[1]), ScoreConfig(scorer=ScorerConfig(epochs=int(sys.argv[2]))), "
         "retrain=True); print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
 

@@ -31,10 +31,10 @@ import numpy as np
 import polars as pl
 import rerun as rr
 
-from carf_data import schema as S
 from carf_data import view as V
-from carf_data.defaults import CHUNK_HORIZON
-from carf_data.store import Dataset, fingerprint
+from carf_data.core import schema as S
+from carf_data.core.defaults import CHUNK_HORIZON
+from carf_data.core.store import Dataset, fingerprint
 
 
 def _jpegs(n: int, size: int) -> list[bytes]:
@@ -91,7 +91,7 @@ def make_bench_dataset(path: Path, episodes: int, steps: int, fps: float, camera
     scores = pl.DataFrame({S.EPISODE_ID: eid, S.START_STEP: t.astype(np.int32),
                            S.PROGRESS_PRED: pl.Series(pred).cast(pl.List(pl.Float32)), S.IMPORTANCE: g,
                            S.SEGMENT_CLASS: cls})
-    from carf_data.segments import segments_frame
+    from carf_data.score.segments import segments_frame
 
     ds.write(S.SCORES, scores)
     ds.write(S.SEGMENTS, segments_frame(scores))

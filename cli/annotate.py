@@ -1,4 +1,4 @@
-"""`carf annotate DS ...`: a person's classes for step ranges of failed episodes (see carf_data.annotations)."""
+"""`carf annotate DS ...`: a person's classes for step ranges of failed episodes (see carf_data.annotate.annotations)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli import common
-from carf_data import schema as S
+from carf_data.core import schema as S
 
 _HELP = {
     "episode": "The failed episode (its episode_id, as `carf view` names its recording).",
@@ -43,9 +43,9 @@ def register(app: typer.Typer) -> None:
         """Correct the scorer: give a step range of a failed episode a class. `carf score` applies the
         annotations to `curated` (the latest wins where they overlap), `carf train` trains on them,
         `carf audit` measures the thresholds' agreement with them, `carf view` shows them."""
-        from carf_data import annotations
-        from carf_data.errors import CarfError
-        from carf_data.store import Dataset
+        from carf_data.annotate import annotations
+        from carf_data.core.errors import CarfError
+        from carf_data.core.store import Dataset
 
         with common.user_errors():
             dataset = Dataset.open(ds)

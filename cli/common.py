@@ -36,7 +36,7 @@ def progress_bar(transient: bool = False) -> Progress:
 @contextmanager
 def user_errors() -> Iterator[None]:
     """Turn a CarfError into one line on stderr and exit status 2 (no traceback)."""
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     try:
         yield

@@ -54,7 +54,7 @@ def register(app: typer.Typer) -> None:
         fresh: bool = typer.Option(False, "--fresh", help="Delete OUT first (otherwise finished stages are reused)."),
     ) -> None:
         """Run ingest, label, score, audit, view, train and eval on the bundled pick-and-lift sample."""
-        from carf_data.errors import CarfError
+        from carf_data.core.errors import CarfError
 
         mapping = samples / "mapping.toml"
         if not mapping.is_file():
@@ -87,9 +87,9 @@ def register(app: typer.Typer) -> None:
         annotation is there already (a demo run again on its folder)."""
         import polars as pl
 
-        from carf_data import annotations
-        from carf_data import schema as S
-        from carf_data.store import Dataset
+        from carf_data.annotate import annotations
+        from carf_data.core import schema as S
+        from carf_data.core.store import Dataset
 
         dataset = Dataset.open(ds)
         if (annotations.read(dataset)[S.AUTHOR] == DEMO_AUTHOR).any():
@@ -109,7 +109,7 @@ def register(app: typer.Typer) -> None:
         manifest = json.loads((ds / "carf.json").read_text())
         score = manifest.get("metrics", {}).get("score", {})
         audit = manifest.get("metrics", {}).get("audit", {})
-        from carf_data.audit import AuditConfig
+        from carf_data.audit.stage import AuditConfig
 
         table = Table(title="carf demo: the bundled pick-and-lift sample", show_header=True)
         table.add_column("stage")

@@ -9,7 +9,7 @@ import typer
 from rich.markup import escape
 
 from carf_cli import common
-from carf_data import schema as S
+from carf_data.core import schema as S
 from carf_data.export.lerobot import ExportConfig
 from carf_data.export.selection import DEFAULT_KEEP
 
@@ -39,9 +39,9 @@ def export_cmd(
 ) -> None:
     """Export successful episodes and the progressive segments of failed ones (or the classes --keep names),
     with per-frame carf.class, carf.importance and carf.weight, in a format LeRobot loads (docs/export.md)."""
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
+    from carf_data.core.store import Dataset
     from carf_data.export.lerobot import export_lerobot
-    from carf_data.store import Dataset
 
     with common.user_errors():
         if fmt not in FORMATS:

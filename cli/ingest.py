@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli.common import console, err_console, progress_bar, user_errors
-from carf_data.ingest import IngestConfig
+from carf_data.ingest.stage import IngestConfig
 
 _DEFAULTS = IngestConfig()
 _SHOWN = 10  # warning lines printed (--json lists them all)
@@ -37,10 +37,10 @@ def ingest_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")] = False,
 ) -> None:
     """Turn recordings into a Parquet dataset; re-running ingests only new or changed files."""
-    from carf_data.errors import CarfError
-    from carf_data.ingest import ingest
-    from carf_data.mapping import lerobot_default, load_mapping
-    from carf_data.sources import detect
+    from carf_data.core.errors import CarfError
+    from carf_data.ingest.mapping import lerobot_default, load_mapping
+    from carf_data.ingest.sources import detect
+    from carf_data.ingest.stage import ingest
 
     if mapping is not None:
         m = load_mapping(mapping)
@@ -113,10 +113,10 @@ def inspect_cmd(
 
 
 def _inspect(files: list[Path], as_json: bool, draft_mapping: Path | None) -> None:
-    from carf_data.draft import draft_mapping as make_draft
-    from carf_data.errors import CarfError
-    from carf_data.sources import inspect_paths
-    from carf_data.store import atomic_write_bytes
+    from carf_data.core.errors import CarfError
+    from carf_data.core.store import atomic_write_bytes
+    from carf_data.ingest.draft import draft_mapping as make_draft
+    from carf_data.ingest.sources import inspect_paths
 
     found = inspect_paths(files)
     if draft_mapping is not None:
@@ -148,7 +148,7 @@ def _inspect(files: list[Path], as_json: bool, draft_mapping: Path | None) -> No
 
 
 def _print_inspect(info: dict) -> None:
-    from carf_data.sources.field_stats import describe_range
+    from carf_data.ingest.sources.field_stats import describe_range
 
     if info["format"] == "mcap":
         t = Table(title=info["path"])
@@ -190,8 +190,8 @@ def info_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Print a summary of a dataset: episodes, labels, steps, dimensions, cameras, stages."""
-    from carf_data.info import summary
-    from carf_data.store import Dataset
+    from carf_data.core.info import summary
+    from carf_data.core.store import Dataset
 
     s = summary(Dataset.open(ds))
     if as_json:

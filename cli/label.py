@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli import common
-from carf_data.synthetic_kinds import KINDS
+from carf_data.label.synthetic_kinds import KINDS
 
 _HELP = {
     "beta": "Curvature of the progress ramp, phi(r) = (e^(beta r) - 1)/(e^beta - 1), eq. (3).",
@@ -36,7 +36,7 @@ _HELP = {
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the carf app."""
-    from carf_data.label import LabelConfig
+    from carf_data.label.stage import LabelConfig
     d = LabelConfig()
 
     @app.command("label")
@@ -60,16 +60,16 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Split every episode into subtasks at gripper changes, label the progress of successful ones
         (equations (1)-(3) of the paper) and make synthetic failures from them."""
-        from carf_data.errors import CarfError
-        from carf_data.label import (
+        from carf_data.core.errors import CarfError
+        from carf_data.core.store import Dataset
+        from carf_data.label.stage import (
             PHASES,
             LabelConfig,
             NoGripperChangeWarning,
             NoGripperWarning,
             label_dataset,
         )
-        from carf_data.store import Dataset
-        from carf_data.synthetic_kinds import parse_kinds
+        from carf_data.label.synthetic_kinds import parse_kinds
 
         with common.user_errors():
             try:
@@ -96,7 +96,7 @@ def register(app: typer.Typer) -> None:
 
 
 def _print_summary(path: Path, s, config) -> None:
-    from carf_data.label import no_change_message, no_gripper_message
+    from carf_data.label.stage import no_change_message, no_gripper_message
 
     out = common.console
     if s.skipped:

@@ -10,7 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli import common
-from carf_data.thresholds import TAU1_SCALE, TAU2_SCALE
+from carf_data.score.thresholds import TAU1_SCALE, TAU2_SCALE
 
 _HELP = {
     "tau1": "Progressive if g >= tau1 (default: {c1:g} / K, K = subtasks of the task's successful episodes).",
@@ -40,7 +40,7 @@ _HELP = {
 }
 
 
-# The formula's constants come from carf_data.thresholds (defined once there).
+# The formula's constants come from carf_data.score.thresholds (defined once there).
 _HELP["tau1"] = _HELP["tau1"].format(c1=TAU1_SCALE)
 _HELP["tau2"] = _HELP["tau2"].format(c2=TAU2_SCALE)
 
@@ -51,9 +51,9 @@ def _f(v) -> str:
 
 def register(app: typer.Typer) -> None:
     """Add `score` and `audit` to the carf app."""
-    from carf_data.audit import AuditConfig
-    from carf_data.score import ScoreConfig
-    from carf_data.scorer_config import ScorerConfig
+    from carf_data.audit.stage import AuditConfig
+    from carf_data.score.config import ScorerConfig
+    from carf_data.score.stage import ScoreConfig
 
     d = ScorerConfig()
     a = AuditConfig()
@@ -86,9 +86,9 @@ def register(app: typer.Typer) -> None:
         """Train (or reuse) the progress scorer, score every action chunk, and split failed episodes into
         progressive / failure-critical / indeterminate segments. Changing only --tau1/--tau2 re-classifies
         the stored scores without running the scorer."""
-        from carf_data.errors import CarfError
-        from carf_data.score import score_dataset
-        from carf_data.store import Dataset
+        from carf_data.core.errors import CarfError
+        from carf_data.core.store import Dataset
+        from carf_data.score.stage import score_dataset
 
         with common.user_errors():
             if epochs < 1 or batch_size < 1 or hidden < 1 or lr <= 0:
@@ -124,16 +124,16 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Sweep tau1 and tau2: class fractions, held-out recall and false-alarm rate for each pair, a
         histogram of g per K, and a recommended pair under a false-alarm budget. Writes report.md + PNGs."""
-        from carf_data.audit import AuditConfig, audit_dataset
-        from carf_data.store import Dataset
+        from carf_data.audit.stage import AuditConfig, audit_dataset
+        from carf_data.core.store import Dataset
 
         with common.user_errors():
             dataset = Dataset.open(ds)
             result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, target=target), out)
             _print_audit(ds, result, budget)
             if apply:
-                from carf_data.errors import CarfError
-                from carf_data.score import apply_thresholds
+                from carf_data.core.errors import CarfError
+                from carf_data.score.stage import apply_thresholds
 
                 pairs = {(r["tau1"], r["tau2"]) for r in result.recommended.values()}
                 if len(pairs) != 1:
@@ -185,8 +185,8 @@ def _print_score(path: Path, r) -> None:
 
 
 def _print_position(summary: dict | None, title: str) -> None:
-    """The failure-position table (carf_data.failure_position) and its headline line."""
-    from carf_data import failure_position as fp
+    """The failure-position table (carf_data.score.failure_position) and its headline line."""
+    from carf_data.score import failure_position as fp
 
     out = common.console
     if summary:

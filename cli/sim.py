@@ -43,7 +43,7 @@ def register(app: typer.Typer) -> None:
         """Record N successful and M failed episodes of a task, one MCAP per episode, plus mapping.toml."""
         from dataclasses import replace
 
-        from carf_data.errors import CarfError
+        from carf_data.core.errors import CarfError
         from carf_train.sim import FAILURE_KINDS, TASKS
         from carf_train.sim.recorder import record as run_record
 

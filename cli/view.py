@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
         """Inspect the segments of failed episodes in Rerun: importance g with the thresholds, the
         class of every chunk, progress, gripper, camera and the 3D path; one recording per episode."""
         from carf_data import view as viewer
-        from carf_data.store import Dataset
+        from carf_data.core.store import Dataset
 
         with common.user_errors():
             dataset = Dataset.open(ds)

@@ -11,8 +11,8 @@ import io
 import numpy as np
 import pyarrow as pa
 
-from carf_data import schema as S
-from carf_data.store import Dataset, fingerprint
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset, fingerprint
 
 
 def gripper_pattern(n: int, changes: list[int]) -> np.ndarray:

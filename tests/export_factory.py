@@ -10,10 +10,10 @@ import numpy as np
 import polars as pl
 from score_factory import make_labelled
 
-from carf_data import schema as S
-from carf_data import scorer
-from carf_data.score import ScoreConfig, apply_thresholds, score_dataset
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.score import scorer
+from carf_data.score.stage import ScoreConfig, apply_thresholds, score_dataset
 
 FAST = scorer.ScorerConfig(epochs=2, hidden=32)
 

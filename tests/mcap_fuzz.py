@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import _read_unit
-from carf_data.sources import Unit
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.ingest.sources import Unit
+from carf_data.ingest.stage import _read_unit
 
 METADATA_COLUMNS = (S.TASK, S.SUCCESS, S.FAILURE_MODE, S.FAILURE_STEP)
 OPERATIONS = ("set_byte", "flip_bit", "truncate", "duplicate", "zero_run")

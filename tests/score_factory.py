@@ -1,5 +1,5 @@
 """Labelled datasets for the score/audit tests: tests/dataset_factory.make_dataset() run through the
-real `carf label` stage (carf_data.label.label_dataset)."""
+real `carf label` stage (carf_data.label.stage.label_dataset)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import warnings
 
 from dataset_factory import make_dataset
 
-from carf_data.label import LabelConfig, label_dataset
-from carf_data.store import Dataset
+from carf_data.core.store import Dataset
+from carf_data.label.stage import LabelConfig, label_dataset
 
 
 def make_labelled(path, variants: int = 2, label_seed: int = 0, **kw) -> Dataset:

@@ -14,11 +14,14 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import agreement, annotations, audit, segments
-from carf_data import schema as S
-from carf_data.score import ScoreConfig, score_dataset
-from carf_data.scorer import ScorerConfig
-from carf_data.store import Dataset
+from carf_data.annotate import annotations
+from carf_data.audit import agreement
+from carf_data.audit import stage as audit
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.score import segments
+from carf_data.score.scorer import ScorerConfig
+from carf_data.score.stage import ScoreConfig, score_dataset
 
 torch.set_num_threads(1)
 runner = CliRunner()

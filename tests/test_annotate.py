@@ -13,10 +13,11 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import annotations, segments
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.store import Dataset
+from carf_data.annotate import annotations
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.score import segments
 from carf_train.chunks import load_tables
 
 runner = CliRunner()

@@ -11,11 +11,12 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import audit, detection, failure_position
-from carf_data import schema as S
-from carf_data.score import ScoreConfig, score_dataset
-from carf_data.scorer import ScorerConfig
-from carf_data.store import Dataset
+from carf_data.audit import stage as audit
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.score import detection, failure_position
+from carf_data.score.scorer import ScorerConfig
+from carf_data.score.stage import ScoreConfig, score_dataset
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -112,7 +113,7 @@ def test_audit_before_score_is_a_one_line_error(tmp_path):
 def test_apply_reclassifies_with_the_recommended_pair_without_the_model(scored, tmp_path, monkeypatch):
     import shutil
 
-    from carf_data import scorer
+    from carf_data.score import scorer
 
     shutil.copytree(scored, tmp_path / "ds")
 

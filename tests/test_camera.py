@@ -15,10 +15,10 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import camera, scorer
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.score import camera, scorer
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -52,7 +52,7 @@ def test_score_with_a_camera_trains_saves_and_reloads_the_encoder(tmp_path):
     ds = Dataset.open(path)
     assert ds.stage("score")["config"]["camera"] == "front"
     # The frames reach the prediction: other frames, other progress.
-    from carf_data import score_bank
+    from carf_data.score import bank as score_bank
 
     bank, _ = score_bank.build(ds, ds.read(S.EPISODES), True, 16, camera_name="front")
     data = bank.data(np.arange(len(bank.seq)) < 50)

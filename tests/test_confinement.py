@@ -13,11 +13,11 @@ import pyarrow.parquet as pq
 import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import ingest
-from carf_data.mapping import loads_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import ingest
 
 
 def victim(folder: Path) -> dict[str, bytes]:

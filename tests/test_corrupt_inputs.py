@@ -12,10 +12,10 @@ import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 from test_lerobot_ingest import write_lerobot
 
-from carf_data import schema as S
-from carf_data.ingest import ingest
-from carf_data.mapping import loads_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import ingest
 
 
 def carf(*args: str, cwd: Path) -> subprocess.CompletedProcess:

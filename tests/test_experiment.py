@@ -17,7 +17,7 @@ import torch
 from safetensors.torch import load_file
 from train_factory import make_train_dataset
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.experiment import config as exp_config
 from carf_train.experiment.plan import runs
 from carf_train.experiment.stats import mcnemar_exact, paired_bootstrap, paired_test

@@ -16,13 +16,13 @@ from export_factory import make_scored
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import schema as S
-from carf_data.errors import CarfError
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 from carf_data.export import lerobot as L
 from carf_data.export.selection import CLASS_CODE, frame_weights
-from carf_data.ingest import ingest
-from carf_data.mapping import load_mapping
-from carf_data.store import Dataset
+from carf_data.ingest.mapping import load_mapping
+from carf_data.ingest.stage import ingest
 from carf_train.config import LAMBDA1
 
 runner = CliRunner()

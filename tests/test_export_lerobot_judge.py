@@ -24,7 +24,7 @@ import pyarrow.parquet as pq  # noqa: E402
 from export_factory import make_scored  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from carf_data import schema as S  # noqa: E402
+from carf_data.core import schema as S  # noqa: E402
 from carf_data.export import lerobot as L  # noqa: E402
 from carf_data.export.selection import CLASS_CODE  # noqa: E402
 

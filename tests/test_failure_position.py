@@ -1,5 +1,5 @@
 """Class shares before / spanning / after a recorded failure_step, on chunks whose classes are built
-by hand (carf_data.failure_position)."""
+by hand (carf_data.score.failure_position)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import numpy as np
 import polars as pl
 import pytest
 
-from carf_data import failure_position as fp
-from carf_data import schema as S
+from carf_data.core import schema as S
+from carf_data.score import failure_position as fp
 
 H = 16
 

@@ -8,10 +8,10 @@ import h5py
 import numpy as np
 from layout_fixtures import MAPPING_FIELDS, write_layout_mcap
 
-from carf_data import schema as S
-from carf_data.ingest import ingest
-from carf_data.mapping import loads_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import ingest
 
 MAPPING = loads_mapping('[clock]\ntopic = "/arm/command"\n' + MAPPING_FIELDS)
 

@@ -9,8 +9,8 @@ import torch
 from dataset_factory import make_dataset
 from train_factory import add_curated
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
 from carf_train.cgfm import GUIDANCE_T_MIN, guided_velocity
 from carf_train.chunks import (
     CLASS_INDEX,

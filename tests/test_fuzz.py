@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from mcap_fuzz import fuzz
 
-from carf_data.mapping import load_mapping, parse_mapping
+from carf_data.ingest.mapping import load_mapping, parse_mapping
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / ".." / "shared" / "fixtures" / "mcap"

@@ -8,12 +8,12 @@ import h5py
 import numpy as np
 import pytest
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import ingest
-from carf_data.mapping import parse_mapping
-from carf_data.sources import inspect_path
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import parse_mapping
+from carf_data.ingest.sources import inspect_path
+from carf_data.ingest.stage import ingest
 
 
 def _demo(i: int, n: int) -> dict[str, np.ndarray]:

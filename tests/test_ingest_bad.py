@@ -9,12 +9,12 @@ from pathlib import Path
 import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import ingest
-from carf_data.mapping import load_mapping, loads_mapping
-from carf_data.sources import inspect_path
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import load_mapping, loads_mapping
+from carf_data.ingest.sources import inspect_path
+from carf_data.ingest.stage import ingest
 
 
 def rig(**replace: str):

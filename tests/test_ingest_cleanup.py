@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import schema as S
-from carf_data.ingest import IngestConfig, ingest
-from carf_data.mapping import loads_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import IngestConfig, ingest
 
 
 def rig():

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carf_data.errors import CarfError
-from carf_data.sources import fields as F
+from carf_data.core.errors import CarfError
+from carf_data.ingest.sources import fields as F
 
 
 def test_split_topic_takes_the_longest_topic_prefix():

@@ -12,7 +12,7 @@ import time
 import psutil
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import schema as S
+from carf_data.core import schema as S
 
 
 def _alive(procs: list[psutil.Process]) -> list[psutil.Process]:

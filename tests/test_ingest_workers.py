@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import schema as S
-from carf_data.ingest import IngestConfig, ingest
-from carf_data.mapping import load_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import load_mapping
+from carf_data.ingest.stage import IngestConfig, ingest
 
 
 def test_workers_match_single_process(tmp_path):

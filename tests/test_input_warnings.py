@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data.errors import CarfError
-from carf_data.ingest import ingest
-from carf_data.mapping import loads_mapping, parse_mapping
-from carf_data.thresholds import check_pair, task_thresholds
+from carf_data.core.errors import CarfError
+from carf_data.ingest.mapping import loads_mapping, parse_mapping
+from carf_data.ingest.stage import ingest
+from carf_data.score.thresholds import check_pair, task_thresholds
 
 MAPPING = parse_mapping({"fields": {"state": "/robot.joints", "action": "/robot.cmd"}})
 

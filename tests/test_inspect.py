@@ -15,14 +15,14 @@ from layout_fixtures import write_layout_mcap
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import schema as S
-from carf_data.draft import draft_mapping
-from carf_data.ingest import ingest
-from carf_data.label import LabelConfig, label_dataset
-from carf_data.mapping import load_mapping, loads_mapping
-from carf_data.sources import inspect_path, inspect_paths
-from carf_data.sources.mcap_inspect import SAMPLE
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.draft import draft_mapping
+from carf_data.ingest.mapping import load_mapping, loads_mapping
+from carf_data.ingest.sources import inspect_path, inspect_paths
+from carf_data.ingest.sources.mcap_inspect import SAMPLE
+from carf_data.ingest.stage import ingest
+from carf_data.label.stage import LabelConfig, label_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -19,13 +19,13 @@ import pyarrow.parquet as pq
 import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import schema as S
-from carf_data.ingest import ingest
-from carf_data.label import label_dataset
-from carf_data.mapping import loads_mapping
-from carf_data.score import ScoreConfig, score_dataset
-from carf_data.scorer import ScorerConfig
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import ingest
+from carf_data.label.stage import label_dataset
+from carf_data.score.scorer import ScorerConfig
+from carf_data.score.stage import ScoreConfig, score_dataset
 
 FAST = ["--epochs", "2", "--hidden", "32"]
 FAST_CONFIG = ScoreConfig(scorer=ScorerConfig(epochs=2, hidden=32))

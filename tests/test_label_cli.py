@@ -12,9 +12,9 @@ from dataset_factory import make_dataset
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import schema as S
-from carf_data.label import LabelConfig, NoGripperChangeWarning, label_dataset
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.label.stage import LabelConfig, NoGripperChangeWarning, label_dataset
 
 runner = CliRunner()
 

@@ -8,11 +8,11 @@ import polars as pl
 import pytest
 from layout_fixtures import CLOSE_S, MAPPING_FIELDS, MAPPING_NO_GRIPPER, T0, write_layout_mcap
 
-from carf_data import schema as S
-from carf_data.ingest import ingest
-from carf_data.label import LabelConfig, label_dataset
-from carf_data.mapping import loads_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import ingest
+from carf_data.label.stage import LabelConfig, label_dataset
 
 
 def _labelled(tmp_path, mapping: str, files: dict[str, dict]) -> Dataset:
@@ -98,7 +98,7 @@ def test_a_robot_without_a_gripper_is_labelled_k1_with_one_warning_each(tmp_path
     from typer.testing import CliRunner
 
     from carf_cli.app import app
-    from carf_data.label import NoGripperChangeWarning, NoGripperWarning
+    from carf_data.label.stage import NoGripperChangeWarning, NoGripperWarning
 
     rec = tmp_path / "rec"
     for i in range(3):

@@ -9,12 +9,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import ingest
-from carf_data.mapping import lerobot_default, parse_mapping
-from carf_data.sources import inspect_path
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import lerobot_default, parse_mapping
+from carf_data.ingest.sources import inspect_path
+from carf_data.ingest.stage import ingest
 
 LENGTHS = {0: 8, 1: 5, 2: 6}
 FILES = {"chunk-000/file-000.parquet": (0, 1), "chunk-000/file-001.parquet": (2,)}

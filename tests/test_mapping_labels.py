@@ -11,11 +11,11 @@ from layout_fixtures import MAPPING_FIELDS, write_layout_mcap
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import ingest
-from carf_data.mapping import loads_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import loads_mapping
+from carf_data.ingest.stage import ingest
 
 CLOCK = '[clock]\ntopic = "/arm/command"\n'
 

@@ -20,10 +20,10 @@ from ingest_fixtures import (
     write_rig_mcap,
 )
 
-from carf_data import schema as S
-from carf_data.ingest import ingest
-from carf_data.mapping import load_mapping, loads_mapping, parse_mapping
-from carf_data.store import Dataset, file_sha256
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset, file_sha256
+from carf_data.ingest.mapping import load_mapping, loads_mapping, parse_mapping
+from carf_data.ingest.stage import ingest
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "mcap"
 
@@ -330,7 +330,7 @@ def test_publish_time_clock(tmp_path):
 
 
 def test_prune_drops_recordings_no_longer_there(tmp_path):
-    from carf_data.ingest import IngestConfig
+    from carf_data.ingest.stage import IngestConfig
 
     rec = tmp_path / "rec"
     for i in range(3):

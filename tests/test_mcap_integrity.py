@@ -7,10 +7,10 @@ import json
 import struct
 from pathlib import Path
 
-from carf_data import schema as S
-from carf_data.ingest import ingest
-from carf_data.mapping import parse_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.ingest.mapping import parse_mapping
+from carf_data.ingest.stage import ingest
 
 MAPPING = parse_mapping({"fields": {"state": "/robot.joints", "action": "/robot.cmd"},
                          "labels": {"success": ["metadata", "path"]}})

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carf_data import progress as P
+from carf_data.label import progress as P
 
 
 def reference(lengths: list[int], beta: float, t0: int) -> list[float]:

@@ -14,14 +14,14 @@ import psutil
 import pytest
 from ingest_fixtures import RIG_MAPPING, write_rig_mcap
 
-from carf_data import cluster
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.ingest import IngestConfig, ingest
-from carf_data.mapping import load_mapping
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.executor import cluster
+from carf_data.ingest.mapping import load_mapping
+from carf_data.ingest.stage import IngestConfig, ingest
 
-# Not imported here: carf_data.cluster sets Ray's loopback-only switch before the first import.
+# Not imported here: carf_data.executor.cluster sets Ray's loopback-only switch before the first import.
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs carf[ray]")
 
 
@@ -139,9 +139,9 @@ def _labelled(path: Path, n_success: int = 8, n_failed: int = 6, steps: int = 60
 
 
 def test_ray_score_matches_the_local_path_bit_for_bit(tmp_path, ray_local, monkeypatch):
-    from carf_data import score_parts
-    from carf_data.score import ScoreConfig, score_dataset
-    from carf_data.scorer_config import ScorerConfig
+    from carf_data.score import parts as score_parts
+    from carf_data.score.config import ScorerConfig
+    from carf_data.score.stage import ScoreConfig, score_dataset
 
     monkeypatch.setattr(score_parts, "GROUP_ROWS", 200)  # several groups, so several tasks
     local = _labelled(tmp_path / "local")
@@ -163,9 +163,9 @@ def test_ray_score_matches_the_local_path_bit_for_bit(tmp_path, ray_local, monke
 @pytest.mark.slow
 def test_a_killed_ray_scoring_worker_leaves_the_dataset_as_it_was_and_a_rerun_finishes(tmp_path, ray_local,
                                                                                         monkeypatch):
-    from carf_data import score_parts
-    from carf_data.score import ScoreConfig, score_dataset
-    from carf_data.scorer_config import ScorerConfig
+    from carf_data.score import parts as score_parts
+    from carf_data.score.config import ScorerConfig
+    from carf_data.score.stage import ScoreConfig, score_dataset
 
     monkeypatch.setattr(score_parts, "GROUP_ROWS", 2000)
     ds = _labelled(tmp_path / "ds", n_success=30, n_failed=30, steps=300)

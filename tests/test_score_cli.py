@@ -13,11 +13,12 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import chunks, failure_position, score, scorer, segments
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.score import ScoreConfig, reclassify, score_dataset
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.score import chunks, failure_position, scorer, segments
+from carf_data.score import stage as score
+from carf_data.score.stage import ScoreConfig, reclassify, score_dataset
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -187,7 +188,7 @@ def test_rrd_flag_writes_the_view_after_scoring(scored, tmp_path):
 
 
 def test_score_module_defaults_are_the_cli_defaults():
-    from carf_data.thresholds import default_thresholds
+    from carf_data.score.thresholds import default_thresholds
 
     assert ScoreConfig().scorer == scorer.ScorerConfig()
     assert scorer.ScorerConfig().lr == 3e-4 and scorer.ScorerConfig().batch_size == 64

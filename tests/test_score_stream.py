@@ -9,11 +9,12 @@ import polars as pl
 import pytest
 from score_factory import make_labelled
 
-from carf_data import schema as S
-from carf_data import score_bank, score_parts
-from carf_data.score import ScoreConfig, score_dataset
-from carf_data.scorer_config import ScorerConfig
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.score import bank as score_bank
+from carf_data.score import parts as score_parts
+from carf_data.score.config import ScorerConfig
+from carf_data.score.stage import ScoreConfig, score_dataset
 
 CFG = ScoreConfig(scorer=ScorerConfig(epochs=1, hidden=16))
 
@@ -96,7 +97,7 @@ def test_the_bank_has_the_in_memory_layout(tmp_path):
 def test_an_episode_of_another_state_size_is_named_even_when_it_comes_first(tmp_path, odd):
     """The bank takes the state size from the most common one, not from the first rows it reads: the first
     episode of the file, when it is the odd one out, is named, not the nine others."""
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     ds = _ds(tmp_path / "ds")
     steps = ds.read(S.STEPS)

@@ -9,10 +9,10 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import schema as S
-from carf_data.defaults import CHUNK_HORIZON
-from carf_data.score_checks import score_warnings
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.defaults import CHUNK_HORIZON
+from carf_data.core.store import Dataset
+from carf_data.score.checks import score_warnings
 
 torch.set_num_threads(1)
 

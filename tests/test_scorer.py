@@ -9,8 +9,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from carf_data import chunks, scorer
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
+from carf_data.score import chunks, scorer
 
 torch.set_num_threads(1)
 

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carf_data import chunks, detection, segments, thresholds
-from carf_data import schema as S
-from carf_data.errors import CarfError
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.score import chunks, detection, segments, thresholds
 
 
 def test_chunk_index_pads_by_repeating_the_last_step():
@@ -123,8 +123,8 @@ def test_detection_counts_the_first_failure_critical_chunk_only():
 def test_default_tau_scale_sits_between_flat_and_in_ramp_chunk_gains():
     """The reason given for c = 0.25 (thresholds.py): with the paper's labels, every H-chunk wholly inside a
     ramp gains 0.39 .. 0.62 of a subtask, every chunk in a flat part gains 0."""
-    from carf_data import progress
-    from carf_data.defaults import CHUNK_HORIZON as H
+    from carf_data.core.defaults import CHUNK_HORIZON as H
+    from carf_data.label import progress
 
     sub = np.repeat([0, 1], 100)
     p = progress.progress_labels(sub, np.array([0, 200])).astype(np.float64) * 2  # K = 2: in subtasks

@@ -152,7 +152,7 @@ def test_cli_record(tmp_path):
     from typer.testing import CliRunner
 
     from carf_cli.app import app
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     out = tmp_path / "rec"
     r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--success", "1", "--failures", "1",
@@ -170,10 +170,10 @@ def test_cli_record(tmp_path):
 
 def test_recording_ingests_with_the_shipped_mapping(tmp_path):
     """`carf ingest` with the mapping written beside the recordings gives back the simulator's values."""
-    from carf_data import schema as S
-    from carf_data.ingest import ingest
-    from carf_data.mapping import load_mapping
-    from carf_data.store import Dataset
+    from carf_data.core import schema as S
+    from carf_data.core.store import Dataset
+    from carf_data.ingest.mapping import load_mapping
+    from carf_data.ingest.stage import ingest
 
     cfg = RecordConfig(images=True, image_size=32, failure_kinds=("slip",))
     rec = tmp_path / "rec"
@@ -216,7 +216,7 @@ def test_wrong_object_carries_a_distractor_to_the_bin():
 
 def test_no_kept_episode_in_max_tries_is_a_user_error(tmp_path):
     """An expert that cannot succeed (here: far too much action noise) ends in a CarfError naming the fix."""
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     with pytest.raises(CarfError, match="no successful episode in 2 seeds") as e:
         record("pick_lift", 1, 0, tmp_path, RecordConfig(images=False, noise=0.05, max_tries=2))

@@ -3,9 +3,9 @@ import pyarrow as pa
 import pytest
 from dataset_factory import make_dataset
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 
 
 def test_write_replaces_table_atomically_and_sweeps_old_parts(tmp_path):

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carf_data import subtasks as ST
+from carf_data.label import subtasks as ST
 
 DWELL = 5
 

@@ -4,8 +4,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carf_data import progress as P
-from carf_data import synthetic as SY
+from carf_data.label import progress as P
+from carf_data.label import synthetic as SY
 
 OPEN, CLOSED = -1.0, 1.0  # a rig whose gripper command is -1 open / +1 close
 

@@ -1,4 +1,4 @@
-"""Synthetic failures beyond flips (carf_data.synthetic_kinds): each kind changes what it claims to
+"""Synthetic failures beyond flips (carf_data.label.synthetic_kinds): each kind changes what it claims to
 change, nothing else, and resets progress to 0 from its first perturbed step."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from carf_data import progress as P
-from carf_data import synthetic as SY
-from carf_data import synthetic_kinds as SK
+from carf_data.label import progress as P
+from carf_data.label import synthetic as SY
+from carf_data.label import synthetic_kinds as SK
 
 OPEN, CLOSED = -1.0, 1.0
 OBJ = 2  # the object's x, y, z sit at state[2:5]

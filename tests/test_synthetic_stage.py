@@ -13,10 +13,11 @@ from dataset_factory import make_dataset
 from typer.testing import CliRunner
 
 from carf_cli.app import app
-from carf_data import detection, score_bank
-from carf_data import schema as S
-from carf_data import synthetic_kinds as SK
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
+from carf_data.label import synthetic_kinds as SK
+from carf_data.score import bank as score_bank
+from carf_data.score import detection
 
 torch.set_num_threads(1)
 runner = CliRunner()

@@ -168,7 +168,7 @@ def test_user_errors_are_one_line(tmp_path):
 
 def test_out_of_range_options_are_one_line_errors(tmp_path):
     """Zero epochs, an empty env batch, zero Euler steps or more executed actions than H: CarfError, no traceback."""
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     with pytest.raises(CarfError, match="epochs must be >= 1"):
         make_config(epochs=0)
@@ -184,7 +184,7 @@ def test_out_of_range_options_are_one_line_errors(tmp_path):
 def test_stale_curated_chunks_are_refused(tmp_path):
     """Labels re-run after `carf score` leave `curated` stale: training on it is a one-line error, as scoring
     stale labels is."""
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
     ds.record_stage("score", {}, "scored")
@@ -195,7 +195,7 @@ def test_stale_curated_chunks_are_refused(tmp_path):
 
 
 def test_an_out_path_that_cannot_be_written_fails_before_the_work(tmp_path):
-    from carf_data.errors import CarfError
+    from carf_data.core.errors import CarfError
 
     ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
     (tmp_path / "afile").write_text("")

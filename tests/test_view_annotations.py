@@ -13,9 +13,9 @@ import pytest
 import rerun as rr
 from view_factory import make_scored_dataset
 
-from carf_data import annotations
-from carf_data import schema as S
 from carf_data import view as V
+from carf_data.annotate import annotations
+from carf_data.core import schema as S
 
 
 def read_rrd(path: Path) -> dict[str, dict[str, list]]:

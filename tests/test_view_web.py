@@ -19,8 +19,8 @@ import pytest
 from view_factory import make_scored_dataset
 from web_browser import CHROMIUM, shoot
 
-from carf_data import annotations
-from carf_data import schema as S
+from carf_data.annotate import annotations
+from carf_data.core import schema as S
 from carf_data.view.style import CLASS_COLORS
 
 pytestmark = [

@@ -13,9 +13,9 @@ import rerun as rr
 from typer.testing import CliRunner
 from view_factory import TAU1, TAU2, make_scored_dataset
 
-from carf_data import schema as S
 from carf_data import view as V
-from carf_data.errors import CarfError
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
 from carf_data.view import launch
 
 
@@ -210,7 +210,7 @@ def test_default_destination_without_display(scored, monkeypatch):
 def test_stale_scores_are_shown_with_a_note(scored, tmp_path):
     import shutil
 
-    from carf_data.store import Dataset
+    from carf_data.core.store import Dataset
 
     shutil.copytree(scored.path, tmp_path / "ds")
     ds = Dataset.open(tmp_path / "ds")
@@ -311,7 +311,7 @@ def test_every_camera_is_logged(tmp_path):
 
 
 def test_dataset_summary_shows_the_failure_position_shares(scored, view):
-    from carf_data import failure_position as fp
+    from carf_data.score import failure_position as fp
 
     _, recs = view
     (text,) = static_value(recs[V.DATASET_FILE][V.DATASET_SUMMARY]["static"], "TextDocument:text")

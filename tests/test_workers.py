@@ -1,4 +1,4 @@
-"""carf_data.workers.run_tasks: the caller plus N - 1 helpers run every task once, in any split, and
+"""carf_data.executor.local.run_tasks: the caller plus N - 1 helpers run every task once, in any split, and
 report what one process would (results in order, exceptions re-raised, a dead helper a CarfError)."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from carf_data.errors import CarfError
-from carf_data.workers import run_tasks
+from carf_data.core.errors import CarfError
+from carf_data.executor.local import run_tasks
 
 
 def square(x: int) -> tuple[int, int]:

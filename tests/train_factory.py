@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from carf_data import schema as S
-from carf_data.store import Dataset, fingerprint
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset, fingerprint
 
 
 class PointMass:

@@ -12,9 +12,9 @@ import numpy as np
 import polars as pl
 from dataset_factory import make_dataset
 
-from carf_data import schema as S
-from carf_data.defaults import CHUNK_HORIZON
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.defaults import CHUNK_HORIZON
+from carf_data.core.store import Dataset
 
 TAU1, TAU2 = 0.05, -0.05
 

@@ -66,7 +66,7 @@ def shoot(url: str, png: Path, colors: list[tuple[int, int, int]], min_pixels: i
 
 
 if __name__ == "__main__":
-    from carf_data import schema as S
+    from carf_data.core import schema as S
     from carf_data.view.style import CLASS_COLORS
 
     print(shoot(sys.argv[1], Path(sys.argv[2]), [CLASS_COLORS[S.PROGRESSIVE], CLASS_COLORS[S.FAILURE_CRITICAL]]))

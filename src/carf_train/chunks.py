@@ -1,5 +1,5 @@
 """Training chunks: (observation at t, the H actions from t, the chunk's class), read from the
-``curated`` and ``steps`` tables through their documented schema (``carf_data.schema``).
+``curated`` and ``steps`` tables through their documented schema (``carf_data.core.schema``).
 
 A chunk is one row of ``curated``: ``(episode_id, start_step=t, class)``.
 
@@ -48,9 +48,9 @@ import polars as pl
 import torch
 from safetensors.numpy import load_file, save_file
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 from carf_train.config import BALANCE_UNIFORM
 
 # Class indices used in tensors (order of schema.CURATED_CLASSES).
@@ -300,7 +300,9 @@ def soft_rows(path: str | os.PathLike, curated: pl.DataFrame, soft_width: float)
 def _annotated_weights(ds: Dataset, fail: pl.DataFrame) -> pl.DataFrame:
     """A person's class (`annotations`, docs/annotations.md) overrides g's soft weights: progressive
     (1, 0), failure-critical (0, 1); a chunk annotated indeterminate is left out."""
-    from carf_data import annotations  # the one rule for which annotation covers a chunk (the latest wins)
+    from carf_data.annotate import (
+        annotations,  # the one rule for which annotation covers a chunk (the latest wins)
+    )
 
     ann = annotations.read(ds)
     if ann.is_empty():

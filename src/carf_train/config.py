@@ -14,8 +14,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from carf_data.defaults import CHUNK_HORIZON
-from carf_data.errors import CarfError
+from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1  # LAMBDA1: the attraction weight (paper, shared across tasks)
+from carf_data.core.errors import CarfError
 
 # ---- methods -----------------------------------------------------------------------------------
 CARF = "carf"  # L_suc + l1 L_suc|fail + l2 ReLU(sg(L_suc|fail) - L_fail|fail)
@@ -36,7 +36,6 @@ CLASS_AWARE = (CARF, ATTRACT_ONLY, REPEL_ONLY, CARF_CHUNK, CARF_SOFT)
 # Methods with a repulsion term (their runs report how often it is active).
 REPELLING = (CARF, REPEL_ONLY, CARF_CHUNK, CARF_SOFT)
 
-LAMBDA1 = 0.05  # attraction weight (paper, shared across tasks)
 LAMBDA2 = 0.01  # repulsion weight (paper, shared across tasks)
 
 SOFT_WIDTH = 0.25  # carf_soft: w_att = sigmoid((g - tau1) / s), w_rep = sigmoid((tau2 - g) / s), s = 0.25 (tau1 - tau2)

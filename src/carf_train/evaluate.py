@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.cgfm import guided_velocity
 from carf_train.chunks import NormStats
 from carf_train.config import CGFM, EvalConfig, TrainConfig

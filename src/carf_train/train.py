@@ -39,7 +39,7 @@ import torch.distributed as dist
 from safetensors.torch import save_file
 from torch import nn
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.cgfm import ChunkClassifier, classifier_loss
 from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, NormStats, epoch_batches, load_chunks
 from carf_train.config import CARF_SOFT, CGFM, REPELLING, SUCCESS_ONLY, TrainConfig

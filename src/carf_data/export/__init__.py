@@ -4,4 +4,8 @@
   tables out; no disk);
 - ``lerobot_stats.py``: LeRobot's per-episode and aggregated statistics, computed as LeRobot computes them;
 - ``lerobot.py``: the LeRobot v3 writer (``meta/``, ``data/``), atomic as a whole folder.
+
+Reads: ``episodes``, ``steps``, ``frames/<camera>``, ``scores``, ``curated``.
+Writes: a folder outside the dataset (``--out``).
+May import: ``core``.
 """

@@ -41,12 +41,12 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from carf_data import schema as S
-from carf_data.defaults import CHUNK_HORIZON
-from carf_data.errors import CarfError
+from carf_data.core import schema as S
+from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 from carf_data.export import lerobot_stats as stats
 from carf_data.export import selection
-from carf_data.store import Dataset
 
 CODEBASE_VERSION = "v3.0"  # the LeRobot format version written (LeRobot 0.4.4 reads it)
 CHUNKS_SIZE = 1000  # LeRobot's DEFAULT_CHUNK_SIZE: files per chunk folder
@@ -79,9 +79,7 @@ FPS_TOLERANCE = 0.02  # an episode whose own fps differs from the export's by mo
 
 
 def paper_lambda1() -> float:
-    """lambda1, the weight of L_suc|fail in the paper's loss; defined once, next to the loss (carf_train.config)."""
-    from carf_train.config import LAMBDA1
-
+    """lambda1, the weight of L_suc|fail in the paper's loss; defined once (``core.defaults``)."""
     return LAMBDA1
 
 

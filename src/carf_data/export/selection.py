@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 import polars as pl
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
 
 # Per-frame class codes in the export: the index into schema.CLASSES.
 CLASS_CODE = {name: i for i, name in enumerate(S.CLASSES)}

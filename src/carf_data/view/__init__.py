@@ -54,6 +54,10 @@ The package, one idea per file, imports running one way (each file imports only 
 No module is named like a function it holds (the package re-exports the functions).
 This module only re-exports the public names, so ``from carf_data import view`` gives all of them; it
 imports a file on the first use of one of its names, so ``carf_data.view.config`` alone stays cheap (no rerun).
+
+Reads: ``episodes``, ``steps``, ``labels``, ``frames/<camera>``, ``scores``, ``segments``, ``annotations``.
+Writes: a folder of .rrd files (``--rrd``, or ``views/`` in the dataset).
+May import: ``core``, ``annotate``, ``score``.
 """
 
 from __future__ import annotations

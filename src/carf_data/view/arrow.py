@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_data.view.paths import STEP_TIMELINE, TIME_TIMELINE
 
 

@@ -9,9 +9,9 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.segments import CODE as CLASS_CODE
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.score.segments import CODE as CLASS_CODE
 from carf_data.view.style import CLASS_NAMES, class_codes
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import polars as pl
 import rerun as rr
 
-from carf_data import schema as S
+from carf_data.core import schema as S
 from carf_data.view.data import PERSON_CLASS, ViewData
 from carf_data.view.paths import (
     DATASET_COUNTS,
@@ -106,7 +106,7 @@ def _summary_markdown(data: ViewData, counts: pl.DataFrame) -> str:
 
 def _position_lines(data: ViewData) -> list[str]:
     """failure_position's headline and per-mode table for the shown (failed) episodes, as shown."""
-    from carf_data import failure_position
+    from carf_data.score import failure_position
 
     sc = data.scores
     horizon = int(sc[S.PROGRESS_PRED].list.len()[0]) if len(sc) else 1

@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from carf_data import schema as S
+from carf_data.core import schema as S
 from carf_data.view.arrow import Static, arrow_vec3, blobs, col, component, scalars, times
 from carf_data.view.config import DEFAULTS, ViewConfig
 from carf_data.view.data import EpisodeData

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import rerun as rr
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_data.view.paths import FAILURE_MARKER, IMPORTANCE_G, STEP_TIMELINE
 from carf_data.view.serve import rerun_binary
 from carf_data.view.write import DATASET_FILE

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
-from carf_data import schema as S
+from carf_data.core import schema as S
 from carf_data.view.paths import HISTOGRAM_AXIS, HISTOGRAM_BARS, HISTOGRAM_THRESHOLDS
 from carf_data.view.style import CLASS_RGBA, TAU1_COLOR, TAU2_COLOR, rgba
 

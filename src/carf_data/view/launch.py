@@ -6,8 +6,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from carf_data import schema as S
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.store import Dataset
 from carf_data.view.config import DEFAULTS, ViewConfig
 from carf_data.view.load import load_view
 from carf_data.view.serve import can_spawn_viewer, serve_web, spawn_viewer

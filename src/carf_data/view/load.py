@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import polars as pl
 
-from carf_data import annotations
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.store import Dataset
+from carf_data.annotate import annotations
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 from carf_data.view.config import DEFAULTS
 from carf_data.view.data import PERSON_CLASS, ViewData
 
 
 def stored_thresholds(ds: Dataset) -> dict[str, tuple[float, float]]:
     """The effective (tau1, tau2) per task that `carf score` recorded ({} if none), as pairs."""
-    from carf_data.score import stored_thresholds as recorded  # the score stage reads its own record
+    from carf_data.score.stage import stored_thresholds as recorded  # the score stage reads its own record
 
     return {t: (float(v["tau1"]), float(v["tau2"])) for t, v in (recorded(ds) or {}).items()}
 
@@ -32,7 +32,7 @@ def resolve_thresholds(ds: Dataset, tau1: float | None, tau2: float | None) -> d
                         hint="pass both --tau1 and --tau2")
     base = stored or {"": (tau1, tau2)}
     out = {k: (float(v[0] if tau1 is None else tau1), float(v[1] if tau2 is None else tau2)) for k, v in base.items()}
-    from carf_data.thresholds import check_pair
+    from carf_data.score.thresholds import check_pair
 
     for a, b in out.values():
         check_pair(a, b)  # the score stage's own rule: finite, tau2 < tau1
@@ -67,7 +67,7 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
     thresholds = resolve_thresholds(ds, tau1, tau2)
     reclassified = tau1 is not None or tau2 is not None
     if reclassified:
-        from carf_data.score import reclassify  # the score stage's own rule (eq. 8), no model
+        from carf_data.score.stage import reclassify  # the score stage's own rule (eq. 8), no model
 
         scores, segments = reclassify(ds, tau1, tau2)
         scores, segments = scores.filter(sel), segments.filter(sel)
@@ -76,7 +76,7 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
         if ds.has(S.SEGMENTS):
             segments = ds.scan(S.SEGMENTS).filter(sel).collect()
         else:
-            from carf_data.segments import segments_frame
+            from carf_data.score.segments import segments_frame
 
             segments = segments_frame(scores)
     if name is None:

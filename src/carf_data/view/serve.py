@@ -8,7 +8,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_data.view.config import DEFAULTS, ViewConfig
 
 

@@ -8,8 +8,10 @@ import numpy as np
 import polars as pl
 import rerun as rr
 
-from carf_data import schema as S
-from carf_data.segments import CODE as CLASS_CODE  # the score stage's class codes (index into schema.CLASSES)
+from carf_data.core import schema as S
+from carf_data.score.segments import (
+    CODE as CLASS_CODE,  # the score stage's class codes (index into schema.CLASSES)
+)
 from carf_data.view.paths import (
     FAILURE_MARKER,
     GRIPPER_STATE,

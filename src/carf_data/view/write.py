@@ -11,9 +11,9 @@ from pathlib import Path
 
 import polars as pl
 
-from carf_data import schema as S
-from carf_data.errors import CarfError
-from carf_data.store import Dataset
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 from carf_data.view import blueprint
 from carf_data.view.config import DEFAULTS, ViewConfig
 from carf_data.view.data import ViewData

@@ -39,7 +39,7 @@ from typing import Any
 
 import tomllib
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.config import METHODS, SUCCESS_ONLY, TrainConfig
 from carf_train.sim.failures import EPISODE_MODES
 

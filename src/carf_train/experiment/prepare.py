@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.experiment.plan import Calibration, Cell, write_record
 
 MARKER = ".experiment.json"
@@ -118,8 +118,8 @@ def describe(dataset: Path) -> dict[str, Any]:
     record (held-out recall, false alarms, thresholds, and its failure-position shares where present)."""
     import polars as pl
 
-    from carf_data import schema as S
-    from carf_data.store import Dataset
+    from carf_data.core import schema as S
+    from carf_data.core.store import Dataset
 
     ds = Dataset.open(dataset)
     eps = ds.read(S.EPISODES, [S.EPISODE_ID, S.SUCCESS, S.FAILURE_MODE, S.FAILURE_STEP, S.NUM_STEPS])

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.experiment import config as config_mod
 from carf_train.experiment.plan import (
     Cell,

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carf_data.errors import CarfError
+from carf_data.core.errors import CarfError
 from carf_train.sim import mjcf
 from carf_train.sim.failures import EPISODE_MODES, FailureConfig
 

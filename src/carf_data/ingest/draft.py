@@ -1,0 +1,388 @@
+"""`carf inspect FILE... --draft-mapping rig.toml`: a commented first draft of the mapping, from what
+`carf inspect` saw in the files (no disk access here: a function from inspect infos to TOML text).
+
+Guesses, each written next to its evidence so a person can check it in one read:
+- **clock**: the action-like topic (name or field says action / command / cmd / target), one step per
+  command; every topic's rate is listed, and ``max_staleness_ms`` covers 2.5 periods of the slowest
+  mapped topic;
+- **state / action**: the numeric fields of the best state-like / action-like topic (header stamps
+  and sequence numbers left out); a field whose length varies is commented out, with its lengths;
+- **gripper**: a scalar (or the first element of an array) whose name says grip / finger / claw,
+  outside the action topic, with its observed range; the direction (does larger mean open?) from the
+  sign of its correlation with the gripper command when there is one (assuming the command's larger
+  value closes, carf's default), else from its name (width / opening / position: larger = open);
+- **labels**: the metadata record and key that look like an outcome, with the values seen; with none,
+  the path patterns; raw HDF5 demos without masks get ``all = "success"``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+import numpy as np
+
+from carf_data.ingest.mapping import ClockSection, GripperSection, LabelsSection
+from carf_data.ingest.sources import field_stats as FS
+
+_ACTION = re.compile(r"action|command|cmd|target|teleop|control", re.I)
+_STATE = re.compile(r"state|joint|obs|proprio|position|qpos", re.I)
+_GRIPPER = re.compile(r"grip|finger|claw|jaw", re.I)
+_SKIP = re.compile(r"header|stamp|(^|\.)seq$|frame_id|layout|timestamp|(^|\.)nsec|(^|\.)sec$|\.name", re.I)
+_OPEN_WORDS = re.compile(r"width|opening|open|aperture|dist|pos|mm", re.I)
+_CLOSED_WORDS = re.compile(r"closed|close|grasp|effort|force|torque|current|cmd|command", re.I)
+_OUTCOME_KEY = re.compile(r"success|result|outcome|status|label", re.I)
+_EE = re.compile(r"(^|/|_)(ee|eef|end_effector|tcp|tool|pose)", re.I)
+_TRUEISH = re.compile(r"^(true|1|yes|y|t|success|succeeded|successful|ok|pass|passed|done|complete[d]?)$", re.I)
+
+
+def _q(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _list(items: list[str]) -> str:
+    return _q(items[0]) if len(items) == 1 else "[" + ", ".join(_q(i) for i in items) + "]"
+
+
+def _num(v: float) -> str:
+    return f"{v:.6g}" if math.isfinite(v) else "0.0"
+
+
+def draft_mapping(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    """The draft TOML for the files whose inspect infos are given (one format: that of the first)."""
+    fmt = infos[0]["format"]
+    if fmt == "mcap":
+        return _mcap(infos, varying)
+    if fmt == "hdf5":
+        return _hdf5(infos, varying)
+    return _header(infos) + '[source]\nformat = "lerobot"\n\n[fields]\nstate = "observation.state"\naction = "action"\n'
+
+
+def _header(infos: list[dict[str, Any]]) -> str:
+    names = ", ".join(i["path"].rsplit("/", 1)[-1] for i in infos[:4]) + (" ..." if len(infos) > 4 else "")
+    return (f"# Draft mapping written by `carf inspect --draft-mapping` from {len(infos)} file(s): {names}.\n"
+            "# Every guess names its evidence; check the lines marked CHECK, then\n"
+            "#   carf ingest SRC --mapping THIS.toml --out DS && carf label DS\n"
+            "# Reference: docs/mapping.md.\n")
+
+
+# ---- MCAP -----------------------------------------------------------------------------------------
+def _merged_topics(infos: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per topic: the first file's entry, with rates and stats merged over the files."""
+    out: dict[str, dict[str, Any]] = {}
+    for info in infos:
+        for t in info["topics"]:
+            e = out.setdefault(t["topic"], {**t, "rates": [], "stats_by_path": {}})
+            if t.get("rate_hz"):
+                e["rates"].append(t["rate_hz"])
+            for s in t.get("stats", []):
+                prev = e["stats_by_path"].get(s["path"])
+                if prev is None:
+                    e["stats_by_path"][s["path"]] = dict(s)
+                else:
+                    for k, f in (("min", min), ("max", max)):
+                        if k in s:
+                            prev[k] = f(prev.get(k, s[k]), s[k])
+    return out
+
+
+def _numeric_fields(topic: dict[str, Any]) -> list[dict[str, Any]]:
+    return [s for p, s in topic["stats_by_path"].items()
+            if ("min" in s or s.get("len")) and not _SKIP.search(p[len(topic["topic"]) + 1:])]
+
+
+def _score(topic: dict[str, Any], pattern: re.Pattern) -> int:
+    words = topic["topic"] + " " + topic["schema"] + " " + " ".join(topic["stats_by_path"])
+    return len(pattern.findall(topic["topic"])) * 4 + len(pattern.findall(words))
+
+
+def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    topics = _merged_topics(infos)
+    varies = {v["field"]: v["lengths"] for v in varying}
+    data = [t for t in topics.values() if not t["image"] and _numeric_fields(t)]
+    cams = [t for t in topics.values() if t["image"]]
+    lines = [_header(infos), '[source]\nformat = "mcap"\n']
+
+    action_t = max(data, key=lambda t: _score(t, _ACTION), default=None)
+    if action_t is not None and _score(action_t, _ACTION) == 0:
+        action_t = None
+    state_cands = [t for t in data if t is not action_t]
+    state_t = max(state_cands, key=lambda t: _score(t, _STATE) - _score(t, _GRIPPER) * 2, default=None)
+    grip = _gripper_candidate([t for t in data if t is not action_t], action_t)
+
+    def rate(t: dict[str, Any]) -> float | None:
+        return float(np.median(t["rates"])) if t["rates"] else None
+
+    clock = action_t or state_t
+    lines.append("[clock]")
+    lines.append("# rates (median over the files): " + "; ".join(
+        f"{t['topic']} {rate(t):.4g} Hz" if rate(t) else f"{t['topic']} (one message)" for t in data + cams))
+    if clock is not None:
+        why = "the action-like topic: one step per command" if clock is action_t else \
+            "no action-like topic found: the state topic (CHECK)"
+        lines.append(f"topic = {_q(clock['topic'])}  # {why}")
+    mapped = [t for t in (state_t, action_t, grip[0] if grip else None) if t is not None]
+    slowest = min((rate(t) for t in mapped if rate(t)), default=None)
+    staleness = ClockSection.max_staleness_ms
+    if slowest:
+        staleness = max(staleness, math.ceil(2.5 * 1000 / slowest / 10) * 10)
+    lines.append(f"max_staleness_ms = {staleness:g}  # covers 2.5 periods of the slowest mapped topic\n")
+
+    lines.append("[fields]")
+    state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if grip else None)
+    lines += state_notes
+    lines.append(f"state = {_list(state_specs)}" if state_specs else '# state = "/topic.field"  # CHECK: none found')
+    action_specs: list[str] = []
+    if action_t is not None:
+        action_specs, notes = _specs(action_t, varies)
+        lines += notes
+        lines.append(f"action = {_list(action_specs)}")
+    else:
+        lines.append('# action = "/topic.field"  # no action-like topic found (without it steps.action is empty)')
+    if grip:
+        lines.append(f"gripper = {_q(grip[2])}  # observed {_num(grip[3])} .. {_num(grip[4])}")
+    else:
+        lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
+    ee = _ee_fields(data)
+    if ee:
+        lines.append(f"ee_pos = {_list(ee)}")
+    lines.append("")
+
+    if grip:
+        lines += _gripper_section(grip, action_t, action_specs)
+    if cams:
+        lines.append("[cameras]")
+        used: set[str] = set()
+        for t in cams:
+            name = _camera_name(t["topic"], used)
+            lines.append(f"{name} = {_q(t['topic'])}  # {t['schema']}")
+        lines.append("")
+    lines += _labels_section(infos)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _specs(topic: dict[str, Any] | None, varies: dict[str, Any], exclude: str | None = None) -> tuple[list[str], list[str]]:
+    """The numeric fields of a topic as field paths, and comment lines for those left out."""
+    if topic is None:
+        return [], []
+    specs, notes = [], []
+    for s in _numeric_fields(topic):
+        p = s["path"]
+        if p == exclude:
+            continue
+        if p in varies or FS.varies(s):
+            lengths = varies.get(p, {})
+            where = "; ".join(f"{n} in {len(fs)} file(s)" for n, fs in lengths.items()) if lengths else \
+                f"{s['len'][0]}..{s['len'][1]} within a file"
+            notes.append(f"# left out: {p} has a length that varies ({where}); map a fixed slice or fix the files")
+            continue
+        if s.get("len") == [0, 0]:
+            notes.append(f"# left out: {p} is empty in every sampled message")
+            continue
+        specs.append(p)
+    # A gripper command last, where carf's default action_index (-1) looks for it.
+    specs.sort(key=lambda p: bool(_GRIPPER.search(p[len(topic["topic"]) + 1:])))
+    return specs, notes
+
+
+def _gripper_candidate(topics: list[dict[str, Any]], action_t: dict[str, Any] | None):
+    """(topic, stat, spec, lo, hi) of the field that looks most like the gripper, or None."""
+    best = None
+    for t in topics:
+        for s in _numeric_fields(t):
+            if not _GRIPPER.search(s["path"]) or "min" not in s:
+                continue
+            ln = s.get("len")
+            if ln and (ln[0] != ln[1] or ln[0] == 0):
+                continue
+            spec = s["path"] if not ln else f"{s['path']}[0]"
+            lo, hi = ((s["element_min"][0], s["element_max"][0]) if ln and "element_min" in s else (s["min"], s["max"]))
+            score = (2 if not ln or ln[0] == 1 else 1) + (1 if hi > lo else -5)
+            if best is None or score > best[0]:
+                best = (score, t, s, spec, lo, hi)
+    return best[1:] if best else None
+
+
+def _command_of(action_t: dict[str, Any] | None, action_specs: list[str]):
+    """(index in the action vector counted from its end, min, max, sampled values or None, why) of the action
+    dimension that commands the gripper: a scalar field named like a gripper, else a last element that
+    only takes values in [-1, 1] (the usual +-1 command); None when neither is there."""
+    if action_t is None or not action_specs:
+        return None
+    offset, found = 0, None
+    for spec in action_specs:
+        s = action_t["stats_by_path"].get(spec, {})
+        width = s["len"][0] if s.get("len") else 1
+        if _GRIPPER.search(spec[len(action_t["topic"]):]) and not s.get("len") and "min" in s:
+            found = (offset, s["min"], s["max"], s.get("values"), f"{spec}, named like a gripper command")
+        offset += width
+    if found is not None:
+        return (found[0] - offset, *found[1:])  # negative: counted from the end, robust to a longer arm
+    last = action_t["stats_by_path"].get(action_specs[-1], {})
+    if "element_min" in last and -1.0 <= last["element_min"][-1] < last["element_max"][-1] <= 1.0:
+        return (-1, last["element_min"][-1], last["element_max"][-1], None,
+                f"the last element of {action_specs[-1]}: it stays within -1 .. 1, like a gripper command")
+    return None
+
+
+def _direction(grip, command, command_times) -> tuple[bool, str]:
+    """(larger means open, the reason)."""
+    _t, s, spec, _lo, _hi = grip
+    if command is not None and s.get("values") and command[3]:
+        corr = _correlation(np.asarray(grip[0].get("sample_times", []), np.int64), np.asarray(s["values"]),
+                            np.asarray(command_times, np.int64), np.asarray(command[3]))
+        if corr is not None and abs(corr) > 0.2:
+            larger_open = corr < 0
+            return larger_open, (f"it {'falls' if larger_open else 'rises'} when the gripper command rises "
+                                 f"(correlation {corr:+.2f}; the command's larger value is taken to close)")
+    name = spec[len(grip[0]["topic"]):]
+    if _CLOSED_WORDS.search(name) and not _OPEN_WORDS.search(name):
+        return False, "its name reads like a closing command or force (larger = more closed)"
+    if _OPEN_WORDS.search(name):
+        return True, "its name reads like a width / finger position (larger = more open)"
+    return False, "no evidence either way: carf's default (larger = more closed)"
+
+
+def _correlation(gt: np.ndarray, gv: np.ndarray, ct: np.ndarray, cv: np.ndarray) -> float | None:
+    """Pearson correlation of the gripper and the command, the command taken as of each gripper sample."""
+    if len(gt) != len(gv) or len(ct) != len(cv) or len(gt) < 3 or len(ct) < 2:
+        return None
+    order = np.argsort(ct, kind="stable")
+    ct, cv = ct[order], cv[order]
+    i = np.searchsorted(ct, gt, side="right") - 1
+    ok = i >= 0
+    a, b = gv[ok], cv[i[ok]]
+    if len(a) < 3 or a.std() == 0 or b.std() == 0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def _gripper_section(grip, action_t, action_specs) -> list[str]:
+    t, s, spec, lo, hi = grip
+    cmd = _command_of(action_t, action_specs)
+    larger_open, why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [])
+    open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
+    d = GripperSection()
+    out = ["[gripper]", f"# {spec}: observed {_num(lo)} .. {_num(hi)}; larger = {'open' if larger_open else 'closed'}: "
+           f"{why}",
+           f"open = {_num(open_v)}  # CHECK: the raw value when fully open",
+           f"closed = {_num(closed_v)}  # CHECK: the raw value when fully closed (a grasp on an object stops short; "
+           "carf rescales each episode)"]
+    if cmd is not None:
+        idx, lo_c, hi_c, _values, where = cmd
+        out += [f"action_index = {idx}  # {where}; observed {_num(lo_c)} .. {_num(hi_c)}",
+                f"action_open = {_num(lo_c)}  # CHECK: taken as the smaller value (carf's default convention)",
+                f"action_closed = {_num(hi_c)}"]
+    else:
+        out += [f"# action_index = {d.action_index}  # CHECK: the action dimension that commands the gripper "
+                "(synthetic failures flip it)",
+                f"# action_open = {d.action_open:g}", f"# action_closed = {d.action_closed:g}"]
+    return out + [""]
+
+
+def _ee_fields(topics: list[dict[str, Any]]) -> list[str]:
+    for t in topics:
+        if not _EE.search(t["topic"]):
+            continue
+        paths = list(t["stats_by_path"])
+        xyz = [next((p for p in paths if p.endswith(f"position.{c}")), None) for c in "xyz"]
+        if all(xyz):
+            return xyz
+    return []
+
+
+def _camera_name(topic: str, used: set[str]) -> str:
+    parts = [p for p in re.split(r"[/_.]", topic) if p and p.lower() not in
+             ("camera", "cameras", "image", "images", "compressed", "raw", "image_raw", "color", "rgb", "cam")]
+    name = re.sub(r"\W", "_", "_".join(parts)) or "camera"
+    if name[0].isdigit():
+        name = "cam_" + name
+    base, i = name, 1
+    while name in used:
+        i += 1
+        name = f"{base}{i}"
+    used.add(name)
+    return name
+
+
+def _labels_section(infos: list[dict[str, Any]]) -> list[str]:
+    records: dict[str, dict[str, set[str]]] = {}
+    for info in infos:
+        for name, kv in info.get("metadata", {}).items():
+            rec = records.setdefault(name, {})
+            for k, v in kv.items():
+                rec.setdefault(k, set()).add(str(v))
+    out = ["[labels]"]
+    found = [(name, key) for name, kv in records.items() for key in kv if _OUTCOME_KEY.search(key)]
+    if records:
+        out.append("# metadata records found: " + "; ".join(
+            f"{n} ({', '.join(f'{k}: {sorted(vs)[:4]}' for k, vs in kv.items())})" for n, kv in records.items()))
+    d = LabelsSection()
+    if found:
+        name, key = next(((n, k) for n, k in found if k == "success"), found[0])
+        values = sorted(records[name][key])
+        out += ['success = ["metadata", "path"]', f"metadata_name = {_q(name)}"]
+        if key != d.metadata_key:
+            out.append(f"metadata_key = {_q(key)}")
+        ok = [v for v in values if _TRUEISH.match(v.strip())]
+        known = {"true", "false", "1", "0", "yes", "no", "success", "failure", "succeeded", "failed", "fail", "t", "f",
+                 "y", "n"}
+        if any(v.strip().lower() not in known for v in values):
+            out.append(f"success_values = {_list(ok) if ok else '[]'}  # CHECK: values seen: {values}")
+            out.append(f"failure_values = {_list([v for v in values if v not in ok]) if len(ok) < len(values) else '[]'}"
+                       "  # CHECK")
+        else:
+            out.append(f"# values seen: {values}")
+    else:
+        out += ["# no metadata record with an outcome key: labels from the folder names", 'success = ["path"]',
+                f"success_pattern = {_q(d.success_pattern)}", f"failure_pattern = {_q(d.failure_pattern)}",
+                '# all = "success"  # instead, if every episode of these recordings succeeded']
+    return out + [""]
+
+
+# ---- HDF5 -----------------------------------------------------------------------------------------
+def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    info = infos[0]
+    stats = {s["path"]: s for s in info.get("stats", [])}
+    varies = {v["field"] for v in varying}
+    keys = [k for k, _ in info["fields"]]
+    obs = [k for k in keys if k.startswith("obs/") and k in stats and "image" not in k and k not in varies
+           and not _GRIPPER.search(k)]
+    state = obs or [k for k in ("states",) if k in stats]
+    lines = [_header(infos), '[source]\nformat = "hdf5"\nfps = 20  # CHECK: HDF5 has no timestamps; robosuite '
+             'records at 20 Hz\n', "[fields]"]
+    for k in sorted(varies & set(keys)):
+        lines.append(f"# left out: {k} has a per-step length that varies between demos")
+    lines.append(f"state = {_list(state)}" if state else '# state = "obs/<key>"  # CHECK: none found')
+    action = "actions" if "actions" in stats else None
+    lines.append(f"action = {_q(action)}" if action else '# action = "actions"')
+    qpos = next((k for k in keys if _GRIPPER.search(k) and k in stats and "min" in stats[k]), None)
+    grip_lines: list[str] = []
+    if qpos is not None:
+        s = stats[qpos]
+        lo, hi = (s["element_min"][0], s["element_max"][0]) if "element_min" in s else (s["min"], s["max"])
+        lines.append(f"gripper = {_q(qpos + '[0]' if s.get('len') else qpos)}  # observed {_num(lo)} .. {_num(hi)}")
+        grip_lines = ["[gripper]", f"# {qpos}: a finger position (larger = more open)",
+                      f"open = {_num(hi)}  # CHECK", f"closed = {_num(lo)}  # CHECK"]
+    elif action is not None:
+        s = stats[action]
+        lo = s["element_min"][-1] if "element_min" in s else -1.0
+        hi = s["element_max"][-1] if "element_max" in s else 1.0
+        lines.append('gripper = "actions[-1]"  # the gripper command (robosuite: -1 open, +1 closed)')
+        grip_lines = ["[gripper]", f"# actions[-1]: observed {_num(lo)} .. {_num(hi)}",
+                      f"open = {_num(lo)}", f"closed = {_num(hi)}"]
+    lines.append("")
+    if grip_lines:
+        d = GripperSection()
+        lines += grip_lines + [f"action_index = {d.action_index}  # CHECK: the gripper command in `actions`",
+                               f"action_open = {d.action_open:g}", f"action_closed = {d.action_closed:g}", ""]
+    masks = info.get("notes", {}).get("masks")
+    lines.append("[labels]")
+    if masks:
+        lines += [f"# masks found: {masks}", 'success = ["mask"]', 'success_mask = "success"  # CHECK',
+                  'failure_mask = "failed"  # CHECK']
+    else:
+        lines += ["# no mask/ lists: raw robosuite demos hold the successful demonstrations only",
+                  'all = "success"  # CHECK']
+    return "\n".join(lines).rstrip() + "\n"

@@ -1,0 +1,227 @@
+"""LeRobot v3 dataset folders: ``meta/info.json``, ``data/chunk-*/file-*.parquet``.
+
+Each data file is one unit (hashed and written as one part; v3 keeps an episode inside one file). Rows
+carry ``episode_index``, ``frame_index``, ``timestamp`` (seconds), ``observation.state``, ``action``, and
+optionally ``next.success`` (the episode succeeded if any of its frames says so) and ``task_index``
+(resolved through ``meta/tasks.parquet``). Field paths are column names with optional selectors
+(``action[-1]``); the default mapping is ``state = "observation.state"``, ``action = "action"``.
+Cameras: ``[cameras] name = "observation.images.name"`` maps a LeRobot ``image`` feature (a column of
+``{bytes, path}`` structs, the encoded images embedded in the data Parquet, as ``carf export --format lerobot``
+writes them) to ``frames/<name>``, one image per frame at the frame's time, bytes kept as they are. Video
+features (``videos/``) are not ingested yet. Episode ids: "<folder name>/episode_000012".
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from carf_data.core.errors import CarfError
+from carf_data.ingest.sources import EpisodeData, Frames, Unit
+from carf_data.ingest.sources import fields as F
+
+INFO = Path("meta") / "info.json"
+
+
+def _info(root: Path) -> dict[str, Any]:
+    try:
+        info = json.loads((root / INFO).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CarfError(f"meta/info.json is not valid JSON ({e})", path=str(root)) from None
+    if not isinstance(info, dict):
+        raise CarfError(f"meta/info.json is not a JSON object (it holds a {type(info).__name__})", path=str(root),
+                        hint="restore the dataset's meta/info.json")
+    return info
+
+
+def _fps(info: dict[str, Any], root: Path) -> float | None:
+    fps = info.get("fps")
+    if fps is None:
+        return None
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
+        raise CarfError(f"meta/info.json: fps {fps!r} is not a positive number", path=str(root),
+                        hint='write e.g. "fps": 30')
+    return float(fps)
+
+
+def _is_root(path: Path) -> bool:
+    return path.is_dir() and (path / INFO).is_file()
+
+
+def _root_of(data_file: Path) -> Path:
+    return data_file.parents[2]  # <root>/data/chunk-000/file-000.parquet
+
+
+def _tasks(root: Path) -> dict[int, str]:
+    p = root / "meta" / "tasks.parquet"
+    if not p.is_file():
+        return {}
+    try:
+        t = pq.read_table(p)
+    except (pa.ArrowException, OSError) as e:
+        raise CarfError(f"meta/tasks.parquet is not a readable Parquet file ({e})", path=str(root),
+                        hint="restore it, or delete it to ingest without task names") from None
+    names = t.column_names
+    text = "task" if "task" in names else next((c for c in names if c != "task_index"), None)
+    if "task_index" not in names or text is None:
+        return {}
+    return dict(zip(t["task_index"].to_pylist(), t[text].to_pylist(), strict=True))
+
+
+def _image_column(table: pa.Table, spec: str, info: dict[str, Any], path: str) -> pa.Array:
+    """The encoded images of an ``image`` feature column (struct ``{bytes, path}``)."""
+    dtype = info.get("features", {}).get(spec, {}).get("dtype")
+    if dtype == "video":
+        raise CarfError(f"camera column {spec!r} is a video feature: LeRobot videos are not ingested yet", path=path,
+                        hint="leave it out of [cameras]")
+    if spec not in table.column_names:
+        raise CarfError(f"camera column {spec!r} is not in the data; columns: {', '.join(table.column_names)}",
+                        path=path, hint="fix [cameras] in the mapping")
+    arr = table[spec].combine_chunks()
+    if not pa.types.is_struct(arr.type) or arr.type.get_field_index("bytes") < 0:
+        raise CarfError(f"camera column {spec!r} is not a LeRobot image feature ({arr.type})", path=path,
+                        hint="map an `image` feature in [cameras]")
+    images = arr.field("bytes")
+    if images.null_count or arr.null_count:
+        row = int(np.flatnonzero(images.is_null().to_numpy(zero_copy_only=False) |
+                                 arr.is_null().to_numpy(zero_copy_only=False))[0])
+        raise CarfError(f"camera column {spec!r} has no image bytes at row {row} (an image stored by path only)",
+                        path=path, hint="embed the images in the Parquet, or leave the camera out of [cameras]")
+    return images
+
+
+def _media_type(data: bytes) -> str:
+    return "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
+
+
+def _matrix(col: pa.ChunkedArray, spec: str, path: str) -> np.ndarray:
+    """A (fixed-size) list column as an (n, d) array, or a scalar column as (n,)."""
+    arr = col.combine_chunks()
+    if pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
+        n = len(arr)
+        if arr.null_count:
+            row = int(np.flatnonzero(arr.is_null().to_numpy(zero_copy_only=False))[0])
+            raise CarfError(f"column {spec!r} is null at row {row}", path=path)
+        # Every row must have the same length: a total that merely divides by n would reshape into shifted rows.
+        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
+        if n and (lengths != lengths[0]).any():
+            row = int(np.argmax(lengths != lengths[0]))
+            raise CarfError(f"column {spec!r} changes length between frames: {lengths[0]} at row 0, "
+                            f"{lengths[row]} at row {row}", path=path, hint="map a fixed slice, e.g. column[0:N]")
+        flat = arr.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(n, -1) if n else flat.reshape(0, 0)
+    return arr.to_numpy(zero_copy_only=False)
+
+
+class LeRobotSource:
+    name = "lerobot"
+
+    def detect(self, path: Path) -> bool:
+        if not _is_root(path):
+            return False
+        version = str(_info(path).get("codebase_version", ""))
+        if not version.startswith("v3"):
+            raise CarfError(f"LeRobot dataset version {version or '?'} is not supported", path=str(path),
+                            hint="convert it to v3 with LeRobot's conversion script")
+        return True
+
+    def units(self, root: Path) -> list[Path]:
+        roots = [root] if _is_root(root) else sorted(p.parent.parent for p in root.rglob("meta/info.json"))
+        out = []
+        for r in roots:
+            if self.detect(r):
+                out.extend(sorted((r / "data").glob("chunk-*/file-*.parquet")))
+        return out
+
+    def read(self, unit: Unit, mapping: Any) -> Iterator[EpisodeData]:
+        path = str(unit.path)
+        root = _root_of(unit.path)
+        info = _info(root)
+        fps = _fps(info, root)
+        try:
+            table = pq.read_table(unit.path)
+        except (pa.ArrowException, OSError) as e:
+            raise CarfError(f"not a readable Parquet file ({e})", path=path) from None
+        cols = table.column_names
+        for need in ("episode_index", "frame_index"):
+            if need not in cols:
+                raise CarfError(f"column {need} missing; columns: {', '.join(cols)}", path=path)
+        fm = mapping.fields
+        specs = {"state": fm.state or ("observation.state",), "action": fm.action or ("action",)}
+        if fm.gripper:
+            specs["gripper"] = (fm.gripper,)
+        if fm.ee_pos:
+            specs["ee_pos"] = fm.ee_pos
+
+        ep_idx = table["episode_index"].to_numpy()
+        order = np.lexsort((table["frame_index"].to_numpy(), ep_idx))
+        table = table.take(pa.array(order))
+        ep_idx = ep_idx[order]
+        matrices: dict[str, np.ndarray] = {}
+
+        def column(col: str) -> np.ndarray:
+            parts = []
+            for spec in specs[col]:
+                split = F.split_topic(spec, cols)
+                if split is None:
+                    raise CarfError(f"column {spec!r} is not in the data; columns: {', '.join(cols)}", path=path,
+                                    hint="fix the mapping (see `carf inspect FOLDER`)")
+                key, rest = split
+                if key not in matrices:
+                    matrices[key] = _matrix(table[key], key, path)
+                m = matrices[key]
+                m = m.reshape(len(m), -1)
+                parts.append(F.select_columns(m, F.parse_indices(rest, spec), spec=spec, path=path, episode=""))
+            return np.concatenate(parts, axis=1)
+
+        data = {c: column(c) for c in specs}
+        if "gripper" in data:
+            data["gripper"] = F.gripper_values(data["gripper"], spec=fm.gripper, path=path, episode="",
+                                               hint='select one dimension, e.g. "action[-1]"')
+        cams = {name: _image_column(table, spec, info, path) for name, spec in mapping.cameras.items()}
+        ts = table["timestamp"].to_numpy() if "timestamp" in cols else None
+        succ = table["next.success"].to_numpy(zero_copy_only=False) if "next.success" in cols else None
+        task_idx = table["task_index"].to_numpy() if "task_index" in cols else None
+        tasks = _tasks(root) if task_idx is not None else {}
+        # Episode boundaries in the sorted rows: one slice per episode, no per-row Python.
+        starts = np.flatnonzero(np.r_[True, ep_idx[1:] != ep_idx[:-1]])
+        ends = np.r_[starts[1:], len(ep_idx)]
+        for a, b in zip(starts, ends, strict=True):
+            e = int(ep_idx[a])
+            episode = f"{root.name}/episode_{e:06d}"
+            if ts is not None:
+                t = np.round(ts[a:b].astype(np.float64) * 1e9).astype(np.int64)
+            else:
+                t = (np.arange(b - a) * (1e9 / (fps or 30.0))).astype(np.int64)
+            ep = EpisodeData(
+                episode_id=episode, source=path, timestamps_ns=t, state=data["state"][a:b], action=data["action"][a:b],
+                gripper_raw=data["gripper"][a:b] if "gripper" in data else None,
+                ee_pos=data["ee_pos"][a:b] if "ee_pos" in data else None, fps=fps,
+            )
+            for name, images in cams.items():
+                blobs = images.slice(a, b - a).to_pylist()
+                ep.frames[name] = Frames(timestamps_ns=t, images=blobs, media_type=[_media_type(x) for x in blobs])
+            if succ is not None:
+                ep.labels["next.success"] = bool(np.asarray(succ[a:b], bool).any())
+            if task_idx is not None:
+                ep.task = tasks.get(int(task_idx[a]))
+            yield ep
+
+    def inspect(self, path: Path) -> dict[str, Any]:
+        info = _info(path)
+        feats = info.get("features", {})
+        fields = [(k, f"{v.get('dtype')}{v.get('shape', [])}") for k, v in feats.items()]
+        notes = {"codebase_version": info.get("codebase_version"), "episodes": info.get("total_episodes"),
+                 "frames": info.get("total_frames"), "fps": info.get("fps"),
+                 "data files": len(self.units(path))}
+        return {"format": "lerobot", "path": str(path), "fields": fields, "notes": notes}
+
+
+SOURCE = LeRobotSource()
