@@ -6,6 +6,8 @@
                                                      # (--mode stop: failures end 1 s after the failure)
     python benchmarks/sim.py natural --seeds 100     # how often the near-miss expert fails by itself, and
                                                      # how many of those failures get a detected failure step
+    python benchmarks/sim.py keypoint --seeds 40     # how often each keypoint perturbation really fails,
+                                                     # translations by size (near-success failures, issue 28)
 
 Options: --tasks pick_lift,pick_place,sequence (default: all), --seeds N, --steps N (speed).
 """
@@ -70,6 +72,28 @@ def rates(tasks: list[str], seeds: int, mode: str = "continue") -> None:
         print(f"| {name} | {seeds} | {ok}/{seeds} | {', '.join(cells)} |", flush=True)
 
 
+def keypoint(tasks: list[str], seeds: int, mode: str = "continue") -> None:
+    """Fail rate of each keypoint perturbation (the task's own check at its time limit) and the median
+    failure step; translations in three size bands, from near miss to a clear miss."""
+    bands = [(0.005, 0.01), (0.01, 0.02), (0.02, 0.03)]
+    print(f"mode: {mode}; failure seeds 100000..{100_000 + seeds - 1}")
+    print("| task | kind | size (m) | really failed | median failure step |")
+    print("| --- | --- | --- | --- | --- |")
+    for name in tasks:
+        task = make_task(name)
+        for kind in failure_kinds_for(name, keypoint=True)[len(failure_kinds_for(name)):]:
+            for lo, hi in (bands if kind == "translation" else [(None, None)]):
+                fc = FailureConfig(mode=mode)
+                if lo is not None:
+                    fc = FailureConfig(mode=mode, translation_min=lo, translation_max=hi)
+                cfg = RecordConfig(images=False, failure=fc)
+                eps = [run_episode(task, name, 100_000 + s, kind, cfg) for s in range(seeds)]
+                steps = sorted(e.failure_step for e in eps if not e.success and e.failure_step is not None)
+                med = steps[len(steps) // 2] if steps else "–"
+                size = f"{lo}-{hi}" if lo is not None else "–"
+                print(f"| {name} | {kind} | {size} | {sum(not e.success for e in eps)}/{seeds} | {med} |", flush=True)
+
+
 def natural(tasks: list[str], seeds: int, sigmas: list[float]) -> None:
     from dataclasses import replace
 
@@ -91,7 +115,7 @@ def natural(tasks: list[str], seeds: int, sigmas: list[float]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["speed", "record", "rates", "natural", "all"], nargs="?", default="all")
+    ap.add_argument("what", choices=["speed", "record", "rates", "natural", "keypoint", "all"], nargs="?", default="all")
     ap.add_argument("--sigmas", default="0.008,0.012,0.016", help="near-miss grasp errors, m (natural)")
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--seeds", type=int, default=100)
@@ -105,6 +129,8 @@ def main() -> None:
         record_time(100)
     if args.what in ("rates", "all"):
         rates(tasks, args.seeds, args.mode)
+    if args.what in ("keypoint", "all"):
+        keypoint(tasks, args.seeds, args.mode)
     if args.what in ("natural", "all"):
         natural(tasks, args.seeds, [float(x) for x in args.sigmas.split(",")])
 

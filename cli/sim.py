@@ -32,7 +32,11 @@ def register(app: typer.Typer) -> None:
                                  "natural failure k seed+200000+k)."),
         mode: str = typer.Option(fd.mode, "--mode", help="After a failure: 'continue' to the time limit or 'stop' soon after."),
         stop_after: int = typer.Option(fd.stop_after, "--stop-after", min=1, help="Steps kept after a failure in stop mode."),
-        kinds: str = typer.Option("", "--failure-kinds", help="Comma-separated failure kinds (default: all the task supports, in turn)."),
+        kinds: str = typer.Option("", "--failure-kinds", help="Comma-separated failure kinds (default: all the task supports, "
+                                  "in turn, except the keypoint perturbations translation, close_early, close_late and "
+                                  "open_early, which are recorded only when named; docs/sim.md)."),
+        translation: str = typer.Option(f"{fd.translation_min},{fd.translation_max}", "--translation-range",
+                                        help="MIN,MAX: the size of a `translation` keypoint perturbation, m."),
         images: bool = typer.Option(d.images, "--images/--no-images", help="Record the front camera."),
         image_size: int = typer.Option(d.image_size, "--image-size", min=16, help="Camera image side (pixels)."),
         image_hz: float = typer.Option(d.image_hz, "--image-hz", min=0.1, help="Camera rate (Hz), at most the control rate."),
@@ -55,9 +59,17 @@ def register(app: typer.Typer) -> None:
         bad = [k for k in kind_list if k not in FAILURE_KINDS]
         if bad:
             raise CarfError(f"unknown failure kind(s) {', '.join(bad)}", hint=f"choose from {', '.join(FAILURE_KINDS)}")
+        try:
+            t_lo, t_hi = (float(x) for x in translation.split(","))
+        except ValueError:
+            raise CarfError(f"--translation-range {translation!r} is not MIN,MAX", hint="e.g. 0.005,0.03") from None
+        if not (0 <= t_lo <= t_hi < 1):
+            raise CarfError(f"--translation-range {translation!r}: need 0 <= MIN <= MAX < 1 (metres)",
+                            hint="e.g. 0.005,0.03")
         cfg = replace(d, seed=seed, images=images, image_size=image_size, image_hz=image_hz, jpeg_quality=jpeg_quality,
                       noise=noise, failure_kinds=kind_list, natural_grasp_sigma=natural_sigma,
-                      failure=replace(fd, mode=mode, stop_after=stop_after))
+                      failure=replace(fd, mode=mode, stop_after=stop_after, translation_min=t_lo,
+                                      translation_max=t_hi))
         if natural and natural_sigma == 0:
             raise CarfError("--natural needs a near-miss expert", hint="give --natural-sigma > 0 (e.g. 0.012)")
         total = success + failures + natural

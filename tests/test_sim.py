@@ -166,6 +166,16 @@ def test_cli_record(tmp_path):
     r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--failure-kinds", "wrong_order",
                                  "--failures", "1", "--out", str(out)])
     assert isinstance(r.exception, CarfError) and "wrong_order" in str(r.exception)
+    for bad in ("0.02,0.01", "x", "-1,0.01", "nan,0.1"):
+        r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--failure-kinds", "translation",
+                                     "--failures", "1", "--translation-range", bad, "--out", str(tmp_path / "r2")])
+        assert isinstance(r.exception, CarfError) and "--translation-range" in str(r.exception), bad
+    assert not (tmp_path / "r2").exists()
+    r = CliRunner().invoke(app, ["sim", "record", "--task", "pick_lift", "--success", "0", "--failures", "1",
+                                 "--no-images", "--failure-kinds", "close_late", "--translation-range", "0.01,0.02",
+                                 "--out", str(tmp_path / "r3")])
+    assert r.exit_code == 0, r.output
+    assert [p.name for p in (tmp_path / "r3" / "failure").glob("*.mcap")] == ["pick_lift_0000_close_late.mcap"]
 
 
 def test_recording_ingests_with_the_shipped_mapping(tmp_path):
@@ -237,3 +247,73 @@ def test_rendering_works_without_mujoco_gl_in_the_environment():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "(16, 16, 3)"
+
+
+# ---- keypoint perturbations (issue 28): near-success failures at the expert's keyframes -------------
+def _keypoint_kinds(name: str) -> tuple[str, ...]:
+    return tuple(k for k in failure_kinds_for(name, keypoint=True) if k not in failure_kinds_for(name))
+
+
+def test_keypoint_kinds_are_named_only_never_in_the_default_rotation():
+    from carf_train.sim.failures import KEYPOINT_KINDS
+
+    assert failure_kinds_for("pick_lift") == ("no_grasp", "slip", "offset")  # the recordings of the default
+    assert failure_kinds_for("pick_place") == ("no_grasp", "slip", "offset", "wrong_object", "wrong_target")
+    assert failure_kinds_for("sequence") == ("no_grasp", "slip", "offset", "wrong_order")
+    assert set(_keypoint_kinds("pick_place")) == set(KEYPOINT_KINDS)
+    assert _keypoint_kinds("pick_lift") == ("translation", "close_early", "close_late")
+
+
+def test_adding_kinds_leaves_the_other_kinds_draws_as_they_were():
+    """The drawn failure of an existing kind is the formula it had before the keypoint kinds existed."""
+    from carf_train.sim.failures import draw_failure
+
+    stages = ["approach", "align", "descend", "grasp", "lift", "transport", "place"]
+    for kind in ("offset", "slip", "no_grasp"):
+        f = draw_failure(kind, stages, np.random.default_rng(3), FailureConfig(), 2)
+        rng = np.random.default_rng(3)
+        eligible = [i for i, s in enumerate(stages) if s in {"offset": ("approach", "align", "descend", "lift",
+                    "transport", "place"), "slip": ("lift", "transport"), "no_grasp": ("grasp",)}[kind]]
+        phase, angle, r = int(rng.choice(eligible)), rng.uniform(0, 2 * np.pi), rng.uniform(0.06, 0.09)
+        delay, alt = int(rng.integers(0, 11)), int(rng.integers(0, 2))
+        assert (f.phase, f.offset[:2], f.delay, f.alternative) == (phase, (r * np.cos(angle), r * np.sin(angle)),
+                                                                    delay, alt)
+
+
+def test_translation_is_a_near_miss_of_the_stated_size():
+    from carf_train.sim.failures import draw_failure
+
+    cfg = FailureConfig()
+    sizes = [np.hypot(*draw_failure("translation", ["align", "descend"], np.random.default_rng(s), cfg).offset[:2])
+             for s in range(200)]
+    assert cfg.translation_min <= min(sizes) and max(sizes) <= cfg.translation_max
+    assert cfg.translation_max <= 0.03 < FailureConfig().offset_min  # smaller than the coarse `offset`
+
+
+@pytest.mark.parametrize("name,kind", [(n, k) for n in ("pick_lift", "pick_place") for k in _keypoint_kinds(n)])
+def test_each_keypoint_perturbation_is_recorded_as_a_real_failure_with_its_step(tmp_path, name, kind):
+    """Kept keypoint failures fail the task's own check; a perturbation that still succeeds is dropped
+    (counted), and in stop mode the outcome is the task's at its time limit, cut after the failure."""
+    from carf_data.core import schema as S
+    from carf_data.core.store import Dataset
+    from carf_data.ingest.mapping import load_mapping
+    from carf_data.ingest.stage import ingest
+
+    cfg = RecordConfig(images=False, failure_kinds=(kind,), failure=FailureConfig(mode="stop"))
+    summary = record(name, 0, 2, tmp_path / "rec", cfg)
+    assert len(summary.paths) == 2
+    ingest([tmp_path / "rec"], tmp_path / "ds", load_mapping(tmp_path / "rec" / "mapping.toml"))
+    eps = Dataset(tmp_path / "ds").read(S.EPISODES)
+    assert eps[S.SUCCESS].to_list() == [False, False]
+    assert eps[S.FAILURE_MODE].to_list() == [kind, kind]
+    stop = FailureConfig().stop_after
+    for row in eps.iter_rows(named=True):
+        assert row[S.FAILURE_STEP] is not None and row[S.NUM_STEPS] == row[S.FAILURE_STEP] + stop
+
+
+def test_a_keypoint_perturbation_that_recovers_is_no_failure():
+    """Small translations often still succeed: the episode's label is the task's, never assumed."""
+    task = make_task("pick_lift")
+    cfg = RecordConfig(images=False, failure=FailureConfig(mode="stop", translation_min=0.005, translation_max=0.006))
+    outcomes = [run_episode(task, "pick_lift", s, "translation", cfg).success for s in range(6)]
+    assert any(outcomes)  # a 5-6 mm shift of a keyframe is mostly absorbed by the grasp

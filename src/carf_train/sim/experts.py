@@ -62,7 +62,8 @@ class ScriptedExpert:
     ``choice`` is what a wrong-object/target/order failure changes."""
 
     task_name = ""
-    failure_kinds: tuple[str, ...] = ()  # the failures this task's plan can suffer
+    failure_kinds: tuple[str, ...] = ()  # the failures this task's plan can suffer (the default rotation)
+    keypoint_kinds: tuple[str, ...] = ()  # keypoint perturbations it can suffer too (named, never by default)
 
     def __init__(self, seed: int | np.random.Generator = 0, noise: float | None = None,
                  failure: str | None = None, failure_config: FailureConfig = FailureConfig(),
@@ -91,8 +92,9 @@ class ScriptedExpert:
 
     def failure_stages(self, kind: str) -> list[str]:
         """The plan's stage names as failure drawing sees them ("" marks a phase ``kind`` cannot hit)."""
-        if kind not in self.failure_kinds:
-            raise ValueError(f"{self.task_name}: no failure {kind!r}; this task has {', '.join(self.failure_kinds)}")
+        if kind not in (*self.failure_kinds, *self.keypoint_kinds):
+            raise ValueError(f"{self.task_name}: no failure {kind!r}; this task has "
+                             f"{', '.join((*self.failure_kinds, *self.keypoint_kinds))}")
         return [p.stage for p in self.phases]
 
     # ---- running ----------------------------------------------------------------------------------
@@ -108,6 +110,7 @@ class ScriptedExpert:
         self.index = -1
         self.steps = 0
         self._forced_open = False
+        self._closed_early = False
         self._offset = np.zeros(3)
         self._grasp_err = np.zeros(2)
         self._place_err = np.zeros(2)
@@ -129,8 +132,10 @@ class ScriptedExpert:
             p = self.phases[i]
         if p.stage == "grasp" and self._forced_open and not (f and f.kind == "no_grasp" and f.phase == i):
             self._forced_open = False  # a new grasp: a slip or missed grasp only spoils its own cycle
-        if p.stage == "approach" and f is not None and f.kind == "offset" and i > f.phase:
+        if p.stage == "approach" and f is not None and f.kind in ("offset", "translation") and i > f.phase:
             self._offset = np.zeros(3)  # the offset spoils one pick/place cycle
+        if f is not None and f.kind == "close_late" and i == f.phase + 1:
+            self._mark_failure()  # the lift starts early: its first action is the first that differs
         target = np.asarray(p.target(self._task), dtype=float) + (0.0 if p.relative else self._offset)
         if p.stage in ("approach", "align", "transport", "place"):
             target[:2] += self.rng.uniform(-1, 1, 2) * self.config.waypoint_jitter
@@ -163,13 +168,21 @@ class ScriptedExpert:
         if f.kind == "no_grasp":
             self._forced_open = True
             self._mark_failure()
-        elif f.kind == "offset":
+        elif f.kind in ("offset", "translation"):
             self._offset = np.array(f.offset)
             self._mark_failure()
         elif f.kind in ("wrong_object", "wrong_target", "wrong_order"):
             self.choice = self.alternative_choice(self._task, self.choice, f)
             self.phases[f.phase:] = self.plan(self._task, self.choice)[f.phase:]
             self._mark_failure()
+
+    def _opens_early(self, task: CarriageTask) -> bool:
+        """open_early: in its transport phase, the hand is within r (``offset``'s length) of the point
+        over the goal, and the gripper has not opened yet."""
+        f = self.failure
+        if f is None or f.kind != "open_early" or f.phase != self.index or self._forced_open:
+            return False
+        return float(np.linalg.norm((self.target - task.ee_pos())[:2])) < float(np.hypot(*f.offset[:2]))
 
     def _mark_failure(self) -> None:
         if self.failure_step is None:
@@ -179,26 +192,35 @@ class ScriptedExpert:
         """The action for the task's current state (the first call after a reset starts the plan)."""
         if self._task is not task or task.steps == 0 and self.steps != 0:
             self._start(task)
+        f = self.failure
         while not self.done:
             p = self.phases[self.index]
             reached = np.linalg.norm(self.target - task.ee_pos()) < p.tol and self.in_phase >= p.min_steps
-            if reached or self.in_phase >= p.max_steps:
+            cut = f is not None and f.kind == "close_late" and f.phase == self.index  # no grasp: lift at once
+            if reached or cut or self.in_phase >= p.max_steps:
                 self._enter(self.index + 1)
             else:
                 break
-        f = self.failure
         if self.done:
             p = self.phases[-1]
             delta = np.zeros(3)
         else:
             p = self.phases[self.index]
-            if f is not None and f.kind == "slip" and f.phase == self.index and self.in_phase == f.delay:
+            at_delay = f is not None and f.phase == self.index and self.in_phase == f.delay
+            if at_delay and f.kind == "slip" or self._opens_early(task):
                 self._forced_open = True
+                self._mark_failure()
+            if at_delay and f.kind == "close_early":
+                self._closed_early = True
                 self._mark_failure()
             vmax = p.vmax or self.config.vmax
             delta = np.clip(self.config.gain * (self.target - task.ee_pos()), -vmax, vmax)
         delta = delta + self.rng.normal(0.0, self.noise, 3)
         grip = OPEN_CMD if self._forced_open else p.grip
+        if f is not None and f.kind == "close_late" and self.index == f.phase + 1 and self.in_phase < f.delay:
+            grip = OPEN_CMD  # close_late: still open this far into the lift
+        if self._closed_early and not self.done and f is not None and self.index == f.phase:
+            grip = CLOSE_CMD  # close_early: closed for the rest of the descent (the grasp closes anyway)
         self.in_phase += 1
         self.steps += 1
         return np.array([*delta, grip], dtype=np.float32)
@@ -253,6 +275,7 @@ def home_phase() -> Phase:
 class PickLiftExpert(ScriptedExpert):
     task_name = "pick_lift"
     failure_kinds = ("no_grasp", "slip", "offset")
+    keypoint_kinds = ("translation", "close_early", "close_late")  # no transport stage: no open_early
 
     def plan(self, task, choice):
         goal = lambda t: t.target + np.array([0.0, 0.0, GRASP_DZ])  # noqa: E731
@@ -267,6 +290,7 @@ class PickPlaceExpert(ScriptedExpert):
 
     task_name = "pick_place"
     failure_kinds = ("no_grasp", "slip", "offset", "wrong_object", "wrong_target")
+    keypoint_kinds = ("translation", "close_early", "close_late", "open_early")
     RELEASE_Z = 0.036
 
     def default_choice(self, task):
@@ -293,6 +317,7 @@ class SequenceExpert(ScriptedExpert):
 
     task_name = "sequence"
     failure_kinds = ("no_grasp", "slip", "offset", "wrong_order")
+    keypoint_kinds = ("translation", "close_early", "close_late", "open_early")
     CLEARANCE = 0.006  # release this far above the resting height
 
     def default_choice(self, task):

@@ -37,7 +37,7 @@ import numpy as np
 
 from carf_data.core.errors import CarfError
 from carf_train.sim import mjcf
-from carf_train.sim.failures import EPISODE_MODES, FailureConfig
+from carf_train.sim.failures import EPISODE_MODES, KEYPOINT_KINDS, FailureConfig
 
 NATURAL = "natural"  # failure_mode of a near-miss expert's own failures
 LOST_HOLD_STEPS = 3  # consecutive steps without the expected object in the gripper that mark a natural failure
@@ -117,15 +117,18 @@ class Episode:
         return len(self.states)
 
 
-def failure_kinds_for(task_name: str) -> tuple[str, ...]:
-    """The failure kinds a task's expert can suffer."""
+def failure_kinds_for(task_name: str, keypoint: bool = False) -> tuple[str, ...]:
+    """The failure kinds a task's expert can suffer by default (``keypoint``: with its keypoint
+    perturbations, which are recorded only when named)."""
     if task_name.startswith("metaworld/"):
         from carf_train.sim.metaworld_tasks import MetaWorldExpert
 
-        return MetaWorldExpert.failure_kinds
-    from carf_train.sim.experts import EXPERTS
+        expert = MetaWorldExpert
+    else:
+        from carf_train.sim.experts import EXPERTS
 
-    return EXPERTS[task_name].failure_kinds
+        expert = EXPERTS[task_name]
+    return (*expert.failure_kinds, *(getattr(expert, "keypoint_kinds", ()) if keypoint else ()))
 
 
 def run_episode(task, task_name: str, seed: int, failure: str | None = None, config: RecordConfig = RecordConfig(),
@@ -135,7 +138,10 @@ def run_episode(task, task_name: str, seed: int, failure: str | None = None, con
     Without a failure the episode ends when the expert's plan is done; with one it runs to the
     task's time limit (``continue``) or ``stop_after`` steps past the failure (``stop``).
     ``failure="natural"``: the near-miss expert, nothing injected; in ``continue`` mode it runs to the
-    time limit, in ``stop`` mode until ``stop_after`` steps past a detected failure (or its plan's end)."""
+    time limit, in ``stop`` mode until ``stop_after`` steps past a detected failure (or its plan's end).
+    A keypoint perturbation (``failures.KEYPOINT_KINDS``, near-success by design) in ``stop`` mode runs
+    to the time limit all the same, so that its outcome is the task's own, and is then cut
+    ``stop_after`` steps past the failure: a perturbation that would have recovered is no failure."""
     from carf_train.sim.experts import ExpertConfig, make_expert
 
     fc = config.failure
@@ -169,13 +175,18 @@ def run_episode(task, task_name: str, seed: int, failure: str | None = None, con
         if expert.done and (failure is None or natural and fc.mode == "stop"):
             break  # a success ends with the plan; a natural failure in stop mode with no step detected too
         if failure is not None and fc.mode == "stop" and failure_step is not None \
-                and t + 1 >= failure_step + fc.stop_after:
+                and t + 1 >= failure_step + fc.stop_after and failure not in KEYPOINT_KINDS:
             break
+    success = task.success()
+    if failure in KEYPOINT_KINDS and fc.mode == "stop" and expert.failure_step is not None:
+        cut = expert.failure_step + fc.stop_after
+        states, actions, grip, ee = states[:cut], actions[:cut], grip[:cut], ee[:cut]
+        images = {k: v for k, v in images.items() if k < cut}
     return Episode(
         task=task_name, seed=seed, control_hz=task.control_hz,
         states=np.asarray(states, np.float32), actions=np.asarray(actions, np.float32),
         gripper=np.asarray(grip, np.float64), ee_pos=np.asarray(ee, np.float64),
-        success=task.success(), failure_mode=failure, failure_step=natural_step if natural else expert.failure_step,
+        success=success, failure_mode=failure, failure_step=natural_step if natural else expert.failure_step,
         images=images,
     )
 
@@ -308,10 +319,10 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     from carf_train.sim import make_task
 
     kinds = tuple(config.failure_kinds) or failure_kinds_for(task_name)
-    unsupported = set(kinds) - set(failure_kinds_for(task_name))
+    unsupported = set(kinds) - set(failure_kinds_for(task_name, keypoint=True))
     if unsupported:
         raise ValueError(f"task {task_name!r} has no failure {sorted(unsupported)}; it supports "
-                         f"{', '.join(failure_kinds_for(task_name))}")
+                         f"{', '.join(failure_kinds_for(task_name, keypoint=True))}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CarfError("is a file, not a folder for the recordings", path=str(out), hint="pass another --out")
@@ -324,7 +335,8 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
              for k in range(n_natural)]
     try:
         for rel, seed0, kind in jobs:
-            tries = config.natural_max_tries if kind == NATURAL else config.max_tries
+            # a near miss (natural, or a keypoint perturbation) often still succeeds: more seeds
+            tries = config.natural_max_tries if kind == NATURAL or kind in KEYPOINT_KINDS else config.max_tries
             for attempt in range(tries):
                 seed = seed0 + attempt * 1_000_000
                 ep = run_episode(task, task_name, seed, kind, config, render=config.images)
