@@ -15,10 +15,12 @@ from score_factory import make_labelled
 from typer.testing import CliRunner
 
 from carf_cli.app import app
+from carf_data.core import frames as camera
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
-from carf_data.score import camera, scorer
+from carf_data.score import scorer
+from carf_data.score.config import IMAGE_SIZE
 
 torch.set_num_threads(1)
 runner = CliRunner()
@@ -46,7 +48,7 @@ def test_score_with_a_camera_trains_saves_and_reloads_the_encoder(tmp_path):
     res = runner.invoke(app, ["score", str(path), "--camera", "front", "--epochs", "1", "--hidden", "32"])
     assert res.exit_code == 0, res.output
     cfg = json.loads((path / "scorer" / "config.json").read_text())
-    assert cfg["image_size"] == camera.IMAGE_SIZE and cfg["camera"] == "front"
+    assert cfg["image_size"] == IMAGE_SIZE and cfg["camera"] == "front"
     model, _ = scorer.load(path / "scorer")
     assert model.encoder is not None
     ds = Dataset.open(path)

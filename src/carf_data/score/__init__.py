@@ -2,8 +2,8 @@
 classify the chunks and write the curated set; ``stage`` is ``carf score``.
 
 ``config`` and ``scorer`` (the 3-layer MLP, paper III-B), ``chunks`` (which steps a chunk holds, g),
-``bank`` (the scorer's step arrays, streamed from Parquet into mapped files), ``camera`` (frames as the
-scorer's input), ``parts`` (inference a group of episodes at a time, locally or on Ray), ``segments``
+``bank`` (the scorer's step arrays, streamed from Parquet into mapped files, frames included),
+``parts`` (inference a group of episodes at a time, locally or on Ray), ``segments``
 (eq. 8: classes and maximal runs), ``curated`` (the training set, with a person's corrections),
 ``thresholds`` (tau1 / tau2 and their 1/K scaling), ``detection`` and ``failure_position`` (held-out
 and recorded-failure metrics), ``checks`` (results that are probably wrong, said out loud).

@@ -33,10 +33,12 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from carf_data.core import frames as camera
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
-from carf_data.score import camera, detection
+from carf_data.score import detection
+from carf_data.score.config import IMAGE_SIZE
 
 BATCH = 32768  # rows per record batch read from a part
 READ_BUFFER = 1 << 20  # bytes Parquet reads at a time (a part is streamed, not read whole)
@@ -250,7 +252,7 @@ def _frames(ds: Dataset, eps: pl.DataFrame, lens: pl.DataFrame, name: str) -> tu
     frames = ds.scan(S.frames_table(name)).select(S.EPISODE_ID, S.STEP, S.IMAGE).join(
         eps.lazy().select(S.EPISODE_ID), on=S.EPISODE_ID, how="semi").collect()
     row = camera.step_frames(steps, frames, path=str(ds.path))
-    return camera.decode(frames[S.IMAGE].to_list()), row
+    return camera.decode(frames[S.IMAGE].to_list(), IMAGE_SIZE), row
 
 
 def build(ds: Dataset, episodes: pl.DataFrame, use_gripper: bool, horizon: int, objects: tuple[int, ...] = (),

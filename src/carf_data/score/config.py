@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 from carf_data.core import defaults
 
+IMAGE_SIZE = 32  # side of the frames the scorer's image encoder sees (`--camera`; 96-pixel sim frames / 3)
+
 
 @dataclass(frozen=True)
 class ScorerConfig:

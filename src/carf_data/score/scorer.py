@@ -112,7 +112,7 @@ class ChunkData:
     last: np.ndarray  # (N_steps,) per row: the last row of its sequence (a chunk's rows are clamped to it)
     horizon: int
     progress: np.ndarray | None = None  # (N_steps,) float32 targets
-    images: np.ndarray | None = None  # (N_frames, 3, S, S) uint8 decoded frames (camera.decode)
+    images: np.ndarray | None = None  # (N_frames, 3, S, S) uint8 decoded frames (core.frames.decode)
     image_row: np.ndarray | None = None  # (N_steps,) int64: the frame each step sees
     release: Callable[[], None] | None = None  # hand mapped pages back (score_bank.Scratch.release)
 

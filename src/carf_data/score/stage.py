@@ -33,10 +33,10 @@ from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
 from carf_data.executor import cluster
 from carf_data.score import bank as score_bank
-from carf_data.score import camera, detection, failure_position, segments, thresholds
 from carf_data.score import checks as score_checks
+from carf_data.score import detection, failure_position, segments, thresholds
 from carf_data.score import parts as score_parts
-from carf_data.score.config import ScorerConfig
+from carf_data.score.config import IMAGE_SIZE, ScorerConfig
 from carf_data.score.curated import curated_table
 
 SCORER_DIR = "scorer"
@@ -266,7 +266,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                              "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic, "format": SCORER_FORMAT,
                              **({"objects": list(objects)} if objects else {}),
                              **({"camera": config.camera, "frames": ds.table_fingerprint(S.frames_table(config.camera)),
-                                 "image_size": camera.IMAGE_SIZE} if config.camera else {})})
+                                 "image_size": IMAGE_SIZE} if config.camera else {})})
     stage_cfg = _stage_config(config, ths)
     stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths, "annotations": annotations.fingerprint(ds)})
     outputs = {"scorer": str(ds.path / SCORER_DIR), **{t: str(ds.path / t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}

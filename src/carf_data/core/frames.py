@@ -1,8 +1,8 @@
-"""Camera frames for the scorer: decode the stored JPEG/PNG frames once into small arrays, and say
-which frame each step sees.
+"""Camera frames as arrays: decode the stored JPEG/PNG frames once into small arrays, and say which
+frame each step sees (the one rule, for the scorer's ``--camera`` and the policy's ``carf train --camera``).
 
-carf keeps frames encoded (``frames/<camera>``, usually at a lower rate than the control steps); the
-scorer's image encoder (``scorer.ImageEncoder``) wants a few thousand small RGB arrays. A frame is
+carf keeps frames encoded (``frames/<camera>``, usually at a lower rate than the control steps); an
+image encoder wants a few thousand small RGB arrays. A frame is
 decoded with PIL's JPEG draft mode (the decoder scales by 1/2, 1/4 or 1/8 on the way, far cheaper than
 decoding at full size) and then resized to ``size`` x ``size``.
 
@@ -21,10 +21,8 @@ import polars as pl
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 
-IMAGE_SIZE = 32  # side of the arrays the scorer's encoder sees (96-pixel sim frames / 3)
 
-
-def decode(images: list[bytes], size: int = IMAGE_SIZE) -> np.ndarray:
+def decode(images: list[bytes], size: int) -> np.ndarray:
     """(N, 3, size, size) uint8 from encoded images (any format PIL reads)."""
     from PIL import Image
 
@@ -44,7 +42,7 @@ def step_frames(steps: pl.DataFrame, frames: pl.DataFrame, path: str | None = No
     missing = steps.select(S.EPISODE_ID).unique().join(fr, on=S.EPISODE_ID, how="anti")
     if len(missing):
         raise CarfError("episode has no camera frame", path=path, episode=str(missing[S.EPISODE_ID].sort()[0]),
-                        hint="record the camera for every episode, or score without --camera")
+                        hint="record the camera for every episode, or leave --camera out")
     st = steps.select(S.EPISODE_ID, pl.col(S.STEP).cast(pl.Int64).alias("_s")).with_row_index("_row")
     back = st.sort("_s").join_asof(fr.sort("_fstep"), left_on="_s", right_on="_fstep", by=S.EPISODE_ID,
                                    strategy="backward", check_sortedness=False)
