@@ -48,6 +48,12 @@ class FieldsSection:
     action: tuple[str, ...] = ()
     gripper: str | None = None
     ee_pos: tuple[str, ...] | None = None
+    # Roles of some `state` fields (each one of the `state` specs, verbatim), recorded only when given:
+    proprio: tuple[str, ...] = ()  # the robot's own state: what a camera policy sees (`carf train --camera`)
+    objects: tuple[str, ...] = ()  # an object's pose each, its x, y, z first (`carf label --kinds object_offset`)
+
+
+ROLE_FIELDS = ("proprio", "objects")  # [fields] keys that name state fields rather than read new ones
 
 
 @dataclass(frozen=True)
@@ -87,9 +93,13 @@ class Mapping:
     path: str | None = None  # the file it came from (for messages)
 
     def to_config(self) -> dict[str, Any]:
-        """JSON form recorded in carf.json (stages.ingest.config)."""
+        """JSON form recorded in carf.json (stages.ingest.config). The state-field roles appear only when
+        set, so a mapping without them keeps the fingerprint it had before they existed."""
         d = asdict(self)
         d.pop("path")
+        for k in ROLE_FIELDS:
+            if not d["fields"][k]:
+                d["fields"].pop(k)
         return d
 
     def fingerprint(self) -> str:
@@ -207,6 +217,12 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
         raise CarfError(f"[labels] {', '.join(sorted(both))} is in both success_values and failure_values", path=path)
     if m.gripper is not None and m.gripper.open == m.gripper.closed:
         raise CarfError("[gripper] open and closed must differ", path=path)
+    for k in ROLE_FIELDS:
+        stray = [s for s in getattr(m.fields, k) if s not in m.fields.state]
+        if stray:
+            raise CarfError(f"[fields] {k} names {stray[0]!r}, which is not one of the state fields", path=path,
+                            hint=f"{k} lists state fields verbatim: split `state` so that {stray[0]!r} is one of them "
+                                 '(e.g. state = ["/s.data[0:4]", "/s.data[4:]"])')
     # state is required; a mapping without action stores empty actions (a recording to look at, not to train on).
     if not m.fields.state and src.format != "lerobot":
         raise CarfError("[fields] state is missing", path=path,

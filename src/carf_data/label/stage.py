@@ -19,7 +19,7 @@ from __future__ import annotations
 import warnings
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,7 @@ import pyarrow as pa
 
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
+from carf_data.core.state_layout import object_starts
 from carf_data.core.store import Dataset, fingerprint
 from carf_data.label import progress as P
 from carf_data.label import subtasks as ST
@@ -85,7 +86,8 @@ class LabelConfig:
         except ValueError as e:
             raise bad("kinds", str(e)) from None
         if any(k in SK.NEEDS_OBJECTS for k in self.kinds) and not self.objects:
-            raise bad("kinds", "object_offset needs the state index of at least one object position (--objects 4)")
+            raise bad("kinds", "object_offset needs the objects' positions: name their state fields in the mapping "
+                      "([fields] objects) or give each one's state index (--objects 4)")
         if any(i < 0 for i in self.objects):
             raise bad("objects", f"are state indices and must be >= 0 (got {list(self.objects)})")
 
@@ -230,6 +232,9 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
                   on_phase: Callable[[str], None] | None = None) -> LabelSummary:
     """Label ``ds`` (see the module docstring). ``on_phase(name)`` is called as each of PHASES ends."""
     config = config or LabelConfig()
+    if not config.objects:  # the objects the mapping names ([fields] objects), when --objects gives none
+        named = object_starts(ds.manifest, str(ds.path))
+        config = replace(config, objects=named) if named else config
     config.validate()
     done = on_phase or (lambda name: None)
     gripper_cfg = _gripper_convention(ds)

@@ -50,6 +50,13 @@ class MetaWorldTask:
     max_steps = 250
     gripper_closed = 0.0
 
+    def state_fields(self) -> list[tuple[int, int, str | None]]:
+        """MetaWorld's observation as (start, stop, role): hand xyz and gripper (``proprio``), the two
+        object poses (``object``), the previous frame's 18 numbers (its hand part ``proprio`` too) and
+        the goal."""
+        return [(0, 4, "proprio"), (4, 11, "object"), (11, 18, "object"), (18, 22, "proprio"), (22, 36, None),
+                (36, 39, None)]
+
     def __init__(self, env_name: str, render: bool = False, image_size: int = 96):
         _require()
         import metaworld

@@ -257,8 +257,8 @@ topic = "{state}"
 max_staleness_ms = 200
 
 [fields]
-state = "{state}.data"
-action = "{action}.data"
+state = {state_fields}
+{roles}action = "{action}.data"
 gripper = "{gripper}.position[0]"
 ee_pos = ["{ee}.pose.position.x", "{ee}.pose.position.y", "{ee}.pose.position.z"]
 
@@ -281,9 +281,21 @@ failure_pattern = "(^|/)fail(ure|ed)?/"
 
 
 def write_mapping(out_dir: str | os.PathLike, images: bool = True, gripper_open: float = mjcf.OPEN,
-                  gripper_closed: float = mjcf.CLOSED) -> Path:
-    """Write ``mapping.toml`` beside the recordings (without [cameras] when there are no images)."""
-    text = MAPPING_TOML.format(state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
+                  gripper_closed: float = mjcf.CLOSED, state_fields: list[tuple[int, int, str | None]] | None = None
+                  ) -> Path:
+    """Write ``mapping.toml`` beside the recordings (without [cameras] when there are no images).
+    ``state_fields`` (the task's ``state_fields()``): the state is mapped part by part, and the parts
+    with a role are named under ``proprio`` and ``objects`` (the same state either way)."""
+    if state_fields:
+        spec = [f"{STATE_TOPIC}.data[{a}:{b}]" for a, b, _ in state_fields]
+        quoted = lambda specs: "[" + ", ".join(f'"{s}"' for s in specs) + "]"  # noqa: E731
+        state = quoted(spec)
+        roles = "".join(f"{key} = {quoted([s for s, f in zip(spec, state_fields, strict=True) if f[2] == role])}\n"
+                        for key, role in (("proprio", "proprio"), ("objects", "object"))
+                        if any(f[2] == role for f in state_fields))
+    else:
+        state, roles = f'"{STATE_TOPIC}.data"', ""
+    text = MAPPING_TOML.format(state_fields=state, roles=roles, state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
                                camera=CAMERA_TOPIC, meta=METADATA_NAME, open=gripper_open, closed=gripper_closed)
     if not images:
         text = text.replace(f'[cameras]\nfront = "{CAMERA_TOPIC}"\n\n', "")
@@ -364,5 +376,6 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
                 on_episode(path)
     finally:
         task.close()
-    write_mapping(out, images=config.images, gripper_open=task.gripper_open, gripper_closed=task.gripper_closed)
+    write_mapping(out, images=config.images, gripper_open=task.gripper_open, gripper_closed=task.gripper_closed,
+                  state_fields=task.state_fields())
     return summary

@@ -73,6 +73,13 @@ class CarriageTask:
     def state_dim(self) -> int:
         return 4 + 7 * len(self.block_names) + 3 * len(self.goals())
 
+    def state_fields(self) -> list[tuple[int, int, str | None]]:
+        """The state vector's parts as (start, stop, role): the carriage (end effector and gripper
+        opening: ``proprio``), each block's pose (``object``: x, y, z first) and the goals (no role)."""
+        n = len(self.block_names)
+        return [(0, 4, "proprio"), *((4 + 7 * i, 11 + 7 * i, "object") for i in range(n)),
+                *([(4 + 7 * n, self.state_dim, None)] if self.goals() else [])]
+
     def reset(self, seed: int) -> np.ndarray:
         """Put the scene in the initial condition of ``seed`` (same seed, same scene)."""
         self.rng = np.random.default_rng(seed)
