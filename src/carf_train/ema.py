@@ -26,5 +26,6 @@ class EMA:
         ema = list(self.model.parameters())
         cur = list(model.parameters())
         torch._foreach_lerp_(ema, cur, 1.0 - d)  # ema + (1 - d)(cur - ema) = d ema + (1 - d) cur
-        for b_ema, b in zip(self.model.buffers(), model.buffers(), strict=True):
-            b_ema.copy_(b)
+        buffers = list(self.model.buffers())
+        if buffers:
+            torch._foreach_copy_(buffers, list(model.buffers()))

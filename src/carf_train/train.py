@@ -45,6 +45,7 @@ from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, NormStats, epoch_batc
 from carf_train.config import CARF_SOFT, CGFM, REPELLING, SUCCESS_ONLY, TrainConfig
 from carf_train.ema import EMA
 from carf_train.losses import TERMS, method_loss, per_chunk_error
+from carf_train.optim import FusedAdamW, clip_grad_norm
 from carf_train.policy import VelocityNet, flow_path
 
 METRIC_COLUMNS = ("epoch", "loss", *TERMS, "classifier", "seconds", "samples_per_s")
@@ -138,7 +139,7 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     model = FlowModel(cfg, obs_dim, data.action_dim)
     ema = EMA(model, cfg.ema_decay)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = FusedAdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # no torch._dynamo import
     torch.manual_seed(cfg.seed + 7919 * (rank + 1))  # ranks draw different noise and flow times
 
     metrics: list[dict[str, Any]] = []
@@ -168,10 +169,10 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
             if not torch.isfinite(loss):
                 raise CarfError(f"the loss became {loss.item()} at epoch {epoch}", path=where,
                                 hint="lower --lr or check the dataset for extreme values")
-            opt.zero_grad(set_to_none=True)
+            opt.zero_grad()
             loss.backward()
             if cfg.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                clip_grad_norm(model.parameters(), cfg.grad_clip)
             opt.step()
             ema.update(model)
             sums[0] += loss.item()
