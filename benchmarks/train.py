@@ -41,26 +41,30 @@ import torch
 
 
 def bare_loop(data, cfg, steps: int, extras: bool = False) -> float:
-    """Samples/s of forward + backward + AdamW step on contiguous in-memory tensors, nothing else
-    (``extras``: plus the gradient clipping and EMA update `carf train` does, to isolate its data path)."""
+    """Samples/s of forward + backward + AdamW step on contiguous in-memory tensors of the success
+    chunks, nothing else (``extras``: plus the gradient clipping and EMA update `carf train` does, to
+    isolate its data path). Same optimiser as `carf train` (carf_train.optim.FusedAdamW)."""
     from carf_train.ema import EMA
+    from carf_train.optim import FusedAdamW, clip_grad_norm
     from carf_train.train import FlowModel
 
     torch.manual_seed(cfg.seed)
     model = FlowModel(cfg, data.n_obs * data.state_dim, data.action_dim)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = FusedAdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = EMA(model, cfg.ema_decay) if extras else None
-    allb = data.batch(torch.arange(len(data)))  # materialised once, outside the timing
+    allb = data.batch(torch.arange(data.n_success))  # materialised once, outside the timing
     obs, act, cls, suc = (allb[k].contiguous() for k in ("obs", "actions", "cls", "success"))
-    n, b = len(data), cfg.batch_size
+    n, b = data.n_success, cfg.batch_size
     t0 = time.perf_counter()
     for i in range(steps):
         s = (i * b) % max(1, n - b)
-        loss, _, _ = model(obs[s:s + b], act[s:s + b], cls[s:s + b], suc[s:s + b])
-        opt.zero_grad(set_to_none=True)
+        batch = {"obs": obs[s:s + b], "actions": act[s:s + b], "cls": cls[s:s + b], "success": suc[s:s + b]}
+        batch["x0"], batch["t"] = torch.randn_like(batch["actions"]), torch.rand(len(batch["obs"]))
+        loss, _, _ = model(batch)
+        opt.zero_grad()
         loss.backward()
         if ema is not None:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            clip_grad_norm(model.parameters(), cfg.grad_clip)
         opt.step()
         if ema is not None:
             ema.update(model)
@@ -133,7 +137,7 @@ def step_benchmark(args) -> dict:
 
     ds = _dataset(args)
     cfg = make_config(method="success_only")
-    data = load_chunks(ds, cfg.horizon, cfg.n_obs, cfg.pad)
+    data = load_chunks(ds, cfg.horizon, cfg.n_obs, cfg.pad, failed="none")
     step_times(data, cfg, 20, True)  # warm-up
     step_times(data, cfg, 20, False)
     rounds: dict[str, list[dict[str, float]]] = {"torch_optim": [], "fused": []}
@@ -188,7 +192,7 @@ def _dataset(args) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path)
-    ap.add_argument("--method", default="carf")
+    ap.add_argument("--method", default="success_only")
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--rounds", type=int, default=3)
@@ -222,13 +226,13 @@ def main() -> None:
     cfg = make_config(method=args.method, epochs=args.epochs)
 
     t0 = time.perf_counter()
-    data = load_chunks(ds, cfg.horizon, cfg.n_obs, cfg.pad)
+    data = load_chunks(ds, cfg.horizon, cfg.n_obs, cfg.pad, failed="none")
     load_s = time.perf_counter() - t0
 
     # The machine is shared: interleave the two paths, several rounds, and compare best-of and
     # median (contention only ever slows a round down).
     bare_loop(data, cfg, 5)  # warm-up (first-call allocations)
-    steps = args.epochs * -(-len(data) // cfg.batch_size)
+    steps = args.epochs * -(-data.n_success // cfg.batch_size)
     real, bare, bare_x = [], [], []
     for _ in range(args.rounds):
         r = train(ds, tmp / "run", cfg)  # the real path: it reloads the tables (timed apart: load_chunks_s)
@@ -247,7 +251,7 @@ def main() -> None:
     sim_sps = 500 / (time.perf_counter() - t0)
 
     out = {
-        "dataset": str(ds), "chunks": len(data), "class_counts": data.class_counts(), "method": args.method,
+        "dataset": str(ds), "chunks": len(data), "class_counts": data.class_counts(), "method": cfg.method,
         "batch_size": cfg.batch_size, "threads": args.threads, "load_chunks_s": load_s,
         "epochs_per_round": args.epochs, "rounds": args.rounds,
         "train_samples_per_s_rounds": real, "bare_loop_samples_per_s_rounds": bare,

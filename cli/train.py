@@ -35,12 +35,17 @@ def register(app: typer.Typer) -> None:
         epochs: Annotated[int | None, typer.Option(help="Passes over the method's chunks instead of --steps "
                                                    "(the budget then grows with the data).")] = None,
         lr: Annotated[float | None, typer.Option(help=d(t.lr))] = None,
-        batch_size: Annotated[int | None, typer.Option(help=f"Per process. {d(t.batch_size)}")] = None,
+        batch_size: Annotated[int | None, typer.Option(help=f"Successful-episode chunks per step and process, "
+                                                       f"the same for every method. {d(t.batch_size)}")] = None,
+        fail_batch_size: Annotated[int | None, typer.Option(help="Failed-episode chunks per step, on top of "
+                                                            "--batch-size (methods that use failed episodes). "
+                                                            "(default: half of --batch-size)")] = None,
         n_obs: Annotated[int | None, typer.Option(help=f"Observed steps: t and those before. {d(t.n_obs)}")] = None,
         pad: Annotated[str | None, typer.Option(help=f"Chunks past an episode's end: repeat_last | drop. "
                                                 f"{d(t.pad)}")] = None,
-        balance: Annotated[str | None, typer.Option(help="Batches: quota | uniform. (default: quota for carf, "
-                                                    "attract_only, repel_only; else uniform)")] = None,
+        balance: Annotated[str | None, typer.Option(help="Failed sub-batches: quota | uniform. (default: quota for "
+                                                    "carf, attract_only, repel_only, carf_chunk, carf_soft; "
+                                                    "else uniform)")] = None,
         lambda1: Annotated[float | None, typer.Option(help=f"Attraction weight. {d(t.lambda1)}")] = None,
         lambda2: Annotated[float | None, typer.Option(help=f"Repulsion weight. {d(t.lambda2)}")] = None,
         hidden: Annotated[int | None, typer.Option(help=f"Velocity network width. {d(t.hidden)}")] = None,
@@ -56,6 +61,7 @@ def register(app: typer.Typer) -> None:
         from carf_train.train import train
 
         cfg = make_config(preset, method=method, seed=seed, steps=steps, epochs=epochs, lr=lr, batch_size=batch_size,
+                          fail_batch_size=fail_batch_size,
                           n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
                           blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
                           guidance_scale=guidance_scale, threads=threads)
@@ -68,11 +74,15 @@ def register(app: typer.Typer) -> None:
         last = r.metrics[-1]
         terms = "  ".join(f"{k} {last[k]:.4g}" for k in ("loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion",
                                                           "classifier") if last.get(k) is not None)
-        counts = ", ".join(f"{k} {v}" for k, v in r.class_counts.items())
+        counts = ", ".join(f"{k} {v}" for k, v in r.class_counts.items() if v)
         procs = f"{r.world_size} processes" if r.world_size > 1 else "1 process"
         console.print(f"trained {cfg.method} on chunks: {counts} ({r.steps} steps = {r.epochs:.1f} epochs, {procs}, "
                       f"{r.seconds:.1f} s, {r.samples_per_s:.0f} samples/s)")
         console.print(f"last epoch: {terms}")
+        drawn = r.batch_class_counts or {}
+        per = ", ".join(f"{k} {v['mean']:.1f}" for k, v in drawn.get("per_step", {}).items() if v["max"] > 0)
+        console.print(f"chunks per step: {per} ({drawn.get('success_batch_size')} successful + "
+                      f"{drawn.get('fail_batch_size')} failed-episode chunks)")
         if cfg.method in REPELLING and r.repulsion_active is not None:
             if r.repulsion_active == 0.0:
                 err_console.print("note: the repulsion was 0 in every batch (L_fail|fail stayed above "

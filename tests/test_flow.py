@@ -7,13 +7,14 @@ import polars as pl
 import pytest
 import torch
 from dataset_factory import make_dataset
-from train_factory import add_curated
+from train_factory import add_curated, make_train_dataset
 
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_train.cgfm import GUIDANCE_T_MIN, guided_velocity
 from carf_train.chunks import (
     CLASS_INDEX,
+    BatchStream,
     NormStats,
     build_chunks,
     epoch_batches,
@@ -143,7 +144,8 @@ def test_normalisation_is_fitted_saved_and_reloaded(tmp_path):
 def test_chunks_from_a_dataset_and_its_errors(tmp_path):
     ds = add_curated(make_dataset(tmp_path / "ds", n_success=3, n_failed=2, num_steps=40))
     d = load_chunks(ds.path, horizon=16, n_obs=2)
-    assert d.class_counts() == {"success": 120, "progressive": 40, "failure_critical": 40}
+    assert d.class_counts() == {"success": 120, "progressive": 40, "failure_critical": 40, "indeterminate": 0}
+    assert d.n_success == 120 and (d.cls[:120] == CLASS_INDEX["success"]).all()  # the shared chunks come first
     assert d.state_dim == 6 and d.action_dim == 4
     curated, steps = load_tables(ds.path)
     bad = curated.with_columns(pl.when(pl.col(S.START_STEP) == 5).then(99).otherwise(pl.col(S.START_STEP))
@@ -170,6 +172,43 @@ def test_quota_batches_hold_every_present_class():
     assert set(torch.cat([b[cls[b] == 1] for b in batches]).tolist()) == set(range(200, 206))
     absent = epoch_batches(torch.tensor([0] * 50 + [2] * 50), 16, "quota", 0.25, torch.Generator().manual_seed(0))
     assert not (torch.tensor([0] * 50 + [2] * 50)[absent] == 1).any()
+
+
+def test_the_failed_chunk_sets_of_the_methods(tmp_path):
+    """success_only: the successes alone; carf: + curated's failed classes; all_data: + every other chunk of
+    a failed episode in `scores`, as indeterminate. The success chunks are the same rows for all three."""
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2)
+    none, cur, every = (load_chunks(ds.path, 16, 2, failed=f) for f in ("none", "curated", "all"))
+    scores = ds.read(S.SCORES, [S.EPISODE_ID, S.SEGMENT_CLASS])
+    failed_scored = scores.filter(pl.col(S.EPISODE_ID).str.starts_with("failure")).height
+    assert every.class_counts()["indeterminate"] > 0
+    assert len(every) - every.n_success == failed_scored  # every chunk of every failed episode
+    c = cur.class_counts()
+    assert c["indeterminate"] == 0 and every.class_counts()["progressive"] == c["progressive"]
+    assert none.n_success == cur.n_success == every.n_success == len(none)
+    for d in (cur, every):
+        a, b = none.batch(torch.arange(len(none))), d.batch(torch.arange(none.n_success))
+        assert torch.equal(a["obs"], b["obs"]) and torch.equal(a["actions"], b["actions"])
+    ra = load_chunks(ds.path, 16, 2, failed="all", importance=True)
+    assert ra.importance is not None and len(ra.importance) == len(ra)
+
+
+def test_a_stream_depends_on_its_own_generator_only():
+    cls = torch.tensor([0] * 10 + [1] * 5 + [2] * 5)
+    a = BatchStream(torch.arange(10), cls, 4, "uniform", 0.25, torch.Generator().manual_seed(3))
+    b = BatchStream(torch.arange(10), cls, 4, "uniform", 0.25, torch.Generator().manual_seed(3))
+    f = BatchStream(torch.arange(10, 20), cls, 4, "quota", 0.25, torch.Generator().manual_seed(9))
+    seq_a = [a.next() for _ in range(7)]
+    seq_b = []
+    for _ in range(7):
+        seq_b.append(b.next())
+        batch = f.next()  # the failed stream in between
+        assert (batch >= 10).all() and set(cls[batch].tolist()) == {1, 2}
+    assert all(torch.equal(x, y) for x, y in zip(seq_a, seq_b, strict=True))
+    assert a.epoch().shape == (3, 4)  # ceil(10 / 4) batches an epoch
+    r0, r1 = (BatchStream(torch.arange(10), cls, 2, "uniform", 0.25, torch.Generator().manual_seed(3), r, 2).epoch()
+              for r in (0, 1))
+    assert r0.shape == r1.shape == (2, 2) and not set(r0.flatten().tolist()) & set(r1.flatten().tolist())
 
 
 def test_uniform_batches_are_a_permutation():

@@ -115,6 +115,46 @@ def test_every_method_trains_and_evaluates_on_the_same_initial_conditions(tmp_pa
     assert results["cgfm"].method == "cgfm"
 
 
+def test_without_its_failure_terms_carf_is_success_only_bit_for_bit(tmp_path):
+    """Common random numbers: every method draws the same success chunks, noise and flow times at a seed and
+    the failed chunks on top, so with lambda1 = lambda2 = 0 carf (and its ablations) train success_only's
+    weights exactly; with the default lambdas they differ."""
+    ds = make_train_dataset(tmp_path / "pm", n_success=4, n_failed=3)
+    tiny = {"steps": 12, "hidden": 32, "blocks": 1, "batch_size": 16}
+    weights = {}
+    for name, method, lambdas in (("success_only", "success_only", {}), ("carf0", "carf", {"lambda1": 0.0, "lambda2": 0.0}),
+                                  ("repel0", "repel_only", {"lambda2": 0.0}), ("carf", "carf", {})):
+        train(ds.path, tmp_path / name, make_config(method=method, **tiny, **lambdas))
+        weights[name] = {f: load_file(str(tmp_path / name / f)) for f in ("model.safetensors", "model_last.safetensors")}
+
+    def same(a, b):
+        return all(torch.equal(weights[a][f][k], weights[b][f][k]) for f in weights[a] for k in weights[a][f])
+
+    assert same("carf0", "success_only") and same("repel0", "success_only")
+    assert not same("carf", "success_only")
+    counts = json.loads((tmp_path / "carf" / "summary.json").read_text())["batch_class_counts"]
+    assert counts["success_batch_size"] == 16 and counts["fail_batch_size"] == 8  # default: half the batch
+    assert counts["per_step"]["success"] == {"mean": 16.0, "min": 16, "max": 16}
+    assert counts["total"]["success"] == 12 * 16
+    assert counts["total"]["progressive"] + counts["total"]["failure_critical"] == 12 * 8
+    assert counts["per_step"]["failure_critical"]["min"] >= 1 and counts["total"]["indeterminate"] == 0
+    only = json.loads((tmp_path / "success_only" / "summary.json").read_text())["batch_class_counts"]
+    assert only["fail_batch_size"] == 0 and only["total"] == {**counts["total"], "progressive": 0,
+                                                              "failure_critical": 0}
+
+
+def test_all_data_and_ra_bc_draw_every_failed_chunk_indeterminate_included(tmp_path):
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=3)
+    for method in ("all_data", "ra_bc", "cgfm"):
+        cfg = make_config(method=method, steps=40, hidden=32, blocks=1, batch_size=8, fail_batch_size=12)
+        r = train(ds.path, tmp_path / method, cfg)
+        assert np.isfinite(r.metrics[-1]["loss"])
+        c = r.batch_class_counts
+        assert c["fail_batch_size"] == 12 and c["per_step"]["success"]["min"] == 8
+        assert c["total"]["indeterminate"] > 0  # the chunks `curated` drops
+        assert sum(c["total"].values()) == 40 * (8 + 12)
+
+
 def test_an_episode_does_not_depend_on_its_batch(tmp_path):
     ds = make_train_dataset(tmp_path / "pm", n_success=4, n_failed=2)
     train(ds.path, tmp_path / "run", make_config(method="carf", epochs=1, hidden=32, blocks=1, batch_size=32))

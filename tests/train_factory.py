@@ -5,8 +5,10 @@
 the unit square that must reach a goal; state = [x, y, goal_x, goal_y], action = a velocity
 command (2-D) integrated at ``control_hz``. ``make_train_dataset`` records scripted episodes of it
 (successes drive to the goal; failures drive towards it, then away) and writes `episodes`,
-`steps` and a `curated` table per schema.CURATED: the steps of failed episodes while they move
-towards the goal are progressive, those moving away failure-critical.
+`steps`, a `scores` table per schema.SCORES (every chunk start of every episode with its
+importance g and class, as `carf score` writes it) and `curated` per schema.CURATED: the chunks of
+failed episodes that end before the turn are progressive, those after it failure-critical, those
+straddling it indeterminate (in `scores`, not in `curated`).
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def make_train_dataset(path, n_success: int = 8, n_failed: int = 4, steps: int =
                        classes: tuple[str, ...] = S.CURATED_CLASSES) -> Dataset:
     """A point-mass dataset with `episodes`, `steps` and `curated` (only the given classes kept)."""
     ds = Dataset.create(path)
-    ep_rows, step_tables, cur_rows = [], [], []
+    ep_rows, step_tables, cur_rows, score_rows = [], [], [], []
     for i in range(n_success + n_failed):
         ok = i < n_success
         fail_at = None if ok else 10 + 3 * i % 15
@@ -96,14 +98,23 @@ def make_train_dataset(path, n_success: int = 8, n_failed: int = 4, steps: int =
                 cls, g = S.SUCCESS_CLASS, None
             else:
                 cls = S.PROGRESSIVE if st + 16 <= fail_at else S.FAILURE_CRITICAL if st >= fail_at else None
-                g = 0.1 if cls == S.PROGRESSIVE else -0.1
+                g = 0.1 if cls == S.PROGRESSIVE else -0.1 if cls == S.FAILURE_CRITICAL else 0.0
+            score_g = 0.002 * (st % 20) if ok else g  # successes: some below kappa, some above (ra_bc)
+            score_rows.append(_score_row(eid, int(st), score_g, cls or S.INDETERMINATE))
             if cls is not None and cls in classes:
                 cur_rows.append({S.EPISODE_ID: eid, S.START_STEP: int(st), S.CLASS: cls, S.IMPORTANCE: g})
     ds.write(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]))
     ds.write(S.STEPS, pa.concat_tables(step_tables))
+    ds.write(S.SCORES, pa.Table.from_pylist(score_rows, schema=S.SCHEMAS[S.SCORES]))
     ds.write(S.CURATED, pa.Table.from_pylist(cur_rows, schema=S.SCHEMAS[S.CURATED]))
     ds.record_stage("ingest", {"factory": "point_mass", "seed": seed}, ds.table_fingerprint(S.EPISODES, S.STEPS))
     return ds
+
+
+def _score_row(eid: str, start: int, g: float, cls: str, horizon: int = 16) -> dict:
+    """A `scores` row: predicted progress rising by g over the chunk."""
+    return {S.EPISODE_ID: eid, S.START_STEP: start, S.PROGRESS_PRED: list(np.linspace(0.0, g, horizon)),
+            S.IMPORTANCE: g, S.SEGMENT_CLASS: cls}
 
 
 def add_curated(ds: Dataset, every: int = 1) -> Dataset:
@@ -130,7 +141,7 @@ def make_pick_lift_dataset(path, n_success: int = 4, n_failed: int = 2, seed: in
     task = make_task("pick_lift", render=False)
     kinds = failure_kinds_for("pick_lift")
     ds = Dataset.create(path)
-    ep_rows, step_tables, cur_rows = [], [], []
+    ep_rows, step_tables, cur_rows, score_rows = [], [], [], []
     i, tries = 0, 0
     while i < n_success + n_failed and tries < 10 * (n_success + n_failed):
         tries += 1
@@ -162,11 +173,14 @@ def make_pick_lift_dataset(path, n_success: int = 4, n_failed: int = 2, seed: in
             elif st >= fstep:
                 cls, g = S.FAILURE_CRITICAL, -0.1
             else:
+                score_rows.append(_score_row(eid, int(st), 0.0, S.INDETERMINATE, horizon))
                 continue
+            score_rows.append(_score_row(eid, int(st), 0.002 * (st % 20) if g is None else g, cls, horizon))
             cur_rows.append({S.EPISODE_ID: eid, S.START_STEP: int(st), S.CLASS: cls, S.IMPORTANCE: g})
         i += 1
     ds.write(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]))
     ds.write(S.STEPS, pa.concat_tables(step_tables))
+    ds.write(S.SCORES, pa.Table.from_pylist(score_rows, schema=S.SCHEMAS[S.SCORES]))
     ds.write(S.CURATED, pa.Table.from_pylist(cur_rows, schema=S.SCHEMAS[S.CURATED]))
     ds.record_stage("ingest", {"factory": "pick_lift", "seed": seed}, ds.table_fingerprint(S.EPISODES, S.STEPS))
     return ds

@@ -1,7 +1,15 @@
 """Training chunks: (observation at t, the H actions from t, the chunk's class), read from the
-``curated`` and ``steps`` tables through their documented schema (``carf_data.core.schema``).
+``curated``, ``scores`` and ``steps`` tables through their documented schema (``carf_data.core.schema``).
 
-A chunk is one row of ``curated``: ``(episode_id, start_step=t, class)``.
+A chunk is ``(episode_id, start_step=t, class)``. Every method trains on the same **successful-episode
+chunks** (the ``success`` rows of ``curated``), which come first, sorted by (episode, start step), so
+that they have the same indices for every method; after them come the **failed-episode chunks** the
+method uses (``config.FAILED_CHUNKS``): none (success_only); ``curated``'s progressive and
+failure-critical rows (carf and its ablations); every ``scores`` row of a failed episode with carf_soft's
+weights; or every ``scores`` row of a failed episode, the indeterminate ones (which ``curated`` drops)
+included, as class ``indeterminate`` (all_data, cgfm, ra_bc). A person's class (``annotations``) is in
+``curated`` already; a chunk they called indeterminate is indeterminate here. ra_bc also takes every
+chunk's importance g (``scores``, successful episodes' chunks included).
 
 - **Observation**: the state at t and the ``n_obs - 1`` states before it, oldest first; before an
   episode's first step the first state is repeated (the policy sees "no motion yet").
@@ -26,14 +34,20 @@ The chunks are not materialised: the states and actions of the used episodes sit
 float32 tensors and a chunk is two rows of gather indices (``obs_index`` (N, n_obs) and
 ``act_index`` (N, H)), so a batch is one ``index_select`` per tensor.
 
-**Class-balanced batches** (``balance="quota"``, the default of the class-aware methods): every
-batch has the same size B and gives each class present in the data a fixed quota,
-``share_c = max(freq_c, min_class_share)`` renormalised to sum 1, ``n_c = round(B * share_c)``
+**Two streams of batches** (``BatchStream``; train.py draws one batch of each per step). The success
+stream draws B successful-episode chunks per step from its own generator, in epochs of ceil(N_s / B)
+batches of a fresh permutation (wrapped to fill the last batch): for a seed, every method draws the
+same success batches. A method with failed-episode chunks draws F of them on top, from a second
+stream with its own generator and its own epochs of ceil(N_f / F) batches, so that the failed chunks
+never change the success stream.
+
+**Class-balanced failed sub-batches** (``balance="quota"``, the default of the class-aware methods):
+every failed sub-batch gives each failed class present in the data a fixed quota,
+``share_c = max(freq_c, min_class_share)`` renormalised to sum 1, ``n_c = round(F * share_c)``
 (at least 1). Within a class the chunks are drawn in a fresh random permutation, cycled when a
 class needs more draws per epoch than it has chunks, so a small class (a few failure-critical
 chunks) is oversampled rather than absent and every per-class loss term is defined in every batch.
-``balance="uniform"`` draws a plain permutation of all chunks (wrapped to fill the last batch).
-An epoch has ceil(N / B) batches either way.
+``balance="uniform"`` draws a plain permutation (wrapped to fill the last batch).
 """
 
 from __future__ import annotations
@@ -51,11 +65,19 @@ from safetensors.numpy import load_file, save_file
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
-from carf_train.config import BALANCE_UNIFORM
+from carf_train.config import (
+    BALANCE_UNIFORM,
+    FAILED_ALL,
+    FAILED_CURATED,
+    FAILED_NONE,
+    FAILED_SOFT,
+    SOFT_WIDTH,
+)
 
-# Class indices used in tensors (order of schema.CURATED_CLASSES).
-CLASS_INDEX = {name: i for i, name in enumerate(S.CURATED_CLASSES)}
-SUC, SUC_FAIL, FAIL_FAIL = (CLASS_INDEX[S.SUCCESS_CLASS], CLASS_INDEX[S.PROGRESSIVE], CLASS_INDEX[S.FAILURE_CRITICAL])
+# Class indices used in tensors (order of schema.CLASSES: the curated classes, then indeterminate).
+CLASS_INDEX = {name: i for i, name in enumerate(S.CLASSES)}
+SUC, SUC_FAIL, FAIL_FAIL, INDET = (CLASS_INDEX[S.SUCCESS_CLASS], CLASS_INDEX[S.PROGRESSIVE],
+                                   CLASS_INDEX[S.FAILURE_CRITICAL], CLASS_INDEX[S.INDETERMINATE])
 
 
 @dataclass
@@ -109,9 +131,15 @@ class ChunkData:
     norm: NormStats
     w_att: torch.Tensor | None = None  # (N,) carf_soft's attraction weights (None for other methods)
     w_rep: torch.Tensor | None = None  # (N,) carf_soft's repulsion weights
+    importance: torch.Tensor | None = None  # (N,) every chunk's g from `scores` (ra_bc; None otherwise)
 
     def __len__(self) -> int:
         return int(self.cls.shape[0])
+
+    @property
+    def n_success(self) -> int:
+        """The successful-episode chunks: rows 0 .. n_success - 1."""
+        return int((self.cls == SUC).sum())
 
     @property
     def state_dim(self) -> int:
@@ -130,22 +158,27 @@ class ChunkData:
         return int(self.obs_index.shape[1])
 
     def class_counts(self) -> dict[str, int]:
-        counts = torch.bincount(self.cls, minlength=len(S.CURATED_CLASSES)).tolist()
-        return dict(zip(S.CURATED_CLASSES, counts, strict=True))
+        counts = torch.bincount(self.cls, minlength=len(S.CLASSES)).tolist()
+        return dict(zip(S.CLASSES, counts, strict=True))
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The chunks at ``idx``: obs (B, n_obs*state_dim), actions (B, H, action_dim), cls, success."""
+        """The chunks at ``idx``: obs (B, n_obs*state_dim), actions (B, H, action_dim), cls, success
+        (and carf_soft's w_att, w_rep, ra_bc's importance where the data has them)."""
         obs = self.states[self.obs_index[idx].reshape(-1)].reshape(len(idx), -1)
         act = self.actions[self.act_index[idx].reshape(-1)].reshape(len(idx), self.horizon, -1)
         out = {"obs": obs, "actions": act, "cls": self.cls[idx], "success": self.success[idx]}
         if self.w_att is not None and self.w_rep is not None:
             out["w_att"], out["w_rep"] = self.w_att[idx], self.w_rep[idx]
+        if self.importance is not None:
+            out["importance"] = self.importance[idx]
         return out
 
     def subset(self, mask: torch.Tensor) -> ChunkData:
-        w = (None, None) if self.w_att is None or self.w_rep is None else (self.w_att[mask], self.w_rep[mask])
+        def pick(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x[mask]
+
         return ChunkData(self.states, self.actions, self.obs_index[mask], self.act_index[mask], self.cls[mask],
-                         self.success[mask], self.norm, *w)
+                         self.success[mask], self.norm, pick(self.w_att), pick(self.w_rep), pick(self.importance))
 
 
 def _flat(df: pl.DataFrame, column: str, where: str) -> np.ndarray:
@@ -164,8 +197,9 @@ def _flat(df: pl.DataFrame, column: str, where: str) -> np.ndarray:
     return out
 
 
-def load_tables(path: str | os.PathLike) -> tuple[pl.DataFrame, pl.DataFrame]:
-    """The ``curated`` rows and the ``steps`` of the episodes they name, sorted by (episode, step)."""
+def load_tables(path: str | os.PathLike, steps: bool = True) -> tuple[pl.DataFrame, pl.DataFrame | None]:
+    """The ``curated`` rows and the ``steps`` of the episodes they name, sorted by (episode, step)
+    (``steps=False``: None instead)."""
     ds = Dataset.open(path)
     if not ds.has(S.CURATED):
         raise CarfError("has no `curated` table", path=str(path), hint="run `carf score DS` first")
@@ -180,15 +214,16 @@ def load_tables(path: str | os.PathLike) -> tuple[pl.DataFrame, pl.DataFrame]:
     if not bad.is_empty():
         raise CarfError(f"`curated` has class {bad[S.CLASS][0]!r}", path=str(path), episode=bad[S.EPISODE_ID][0],
                         hint=f"classes must be {', '.join(S.CURATED_CLASSES)}")
-    episodes = curated.select(S.EPISODE_ID).unique()
-    steps = (ds.read(S.STEPS, [S.EPISODE_ID, S.STEP, S.STATE, S.ACTION])
-             .join(episodes, on=S.EPISODE_ID, how="semi").sort([S.EPISODE_ID, S.STEP]))
-    return curated, steps
+    if not steps:
+        return curated, None
+    return curated, _steps_of(path, curated)
 
 
 def build_chunks(curated: pl.DataFrame, steps: pl.DataFrame, horizon: int, n_obs: int, pad: str = "repeat_last",
                  norm: NormStats | None = None, where: str = "dataset") -> ChunkData:
-    """Chunk gather indices for every ``curated`` row (see the module docstring for the conventions)."""
+    """Chunk gather indices for every row of ``curated`` (episode_id, start_step, class), in its order
+    (see the module docstring for the conventions). Optional columns ``w_att``, ``w_rep`` (carf_soft) and
+    ``importance`` (ra_bc) become the chunks' weights and g."""
     steps = steps.sort([S.EPISODE_ID, S.STEP])
     states = _flat(steps, S.STATE, where)
     actions = _flat(steps, S.ACTION, where)
@@ -199,7 +234,7 @@ def build_chunks(curated: pl.DataFrame, steps: pl.DataFrame, horizon: int, n_obs
     if not gaps.is_empty():
         raise CarfError("steps are not numbered 0..n-1 without gaps", path=where, episode=gaps[S.EPISODE_ID][0],
                         hint="re-ingest the episode")
-    ch = curated.join(eps, on=S.EPISODE_ID, how="left")
+    ch = curated.with_row_index("_order").join(eps, on=S.EPISODE_ID, how="left").sort("_order")
     missing = ch.filter(pl.col("n").is_null())
     if not missing.is_empty():
         raise CarfError("`curated` names an episode that has no steps", path=where,
@@ -222,11 +257,16 @@ def build_chunks(curated: pl.DataFrame, steps: pl.DataFrame, horizon: int, n_obs
     success = (cls == SUC).astype(np.float32)
     if norm is None:
         norm = fit_norm(curated, steps, states, actions)
+
+    def column(name: str) -> torch.Tensor | None:
+        return torch.from_numpy(ch[name].to_numpy().astype(np.float32)) if name in ch.columns else None
+
     return ChunkData(
         states=torch.from_numpy(norm.norm_state(states).astype(np.float32)),
         actions=torch.from_numpy(norm.norm_action(actions).astype(np.float32)),
         obs_index=torch.from_numpy(obs_index), act_index=torch.from_numpy(act_index),
-        cls=torch.from_numpy(cls), success=torch.from_numpy(success), norm=norm)
+        cls=torch.from_numpy(cls), success=torch.from_numpy(success), norm=norm,
+        w_att=column("w_att"), w_rep=column("w_rep"), importance=column(S.IMPORTANCE))
 
 
 def fit_norm(curated: pl.DataFrame, steps: pl.DataFrame, states: np.ndarray | None = None,
@@ -249,22 +289,65 @@ def dataset_norm(path: str | os.PathLike) -> NormStats:
 
 
 def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "repeat_last",
-                norm: NormStats | None = None, soft_width: float | None = None) -> ChunkData:
-    """The training chunks of a dataset; ``soft_width``: carf_soft's chunks and weights (see above)."""
-    curated, steps = load_tables(path)
-    if soft_width is None:
-        return build_chunks(curated, steps, horizon, n_obs, pad, norm=norm, where=str(Path(path)))
+                norm: NormStats | None = None, failed: str = FAILED_CURATED, soft_width: float = SOFT_WIDTH,
+                importance: bool = False) -> ChunkData:
+    """The training chunks of a dataset: its successful-episode chunks first (sorted, the same for every
+    method), then the failed-episode chunks ``failed`` names (``config.FAILED_CHUNKS``; module docstring);
+    ``importance``: every chunk's g from `scores` (ra_bc)."""
+    curated, _ = load_tables(path, steps=False)
+    where = str(Path(path))
+    cols = [S.EPISODE_ID, S.START_STEP, S.CLASS]
+    ok = curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).select(cols).sort(cols[:2])
+    if failed == FAILED_NONE:
+        fail = ok.clear()
+    elif failed == FAILED_CURATED:
+        fail = curated.filter(pl.col(S.CLASS) != S.SUCCESS_CLASS).select(cols).sort(cols[:2])
+    elif failed == FAILED_SOFT:
+        fail = soft_rows(path, curated, soft_width).filter(pl.col(S.CLASS) != S.SUCCESS_CLASS)
+        ok = ok.with_columns(w_att=pl.lit(0.0), w_rep=pl.lit(0.0))
+    elif failed == FAILED_ALL:
+        fail = every_failed_chunk(path, curated)
+    else:
+        raise ValueError(f"unknown failed-chunk set {failed!r}")
+    rows = pl.concat([ok, fail.select(ok.columns)])
+    if importance:
+        rows = _with_importance(path, rows)
+    steps = _steps_of(path, rows)
     norm = norm or fit_norm(curated, steps)  # the statistics of the curated successes, as for every method
-    rows = soft_rows(path, curated, soft_width)
-    steps_all = _steps_of(path, rows)
-    data = build_chunks(rows.select(S.EPISODE_ID, S.START_STEP, S.CLASS), steps_all, horizon, n_obs, pad, norm=norm,
-                        where=str(Path(path)))
-    if pad == "drop":  # build_chunks dropped chunks that need padding: keep the weights in step
-        n = steps_all.group_by(S.EPISODE_ID).len()
-        rows = rows.join(n, on=S.EPISODE_ID).filter(pl.col(S.START_STEP) + horizon <= pl.col("len")).drop("len")
-    data.w_att = torch.from_numpy(rows["w_att"].to_numpy().astype(np.float32))
-    data.w_rep = torch.from_numpy(rows["w_rep"].to_numpy().astype(np.float32))
-    return data
+    return build_chunks(rows, steps, horizon, n_obs, pad, norm=norm, where=where)
+
+
+def every_failed_chunk(path: str | os.PathLike, curated: pl.DataFrame) -> pl.DataFrame:
+    """Every chunk of every failed episode (all_data, cgfm, ra_bc): `curated`'s progressive and
+    failure-critical rows (a person's class where they gave one), and every other `scores` row of a failed
+    episode as class indeterminate (what `curated` drops). Sorted by (episode, start step)."""
+    ds = Dataset.open(path)
+    if not ds.has(S.SCORES):
+        raise CarfError("has no `scores` table, which holds the indeterminate chunks this method trains on",
+                        path=str(path), hint="run `carf score DS` first")
+    cols = [S.EPISODE_ID, S.START_STEP, S.CLASS]
+    failed_eps = ds.read(S.EPISODES, [S.EPISODE_ID, S.SUCCESS]).filter(pl.col(S.SUCCESS) == False)  # noqa: E712
+    scored = ds.read(S.SCORES, [S.EPISODE_ID, S.START_STEP]).join(failed_eps, on=S.EPISODE_ID, how="semi")
+    kept = curated.filter(pl.col(S.CLASS) != S.SUCCESS_CLASS).select(cols)
+    rest = (scored.join(kept, on=[S.EPISODE_ID, S.START_STEP], how="anti")
+            .with_columns(**{S.CLASS: pl.lit(S.INDETERMINATE)}).select(cols))
+    return pl.concat([kept, rest.cast(kept.schema)]).sort(cols[:2])
+
+
+def _with_importance(path: str | os.PathLike, rows: pl.DataFrame) -> pl.DataFrame:
+    """``rows`` with each chunk's importance g from `scores` (in order); every chunk must have one."""
+    ds = Dataset.open(path)
+    if not ds.has(S.SCORES):
+        raise CarfError("has no `scores` table (the chunks' importance g)", path=str(path),
+                        hint="run `carf score DS` first")
+    g = ds.read(S.SCORES, [S.EPISODE_ID, S.START_STEP, S.IMPORTANCE])
+    out = (rows.with_row_index("_order").join(g, on=[S.EPISODE_ID, S.START_STEP], how="left").sort("_order")
+           .drop("_order"))
+    missing = out.filter(pl.col(S.IMPORTANCE).is_null())
+    if not missing.is_empty():
+        raise CarfError(f"chunk {missing[S.START_STEP][0]} has no importance in `scores`", path=str(path),
+                        episode=missing[S.EPISODE_ID][0], hint="run `carf score DS` again")
+    return out
 
 
 def soft_rows(path: str | os.PathLike, curated: pl.DataFrame, soft_width: float) -> pl.DataFrame:
@@ -349,7 +432,7 @@ def epoch_batches(cls: torch.Tensor, batch_size: int, mode: str, min_share: floa
         reps = math.ceil(num_batches * batch_size / n)
         perm = torch.cat([torch.randperm(n, generator=generator) for _ in range(reps)])
         return perm[: num_batches * batch_size].reshape(num_batches, batch_size)
-    k = len(S.CURATED_CLASSES)
+    k = len(S.CLASSES)
     freq = torch.bincount(cls, minlength=k).numpy()
     counts = quota_counts(freq > 0, freq / n, batch_size, min_share)
     parts = []
@@ -362,3 +445,30 @@ def epoch_batches(cls: torch.Tensor, batch_size: int, mode: str, min_share: floa
         draws = torch.cat([members[torch.randperm(len(members), generator=generator)] for _ in range(reps)])
         parts.append(draws[:need].reshape(num_batches, int(counts[c])))
     return torch.cat(parts, 1)
+
+
+class BatchStream:
+    """One process's batches of ``size`` chunks out of ``members`` (chunk indices), epoch after epoch.
+
+    An epoch is ``epoch_batches`` over the members' classes (quota or uniform) from ``generator`` alone,
+    so two streams with their own generators never change each other's draws. Under DDP every rank draws
+    the same epoch and takes every ``world``-th batch (equal counts on every rank)."""
+
+    def __init__(self, members: torch.Tensor, cls: torch.Tensor, size: int, mode: str, min_share: float,
+                 generator: torch.Generator, rank: int = 0, world: int = 1):
+        self.members, self.cls, self.size = members, cls[members], size
+        self.mode, self.min_share, self.gen, self.rank, self.world = mode, min_share, generator, rank, world
+        self._queue: list[torch.Tensor] = []
+
+    def epoch(self) -> torch.Tensor:
+        """(batches, size) chunk indices: this rank's share of the next epoch."""
+        local = epoch_batches(self.cls, self.size, self.mode, self.min_share, self.gen)
+        per_rank = max(1, len(local) // self.world)  # equal counts on every rank, or DDP would wait forever
+        local = local[(self.rank + self.world * torch.arange(per_rank)) % len(local)]
+        return self.members[local]
+
+    def next(self) -> torch.Tensor:
+        """The next batch (size,), starting a new epoch when the last one is used up."""
+        if not self._queue:
+            self._queue = list(self.epoch().unbind(0))[::-1]
+        return self._queue.pop()

@@ -23,28 +23,47 @@ from carf_data.core.errors import CarfError
 # ---- methods -----------------------------------------------------------------------------------
 CARF = "carf"  # L_suc + l1 L_suc|fail + l2 ReLU(sg(L_suc|fail) - L_fail|fail)
 SUCCESS_ONLY = "success_only"  # L_suc on successful chunks only
-ALL_DATA = "all_data"  # one flow-matching loss over every chunk, failures treated as successes
+ALL_DATA = "all_data"  # one flow-matching loss over every chunk of every episode, indeterminate ones included
 CGFM = "cgfm"  # all-data velocity + a success/failure classifier that guides sampling
 ATTRACT_ONLY = "attract_only"  # L_suc + l1 L_suc|fail (ablation: no repulsion)
 REPEL_ONLY = "repel_only"  # L_suc + l2 ReLU(sg(L_suc|fail) - L_fail|fail) (ablation: no attraction)
 PAPER_METHODS = (CARF, SUCCESS_ONLY, ALL_DATA, CGFM, ATTRACT_ONLY, REPEL_ONLY)
+# A peer method from outside the paper, what a LeRobot user would reach for instead of CARF:
+RA_BC = "ra_bc"  # reward-aligned BC (LeRobot / SARM): every chunk weighted by its progress delta g (losses.py)
+PEER_METHODS = (RA_BC,)
 # carf's extensions beyond the paper (docs/method.md section 3, "Extensions"):
 CARF_CHUNK = "carf_chunk"  # carf with a per-chunk margin: R = mean_{i in fc} ReLU(sg(L_suc|fail) - e_i)
 CARF_SOFT = "carf_soft"  # every chunk of a failed episode, weighted by smooth functions of its importance g
 EXTENSIONS = (CARF_CHUNK, CARF_SOFT)
-METHODS = PAPER_METHODS + EXTENSIONS
+METHODS = PAPER_METHODS + PEER_METHODS + EXTENSIONS
 
-# Methods whose loss treats the three classes differently: their batches are class-balanced.
+# Methods whose loss treats the failed classes differently: their failed sub-batches are class-balanced.
 CLASS_AWARE = (CARF, ATTRACT_ONLY, REPEL_ONLY, CARF_CHUNK, CARF_SOFT)
 # Methods with a repulsion term (their runs report how often it is active).
 REPELLING = (CARF, REPEL_ONLY, CARF_CHUNK, CARF_SOFT)
+
+# Which chunks of the failed episodes a method trains on, beside the successful episodes' chunks that
+# every method shares (chunks.load_chunks): none; `curated`'s progressive and failure-critical ones;
+# every chunk of `scores` with carf_soft's weights; every chunk of `scores` (indeterminate included).
+FAILED_NONE, FAILED_CURATED, FAILED_SOFT, FAILED_ALL = "none", "curated", "soft", "all"
+FAILED_CHUNKS = {SUCCESS_ONLY: FAILED_NONE, CARF: FAILED_CURATED, ATTRACT_ONLY: FAILED_CURATED,
+                 REPEL_ONLY: FAILED_CURATED, CARF_CHUNK: FAILED_CURATED, CARF_SOFT: FAILED_SOFT,
+                 ALL_DATA: FAILED_ALL, CGFM: FAILED_ALL, RA_BC: FAILED_ALL}
+# Methods whose loss pools the two sub-batches into one expectation over all their chunks, each
+# sub-batch weighted by its share of the data (all-data IL, CGFM's velocity and classifier, RA-BC).
+POOLED = (ALL_DATA, CGFM, RA_BC)
 
 LAMBDA2 = 0.01  # repulsion weight (paper, shared across tasks)
 
 SOFT_WIDTH = 0.25  # carf_soft: w_att = sigmoid((g - tau1) / s), w_rep = sigmoid((tau2 - g) / s), s = 0.25 (tau1 - tau2)
 
+# ra_bc (LeRobot's RA-BC defaults): w = 1 where g > kappa; eps in the soft weight's denominator.
+RABC_KAPPA = 0.01
+RABC_EPS = 1e-6
+
 # The optimiser budget: a fixed number of steps, the same for every method (epochs are derived from
-# it and the data size). 2500 is about the 30 epochs of the bundled sample's 84 batches before it.
+# it and the number of successful-episode chunks). 2500 is about the 30 epochs of the bundled sample's
+# 84 batches before it.
 STEPS = 2500
 
 BALANCE_QUOTA = "quota"
@@ -60,12 +79,17 @@ class TrainConfig:
     horizon: int = CHUNK_HORIZON  # H: actions per chunk
     n_obs: int = 2  # observation = the state at t and the n_obs - 1 steps before it
     pad: str = "repeat_last"  # chunk padding past an episode's end: "repeat_last" | "drop"
-    balance: str | None = None  # "quota" | "uniform"; None: quota for class-aware methods, else uniform
-    min_class_share: float = 0.25  # quota: each present class gets at least this share of a batch
+    # Every step draws batch_size successful-episode chunks (the same for every method at a seed) and, for
+    # a method that uses failed episodes, fail_batch_size of their chunks on top (None: batch_size // 2,
+    # the most failed chunks the old class quota put in a batch: two classes at min_class_share 0.25).
+    fail_batch_size: int | None = None
+    balance: str | None = None  # failed sub-batch: "quota" | "uniform"; None: quota for class-aware methods
+    min_class_share: float = 0.25  # quota: each present failed class gets at least this share of the sub-batch
     # -- loss
     lambda1: float = LAMBDA1
     lambda2: float = LAMBDA2
     soft_width: float = SOFT_WIDTH  # carf_soft: sigmoid width as a fraction of tau1 - tau2
+    rabc_kappa: float = RABC_KAPPA  # ra_bc: chunks with g above this get weight 1
     # -- model (an MLP with FiLM conditioning, sized for a 2-core CPU)
     hidden: int = 256
     blocks: int = 3
@@ -74,8 +98,8 @@ class TrainConfig:
     # -- optimiser
     lr: float = 1e-3
     weight_decay: float = 1e-4
-    batch_size: int = 64
-    steps: int | None = STEPS  # optimiser steps (None: ``epochs`` passes over the method's chunks instead)
+    batch_size: int = 64  # successful-episode chunks per step, for every method
+    steps: int | None = STEPS  # optimiser steps (None: ``epochs`` passes over the successful chunks instead)
     epochs: int | None = None  # only when steps is None (the paper's preset): the budget then depends on N
     grad_clip: float = 1.0
     ema_decay: float = 0.995
@@ -106,6 +130,15 @@ class TrainConfig:
             raise CarfError("n_obs, horizon, flow_steps, batch_size and steps/epochs must be >= 1")
         if self.soft_width <= 0:
             raise CarfError(f"soft_width={self.soft_width} must be > 0")
+        if self.fail_batch_size is not None and self.fail_batch_size < 1:
+            raise CarfError(f"fail_batch_size={self.fail_batch_size} must be >= 1")
+
+    @property
+    def fail_size(self) -> int:
+        """Failed-episode chunks per step (0 for a method that trains on successes only)."""
+        if FAILED_CHUNKS[self.method] == FAILED_NONE:
+            return 0
+        return self.fail_batch_size if self.fail_batch_size is not None else max(1, self.batch_size // 2)
 
     @property
     def balance_mode(self) -> str:

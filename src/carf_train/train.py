@@ -1,12 +1,17 @@
 """`carf train DS --method M --out RUN`: the training loop, top to bottom.
 
-1. read the ``curated`` chunks and the ``steps`` they point at (``chunks.load_chunks``);
+1. read the chunks (``chunks.load_chunks``): the successful-episode chunks every method shares, then
+   the failed-episode chunks the method uses (``config.FAILED_CHUNKS``), and the ``steps`` they point at;
 2. build the model: the velocity network (+ the classifier for ``cgfm``), and an EMA copy;
-3. run ``cfg.steps`` optimiser steps, the same number for every method (``cfg.epochs`` passes
-   instead only when steps is None, as in the paper's preset): the batches come in epochs of
-   ceil(N / B) (class-balanced for the class-aware methods; the last epoch is cut where the budget
-   ends), and for each batch sample t ~ U(0, 1) and x0 ~ N(0, I), compute the method's loss
-   (``losses.method_loss``), step AdamW, update the EMA;
+3. run ``cfg.steps`` optimiser steps, the same number for every method (``cfg.epochs`` passes over
+   the successful chunks instead only when steps is None, as in the paper's preset). Each step draws
+   B = ``batch_size`` successful-episode chunks from the success stream and, for a method with failed
+   episodes, F = ``cfg.fail_size`` failed-episode chunks on top from the failed stream. Each stream has
+   its own generator for its batches and for its noise x0 ~ N(0, I) and flow times t ~ U(0, 1), so
+   for a seed the success sub-batch, its noise and its flow times are the same for every method
+   (common random numbers: success_only's batches are the success part of every other method's).
+   The network runs on each sub-batch apart (so that the success part's arithmetic is success_only's);
+   the method's loss (``losses.method_loss``), fused AdamW and foreach clipping (``optim.py``), EMA;
 4. write the run folder::
 
        RUN/model.safetensors       EMA weights (what `carf eval` runs)
@@ -14,13 +19,14 @@
        RUN/norm.safetensors        state/action mean and std
        RUN/config.json             the full TrainConfig (+ dataset, dims, class counts in `extra`)
        RUN/metrics.csv             per epoch: loss and each term (L_suc, L_suc|fail, L_fail|fail, repulsion)
-       RUN/summary.json            steps, epochs, seconds, class counts and the repulsion's activity
+       RUN/summary.json            steps, epochs, seconds, class counts, the chunks of each class the
+                                   batches drew (in all, and per step mean / min / max), the repulsion's activity
        RUN/curves.png              the same, plotted
 
 Under ``torchrun --nproc-per-node N`` the loop runs data-parallel (DDP, gloo backend, CPU): every
-process draws the same epoch's batches from the same seed and takes every N-th, so an epoch is
-still one pass over the data and the effective batch is N x B; gradients are averaged by DDP,
-metrics are all-reduced, and rank 0 writes the run folder.
+process draws the same epochs of both streams from the same seeds and takes every N-th batch, so an
+epoch is still one pass over the successful chunks and the effective batch is N x (B + F); gradients
+are averaged by DDP, metrics are all-reduced, and rank 0 writes the run folder.
 """
 
 from __future__ import annotations
@@ -39,22 +45,32 @@ import torch.distributed as dist
 from safetensors.torch import save_file
 from torch import nn
 
+from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_train.cgfm import ChunkClassifier, classifier_loss
-from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, NormStats, epoch_batches, load_chunks
-from carf_train.config import CARF_SOFT, CGFM, REPELLING, SUCCESS_ONLY, TrainConfig
+from carf_train.chunks import CLASS_INDEX, SUC, BatchStream, ChunkData, NormStats, load_chunks
+from carf_train.config import BALANCE_UNIFORM, CGFM, FAILED_CHUNKS, FAILED_NONE, RA_BC, REPELLING, TrainConfig
 from carf_train.ema import EMA
-from carf_train.losses import TERMS, method_loss, per_chunk_error
+from carf_train.losses import TERMS, RunningDelta, method_loss, per_chunk_error
 from carf_train.optim import FusedAdamW, clip_grad_norm
 from carf_train.policy import VelocityNet, flow_path
 
 METRIC_COLUMNS = ("epoch", "loss", *TERMS, "classifier", "seconds", "samples_per_s")
 
+# Seed offsets of the four random streams (success / failed batches, success / failed noise and flow
+# times): the failed-episode streams never draw from the success streams' generators.
+FAIL_BATCH_SEED = 1_000_003
+NOISE_SEED = 7919
+FAIL_NOISE_SEED = 104_729
+
 
 class FlowModel(nn.Module):
     """The trained parameters: the velocity network and, for cgfm, the chunk classifier.
 
-    ``forward`` returns the method's loss on a batch, so that DDP sees one module's forward."""
+    ``forward`` returns the method's loss on a step's success sub-batch and failed sub-batch (or None),
+    so that DDP sees one module's forward. A sub-batch is a dict of ``ChunkData.batch``'s tensors plus
+    its noise ``x0`` and flow times ``t``. ``share_s``: the successful chunks' share of the method's
+    chunks (all_data, cgfm, ra_bc; set by ``train``)."""
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
         super().__init__()
@@ -62,17 +78,32 @@ class FlowModel(nn.Module):
         self.velocity = VelocityNet(action_dim, cfg.horizon, obs_dim, cfg.hidden, cfg.blocks, cfg.time_embed)
         self.classifier = (ChunkClassifier(action_dim, cfg.horizon, obs_dim, cfg.cls_hidden, cfg.time_embed)
                            if cfg.method == CGFM else None)
+        self.share_s = 1.0
+        self.rabc = RunningDelta(cfg.rabc_kappa) if cfg.method == RA_BC else None
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor, cls: torch.Tensor, success: torch.Tensor,
-                w_att: torch.Tensor | None = None, w_rep: torch.Tensor | None = None):
-        x1 = actions
-        x0 = torch.randn_like(x1)
-        t = torch.rand(x1.shape[0], dtype=x1.dtype)  # uniform flow time
-        x_t, v_star = flow_path(x0, x1, t)
-        err = per_chunk_error(self.velocity(x_t, t, obs), v_star)
-        loss, terms, present = method_loss(self.method, err, cls, self.lambda1, self.lambda2, w_att, w_rep)
+    def _errors(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        x_t, v_star = flow_path(b["x0"], b["actions"], b["t"])
+        return per_chunk_error(self.velocity(x_t, b["t"], b["obs"]), v_star), x_t
+
+    def forward(self, s: dict[str, torch.Tensor], f: dict[str, torch.Tensor] | None = None):
+        err_s, xt_s = self._errors(s)
+        err_f, xt_f = self._errors(f) if f is not None else (None, None)
+        rabc = None
+        if self.rabc is not None:
+            n_s, n_f = len(err_s), 0 if err_f is None else len(err_f)
+            n = n_s + n_f
+            pi = torch.cat([torch.full((n_s,), self.share_s * n / n_s),
+                            torch.full((n_f,), (1 - self.share_s) * n / max(n_f, 1))])
+            delta = s["importance"] if f is None else torch.cat([s["importance"], f["importance"]])
+            rabc = self.rabc.weights(delta, pi)
+        loss, terms, present = method_loss(
+            self.method, err_s, self.lambda1, self.lambda2, err_f, None if f is None else f["cls"],
+            None if f is None else f.get("w_att"), None if f is None else f.get("w_rep"), self.share_s, rabc)
         if self.classifier is not None:
-            c_loss = classifier_loss(self.classifier(x_t.detach(), t, obs), success)
+            c_loss = classifier_loss(self.classifier(xt_s.detach(), s["t"], s["obs"]), s["success"])
+            if f is not None:  # the same chunks as the velocity, each sub-batch at its share of the data
+                c_f = classifier_loss(self.classifier(xt_f.detach(), f["t"], f["obs"]), f["success"])
+                c_loss = self.share_s * c_loss + (1 - self.share_s) * c_f
             loss = loss + c_loss  # separate parameters: the sum trains both independently
             terms, present = {**terms, "classifier": c_loss}, {**present, "classifier": True}
         return loss, terms, present
@@ -90,6 +121,7 @@ class RunResult:
     epochs: float = 0.0  # steps / batches per epoch: the derived figure
     repulsion_active: float | None = None  # share of batches with R > 0 (None: the method has no R)
     repulsion_ratio: float | None = None  # mean over batches of lambda2 R / L_suc
+    batch_class_counts: dict[str, Any] | None = None  # the chunks of each class the batches drew (batch_counts)
 
 
 def _init_distributed() -> tuple[int, int]:
@@ -102,26 +134,32 @@ def _init_distributed() -> tuple[int, int]:
     return 0, 1
 
 
-def check_data(data: ChunkData, method: str, where: str) -> ChunkData:
-    """The chunks a method trains on, or a CarfError if the data cannot support it."""
-    has_success = bool((data.cls == SUC).any())
-    if method == SUCCESS_ONLY:
-        data = data.subset(data.cls == SUC)
-    if not has_success and method != CGFM:
-        raise CarfError(f"`curated` has no success chunks, which method {method} needs", path=where,
-                        hint="add successful episodes, or use --method all_data")
-    if method == CGFM and (data.success.min() == data.success.max()):
-        raise CarfError("cgfm's classifier needs both successful and failed episodes in `curated`", path=where,
+def check_data(data: ChunkData, method: str, where: str) -> None:
+    """A CarfError if the data cannot support the method."""
+    if not bool((data.cls[: data.n_success] == SUC).all()):
+        raise ValueError("the successful-episode chunks must come first (chunks.load_chunks)")
+    if data.n_success == 0:
+        raise CarfError(f"`curated` has no success chunks, which method {method} needs (every method trains on "
+                        "the same successful-episode chunks)", path=where, hint="add successful episodes")
+    if method == CGFM and data.n_success == len(data):
+        raise CarfError("cgfm's classifier needs both successful and failed episodes", path=where,
                         hint="use --method all_data")
-    return data
+
+
+def _sub_batch(data: ChunkData, idx: torch.Tensor, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    """The chunks at ``idx`` with their noise x0 ~ N(0, I) and flow times t ~ U(0, 1), drawn from ``gen``."""
+    b = data.batch(idx)
+    b["x0"] = torch.randn(b["actions"].shape, generator=gen, dtype=b["actions"].dtype)
+    b["t"] = torch.rand(len(idx), generator=gen, dtype=b["actions"].dtype)
+    return b
 
 
 def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, progress=None,
           data: ChunkData | None = None, norm: NormStats | None = None) -> RunResult:
-    """Train ``cfg.method`` on a dataset's curated chunks and write the run folder ``out``.
+    """Train ``cfg.method`` on a dataset's chunks and write the run folder ``out``.
 
-    ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks);
-    ``norm``: the dataset's normalisation (default: fitted on its successful episodes)."""
+    ``progress``: a rich Progress (or None); ``data``: pre-loaded chunks (tests, benchmarks; the method's
+    ``load_chunks``); ``norm``: the dataset's normalisation (default: fitted on its successful episodes)."""
     if Path(out).exists() and not Path(out).is_dir():  # before the training time is spent, not after
         raise CarfError("the run folder is a file", path=str(out), hint="pass another --out")
     rank, world = _init_distributed()
@@ -129,32 +167,44 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         torch.set_num_threads(cfg.threads)
     where = str(dataset)
     if data is None:
-        data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad, norm=norm,
-                           soft_width=cfg.soft_width if cfg.method == CARF_SOFT else None)
+        data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad, norm=norm, failed=FAILED_CHUNKS[cfg.method],
+                           soft_width=cfg.soft_width, importance=cfg.method == RA_BC)
     class_counts = data.class_counts()
-    data = check_data(data, cfg.method, where)
+    check_data(data, cfg.method, where)
     obs_dim = data.n_obs * data.state_dim
+    n_s = data.n_success
+    n_f = len(data) - n_s if FAILED_CHUNKS[cfg.method] != FAILED_NONE else 0
+    fail_size = cfg.fail_size if n_f > 0 else 0
 
     torch.manual_seed(cfg.seed)  # same initial weights on every rank
     model = FlowModel(cfg, obs_dim, data.action_dim)
+    model.share_s = n_s / (n_s + n_f)
     ema = EMA(model, cfg.ema_decay)
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     opt = FusedAdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)  # no torch._dynamo import
-    torch.manual_seed(cfg.seed + 7919 * (rank + 1))  # ranks draw different noise and flow times
+
+    # The success stream: B chunks per step, the same for every method at a seed; the failed stream on top.
+    succ = BatchStream(torch.arange(n_s), data.cls, cfg.batch_size, BALANCE_UNIFORM, cfg.min_class_share,
+                       torch.Generator().manual_seed(cfg.seed), rank, world)
+    fail = (BatchStream(torch.arange(n_s, n_s + n_f), data.cls, fail_size, cfg.balance_mode, cfg.min_class_share,
+                        torch.Generator().manual_seed(cfg.seed + FAIL_BATCH_SEED), rank, world)
+            if fail_size else None)
+    noise_s = torch.Generator().manual_seed(cfg.seed + NOISE_SEED * (rank + 1))  # ranks draw different noise
+    noise_f = torch.Generator().manual_seed(cfg.seed + FAIL_NOISE_SEED * (rank + 1))
 
     metrics: list[dict[str, Any]] = []
-    batch_gen = torch.Generator().manual_seed(cfg.seed)
     task = None
     start = time.perf_counter()
     seen = step = 0
     rep_batches = rep_active = 0
     rep_ratio = 0.0
     names = (*TERMS, "classifier")
+    per_step_counts: list[torch.Tensor] = []
     epoch = 0
     total: int | None = None  # the budget in steps, known once the first epoch's batch count is
     while total is None or step < total:
         t0 = time.perf_counter()
-        batches = _my_batches(data, cfg, batch_gen, rank, world)
+        batches = succ.epoch()
         per_epoch = len(batches)  # the same every epoch
         if total is None:
             total = cfg.steps if cfg.steps is not None else cfg.epochs * per_epoch
@@ -164,8 +214,12 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         sums = torch.zeros(1 + len(names), dtype=torch.float64)  # loss, then each term
         counts = torch.zeros(1 + len(names), dtype=torch.float64)
         for idx in batches:
-            b = data.batch(idx)
-            loss, terms, present = net(b["obs"], b["actions"], b["cls"], b["success"], b.get("w_att"), b.get("w_rep"))
+            bs = _sub_batch(data, idx, noise_s)
+            f_idx = fail.next() if fail is not None else None
+            bf = _sub_batch(data, f_idx, noise_f) if f_idx is not None else None
+            drawn = bs["cls"] if bf is None else torch.cat([bs["cls"], bf["cls"]])
+            per_step_counts.append(torch.bincount(drawn, minlength=len(S.CLASSES)))
+            loss, terms, present = net(bs, bf)
             if not torch.isfinite(loss):
                 raise CarfError(f"the loss became {loss.item()} at epoch {epoch}", path=where,
                                 hint="lower --lr or check the dataset for extreme values")
@@ -186,7 +240,7 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
                 rep_batches += 1
                 rep_active += values["repulsion"] > 0
                 rep_ratio += cfg.lambda2 * values["repulsion"] / max(values.get("L_suc", 0.0), 1e-12)
-            seen += len(idx)
+            seen += len(drawn)
             step += 1
             if task is not None:
                 progress.advance(task)
@@ -198,16 +252,19 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         for j, name in enumerate(names, 1):
             row[name] = sums[j].item() / counts[j].item() if counts[j] > 0 else None  # never present: empty
         row["seconds"] = dt
-        row["samples_per_s"] = len(batches) * cfg.batch_size * world / dt
+        row["samples_per_s"] = len(batches) * (cfg.batch_size + fail_size) * world / dt
         metrics.append(row)
         epoch += 1
     seconds = time.perf_counter() - start
     spread = _replica_spread(model) if world > 1 else 0.0
     has_r = cfg.method in REPELLING
+    drawn_counts = batch_counts(torch.stack(per_step_counts), world)
+    drawn_counts.update(success_batch_size=cfg.batch_size, fail_batch_size=fail_size)
     result = RunResult(Path(out), metrics, class_counts, seconds, seen * world / max(seconds, 1e-9), world,
                        steps=step, epochs=step / max(per_epoch, 1),
                        repulsion_active=(rep_active / rep_batches if rep_batches else 0.0) if has_r else None,
-                       repulsion_ratio=(rep_ratio / rep_batches if rep_batches else 0.0) if has_r else None)
+                       repulsion_ratio=(rep_ratio / rep_batches if rep_batches else 0.0) if has_r else None,
+                       batch_class_counts=drawn_counts)
     if rank == 0:
         cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
@@ -223,11 +280,20 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     return result
 
 
-def _my_batches(data: ChunkData, cfg: TrainConfig, gen: torch.Generator, rank: int, world: int) -> torch.Tensor:
-    """This rank's share of one epoch's batches (every rank draws the same batches from the same seed)."""
-    batches = epoch_batches(data.cls, cfg.batch_size, cfg.balance_mode, cfg.min_class_share, gen)
-    per_rank = max(1, len(batches) // world)  # equal counts on every rank, or DDP would wait forever
-    return batches[(rank + world * torch.arange(per_rank)) % len(batches)]
+def batch_counts(per_step: torch.Tensor, world: int = 1) -> dict[str, Any]:
+    """The chunks of each class the batches drew, from one process's per-step counts (steps, classes): in
+    all (summed over the processes under DDP) and per step (one process's batch: mean, min, max over
+    every process's steps)."""
+    total = per_step.sum(0).double()
+    lo, hi = per_step.min(0).values, per_step.max(0).values
+    if world > 1:
+        dist.all_reduce(total)
+        dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+        dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+    steps = per_step.shape[0] * world
+    return {"total": {c: int(total[i]) for i, c in enumerate(S.CLASSES)},
+            "per_step": {c: {"mean": float(total[i]) / steps, "min": int(lo[i]), "max": int(hi[i])}
+                         for i, c in enumerate(S.CLASSES)}}
 
 
 def _replica_spread(model: nn.Module) -> float:
@@ -252,7 +318,8 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
         (out / "summary.json").write_text(json.dumps(
             {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": result.seconds,
              "class_counts": result.class_counts, "repulsion_active": result.repulsion_active,
-             "repulsion_ratio": result.repulsion_ratio, "world_size": result.world_size}, indent=2))
+             "repulsion_ratio": result.repulsion_ratio, "world_size": result.world_size,
+             "batch_class_counts": result.batch_class_counts}, indent=2))
     _save_weights(ema_model, out / "model.safetensors")
     _save_weights(model, out / "model_last.safetensors")
     data.norm.save(out / "norm.safetensors")
