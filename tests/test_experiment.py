@@ -136,7 +136,8 @@ def test_every_method_takes_the_same_number_of_optimiser_steps(tmp_path):
         got[m] = (r.steps, round(r.epochs, 3))
         assert json.loads((tmp_path / m / "summary.json").read_text())["steps"] == 7
     assert {s for s, _ in got.values()} == {7}
-    assert got["success_only"][1] > got["carf"][1]  # fewer chunks: more passes over them in the same steps
+    # epochs are passes over the successful chunks, which every method draws alike (issue 23)
+    assert got["success_only"][1] == got["carf"][1] == got["all_data"][1]
 
 
 def test_carf_soft_needs_scores(tmp_path):
