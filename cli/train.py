@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
         threads: Annotated[int | None, typer.Option(help=f"torch CPU threads, 0: torch's default. "
                                                     f"{d(t.threads)}")] = None,
     ) -> None:
-        """Train a flow-matching policy on DS's curated chunks: weights, norm stats, config, metrics, curves."""
+        """Train a flow-matching policy on DS's chunks (after `carf score`): weights, norm stats, config, metrics, curves."""
         from carf_train.config import make_config
         from carf_train.train import train
 
