@@ -14,10 +14,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from carf_data.core.defaults import (  # LAMBDA1: the attraction weight (paper, shared across tasks)
-    CHUNK_HORIZON,
-    LAMBDA1,
-)
+# LAMBDA1: the attraction weight (paper, shared across tasks)
+from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1
 from carf_data.core.errors import CarfError
 
 # ---- methods -----------------------------------------------------------------------------------
@@ -49,9 +47,6 @@ FAILED_NONE, FAILED_CURATED, FAILED_SOFT, FAILED_ALL = "none", "curated", "soft"
 FAILED_CHUNKS = {SUCCESS_ONLY: FAILED_NONE, CARF: FAILED_CURATED, ATTRACT_ONLY: FAILED_CURATED,
                  REPEL_ONLY: FAILED_CURATED, CARF_CHUNK: FAILED_CURATED, CARF_SOFT: FAILED_SOFT,
                  ALL_DATA: FAILED_ALL, CGFM: FAILED_ALL, RA_BC: FAILED_ALL}
-# Methods whose loss pools the two sub-batches into one expectation over all their chunks, each
-# sub-batch weighted by its share of the data (all-data IL, CGFM's velocity and classifier, RA-BC).
-POOLED = (ALL_DATA, CGFM, RA_BC)
 
 LAMBDA2 = 0.01  # repulsion weight (paper, shared across tasks)
 
