@@ -16,7 +16,8 @@ def register(app: typer.Typer) -> None:
                           help="Fair, resumable comparisons of the training methods (the paper's Table II / III).")
 
     def _run(config: Path, jobs: int, what: str, limit: int | None, task: list[str] | None = None,
-             setting: list[str] | None = None) -> None:
+             setting: list[str] | None = None, rerun_stale: bool = False, dry_run: bool = False,
+             ray: str | None = None) -> None:
         from carf_train.experiment.config import load
         from carf_train.experiment.runner import run_experiment
 
@@ -24,7 +25,12 @@ def register(app: typer.Typer) -> None:
         with common.progress_bar() as bar:
             out = run_experiment(exp, jobs=jobs, what=what, progress=bar,
                                  say=lambda s: bar.console.print(s, highlight=False), limit=limit,
-                                 tasks=tuple(task or ()), settings=tuple(setting or ()))
+                                 tasks=tuple(task or ()), settings=tuple(setting or ()), rerun_stale=rerun_stale,
+                                 dry_run=dry_run, ray=ray)
+        if dry_run:
+            for label in out.planned:
+                common.console.print(f"  would do: {label}", highlight=False)
+            return
         common.console.print(f"{len(out.done)} job(s) done, {len(out.skipped)} skipped (finished), "
                              f"{len(out.failed)} failed, in {out.seconds:.0f} s; records under {exp.results}")
         if out.failed:
@@ -40,19 +46,30 @@ def register(app: typer.Typer) -> None:
         task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable), e.g. the MetaWorld "
                                                        "tasks from the environment that has MetaWorld.")] = None,
         setting: Annotated[list[str] | None, typer.Option(help="Only this setting: continue or stop (repeatable).")] = None,
+        rerun_stale: Annotated[bool, typer.Option("--rerun-stale", help="Also redo the finished records that are "
+                                                  "stale: trained on another dataset, or with a training "
+                                                  "configuration TrainConfig no longer resolves to.")] = False,
+        dry_run: Annotated[bool, typer.Option("--dry-run", help="Say what would run and how long it would take "
+                                              "(from the recorded run times); run nothing.")] = False,
+        ray: Annotated[str | None, typer.Option("--ray", metavar="ADDRESS", help="Run the jobs as Ray tasks, one "
+                                                "per run (local, auto, or a cluster address); the experiment "
+                                                "file and its results must be on paths every node sees.")] = None,
     ) -> None:
         """Record, label and score every dataset, train every method at every seed and evaluate it; finished
         records are skipped, so a killed run continues where it stopped."""
-        _run(config, jobs, "runs", limit, task, setting)
+        _run(config, jobs, "runs", limit, task, setting, rerun_stale, dry_run, ray)
 
     @exp_app.command("calibrate")
     def calibrate_cmd(
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
         jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel.")] = 1,
         task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable).")] = None,
+        rerun_stale: Annotated[bool, typer.Option("--rerun-stale", help="Also redo stale calibration records.")] = False,
+        dry_run: Annotated[bool, typer.Option("--dry-run", help="Say what would run; run nothing.")] = False,
     ) -> None:
-        """success_only at each of a task's `calibrate` success counts (seed 0): choose the regime."""
-        _run(config, jobs, "calibration", None, task)
+        """success_only at each of a task's `calibrate` success counts (training seed 0), evaluated on the
+        calibration scenes (calibration_seed, disjoint from the test scenes): choose the regime."""
+        _run(config, jobs, "calibration", None, task, None, rerun_stale, dry_run)
 
     @exp_app.command("report")
     def report_cmd(

@@ -7,9 +7,13 @@ results = "results/pick_place"
 methods = ["success_only", "all_data", "cgfm", "carf", "attract_only", "repel_only", "carf_chunk", "carf_soft"]
 seeds = [0, 1, 2]                   # training seeds: every method trains once per seed
 scenes = 200                        # evaluation rollouts per run, the same scenes for every run
-eval_seed = 1000                    # the scenes: carf eval's --seed
+eval_seed = 1000                    # the test scenes: carf eval's --seed
+calibration_seed = 2000             # the calibration's scenes (carf eval's --seed), disjoint from the test
+                                    # scenes (checked); default eval_seed + 1
 steps = 2000                        # optimiser steps per run, the same for every method
 record_seed = 0                     # carf sim record's --seed
+baseline = "table2.toml"            # optional: success_only's records come from this experiment file
+                                    # (then methods leaves success_only out); see below
 
 [[task]]
 name = "pick_place"                 # a carf sim task (or metaworld/<env>-v3)
@@ -22,10 +26,24 @@ label_args = []                     # extra options for `carf label` / `carf sco
 score_args = []                     # (part of the datasets' fingerprint)
 steps = 6000                        # optional: this task's budget (every method alike), else [experiment] steps
 train = { batch_size = 256 }        # optional: TrainConfig fields for this task's runs (every method alike)
+
+[train.attract_only]                # optional: one method's own options (here in every task)
+batch_size = 130
 ```
 
 ``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike; a task's
-own ``train`` goes over it for that task's runs.
+own ``train`` goes over it for that task's runs. Inside either, a sub-table named after a method
+(``[train.carf]``, ``train = { carf = { lr = 5e-4 } }``) or a setting (``stop = {...}``) holds options for
+that method's or that setting's runs only, and a setting's table may hold method tables in turn
+(``stop = { carf = {...} }``). The more specific wins: for task T, setting S, method M the options are
+[train], [train.S], [train.M], [train.S.M], then T's train, its S, its M, its S.M. The options in
+[train] and a task's own ``train`` are what every run of a cell shares (its defaults); a method's or a
+setting's options are a *variant*, and the record's path names each of them (``carf-s0+lr=0.0005.json``),
+so a variant never overwrites or stales another record.
+
+``baseline``: an experiment that varies a few methods pairs them against another experiment's
+success_only records instead of training success_only again: the other file must have the same cells
+(task, setting, success count), seeds and scenes (checked when the report pairs them).
 A key that is not known is one error line naming the file, the table and the key, with the nearest
 known key.
 """
@@ -74,18 +92,39 @@ class ExperimentConfig:
     record_seed: int = 0
     tasks: tuple[TaskSpec, ...] = ()
     train: dict[str, Any] = field(default_factory=dict)
+    calibration_seed: int | None = None  # None: eval_seed + 1
+    baseline_from: Path | None = None  # another experiment file whose success_only records this one pairs against
 
     @property
     def baseline(self) -> str:
         return SUCCESS_ONLY
 
+    @property
+    def calibration_scenes_seed(self) -> int:
+        """The seed of the calibration's scenes (carf eval's --seed): never the test scenes'."""
+        return self.eval_seed + 1 if self.calibration_seed is None else self.calibration_seed
+
+    def baseline_experiment(self) -> ExperimentConfig:
+        """The experiment whose success_only records the comparisons use: this one, or ``baseline``'s."""
+        return self if self.baseline_from is None else load(self.baseline_from)
+
 
 _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list, "scenes": int, "eval_seed": int,
-                    "steps": int, "record_seed": int}
+                    "steps": int, "record_seed": int, "calibration_seed": int, "baseline": str}
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
               "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
+
+
+def resolve_train(table: dict[str, Any], setting: str, method: str) -> dict[str, Any]:
+    """A train table's options for one (setting, method): its own fields, then the setting's, the method's,
+    and the setting's method's (the more specific wins)."""
+    def own(t: Any) -> dict[str, Any]:
+        return {k: v for k, v in (t or {}).items() if not isinstance(v, dict)}
+
+    at_setting = table.get(setting) or {}
+    return {**own(table), **own(at_setting), **own(table.get(method)), **own(at_setting.get(method))}
 
 
 def _err(path: Path, msg: str, hint: str | None = None) -> CarfError:
@@ -109,16 +148,30 @@ def _typed(path: Path, where: str, key: str, value: Any, kind: type) -> Any:
     return value
 
 
-def _train_table(path: Path, where: str, table: Any, under: dict[str, Any] | None = None) -> dict[str, Any]:
-    """A table of TrainConfig fields, checked key by key and then (over ``under``, the file's [train]) by
-    TrainConfig itself."""
+def _train_table(path: Path, where: str, table: Any, under: dict[str, Any] | None = None,
+                 nested: tuple[str, ...] = (*EPISODE_MODES, *METHODS)) -> dict[str, Any]:
+    """A table of TrainConfig fields, with method and setting sub-tables (``nested``), checked key by key
+    and then (over ``under``, the file's [train]) by TrainConfig itself, for every (setting, method)."""
     if not isinstance(table, dict):
         raise _err(path, f"{where} must be a table of training options", "e.g. train = { batch_size = 256 }")
-    _check_keys(path, where, table, _TRAIN_KEYS)
-    try:
-        TrainConfig(**{**(under or {}), **table})  # the values themselves: TrainConfig's own checks
-    except (TypeError, CarfError) as ex:
-        raise _err(path, f"{where}: {ex}") from None
+    for key, value in table.items():
+        if key in nested:
+            if not isinstance(value, dict):
+                raise _err(path, f"{where}.{key} must be a table of training options for {key}",
+                           f"e.g. {key} = {{ batch_size = 130 }}")
+            _train_table(path, f"{where}.{key}", value, None, METHODS if key in EPISODE_MODES else ())
+        elif isinstance(value, dict):
+            near = difflib.get_close_matches(key, list(nested), n=1)
+            raise _err(path, f"{where}.{key}: {key!r} is neither a method nor a setting",
+                       f"did you mean {near[0]!r}?" if near else f"use a method ({', '.join(METHODS)}) or a "
+                       f"setting ({', '.join(EPISODE_MODES)})")
+    _check_keys(path, where, {k: v for k, v in table.items() if k not in nested}, _TRAIN_KEYS)
+    for setting in EPISODE_MODES:
+        for method in METHODS:
+            try:  # the values themselves: TrainConfig's own checks
+                TrainConfig(**{**resolve_train(under or {}, setting, method), **resolve_train(table, setting, method)})
+            except (TypeError, CarfError) as ex:
+                raise _err(path, f"{where}: {ex}") from None
     return dict(table)
 
 
@@ -146,8 +199,20 @@ def load(path: str | Path) -> ExperimentConfig:
             near = difflib.get_close_matches(str(m), METHODS, n=1)
             raise _err(path, f"[experiment] methods: unknown method {m!r}",
                        f"did you mean {near[0]!r}?" if near else f"use {', '.join(METHODS)}")
-    if SUCCESS_ONLY not in methods:
-        raise _err(path, "[experiment] methods must include success_only (every comparison is against it)")
+    baseline_from = None
+    if "baseline" in e:
+        baseline_from = (path.parent / e["baseline"]).resolve()
+        if baseline_from == path.resolve():
+            raise _err(path, "[experiment] baseline names this file itself", "leave baseline out")
+        if SUCCESS_ONLY in methods:
+            raise _err(path, "[experiment] methods lists success_only and baseline takes it from "
+                       f"{e['baseline']}", "leave success_only out of methods, or leave baseline out")
+        other = load(baseline_from)  # its own mistakes are its own error lines
+        if SUCCESS_ONLY not in other.methods:
+            raise _err(path, f"[experiment] baseline {e['baseline']} does not run success_only")
+    elif SUCCESS_ONLY not in methods:
+        raise _err(path, "[experiment] methods must include success_only (every comparison is against it)",
+                   "or take its records from another experiment: baseline = \"other.toml\"")
     if len(set(methods)) != len(methods):
         raise _err(path, "[experiment] methods lists a method twice")
     seeds = tuple(e["seeds"])
@@ -194,6 +259,21 @@ def load(path: str | Path) -> ExperimentConfig:
             if a.startswith("--") and a.split("=")[0] in ("--out", "--force", "--retrain", "--view", "--serve", "--rrd"):
                 raise _err(path, f"task {t.name}: {a} is set by the experiment itself", "leave it out")
     results = path.parent / e.get("results", f"results/{e['name']}")
-    return ExperimentConfig(path=path, name=e["name"], results=results.resolve(), methods=methods, seeds=seeds,
-                            scenes=e["scenes"], eval_seed=e["eval_seed"], steps=e["steps"],
-                            record_seed=e.get("record_seed", 0), tasks=tuple(tasks), train=dict(train))
+    exp = ExperimentConfig(path=path, name=e["name"], results=results.resolve(), methods=methods, seeds=seeds,
+                           scenes=e["scenes"], eval_seed=e["eval_seed"], steps=e["steps"],
+                           record_seed=e.get("record_seed", 0), tasks=tuple(tasks), train=dict(train),
+                           calibration_seed=e.get("calibration_seed"), baseline_from=baseline_from)
+    if any(t.calibrate for t in tasks):
+        _check_disjoint(exp)
+    return exp
+
+
+def _check_disjoint(exp: ExperimentConfig) -> None:
+    """The calibration chooses the success counts: on scenes the test never sees."""
+    from carf_train.evaluate import episode_seeds
+
+    cal = exp.calibration_scenes_seed
+    shared = set(episode_seeds(cal, exp.scenes)) & set(episode_seeds(exp.eval_seed, exp.scenes))
+    if shared:
+        raise _err(exp.path, f"[experiment] calibration_seed = {cal} shares {len(shared)} of its {exp.scenes} "
+                   f"scenes with the test scenes (eval_seed = {exp.eval_seed})", "choose another calibration_seed")

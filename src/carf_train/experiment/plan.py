@@ -2,7 +2,12 @@
 
     <results>/records/<task>-<setting>/dataset.json         what the dataset held (committed)
     <results>/records/<task>-<setting>/<method>-s<seed>.json one run's result (committed)
-    <results>/calibration/<task>/n<successes>.json          success_only at another success count (committed)
+    <results>/records/<task>-<setting>/<method>-s<seed>+<option>=<value>...json
+                                                            a variant's: a method's or a setting's own
+                                                            training options, each one named (committed)
+    <results>/calibration/<task>/n<successes>-scenes<seed>.json
+                                                            success_only at another success count, on the
+                                                            calibration scenes (committed)
     <results>/<name>.md, <name>.png, <name>.json            `carf experiment report` (committed)
     <results>/data/<task>-<setting>/                        recordings, dataset, norm (not committed)
     <results>/runs/<task>-<setting>/<method>-s<seed>/       run folders (not committed)
@@ -11,20 +16,26 @@ A record is finished when it exists with the fingerprint of what it was made fro
 data counts, the setting, the method, the seed, the budget, the scenes): a re-run skips it; a
 changed experiment file makes exactly the records it touches stale. Several experiment files can
 share one results folder (a cell's records serve every file that has the same cell), each with a
-report of its own.
+report of its own. The options every run of a cell shares ([train] and the task's ``train``) are the
+cell's defaults; an option a method's or a setting's table sets to something else is in the record's
+path, so a variant has records of its own beside the cell's.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from carf_train.experiment.config import ExperimentConfig, TaskSpec
+from carf_train.experiment.config import ExperimentConfig, TaskSpec, resolve_train
 
-FORMAT = 1  # of the records; part of every fingerprint
+FORMAT = 1  # of the recordings and datasets; part of every fingerprint
+# of the run and calibration records; part of their fingerprints. 2 (issue 23): every method sees the same
+# successes, all_data trains on every chunk, records carry provenance. Format-1 records are stale.
+RUN_FORMAT = 2
 
 
 def slug(task: str) -> str:
@@ -58,13 +69,39 @@ class Cell:
 
     @property
     def train(self) -> dict:
-        """TrainConfig fields for this cell's runs: the file's [train], then the task's own ``train``."""
-        return {**self.exp.train, **self.task.train}
+        """The cell's default TrainConfig fields: the file's [train], then the task's own ``train`` (their
+        method and setting tables left out)."""
+        def own(t: dict) -> dict:
+            return {k: v for k, v in t.items() if not isinstance(v, dict)}
 
-    def run_settings(self) -> dict:
-        """What every run of this cell shares beyond its data: the budget, the training options, the scenes."""
+        return {**own(self.exp.train), **own(self.task.train)}
+
+    def train_for(self, method: str) -> dict:
+        """One method's TrainConfig fields in this cell: [train], its setting's and method's tables, then
+        the task's ``train`` and its tables (the more specific wins)."""
+        return {**resolve_train(self.exp.train, self.setting, method),
+                **resolve_train(self.task.train, self.setting, method)}
+
+    def variant(self, method: str) -> dict:
+        """The options of ``method``'s runs that are not the cell's defaults."""
+        base = self.train
+        return {k: v for k, v in sorted(self.train_for(method).items()) if k not in base or base[k] != v}
+
+    def run_settings(self, method: str | None = None) -> dict:
+        """What a run of this cell has beyond its data: the budget, the training options, the scenes
+        (``method``: that method's options; None: the cell's defaults)."""
         e = self.exp
-        return {"steps": self.steps, "train": self.train, "scenes": e.scenes, "eval_seed": e.eval_seed}
+        return {"steps": self.steps, "train": self.train if method is None else self.train_for(method),
+                "scenes": e.scenes, "eval_seed": e.eval_seed}
+
+    def train_config(self, method: str, seed: int) -> dict:
+        """The TrainConfig a run of ``method`` at ``seed`` trains with, as its record holds it (no ``extra``)."""
+        from carf_train.config import make_config
+
+        cfg = json.loads(make_config(method=method, seed=seed, steps=self.steps, threads=1,
+                                     **self.train_for(method)).to_json())
+        cfg.pop("extra", None)
+        return cfg
 
     @property
     def recordings(self) -> Path:
@@ -117,7 +154,7 @@ class Run:
 
     @property
     def name(self) -> str:
-        return f"{self.method}-s{self.seed}"
+        return f"{self.method}-s{self.seed}{variant_suffix(self.cell.variant(self.method))}"
 
     @property
     def run_dir(self) -> Path:
@@ -129,7 +166,7 @@ class Run:
 
     def fingerprint(self) -> str:
         return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed,
-                       **self.cell.run_settings()})
+                       "format": RUN_FORMAT, **self.cell.run_settings(self.method)})
 
 
 @dataclass(frozen=True)
@@ -140,7 +177,20 @@ class Calibration:
     successes: int
 
     @property
+    def eval_seed(self) -> int:
+        return self.cell.exp.calibration_scenes_seed
+
+    @property
     def record(self) -> Path:
+        from carf_train.config import SUCCESS_ONLY
+
+        suffix = variant_suffix(self.cell.variant(SUCCESS_ONLY))
+        return (self.cell.exp.results / "calibration" / slug(self.cell.task.name)
+                / f"n{self.successes}-scenes{self.eval_seed}{suffix}.json")
+
+    @property
+    def legacy_record(self) -> Path:
+        """Where a calibration record was before issue 23 (evaluated on the test scenes)."""
         return self.cell.exp.results / "calibration" / slug(self.cell.task.name) / f"n{self.successes}.json"
 
     @property
@@ -148,7 +198,23 @@ class Calibration:
         return self.cell.exp.results / "data" / "calibration" / f"{slug(self.cell.task.name)}-n{self.successes}"
 
     def fingerprint(self) -> str:
-        return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, **self.cell.run_settings()})
+        from carf_train.config import SUCCESS_ONLY
+
+        return digest({"data": self.cell.data_fingerprint(), "successes": self.successes, "format": RUN_FORMAT,
+                       **self.cell.run_settings(SUCCESS_ONLY), "eval_seed": self.eval_seed})
+
+    def train_config(self) -> dict:
+        from carf_train.config import SUCCESS_ONLY
+
+        return self.cell.train_config(SUCCESS_ONLY, 0)
+
+
+def variant_suffix(options: dict) -> str:
+    """``+name=value`` per option (sorted), in characters safe in a file name; "" for none."""
+    def safe(v: object) -> str:
+        return re.sub(r"[^A-Za-z0-9._-]", "_", json.dumps(v) if isinstance(v, bool | None | list) else str(v))
+
+    return "".join(f"+{safe(k)}={safe(v)}" for k, v in sorted(options.items()))
 
 
 def cells(exp: ExperimentConfig) -> list[Cell]:
@@ -160,6 +226,17 @@ def runs(exp: ExperimentConfig) -> list[Run]:
     """Every run, cells in table order; within a cell seed by seed, so that a partial experiment has
     every method at the same seeds."""
     return [Run(c, m, s) for c in cells(exp) for s in exp.seeds for m in exp.methods]
+
+
+def baseline_runs(exp: ExperimentConfig) -> dict[tuple[str, int], Run]:
+    """(cell key, seed) -> the success_only run the comparisons of ``exp`` pair against: its own, or those
+    of the experiment its ``baseline`` names (the cells with the same task, setting and success count)."""
+    from carf_train.config import SUCCESS_ONLY
+
+    other = exp.baseline_experiment()
+    mine = {(c.task.name, c.setting, c.task.successes) for c in cells(exp)}
+    return {(r.cell.key, r.seed): r for r in runs(other) if r.method == SUCCESS_ONLY
+            and (r.cell.task.name, r.cell.setting, r.cell.task.successes) in mine}
 
 
 def calibrations(exp: ExperimentConfig) -> list[Calibration]:

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from carf_data.core.errors import CarfError
-from carf_train.experiment.plan import Calibration, Cell, write_record
+from carf_train.experiment.plan import Calibration, Cell
 
 MARKER = ".experiment.json"
 
@@ -91,18 +91,20 @@ def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path) -> No
 
 
 def prepare_cell(cell: Cell) -> dict[str, Any]:
-    """Record, ingest, label and score the cell's dataset; fit and save its shared normalisation; write
-    and return ``dataset.json``."""
+    """Record, ingest, label and score the cell's dataset; fit and save its shared normalisation; return
+    what ``dataset.json`` holds (the caller, the experiment's driver, writes it), with the dataset's
+    digest and the label and score stage configurations (``provenance``)."""
     from carf_train.chunks import dataset_norm
+    from carf_train.experiment.provenance import provenance
 
     record_cell(cell)
     build_dataset(cell, sources(cell, cell.task.successes), cell.dataset, cell.data_dir / "logs")
     norm = dataset_norm(cell.dataset)
     norm.save(cell.norm_path)
-    rec = {"fingerprint": cell.fingerprint(), "task": cell.task.name, "setting": cell.setting,
-           **describe(cell.dataset), "recording": json.loads((cell.recordings / MARKER).read_text())}
-    write_record(cell.dataset_record, rec)
-    return rec
+    prov = provenance(cell.dataset, cell.norm_path)
+    return {"fingerprint": cell.fingerprint(), "task": cell.task.name, "setting": cell.setting,
+            **describe(cell.dataset), "recording": json.loads((cell.recordings / MARKER).read_text()),
+            "dataset_digest": prov["dataset_digest"], "provenance": prov}
 
 
 def prepare_calibration(cal: Calibration) -> Path:

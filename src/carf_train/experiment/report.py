@@ -2,9 +2,13 @@
 
 - **Table II** (the paper's layout): one column per (task, setting), one row per method: the success
   rate pooled over seeds and scenes, and its relative change against success_only, (p - p0) / p0.
-- **Intervals and spread**: per cell, the Wilson 95 % interval over all rollouts, the seed-to-seed
-  spread (min..max of the per-seed rates), and the paired tests against success_only (difference
-  in points with its paired-bootstrap 95 % interval, McNemar's exact p), and carf against attract_only.
+- **Intervals and spread**: per cell, the Wilson 95 % interval over all rollouts, the per-seed rates,
+  and the paired comparison against success_only: the difference in points with its scene-clustered
+  bootstrap 95 % interval (all seeds of a scene resampled together), the per-seed paired differences
+  and their standard deviation, and McNemar's exact p as a secondary figure; carf against attract_only.
+- **Seeds**: which seeds trained, which scenes tested and which calibrated (disjoint from the test's).
+- **Records**: current, stale (with the reasons) and without provenance. A (cell, method) shows its
+  current records only; one with none shows its stale records, marked †, and says so.
 - **Table III** (the ablation): success_only, attraction only, repulsion only, both.
 - **Repulsion activity**: per method and cell, the share of batches with R > 0 and the mean of
   lambda2 R / L_suc.
@@ -24,23 +28,48 @@ import numpy as np
 
 from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CGFM, METHODS, REPEL_ONLY, SUCCESS_ONLY
 from carf_train.experiment.config import ExperimentConfig
-from carf_train.experiment.plan import calibrations, cells, read_record, runs
+from carf_train.experiment.plan import baseline_runs, calibrations, cells, digest, read_record, runs
+from carf_train.experiment.provenance import Status, judge_calibration, judge_run, read
 from carf_train.experiment.stats import paired_test, wilson_interval
 
 ABLATION = (SUCCESS_ONLY, ATTRACT_ONLY, REPEL_ONLY, CARF)
 LABELS = {SUCCESS_ONLY: "Success-only IL", ALL_DATA: "All-data IL", CGFM: "CGFM", CARF: "CARF",
           ATTRACT_ONLY: "attraction only", REPEL_ONLY: "repulsion only",
-          "carf_chunk": "carf_chunk (extension)", "carf_soft": "carf_soft (extension)"}
+          "ra_bc": "RA-BC", "carf_chunk": "carf_chunk (extension)", "carf_soft": "carf_soft (extension)"}
+STALE_MARK = "†"
 
 
-def collect(exp: ExperimentConfig) -> dict[tuple[str, str], dict[int, dict[str, Any]]]:
-    """(cell key, method) -> {seed: record} for every finished record of ``exp``."""
-    out: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
-    for r in runs(exp):
-        rec = read_record(r.record, r.fingerprint())
-        if rec is not None:
-            out.setdefault((r.cell.key, r.method), {})[r.seed] = rec
+def statuses(exp: ExperimentConfig) -> dict[tuple[str, str, int], tuple[str, Status]]:
+    """(cell key, method, seed) -> (record path, its status) for every run of ``exp`` and the success_only
+    runs it pairs against (its own, or its ``baseline``'s)."""
+    digests: dict[str, str | None] = {}
+    out = {(r.cell.key, r.method, r.seed): (str(r.record), judge_run(r, digests)) for r in runs(exp)}
+    if exp.baseline_from is not None:
+        for (key, seed), r in baseline_runs(exp).items():
+            out[(key, SUCCESS_ONLY, seed)] = (str(r.record), judge_run(r, digests))
     return out
+
+
+def collect(exp: ExperimentConfig, st: dict | None = None) -> tuple[dict[tuple[str, str], dict[int, dict[str, Any]]],
+                                                                   dict[tuple[str, str], int]]:
+    """(cell key, method) -> {seed: record}: its current records, or where it has none its stale ones; and
+    (cell key, method) -> how many stale records it has beside what is shown (shown stale: -n)."""
+    st = statuses(exp) if st is None else st
+    cur: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    old: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    for (key, m, seed), (_, s) in st.items():
+        if s.record is not None and s.state != "missing":
+            (cur if s.current else old).setdefault((key, m), {})[seed] = s.record
+    data, stale = {}, {}
+    for km in dict.fromkeys([*cur, *old]):
+        if km in cur:
+            data[km] = cur[km]
+            if km in old:
+                stale[km] = len(old[km])
+        else:
+            data[km] = old[km]
+            stale[km] = -len(old[km])
+    return data, stale
 
 
 def _pooled(recs: dict[int, dict[str, Any]]) -> tuple[int, int]:
@@ -48,15 +77,19 @@ def _pooled(recs: dict[int, dict[str, Any]]) -> tuple[int, int]:
 
 
 def _paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]):
+    """A against B on the seeds both have: (seeds x scenes) tables when every seed saw the same scenes (the
+    experiment's design: the scenes are the bootstrap's clusters), else every (seed, scene) its own."""
     seeds = sorted(set(a) & set(b))
     if not seeds:
         return None
     for s in seeds:
         if a[s]["initial_seeds_digest"] != b[s]["initial_seeds_digest"]:
             raise ValueError(f"seed {s}: the two runs were evaluated on different scenes")
-    xa = np.concatenate([a[s]["outcomes"] for s in seeds])
-    xb = np.concatenate([b[s]["outcomes"] for s in seeds])
-    return paired_test(xa, xb)
+    xa = [a[s]["outcomes"] for s in seeds]
+    xb = [b[s]["outcomes"] for s in seeds]
+    if len({a[s]["initial_seeds_digest"] for s in seeds}) == 1:
+        return paired_test(np.array(xa), np.array(xb))
+    return paired_test(np.concatenate(xa), np.concatenate(xb))
 
 
 def _methods(exp: ExperimentConfig) -> list[str]:
@@ -68,24 +101,78 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
+def _options(opts: dict[str, Any]) -> str:
+    return ", ".join(f"{k} = {v}" for k, v in sorted(opts.items()))
+
+
+def _variants(exp: ExperimentConfig) -> list[str]:
+    """One line per (task, setting, method) whose options are not its cell's defaults."""
+    out = []
+    for c in cells(exp):
+        for m in exp.methods:
+            v = c.variant(m)
+            if v:
+                out.append(f"{c.task.name} ({c.setting}) {m}: {_options(v)}")
+    return out
+
+
+def _seeds_section(exp: ExperimentConfig) -> list[str]:
+    from carf_train.evaluate import episode_seeds
+
+    test = episode_seeds(exp.eval_seed, exp.scenes)
+    lines = ["## Seeds: which did what", "",
+             f"- **Training**: seeds {', '.join(map(str, exp.seeds))}: every method of a cell once per seed.",
+             f"- **Test scenes**: `eval_seed = {exp.eval_seed}`, {exp.scenes} scenes (initial conditions and "
+             f"sampling noise; digest {digest(test)}), the same for every run of every cell: the paired "
+             "comparisons resample these scenes.",
+             f"- **Recordings**: `record_seed = {exp.record_seed}` (success i has seed record_seed + i)."]
+    if any(t.calibrate for t in exp.tasks):
+        cal = exp.calibration_scenes_seed
+        shared = len(set(episode_seeds(cal, exp.scenes)) & set(test))
+        lines.append(f"- **Calibration** (the success count per task): success_only at training seed 0, on the "
+                     f"calibration scenes `calibration_seed = {cal}` ({exp.scenes} scenes, {shared} shared with "
+                     "the test scenes).")
+    if exp.baseline_from is not None:
+        lines.append(f"- **Baseline**: success_only's records come from `{exp.baseline_from.name}` (its runs at "
+                     "the same cells, seeds and scenes), not trained again here.")
+    return [*lines, ""]
+
+
 def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
     """The report's Markdown and the numbers behind it (for the figure and for tests)."""
-    data = collect(exp)
+    st = statuses(exp)
+    data, stale = collect(exp, st)
     cs = cells(exp)
     methods = _methods(exp)
+    shown_methods = methods if SUCCESS_ONLY in methods else [SUCCESS_ONLY, *methods]
     nseeds = len(exp.seeds)
     lines = [f"# Experiment `{exp.name}`", "",
              f"From `{exp.path.name}`: {len(exp.methods)} methods x {nseeds} training seeds x {exp.scenes} evaluation "
              f"scenes per cell, {exp.steps} optimiser steps per run for every method"
              + "".join(f" ({t.name}: {t.steps})" for t in exp.tasks if t.steps)
-             + "".join(f"; {t.name} trains with {', '.join(f'{k} = {v}' for k, v in sorted(t.train.items()))}"
-                       for t in exp.tasks if t.train) + ", normalisation fitted on the "
-             "successful episodes and shared by every method of a cell. Every figure below is computed by "
-             "`carf experiment report` from the records in `records/`.", ""]
-    done = sum(len(v) for v in data.values())
-    total = len(cs) * len(methods) * nseeds
-    lines += [f"Records: {done} of {total} runs finished.", ""]
-    numbers: dict[str, Any] = {"cells": {}}
+             + "".join(f"; {t.name} trains with {_options(c)}" for t in exp.tasks
+                       if (c := {k: v for k, v in t.train.items() if not isinstance(v, dict)}))
+             + ", normalisation fitted on the successful episodes and shared by every method of a cell. Every "
+             "figure below is computed by `carf experiment report` from the records in `records/`.", ""]
+    var = _variants(exp)
+    if var:
+        lines += ["Variants (options that are not their cell's defaults; each has records of its own):", "",
+                  *[f"- {v}" for v in var], ""]
+    lines += _seeds_section(exp)
+    own = [s for (k, m, _), (_, s) in st.items() if m in exp.methods]
+    n_cur = sum(s.current for s in own)
+    n_stale = sum(s.stale for s in own)
+    n_noprov = sum(1 for s in own if s.record is not None and not s.provenance)
+    lines += [f"Records: {n_cur} of {len(own)} runs current, {n_stale} stale, {len(own) - n_cur - n_stale} missing"
+              + (f"; {n_noprov} carry no provenance (written before records did)" if n_noprov else "")
+              + f". A method's current records only are shown in a cell; where it has none, its stale ones, "
+              f"marked {STALE_MARK}.", ""]
+    numbers: dict[str, Any] = {"cells": {}, "records": {"current": n_cur, "stale": n_stale, "total": len(own),
+                                                        "without_provenance": n_noprov}}
+
+    def mark(key: str, m: str) -> str:
+        n = stale.get((key, m), 0)
+        return f" {STALE_MARK}" if n < 0 else ""
 
     # ---- Table II -------------------------------------------------------------------------------
     lines += ["## Table II: success rate (relative change against success-only)", ""]
@@ -94,8 +181,8 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
     succ_row = ["Success data"] + [str(c.task.successes) for c in cs]
     fail_row = ["Failure data"] + [f"{c.task.injected} injected + {c.task.natural} natural" for c in cs]
     lines += ["| " + " | ".join(succ_row) + " |", "| " + " | ".join(fail_row) + " |"]
-    for m in methods:
-        row = [LABELS.get(m, m)]
+    for m in shown_methods:
+        row = [LABELS.get(m, m) + (" (baseline)" if m not in exp.methods else "")]
         for c in cs:
             recs = data.get((c.key, m), {})
             base = data.get((c.key, SUCCESS_ONLY), {})
@@ -111,23 +198,24 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
                 cell += f" ({100 * (p - p0) / p0:+.1f}%)" if p0 > 0 else " (n/a)"
             if len(recs) < nseeds:
                 cell += f" [{len(recs)}/{nseeds} seeds]"
-            row.append(cell)
+            row.append(cell + mark(c.key, m))
             numbers["cells"].setdefault(c.key, {})[m] = {"successes": k, "rollouts": n, "rate": p,
-                                                         "seeds": sorted(recs)}
+                                                         "seeds": sorted(recs), "stale": stale.get((c.key, m), 0) < 0}
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
 
     # ---- per cell: intervals, spread, paired tests --------------------------------------------------
     for c in cs:
         base = data.get((c.key, SUCCESS_ONLY), {})
+        base_stale = stale.get((c.key, SUCCESS_ONLY), 0) < 0
         lines += [f"## {c.task.name}, {c.setting}: intervals, seed spread and paired tests", "",
                   "| method | successes / rollouts | rate % (Wilson 95 %) | per seed % | vs success-only: "
-                  "diff, points (paired bootstrap 95 %) | McNemar p (A only / B only) | repulsion active % | "
-                  "mean λ2·R / L_suc |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for m in methods:
+                  "diff, points (scene bootstrap 95 %) | per-seed diffs, points (sd) | McNemar p (A only / B only) "
+                  "| repulsion active % | mean λ2·R / L_suc |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for m in shown_methods:
             recs = data.get((c.key, m), {})
             if not recs:
-                lines.append(f"| {m} | – | – | – | – | – | – | – |")
+                lines.append(f"| {m} | – | – | – | – | – | – | – | – |")
                 continue
             k, n = _pooled(recs)
             lo, hi = wilson_interval(k, n)
@@ -136,30 +224,38 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
             num = numbers["cells"][c.key][m]
             num.update(wilson95=(lo, hi), per_seed=[recs[s]["success_rate"] for s in sorted(recs)])
             if test is not None:
-                vs = f"{100 * test.diff:+.1f} ({100 * test.ci95[0]:+.1f} .. {100 * test.ci95[1]:+.1f})"
+                against = f" {STALE_MARK}" if base_stale != (stale.get((c.key, m), 0) < 0) else ""
+                vs = f"{100 * test.diff:+.1f} ({100 * test.ci95[0]:+.1f} .. {100 * test.ci95[1]:+.1f}){against}"
+                sd = f" ({100 * test.seed_sd:.1f})" if not math.isnan(test.seed_sd) else ""
+                spread = ", ".join(f"{100 * d:+.1f}" for d in test.seed_diffs) + sd
                 mc = f"{test.p_mcnemar:.3g} ({test.a_only} / {test.b_only})"
                 num["vs_success_only"] = test.__dict__
             else:
-                vs = mc = "–"
+                vs = spread = mc = "–"
             act = [r["repulsion_active"] for r in recs.values() if r.get("repulsion_active") is not None]
             ratio = [r["repulsion_ratio"] for r in recs.values() if r.get("repulsion_ratio") is not None]
             a_s = f"{100 * np.mean(act):.1f}" if act else "–"
             r_s = f"{np.mean(ratio):.2e}" if ratio else "–"
             num["repulsion_active"], num["repulsion_ratio"] = (float(np.mean(act)) if act else None,
                                                                float(np.mean(ratio)) if ratio else None)
-            lines.append(f"| {m} | {k} / {n} | {_pct(k / n)} ({_pct(lo)} .. {_pct(hi)}) | {per_seed} | {vs} | {mc} | "
-                         f"{a_s} | {r_s} |")
+            lines.append(f"| {m}{mark(c.key, m)} | {k} / {n} | {_pct(k / n)} ({_pct(lo)} .. {_pct(hi)}) | {per_seed} | "
+                         f"{vs} | {spread} | {mc} | {a_s} | {r_s} |")
         carf, att = data.get((c.key, CARF), {}), data.get((c.key, ATTRACT_ONLY), {})
         t = _paired(carf, att) if carf and att else None
         if t is not None:
-            lines += ["", f"CARF against attraction only (paired, {t.pairs} pairs): {100 * t.diff:+.1f} points "
-                          f"({100 * t.ci95[0]:+.1f} .. {100 * t.ci95[1]:+.1f}), McNemar p = {t.p_mcnemar:.3g} "
+            lines += ["", f"CARF against attraction only (paired, {t.pairs} pairs on {t.scenes} scenes): "
+                          f"{100 * t.diff:+.1f} points ({100 * t.ci95[0]:+.1f} .. {100 * t.ci95[1]:+.1f}), per seed "
+                          f"{', '.join(f'{100 * d:+.1f}' for d in t.seed_diffs)}; McNemar p = {t.p_mcnemar:.3g} "
                           f"({t.a_only} / {t.b_only} discordant)."]
             numbers["cells"][c.key]["carf_vs_attract_only"] = t.__dict__
+        hidden = {m: n for (k, m), n in stale.items() if k == c.key and n > 0}
+        if hidden:
+            lines += ["", "Not shown, stale beside current records: "
+                      + ", ".join(f"{m} {n}" for m, n in sorted(hidden.items())) + " (see Records)."]
         lines.append("")
 
     # ---- Table III ------------------------------------------------------------------------------------
-    abl = [m for m in ABLATION if m in exp.methods]
+    abl = [m for m in ABLATION if m in shown_methods]
     if len(abl) > 1:
         lines += ["## Table III: ablation of the attraction and repulsion terms", "",
                   "| Task | " + " | ".join(f"{c.task.name} ({c.setting})" for c in cs) + " |",
@@ -168,46 +264,84 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
             row = [LABELS.get(m, m)]
             for c in cs:
                 recs = data.get((c.key, m), {})
-                row.append(f"{_pooled(recs)[0] / _pooled(recs)[1]:.3f}" if recs else "–")
+                row.append(f"{_pooled(recs)[0] / _pooled(recs)[1]:.3f}{mark(c.key, m)}" if recs else "–")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
 
     # ---- datasets -----------------------------------------------------------------------------------
     lines += ["## Datasets", "", "| cell | episodes (success / failed) | failure modes | curated chunks "
               "(success / progressive / failure-critical) | held-out recall | false alarms | post-failure "
-              "progressive rate |", "| --- | --- | --- | --- | --- | --- | --- |"]
+              "progressive rate | digest |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in cs:
         rec = read_record(c.dataset_record, c.fingerprint())
+        old = rec is None and read(c.dataset_record) is not None
+        rec = rec or read(c.dataset_record)
         if rec is None:
-            lines.append(f"| {c.key} | – | – | – | – | – | – |")
+            lines.append(f"| {c.key} | – | – | – | – | – | – | – |")
             continue
         ep, cur = rec["episodes"], rec["curated_chunks"]
         metrics = _score_metrics({"m": rec.get("score_metrics", {}), "p": rec.get("failure_position") or {}})
         modes = ", ".join(f"{k} {v}" for k, v in ep["failure_modes"].items())
-        lines.append(f"| {c.key} | {ep['success']} / {ep['failed']} | {modes} | {cur.get('success', 0)} / "
-                     f"{cur.get('progressive', 0)} / {cur.get('failure_critical', 0)} | {metrics['recall']} | "
-                     f"{metrics['false_alarm']} | {metrics['post_failure']} |")
+        lines.append(f"| {c.key}{f' {STALE_MARK}' if old else ''} | {ep['success']} / {ep['failed']} | {modes} | "
+                     f"{cur.get('success', 0)} / {cur.get('progressive', 0)} / {cur.get('failure_critical', 0)} | "
+                     f"{metrics['recall']} | {metrics['false_alarm']} | {metrics['post_failure']} | "
+                     f"{rec.get('dataset_digest') or '–'} |")
         numbers.setdefault("datasets", {})[c.key] = rec
     lines.append("")
 
     # ---- calibration --------------------------------------------------------------------------------
-    cal = [(c, read_record(c.record, c.fingerprint())) for c in calibrations(exp)]
-    if cal:
-        lines += ["## Calibration: success_only (seed 0) against the number of successful demonstrations", "",
-                  "| task | successes | steps | epochs | success rate % (Wilson 95 %) |", "| --- | --- | --- | --- | --- |"]
-        for c, rec in cal:
+    cals = calibrations(exp)
+    if cals:
+        from carf_train.evaluate import episode_seeds
+
+        test_digest = digest(episode_seeds(exp.eval_seed, exp.scenes))
+        lines += [f"## Calibration: success_only (seed 0) against the number of successful demonstrations, on "
+                  f"the calibration scenes (seed {exp.calibration_scenes_seed})", "",
+                  "| task | successes | steps | epochs | scenes (eval seed) | success rate % (Wilson 95 %) | record |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for cal in cals:
+            s_ = judge_calibration(cal)
+            rec, what = s_.record, "current" if s_.current else f"{STALE_MARK} stale: {'; '.join(s_.reasons)}"
+            if rec is None and (legacy := read(cal.legacy_record)) is not None:
+                rec = legacy
+                what = (f"{STALE_MARK} before issue 23, " + ("on the test scenes" if legacy.get(
+                    "initial_seeds_digest") == test_digest else "on other scenes"))
             if rec is None:
-                lines.append(f"| {c.cell.task.name} | {c.successes} | {c.cell.steps} | – | – |")
+                lines.append(f"| {cal.cell.task.name} | {cal.successes} | {cal.cell.steps} | – | – | – | missing |")
                 continue
             lo, hi = rec["wilson95"]
-            lines.append(f"| {c.cell.task.name} | {c.successes} | {rec['steps']} | {rec['epochs']:.1f} | "
-                         f"{_pct(rec['success_rate'])} ({_pct(lo)} .. {_pct(hi)}) |")
-            numbers.setdefault("calibration", {}).setdefault(c.cell.task.name, {})[c.successes] = rec["success_rate"]
+            lines.append(f"| {cal.cell.task.name} | {cal.successes} | {rec['steps']} | {rec['epochs']:.1f} | "
+                         f"{rec['scenes']} ({rec.get('eval_seed', '–')}) | {_pct(rec['success_rate'])} "
+                         f"({_pct(lo)} .. {_pct(hi)}) | {what} |")
+            if s_.current:
+                numbers.setdefault("calibration", {}).setdefault(cal.cell.task.name, {})[cal.successes] = \
+                    rec["success_rate"]
         lines.append("")
-    machines = {json.dumps(r["machine"], sort_keys=True) for v in data.values() for r in v.values()}
-    secs = sum(r["train_seconds"] + r["eval_seconds"] for v in data.values() for r in v.values())
-    lines += ["## Provenance", "", f"Machines: {'; '.join(sorted(machines)) or '–'}. Training + evaluation time "
-              f"summed over the finished runs: {secs / 3600:.2f} h of one core.", ""]
+
+    # ---- records and provenance -----------------------------------------------------------------------
+    shown = [r for v in data.values() for r in v.values()]
+    reasons: dict[str, int] = {}
+    for _key, (_, s_) in st.items():
+        for why in s_.reasons:
+            reasons[why] = reasons.get(why, 0) + 1
+    lines += ["## Records", ""]
+    if reasons:
+        lines += ["Stale records by reason (`carf experiment run` redoes those made from another configuration; "
+                  "`--rerun-stale` redoes them all):", "", "| reason | records |", "| --- | --- |",
+                  *[f"| {why} | {n} |" for why, n in sorted(reasons.items(), key=lambda x: -x[1])], ""]
+    else:
+        lines += ["No stale records.", ""]
+    prov = [r["provenance"] for r in shown if r.get("provenance")]
+    commits = sorted({f"{(p.get('git_commit') or 'unknown')[:10]}{' (dirty)' if p.get('git_dirty') else ''}"
+                      for p in prov})
+    vers = sorted({", ".join(f"{k} {v}" for k, v in sorted((p.get("versions") or {}).items())) for p in prov})
+    machines = {json.dumps(r["machine"], sort_keys=True) for r in shown if "machine" in r}
+    secs = sum(r["train_seconds"] + r["eval_seconds"] for r in shown)
+    lines += ["## Provenance", "",
+              f"Of the {len(shown)} records shown, {len(prov)} carry provenance"
+              + (f": commits {', '.join(commits)}; versions {'; '.join(vers)}." if prov else "."),
+              f"Machines: {'; '.join(sorted(machines)) or '–'}. Training + evaluation time summed over the records "
+              f"shown: {secs / 3600:.2f} h of one core.", ""]
     return "\n".join(lines), numbers
 
 
@@ -245,6 +379,7 @@ def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
 
     cs = [c for c in cells(exp) if numbers["cells"].get(c.key)] or cells(exp)[:1]  # cells with records only
     methods = _methods(exp)
+    methods = methods if SUCCESS_ONLY in methods else [SUCCESS_ONLY, *methods]
     ncol = min(4, len(cs))
     nrow = math.ceil(len(cs) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(max(5.5, 4.8 * ncol), 4.2 * nrow), squeeze=False)
