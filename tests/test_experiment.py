@@ -3,8 +3,10 @@ paired statistics against hand-computed cases, and the fairness of what every me
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -199,12 +201,18 @@ def test_calibration_shares_the_recordings_and_its_table_says_the_budget(tiny):
                                                                          'settings = ["stop"]\ncalibrate = [2]\nsteps = 12'))
     res = carf("experiment", "calibrate", cal)
     assert res.returncode == 0, res.stdout + res.stderr
-    rec = json.loads((tiny.parent / "results" / "calibration" / "pick_lift" / "n2.json").read_text())
+    rec = json.loads((tiny.parent / "results" / "calibration" / "pick_lift" / "n2-scenes6.json").read_text())
     assert rec["steps"] == 12 and rec["calibration_successes"] == 2 and len(rec["outcomes"]) == 3
+    # on the calibration scenes (eval_seed + 1 by default), none of them a test scene
+    test = json.loads((tiny.parent / "results" / "records" / "pick_lift-stop" / "success_only-s0.json").read_text())
+    assert rec["eval_seed"] == 6 and test["eval_seed"] == 5
+    assert rec["initial_seeds_digest"] != test["initial_seeds_digest"]
+    assert not (tiny.parent / "results" / "calibration" / "pick_lift" / "n2.json").exists()
     assert carf("experiment", "report", cal).returncode == 0
     md = (tiny.parent / "results" / "cal.md").read_text()
-    assert "| task | successes | steps | epochs | success rate % (Wilson 95 %) |" in md
-    assert f"| pick_lift | 2 | 12 | {rec['epochs']:.1f} | {100 * rec['success_rate']:.1f} (" in md
+    assert "| task | successes | steps | epochs | scenes (eval seed) | success rate % (Wilson 95 %) | record |" in md
+    assert f"| pick_lift | 2 | 12 | {rec['epochs']:.1f} | 3 (6) | {100 * rec['success_rate']:.1f} (" in md
+    assert "calibration scenes `calibration_seed = 6` (3 scenes, 0 shared with the test scenes)" in md
 
 
 def test_a_rerun_does_nothing_and_a_killed_run_resumes_without_redoing_finished_runs(tiny):
@@ -308,3 +316,212 @@ def test_a_task_can_have_its_own_budget_and_the_others_keep_their_records(tmp_pa
         (r.cell.task.name, r) for r in runs(exp_config.load(write(tmp_path / "b", two))))["pick_place"].cell.data_fingerprint()
     with pytest.raises(CarfError, match="steps must be >= 1"):
         exp_config.load(write(tmp_path, TINY.replace('name = "pick_lift"', 'name = "pick_lift"\nsteps = 0')))
+
+
+# ---- issue 23: the scene-clustered bootstrap against an exact enumeration --------------------------------
+def _exact_quantiles(d: np.ndarray) -> tuple[float, float]:
+    """The 2.5 / 97.5 % quantiles of the scene bootstrap's distribution, by enumerating every resample of
+    the scenes (n^n index tuples, each as likely), every seed of a scene together."""
+    import itertools
+
+    per_scene = d.mean(0)
+    n = per_scene.size
+    means = np.sort([per_scene[list(ix)].mean() for ix in itertools.product(range(n), repeat=n)])
+    cdf = np.arange(1, means.size + 1) / means.size
+    return float(means[np.searchsorted(cdf, 0.025)]), float(means[np.searchsorted(cdf, 0.975)])
+
+
+def test_the_bootstrap_resamples_scenes_with_all_their_seeds_as_an_exact_enumeration_says():
+    """2 seeds x 3 scenes; A beats B on scene 0 at both seeds, ties elsewhere. Resampling the 3 scenes, the
+    mean difference is k/3 with k ~ Binomial(3, 1/3): P(k = 3) = 1/27 > 2.5 %, so the upper limit is 1.0.
+    Resampling the 6 (seed, scene) pairs as independent (the old interval) makes it k/6, k ~ Bin(6, 1/3),
+    P(k >= 5) = 13/729 < 2.5 %: an upper limit of 4/6, too narrow."""
+    from carf_train.experiment.stats import scene_bootstrap
+
+    a = np.array([[1, 0, 0], [1, 1, 0]])
+    b = np.array([[0, 0, 0], [0, 1, 0]])
+    assert _exact_quantiles(a - b) == (0.0, 1.0)
+    t = paired_test(a, b, rounds=20_000)
+    assert t.ci95 == (0.0, 1.0) and t.scenes == 3 and t.pairs == 6
+    assert t.diff == pytest.approx(1 / 3) and t.seed_diffs == pytest.approx((1 / 3, 1 / 3)) and t.seed_sd == 0.0
+    # the resampled means take the enumerated values with the enumerated frequencies
+    draws = scene_bootstrap(a, b, rounds=20_000)
+    freq = {k: np.mean(np.isclose(draws, k / 3)) for k in range(4)}
+    for k, p in zip(range(4), (8 / 27, 12 / 27, 6 / 27, 1 / 27), strict=True):
+        assert freq[k] == pytest.approx(p, abs=0.012)
+    flat = (a - b).reshape(1, -1)  # one "seed" of 6 scenes: every pair its own cluster
+    assert _exact_quantiles(flat) == pytest.approx((0.0, 4 / 6))
+    assert paired_test(flat, np.zeros_like(flat), rounds=20_000).ci95 == pytest.approx((0.0, 4 / 6))
+    # per-seed differences and their spread
+    t2 = paired_test(np.array([[1, 1, 0, 0], [1, 0, 0, 0]]), np.array([[0, 0, 0, 0], [1, 0, 0, 0]]))
+    assert t2.seed_diffs == pytest.approx((0.5, 0.0)) and t2.seed_sd == pytest.approx(np.std([0.5, 0.0], ddof=1))
+
+
+# ---- issue 23: training options per method and per setting, variant record paths ------------------------
+def test_method_and_setting_options_resolve_most_specific_first_and_name_the_variant_path(tmp_path):
+    from carf_train.experiment.plan import Cell
+
+    text = TINY.replace('settings = ["stop"]\ntrain = { batch_size = 16 }',
+                        'settings = ["stop", "continue"]\n'
+                        'train = { batch_size = 16, stop = { lr = 0.002, carf = { blocks = 2 } } }') \
+        .replace("[[task]]", "[train.carf]\nhidden = 48\nbatch_size = 24\n[[task]]", 1)
+    exp = exp_config.load(write(tmp_path, text))
+    by = {(r.cell.setting, r.method): r for r in runs(exp)}
+    stop, cont = Cell(exp, exp.tasks[0], "stop"), Cell(exp, exp.tasks[0], "continue")
+    assert stop.train == cont.train == {"hidden": 32, "blocks": 1, "batch_size": 16}  # the cells' defaults
+    # [train], [train.carf], then the task's train (its batch_size wins over [train.carf]'s), stop, stop.carf
+    assert stop.train_for("carf") == {"hidden": 48, "blocks": 2, "batch_size": 16, "lr": 0.002}
+    assert cont.train_for("carf") == {"hidden": 48, "blocks": 1, "batch_size": 16}
+    assert stop.train_for("success_only") == {"hidden": 32, "blocks": 1, "batch_size": 16, "lr": 0.002}
+    assert by[("stop", "carf")].record.name == "carf-s0+blocks=2+hidden=48+lr=0.002.json"
+    assert by[("continue", "carf")].record.name == "carf-s0+hidden=48.json"
+    assert by[("continue", "success_only")].record.name == "success_only-s0.json"  # no variant: as before
+    assert by[("stop", "carf")].run_dir.name == "carf-s0+blocks=2+hidden=48+lr=0.002"
+    assert by[("stop", "carf")].cell.train_config("carf", 0)["blocks"] == 2
+    # the plain runs keep the fingerprints of a file without any variant
+    (tmp_path / "plain").mkdir()
+    plain = exp_config.load(write(tmp_path / "plain", TINY.replace('settings = ["stop"]', 'settings = ["stop", "continue"]')))
+    fp = {(r.cell.setting, r.method): r.fingerprint() for r in runs(plain)}
+    assert by[("continue", "success_only")].fingerprint() == fp[("continue", "success_only")]
+    assert by[("continue", "carf")].fingerprint() != fp[("continue", "carf")]
+    for bad, needle in (("[train.crf]\nhidden = 8\n", "'crf' is neither a method nor a setting (did you mean 'carf'?)"),
+                        ("[train.carf]\nhiden = 8\n", "unknown key 'hiden' in [train].carf"),
+                        ("[train.stop]\ncarf = 3\n", "[train].stop.carf must be a table"),
+                        ("[train.carf]\nbatch_size = 0\n", "batch_size and steps/epochs must be >= 1")):
+        with pytest.raises(CarfError, match=re.escape(needle)):
+            exp_config.load(write(tmp_path, TINY.replace("[[task]]", bad + "[[task]]", 1)))
+
+
+def test_the_calibration_scenes_must_not_be_the_test_scenes(tmp_path):
+    text = TINY.replace('settings = ["stop"]', 'settings = ["stop"]\ncalibrate = [2]')
+    assert exp_config.load(write(tmp_path, text)).calibration_scenes_seed == 6
+    with pytest.raises(CarfError, match="calibration_seed = 5 shares 3 of its 3 scenes with the test scenes"):
+        exp_config.load(write(tmp_path, text.replace("eval_seed = 5", "eval_seed = 5\ncalibration_seed = 5")))
+
+
+def test_a_baseline_from_another_file_replaces_success_only(tmp_path):
+    write(tmp_path)
+    other = tmp_path / "var.toml"
+    var = TINY.replace('methods = ["success_only", "carf"]', 'methods = ["carf"]\nbaseline = "exp.toml"')
+    other.write_text(var)
+    exp = exp_config.load(other)
+    assert exp.baseline_from == (tmp_path / "exp.toml").resolve()
+    assert {r.method for r in runs(exp)} == {"carf"}
+    from carf_train.experiment.plan import baseline_runs
+
+    base = baseline_runs(exp)
+    assert list(base) == [("pick_lift-stop", 0)] and base[("pick_lift-stop", 0)].method == "success_only"
+    for text, needle in ((var.replace('["carf"]', '["success_only", "carf"]'), "leave success_only out of methods"),
+                         (var.replace('"exp.toml"', '"var.toml"'), "names this file itself"),
+                         (var.replace('"exp.toml"', '"nope.toml"'), "no such experiment file")):
+        other.write_text(text)
+        with pytest.raises(CarfError, match=needle):
+            exp_config.load(other)
+
+
+# ---- issue 23: the committed records, without provenance, still make a report ----------------------------
+def test_the_committed_records_make_a_report_that_marks_them_stale_and_without_provenance():
+    from carf_train.experiment.report import build
+
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    md, numbers = build(exp_config.load(root / "pick_place.toml"))
+    assert numbers["records"]["total"] == 48 and numbers["records"]["without_provenance"] == 48
+    assert numbers["records"]["current"] == 0  # format-1 records: made before issue 23's training and provenance
+    assert "made before records carried provenance (record format 1) | 48 |" in md
+    assert "| Success-only IL | 0.310 † |" in md  # shown, and marked
+    assert "† before issue 23, on the test scenes" in md  # the old calibration: it chose on the test scenes
+
+
+def test_the_table_config_lists_its_plan_and_an_estimate_without_running_anything():
+    from carf_train.config import METHODS
+
+    if "ra_bc" not in METHODS:
+        pytest.skip("table2.toml lists ra_bc, which the training side of issue 23 adds")
+    res = carf("experiment", "run", Path(__file__).resolve().parents[1] / "experiments" / "table2.toml",
+               "--dry-run", "--jobs", "2")
+    assert res.returncode == 0, res.stderr
+    out = " ".join((res.stdout + res.stderr).split())
+    assert "plan: 240 run(s)" in out and "estimated from the recorded run times" in out
+
+
+# ---- issue 23: variants beside the tiny experiment's records, provenance, stale records, Ray --------------
+def test_a_variant_against_the_tiny_baseline_writes_its_own_record_and_touches_no_other(tiny):
+    before = _records(tiny)
+    var = tiny.parent / "var.toml"
+    var.write_text(TINY.replace('name = "tiny"', 'name = "var"')
+                   .replace('methods = ["success_only", "carf"]', 'methods = ["carf"]\nbaseline = "exp.toml"')
+                   .replace("[[task]]", "[train.carf]\nlr = 0.002\n[[task]]", 1))
+    res = carf("experiment", "run", var)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "success_only from exp.toml: 1 of 1 record(s) current" in " ".join((res.stdout + res.stderr).split())
+    after = _records(tiny)
+    assert set(after) - set(before) == {"pick_lift-stop/carf-s0+lr=0.002.json"}
+    assert all(after[k] == v for k, v in before.items())  # nothing else rewritten
+    rec = json.loads(after["pick_lift-stop/carf-s0+lr=0.002.json"][1])
+    assert rec["train_config"]["lr"] == 0.002 and rec["variant"] == {"lr": 0.002}
+    assert carf("experiment", "report", var).returncode == 0
+    md = (tiny.parent / "results" / "var.md").read_text()
+    assert "- pick_lift (stop) carf: lr = 0.002" in md and "| Success-only IL (baseline) |" in md
+    assert "success_only's records come from `exp.toml`" in md
+    so = json.loads(before["pick_lift-stop/success_only-s0.json"][1])
+    assert f"| success_only | {so['successes']} / 3 |" in md
+
+
+def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_rerun(tiny):
+    from carf_train.experiment.provenance import dataset_digest
+
+    recs = tiny.parent / "results" / "records" / "pick_lift-stop"
+    ds = json.loads((recs / "dataset.json").read_text())
+    rec = json.loads((recs / "carf-s0.json").read_text())
+    prov = rec["provenance"]
+    data = tiny.parent / "results" / "data" / "pick_lift-stop"
+    assert prov["dataset_digest"] == ds["dataset_digest"] == dataset_digest(data / "dataset", data / "norm.safetensors")
+    assert set(prov["versions"]) >= {"carf", "torch", "mujoco", "numpy"} and prov["versions"]["torch"]
+    assert len(prov["git_commit"]) == 40 and isinstance(prov["git_dirty"], bool)  # the tests run from a checkout
+    assert prov["stage_configs"]["label"]["kinds"] and "config" not in prov["stage_configs"]["score"]
+    # the record says it trained on another dataset: stale, reported, kept by `run`, redone by --rerun-stale
+    rec["provenance"]["dataset_digest"] = "0000000000000000"
+    rec["train_config"]["lr"] = 0.5
+    (recs / "carf-s0.json").write_text(json.dumps(rec))
+    assert carf("experiment", "report", tiny).returncode == 0
+    md = (tiny.parent / "results" / "tiny.md").read_text()
+    assert "Records: 1 of 2 runs current, 1 stale" in md and "| carf † |" in md
+    assert f"trained on dataset 0000000000000000, the cell's is now {ds['dataset_digest']}" in md
+    assert "training configuration differs in lr" in md
+    res = carf("experiment", "run", tiny)
+    said = res.stdout + res.stderr
+    assert res.returncode == 0 and "1 of them stale" in said and "nothing to do" in said
+    res = carf("experiment", "run", tiny, "--rerun-stale")
+    assert res.returncode == 0 and "1 job(s) done" in res.stdout + res.stderr, res.stdout + res.stderr
+    again = json.loads((recs / "carf-s0.json").read_text())
+    assert again["provenance"]["dataset_digest"] == ds["dataset_digest"] and again["train_config"]["lr"] != 0.5
+    assert carf("experiment", "report", tiny).returncode == 0
+    assert "Records: 2 of 2 runs current, 0 stale" in (tiny.parent / "results" / "tiny.md").read_text()
+
+
+def test_a_job_returns_its_record_and_only_the_driver_writes_it(tiny):
+    from carf_train.experiment.plan import Run
+    from carf_train.experiment.runner import job_run
+
+    exp = exp_config.load(tiny)
+    run = next(r for r in runs(exp) if r.method == "success_only")
+    assert isinstance(run, Run)
+    before = run.record.read_bytes()
+    rec = job_run(str(tiny), "pick_lift", "stop", "success_only", 0)
+    assert run.record.read_bytes() == before  # the job wrote no record
+    assert rec["fingerprint"] == run.fingerprint() and rec["outcomes"] == json.loads(before)["outcomes"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs carf[ray]")
+def test_a_run_as_ray_tasks_on_a_local_ray_gives_the_same_records(tiny):
+    recs = tiny.parent / "results" / "records" / "pick_lift-stop"
+    want = {n: json.loads((recs / n).read_text())["outcomes"] for n in ("success_only-s0.json", "carf-s0.json")}
+    for n in want:
+        (recs / n).unlink()
+    res = carf("experiment", "run", tiny, "--ray", "local", "--jobs", "2")
+    assert res.returncode == 0, res.stdout + res.stderr
+    said = " ".join((res.stdout + res.stderr).split())
+    assert "as Ray tasks on local" in said and "2 job(s) done" in said
+    for n, outcomes in want.items():
+        assert json.loads((recs / n).read_text())["outcomes"] == outcomes
