@@ -459,8 +459,9 @@ def test_a_variant_against_the_tiny_baseline_writes_its_own_record_and_touches_n
     assert all(after[k] == v for k, v in before.items())  # nothing else rewritten
     rec = json.loads(after["pick_lift-stop/carf-s0+lr=0.002.json"][1])
     assert rec["train_config"]["lr"] == 0.002 and rec["variant"] == {"lr": 0.002}
-    assert carf("experiment", "report", var).returncode == 0
-    md = (tiny.parent / "results" / "var.md").read_text()
+    from carf_train.experiment.report import build
+
+    md, _ = build(exp_config.load(var))
     assert "- pick_lift (stop) carf: lr = 0.002" in md and "| Success-only IL (baseline) |" in md
     assert "success_only's records come from `exp.toml`" in md
     so = json.loads(before["pick_lift-stop/success_only-s0.json"][1])
@@ -469,6 +470,7 @@ def test_a_variant_against_the_tiny_baseline_writes_its_own_record_and_touches_n
 
 def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_rerun(tiny):
     from carf_train.experiment.provenance import dataset_digest
+    from carf_train.experiment.report import build
 
     recs = tiny.parent / "results" / "records" / "pick_lift-stop"
     ds = json.loads((recs / "dataset.json").read_text())
@@ -483,8 +485,7 @@ def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_r
     rec["provenance"]["dataset_digest"] = "0000000000000000"
     rec["train_config"]["lr"] = 0.5
     (recs / "carf-s0.json").write_text(json.dumps(rec))
-    assert carf("experiment", "report", tiny).returncode == 0
-    md = (tiny.parent / "results" / "tiny.md").read_text()
+    md, _ = build(exp_config.load(tiny))
     assert "Records: 1 of 2 runs current, 1 stale" in md and "| carf † |" in md
     assert f"trained on dataset 0000000000000000, the cell's is now {ds['dataset_digest']}" in md
     assert "training configuration differs in lr" in md
@@ -495,8 +496,7 @@ def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_r
     assert res.returncode == 0 and "1 job(s) done" in res.stdout + res.stderr, res.stdout + res.stderr
     again = json.loads((recs / "carf-s0.json").read_text())
     assert again["provenance"]["dataset_digest"] == ds["dataset_digest"] and again["train_config"]["lr"] != 0.5
-    assert carf("experiment", "report", tiny).returncode == 0
-    assert "Records: 2 of 2 runs current, 0 stale" in (tiny.parent / "results" / "tiny.md").read_text()
+    assert "Records: 2 of 2 runs current, 0 stale" in build(exp_config.load(tiny))[0]
 
 
 def test_a_job_returns_its_record_and_only_the_driver_writes_it(tiny):

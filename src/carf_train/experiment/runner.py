@@ -340,7 +340,9 @@ def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = 
     if dry_run:
         out.planned = [_label(x) for x in to_prepare + todo_runs]
         out.estimate_s, guessed = estimate(todo_runs)
-        per = f"{len(todo_runs)} job(s) ({len(todo_runs) - guessed} with a recorded time of their own)"
+        redo = sum(1 for r in todo_runs if r.record.is_file())
+        per = (f"{len(todo_runs)} job(s) ({len(todo_runs) - redo} new, {redo} redoing a stale record; "
+               f"{len(todo_runs) - guessed} with a recorded time of their own)")
         say(f"plan: {len(mine)} {'calibration' if what == 'calibration' else 'run'}(s), "
             f"{len(out.skipped)} finished; would prepare {len(to_prepare)} dataset(s) and run {per}")
         if todo_runs and not math.isnan(out.estimate_s):
