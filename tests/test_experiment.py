@@ -413,7 +413,8 @@ def test_a_baseline_from_another_file_replaces_success_only(tmp_path):
     assert list(base) == [("pick_lift-stop", 0)] and base[("pick_lift-stop", 0)].method == "success_only"
     for text, needle in ((var.replace('["carf"]', '["success_only", "carf"]'), "leave success_only out of methods"),
                          (var.replace('"exp.toml"', '"var.toml"'), "names this file itself"),
-                         (var.replace('"exp.toml"', '"nope.toml"'), "no such experiment file")):
+                         (var.replace('"exp.toml"', '"nope.toml"'), "no such experiment file"),
+                         (var.replace("eval_seed = 5", "eval_seed = 7"), "is evaluated on other scenes")):
         other.write_text(text)
         with pytest.raises(CarfError, match=needle):
             exp_config.load(other)

@@ -61,7 +61,7 @@ from carf_data.core.errors import CarfError
 from carf_train.config import METHODS, SUCCESS_ONLY, TrainConfig
 from carf_train.sim.failures import EPISODE_MODES
 
-__all__ = ["EPISODE_MODES", "ExperimentConfig", "TaskSpec", "load"]
+__all__ = ["EPISODE_MODES", "ExperimentConfig", "TaskSpec", "load", "own_options", "resolve_train"]
 
 
 @dataclass(frozen=True)
@@ -117,12 +117,15 @@ _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "s
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
+def own_options(table: dict[str, Any] | None) -> dict[str, Any]:
+    """A train table's own TrainConfig fields: without its method and setting tables."""
+    return {k: v for k, v in (table or {}).items() if k not in (*EPISODE_MODES, *METHODS)}
+
+
 def resolve_train(table: dict[str, Any], setting: str, method: str) -> dict[str, Any]:
     """A train table's options for one (setting, method): its own fields, then the setting's, the method's,
     and the setting's method's (the more specific wins)."""
-    def own(t: Any) -> dict[str, Any]:
-        return {k: v for k, v in (t or {}).items() if not isinstance(v, dict)}
-
+    own = own_options
     at_setting = table.get(setting) or {}
     return {**own(table), **own(at_setting), **own(table.get(method)), **own(at_setting.get(method))}
 
@@ -160,7 +163,7 @@ def _train_table(path: Path, where: str, table: Any, under: dict[str, Any] | Non
                 raise _err(path, f"{where}.{key} must be a table of training options for {key}",
                            f"e.g. {key} = {{ batch_size = 130 }}")
             _train_table(path, f"{where}.{key}", value, None, METHODS if key in EPISODE_MODES else ())
-        elif isinstance(value, dict):
+        elif isinstance(value, dict) and key not in _TRAIN_KEYS:
             near = difflib.get_close_matches(key, list(nested), n=1)
             raise _err(path, f"{where}.{key}: {key!r} is neither a method nor a setting",
                        f"did you mean {near[0]!r}?" if near else f"use a method ({', '.join(METHODS)}) or a "
@@ -210,6 +213,10 @@ def load(path: str | Path) -> ExperimentConfig:
         other = load(baseline_from)  # its own mistakes are its own error lines
         if SUCCESS_ONLY not in other.methods:
             raise _err(path, f"[experiment] baseline {e['baseline']} does not run success_only")
+        if (other.eval_seed, other.scenes) != (e["eval_seed"], e["scenes"]):
+            raise _err(path, f"[experiment] baseline {e['baseline']} is evaluated on other scenes (eval_seed = "
+                       f"{other.eval_seed}, scenes = {other.scenes}): nothing pairs",
+                       f"use eval_seed = {other.eval_seed} and scenes = {other.scenes}")
     elif SUCCESS_ONLY not in methods:
         raise _err(path, "[experiment] methods must include success_only (every comparison is against it)",
                    "or take its records from another experiment: baseline = \"other.toml\"")

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from carf_train.experiment.config import ExperimentConfig, TaskSpec, resolve_train
+from carf_train.experiment.config import ExperimentConfig, TaskSpec, own_options, resolve_train
 
 FORMAT = 1  # of the recordings and datasets; part of every fingerprint
 # of the run and calibration records; part of their fingerprints. 2 (issue 23): every method sees the same
@@ -71,10 +71,7 @@ class Cell:
     def train(self) -> dict:
         """The cell's default TrainConfig fields: the file's [train], then the task's own ``train`` (their
         method and setting tables left out)."""
-        def own(t: dict) -> dict:
-            return {k: v for k, v in t.items() if not isinstance(v, dict)}
-
-        return {**own(self.exp.train), **own(self.task.train)}
+        return {**own_options(self.exp.train), **own_options(self.task.train)}
 
     def train_for(self, method: str) -> dict:
         """One method's TrainConfig fields in this cell: [train], its setting's and method's tables, then

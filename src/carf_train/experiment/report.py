@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from carf_data.core.errors import CarfError
 from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CGFM, METHODS, REPEL_ONLY, SUCCESS_ONLY
-from carf_train.experiment.config import ExperimentConfig
+from carf_train.experiment.config import ExperimentConfig, own_options
 from carf_train.experiment.plan import baseline_runs, calibrations, cells, digest, read_record, runs
 from carf_train.experiment.provenance import Status, judge_calibration, judge_run, read
 from carf_train.experiment.stats import paired_test, wilson_interval
@@ -84,7 +85,8 @@ def _paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]):
         return None
     for s in seeds:
         if a[s]["initial_seeds_digest"] != b[s]["initial_seeds_digest"]:
-            raise ValueError(f"seed {s}: the two runs were evaluated on different scenes")
+            raise CarfError(f"seed {s}: two runs were evaluated on different scenes, so they do not pair",
+                            hint="check eval_seed and scenes of the experiment (and of its baseline)")
     xa = [a[s]["outcomes"] for s in seeds]
     xb = [b[s]["outcomes"] for s in seeds]
     if len({a[s]["initial_seeds_digest"] for s in seeds}) == 1:
@@ -151,7 +153,7 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
              f"scenes per cell, {exp.steps} optimiser steps per run for every method"
              + "".join(f" ({t.name}: {t.steps})" for t in exp.tasks if t.steps)
              + "".join(f"; {t.name} trains with {_options(c)}" for t in exp.tasks
-                       if (c := {k: v for k, v in t.train.items() if not isinstance(v, dict)}))
+                       if (c := own_options(t.train)))
              + ", normalisation fitted on the successful episodes and shared by every method of a cell. Every "
              "figure below is computed by `carf experiment report` from the records in `records/`.", ""]
     var = _variants(exp)
