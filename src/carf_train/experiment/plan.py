@@ -186,6 +186,11 @@ class Calibration:
                 / f"n{self.successes}-scenes{self.eval_seed}{suffix}.json")
 
     @property
+    def run_dir(self) -> Path:
+        """The run folder: one per record (the scenes and a variant's options in its name)."""
+        return self.data_dir / f"run-{self.record.stem}"
+
+    @property
     def legacy_record(self) -> Path:
         """Where a calibration record was before issue 23 (evaluated on the test scenes)."""
         return self.cell.exp.results / "calibration" / slug(self.cell.task.name) / f"n{self.successes}.json"

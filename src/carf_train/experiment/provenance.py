@@ -154,7 +154,7 @@ def judge_run(run: Run, digests: dict[str, str | None] | None = None) -> Status:
 
 
 def judge_calibration(cal: Calibration) -> Status:
-    ds, norm = cal.data_dir / "dataset", cal.data_dir / "run" / "norm.safetensors"
+    ds, norm = cal.data_dir / "dataset", cal.run_dir / "norm.safetensors"
     now = None
     if ds.is_dir() and norm.is_file():
         try:

@@ -152,7 +152,7 @@ def job_calibrate(path: str, task: str, successes: int) -> dict[str, Any]:
     cal = _find_calibration(path, task, successes)
     ds = prepare_calibration(cal)
     return {"fingerprint": cal.fingerprint(), "calibration_successes": successes,
-            **_train_eval(cal.cell, ds, None, SUCCESS_ONLY, 0, cal.data_dir / "run", eval_seed=cal.eval_seed)}
+            **_train_eval(cal.cell, ds, None, SUCCESS_ONLY, 0, cal.run_dir, eval_seed=cal.eval_seed)}
 
 
 def _record_path(item: Any) -> Path:
