@@ -43,6 +43,7 @@ def _register_all() -> None:
 
 
 _register_all()
+common.check_all_options(app)  # every numeric option checked against its stated range (common.RANGES)
 
 
 def main() -> None:

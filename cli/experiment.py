@@ -35,8 +35,8 @@ def register(app: typer.Typer) -> None:
     @exp_app.command("run")
     def run_cmd(
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML), e.g. experiments/pick_place.toml.")],
-        jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel (one CPU core each).")] = 1,
-        limit: Annotated[int | None, typer.Option(min=1, help="Run at most this many unfinished jobs.")] = None,
+        jobs: Annotated[int, typer.Option("--jobs", "-j", help="Jobs in parallel (one CPU core each).")] = 1,
+        limit: Annotated[int | None, typer.Option(help="Run at most this many unfinished jobs.")] = None,
         task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable), e.g. the MetaWorld "
                                                        "tasks from the environment that has MetaWorld.")] = None,
         setting: Annotated[list[str] | None, typer.Option(help="Only this setting: continue or stop (repeatable).")] = None,
@@ -48,7 +48,7 @@ def register(app: typer.Typer) -> None:
     @exp_app.command("calibrate")
     def calibrate_cmd(
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
-        jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="Jobs in parallel.")] = 1,
+        jobs: Annotated[int, typer.Option("--jobs", "-j", help="Jobs in parallel.")] = 1,
         task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable).")] = None,
     ) -> None:
         """success_only at each of a task's `calibrate` success counts (seed 0): choose the regime."""

@@ -24,7 +24,7 @@ def ingest_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (created if absent).")],
     mapping: Annotated[Path | None, typer.Option("--mapping", "-m", help="Mapping TOML (see docs/mapping.md). "
                                                  "Optional for LeRobot folders.")] = None,
-    workers: Annotated[int, typer.Option("--workers", "-j", min=1, help="Parallel reader processes.")] = _DEFAULTS.workers,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Parallel reader processes.")] = _DEFAULTS.workers,
     skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Exit 0 even if some recordings are bad (they are "
                                            "reported and left out either way).")] = _DEFAULTS.skip_bad,
     prune: Annotated[bool, typer.Option("--prune", help="Drop the episodes of recordings that are no longer under "

@@ -22,22 +22,22 @@ def register(app: typer.Typer) -> None:
     def record(
         task: str = typer.Option(..., "--task", "-t", help="Task name: pick_lift, pick_place, sequence or metaworld/<env>-v3."),
         out: Path = typer.Option(..., "--out", "-o", help="Output folder (success/, failure/, mapping.toml)."),
-        success: int = typer.Option(10, "--success", "-s", min=0, help="Successful expert episodes to record."),
-        failures: int = typer.Option(0, "--failures", "-f", min=0, help="Episodes with an injected failure."),
-        natural: int = typer.Option(0, "--natural", min=0, help="Natural failures: episodes a near-miss expert "
+        success: int = typer.Option(10, "--success", "-s", help="Successful expert episodes to record."),
+        failures: int = typer.Option(0, "--failures", "-f", help="Episodes with an injected failure."),
+        natural: int = typer.Option(0, "--natural", help="Natural failures: episodes a near-miss expert "
                                     "(grasp and place points off by --natural-sigma) fails by itself."),
-        natural_sigma: float = typer.Option(d.natural_grasp_sigma, "--natural-sigma", min=0.0,
+        natural_sigma: float = typer.Option(d.natural_grasp_sigma, "--natural-sigma",
                                             help="The near-miss expert's grasp-point error, m (std per axis)."),
         seed: int = typer.Option(d.seed, "--seed", help="Base seed (success i uses seed+i, failure j seed+100000+j, "
                                  "natural failure k seed+200000+k)."),
         mode: str = typer.Option(fd.mode, "--mode", help="After a failure: 'continue' to the time limit or 'stop' soon after."),
-        stop_after: int = typer.Option(fd.stop_after, "--stop-after", min=1, help="Steps kept after a failure in stop mode."),
+        stop_after: int = typer.Option(fd.stop_after, "--stop-after", help="Steps kept after a failure in stop mode."),
         kinds: str = typer.Option("", "--failure-kinds", help="Comma-separated failure kinds (default: all the task supports, in turn)."),
         images: bool = typer.Option(d.images, "--images/--no-images", help="Record the front camera."),
-        image_size: int = typer.Option(d.image_size, "--image-size", min=16, help="Camera image side (pixels)."),
-        image_hz: float = typer.Option(d.image_hz, "--image-hz", min=0.1, help="Camera rate (Hz), at most the control rate."),
-        jpeg_quality: int = typer.Option(d.jpeg_quality, "--jpeg-quality", min=1, max=95, help="JPEG quality."),
-        noise: float | None = typer.Option(d.noise, "--noise", min=0.0,
+        image_size: int = typer.Option(d.image_size, "--image-size", help="Camera image side (pixels)."),
+        image_hz: float = typer.Option(d.image_hz, "--image-hz", help="Camera rate (Hz), at most the control rate."),
+        jpeg_quality: int = typer.Option(d.jpeg_quality, "--jpeg-quality", help="JPEG quality."),
+        noise: float | None = typer.Option(d.noise, "--noise",
                                            help="Expert action noise std in m. (default: the expert's own)"),
     ) -> None:
         """Record N successful and M failed episodes of a task, one MCAP per episode, plus mapping.toml."""

@@ -53,13 +53,13 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train a flow-matching policy on DS's curated chunks: weights, norm stats, config, metrics, curves."""
         from carf_train.config import make_config
-        from carf_train.train import train
+        from carf_train.train import default_run, train
 
         cfg = make_config(preset, method=method, seed=seed, steps=steps, epochs=epochs, lr=lr, batch_size=batch_size,
                           n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
                           blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
                           guidance_scale=guidance_scale, threads=threads)
-        run = out or dataset / "runs" / method
+        run = out or default_run(dataset, method)
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 draws and prints
             train(dataset, run, cfg)
             return

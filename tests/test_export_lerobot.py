@@ -164,11 +164,11 @@ def test_user_mistakes_are_one_line_and_leave_out_as_it_was(scored, tmp_path):
     (out / "mine.txt").write_text("keep me")
     for args, says in (
         ([], "already exists and is not empty"),
-        (["--overwrite"], "not a LeRobot dataset"),
+        (["--overwrite"], "carf did not write it"),
         (["--keep", "success,bogus"], "unknown class"),
         (["--camera", "wrist"], "has no camera 'wrist'"),
         (["--format", "rlds"], "unknown --format"),
-        (["--min-length", "0"], "--min-length must be >= 1"),
+        (["--min-length", "0"], "--min-length 0 must be in [1, "),
     ):
         res = carf("export", scored.path, "--out", out, *args)
         assert res.exit_code == 2, (args, res.output)

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from carf_data.core import outputs
 from carf_data.core.errors import CarfError
 from carf_train.cgfm import guided_velocity
 from carf_train.chunks import NormStats
@@ -137,6 +138,11 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
                         hint="pass another --out")
     if out.is_dir():
         raise CarfError("is a folder; --out names the result JSON file", path=str(out), hint="e.g. --out RUN/eval.json")
+    outputs.claim_file(out, "--out", ours=_is_result)  # an earlier result is replaced, a file of the user's never
+    if cfg.record > 0:
+        outputs.claim_file(out.with_suffix(".rrd"), "the recording (--out with .rrd)",
+                           ours=lambda p: _is_result(out) and Path(json.loads(out.read_text()).get("recording")
+                                                                   or "").name == p.name)
     policy = Policy(run, cfg.flow_steps, cfg.guidance_scale)
     if cfg.record > 0:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
@@ -212,7 +218,17 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
         result.recording = str(rrd)
     result.saved = str(out)
     out.write_text(result.to_json())
+    outputs.add_files([out, *([Path(result.recording)] if result.recording else [])])
     return result
+
+
+def _is_result(path: Path) -> bool:
+    """Whether ``path`` holds an earlier `carf eval` result (which a new one may replace)."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(d, dict) and {"method", "task", "successes", "episodes", "success_rate"} <= d.keys()
 
 
 def _render_env(factory: Callable[[bool], Any]) -> Any:

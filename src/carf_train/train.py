@@ -39,7 +39,9 @@ import torch.distributed as dist
 from safetensors.torch import save_file
 from torch import nn
 
+from carf_data.core import outputs
 from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
 from carf_train.cgfm import ChunkClassifier, classifier_loss
 from carf_train.chunks import CLASS_INDEX, SUC, ChunkData, NormStats, epoch_batches, load_chunks
 from carf_train.config import CARF_SOFT, CGFM, REPELLING, SUCCESS_ONLY, TrainConfig
@@ -123,6 +125,7 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     ``norm``: the dataset's normalisation (default: fitted on its successful episodes)."""
     if Path(out).exists() and not Path(out).is_dir():  # before the training time is spent, not after
         raise CarfError("the run folder is a file", path=str(out), hint="pass another --out")
+    run_folder = claim_run(dataset, out, cfg.method)  # read only: every rank checks, rank 0 writes
     rank, world = _init_distributed()
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -211,7 +214,7 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
         cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
                      "class_index": CLASS_INDEX, "replica_spread": spread}
-        write_run(Path(out), cfg, model, ema.model, data, metrics, result)
+        write_run(Path(out), cfg, model, ema.model, data, metrics, result, run_folder)
     if world > 1:
         dist.barrier()
         # The DDP wrapper's reducer holds the process group: drop it first so that the group (and its
@@ -244,9 +247,31 @@ def _save_weights(module: nn.Module, path: Path) -> None:
     os.replace(tmp, path)
 
 
+RUNS_DIR = "runs"  # DS/runs/<method>: the default run folder
+RUN_FILES = ("model.safetensors", "model_last.safetensors", "norm.safetensors", "config.json", "metrics.csv",
+             "curves.png")  # what write_run writes (summary.json too, with a result)
+
+
+def default_run(dataset: str | os.PathLike, method: str) -> Path:
+    """DS/runs/<method>, the run folder of `carf train` without --out (confined: a symlink leading out is refused)."""
+    return Dataset(dataset).subpath(RUNS_DIR, method)
+
+
+def claim_run(dataset: str | os.PathLike, out: str | os.PathLike, method: str) -> outputs.Output:
+    """The run folder as carf may write it (core/outputs.py): new, empty or an earlier run's; DS/runs/<method> is
+    carf's own folder in the dataset (confined)."""
+    out = Path(out)
+    owned = out.absolute() == (Path(dataset) / RUNS_DIR / method).absolute()
+    if owned:
+        default_run(dataset, method)
+    return outputs.claim(out, "train", "--out", owned=owned)
+
+
 def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Module, data: ChunkData,
-              metrics: list[dict[str, Any]], result: RunResult | None = None) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+              metrics: list[dict[str, Any]], result: RunResult | None = None,
+              run_folder: outputs.Output | None = None) -> None:
+    run_folder = run_folder or outputs.claim(out, "train", "--out")
+    outputs.begin(run_folder)
     if result is not None:  # steps, derived epochs and the repulsion's activity (rank 0's batches under DDP)
         (out / "summary.json").write_text(json.dumps(
             {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": result.seconds,
@@ -262,6 +287,7 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
         for row in metrics:
             w.writerow({k: ("" if row.get(k) is None else row[k]) for k in METRIC_COLUMNS})
     plot_curves(metrics, out / "curves.png", cfg.method)
+    outputs.finish(run_folder, [*RUN_FILES, *(["summary.json"] if result is not None else [])])
 
 
 def plot_curves(metrics: list[dict[str, Any]], path: Path, title: str) -> None:

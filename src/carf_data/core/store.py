@@ -37,6 +37,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from carf_data.core import schema as S
+from carf_data.core.confine import confined
 from carf_data.core.errors import CarfError
 
 # Which stages consume the outputs of which: recording a stage marks all its descendants stale.
@@ -210,11 +211,16 @@ class Dataset:
         """The folder of ``table``'s parts: refused unless the name is safe and the folder lies inside the dataset
         (a symlinked folder that leads out is refused too)."""
         check_table_name(table, self.path)
-        folder = self.path / table
-        if not folder.resolve().is_relative_to(self.path.resolve()):
-            raise CarfError(f"table {table!r} resolves outside the dataset (to {folder.resolve()})", path=str(self.path),
-                            hint="remove the symlink inside the dataset folder")
-        return folder
+        return confined(self.path, self.path / table, f"table {table!r}")
+
+    def subpath(self, *names: str) -> Path:
+        """DS/<name>/... for a folder or file a stage keeps beside the tables (``scorer``, ``views/<name>``,
+        ``runs/<method>``, ``audit``): each name must be safe and the path must resolve inside the dataset, so a
+        symlink that leads out is refused before anything is written (core/confine.py)."""
+        for n in names:
+            if not isinstance(n, str) or n in ("", ".", "..") or "/" in n or "\\" in n or "\0" in n:
+                raise CarfError(f"{n!r} is not one folder or file name", path=str(self.path))
+        return confined(self.path, self.path.joinpath(*names), "/".join(names) + "/")
 
     def part_path(self, table: str, part: str) -> Path:
         return self.table_dir(table) / f"{check_name(part, f'table {table!r}: part', self.path)}.parquet"

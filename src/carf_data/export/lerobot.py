@@ -21,16 +21,16 @@ LeRobot 0.4.4 write (docs/export.md lists them), with these choices:
   (episode_index -> carf episode_id, start_step, end_step); LeRobot ignores both.
 
 The folder is written under a temporary name next to DIR and renamed into place, so an error or a kill leaves
-DIR as it was; the next export to DIR deletes a killed run's temporary folder.
+DIR as it was; the next export to DIR deletes a killed run's temporary folder. DIR must be new, empty, or an earlier
+carf export (its ``.carf-output.json`` lists every file; ``--overwrite`` replaces it and deletes only those files), and
+outside any carf dataset (core/outputs.py).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +41,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from carf_data.core import outputs
 from carf_data.core import schema as S
 from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1
 from carf_data.core.errors import CarfError
@@ -94,7 +95,7 @@ class ExportConfig:
     fps: int | None = None  # None: the rounded median fps of the exported episodes
     task: str | None = None  # the task of episodes that have none
     robot_type: str | None = None
-    overwrite: bool = False  # replace DIR if it already holds a LeRobot dataset
+    overwrite: bool = False  # replace DIR if it holds an earlier carf export (only the files it lists)
     data_file_size_mb: int = DATA_FILE_SIZE_MB
 
     def class_weights(self) -> dict[str, float]:
@@ -241,19 +242,13 @@ def _write_json(obj: Any, path: Path) -> None:
         json.dump(obj, f, indent=4, ensure_ascii=False)
 
 
-def _check_out(out: Path, ds: Dataset, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise CarfError("--out is a file, not a folder", path=str(out), hint="choose a folder name")
+def _check_out(out: Path, ds: Dataset, overwrite: bool) -> outputs.Output:
+    """--out as carf may write it (core/outputs.py): new, empty, or an earlier carf export (with --overwrite);
+    never inside a carf dataset, never a folder that holds the dataset."""
     src = ds.path.resolve()
     if out.resolve() == src or out.resolve() in src.parents:
         raise CarfError("--out would contain the carf dataset itself", path=str(out), hint="choose another folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise CarfError("--out already exists and is not empty", path=str(out),
-                            hint="choose another folder, or pass --overwrite to replace an earlier export")
-        if not (out / INFO_PATH).is_file():
-            raise CarfError("--out holds files that are not a LeRobot dataset; not replacing them", path=str(out),
-                            hint="choose another folder")
+    return outputs.claim(out, "export", "--out", in_dataset=False, replace=overwrite)
 
 
 # ---- the stage ---------------------------------------------------------------------------------
@@ -272,8 +267,8 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
         if cam not in ds.cameras():
             raise CarfError(f"has no camera {cam!r}; cameras: {', '.join(ds.cameras()) or '(none)'}", path=path,
                             hint="name one of them with --camera, or pass --no-cameras")
-    _sweep_stale(out)  # before the check: an earlier export a killed run moved aside is put back first
-    _check_out(out, ds, config.overwrite)
+    outputs.recover(out)  # before the check: an earlier export a killed run moved aside is put back first
+    target = _check_out(out, ds, config.overwrite)
     episodes = ds.read(S.EPISODES)
     sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), ds.read(S.SCORES), config.keep,
                            config.class_weights(), config.min_length, path)
@@ -343,9 +338,8 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     hf_meta = json.dumps({"info": {"features": {k: _hf_type(v) for k, v in feats.items()}}})
     schema = pa.schema([pa.field(k, _arrow_type(v)) for k, v in feats.items()], metadata={"huggingface": hf_meta})
 
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = outputs.scratch(target)
     try:
-        tmp.mkdir(parents=True)
         ep_rows: list[dict[str, Any]] = []
         total_stats = None
         pending: list[pa.Table] = []
@@ -441,49 +435,13 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
             EPISODE_INDEX: pa.array(np.arange(len(runs)), pa.int64()), S.EPISODE_ID: runs[S.EPISODE_ID].to_arrow(),
             S.START_STEP: runs[S.START_STEP].to_arrow(), S.END_STEP: runs[S.END_STEP].to_arrow(),
             S.SUCCESS: runs[S.SUCCESS].to_arrow()}), tmp / CARF_EPISODES_PATH)
-        _publish(tmp, out)
+        outputs.write_marker(tmp, "export", outputs.list_files(tmp))
+        outputs.publish(tmp, target)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        outputs.discard(tmp)
         raise
     counts = frames.group_by(S.CLASS).len()
     return ExportResult(out=out, episodes=len(runs), frames=len(frames),
                         class_frames=dict(zip(counts[S.CLASS].to_list(), counts["len"].to_list(), strict=True)),
                         tasks=list(tasks), fps=fps, cameras=cameras, notices=notices,
                         seconds=time.perf_counter() - t0)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _sweep_stale(out: Path) -> None:
-    """Clean up after an export of ``out`` that was killed: its temporary folder is deleted; an earlier export
-    moved aside (killed between the two renames of _publish, so ``out`` is missing) is put back."""
-    if not out.parent.is_dir():
-        return
-    for p in sorted(out.parent.glob(f".{out.name}.*-*-*")):
-        kind, _, rest = p.name[len(out.name) + 2:].partition("-")
-        pid = rest.split("-")[0]
-        if kind not in ("tmp", "old") or not pid.isdigit() or _alive(int(pid)) or not p.is_dir():
-            continue
-        if kind == "old" and not out.exists():
-            os.replace(p, out)
-        else:
-            shutil.rmtree(p, ignore_errors=True)
-
-
-def _publish(tmp: Path, out: Path) -> None:
-    """Move the finished folder into place; an earlier export there is replaced only after the new one is whole."""
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        os.replace(out, old)
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

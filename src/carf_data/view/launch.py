@@ -39,7 +39,7 @@ def show(ds: Dataset, *, rrd: Path | None = None, serve: bool = False, include_s
     """
     data = load_view(ds, include_success=include_success, name=name, tau1=tau1, tau2=tau2, episodes=episodes)
     path = Path(rrd) if rrd is not None else default_path(ds, data.name)
-    files = write_view(data, path, on_episode=on_episode)
+    files = write_view(data, path, on_episode=on_episode, owned=rrd is None)
     ds.record_stage("view", {"name": data.name, "path": str(path), "include_success": include_success,
                              "thresholds": {k: list(v) for k, v in data.thresholds.items()},
                              "episodes": len(data.episodes)},

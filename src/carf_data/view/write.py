@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
 import polars as pl
 
+from carf_data.core import outputs
 from carf_data.core import schema as S
-from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_data.view import blueprint
 from carf_data.view.config import DEFAULTS, ViewConfig
@@ -32,18 +29,17 @@ def episode_file(index: int, episode_id: str) -> str:
 
 
 def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
-               on_episode: Callable[[int, int], None] | None = None) -> list[Path]:
+               on_episode: Callable[[int, int], None] | None = None, owned: bool = False) -> list[Path]:
     """Write a view folder: ``dataset.rrd`` plus one .rrd per episode. Returns the files.
 
     One file per recording because the Rerun viewer (0.41) shows one recording per .rrd file; a
     folder of them opens as one dataset whose segments are the episodes. The folder is replaced
-    atomically (written aside, then renamed)."""
+    atomically (written aside, then renamed). The folder must be new, empty or an earlier view (core/outputs.py,
+    checked before logging every episode, not after); ``owned``: carf's own DS/views/<name>/."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():  # say so before logging every episode, not after
-        raise CarfError("exists and is not a folder", path=str(out_dir), hint="pass another --rrd folder")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    tmp.mkdir()
+    outputs.recover(out_dir)
+    target = outputs.claim(out_dir, "view", "--rrd", owned=owned)
+    tmp = outputs.scratch(target)
     failed = data.scores.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
     hist = histogram(failed[S.IMPORTANCE].to_numpy(), failed[S.SEGMENT_CLASS].to_numpy().astype(object),
                      list(data.thresholds.values()), cfg.histogram_bins)
@@ -76,9 +72,10 @@ def write_view(data: ViewData, out_dir: Path, *, cfg: ViewConfig = DEFAULTS,
                     writer.submit(rec.write, tmp / files[-1], cfg.application_id, rid)
                 if on_episode is not None:
                     on_episode(i + 1, n_eps)
-        _replace_dir(tmp, out_dir)
+        outputs.write_marker(tmp, "view", outputs.list_files(tmp))
+        outputs.publish(tmp, target)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        outputs.discard(tmp)
         raise
     return [out_dir / f for f in files]
 
@@ -118,21 +115,10 @@ class _Writer:
                 self.pool.shutdown(wait=True)
 
 
-def _replace_dir(new: Path, target: Path) -> None:
-    """Put folder ``new`` at ``target`` (a folder or nothing); a previous view there is removed after the rename."""
-    old = None
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(target, old)
-    os.replace(new, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._=+-]+", "_", name).strip("._") or DEFAULTS.default_name
 
 
 def default_path(ds: Dataset, name: str, cfg: ViewConfig = DEFAULTS) -> Path:
     """DS/views/<name>/, the folder of a view's recordings."""
-    return ds.path / cfg.views_dir / safe_name(name)
+    return ds.subpath(cfg.views_dir, safe_name(name))
