@@ -10,7 +10,6 @@ well the thresholds agree with it.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -46,6 +45,7 @@ def _run(app: typer.Typer, title: str, args: list[str]) -> float:
 def register(app: typer.Typer) -> None:
     @app.command()
     def demo(
+        ctx: typer.Context,
         out: Path = typer.Option(Path("carf-demo"), "--out", "-o", help="Where the dataset, report, views and run go."),
         samples: Path = typer.Option(SAMPLES, help="The recordings to use (default: the bundled sample)."),
         epochs: int = typer.Option(DEMO_EPOCHS, help="Policy training epochs (small: this is a demo)."),
@@ -54,14 +54,18 @@ def register(app: typer.Typer) -> None:
         fresh: bool = typer.Option(False, "--fresh", help="Delete OUT first (otherwise finished stages are reused)."),
     ) -> None:
         """Run ingest, label, score, audit, view, train and eval on the bundled pick-and-lift sample."""
+        from carf_data.core import outputs
         from carf_data.core.errors import CarfError
 
         mapping = samples / "mapping.toml"
         if not mapping.is_file():
             raise CarfError("no mapping.toml: not a carf sample folder", path=str(samples),
                             hint="pass --samples DIR (recordings + mapping.toml), or run from a checkout of carf")
-        if fresh and out.exists():
-            shutil.rmtree(out)
+        folder = outputs.claim(out, "demo", "--out")  # new, empty or an earlier demo's: never a folder of the user's
+        if fresh:
+            outputs.remove_listed(out, folder.previous)  # only what the earlier demo wrote
+        outputs.begin(folder)
+        ctx.call_on_close(lambda: outputs.write_marker(out, "demo", outputs.list_files(out)))  # also when a stage fails
         ds, run = out / "ds", out / "run-carf"
         times: dict[str, float] = {}
         times["ingest"] = _run(app, "ingest", ["ingest", str(samples), "--mapping", str(mapping), "--out", str(ds)])

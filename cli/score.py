@@ -100,6 +100,10 @@ def register(app: typer.Typer) -> None:
                                  tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous,
                                  object_state=object_state, camera=camera, ray=ray)
             dataset = Dataset.open(ds)
+            if rrd is not None:  # checked before the scorer runs: a folder carf did not write is refused, not emptied
+                from carf_data.core.outputs import claim
+
+                claim(rrd, "view", "--rrd")
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
             _print_score(ds, result)

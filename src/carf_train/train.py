@@ -271,7 +271,7 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
               metrics: list[dict[str, Any]], result: RunResult | None = None,
               run_folder: outputs.Output | None = None) -> None:
     run_folder = run_folder or outputs.claim(out, "train", "--out")
-    outputs.begin(run_folder)
+    outputs.begin(run_folder, [*RUN_FILES, "summary.json"])
     if result is not None:  # steps, derived epochs and the repulsion's activity (rank 0's batches under DDP)
         (out / "summary.json").write_text(json.dumps(
             {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": result.seconds,

@@ -40,7 +40,7 @@ import polars as pl
 
 from carf_data.annotate import annotations
 from carf_data.audit import agreement
-from carf_data.core import defaults
+from carf_data.core import defaults, outputs
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
@@ -142,6 +142,8 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
         raise CarfError(f"--budget (the false-alarm budget) must lie in [0, 1], got {config.false_alarm_budget}")
     if config.target not in TARGETS:
         raise CarfError(f"--target must be one of {', '.join(TARGETS)}, got {config.target!r}")
+    target = (outputs.claim(out, "audit", "--out") if out is not None  # before the sweep: never a user's folder
+              else outputs.claim(ds.subpath(AUDIT_DIR), "audit", "DS/audit", owned=True))
     notices = []
     if ds.is_stale("score"):
         notices.append("the scores are stale (labels changed since `carf score`): re-run `carf score DS`")
@@ -195,13 +197,14 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     position = {name: _position(failed, episodes, pairs, horizon)
                 for name, pairs in (("in use", at_current), ("recommended", recommended))}
 
-    out = Path(out) if out is not None else ds.path / AUDIT_DIR
-    out.mkdir(parents=True, exist_ok=True)
+    out = target.path
+    outputs.begin(target)
     plots = _plots(out, failed, current, recommended, table, config, horizon)
     report = out / REPORT
     atomic_write_bytes(report, _markdown(ds, table, current, {"default": at_default, "in use": at_current,
                                                               "recommended": recommended}, plots, config, notices,
                                          out, position, annotated).encode())
+    outputs.finish(target, [REPORT, *(Path(p).relative_to(out).as_posix() for p in plots)])
     ds.manifest.setdefault("metrics", {})[STAGE] = {"recommended": recommended, "current": at_current,
                                                     "default": at_default,
                                                     "false_alarm_budget": config.false_alarm_budget,

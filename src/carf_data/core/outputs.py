@@ -113,6 +113,7 @@ def claim(path: str | os.PathLike, command: str, option: str, *, owned: bool = F
         raise CarfError(f"{option} holds the output of `carf {marker['command']}`, not of `carf {command}`",
                         path=str(path), hint=f"pass another {option}")
     listed = set(marker["files"])
+    listed |= {f for f in files if f.split(".tmp", 1)[0] in listed}  # a listed file's temporary, left by a kill
     foreign = [f for f in files if f not in listed]
     if foreign:
         raise CarfError(f"{option} holds {len(foreign)} file(s) carf did not write (e.g. {foreign[0]}); not "
@@ -162,10 +163,10 @@ def write_marker(folder: Path, command: str, files: list[str] | tuple[str, ...])
     os.replace(tmp, folder / MARKER)
 
 
-def begin(out: Output) -> None:
-    """Create the folder (if needed) and mark it as carf's now, before its files are written (a run killed half
-    way leaves a folder carf recognises, its earlier files still listed)."""
-    write_marker(out.path, out.command, out.previous)
+def begin(out: Output, planned: list[str] | tuple[str, ...] = ()) -> None:
+    """Create the folder (if needed) and mark it as carf's now, before its files are written, listing the earlier
+    output's files and the ``planned`` ones: a run killed half way leaves a folder the next run may replace."""
+    write_marker(out.path, out.command, [*out.previous, *planned])
 
 
 def finish(out: Output, files: list[str] | tuple[str, ...]) -> None:

@@ -39,6 +39,7 @@ import pyarrow.parquet as pq
 from carf_data.core import schema as S
 from carf_data.core.confine import confined
 from carf_data.core.errors import CarfError
+from carf_data.core.outputs import output_above
 
 # Which stages consume the outputs of which: recording a stage marks all its descendants stale.
 STAGE_DEPENDS: dict[str, tuple[str, ...]] = {
@@ -127,6 +128,15 @@ def _check_manifest(m: Any, path: Path) -> dict[str, Any]:
     return m
 
 
+def check_location(path: Path) -> None:
+    """Refuse a new dataset inside the output folder of a carf command (an export, a view, a run): replacing that
+    output would delete the dataset. The demo's folder is the one output that holds a dataset."""
+    above = output_above(path)
+    if above is not None and above[1] != "demo":
+        raise CarfError(f"is inside the output of `carf {above[1]}` ({above[0]}); a dataset there would be deleted "
+                        "with it", path=str(path), hint="pass an --out outside that folder")
+
+
 def _empty_manifest() -> dict[str, Any]:
     return {"format_version": S.FORMAT_VERSION, "created": _now(), "sources": {}, "tables": {}, "stages": {}, "metrics": {}}
 
@@ -163,6 +173,7 @@ class Dataset:
         """Open a dataset, creating an empty one (and its manifest) if none is there."""
         ds = cls(path)
         if not ds.exists():
+            check_location(ds.path)
             ds.path.mkdir(parents=True, exist_ok=True)
             ds._manifest = _empty_manifest()
             ds.save_manifest()

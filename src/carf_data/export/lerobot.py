@@ -167,7 +167,7 @@ class _Frames:
     def episode(self, episode_id: str, source: str) -> pl.DataFrame | None:
         part = self._part_of(source)
         if self.cached is None or self.cached[0] != part:
-            paths = [self.ds.path / self.table / f"{part}.parquet"] if part else self.ds.part_paths(self.table)
+            paths = [self.ds.part_path(self.table, part)] if part else self.ds.part_paths(self.table)
             df = pl.read_parquet([str(p) for p in paths], columns=[S.EPISODE_ID, S.STEP, S.IMAGE]) if paths else None
             by = {} if df is None else {k[0]: g.sort(S.STEP) for k, g in df.group_by(S.EPISODE_ID)}
             self.cached = (part, {k: (g[S.STEP].to_numpy(), g[S.IMAGE].to_list()) for k, g in by.items() if len(g)})

@@ -26,7 +26,7 @@ import pyarrow as pa
 
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError, MappingMismatch
-from carf_data.core.store import Dataset, file_sha256, fingerprint, part_problem
+from carf_data.core.store import Dataset, check_location, file_sha256, fingerprint, part_problem
 from carf_data.executor import cluster
 from carf_data.executor.local import run_tasks
 from carf_data.ingest import labels_source, sources
@@ -277,6 +277,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     if ds.path.exists() and not ds.path.is_dir():
         raise CarfError("the output is a file, not a dataset folder", path=str(ds.path),
                         hint="pass --out a folder; it is created if absent")
+    if not ds.exists():
+        check_location(ds.path)  # never a dataset inside an export (or another output carf replaces whole)
     created = _missing_dirs(ds.path)  # removed again if this run leaves no dataset behind
     ds.path.mkdir(parents=True, exist_ok=True)
     existed = ds.exists()
@@ -412,8 +414,8 @@ def _missing_dirs(path: Path) -> list[Path]:
 
 def _table_dirs(ds: Dataset) -> list[Path]:
     """The folders that may hold ingest's parts: episodes, steps and every frames/<camera>."""
-    dirs = [ds.path / S.EPISODES, ds.path / S.STEPS]
-    frames = ds.path / S.FRAMES
+    dirs = [ds.table_dir(S.EPISODES), ds.table_dir(S.STEPS)]
+    frames = ds.subpath(S.FRAMES)
     if frames.is_dir() and not frames.is_symlink():
         dirs += sorted(p for p in frames.iterdir() if p.is_dir() and not p.is_symlink())
     return [d for d in dirs if d.is_dir() and not d.is_symlink()]
@@ -432,8 +434,8 @@ def _discard(ds: Dataset, parts: list[str], keep: set[str]) -> None:
 
 def _remove_empty(ds: Dataset, created: list[Path]) -> None:
     """Remove the empty table folders of a failed first ingest, and the folders this run created for it."""
-    frames = ds.path / S.FRAMES
-    for d in [*(p for p in _table_dirs(ds) if p.parent == frames), frames, ds.path / S.EPISODES, ds.path / S.STEPS,
+    frames = ds.subpath(S.FRAMES)
+    for d in [*(p for p in _table_dirs(ds) if p.parent == frames), frames, ds.table_dir(S.EPISODES), ds.table_dir(S.STEPS),
               *created]:
         try:
             d.rmdir()  # only ever an empty folder

@@ -204,7 +204,7 @@ def apply_thresholds(ds: Dataset, tau1: float, tau2: float, progress: Any = None
 
 
 def read_heldout(ds: Dataset) -> pl.DataFrame | None:
-    path = ds.path / SCORER_DIR / HELDOUT_FILE
+    path = ds.subpath(SCORER_DIR, HELDOUT_FILE)
     return pl.read_parquet(path, glob=False) if path.is_file() else None  # a DS path may hold [ ] * ?
 
 
@@ -269,10 +269,10 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                                  "image_size": camera.IMAGE_SIZE} if config.camera else {})})
     stage_cfg = _stage_config(config, ths)
     stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths, "annotations": annotations.fingerprint(ds)})
-    outputs = {"scorer": str(ds.path / SCORER_DIR), **{t: str(ds.path / t) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
+    outputs = {"scorer": str(ds.subpath(SCORER_DIR)), **{t: str(ds.table_dir(t)) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
     prev = ds.stage(STAGE)
     have_tables = all(ds.has(t) for t in (S.SCORES, S.SEGMENTS, S.CURATED))
-    scorer_dir = ds.path / SCORER_DIR
+    scorer_dir = ds.subpath(SCORER_DIR)  # confined: a DS/scorer symlink that leads out is refused before training
     scorer_cfg = scorer.read_config(scorer_dir)
     stored = dict(ds.manifest.get("metrics", {}).get(STAGE, {}))
 

@@ -8,6 +8,7 @@ import subprocess
 import time
 from pathlib import Path
 
+from carf_data.core import outputs
 from carf_data.core.errors import CarfError
 from carf_data.view.config import DEFAULTS, ViewConfig
 
@@ -54,6 +55,7 @@ def serve_web(files: list[Path], cfg: ViewConfig = DEFAULTS) -> tuple[int, str]:
     with open(log, "wb") as f:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
                                 start_new_session=True)  # keeps serving after carf exits
+    outputs.add_files([log])  # the view folder's own file: replaced with the view
     deadline = time.monotonic() + cfg.serve_wait_s
     while not _port_open(cfg.web_port):
         if proc.poll() is not None or time.monotonic() > deadline:

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from carf_data.core import outputs
 from carf_data.core.errors import CarfError
 from carf_train.experiment.plan import Calibration, Cell, write_record
 
@@ -55,8 +55,13 @@ def record_cell(cell: Cell) -> Path:
         stale = m.get("fingerprint") != fp
     except (OSError, ValueError):
         stale = True
-    if stale and rec.exists():
-        shutil.rmtree(rec)  # inside the experiment's own results folder, made by this function
+    if (rec / MARKER).is_file() and outputs.read_marker(rec) is None:  # recorded before carf listed its files
+        outputs.write_marker(rec, "sim record", outputs.list_files(rec))
+    if stale and rec.exists():  # only the files the recorder listed (a folder of someone else's is refused)
+        left = outputs.remove_listed(rec, outputs.claim(rec, "sim record", "the recordings folder").previous)
+        if left:
+            raise CarfError(f"the recordings folder still holds files carf did not write (e.g. {left[0]})",
+                            path=str(rec), hint="move them out of the experiment's results folder")
     t = cell.task
     cfg = replace(RecordConfig(), seed=cell.exp.record_seed, images=False, natural_grasp_sigma=t.natural_sigma,
                   failure=replace(FailureConfig(), mode=cell.setting))
@@ -65,6 +70,7 @@ def record_cell(cell: Cell) -> Path:
                                   "failures_that_succeeded": summary.failures_that_succeeded,
                                   "natural_tried": summary.natural_tried, "natural_kept": summary.natural_kept,
                                   "natural_with_step": summary.natural_with_step}))
+    outputs.add_files([marker])  # listed with the recordings: replaced with them, and nothing else
     return rec
 
 

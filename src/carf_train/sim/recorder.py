@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from carf_data.core import outputs
 from carf_data.core.errors import CarfError
 from carf_train.sim import mjcf
 from carf_train.sim.failures import EPISODE_MODES, FailureConfig
@@ -315,6 +316,7 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CarfError("is a file, not a folder for the recordings", path=str(out), hint="pass another --out")
+    target = outputs.claim(out, "sim record", "--out")  # new, empty or carf's recordings: never a user's folder
     task = make_task(task_name, render=config.images, image_size=config.image_size)
     summary = RecordSummary(paths=[])
     jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
@@ -322,6 +324,7 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
              for j in range(n_failures)]
     jobs += [(f"failure/{task_name}_{k:04d}_{NATURAL}.mcap", config.seed + 200_000 + k, NATURAL)
              for k in range(n_natural)]
+    outputs.begin(target, [rel for rel, _, _ in jobs] + ["mapping.toml"])
     try:
         for rel, seed0, kind in jobs:
             tries = config.natural_max_tries if kind == NATURAL else config.max_tries
@@ -353,4 +356,5 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     finally:
         task.close()
     write_mapping(out, images=config.images, gripper_open=task.gripper_open, gripper_closed=task.gripper_closed)
+    outputs.finish(target, [p.relative_to(out).as_posix() for p in summary.paths] + ["mapping.toml"])
     return summary
