@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -103,3 +104,90 @@ def test_a_table_folder_symlinked_out_of_the_dataset_is_refused(tmp_path):
     with pytest.raises(CarfError, match="resolves outside the dataset"):
         ds.sweep(S.frames_table("front"), keep=[])
     assert snapshot(tmp_path / "victim4") == before
+
+
+# ---- every writer inside the dataset is confined (issue 21) ------------------------------------------------------
+# (sub-folder of the dataset, the command that writes it). A symlink from that sub-folder to a folder outside the
+# dataset is refused with one line before anything is written there. A new writer belongs in this list; the scan
+# below fails when one builds a dataset path without Dataset.table_dir / Dataset.subpath.
+def _writers(ep: str) -> list[tuple[str, list[str]]]:
+    return [
+        ("scorer", ["score", "DS", "--retrain", "--epochs", "1"]),
+        ("scores", ["score", "DS", "--retrain", "--epochs", "1"]),
+        ("curated", ["score", "DS", "--retrain", "--epochs", "1"]),
+        ("labels", ["label", "DS", "--force"]),
+        ("synthetic", ["label", "DS", "--force"]),
+        ("annotations", ["annotate", "DS", ep, "0:5", S.FAILURE_CRITICAL]),
+        ("audit", ["audit", "DS"]),
+        ("views", ["view", "DS"]),
+        ("runs", ["train", "DS", "--epochs", "1", "--hidden", "32", "--blocks", "1", "--batch-size", "32"]),
+    ]
+
+
+@pytest.fixture(scope="module")
+def scored_ds(tmp_path_factory):
+    from export_factory import make_scored
+
+    return make_scored(tmp_path_factory.mktemp("confined") / "ds", camera=None, n_success=3, n_failed=2,
+                       num_steps=40, changes=(20,))
+
+
+WRITERS = [w for w, _ in _writers("")]
+
+
+@pytest.mark.parametrize("sub", WRITERS)
+def test_every_writer_refuses_a_subfolder_symlinked_out_of_the_dataset(scored_ds, tmp_path, sub, monkeypatch):
+    import shutil
+
+    import polars as pl
+
+    monkeypatch.delenv("DISPLAY", raising=False)  # `carf view DS` then writes DS/views/<name>/
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    ds = tmp_path / "ds"
+    shutil.copytree(scored_ds.path, ds, symlinks=True)
+    ep = Dataset.open(ds).read(S.EPISODES).filter(~pl.col(S.SUCCESS))[S.EPISODE_ID][0]
+    args = dict(_writers(ep))[sub]
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    if (ds / sub).exists():
+        shutil.copytree(ds / sub, elsewhere, dirs_exist_ok=True)  # the same files, outside: a write would land here
+        shutil.rmtree(ds / sub)
+    (elsewhere / "config.json").write_text('{"theirs": true}')
+    pq.write_table(pa.table({"x": [1, 2, 3]}), elsewhere / "precious.parquet")
+    def everything() -> dict[str, bytes | None]:
+        return {p.relative_to(elsewhere).as_posix(): None if p.is_dir() else p.read_bytes()
+                for p in sorted(elsewhere.rglob("*"))}
+
+    before = everything()
+    (ds / sub).symlink_to(elsewhere, target_is_directory=True)
+
+    from typer.testing import CliRunner
+
+    from carf_cli.app import app
+
+    res = CliRunner().invoke(app, [str(ds) if a == "DS" else a for a in args])
+    said = str(res.exception) if isinstance(res.exception, CarfError) else res.output  # main() prints it so
+    assert res.exit_code != 0 and (res.exception is None or isinstance(res.exception, (SystemExit, CarfError))), said
+    assert "Traceback" not in said and "resolves outside the dataset" in said, said
+    assert everything() == before  # nothing written, replaced or deleted there
+
+
+# Writing inside the dataset goes through these; anything else that joins a path onto a dataset's folder bypasses
+# the confinement check. (Lines ending in "# compared only" build a path they never write.)
+_BYPASS = re.compile(r"\b(?:ds|dataset|self\.ds|self)\.path\s*(?:/|\.joinpath)|Path\((?:ds|dataset)\)\s*/"
+                     r"|os\.path\.join\((?:ds|dataset)")
+_ALLOWED = {"src/carf_data/core/store.py", "src/carf_data/core/confine.py"}
+
+
+def test_no_writer_builds_a_dataset_path_around_the_confinement():
+    root = Path(__file__).resolve().parents[1]
+    found = []
+    for path in sorted([*(root / "src").rglob("*.py"), *(root / "cli").rglob("*.py")]):
+        rel = path.relative_to(root).as_posix()
+        if rel in _ALLOWED:
+            continue
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if _BYPASS.search(line) and "compared only" not in line:
+                found.append(f"{rel}:{n}: {line.strip()}")
+    assert not found, "use Dataset.subpath(...) or Dataset.table_dir(...) (core/confine.py):\n" + "\n".join(found)
+    assert _BYPASS.search("out = ds.path / 'scorer'") and _BYPASS.search("Path(dataset) / 'runs'")  # it can fail

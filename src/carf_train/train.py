@@ -261,7 +261,7 @@ def claim_run(dataset: str | os.PathLike, out: str | os.PathLike, method: str) -
     """The run folder as carf may write it (core/outputs.py): new, empty or an earlier run's; DS/runs/<method> is
     carf's own folder in the dataset (confined)."""
     out = Path(out)
-    owned = out.absolute() == (Path(dataset) / RUNS_DIR / method).absolute()
+    owned = out.absolute() == (Path(dataset) / RUNS_DIR / method).absolute()  # compared only: default_run confines
     if owned:
         default_run(dataset, method)
     return outputs.claim(out, "train", "--out", owned=owned)

@@ -134,7 +134,7 @@ def describe(dataset: Path) -> dict[str, Any]:
     scores = ds.read(S.SCORES, [S.SEGMENT_CLASS]).get_column(S.SEGMENT_CLASS).value_counts()
     curated = ds.read(S.CURATED, [S.CLASS]).get_column(S.CLASS).value_counts()
     stage = ds.stage("score") or {}
-    manifest = json.loads((Path(dataset) / "carf.json").read_text())
+    manifest = ds.manifest
     metrics = (manifest.get("metrics") or {}).get("score") or {}
     position = stage.get("failure_position", metrics.get("failure_position"))
     return {
