@@ -17,10 +17,10 @@ them, any other value is the other outcome), else the usual words (true/false, 1
 
 from __future__ import annotations
 
+import csv
+import io
 import re
 from pathlib import Path
-
-import polars as pl
 
 from carf_data.core.errors import CarfError
 from carf_data.ingest.mapping import LabelsSection
@@ -81,25 +81,61 @@ def csv_path(root: Path, cfg: LabelsSection) -> Path | None:
     return p if p.is_file() else None
 
 
+CSV_COLUMNS = "columns `file` (or `episode_id`) and `success`"  # what a labels CSV needs, for the messages
+
+
 def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
     """The sidecar CSV's labels, keyed by file (relative to the root, as written) and by episode id."""
     p = csv_path(root, cfg)
     if p is None:
         return {}
-    try:
-        df = pl.read_csv(p, infer_schema=False)
-    except pl.exceptions.PolarsError as e:
-        raise CarfError(f"cannot read the labels CSV ({e})", path=str(p)) from None
-    key = next((c for c in ("file", "episode_id", "path") if c in df.columns), None)
-    if key is None or "success" not in df.columns:
-        raise CarfError(f"labels CSV needs columns `file` (or `episode_id`) and `success`; it has {df.columns}",
+    header, rows = _read_csv(p)
+    key = next((c for c in ("file", "episode_id", "path") if c in header), None)
+    if key is None or "success" not in header:
+        raise CarfError(f"line 1 of the labels CSV (the header) has columns {header}; it needs {CSV_COLUMNS}",
                         path=str(p))
+    k_at, s_at = header.index(key), header.index("success")
     out: dict[str, bool] = {}
-    for k, v in zip(df[key].to_list(), df["success"].to_list(), strict=True):
-        label = parse_label(v, path=str(p), where=f"row {k}", cfg=cfg)
-        if label is not None and k is not None:
-            out[str(k).strip()] = label
+    for line, row in rows:
+        k, v = row[k_at].strip(), row[s_at]
+        label = parse_label(v, path=str(p), where=f"line {line} ({key} {k})", cfg=cfg)
+        if label is not None and k:
+            out[k] = label
     return out
+
+
+def _read_csv(p: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """(header, [(line, row), ...]) of a labels CSV: every row as wide as the header, else a CarfError naming the
+    line (a reader's own message would name neither the line nor the columns a user must write)."""
+    hint = f"a labels CSV has a header line and one row per recording, with {CSV_COLUMNS}"
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise CarfError(f"the labels CSV is not UTF-8 text (byte {e.start} is {e.object[e.start:e.start + 1]!r}); "
+                        f"it needs {CSV_COLUMNS}", path=str(p), hint=hint) from None
+    except OSError as e:
+        raise CarfError(f"cannot read the labels CSV ({e.strerror})", path=str(p)) from None
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    header: list[str] | None = None
+    rows: list[tuple[int, list[str]]] = []
+    line = 1
+    try:
+        for row in reader:
+            if header is None:
+                header = [c.strip() for c in row]
+            elif row and any(c.strip() for c in row):
+                if len(row) != len(header):
+                    raise CarfError(f"line {line} of the labels CSV has {len(row)} field(s), the header "
+                                    f"{len(header)} ({', '.join(header)}); it needs {CSV_COLUMNS}",
+                                    path=str(p), hint=hint)
+                rows.append((line, row))
+            line = reader.line_num + 1
+    except csv.Error as e:
+        raise CarfError(f"line {line} of the labels CSV does not parse ({e}); it needs {CSV_COLUMNS}", path=str(p),
+                        hint=hint) from None
+    if header is None:
+        raise CarfError(f"the labels CSV is empty; it needs {CSV_COLUMNS}", path=str(p), hint=hint)
+    return header, rows
 
 
 def from_path(rel: str, cfg: LabelsSection) -> bool | None:
