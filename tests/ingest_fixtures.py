@@ -141,11 +141,13 @@ def _header(t_ns: int) -> dict:
 def write_rig_mcap(path: Path, ep: int = 0, n: int = 30, state_dim: int = 10, action_dim: int = 7, hz: float = 30.0,
                    camera_every: int = 3, image_size: int = 16, metadata: dict | None = None, raw_camera: bool = False,
                    state_nan_at: int | None = None, state_len_change_at: int | None = None,
-                   skip_topics: tuple[str, ...] = (), images: list[bytes] | None = None) -> Path:
+                   skip_topics: tuple[str, ...] = (), images: list[bytes] | None = None,
+                   state_jump_at: int | None = None, state_jump_ns: int = 1_000_000_000) -> Path:
     """One episode on the contract's topics, written with mcap_ros2's writer.
 
     State/action at ``hz``; gripper and ee_pose at the same times (+1 ms); one camera frame every
-    ``camera_every`` steps. ``metadata``: the "carf" record (string values)."""
+    ``camera_every`` steps. ``metadata``: the "carf" record (string values). ``state_jump_at``: from that step
+    on, the state topic's clock runs ``state_jump_ns`` behind (a clock that jumps back)."""
     from mcap_ros2.writer import Writer
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -162,8 +164,9 @@ def write_rig_mcap(path: Path, ep: int = 0, n: int = 30, state_dim: int = 10, ac
             t = T0 + i * dt
             s = st[i] if state_len_change_at is None or i < state_len_change_at else st[i][:-1]
             if "/carf/state" not in skip_topics:
+                ts = t - state_jump_ns if state_jump_at is not None and i >= state_jump_at else t
                 w.write_message("/carf/state", sch["std_msgs/msg/Float32MultiArray"],
-                                {"layout": layout, "data": s.tolist()}, log_time=t, publish_time=t)
+                                {"layout": layout, "data": s.tolist()}, log_time=ts, publish_time=ts)
             w.write_message("/carf/action", sch["std_msgs/msg/Float32MultiArray"],
                             {"layout": layout, "data": ac[i].tolist()}, log_time=t, publish_time=t)
             if "/gripper/joint_states" not in skip_topics:

@@ -47,3 +47,13 @@ def test_ingest_reports_the_bad_sidecar_as_the_cause(tmp_path):
     r = ingest([rec], tmp_path / "ds", loads_mapping(CSV_MAPPING))
     assert not r.ingested and len(r.bad) == 1
     assert "labels.csv: line 2 of the labels CSV has 3 field(s), the header 2 (file, success)" in r.bad[0][1]
+
+
+def test_a_clock_that_jumps_back_is_named_with_the_step_the_topic_and_the_size(tmp_path):
+    rec = tmp_path / "rec"
+    write_rig_mcap(rec / "success" / "ep_0000.mcap", n=30, state_jump_at=15)
+    r = ingest([rec], tmp_path / "ds", loads_mapping(RIG_MAPPING))
+    assert not r.ingested and len(r.bad) == 1
+    msg = r.bad[0][1]
+    # 1 s back, less the 33.3 ms a step moves forward: 966.7 ms before the message that came before it
+    assert "clock topic /carf/state jumps back 966.7 ms at step 15, so topic /carf/action has no message" in msg, msg

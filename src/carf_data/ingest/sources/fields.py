@@ -281,6 +281,26 @@ def align_asof(step_times: np.ndarray, topic_times: np.ndarray, max_staleness_ns
     return idx.astype(np.int64)
 
 
+def jump_back(times: Sequence[int] | np.ndarray) -> tuple[int, int] | None:
+    """(index, size in ns) of the largest step back of a topic's times in recording order, or None if they never
+    go back: a clock that jumps back (a recorder whose system clock was set back) leaves steps out of order."""
+    t = np.asarray(times, np.int64)
+    if len(t) < 2:
+        return None
+    d = np.diff(t)
+    i = int(np.argmin(d))
+    return (i + 1, int(-d[i])) if d[i] < 0 else None
+
+
+def describe_jump(topic: str, times: Sequence[int] | np.ndarray, *, clock: bool) -> str | None:
+    """'clock topic T jumps back 1000.0 ms at step 15' (or '... topic T ... at message 15'), or None."""
+    jump = jump_back(times)
+    if jump is None:
+        return None
+    at, size = jump
+    return f"{'clock topic' if clock else 'topic'} {topic} jumps back {size / 1e6:.1f} ms at {'step' if clock else 'message'} {at}"
+
+
 CLOCK_RATE_TOLERANCE = 1.25  # a clock this much faster than the action topic repeats each command
 
 

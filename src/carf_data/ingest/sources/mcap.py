@@ -206,7 +206,8 @@ class McapSource:
             raise CarfError(f"empty episode: clock topic {clock} has no messages", path=path, episode=episode,
                             hint="drop the file or map another clock topic")
         order = {t: o for t, ts in times.items() if (o := _sort_order(ts)) is not None}
-        warnings = [f"topic {t}: messages are out of time order in the file; sorted by time" for t in sorted(order)]
+        warnings = [f"topic {t}: messages are out of time order in the file ({F.describe_jump(t, times[t], clock=t == clock)}); "
+                    "sorted by time" for t in sorted(order)]
         if clock in order:
             step_t = step_t[order[clock]]
         staleness_ns = int(mapping.clock.max_staleness_ms * 1e6)
@@ -228,8 +229,17 @@ class McapSource:
                         raise CarfError(f"topic {topic} has no messages (mapped by {spec!r})", path=path,
                                         episode=episode)
                     else:
-                        index_of[topic] = F.align_asof(step_t, tt, staleness_ns, topic=topic, path=path,
-                                                       episode=episode)
+                        try:
+                            index_of[topic] = F.align_asof(step_t, tt, staleness_ns, topic=topic, path=path,
+                                                           episode=episode)
+                        except CarfError as e:  # a clock that jumped back is the cause, not a slow topic
+                            jump = (F.describe_jump(clock, times[clock], clock=True)
+                                    or F.describe_jump(topic, times[topic], clock=False))
+                            if jump is None:
+                                raise
+                            raise CarfError(f"{jump}, so {e.message}", path=path, episode=episode,
+                                            hint="the recorder's clock was set back during the recording: "
+                                                 "re-record it, or drop the file") from None
                 arr = F.stack_values(values[(topic, spec)], spec=spec, path=path, episode=episode)
                 if col in ("state", "action"):
                     dims[spec] = F.require_values(arr, spec=spec, col=col, path=path, episode=episode).shape[1]
