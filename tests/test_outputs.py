@@ -23,7 +23,6 @@ from carf_train.config import EvalConfig, make_config
 from carf_train.evaluate import evaluate
 from carf_train.train import train
 
-
 MARKER = ".carf-output.json"  # core/outputs.py; spelled out so that this file also runs against carf before it
 
 
@@ -180,3 +179,15 @@ def test_replacing_removes_the_listed_files_and_the_folders_they_leave_empty_onl
     left = outputs.remove_listed(out, ["a/x.bin", "../outside.txt"])
     assert left == ["b/y.txt"] and not (out / "a").exists() and (tmp_path / "outside.txt").read_text() == "never"
     assert (out / "b" / "y.txt").read_text() == "the user's"
+
+
+@pytest.mark.parametrize("weight", ["nan", "inf", "-1"])
+def test_a_progressive_weight_out_of_range_writes_no_export(scored, tmp_path, weight):
+    from carf_data.export.lerobot import ExportConfig, export_lerobot
+
+    refused(carf("export", scored.path, "--out", tmp_path / "ex", "--progressive-weight", weight),
+            "--progressive-weight")
+    assert not (tmp_path / "ex").exists()
+    with pytest.raises(CarfError, match="--progressive-weight must be a finite number >= 0"):  # the library too
+        export_lerobot(scored, tmp_path / "ex", ExportConfig(progressive_weight=float(weight)))
+    assert not (tmp_path / "ex").exists()

@@ -260,6 +260,9 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     selection.check_classes(config.keep)
     if config.min_length < 1:
         raise CarfError(f"--min-length must be >= 1, got {config.min_length}")
+    w = config.progressive_weight
+    if w is not None and not (np.isfinite(w) and w >= 0):  # NaN or inf would make every carf.weight NaN
+        raise CarfError(f"--progressive-weight must be a finite number >= 0, got {w}")
     ds.require_stage("score", S.SCORES, "scored: the export needs every step's class",
                      "scores are stale (the episodes or labels changed after `carf score`)")
     cameras = list(ds.cameras() if config.cameras is None else config.cameras)
