@@ -191,3 +191,14 @@ def test_a_progressive_weight_out_of_range_writes_no_export(scored, tmp_path, we
     with pytest.raises(CarfError, match="--progressive-weight must be a finite number >= 0"):  # the library too
         export_lerobot(scored, tmp_path / "ex", ExportConfig(progressive_weight=float(weight)))
     assert not (tmp_path / "ex").exists()
+
+
+def test_audit_out_refuses_a_folder_of_the_users_and_rewrites_its_own(scored, tmp_path):
+    before = users_folder(tmp_path / "mine")
+    refused(carf("audit", scored.path, "--out", tmp_path / "mine"), "carf did not write it")
+    assert snapshot(tmp_path / "mine") == before
+    assert carf("audit", scored.path, "--out", tmp_path / "rep").returncode == 0
+    listed = json.loads((tmp_path / "rep" / MARKER).read_text())
+    assert listed["command"] == "audit" and "report.md" in listed["files"] and files_in(tmp_path / "rep") == sorted(
+        listed["files"])
+    assert carf("audit", scored.path, "--out", tmp_path / "rep").returncode == 0  # its own report: rewritten
