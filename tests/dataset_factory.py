@@ -38,8 +38,11 @@ def tiny_jpeg(value: int, size: int = 8) -> bytes:
 
 def make_dataset(path, n_success: int = 6, n_failed: int = 3, num_steps: int = 120, state_dim: int = 6,
                  action_dim: int = 4, changes: tuple[int, ...] = (60,), seed: int = 0, ee_pos: bool = True,
-                 camera: str | None = None, camera_every: int = 3, task: str = "toy") -> Dataset:
-    """Write `episodes`, `steps` (and `frames/<camera>`) tables and an ingest stage record."""
+                 camera: str | None = None, camera_every: int = 3, task: str = "toy",
+                 failure_step: bool = True) -> Dataset:
+    """Write `episodes`, `steps` (and `frames/<camera>`) tables and an ingest stage record.
+
+    ``failure_step=False``: failed episodes record no failure_step (as a CSV sidecar or a mask labels them)."""
     rng = np.random.default_rng(seed)
     ds = Dataset.create(path)
     ep_rows, step_tables, frame_tables = [], [], []
@@ -72,7 +75,7 @@ def make_dataset(path, n_success: int = 6, n_failed: int = 3, num_steps: int = 1
         ep_rows.append({
             S.EPISODE_ID: eid, S.SOURCE: f"{eid}.mcap", S.SOURCE_SHA256: fingerprint(eid), S.TASK: task,
             S.SUCCESS: success, S.NUM_STEPS: num_steps, S.FPS: 20.0,
-            S.FAILURE_MODE: None if success else "no_grasp", S.FAILURE_STEP: None if success or not changes else int(changes[-1]),
+            S.FAILURE_MODE: None if success else "no_grasp", S.FAILURE_STEP: None if success or not changes or not failure_step else int(changes[-1]),
             S.CAMERAS: [camera] if camera else [], S.NUM_SUBTASKS: None,
         })
     ds.write(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]))

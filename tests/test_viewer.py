@@ -319,3 +319,20 @@ def test_dataset_summary_shows_the_failure_position_shares(scored, view):
     assert want is not None
     assert "\n".join(fp.markdown(want)) in text  # the headline and every mode / position row
     assert "post-failure progressive rate" in text and "| no_grasp | before |" in text
+
+
+@pytest.mark.parametrize("failure_step", [True, False])
+def test_screenshot_step_with_and_without_a_failure_step(tmp_path, failure_step):
+    """`carf view DS --screenshot` on a dataset whose failed episodes record no failure_step (a CSV sidecar
+    or a mask labelled them) pauses at the middle of the g series; the static style chunks carry no step
+    (issue 24, item 1: a KeyError on 'step' before)."""
+    from carf_data.view.headless import default_step
+
+    ds = make_scored_dataset(tmp_path / "ds", n_success=1, n_failed=1, num_steps=40, failure_step=failure_step)
+    result = V.show(ds, rrd=tmp_path / "v")
+    rrd = tmp_path / "v" / V.episode_file(0, "failure/ep_001")
+    assert result.path.is_dir() and rrd.is_file()
+    recorded = ds.read(S.EPISODES).filter(pl.col(S.EPISODE_ID) == "failure/ep_001")[S.FAILURE_STEP][0]
+    assert (recorded is not None) == failure_step
+    steps, _ = column(read_rrd(rrd)[V.IMPORTANCE_G]["temporal"], "Scalars:scalars")
+    assert default_step(rrd) == (recorded if failure_step else int(sorted(steps)[len(steps) // 2]))

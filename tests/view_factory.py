@@ -29,11 +29,12 @@ def _runs(codes: np.ndarray) -> list[tuple[int, int, int]]:
 
 def make_scored_dataset(path, n_success: int = 2, n_failed: int = 3, num_steps: int = 60, camera: str | None = "front",
                         camera_every: int = 3, horizon: int = CHUNK_HORIZON, tau1: float = TAU1, tau2: float = TAU2,
-                        ee_pos: bool = True, seed: int = 0) -> Dataset:
+                        ee_pos: bool = True, seed: int = 0, failure_step: bool = True) -> Dataset:
     """make_dataset(...) plus label and score outputs, with ``tau1``/``tau2`` recorded as the score config."""
     changes = (num_steps // 2,)
     ds = make_dataset(path, n_success=n_success, n_failed=n_failed, num_steps=num_steps, changes=changes,
-                      camera=camera, camera_every=camera_every, ee_pos=ee_pos, seed=seed)
+                      camera=camera, camera_every=camera_every, ee_pos=ee_pos, seed=seed,
+                      failure_step=failure_step)
     eps = ds.read(S.EPISODES)
     steps = ds.read(S.STEPS, [S.EPISODE_ID, S.STEP, S.GRIPPER])
 

@@ -14,7 +14,10 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1  # LAMBDA1: the attraction weight (paper, shared across tasks)
+from carf_data.core.defaults import (  # LAMBDA1: the attraction weight (paper, shared across tasks)
+    CHUNK_HORIZON,
+    LAMBDA1,
+)
 from carf_data.core.errors import CarfError
 
 # ---- methods -----------------------------------------------------------------------------------

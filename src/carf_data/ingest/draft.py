@@ -6,19 +6,31 @@ Guesses, each written next to its evidence so a person can check it in one read:
   command; every topic's rate is listed, and ``max_staleness_ms`` covers 2.5 periods of the slowest
   mapped topic;
 - **state / action**: the numeric fields of the best state-like / action-like topic (header stamps
-  and sequence numbers left out); a field whose length varies is commented out, with its lengths;
+  and sequence numbers left out); a topic named like an action with a fixed-length float array wins
+  the action; a field whose length varies is commented out, with its lengths; a constant field (all
+  zero in every sampled message: a sensor that is not streamed) is left out of the state, and an action
+  that is constant gets a CHECK;
+- **outcomes never go in**: a field whose name looks like an outcome (success, failure, done, reward,
+  label, result, is_*) or a boolean (a button, a mode flag, an outcome) is never mapped into state or
+  action; outcome-like fields are offered under ``[labels]``;
+- **ee_pos**: x / y / z of a pose topic, else the first three elements of a field named like
+  ``cartesian_position`` / ``eef_pos`` / ``tcp_pos`` (CHECK: metres, in that order);
+- **task**: the HDF5 ``env`` attribute, a metadata record's ``task``, else the recordings' folder (CHECK);
 - **gripper**: a scalar (or the first element of an array) whose name says grip / finger / claw,
   outside the action topic, with its observed range; the direction (does larger mean open?) from the
   sign of its correlation with the gripper command when there is one (assuming the command's larger
   value closes, carf's default), else from its name (width / opening / position: larger = open);
 - **labels**: the metadata record and key that look like an outcome, with the values seen; with none,
   the path patterns; raw HDF5 demos without masks get ``all = "success"``.
+
+A line with no CHECK mark is one the evidence decides; every other guess carries CHECK.
 """
 
 from __future__ import annotations
 
 import math
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,6 +46,11 @@ _OPEN_WORDS = re.compile(r"width|opening|open|aperture|dist|pos|mm", re.I)
 _CLOSED_WORDS = re.compile(r"closed|close|grasp|effort|force|torque|current|cmd|command", re.I)
 _OUTCOME_KEY = re.compile(r"success|result|outcome|status|label", re.I)
 _EE = re.compile(r"(^|/|_)(ee|eef|end_effector|tcp|tool|pose)", re.I)
+# A field named like an outcome: never state or action (the policy would see the label).
+_OUTCOME = re.compile(r"(^|[^a-z])(success\w*|succeeded|fail\w*|done|dones|reward\w*|label\w*|outcome\w*|result\w*|"
+                      r"terminal|terminated|truncated|is_\w+)($|[^a-z])", re.I)
+_EE_ARRAY = re.compile(r"cartesian_pos|ee_pos|eef_pos|tcp_pos|end_effector_pos|tool_pos|ee_pose|eef_pose|tcp_pose|"
+                       r"cartesian_pose", re.I)
 _TRUEISH = re.compile(r"^(true|1|yes|y|t|success|succeeded|successful|ok|pass|passed|done|complete[d]?)$", re.I)
 
 
@@ -88,13 +105,72 @@ def _merged_topics(infos: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 
 def _numeric_fields(topic: dict[str, Any]) -> list[dict[str, Any]]:
+    """The numeric fields of a topic that may be state, action or gripper: no header stamps, sequence
+    numbers, booleans or outcome-like fields (those are ``_outcome_fields``)."""
     return [s for p, s in topic["stats_by_path"].items()
-            if ("min" in s or s.get("len")) and not _SKIP.search(p[len(topic["topic"]) + 1:])]
+            if ("min" in s or s.get("len")) and not _SKIP.search(p[len(topic["topic"]) + 1:])
+            and not _is_outcome(topic, s) and not _is_bool(s)]
+
+
+def _is_bool(stat: dict[str, Any]) -> bool:
+    return str(stat.get("type", "")).startswith("bool")
+
+
+def _is_outcome(topic: dict[str, Any], stat: dict[str, Any]) -> bool:
+    """A field whose name (or its topic's) looks like an outcome: success, failure, done, reward, label, is_*."""
+    return bool(_OUTCOME.search(stat["path"][len(topic["topic"]) + 1:]) or _OUTCOME.search(topic["topic"]))
+
+
+def _outcome_fields(topics: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [s for t in topics for p, s in t["stats_by_path"].items()
+            if not _SKIP.search(p[len(t["topic"]) + 1:]) and _is_outcome(t, s)]
+
+
+def _constant(stat: dict[str, Any]) -> bool:
+    """Every sampled value the same (over all the files): the field says nothing about the episode."""
+    return "min" in stat and stat["min"] == stat["max"]
+
+
+def _describe(stat: dict[str, Any]) -> str:
+    """'float[7], -0.2 .. 1' for an evidence comment."""
+    rng = f"{_num(stat['min'])} .. {_num(stat['max'])}" if "min" in stat else "no values"
+    ln = stat.get("len")
+    kind = str(stat.get("type", "?"))
+    return f"{kind}{f' (length {ln[0]})' if ln and '[' not in kind else ''}, {rng}"
 
 
 def _score(topic: dict[str, Any], pattern: re.Pattern) -> int:
-    words = topic["topic"] + " " + topic["schema"] + " " + " ".join(topic["stats_by_path"])
+    """How much a topic's name (counted 4x), schema and usable field names match ``pattern``; a topic with
+    no usable field scores 0."""
+    fields = _numeric_fields(topic)
+    if not fields:
+        return 0
+    words = topic["topic"] + " " + topic["schema"] + " " + " ".join(s["path"] for s in fields)
     return len(pattern.findall(topic["topic"])) * 4 + len(pattern.findall(words))
+
+
+def _float_array(topic: dict[str, Any]) -> bool:
+    """The topic has a fixed-length numeric array of 2 or more values that is not constant (a command vector)."""
+    return any(s.get("len") and s["len"][0] == s["len"][1] >= 2 and not _constant(s) for s in _numeric_fields(topic))
+
+
+def _action_topic(data: list[dict[str, Any]]) -> tuple[dict[str, Any] | None, str, bool]:
+    """(the action-like topic, the evidence, sure): named like an action (action / command / cmd / target /
+    teleop / control), a non-constant fixed-length array counting for it; sure when its own name says
+    action and no other topic comes close."""
+    ranked = sorted(((_score(t, _ACTION) + (3 if _float_array(t) else 0), t) for t in data if _score(t, _ACTION) > 0),
+                    key=lambda r: -r[0])
+    if not ranked:
+        return None, "", False
+    best_score, best = ranked[0]
+    named = bool(_ACTION.search(best["topic"]))
+    close = [t["topic"] for sc, t in ranked[1:] if sc >= best_score - 2]
+    why = f"its name says {_ACTION.search(best['topic']).group(0)}" if named else "its fields are named like a command"
+    if _float_array(best):
+        why += ", with a fixed-length float array"
+    if close:
+        why += f"; also action-like: {', '.join(close)}"
+    return best, why, named and not close
 
 
 def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
@@ -102,11 +178,9 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     varies = {v["field"]: v["lengths"] for v in varying}
     data = [t for t in topics.values() if not t["image"] and _numeric_fields(t)]
     cams = [t for t in topics.values() if t["image"]]
-    lines = [_header(infos), '[source]\nformat = "mcap"\n']
+    lines = [_header(infos), '[source]\nformat = "mcap"', *_mcap_task(infos), ""]
 
-    action_t = max(data, key=lambda t: _score(t, _ACTION), default=None)
-    if action_t is not None and _score(action_t, _ACTION) == 0:
-        action_t = None
+    action_t, action_why, action_sure = _action_topic(data)
     state_cands = [t for t in data if t is not action_t]
     state_t = max(state_cands, key=lambda t: _score(t, _STATE) - _score(t, _GRIPPER) * 2, default=None)
     grip = _gripper_candidate([t for t in data if t is not action_t], action_t)
@@ -130,23 +204,34 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines.append(f"max_staleness_ms = {staleness:g}  # covers 2.5 periods of the slowest mapped topic\n")
 
     lines.append("[fields]")
-    state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if grip else None)
+    state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if grip else None, drop_constant=True)
     lines += state_notes
-    lines.append(f"state = {_list(state_specs)}" if state_specs else '# state = "/topic.field"  # CHECK: none found')
+    if state_specs:
+        sure = bool(_STATE.search(state_t["topic"]))
+        lines.append(f"# state: the numeric fields of {state_t['topic']} "
+                     + ("(its name says " + _STATE.search(state_t["topic"]).group(0) + ")" if sure else
+                        "(CHECK: the topic most like a state by its field names)"))
+        lines += [f"#   {p}: {_describe(state_t['stats_by_path'][p])}" for p in state_specs]
+        lines.append(f"state = {_list(state_specs)}" + ("" if sure else "  # CHECK"))
+    else:
+        lines.append('# state = "/topic.field"  # CHECK: none found')
     action_specs: list[str] = []
     if action_t is not None:
         action_specs, notes = _specs(action_t, varies)
         lines += notes
-        lines.append(f"action = {_list(action_specs)}")
+        lines.append(f"# action: the numeric fields of {action_t['topic']} ({action_why})")
+        const = [p for p in action_specs if _constant(action_t["stats_by_path"][p])]
+        for p in action_specs:
+            lines.append(f"#   {p}: {_describe(action_t['stats_by_path'][p])}"
+                         + ("  CHECK: constant in every sampled message (is the command recorded?)" if p in const else ""))
+        lines.append(f"action = {_list(action_specs)}" + ("" if action_sure and not const else "  # CHECK"))
     else:
-        lines.append('# action = "/topic.field"  # no action-like topic found (without it steps.action is empty)')
+        lines.append('# action = "/topic.field"  # CHECK: no action-like topic found (without it steps.action is empty)')
     if grip:
-        lines.append(f"gripper = {_q(grip[2])}  # observed {_num(grip[3])} .. {_num(grip[4])}")
+        lines.append(f"gripper = {_q(grip[2])}  # named like a gripper; observed {_num(grip[3])} .. {_num(grip[4])}")
     else:
         lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
-    ee = _ee_fields(data)
-    if ee:
-        lines.append(f"ee_pos = {_list(ee)}")
+    lines += _ee_lines(data)
     lines.append("")
 
     if grip:
@@ -158,15 +243,32 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
             name = _camera_name(t["topic"], used)
             lines.append(f"{name} = {_q(t['topic'])}  # {t['schema']}")
         lines.append("")
-    lines += _labels_section(infos)
+    lines += _labels_section(infos, _outcome_fields(list(topics.values())))
     return "\n".join(lines).rstrip() + "\n"
 
 
-def _specs(topic: dict[str, Any] | None, varies: dict[str, Any], exclude: str | None = None) -> tuple[list[str], list[str]]:
+def _mcap_task(infos: list[dict[str, Any]]) -> list[str]:
+    """The [source] task line: none when a metadata record names the task (ingest reads it from there),
+    else the recordings' folder name (CHECK)."""
+    named = sorted({str(kv["task"]) for info in infos for kv in info.get("metadata", {}).values() if kv.get("task")})
+    if named:
+        return [f"# task: from each recording's metadata record (seen: {', '.join(named[:4])})"]
+    folder = re.sub(r"\W+", "_", Path(infos[0]["path"]).parent.name).strip("_") or "task"
+    return [f"task = {_q(folder)}  # CHECK: no recording names its task (the folder's name); `carf export` needs one"]
+
+
+def _specs(topic: dict[str, Any] | None, varies: dict[str, Any], exclude: str | None = None,
+           drop_constant: bool = False) -> tuple[list[str], list[str]]:
     """The numeric fields of a topic as field paths, and comment lines for those left out."""
     if topic is None:
         return [], []
     specs, notes = [], []
+    for p, s in topic["stats_by_path"].items():
+        if p[len(topic["topic"]) + 1:] and not _SKIP.search(p[len(topic["topic"]) + 1:]) and \
+                ("min" in s or s.get("len")) and (_is_outcome(topic, s) or _is_bool(s)):
+            why = "named like an outcome (offered under [labels])" if _is_outcome(topic, s) else \
+                "boolean (a button or a mode flag?); add it by hand if the policy needs it"
+            notes.append(f"# left out: {p} is {why}")
     for s in _numeric_fields(topic):
         p = s["path"]
         if p == exclude:
@@ -179,6 +281,10 @@ def _specs(topic: dict[str, Any] | None, varies: dict[str, Any], exclude: str | 
             continue
         if s.get("len") == [0, 0]:
             notes.append(f"# left out: {p} is empty in every sampled message")
+            continue
+        if drop_constant and _constant(s):
+            notes.append(f"# left out: {p} is {_num(s['min'])} in every sampled message of every file "
+                         "(a sensor that is not streamed?): it tells the scorer and the policy nothing")
             continue
         specs.append(p)
     # A gripper command last, where carf's default action_index (-1) looks for it.
@@ -281,15 +387,22 @@ def _gripper_section(grip, action_t, action_specs) -> list[str]:
     return out + [""]
 
 
-def _ee_fields(topics: list[dict[str, Any]]) -> list[str]:
+def _ee_lines(topics: list[dict[str, Any]]) -> list[str]:
+    """The ee_pos line: x / y / z of a pose topic, else the first three elements of a cartesian-position-like array."""
     for t in topics:
         if not _EE.search(t["topic"]):
             continue
         paths = list(t["stats_by_path"])
         xyz = [next((p for p in paths if p.endswith(f"position.{c}")), None) for c in "xyz"]
         if all(xyz):
-            return xyz
-    return []
+            return [f"ee_pos = {_list(xyz)}  # the position of {t['topic']}"]
+    for t in topics:
+        for s in _numeric_fields(t):
+            name = s["path"][len(t["topic"]) + 1:]
+            if _EE_ARRAY.search(name) and s.get("len") and s["len"][0] == s["len"][1] >= 3:
+                return [f"ee_pos = {_q(s['path'] + '[0:3]')}  # CHECK: {name} is {_describe(s)}; its first three "
+                        "elements taken as x, y, z in metres"]
+    return ["# ee_pos: no end-effector position found (the viewer's 3D path and object_state need one)"]
 
 
 def _camera_name(topic: str, used: set[str]) -> str:
@@ -306,14 +419,24 @@ def _camera_name(topic: str, used: set[str]) -> str:
     return name
 
 
-def _labels_section(infos: list[dict[str, Any]]) -> list[str]:
+def _outcome_lines(outcomes: list[dict[str, Any]]) -> list[str]:
+    """Comment lines offering the outcome-like fields (kept out of state and action) as the label's source."""
+    if not outcomes:
+        return []
+    return ["# outcome-like fields, kept out of state and action (the policy must not see the label):"] + [
+        f"#   {s['path']}: {_describe(s)}" for s in outcomes] + [
+        "# carf reads a label per episode, not per message: if one of them marks the outcome, write it into",
+        '# a CSV sidecar (columns file or episode_id, success) and map it: success = ["csv"], csv = "labels.csv"']
+
+
+def _labels_section(infos: list[dict[str, Any]], outcomes: list[dict[str, Any]] | None = None) -> list[str]:
     records: dict[str, dict[str, set[str]]] = {}
     for info in infos:
         for name, kv in info.get("metadata", {}).items():
             rec = records.setdefault(name, {})
             for k, v in kv.items():
                 rec.setdefault(k, set()).add(str(v))
-    out = ["[labels]"]
+    out = ["[labels]", *_outcome_lines(outcomes or [])]
     found = [(name, key) for name, kv in records.items() for key in kv if _OUTCOME_KEY.search(key)]
     if records:
         out.append("# metadata records found: " + "; ".join(
@@ -347,16 +470,36 @@ def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     stats = {s["path"]: s for s in info.get("stats", [])}
     varies = {v["field"] for v in varying}
     keys = [k for k, _ in info["fields"]]
-    obs = [k for k in keys if k.startswith("obs/") and k in stats and "image" not in k and k not in varies
-           and not _GRIPPER.search(k)]
-    state = obs or [k for k in ("states",) if k in stats]
-    lines = [_header(infos), '[source]\nformat = "hdf5"\nfps = 20  # CHECK: HDF5 has no timestamps; robosuite '
+    usable = [k for k in keys if k.startswith("obs/") and k in stats and "image" not in k and k not in varies
+              and not _GRIPPER.search(k) and not _OUTCOME.search(k[4:])]
+    constant = [k for k in usable if _constant(stats[k])]
+    obs = [k for k in usable if k not in constant]
+    state = obs or [k for k in ("states",) if k in stats and not _constant(stats[k])]
+    env = info.get("notes", {}).get("env")
+    task = (f"task = {_q(env)}  # the `env` attribute of data/ (ingest takes it from each file)" if env else
+            f"task = {_q(Path(info['path']).stem)}  # CHECK: the file names no env; `carf export` needs a task")
+    lines = [_header(infos), '[source]\nformat = "hdf5"', task, 'fps = 20  # CHECK: HDF5 has no timestamps; robosuite '
              'records at 20 Hz\n', "[fields]"]
     for k in sorted(varies & set(keys)):
         lines.append(f"# left out: {k} has a per-step length that varies between demos")
+    for k in constant:
+        lines.append(f"# left out: {k} is {_num(stats[k]['min'])} in every sampled row (it tells the scorer and the "
+                     "policy nothing)")
+    outcomes = [k for k in keys if k in stats and _OUTCOME.search(k.rsplit("/", 1)[-1])]
+    if state:
+        lines.append("# state: " + ("the obs/ keys of the first demo (images and the gripper left out)" if obs else
+                                    "no obs/ keys: the simulator state vector (CHECK)"))
+        lines += [f"#   {k}: {_describe(stats[k])}" for k in state]
     lines.append(f"state = {_list(state)}" if state else '# state = "obs/<key>"  # CHECK: none found')
     action = "actions" if "actions" in stats else None
-    lines.append(f"action = {_q(action)}" if action else '# action = "actions"')
+    if action:
+        lines.append(f"action = {_q(action)}  # the robomimic / robosuite key; {_describe(stats[action])}")
+    else:
+        lines.append('# action = "actions"  # CHECK: no `actions` key')
+    ee = next((k for k in keys if k.startswith("obs/") and k in stats and _EE_ARRAY.search(k)
+               and stats[k].get("len") in ([3, 3], None)), None)
+    if ee:
+        lines.append(f"ee_pos = {_q(ee)}  # named like an end-effector position; {_describe(stats[ee])}")
     qpos = next((k for k in keys if _GRIPPER.search(k) and k in stats and "min" in stats[k]), None)
     grip_lines: list[str] = []
     if qpos is not None:
@@ -379,10 +522,14 @@ def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
                                f"action_open = {d.action_open:g}", f"action_closed = {d.action_closed:g}", ""]
     masks = info.get("notes", {}).get("masks")
     lines.append("[labels]")
+    if outcomes:
+        lines += [f"# outcome-like keys, kept out of state and action: {', '.join(outcomes)}"]
     if masks:
         lines += [f"# masks found: {masks}", 'success = ["mask"]', 'success_mask = "success"  # CHECK',
                   'failure_mask = "failed"  # CHECK']
     else:
         lines += ["# no mask/ lists: raw robosuite demos hold the successful demonstrations only",
-                  'all = "success"  # CHECK']
+                  'all = "success"  # CHECK',
+                  '# with failed demos marked in a CSV sidecar (columns episode_id, success; ids "<file stem>/demo_N"):',
+                  '# success = ["csv"]', '# csv = "labels.csv"']
     return "\n".join(lines).rstrip() + "\n"

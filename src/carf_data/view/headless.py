@@ -13,6 +13,23 @@ from carf_data.view.serve import rerun_binary
 from carf_data.view.write import DATASET_FILE
 
 
+def default_step(rrd: Path) -> int:
+    """The step a screenshot of one episode's recording pauses at: its recorded failure step, else the
+    middle of its importance series (0 when it has none). Static chunks (styles, names) carry no step."""
+    store = rr.chunk.RrdReader(rrd).stream().collect()
+    temporal = [c for c in store.stream().to_chunks() if not c.is_static]
+
+    def steps_of(entity: str) -> list[int]:
+        return [int(s) for c in temporal if c.entity_path == f"/{entity}"
+                for s in c.to_record_batch().column(STEP_TIMELINE).to_pylist()]
+
+    failure = steps_of(FAILURE_MARKER)
+    if failure:
+        return failure[0]
+    steps = sorted(steps_of(IMPORTANCE_G))
+    return steps[len(steps) // 2] if steps else 0
+
+
 def screenshot(folder: Path, png: Path, *, episode: int = 0, step: int | None = None, port: int = 9877,
                settle_s: float = 4.0) -> Path:
     """PNG of the default layout of one episode of a view folder, from a headless viewer.
@@ -27,14 +44,7 @@ def screenshot(folder: Path, png: Path, *, episode: int = 0, step: int | None = 
         raise CarfError("holds no episode recordings", path=str(folder), hint="write one with `carf view DS`")
     target = files[min(episode, len(files) - 1)]
     if step is None:
-        store = rr.chunk.RrdReader(target).stream().collect()
-        steps = [s for c in store.stream().to_chunks() if c.entity_path == f"/{FAILURE_MARKER}" and not c.is_static
-                 for s in c.to_record_batch().column(STEP_TIMELINE).to_pylist()]
-        if not steps:
-            steps = [s for c in store.stream().to_chunks() if c.entity_path == f"/{IMPORTANCE_G}"
-                     for s in c.to_record_batch().column(STEP_TIMELINE).to_pylist()]
-            steps = [steps[len(steps) // 2]] if steps else [0]
-        step = int(steps[0])
+        step = default_step(target)
     viewer = ViewerClient.spawn(headless=True, port=port, hide_welcome_screen=True, executable_path=rerun_binary())
     try:
         viewer.open([str(p) for p in files])

@@ -54,6 +54,25 @@ def _mask(f: Any, name: str) -> set[str] | None:
     return {x.decode() if isinstance(x, bytes) else str(x) for x in f["mask"][name][()]}
 
 
+def env_name(data: Any) -> str | None:
+    """The task a robosuite / robomimic file names: ``data`` attribute ``env`` (robosuite), else ``env_name``
+    in the ``env_args`` JSON (robomimic); None when neither is there."""
+    import json
+
+    env = data.attrs.get("env")
+    if env is not None:
+        env = env.decode() if isinstance(env, bytes) else str(env)
+        return env or None
+    args = data.attrs.get("env_args")
+    if args is not None:
+        try:
+            name = json.loads(args.decode() if isinstance(args, bytes) else str(args)).get("env_name")
+        except (ValueError, AttributeError):
+            return None
+        return str(name) if name else None
+    return None
+
+
 def _jpeg(px: np.ndarray) -> bytes:
     from PIL import Image
 
@@ -92,10 +111,13 @@ class Hdf5Source:
             if not demos:
                 raise CarfError("no data/demo_N groups", path=path)
             ok_mask, bad_mask = _mask(f, mapping.labels.success_mask), _mask(f, mapping.labels.failure_mask)
+            task = env_name(f["data"])
             for demo in demos:
                 episode = f"{stem}/{demo}"
                 try:
-                    yield self._episode(f["data"][demo], mapping, path, episode, fps, demo, ok_mask, bad_mask)
+                    ep = self._episode(f["data"][demo], mapping, path, episode, fps, demo, ok_mask, bad_mask)
+                    ep.task = task
+                    yield ep
                 except OSError as e:
                     raise CarfError(f"cannot read data/{demo} ({e})", path=path, episode=episode) from None
 
@@ -204,6 +226,8 @@ class Hdf5Source:
                     stat.pop("values", None)
                     stats.append(stat)
                 notes["varying"] = ", ".join(f"{k} {sorted(v)}" for k, v in sorted(shapes.items()) if len(v) > 1) or "-"
+                if env_name(f["data"]):
+                    notes["env"] = env_name(f["data"])
                 if "env_args" in f["data"].attrs:
                     notes["env_args"] = str(f["data"].attrs["env_args"])[:200]
             if "mask" in f:
