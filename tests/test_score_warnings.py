@@ -74,3 +74,24 @@ def test_no_successes_points_to_the_labels_setting_that_exists(tmp_path):
     res = carf("score", tmp_path / "ds")
     assert res.exit_code == 2 and "[labels] in the mapping" in res.stderr
     assert "`success` field" not in res.stderr  # no such setting
+
+
+def test_all_success_data_is_told_what_score_and_audit_cannot_say(tmp_path):
+    """Issue 24, item 3: no failed episodes and a handful of held-out synthetic failures. `carf score` and
+    `carf audit` say so, with the numbers, instead of a bare "held-out recall 0"."""
+    make_labelled(tmp_path / "ds", variants=2, n_success=6, n_failed=0, num_steps=60, changes=(30,))
+    res = carf("score", tmp_path / "ds", "--epochs", 2, "--hidden", 16)
+    assert res.exit_code == 0, res.output
+    m = Dataset.open(tmp_path / "ds").manifest["metrics"]["score"]
+    n = m["heldout_failures"]
+    assert 0 < n < 20  # 1 held-out episode x 2 variants
+    said = " ".join(_warnings(res)).replace("\n", " ")
+    assert "no failed episodes (6 successful)" in said
+    assert f"rests on {n} synthetic failure(s)" in said and "Wilson 95 %" in said
+    assert any("no failed episodes" in w for w in m["warnings"])
+    res = carf("audit", tmp_path / "ds")
+    assert res.exit_code == 0, res.output
+    report = (tmp_path / "ds" / "audit" / "report.md").read_text()
+    for text in (res.stdout.replace("\n", " "), report):
+        assert "no failed episodes (6 successful): the audit can say" in text
+        assert f"rests on {n} synthetic failure(s)" in text

@@ -28,25 +28,12 @@ import torch
 from safetensors.torch import load_file
 
 from carf_data.core.errors import CarfError
+from carf_data.core.intervals import WILSON_Z, wilson_interval  # noqa: F401 - carf_train's name for it
 from carf_train.cgfm import guided_velocity
 from carf_train.chunks import NormStats
 from carf_train.config import CGFM, EvalConfig, TrainConfig
 from carf_train.policy import RecedingHorizon, euler_sample
 from carf_train.train import FlowModel
-
-WILSON_Z = 1.959963984540054  # two-sided 95%
-
-
-def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
-    """Wilson score interval: (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), p = k/n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    center = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, center - half), min(1.0, center + half)
-
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
     """The initial-condition seed of each episode: a function of (seed, episode index) only."""

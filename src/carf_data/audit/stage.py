@@ -44,6 +44,7 @@ from carf_data.core import defaults
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
+from carf_data.score import checks as score_checks
 from carf_data.score import detection, failure_position, segments, thresholds
 from carf_data.score import stage as score
 
@@ -155,8 +156,10 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     if heldout is None or not len(heldout):
         notices.append("no held-out data (fewer than 2 successful episodes, or --val-share 0): "
                        "recall and false alarm cannot be measured")
+    n_failed = int((episodes[S.SUCCESS] == False).sum())  # noqa: E712
     if not len(failed):
-        notices.append("no failed episodes: class fractions are empty")
+        notices += score_checks.sample_warnings(n_failed, int(episodes[S.SUCCESS].sum()), {}, "the audit") or [
+            "no failed episodes: class fractions are empty"]
 
     tables, recommended, at_current, at_default, annotated = [], {}, {}, {}, {}
     ann = annotations.read(ds)
@@ -186,6 +189,7 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
             notices.append(f"task {task or '(none)'}: no threshold keeps the false-alarm rates within "
                            f"{config.false_alarm_budget:g}; the lowest-rate values are recommended")
         rec.update({k2: v for k2, v in _row(t, rec["tau1"], rec["tau2"]).items() if k2 not in ("tau1", "tau2")})
+        notices += _sample_notices(task, h, rec)
         recommended[task] = rec
         at_current[task] = {"K": k, **_row(t, round(th["tau1"], 6), round(th["tau2"], 6))}
         at_default[task] = {"K": k, **_row(t, round(d1, 6), round(d2, 6))}
@@ -223,6 +227,24 @@ def _position(failed: pl.DataFrame, episodes: pl.DataFrame, pairs: dict[str, dic
     scores = failed.with_columns(pl.Series(S.SEGMENT_CLASS, segments.classify(failed[S.IMPORTANCE].to_numpy(), t1, t2),
                                            dtype=pl.String))
     return failure_position.summary(scores, episodes, horizon)
+
+def _sample_notices(task: str, heldout: pl.DataFrame | None, rec: dict[str, Any]) -> list[str]:
+    """The recommended pair's recall and false alarm judged by how many held-out samples they rest on."""
+    if heldout is None or not len(heldout):
+        return []
+    syn = heldout.filter((pl.col(detection.KIND) == detection.KIND_SYNTHETIC) & pl.col(detection.ONSET).is_not_null())
+    counts = {"heldout_failures": syn[detection.SEQUENCE].n_unique(),
+              "heldout_success_chunks": int((heldout[detection.KIND] == detection.KIND_SUCCESS).sum()),
+              "recall": rec.get("recall"), "false_alarm": rec.get("false_alarm")}
+    name = task or "(none)"
+    out = [f"task {name}: the recommended pair's {w[len('held-out '):]}" if w.startswith("held-out ") else w
+           for w in score_checks.sample_warnings(1, 0, counts)]
+    if rec.get("recall") == 0 and counts["heldout_failures"]:
+        out.append(f"task {name}: the recommended pair detects none of the {counts['heldout_failures']} held-out "
+                   "synthetic failures (recall 0): it is chosen by false alarm alone; look at the segments "
+                   "(`carf view DS`) before applying it")
+    return out
+
 
 def _annotation_notices(task: str, n: int, config: AuditConfig) -> list[str]:
     name = task or "(none)"

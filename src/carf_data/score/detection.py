@@ -19,6 +19,9 @@ progressive_false_alarm
     progressive (g >= tau1): what tau1 is calibrated by.
 progressive_recall
     share of held-out chunks whose label gain is > 0 that are called progressive.
+heldout_failures, heldout_success_chunks
+    how many synthetic failures recall is measured on, and how many successful chunks false alarm is:
+    the sample sizes the warnings of ``checks.py`` and the audit report judge these shares by.
 
 The two progressive measures skip the *ambiguous* synthetic chunks (after a flipped window, inputs
 equal to the source episode's, label 0): their label gain says nothing the inputs could show.
@@ -70,7 +73,7 @@ def heldout_metrics(heldout: pl.DataFrame, tau1, tau2, horizon: int) -> dict[str
     fc = g <= tau2
     prog = g >= tau1
     is_syn = (heldout[KIND] == KIND_SYNTHETIC).to_numpy()
-    out: dict[str, float | None] = {"false_alarm": _share(fc[~is_syn])}
+    out: dict[str, float | None] = {"false_alarm": _share(fc[~is_syn]), "heldout_success_chunks": int((~is_syn).sum())}
     # Variants without a perturbed step (none expected) have no onset to detect.
     syn = heldout.with_columns(pl.Series("_fc", fc)).filter(
         (pl.col(KIND) == KIND_SYNTHETIC) & pl.col(ONSET).is_not_null()).with_columns(
@@ -81,8 +84,10 @@ def heldout_metrics(heldout: pl.DataFrame, tau1, tau2, horizon: int) -> dict[str
                        per[ONSET].to_numpy(), horizon)
         out["recall"] = _share(hit)
         out["recall_drop"] = _share(hit[per[ONSET_LABEL].fill_null(0.0).to_numpy() > 0])
+        out["heldout_failures"] = len(per)
     else:
         out["recall"] = out["recall_drop"] = None
+        out["heldout_failures"] = 0
     clear = ~heldout[AMBIGUOUS].to_numpy() if AMBIGUOUS in heldout.columns else np.ones(len(g), bool)
     out["progressive_false_alarm"] = _share(prog[clear & (gain <= 0)])
     out["progressive_recall"] = _share(prog[clear & (gain > 0)])
