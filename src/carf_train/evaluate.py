@@ -14,7 +14,6 @@ actions, then re-plan). An episode ends at its first success or after ``task.max
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 import warnings
@@ -34,6 +33,7 @@ from carf_train.chunks import NormStats
 from carf_train.config import CGFM, EvalConfig, TrainConfig
 from carf_train.policy import RecedingHorizon, euler_sample
 from carf_train.train import FlowModel
+
 
 def episode_seeds(seed: int, episodes: int) -> list[int]:
     """The initial-condition seed of each episode: a function of (seed, episode index) only."""
