@@ -13,7 +13,8 @@ from carf_cli import common
 from carf_data.core import schema as S
 
 _HELP = {
-    "episode": "The failed episode (its episode_id, as `carf view` names its recording).",
+    "episode": "The failed episode's episode_id, as `carf info DS --episodes` lists it (lift/demo_1, not the "
+               "viewer's recording name 0000_lift_demo_1).",
     "range": "Steps START:END, half-open like a Python slice (34:54 is steps 34..53); START: runs to the end.",
     "cls": f"The class: {', '.join(S.ANNOTATION_CLASSES)}.",
     "note": "Why (shown in the viewer's events).",

@@ -188,14 +188,22 @@ def _print_inspect(info: dict) -> None:
 def info_cmd(
     ds: Annotated[Path, typer.Argument(help="A carf dataset directory.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    episodes: Annotated[bool, typer.Option("--episodes", help="List every episode: its id (what `carf annotate` "
+                                           "and `carf view --episode` take), success, steps, K, annotations.")] = False,
 ) -> None:
     """Print a summary of a dataset: episodes, labels, steps, dimensions, cameras, stages."""
-    from carf_data.core.info import summary
+    from carf_data.core.info import episode_rows, summary
     from carf_data.core.store import Dataset
 
-    s = summary(Dataset.open(ds))
+    with user_errors():
+        dataset = Dataset.open(ds)
+        s = summary(dataset)
+        rows = episode_rows(dataset) if episodes else None
     if as_json:
-        console.print_json(json.dumps(s))
+        console.print_json(json.dumps(s if rows is None else {**s, "episode_list": rows}, default=str))
+        return
+    if rows is not None:
+        _print_episodes(ds, rows)
         return
     t = Table(title=str(ds), show_header=False)
     t.add_column("key", style="bold")
@@ -206,6 +214,21 @@ def info_cmd(
         if isinstance(v, dict):
             v = ", ".join(f"{a}: {b}" for a, b in v.items()) or "-"
         t.add_row(k, escape(str(v)))
+    console.print(t)
+
+
+def _print_episodes(ds: Path, rows: list[dict]) -> None:
+    from carf_data.core import schema as S
+
+    t = Table(title=f"episodes of {escape(str(ds))} ({len(rows)})")
+    t.add_column("episode_id", overflow="fold", no_wrap=False, min_width=12)
+    for c in ("task", "success", "steps", "K", "failure_step", "annotations"):
+        t.add_column(c, justify="left" if c == "task" else "right", overflow="fold")
+    for r in rows:
+        succ = {True: "yes", False: "no", None: "-"}[r[S.SUCCESS]]
+        t.add_row(escape(r[S.EPISODE_ID]), escape(str(r[S.TASK] or "-")), succ, str(r[S.NUM_STEPS]),
+                  "-" if r["K"] is None else str(r["K"]), "-" if r[S.FAILURE_STEP] is None else str(r[S.FAILURE_STEP]),
+                  f"{r['annotations']} ({r['annotated_steps']} steps)" if r["annotations"] else "0")
     console.print(t)
 
 

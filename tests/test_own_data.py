@@ -120,3 +120,38 @@ def test_the_env_attribute_is_the_task_without_a_task_line(tmp_path):
     eps = Dataset.open(tmp_path / "ds").read(S.EPISODES).sort(S.EPISODE_ID)
     assert eps[S.TASK].to_list() == [LIFT_ENV] * 3
     assert eps[S.SUCCESS].to_list() == [True, False, True]
+
+
+def test_info_lists_the_episode_ids_and_annotate_suggests_them(tmp_path):
+    """`carf info DS --episodes` (and under --json) lists the ids `carf annotate` takes; an unknown id, or the
+    viewer's recording name, gets the id it stands for (issue 24, item 5)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from carf_cli.app import app
+    from carf_data.annotate import annotations
+
+    path = write_lift_hdf5(tmp_path / "rec" / "lift.hdf5", n_demos=3, n=40)
+    write_sidecar(tmp_path / "rec" / "labels.csv", {"lift/demo_1": True, "lift/demo_2": False, "lift/demo_3": True})
+    text = re.sub(r"(?m)^task = .*\n", "", _draft([path]))
+    m = loads_mapping(text.split("[labels]")[0] + '[labels]\nsuccess = ["csv"]\ncsv = "labels.csv"\n')
+    ingest([tmp_path / "rec"], tmp_path / "ds", m)
+    annotations.add(Dataset.open(tmp_path / "ds"), "lift/demo_2", 10, 20, S.FAILURE_CRITICAL)
+    runner = CliRunner()
+    res = runner.invoke(app, ["info", str(tmp_path / "ds"), "--episodes"], env={"COLUMNS": "80"})
+    assert res.exit_code == 0, res.output
+    for eid in ("lift/demo_1", "lift/demo_2", "lift/demo_3"):
+        assert eid in res.stdout
+    res = runner.invoke(app, ["info", str(tmp_path / "ds"), "--episodes", "--json"])
+    rows = {r["episode_id"]: r for r in json.loads(res.stdout)["episode_list"]}
+    assert rows["lift/demo_2"]["success"] is False and rows["lift/demo_1"]["success"] is True
+    assert rows["lift/demo_2"]["annotations"] == 1 and rows["lift/demo_2"]["annotated_steps"] == 10
+    assert rows["lift/demo_1"]["num_steps"] == 40 and rows["lift/demo_3"]["task"] == LIFT_ENV
+    res = runner.invoke(app, ["annotate", "--help"], env={"COLUMNS": "200"})
+    assert "carf info DS --episodes" in res.stdout
+    res = runner.invoke(app, ["annotate", str(tmp_path / "ds"), "0001_lift_demo_2", "10:20", "progressive"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "'lift/demo_2'" in res.stderr and "carf info DS --episodes" in res.stderr
+    res = runner.invoke(app, ["annotate", str(tmp_path / "ds"), "lift/demo2", "10:20", "progressive"])
+    assert res.exit_code == 2 and "did you mean 'lift/demo_2'" in res.stderr

@@ -26,6 +26,7 @@ one ``CarfError`` before anything is written.
 from __future__ import annotations
 
 import datetime as _dt
+import difflib
 import getpass
 import os
 import re
@@ -87,6 +88,25 @@ def parse_range(text: str) -> tuple[int, int | None]:
     return start, (int(m.group(2)) if m.group(2) else None)
 
 
+def _plain(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+
+
+def suggest_episode(name: str, ids: list[str], some: str) -> str:
+    """The hint for an unknown episode id: the episode a viewer recording's name (``0000_lift_demo_1``,
+    ``0000_lift_demo_1.rrd``) stands for, else the closest ids; and where the ids are listed."""
+    listed = "`carf info DS --episodes` lists every id"
+    stem = re.sub(r"\.rrd$", "", re.sub(r"^\d{4}_", "", name.strip()))
+    same = [e for e in ids if _plain(e) == _plain(stem)]
+    if len(same) == 1:
+        return f"{name!r} is the viewer's name of the recording of episode {same[0]!r}: pass {same[0]!r} ({listed})"
+    close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5) or difflib.get_close_matches(stem, ids, n=3,
+                                                                                                cutoff=0.5)
+    if close:
+        return f"did you mean {', '.join(repr(c) for c in close)}? ({listed})"
+    return f"failed episodes look like {some} ({listed})"
+
+
 def _check(rows: pl.DataFrame, episodes: pl.DataFrame, where: str, row_name=None) -> None:
     """Raise one CarfError for the first invalid row; ``row_name(i)`` names row i in the message."""
     meta = {r[S.EPISODE_ID]: r for r in episodes.select(S.EPISODE_ID, S.SUCCESS, S.NUM_STEPS).iter_rows(named=True)}
@@ -95,7 +115,7 @@ def _check(rows: pl.DataFrame, episodes: pl.DataFrame, where: str, row_name=None
         at = f"{row_name(i)}: " if row_name else ""
         eid, a, b, cls = r[S.EPISODE_ID], r[S.START_STEP], r[S.END_STEP], r[S.CLASS]
         if eid is None or eid not in meta:
-            raise CarfError(f"{at}no episode {eid!r}", path=where, hint=f"failed episodes look like {some}")
+            raise CarfError(f"{at}no episode {eid!r}", path=where, hint=suggest_episode(eid or "", list(meta), some))
         ep = meta[eid]
         if ep[S.SUCCESS] is None:
             raise CarfError(f"{at}the episode has no success label, so it is not scored", path=where, episode=eid,

@@ -44,6 +44,24 @@ def summary(ds: Dataset) -> dict[str, Any]:
     return out
 
 
+def episode_rows(ds: Dataset) -> list[dict[str, Any]]:
+    """`carf info DS --episodes`: one row per episode, in id order: the id to pass to `carf annotate` and
+    `carf view --episode`, task, success, steps, K (subtasks, after `carf label`), the recorded
+    failure_step, and how many annotations (`carf annotate`) cover how many of its steps."""
+    if not ds.has(S.EPISODES):
+        return []
+    ep = ds.read(S.EPISODES, [S.EPISODE_ID, S.TASK, S.SUCCESS, S.NUM_STEPS, S.NUM_SUBTASKS, S.FAILURE_STEP,
+                              S.SOURCE]).sort(S.EPISODE_ID)
+    if ds.has(S.ANNOTATIONS):
+        ann = ds.read(S.ANNOTATIONS, [S.EPISODE_ID, S.START_STEP, S.END_STEP]).group_by(S.EPISODE_ID).agg(
+            pl.len().alias("annotations"), pl.int_ranges(S.START_STEP, S.END_STEP).explode().n_unique().alias("annotated_steps"))
+        ep = ep.join(ann, on=S.EPISODE_ID, how="left")
+    else:
+        ep = ep.with_columns(pl.lit(None, pl.UInt32).alias("annotations"), pl.lit(None, pl.Int64).alias("annotated_steps"))
+    ep = ep.with_columns(pl.col("annotations").fill_null(0).cast(pl.Int64), pl.col("annotated_steps").fill_null(0))
+    return ep.rename({S.NUM_SUBTASKS: "K"}).to_dicts()
+
+
 def _range(s: pl.Series) -> list[int] | None:
     if s.is_empty():
         return None
