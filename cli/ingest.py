@@ -138,8 +138,12 @@ def _inspect(files: list[Path], as_json: bool, draft_mapping: Path | None) -> No
     if as_json:
         console.print_json(json.dumps(found, default=str))
         return
-    for info in found["files"]:
+    from carf_data.ingest.sources.inspect_summary import groups
+
+    for info in groups(found["files"]):
         _print_inspect(info)
+    for flag in found["flags"]:
+        err_console.print(f"[yellow]warning:[/] {escape(flag)}", highlight=False, soft_wrap=True)
     for v in found["varying"]:
         sides = "; ".join(f"length {n} in {', '.join(Path(f).name for f in fs[:4])}"
                           + (f" and {len(fs) - 4} more" if len(fs) > 4 else "") for n, fs in v["lengths"].items())
@@ -147,22 +151,42 @@ def _inspect(files: list[Path], as_json: bool, draft_mapping: Path | None) -> No
                           highlight=False, soft_wrap=True)
 
 
+def _key_column(table: Table, name: str, values: list[str]) -> None:
+    """A column of names a user copies (topics, field paths): as wide as its longest value while the
+    terminal allows, folded (never cut with an ellipsis) beyond that."""
+    longest = max((len(v) for v in values), default=len(name))
+    table.add_column(name, overflow="fold", no_wrap=longest <= console.width - 40)
+
+
+def _range_of(v) -> str:
+    if isinstance(v, list):
+        return f"{v[0]:.4g}" if v[0] == v[1] else f"{v[0]:.4g}..{v[1]:.4g}"
+    return f"{v:.4g}"
+
+
 def _print_inspect(info: dict) -> None:
     from carf_data.ingest.sources.field_stats import describe_range
 
+    files = info.get("files")
+    title = (f"{len(files)} files with the same {'topics' if info['format'] == 'mcap' else 'keys'}: "
+             + ", ".join(Path(f).name for f in files[:3]) + (f" and {len(files) - 3} more" if len(files) > 3 else "")
+             + " (messages and durations: ranges over the files; rate: the median)") if files else info["path"]
     if info["format"] == "mcap":
-        t = Table(title=info["path"])
-        for c in ("topic", "schema", "encoding", "messages", "rate (Hz)", "duration (s)"):
-            t.add_column(c)
+        t = Table(title=escape(title))
+        _key_column(t, "topic", [tp["topic"] for tp in info["topics"]])
+        t.add_column("schema (encoding)", overflow="fold")
+        for c in ("messages", "rate (Hz)", "seconds"):
+            t.add_column(c, overflow="fold", justify="right")
         for tp in info["topics"]:
-            rate, dur = tp.get("rate_hz"), tp.get("duration_s")
-            t.add_row(escape(tp["topic"]), escape(tp["schema"]), tp["encoding"], str(tp["messages"]),
-                      f"{rate:.4g}" if rate else "-", f"{dur:.4g}" if dur is not None else "-")
+            rate, dur, n = tp.get("rate_hz"), tp.get("duration_s"), tp["messages"]
+            t.add_row(escape(tp["topic"]), escape(f"{tp['schema']} ({tp['encoding']})"),
+                      _range_of(n) if isinstance(n, list) else str(n),
+                      f"{rate:.4g}" if rate else "-", _range_of(dur) if dur is not None else "-")
         console.print(t)
-        f = Table(title="field paths (ranges over a sample of messages)")
-        f.add_column("path")
-        f.add_column("type")
-        f.add_column("range")
+        f = Table(title="field paths (ranges over a sample of messages" + (" of every file)" if files else ")"))
+        _key_column(f, "path", [p for tp in info["topics"] for p, _ in tp["fields"]])
+        f.add_column("type", overflow="fold")
+        f.add_column("range", overflow="fold")
         for tp in info["topics"]:
             stats = {s["path"]: s for s in tp.get("stats", [])}
             for p, d in tp["fields"]:
@@ -171,18 +195,18 @@ def _print_inspect(info: dict) -> None:
                 f.add_row(escape(tp["topic"]), escape(f"({tp['note']})"), "")
         console.print(f)
         for name, meta in info["metadata"].items():
-            console.print(f"metadata {name!r}: {meta}", highlight=False)
+            console.print(f"metadata {name!r}: {meta}", highlight=False, soft_wrap=True)
     else:
-        t = Table(title=f"{info['path']} ({info['format']})")
-        t.add_column("path")
-        t.add_column("type")
-        t.add_column("range")
+        t = Table(title=escape(title if files else f"{info['path']} ({info['format']})"))
+        _key_column(t, "path", [p for p, _ in info["fields"]])
+        t.add_column("type", overflow="fold")
+        t.add_column("range", overflow="fold")
         stats = {s["path"]: s for s in info.get("stats", [])}
         for p, d in info["fields"]:
             t.add_row(escape(p), escape(d), escape(describe_range(stats[p])) if p in stats else "")
         console.print(t)
         for k, v in info.get("notes", {}).items():
-            console.print(f"{k}: {v}", highlight=False)
+            console.print(f"{k}: {v}", highlight=False, soft_wrap=True)
 
 
 def info_cmd(

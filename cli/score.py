@@ -191,9 +191,9 @@ def _print_position(summary: dict | None, title: str) -> None:
     out = common.console
     if summary:
         table = Table(title=escape(title))
-        for c in ("failure mode", "position", "chunks", "progressive", "failure-crit.", "indet.", "recall"):
+        for c in ("failure mode", "position", "chunks", "prog.", "crit.", "indet.", "recall"):
             table.add_column(c, justify="left" if c in ("failure mode", "position") else "right",
-                             no_wrap=c == "failure mode")
+                             no_wrap=c == "failure mode", overflow="fold")
         for mode, per in summary["modes"].items():
             for i, pos in enumerate(p for p in fp.POSITIONS if p in per):
                 v = per[pos]
@@ -220,6 +220,10 @@ def _print_annotations(a: dict) -> None:
                              "or removed?): check them with `carf annotate DS --list`", highlight=False)
 
 
+_AUDIT_HEADERS = {"progressive": "prog.", "failure_critical": "crit.", "indeterminate": "indet.",
+                  "false_alarm": "false alarm", "progressive_false_alarm": "prog. false alarm"}
+
+
 def _print_audit(path: Path, r, budget: float) -> None:
     out = common.console
     cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "false_alarm",
@@ -228,8 +232,8 @@ def _print_audit(path: Path, r, budget: float) -> None:
         cur = r.current[task]
         table = Table(title=f"carf audit {escape(str(path))}: task {escape(task or '(none)')} (K = {rec['K']})")
         table.add_column("")
-        for c in cols:
-            table.add_column(c.replace("_", " "), justify="right")
+        for c in cols:  # short headers: an 80-column terminal shows all of them (folded, never cut)
+            table.add_column(_AUDIT_HEADERS.get(c, c.replace("_", " ")), justify="right", overflow="fold")
         for row in r.table.filter(r.table["task"] == task).iter_rows(named=True):
             mark = ""
             if abs(row["tau1"] - rec["tau1"]) < 1e-9 and abs(row["tau2"] - rec["tau2"]) < 1e-9:
@@ -238,6 +242,8 @@ def _print_audit(path: Path, r, budget: float) -> None:
                 mark += "•"
             table.add_row(mark, *[_f(row[c]) for c in cols], style="bold" if "★" in mark else None)
         out.print(table)
+        out.print("prog. / crit. / indet.: shares of the failed episodes' chunks called progressive / "
+                  "failure-critical / indeterminate", highlight=False)
         out.print(f"• in use: tau1 {_f(cur['tau1'])}, tau2 {_f(cur['tau2'])} (recall {_f(cur.get('recall'))}, "
                   f"false alarm {_f(cur.get('false_alarm'))})", highlight=False)
         out.print(f"★ recommended (false-alarm budget {budget:g}): tau1 {_f(rec['tau1'])}, tau2 {_f(rec['tau2'])} "

@@ -4,7 +4,10 @@ the same HDF5 with a failure marked in a CSV sidecar. Files written with mcap's 
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -155,3 +158,50 @@ def test_info_lists_the_episode_ids_and_annotate_suggests_them(tmp_path):
     assert "'lift/demo_2'" in res.stderr and "carf info DS --episodes" in res.stderr
     res = runner.invoke(app, ["annotate", str(tmp_path / "ds"), "lift/demo2", "10:20", "progressive"])
     assert res.exit_code == 2 and "did you mean 'lift/demo_2'" in res.stderr
+
+
+def _carf80(*args) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "COLUMNS": "80"}
+    return subprocess.run([sys.executable, "-m", "carf_cli.app", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=120)
+
+
+def test_inspect_on_80_columns_keeps_every_name_whole_and_groups_similar_files(franka):
+    """Issue 24, items 6 and 8: topic names and field paths are what a user copies into the mapping; four
+    files with the same topics are one summary; a constant field and a topic stamped 0 are flagged."""
+    from carf_data.ingest.sources import inspect_paths
+
+    res = _carf80("inspect", *franka)
+    assert res.returncode == 0, res.stderr
+    assert "…" not in res.stdout
+    assert all(len(line) <= 80 for line in res.stdout.splitlines())
+    found = inspect_paths(franka)
+    for t in found["files"][0]["topics"]:
+        assert re.search(rf"│ {re.escape(t['topic'])} ", res.stdout), t["topic"]
+        for p, _ in t["fields"]:
+            assert re.search(rf"│ {re.escape(p)} ", res.stdout), p
+    assert res.stdout.count("with the same topics") == 1 and "4 files with the same topics" in res.stdout
+    err = " ".join(res.stderr.split())
+    for f in ZERO_FIELDS:
+        assert f"warning: {f} is 0 in every sampled message" in err
+    assert re.search(r"warning: /tf: 4 messages whose log times span 1.7e\+09 s .* give 1.8e-09 Hz", err)
+    assert "/vr_controller.failure is" not in err  # a boolean that never changes is not a sensor problem
+    assert any(f.startswith("/tf:") for f in found["flags"])
+
+
+@pytest.mark.slow
+def test_audit_on_80_columns_shows_every_header(tmp_path):
+    from score_factory import make_labelled
+
+    make_labelled(tmp_path / "ds", variants=2, n_success=4, n_failed=2, num_steps=40, changes=(20,))
+    from typer.testing import CliRunner
+
+    from carf_cli.app import app
+
+    assert CliRunner().invoke(app, ["score", str(tmp_path / "ds"), "--epochs", "1", "--hidden", "8"]).exit_code == 0
+    res = _carf80("audit", tmp_path / "ds")
+    assert res.returncode == 0, res.stderr
+    assert "…" not in res.stdout and all(len(line) <= 80 for line in res.stdout.splitlines())
+    head = res.stdout.split("┡")[0]
+    for word in ("tau1", "tau2", "prog.", "crit.", "indet.", "recall", "false", "alarm"):
+        assert word in head

@@ -154,12 +154,14 @@ def episode_stem(rel: str) -> str:
 
 
 def inspect_paths(paths: list[str | Path]) -> dict[str, Any]:
-    """`carf inspect FILE...`: each file's :func:`inspect_path`, and the fields whose array length varies
-    within a file's sample or between the files (with the files of each length)."""
+    """`carf inspect FILE...`: each file's :func:`inspect_path`, the fields whose array length varies
+    within a file's sample or between the files (with the files of each length), and the data-quality
+    flags of ``inspect_summary`` (constant fields, absurd time spans)."""
     from carf_data.ingest.sources.field_stats import across_files
+    from carf_data.ingest.sources.inspect_summary import flags
 
     infos = [inspect_path(p) for p in paths]
-    return {"files": infos, "varying": across_files(infos)}
+    return {"files": infos, "varying": across_files(infos), "flags": flags(infos)}
 
 
 def inspect_path(path: str | Path) -> dict[str, Any]:
