@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from carf_cli import common
+from carf_cli import common, conventions  # noqa: F401 - conventions: how --help reads (see there)
 
 app = typer.Typer(
     name="carf",

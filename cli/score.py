@@ -34,6 +34,7 @@ _HELP = {
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
     "include_success": "Include the successful episodes in the view.",
     "name": "Name of the recording (default: from the thresholds).",
+    "json": "Print the result as JSON on stdout (warnings in metrics.warnings; the progress bar stays on stderr).",
     "ray": "Run the scorer's inference as Ray tasks, one per group of episodes: 'local' starts Ray on this machine, "
            "'auto' joins this machine's cluster, or a cluster address (ray://head:10001). Training stays here. "
            "Needs carf[ray]; DS must be a path every node sees (docs/scale.md).",
@@ -78,10 +79,11 @@ def register(app: typer.Typer) -> None:
         camera: Annotated[str | None, typer.Option(help=_HELP["camera"])] = ScoreConfig.camera,
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
-        serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
+        serve: Annotated[bool, typer.Option("--serve/--no-serve", help=_HELP["serve"])] = False,
         include_success: Annotated[bool, typer.Option("--include-success", help=_HELP["include_success"])] = False,
         name: Annotated[str | None, typer.Option(help=_HELP["name"])] = None,
         ray: Annotated[str | None, typer.Option("--ray", metavar="ADDRESS", help=_HELP["ray"])] = ScoreConfig.ray,
+        as_json: Annotated[bool, typer.Option("--json", help=_HELP["json"])] = False,
     ) -> None:
         """Train (or reuse) the progress scorer, score every action chunk, and split failed episodes into
         progressive / failure-critical / indeterminate segments. Changing only --tau1/--tau2 re-classifies
@@ -102,7 +104,13 @@ def register(app: typer.Typer) -> None:
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
-            _print_score(ds, result)
+            if as_json:
+                _print_json({"dataset": str(ds), "result": result.path, "trained": result.trained,
+                             "classes": result.summary.to_dicts(), "thresholds": result.thresholds,
+                             "metrics": result.metrics, "failure_position": result.failure_position,
+                             "notices": result.notices, "outputs": result.outputs})
+            else:
+                _print_score(ds, result)
             if view or rrd is not None or serve:
                 from carf_data import view as viewer
 
@@ -121,6 +129,7 @@ def register(app: typer.Typer) -> None:
         target: Annotated[str, typer.Option("--target", help="What the recommended pair optimises: detection "
                                             "(held-out recall) or annotations (Cohen's kappa with `carf annotate`'s "
                                             "classes), both under the false-alarm budget.")] = a.target,
+        as_json: Annotated[bool, typer.Option("--json", help=_HELP["json"])] = False,
     ) -> None:
         """Sweep tau1 and tau2: class fractions, held-out recall and false-alarm rate for each pair, a
         histogram of g per K, and a recommended pair under a false-alarm budget. Writes report.md + PNGs."""
@@ -130,7 +139,13 @@ def register(app: typer.Typer) -> None:
         with common.user_errors():
             dataset = Dataset.open(ds)
             result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, target=target), out)
-            _print_audit(ds, result, budget)
+            if as_json:
+                _print_json({"dataset": str(ds), "recommended": result.recommended, "in_use": result.current,
+                             "annotated": result.annotated, "failure_position": result.failure_position,
+                             "notices": result.notices, "report": str(result.report),
+                             "plots": [str(p) for p in result.plots], "sweep": result.table.to_dicts()})
+            else:
+                _print_audit(ds, result, budget)
             if apply:
                 from carf_data.core.errors import CarfError
                 from carf_data.score.stage import apply_thresholds
@@ -141,7 +156,14 @@ def register(app: typer.Typer) -> None:
                                     hint="apply them one at a time with `carf score DS --tau1 .. --tau2 ..`")
                 tau1, tau2 = pairs.pop()
                 applied = apply_thresholds(dataset, tau1, tau2)
-                _print_score(ds, applied)
+                if not as_json:
+                    _print_score(ds, applied)
+
+
+def _print_json(obj: dict) -> None:
+    import json
+
+    common.console.print_json(json.dumps(obj, default=str))
 
 
 def _print_score(path: Path, r) -> None:

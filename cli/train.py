@@ -24,7 +24,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("train")
     def train_cmd(
-        dataset: Annotated[Path, typer.Argument(help="A carf dataset with a `curated` table (after `carf score`).")],
+        dataset: Annotated[Path, typer.Argument(metavar="DS", help="A carf dataset with a `curated` table (after "
+                                                "`carf score`).")],
         method: Annotated[str, typer.Option("--method", "-m", help=f"One of: {', '.join(METHODS)}.")] = t.method,
         out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder. (default: DS/runs/<method>)")] = None,
         seed: Annotated[int, typer.Option(help="Seed of weights, batches and noise: same seed, same run.")] = t.seed,
@@ -34,7 +35,7 @@ def register(app: typer.Typer) -> None:
                                                   f"{d(t.steps)}")] = None,
         epochs: Annotated[int | None, typer.Option(help="Passes over the method's chunks instead of --steps "
                                                    "(the budget then grows with the data).")] = None,
-        lr: Annotated[float | None, typer.Option(help=d(t.lr))] = None,
+        lr: Annotated[float | None, typer.Option(help=f"AdamW learning rate of the velocity network. {d(t.lr)}")] = None,
         batch_size: Annotated[int | None, typer.Option(help=f"Per process. {d(t.batch_size)}")] = None,
         n_obs: Annotated[int | None, typer.Option(help=f"Observed steps: t and those before. {d(t.n_obs)}")] = None,
         pad: Annotated[str | None, typer.Option(help=f"Chunks past an episode's end: repeat_last | drop. "

@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
     def view(
         ds: Annotated[Path, typer.Argument(help="The dataset folder (scored by `carf score`).")],
         rrd: Annotated[Path | None, typer.Option("--rrd", help=_HELP["rrd"])] = None,
-        serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
+        serve: Annotated[bool, typer.Option("--serve/--no-serve", help=_HELP["serve"])] = False,
         include_success: Annotated[bool, typer.Option("--include-success", help=_HELP["include_success"])] = False,
         tau1: Annotated[float | None, typer.Option("--tau1", help=_HELP["tau1"])] = None,
         tau2: Annotated[float | None, typer.Option("--tau2", help=_HELP["tau2"])] = None,

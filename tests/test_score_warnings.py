@@ -95,3 +95,13 @@ def test_all_success_data_is_told_what_score_and_audit_cannot_say(tmp_path):
     for text in (res.stdout.replace("\n", " "), report):
         assert "no failed episodes (6 successful): the audit can say" in text
         assert f"rests on {n} synthetic failure(s)" in text
+    # The same results for scripts (issue 24, item 7): --json on stdout.
+    import json
+
+    res = carf("score", tmp_path / "ds", "--epochs", 2, "--hidden", 16, "--json")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["result"] == "unchanged" and out["metrics"]["heldout_failures"] == n
+    res = carf("audit", tmp_path / "ds", "--json")
+    out = json.loads(res.stdout)
+    assert set(out["recommended"]) == {"toy"} and any("no failed episodes" in x for x in out["notices"])
