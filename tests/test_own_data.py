@@ -97,6 +97,10 @@ def test_a_constant_action_is_a_check_line(tmp_path):
     line = next(x for x in text.splitlines() if x.startswith("action ="))
     assert "CHECK" in line
     assert re.search(r"/action.data: .*CHECK: constant in every sampled message", text)
+    # Ingest takes it, and says so (issue 24, item 8).
+    report = ingest([path], tmp_path / "ds", loads_mapping(text.replace('success = ["path"]', 'all = "success"')))
+    assert report.bad == []
+    assert [w for w in report.warnings if "action is constant over all 20 steps ([0, 0, 0, 0, ...])" in w]
 
 
 def test_the_lift_hdf5_draft_names_the_task_and_leaves_outcomes_out(tmp_path):

@@ -75,6 +75,14 @@ def f32_list_array(a: np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(offsets, pa.array(a.reshape(-1)))
 
 
+MIN_STEPS_CONSTANT = 10  # a shorter episode may hold still; a longer one with every value fixed is not recorded
+
+
+def _first_values(row: np.ndarray) -> str:
+    shown = ", ".join(f"{v:.4g}" for v in row[:4])
+    return f"[{shown}{', ...' if len(row) > 4 else ''}]"
+
+
 def _check_finite(a: np.ndarray, col: str, ep: EpisodeData) -> None:
     bad = ~np.isfinite(a)
     if bad.any():
@@ -110,6 +118,12 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
         ep.warnings.append("1 step only (one message on the clock topic?)")
     elif dup := int(np.count_nonzero(dt == 0)):
         ep.warnings.append(f"{dup} of {n} steps have the same time as the step before (duplicate timestamps)")
+    for name, values in (("action", ep.action), ("state", ep.state)):
+        if n >= MIN_STEPS_CONSTANT and values.shape[1] and np.all(values == values[:1]):
+            ep.warnings.append(f"{name} is constant over all {n} steps ({_first_values(values[0])}): "
+                               f"{'the command was not recorded?' if name == 'action' else 'a sensor not streamed?'}"
+                               " a scorer or policy learns nothing from it; check the mapping's "
+                               f"{name} fields (`carf inspect` flags constant fields)")
     cols: dict[str, Any] = {
         S.EPISODE_ID: pa.array(np.full(n, ep.episode_id, dtype=object), pa.string()),
         S.STEP: pa.array(np.arange(n, dtype=np.int32)),

@@ -1,0 +1,122 @@
+"""Walk the README's "Your own recordings" on the three kinds of data of issue 24 and write the transcript
+to docs/own-data.md: the commands and what they print, as they ran (nothing typed by hand).
+
+    python tests/own_data_walk.py [WORKDIR]     # default: a temporary folder
+
+The recordings come from tests/own_data_fixtures.py (mcap's writer, h5py); the edits a user makes to the
+draft are scripted here and shown as the lines changed. Takes a few minutes on two cores.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from own_data_fixtures import write_franka_mcap, write_lift_hdf5, write_sidecar  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_LINES = 40  # of one command's output in the transcript; the rest is counted
+
+
+def run(cwd: Path, cmd: str, out: list[str]) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "100", "NO_COLOR": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    res = subprocess.run(shlex.split(cmd), cwd=cwd, capture_output=True, text=True, env=env, timeout=1200)
+    lines = (res.stdout + res.stderr).rstrip().splitlines()
+    shown = lines[:MAX_LINES] + ([f"[... {len(lines) - MAX_LINES} more lines]"] if len(lines) > MAX_LINES else [])
+    out += ["```console", f"$ {cmd}", *shown] + ([f"[exit status {res.returncode}]"] if res.returncode else []) + ["```", ""]
+    return res
+
+
+def edit(path: Path, changes: list[tuple[str, str]], out: list[str], why: str) -> None:
+    """Apply regex replacements to a draft, and show the lines as they were and as they are."""
+    text = path.read_text()
+    shown = []
+    for pattern, new in changes:
+        m = re.search(pattern, text, re.M)
+        if m is None:
+            raise SystemExit(f"{path}: no line matches {pattern!r}")
+        shown += [f"- {line}" for line in m.group(0).splitlines()] + [f"+ {line}" for line in new.splitlines()]
+        text = text[:m.start()] + new + text[m.end():]
+    path.write_text(text)
+    out += [f"{why}:", "", "```diff", *shown, "```", ""]
+
+
+def franka(work: Path, out: list[str]) -> None:
+    rec = work / "teleop"
+    for i in range(4):
+        write_franka_mcap(rec / f"episode_{i}.mcap", ep=i)
+    out += ["## 1. Four Franka teleop JSON MCAPs (no failed episode)", "",
+            "`/robot_state` (joint positions, all-zero velocities and efforts, `cartesian_position`, gripper), "
+            "`/vr_controller` (four booleans, among them `success` and `failure`), `/action.data` float[7], and a "
+            "`/tf` whose first message is stamped 0.", ""]
+    run(work, "carf inspect teleop/episode_0.mcap teleop/episode_1.mcap teleop/episode_2.mcap teleop/episode_3.mcap", out)
+    run(work, "carf inspect teleop/episode_0.mcap teleop/episode_1.mcap teleop/episode_2.mcap teleop/episode_3.mcap "
+              "--draft-mapping franka.toml", out)
+    out += ["The draft as written:", "", "```toml", *(work / "franka.toml").read_text().rstrip().splitlines(), "```", ""]
+    edit(work / "franka.toml", [(r'^task = .*$', 'task = "franka_pick"'),
+                                (r'^success = \["path"\]\n(.*\n){2}# all = "success".*$', 'all = "success"')], out,
+         "The CHECK lines a user edits: the task's name, and the labels (every episode of this set succeeded)")
+    run(work, "carf ingest teleop --out franka_ds --mapping franka.toml", out)
+    run(work, "carf label franka_ds", out)
+    run(work, "carf score franka_ds", out)
+    run(work, "carf audit franka_ds", out)
+    run(work, "carf info franka_ds --episodes", out)
+
+
+def lift(work: Path, out: list[str], sidecar: bool) -> None:
+    name = "lift_failed" if sidecar else "lift"
+    rec = work / name
+    write_lift_hdf5(rec / "lift.hdf5", n_demos=10, n=60)
+    if sidecar:
+        write_sidecar(rec / "labels.csv", {f"lift/demo_{i}": i not in (3, 7) for i in range(1, 11)})
+        out += ["## 3. The same HDF5 with two demos marked failed in a CSV sidecar", "",
+                "`lift_failed/labels.csv`: columns `episode_id, success`; `lift/demo_3` and `lift/demo_7` failed.", ""]
+    else:
+        out += ["## 2. A simulator's robomimic-style HDF5 of a Panda lift (10 demos, `env` = Lift)", ""]
+    run(work, f"carf inspect {name}/lift.hdf5", out)
+    run(work, f"carf inspect {name}/lift.hdf5 --draft-mapping {name}.toml", out)
+    out += ["The draft as written:", "", "```toml", *(work / f"{name}.toml").read_text().rstrip().splitlines(), "```", ""]
+    if sidecar:
+        edit(work / f"{name}.toml", [(r'^all = "success".*\n(.*\n)# success = \["csv"\]\n# csv = "labels.csv"$',
+                                      'success = ["csv"]\ncsv = "labels.csv"')], out,
+             "The labels from the sidecar instead of `all = \"success\"`")
+    ds = f"{name}_ds"
+    run(work, f"carf ingest {name} --out {ds} --mapping {name}.toml", out)
+    run(work, f"carf label {ds}", out)
+    run(work, f"carf score {ds}", out)
+    run(work, f"carf audit {ds}", out)
+    run(work, f"carf view {ds} --rrd {name}_views", out)
+    res = run(work, f"carf info {ds} --episodes", out)
+    if sidecar:
+        run(work, f"carf annotate {ds} 0000_lift_demo_3 20:40 failure_critical", out)
+        run(work, f"carf annotate {ds} lift/demo_3 20:40 failure_critical --note 'drops the cube'", out)
+        run(work, f"carf score {ds}", out)
+        run(work, f"carf train {ds} --method carf --out {name}_runs/carf --steps 200", out)
+        run(work, f"carf export {ds} --format lerobot --out {name}_lerobot", out)
+    del res
+
+
+def main() -> None:
+    work = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(tempfile.mkdtemp(prefix="carf-own-data-"))
+    work.mkdir(parents=True, exist_ok=True)
+    out = ["# Your own recordings, walked through (issue 24)", "",
+           "The README's \"Your own recordings\" section run on three kinds of data a new user brings, as "
+           "`tests/own_data_walk.py` ran it (files written by `tests/own_data_fixtures.py` with mcap's writer and "
+           "h5py; every output below is pasted by that script, at 100 columns, long outputs cut at "
+           f"{MAX_LINES} lines). Regenerate: `python tests/own_data_walk.py`.", ""]
+    franka(work, out)
+    lift(work, out, sidecar=False)
+    lift(work, out, sidecar=True)
+    text = "\n".join(out).replace(str(work) + "/", "").replace(str(work), ".") + "\n"
+    (ROOT / "docs" / "own-data.md").write_text(text)
+    print(f"wrote {ROOT / 'docs' / 'own-data.md'} (work folder {work})")
+
+
+if __name__ == "__main__":
+    main()
