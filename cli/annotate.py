@@ -21,6 +21,7 @@ _HELP = {
     "author": "Who (default: $CARF_AUTHOR, else the login name).",
     "list": "List the annotations (also what `carf annotate DS` alone does).",
     "remove": "Remove the annotation with this id (repeatable).",
+    "json": "Print the rows added, removed or listed as JSON on stdout.",
     "import": "Add every row of a CSV or Parquet file: episode_id, start_step, end_step (exclusive), class, "
               "and optionally note, author. All rows or none.",
 }
@@ -40,6 +41,7 @@ def register(app: typer.Typer) -> None:
         list_: Annotated[bool, typer.Option("--list", help=_HELP["list"])] = False,
         remove: Annotated[list[int] | None, typer.Option("--remove", metavar="ID", help=_HELP["remove"])] = None,
         import_: Annotated[Path | None, typer.Option("--import", metavar="FILE", help=_HELP["import"])] = None,
+        as_json: Annotated[bool, typer.Option("--json", help=_HELP["json"])] = False,
     ) -> None:
         """Correct the scorer: give a step range of a failed episode a class. `carf score` applies the
         annotations to `curated` (the latest wins where they overlap), `carf train` trains on them,
@@ -60,11 +62,23 @@ def register(app: typer.Typer) -> None:
             if adding:
                 start, end = annotations.parse_range(steps)
                 rows = annotations.add(dataset, episode, start, end, cls, note=note, author=author)
-                _print_rows(rows, "added")
             elif remove:
-                _print_rows(annotations.remove(dataset, list(remove)), "removed")
+                rows = annotations.remove(dataset, list(remove))
             elif import_ is not None:
                 rows = annotations.import_rows(dataset, import_, author=author)
+            else:
+                rows = annotations.read(dataset)
+            if as_json:
+                import json
+
+                what = "added" if adding else "removed" if remove else "imported" if import_ is not None else "listed"
+                common.console.print_json(json.dumps({what: rows.to_dicts()}, default=str))
+                return
+            if adding:
+                _print_rows(rows, "added")
+            elif remove:
+                _print_rows(rows, "removed")
+            elif import_ is not None:
                 common.console.print(f"imported {len(rows)} annotation(s) from {escape(str(import_))}", highlight=False)
             if actions:
                 common.console.print(f"apply them: carf score {escape(str(ds))}, with the options it last ran with "

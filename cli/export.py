@@ -36,6 +36,7 @@ def export_cmd(
     robot_type: Annotated[str | None, typer.Option(help="robot_type recorded in meta/info.json.")] = _D.robot_type,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier export in --out (only once the "
                                             "new one is complete).")] = _D.overwrite,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")] = False,
 ) -> None:
     """Export successful episodes and the progressive segments of failed ones (or the classes --keep names),
     with per-frame carf.class, carf.importance and carf.weight, in a format LeRobot loads (docs/export.md)."""
@@ -57,6 +58,12 @@ def export_cmd(
             job = bar.add_task("export", total=None)
             r = export_lerobot(dataset, out, cfg, on_episode=lambda done, total: bar.update(job, completed=done,
                                                                                              total=total))
+        if as_json:
+            import dataclasses
+            import json
+
+            common.console.print_json(json.dumps(dataclasses.asdict(r), default=str))
+            return
         shares = ", ".join(f"{c} {r.class_frames[c]}" for c in S.CLASSES if c in r.class_frames)
         common.console.print(
             f"exported {r.episodes} episodes ({r.frames} frames: {shares}) at {r.fps} fps, "

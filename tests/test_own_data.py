@@ -162,6 +162,8 @@ def test_info_lists_the_episode_ids_and_annotate_suggests_them(tmp_path):
     assert "'lift/demo_2'" in res.stderr and "carf info DS --episodes" in res.stderr
     res = runner.invoke(app, ["annotate", str(tmp_path / "ds"), "lift/demo2", "10:20", "progressive"])
     assert res.exit_code == 2 and "did you mean 'lift/demo_2'" in res.stderr
+    res = runner.invoke(app, ["annotate", str(tmp_path / "ds"), "--json"])
+    assert [r["episode_id"] for r in json.loads(res.stdout)["listed"]] == ["lift/demo_2"]
 
 
 def _carf80(*args) -> subprocess.CompletedProcess[str]:
