@@ -21,14 +21,15 @@ sys.path.insert(0, str(Path(__file__).parent))
 from own_data_fixtures import write_franka_mcap, write_lift_hdf5, write_sidecar  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-MAX_LINES = 40  # of one command's output in the transcript; the rest is counted
+HEAD, TAIL = 14, 26  # lines of a long output kept from its start and its end (warnings and notices come last)
 
 
 def run(cwd: Path, cmd: str, out: list[str]) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "100", "NO_COLOR": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     res = subprocess.run(shlex.split(cmd), cwd=cwd, capture_output=True, text=True, env=env, timeout=1200)
     lines = (res.stdout + res.stderr).rstrip().splitlines()
-    shown = lines[:MAX_LINES] + ([f"[... {len(lines) - MAX_LINES} more lines]"] if len(lines) > MAX_LINES else [])
+    shown = lines if len(lines) <= HEAD + TAIL else \
+        lines[:HEAD] + [f"[... {len(lines) - HEAD - TAIL} lines left out]"] + lines[-TAIL:]
     out += ["```console", f"$ {cmd}", *shown] + ([f"[exit status {res.returncode}]"] if res.returncode else []) + ["```", ""]
     return res
 
@@ -92,6 +93,8 @@ def lift(work: Path, out: list[str], sidecar: bool) -> None:
     run(work, f"carf score {ds}", out)
     run(work, f"carf audit {ds}", out)
     run(work, f"carf view {ds} --rrd {name}_views", out)
+    if not sidecar:
+        run(work, f"carf view {ds} --rrd {name}_views --include-success", out)
     res = run(work, f"carf info {ds} --episodes", out)
     if sidecar:
         run(work, f"carf annotate {ds} 0000_lift_demo_3 20:40 failure_critical", out)
@@ -102,6 +105,33 @@ def lift(work: Path, out: list[str], sidecar: bool) -> None:
     del res
 
 
+SUMMARY = """## What the walk shows (issue 24, item by item)
+
+1. `carf view` writes the recordings of datasets whose failed episodes record no failure_step (section 3)
+   and of all-success data with `--include-success` (section 2); `--screenshot` pauses at the middle of
+   the g series there instead of failing.
+2. The Franka draft maps `action` to `/action.data` float[7], keeps `/vr_controller`'s booleans (among
+   them `success` and `failure`) out of state and action and lists the outcome-like ones under
+   `[labels]`, leaves the all-zero velocities and efforts out of `state` with the reason, offers
+   `cartesian_position[0:3]` as `ee_pos` (a CHECK), and names the evidence of every field.
+3. On all-success data `carf score` and `carf audit` say there is no failed episode and what that leaves
+   them able to tell, and give held-out recall and false alarm with the number of samples and a Wilson
+   interval.
+4. The HDF5's `env` attribute is the task (`task = "Lift"` in the draft, and read by ingest); the MCAP
+   draft has a `task =` CHECK line; `carf export` runs to the end.
+5. `carf info DS --episodes` lists the ids; `carf annotate` given the viewer's recording name says which
+   id it stands for.
+6. At 80 / 100 columns topic names, field paths and the audit's headers are whole; four files with the
+   same topics are one table.
+7. `--help` shows flags without a value, arguments in capitals and one default style
+   (`tests/test_cli_conventions.py`).
+8. `carf inspect` flags the constant fields and the `/tf` topic stamped 0; ingest warns about an episode
+   whose whole action or state is constant.
+
+Not done: offline evaluation of a policy on recorded data (`carf eval RUN --dataset DS`, item 9).
+"""
+
+
 def main() -> None:
     work = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(tempfile.mkdtemp(prefix="carf-own-data-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -109,10 +139,13 @@ def main() -> None:
            "The README's \"Your own recordings\" section run on three kinds of data a new user brings, as "
            "`tests/own_data_walk.py` ran it (files written by `tests/own_data_fixtures.py` with mcap's writer and "
            "h5py; every output below is pasted by that script, at 100 columns, long outputs cut at "
-           f"{MAX_LINES} lines). Regenerate: `python tests/own_data_walk.py`.", ""]
+           f"their first {HEAD} and last {TAIL} lines). `carf view` is run with `--rrd` (no display here), and "
+           "`--screenshot` needs a Vulkan driver, which this machine lacks (`tests/test_viewer.py` checks the step "
+           "it pauses at on a dataset without a failure_step). Regenerate: `python tests/own_data_walk.py`.", ""]
     franka(work, out)
     lift(work, out, sidecar=False)
     lift(work, out, sidecar=True)
+    out.append(SUMMARY)
     text = "\n".join(out).replace(str(work) + "/", "").replace(str(work), ".") + "\n"
     (ROOT / "docs" / "own-data.md").write_text(text)
     print(f"wrote {ROOT / 'docs' / 'own-data.md'} (work folder {work})")
