@@ -34,6 +34,7 @@ _HELP = {
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
     "include_success": "Include the successful episodes in the view.",
     "name": "Name of the recording (default: from the thresholds).",
+    "json": "Print the result as JSON on stdout (warnings in metrics.warnings; the progress bar stays on stderr).",
     "ray": "Run the scorer's inference as Ray tasks, one per group of episodes: 'local' starts Ray on this machine, "
            "'auto' joins this machine's cluster, or a cluster address (ray://head:10001). Training stays here. "
            "Needs carf[ray]; DS must be a path every node sees (docs/scale.md).",
@@ -78,10 +79,11 @@ def register(app: typer.Typer) -> None:
         camera: Annotated[str | None, typer.Option(help=_HELP["camera"])] = ScoreConfig.camera,
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
-        serve: Annotated[bool, typer.Option("--serve", help=_HELP["serve"])] = False,
+        serve: Annotated[bool, typer.Option("--serve/--no-serve", help=_HELP["serve"])] = False,
         include_success: Annotated[bool, typer.Option("--include-success", help=_HELP["include_success"])] = False,
         name: Annotated[str | None, typer.Option(help=_HELP["name"])] = None,
         ray: Annotated[str | None, typer.Option("--ray", metavar="ADDRESS", help=_HELP["ray"])] = ScoreConfig.ray,
+        as_json: Annotated[bool, typer.Option("--json", help=_HELP["json"])] = False,
     ) -> None:
         """Train (or reuse) the progress scorer, score every action chunk, and split failed episodes into
         progressive / failure-critical / indeterminate segments. Changing only --tau1/--tau2 re-classifies
@@ -106,7 +108,13 @@ def register(app: typer.Typer) -> None:
                 claim(rrd, "view", "--rrd")
             with common.progress_bar(transient=True) as bar:
                 result = score_dataset(dataset, config, retrain=retrain, progress=bar)
-            _print_score(ds, result)
+            if as_json:
+                _print_json({"dataset": str(ds), "result": result.path, "trained": result.trained,
+                             "classes": result.summary.to_dicts(), "thresholds": result.thresholds,
+                             "metrics": result.metrics, "failure_position": result.failure_position,
+                             "notices": result.notices, "outputs": result.outputs})
+            else:
+                _print_score(ds, result)
             if view or rrd is not None or serve:
                 from carf_data import view as viewer
 
@@ -125,6 +133,7 @@ def register(app: typer.Typer) -> None:
         target: Annotated[str, typer.Option("--target", help="What the recommended pair optimises: detection "
                                             "(held-out recall) or annotations (Cohen's kappa with `carf annotate`'s "
                                             "classes), both under the false-alarm budget.")] = a.target,
+        as_json: Annotated[bool, typer.Option("--json", help=_HELP["json"])] = False,
     ) -> None:
         """Sweep tau1 and tau2: class fractions, held-out recall and false-alarm rate for each pair, a
         histogram of g per K, and a recommended pair under a false-alarm budget. Writes report.md + PNGs."""
@@ -134,7 +143,13 @@ def register(app: typer.Typer) -> None:
         with common.user_errors():
             dataset = Dataset.open(ds)
             result = audit_dataset(dataset, AuditConfig(false_alarm_budget=budget, target=target), out)
-            _print_audit(ds, result, budget)
+            if as_json:
+                _print_json({"dataset": str(ds), "recommended": result.recommended, "in_use": result.current,
+                             "annotated": result.annotated, "failure_position": result.failure_position,
+                             "notices": result.notices, "report": str(result.report),
+                             "plots": [str(p) for p in result.plots], "sweep": result.table.to_dicts()})
+            else:
+                _print_audit(ds, result, budget)
             if apply:
                 from carf_data.core.errors import CarfError
                 from carf_data.score.stage import apply_thresholds
@@ -145,7 +160,14 @@ def register(app: typer.Typer) -> None:
                                     hint="apply them one at a time with `carf score DS --tau1 .. --tau2 ..`")
                 tau1, tau2 = pairs.pop()
                 applied = apply_thresholds(dataset, tau1, tau2)
-                _print_score(ds, applied)
+                if not as_json:
+                    _print_score(ds, applied)
+
+
+def _print_json(obj: dict) -> None:
+    import json
+
+    common.console.print_json(json.dumps(obj, default=str))
 
 
 def _print_score(path: Path, r) -> None:
@@ -195,9 +217,9 @@ def _print_position(summary: dict | None, title: str) -> None:
     out = common.console
     if summary:
         table = Table(title=escape(title))
-        for c in ("failure mode", "position", "chunks", "progressive", "failure-crit.", "indet.", "recall"):
+        for c in ("failure mode", "position", "chunks", "prog.", "crit.", "indet.", "recall"):
             table.add_column(c, justify="left" if c in ("failure mode", "position") else "right",
-                             no_wrap=c == "failure mode")
+                             no_wrap=c == "failure mode", overflow="fold")
         for mode, per in summary["modes"].items():
             for i, pos in enumerate(p for p in fp.POSITIONS if p in per):
                 v = per[pos]
@@ -224,6 +246,10 @@ def _print_annotations(a: dict) -> None:
                              "or removed?): check them with `carf annotate DS --list`", highlight=False)
 
 
+_AUDIT_HEADERS = {"progressive": "prog.", "failure_critical": "crit.", "indeterminate": "indet.",
+                  "false_alarm": "false alarm", "progressive_false_alarm": "prog. false alarm"}
+
+
 def _print_audit(path: Path, r, budget: float) -> None:
     out = common.console
     cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "false_alarm",
@@ -232,8 +258,8 @@ def _print_audit(path: Path, r, budget: float) -> None:
         cur = r.current[task]
         table = Table(title=f"carf audit {escape(str(path))}: task {escape(task or '(none)')} (K = {rec['K']})")
         table.add_column("")
-        for c in cols:
-            table.add_column(c.replace("_", " "), justify="right")
+        for c in cols:  # short headers: an 80-column terminal shows all of them (folded, never cut)
+            table.add_column(_AUDIT_HEADERS.get(c, c.replace("_", " ")), justify="right", overflow="fold")
         for row in r.table.filter(r.table["task"] == task).iter_rows(named=True):
             mark = ""
             if abs(row["tau1"] - rec["tau1"]) < 1e-9 and abs(row["tau2"] - rec["tau2"]) < 1e-9:
@@ -242,6 +268,8 @@ def _print_audit(path: Path, r, budget: float) -> None:
                 mark += "•"
             table.add_row(mark, *[_f(row[c]) for c in cols], style="bold" if "★" in mark else None)
         out.print(table)
+        out.print("prog. / crit. / indet.: shares of the failed episodes' chunks called progressive / "
+                  "failure-critical / indeterminate", highlight=False)
         out.print(f"• in use: tau1 {_f(cur['tau1'])}, tau2 {_f(cur['tau2'])} (recall {_f(cur.get('recall'))}, "
                   f"false alarm {_f(cur.get('false_alarm'))})", highlight=False)
         out.print(f"★ recommended (false-alarm budget {budget:g}): tau1 {_f(rec['tau1'])}, tau2 {_f(rec['tau2'])} "
