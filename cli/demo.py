@@ -109,7 +109,7 @@ def register(app: typer.Typer) -> None:
         manifest = json.loads((ds / "carf.json").read_text())
         score = manifest.get("metrics", {}).get("score", {})
         audit = manifest.get("metrics", {}).get("audit", {})
-        from carf_data.audit.stage import AuditConfig
+        from carf_data.audit.config import AuditConfig
 
         table = Table(title="carf demo: the bundled pick-and-lift sample", show_header=True)
         table.add_column("stage")

@@ -10,8 +10,7 @@ from rich.markup import escape
 
 from carf_cli import common
 from carf_data.core import schema as S
-from carf_data.export.lerobot import ExportConfig
-from carf_data.export.selection import DEFAULT_KEEP
+from carf_data.export.config import DEFAULT_KEEP, ExportConfig
 
 FORMATS = ("lerobot",)
 _D = ExportConfig()

@@ -12,7 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli.common import console, err_console, progress_bar, user_errors
-from carf_data.ingest.stage import IngestConfig
+from carf_data.ingest.config import IngestConfig
 
 _DEFAULTS = IngestConfig()
 _SHOWN = 10  # warning lines printed (--json lists them all)

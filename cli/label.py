@@ -36,7 +36,7 @@ _HELP = {
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the carf app."""
-    from carf_data.label.stage import LabelConfig
+    from carf_data.label.config import LabelConfig
     d = LabelConfig()
 
     @app.command("label")

@@ -10,7 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli import common
-from carf_data.score.thresholds import TAU1_SCALE, TAU2_SCALE
+from carf_data.score.config import TAU1_SCALE, TAU2_SCALE
 
 _HELP = {
     "tau1": "Progressive if g >= tau1 (default: {c1:g} / K, K = subtasks of the task's successful episodes).",
@@ -40,7 +40,7 @@ _HELP = {
 }
 
 
-# The formula's constants come from carf_data.score.thresholds (defined once there).
+# The formula's constants come from carf_data.score.config (defined once there).
 _HELP["tau1"] = _HELP["tau1"].format(c1=TAU1_SCALE)
 _HELP["tau2"] = _HELP["tau2"].format(c2=TAU2_SCALE)
 
@@ -51,9 +51,8 @@ def _f(v) -> str:
 
 def register(app: typer.Typer) -> None:
     """Add `score` and `audit` to the carf app."""
-    from carf_data.audit.stage import AuditConfig
-    from carf_data.score.config import ScorerConfig
-    from carf_data.score.stage import ScoreConfig
+    from carf_data.audit.config import AuditConfig
+    from carf_data.score.config import ScoreConfig, ScorerConfig
 
     d = ScorerConfig()
     a = AuditConfig()

@@ -40,6 +40,7 @@ import polars as pl
 
 from carf_data.annotate import annotations
 from carf_data.audit import agreement
+from carf_data.audit.config import GRID, TARGETS, AuditConfig  # noqa: F401 - GRID: audit.GRID
 from carf_data.core import defaults
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
@@ -50,22 +51,6 @@ from carf_data.score import stage as score
 STAGE = "audit"
 AUDIT_DIR = "audit"
 REPORT = "report.md"
-GRID = (0.05, 0.1, 0.15, 0.2, 0.25, 0.35, 0.5, 0.75)  # threshold magnitudes, in units of 1/K
-
-
-@dataclass(frozen=True)
-class AuditConfig:
-    tau1_grid: tuple[float, ...] = GRID  # tau1 = x / K
-    tau2_grid: tuple[float, ...] = GRID  # tau2 = -x / K
-    false_alarm_budget: float = 0.05  # the most false alarms (and progressive false alarms) accepted
-    bins: int = 60  # histogram bins
-    target: str = "detection"  # what the recommended pair optimises: "detection" or "annotations" (kappa)
-    min_annotated_chunks: int = 50  # fewer annotated chunks: the agreement is reported with a warning
-
-
-TARGETS = ("detection", "annotations")
-
-
 @dataclass
 class AuditResult:
     table: pl.DataFrame  # one row per (task, tau1, tau2)

@@ -42,15 +42,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from carf_data.core import schema as S
-from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1
+from carf_data.core.defaults import CHUNK_HORIZON
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_data.export import lerobot_stats as stats
 from carf_data.export import selection
+from carf_data.export.config import DATA_FILE_SIZE_MB, ExportConfig, paper_lambda1  # noqa: F401 - L.ExportConfig
 
 CODEBASE_VERSION = "v3.0"  # the LeRobot format version written (LeRobot 0.4.4 reads it)
 CHUNKS_SIZE = 1000  # LeRobot's DEFAULT_CHUNK_SIZE: files per chunk folder
-DATA_FILE_SIZE_MB = 100  # LeRobot's DEFAULT_DATA_FILE_SIZE_IN_MB: a new data file once one reaches this size
 VIDEO_FILE_SIZE_MB = 200  # recorded in info.json as LeRobot does (no videos are written)
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -76,30 +76,6 @@ DEFAULT_FEATURES = {k: {"dtype": d, "shape": [1], "names": None} for k, d in (
     (TIMESTAMP, "float32"), (FRAME_INDEX, "int64"), (EPISODE_INDEX, "int64"), (INDEX, "int64"), (TASK_INDEX, "int64"))}
 
 FPS_TOLERANCE = 0.02  # an episode whose own fps differs from the export's by more is reported
-
-
-def paper_lambda1() -> float:
-    """lambda1, the weight of L_suc|fail in the paper's loss; defined once (``core.defaults``)."""
-    return LAMBDA1
-
-
-@dataclass(frozen=True)
-class ExportConfig:
-    """Everything `carf export --format lerobot` runs with; the CLI reads its defaults from here."""
-
-    keep: tuple[str, ...] = selection.DEFAULT_KEEP
-    progressive_weight: float | None = None  # lambda_progressive of the weights; None: the paper's lambda1
-    min_length: int = 1  # runs shorter than this many steps are left out
-    cameras: tuple[str, ...] | None = None  # None: every camera of the dataset; () none
-    fps: int | None = None  # None: the rounded median fps of the exported episodes
-    task: str | None = None  # the task of episodes that have none
-    robot_type: str | None = None
-    overwrite: bool = False  # replace DIR if it already holds a LeRobot dataset
-    data_file_size_mb: int = DATA_FILE_SIZE_MB
-
-    def class_weights(self) -> dict[str, float]:
-        w = paper_lambda1() if self.progressive_weight is None else self.progressive_weight
-        return {S.SUCCESS_CLASS: 1.0, S.PROGRESSIVE: float(w), S.FAILURE_CRITICAL: 0.0, S.INDETERMINATE: 0.0}
 
 
 @dataclass

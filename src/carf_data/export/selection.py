@@ -35,10 +35,10 @@ import polars as pl
 
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
+from carf_data.export.config import DEFAULT_KEEP  # noqa: F401 - selection.DEFAULT_KEEP
 
 # Per-frame class codes in the export: the index into schema.CLASSES.
 CLASS_CODE = {name: i for i, name in enumerate(S.CLASSES)}
-DEFAULT_KEEP = (S.SUCCESS_CLASS, S.PROGRESSIVE)
 
 RUN = "run"  # the exported episode a step belongs to (0-based, in export order)
 

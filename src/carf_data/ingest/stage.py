@@ -30,22 +30,12 @@ from carf_data.core.store import Dataset, file_sha256, fingerprint, part_problem
 from carf_data.executor import cluster
 from carf_data.executor.local import run_tasks
 from carf_data.ingest import labels_source, sources
+from carf_data.ingest.config import IngestConfig
 from carf_data.ingest.mapping import Mapping
 from carf_data.ingest.sources import EpisodeData, Unit
 from carf_data.ingest.sources import fields as F
 
 STAGE = "ingest"
-
-
-@dataclass(frozen=True)
-class IngestConfig:
-    """Knobs of the ingest run (the mapping says what to read; this says how)."""
-
-    workers: int = 1  # processes reading units in parallel (this one and workers - 1 helpers; carf_data.executor.local)
-    skip_bad: bool = False  # a bad unit is reported either way; with skip_bad the run still succeeds
-    prune: bool = False  # drop episodes of sources not found under this run's SRC paths
-    ray: str | None = None  # a Ray address ("local", "auto", ray://...): one Ray task per unit (carf_data.executor.cluster)
-    ray_retries: int = cluster.RETRIES  # re-runs of a Ray task whose worker died, before the run fails (nothing published)
 
 
 @dataclass

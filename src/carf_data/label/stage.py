@@ -33,61 +33,10 @@ from carf_data.label import progress as P
 from carf_data.label import subtasks as ST
 from carf_data.label import synthetic as SY
 from carf_data.label import synthetic_kinds as SK
+from carf_data.label.config import LabelConfig
 
 STAGE = "label"
 PHASES = ("read", "segment", "label", "synthetic", "write")
-
-
-@dataclass(frozen=True)
-class LabelConfig:
-    """Every knob of `carf label`, with its default (the CLI reads its defaults from here)."""
-
-    beta: float = P.BETA  # eq. (3) curvature; paper: 1
-    t0: int = P.T0  # ramp length in steps; paper: 30
-    close_threshold: float = ST.CLOSE_THRESHOLD  # hysteresis: closed once g >= this
-    open_threshold: float = ST.OPEN_THRESHOLD  # ... open once g <= this
-    min_dwell: float = ST.MIN_DWELL_S  # seconds: a gripper state held shorter is chatter (per-episode step rate)
-    rescale: bool = True  # stretch each episode's gripper range to 0..1 before thresholding
-    min_swing: float = ST.MIN_SWING  # an episode whose gripper moves less than this has K = 1
-    variants: int = SY.VARIANTS  # synthetic failures per successful episode
-    perturbations: int = SY.PERTURBATIONS  # flipped windows per variant
-    width: int = SY.WIDTH  # steps per flipped window (and per window of the action kinds)
-    seed: int = 0
-    # Which synthetic failures, `variants` of each (carf_data.label.synthetic_kinds.KINDS); the paper's: flips only.
-    kinds: tuple[str, ...] = (SK.FLIP,)
-    # State index of each object's position x (x, y, z follow): for the object_offset kind and the
-    # scorer's object-aware state (`carf score --object-state`). Empty: the state names no object.
-    objects: tuple[int, ...] = ()
-
-    def validate(self) -> None:
-        def bad(flag: str, why: str) -> CarfError:
-            return CarfError(f"--{flag} {why}", hint="see `carf label --help` for the default")
-
-        if not self.beta > 0:
-            raise bad("beta", f"must be > 0 (got {self.beta})")
-        if self.t0 < 1:
-            raise bad("t0", f"must be >= 1 (got {self.t0})")
-        if not 0.0 <= self.open_threshold < self.close_threshold <= 1.0:
-            raise bad("open-threshold", f"must satisfy 0 <= open ({self.open_threshold}) < close "
-                                        f"({self.close_threshold}) <= 1")
-        if not self.min_dwell > 0:
-            raise bad("min-dwell", f"must be > 0 seconds (got {self.min_dwell})")
-        if not 0.0 < self.min_swing <= 1.0:
-            raise bad("min-swing", f"must be in (0, 1] (got {self.min_swing})")
-        if self.variants < 0:
-            raise bad("variants", f"must be >= 0 (got {self.variants})")
-        if self.perturbations < 1:
-            raise bad("perturbations", f"must be >= 1 (got {self.perturbations})")
-        if self.width < 1:
-            raise bad("width", f"must be >= 1 (got {self.width})")
-        try:
-            SK.parse_kinds(",".join(self.kinds))
-        except ValueError as e:
-            raise bad("kinds", str(e)) from None
-        if any(k in SK.NEEDS_OBJECTS for k in self.kinds) and not self.objects:
-            raise bad("kinds", "object_offset needs the state index of at least one object position (--objects 4)")
-        if any(i < 0 for i in self.objects):
-            raise bad("objects", f"are state indices and must be >= 0 (got {list(self.objects)})")
 
 
 @dataclass

@@ -1,11 +1,15 @@
-"""The scorer's hyper-parameters, in a module of their own so that reading the defaults (the CLI's
-help, the score stage's config) does not import torch."""
+"""The score stage's settings and the scorer's hyper-parameters, in a module of their own so that reading the
+defaults (the CLI's help) imports neither torch nor polars nor pyarrow."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from carf_data.core import defaults
+from carf_data.executor import cluster
+
+TAU1_SCALE = 0.25  # c1: tau1 = c1 / K (score.thresholds)
+TAU2_SCALE = 0.25  # c2: tau2 = -c2 / K
 
 
 @dataclass(frozen=True)
@@ -20,3 +24,27 @@ class ScorerConfig:
     epochs: int = 10  # paper
     val_share: float = 0.2  # share of successful episodes (with their synthetic variants) held out
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    """Everything `carf score` runs with; the CLI reads its defaults from here."""
+
+    scorer: ScorerConfig = field(default_factory=ScorerConfig)
+    tau1: float | None = None  # None: the default formula tau1 = c1 / K
+    tau2: float | None = None  # None: the default formula tau2 = -c2 / K
+    tau1_scale: float = TAU1_SCALE
+    tau2_scale: float = TAU2_SCALE
+    use_gripper: bool = True  # append `gripper` to the observation
+    # Object-aware state: append, for each object `carf label --objects` names, its position minus the
+    # end effector's (`ee_pos`), so "the object is in the hand" is one feature away (issue 16).
+    object_state: bool = False
+    # The scorer also sees this camera's frame of o_t through a small image encoder (scorer.ImageEncoder).
+    camera: str | None = None
+    # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
+    # (after a flipped window ends): see score_bank.unambiguous.
+    drop_ambiguous_synthetic: bool = True
+    # Run the inference as Ray tasks, one per group of episodes (an address as in carf_data.executor.cluster); how the
+    # work runs, not what it computes: not part of any fingerprint.
+    ray: str | None = None
+    ray_retries: int = cluster.RETRIES  # re-runs of a task whose worker died, before the run fails (nothing published)

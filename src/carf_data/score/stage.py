@@ -19,7 +19,7 @@ Three paths, cheapest first:
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -31,42 +31,17 @@ from carf_data.annotate import annotations
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
-from carf_data.executor import cluster
 from carf_data.score import bank as score_bank
 from carf_data.score import camera, detection, failure_position, segments, thresholds
 from carf_data.score import checks as score_checks
 from carf_data.score import parts as score_parts
-from carf_data.score.config import ScorerConfig
+from carf_data.score.config import ScoreConfig, ScorerConfig
 from carf_data.score.curated import curated_table
 
 SCORER_DIR = "scorer"
 HELDOUT_FILE = "heldout.parquet"
 STAGE = "score"
 SCORER_FORMAT = 2  # bump when what the scorer is trained or validated on changes (forces retraining)
-
-
-@dataclass(frozen=True)
-class ScoreConfig:
-    """Everything `carf score` runs with; the CLI reads its defaults from here."""
-
-    scorer: ScorerConfig = field(default_factory=ScorerConfig)
-    tau1: float | None = None  # None: the default formula tau1 = c1 / K
-    tau2: float | None = None  # None: the default formula tau2 = -c2 / K
-    tau1_scale: float = thresholds.TAU1_SCALE
-    tau2_scale: float = thresholds.TAU2_SCALE
-    use_gripper: bool = True  # append `gripper` to the observation
-    # Object-aware state: append, for each object `carf label --objects` names, its position minus the
-    # end effector's (`ee_pos`), so "the object is in the hand" is one feature away (issue 16).
-    object_state: bool = False
-    # The scorer also sees this camera's frame of o_t through a small image encoder (scorer.ImageEncoder).
-    camera: str | None = None
-    # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
-    # (after a flipped window ends): see score_bank.unambiguous.
-    drop_ambiguous_synthetic: bool = True
-    # Run the inference as Ray tasks, one per group of episodes (an address as in carf_data.executor.cluster); how the
-    # work runs, not what it computes: not part of any fingerprint.
-    ray: str | None = None
-    ray_retries: int = cluster.RETRIES  # re-runs of a task whose worker died, before the run fails (nothing published)
 
 
 @dataclass

@@ -28,9 +28,7 @@ import polars as pl
 
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
-
-TAU1_SCALE = 0.25  # c1: tau1 = c1 / K
-TAU2_SCALE = 0.25  # c2: tau2 = -c2 / K
+from carf_data.score.config import TAU1_SCALE, TAU2_SCALE  # noqa: F401 - c1, c2, defined with the settings
 
 
 def default_thresholds(num_subtasks: int, tau1_scale: float = TAU1_SCALE,
