@@ -26,6 +26,7 @@ DIR as it was; the next export to DIR deletes a killed run's temporary folder.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -45,8 +46,8 @@ from carf_data.core import schema as S
 from carf_data.core.defaults import CHUNK_HORIZON
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
+from carf_data.export import image_header, selection
 from carf_data.export import lerobot_stats as stats
-from carf_data.export import selection
 from carf_data.export.config import DATA_FILE_SIZE_MB, ExportConfig, paper_lambda1  # noqa: F401 - L.ExportConfig
 
 CODEBASE_VERSION = "v3.0"  # the LeRobot format version written (LeRobot 0.4.4 reads it)
@@ -128,10 +129,11 @@ def _fps(runs: pl.DataFrame, episodes: pl.DataFrame, config: ExportConfig, notic
 
 class _Frames:
     """One camera's images per episode, reading one part of `frames/<camera>` at a time (the part that
-    ingest wrote for the episode's source file; the whole table when the manifest does not say)."""
+    ingest wrote for the episode's source file; the whole table when the manifest does not say). What is known of
+    the cached part's images is kept by image (its size checked; its value counts, once decoded)."""
 
     def __init__(self, ds: Dataset, camera: str):
-        self.ds, self.table = ds, S.frames_table(camera)
+        self.ds, self.camera, self.table = ds, camera, S.frames_table(camera)
         self.listed = set(ds.parts(self.table))
         self.cached: tuple[str | None, dict[str, pl.DataFrame]] | None = None
 
@@ -147,7 +149,26 @@ class _Frames:
             by = {} if df is None else {k[0]: g.sort(S.STEP) for k, g in df.group_by(S.EPISODE_ID)}
             self.cached = (part, {k: (g[S.STEP].to_numpy(), g[S.IMAGE].to_list()) for k, g in by.items() if len(g)})
             self.checked: set[int] = set()  # ids of the cached images whose size was checked
+            self.counted: dict[int, np.ndarray] = {}  # id of a cached image -> its value counts
         return self.cached[1].get(episode_id)
+
+    def check_sizes(self, images: list[bytes], shape: tuple[int, ...], episode: str, path: str) -> None:
+        """Every image has the camera's size (read from its header; Pillow when the header does not say)."""
+        for data in {id(x): x for x in images if id(x) not in self.checked}.values():
+            if _image_shape(data, self.camera, episode, path) != shape:
+                raise CarfError(f"camera {self.camera!r} changes image size (LeRobot needs one size per camera)",
+                                path=path, episode=episode, hint="leave the camera out with --no-cameras")
+            self.checked.add(id(data))
+
+    def counts(self, picked: list[bytes]) -> np.ndarray:
+        """The value counts of the picked frames together (an image picked twice counts twice)."""
+        total = np.zeros((3, 256), np.int64)
+        for data in picked:
+            c = self.counted.get(id(data))
+            if c is None:
+                c = self.counted[id(data)] = stats.image_counts(data)
+            total += c
+        return total
 
 
 def _images_at(frames: tuple[np.ndarray, list[bytes]], steps: np.ndarray) -> list[bytes]:
@@ -156,7 +177,16 @@ def _images_at(frames: tuple[np.ndarray, list[bytes]], steps: np.ndarray) -> lis
     return [frames[1][i] for i in np.maximum(at, 0)]
 
 
+@functools.lru_cache(maxsize=64)
+def _frame_paths(n: int, ext: str) -> list[str]:
+    return [f"frame-{i:06d}.{ext}" for i in range(n)]
+
+
 def _image_shape(data: bytes, camera: str, episode: str, path: str) -> tuple[int, int, int]:
+    """(height, width, 3): LeRobot decodes every image to RGB."""
+    hw = image_header.size(data)
+    if hw is not None:
+        return hw[0], hw[1], 3
     import io
 
     from PIL import Image, UnidentifiedImageError
@@ -310,20 +340,44 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     tasks: dict[str, int] = {}
     for t in runs[S.TASK].to_list():
         tasks.setdefault(t, len(tasks))
-    class_code = frames[S.CLASS].replace_strict(selection.CLASS_CODE, return_dtype=pl.Int64).to_numpy()
-    importance = frames[S.IMPORTANCE].to_numpy().astype(np.float32)
-    weight = frames["weight"].to_numpy().astype(np.float32)
-    step = frames[S.STEP].to_numpy().astype(np.int64)
     run_of = frames[selection.RUN].to_numpy()
     bounds = np.searchsorted(run_of, np.arange(len(runs) + 1))  # frames are in run order
+    lengths = np.diff(bounds)
     hf_meta = json.dumps({"info": {"features": {k: _hf_type(v) for k, v in feats.items()}}})
     schema = pa.schema([pa.field(k, _arrow_type(v)) for k, v in feats.items()], metadata={"huggingface": hf_meta})
+
+    # Every frame's columns at once, in export order (an exported episode is the slice bounds[e]:bounds[e + 1]),
+    # in the dtypes LeRobot holds them in before writing (timestamps as Python floats: float64).
+    frame_index = np.arange(len(frames), dtype=np.int64) - np.repeat(bounds[:-1], lengths)
+    success = np.zeros((len(frames), 1), bool)
+    success[bounds[1:] - 1, 0] = runs[S.SUCCESS].fill_null(False).to_numpy()
+    cols: dict[str, np.ndarray] = {STATE: state, ACTION: action}
+    if gripper is not None:
+        cols[GRIPPER] = gripper[:, None]
+    if ee_pos is not None:
+        cols[EE_POS] = ee_pos
+    step = frames[S.STEP].to_numpy().astype(np.int64)
+    cols.update({
+        SUCCESS: success,
+        CLASS: frames[S.CLASS].replace_strict(selection.CLASS_CODE, return_dtype=pl.Int64).to_numpy()[:, None],
+        IMPORTANCE: frames[S.IMPORTANCE].to_numpy().astype(np.float32)[:, None],
+        WEIGHT: frames["weight"].to_numpy().astype(np.float32)[:, None],
+        STEP: step[:, None],
+        TIMESTAMP: frame_index / fps,
+        FRAME_INDEX: frame_index,
+        EPISODE_INDEX: np.repeat(np.arange(len(runs), dtype=np.int64), lengths),
+        INDEX: np.arange(len(frames), dtype=np.int64),
+        TASK_INDEX: np.repeat(np.array([tasks[t] for t in runs[S.TASK].to_list()], np.int64), lengths),
+    })
+    # LeRobot's per-episode statistics of every feature but the cameras, over whole columns (lerobot_stats).
+    vector_stats = {k: stats.episode_stats(v, bounds) for k, v in cols.items()}
+    image_counts = {cam: np.zeros((len(runs), 3, 256), np.int64) for cam in cameras}
+    sampled = np.array([len(stats.sample_indices(int(n))) for n in lengths], np.int64)
 
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         tmp.mkdir(parents=True)
-        ep_rows: list[dict[str, Any]] = []
-        total_stats = None
+        ep_meta: list[dict[str, int]] = []
         pending: list[pa.Table] = []
         pending_bytes, chunk_idx, file_idx = 0, 0, 0
 
@@ -335,71 +389,52 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
                 pq.write_table(pa.concat_tables(pending), p, compression="snappy")
             pending, pending_bytes = [], 0
 
-        for e, run in enumerate(runs.iter_rows(named=True)):
-            a, b = int(bounds[e]), int(bounds[e + 1])
+        # Per exported episode: its images (as of each step), their size check and value counts, and its table
+        # (the data files split at episode boundaries as LeRobot's writer splits them).
+        for e, (eid, a, b) in enumerate(zip(runs[S.EPISODE_ID].to_list(), bounds[:-1].tolist(), bounds[1:].tolist(),
+                                            strict=True)):
             n = b - a
-            eid = run[S.EPISODE_ID]
-            frame_index = np.arange(n, dtype=np.int64)
-            cols: dict[str, Any] = {STATE: state[a:b], ACTION: action[a:b]}
-            if gripper is not None:
-                cols[GRIPPER] = gripper[a:b, None]
-            if ee_pos is not None:
-                cols[EE_POS] = ee_pos[a:b]
-            images: dict[str, list[bytes]] = {}
+            arrays = [None if feats[k]["dtype"] == "image" else _column(cols[k][a:b], feats[k]) for k in feats]
             for cam in cameras:
-                f = readers[cam].episode(eid, sources[eid])
+                reader = readers[cam]
+                f = reader.episode(eid, sources[eid])
                 if f is None:
                     raise CarfError(f"has no images of camera {cam!r}", path=path, episode=eid,
                                     hint="leave the camera out with --no-cameras or another --camera")
-                images[cam] = _images_at(f, step[a:b])
-                checked = readers[cam].checked
-                for data in {id(x): x for x in images[cam] if id(x) not in checked}.values():
-                    if _image_shape(data, cam, eid, path) != tuple(feats[IMAGES + cam]["shape"]):
-                        raise CarfError(f"camera {cam!r} changes image size (LeRobot needs one size per camera)",
-                                        path=path, episode=eid, hint="leave the camera out with --no-cameras")
-                    checked.add(id(data))
-                ext = "png" if images[cam][0][:4] == b"\x89PNG" else "jpg"
-                cols[IMAGES + cam] = pa.StructArray.from_arrays(
-                    [pa.array(images[cam], pa.binary()), pa.array([f"frame-{i:06d}.{ext}" for i in range(n)], pa.string())],
+                images = _images_at(f, step[a:b])
+                reader.check_sizes(images, tuple(feats[IMAGES + cam]["shape"]), eid, path)
+                image_counts[cam][e] = reader.counts([images[i] for i in stats.sample_indices(n)])
+                ext = "png" if images[0][:4] == b"\x89PNG" else "jpg"
+                arrays[list(feats).index(IMAGES + cam)] = pa.StructArray.from_arrays(
+                    [pa.array(images, pa.binary()), pa.array(_frame_paths(n, ext), pa.string())],
                     names=["bytes", "path"])
-            ok = np.zeros((n, 1), bool)
-            ok[-1, 0] = bool(run[S.SUCCESS])
-            cols[SUCCESS] = ok
-            cols[CLASS] = class_code[a:b, None]
-            cols[IMPORTANCE] = importance[a:b, None]
-            cols[WEIGHT] = weight[a:b, None]
-            cols[STEP] = step[a:b, None]
-            # LeRobot's dtypes for its defaults: timestamps as Python floats (float64) until written as float32.
-            cols[TIMESTAMP] = frame_index / fps
-            cols[FRAME_INDEX] = frame_index
-            cols[EPISODE_INDEX] = np.full(n, e, np.int64)
-            cols[INDEX] = np.arange(a, b, dtype=np.int64)
-            cols[TASK_INDEX] = np.full(n, tasks[run[S.TASK]], np.int64)
-
-            ep_stats = {k: stats.image_stats(images[k[len(IMAGES):]]) if feats[k]["dtype"] == "image"
-                        else stats.vector_stats(np.asarray(cols[k])) for k in feats}
-            total_stats = stats.aggregate(total_stats, ep_stats)
-            table = pa.Table.from_arrays([_column(cols[k], feats[k]) for k in feats], schema=schema)
+            table = pa.Table.from_arrays(arrays, schema=schema)
             if pending and pending_bytes + table.nbytes >= config.data_file_size_mb * 1024**2:
                 flush()
                 file_idx += 1
                 if file_idx == CHUNKS_SIZE:
                     chunk_idx, file_idx = chunk_idx + 1, 0
-            meta = {"data/chunk_index": chunk_idx, "data/file_index": file_idx, "dataset_from_index": a,
-                    "dataset_to_index": b}
+            ep_meta.append({"data/chunk_index": chunk_idx, "data/file_index": file_idx, "dataset_from_index": a,
+                            "dataset_to_index": b})
             pending.append(table)
             pending_bytes += table.nbytes
-            row = {EPISODE_INDEX: e, "tasks": [run[S.TASK]], "length": n, **meta}
-            row.update({f"stats/{k}/{s}": v.tolist() for k, ft in ep_stats.items() for s, v in ft.items()})
-            row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
-            ep_rows.append(row)
             if on_episode:
                 on_episode(e + 1, len(runs))
         flush()
 
+        ep_stats = {k: vector_stats[k] if k in vector_stats else stats.image_stats(image_counts[k[len(IMAGES):]], sampled)
+                    for k in feats}
+        total_stats = stats.aggregate(ep_stats)
+        # meta/episodes: one row per episode, built column by column (what Table.from_pylist of the rows does).
+        ep_cols: dict[str, list[Any]] = {EPISODE_INDEX: list(range(len(runs))), "tasks": [[t] for t in runs[S.TASK]],
+                                         "length": lengths.tolist()}
+        ep_cols.update({k: [m[k] for m in ep_meta] for k in ep_meta[0]})
+        ep_cols.update({f"stats/{k}/{s}": v.tolist() for k, ft in ep_stats.items() for s, v in ft.items()})
+        ep_cols.update({"meta/episodes/chunk_index": [0] * len(runs), "meta/episodes/file_index": [0] * len(runs)})
+
         ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
         ep_path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.Table.from_pylist(ep_rows), ep_path, compression="snappy")
+        pq.write_table(pa.Table.from_pydict(ep_cols), ep_path, compression="snappy")
         task_table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()),
                                "__index_level_0__": pa.array(list(tasks), pa.large_string())})
         pq.write_table(task_table.replace_schema_metadata({"pandas": json.dumps(_TASKS_PANDAS_META)}), tmp / TASKS_PATH)

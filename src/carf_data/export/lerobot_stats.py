@@ -1,9 +1,7 @@
 """LeRobot's dataset statistics, computed exactly as LeRobot 0.4.4 computes them (numpy only, no lerobot import).
 
-Ported from ``lerobot/datasets/compute_stats.py`` (Apache-2.0, the HuggingFace LeRobot authors), keeping every
-numerical step in the same order and dtype, so ``meta/stats.json`` and the ``stats/...`` columns of
-``meta/episodes`` come out bit for bit as ``LeRobotDataset.save_episode`` writes them (``tests/test_export_lerobot_judge.py``
-checks this against LeRobot itself). Per episode and feature, over the frames of the episode:
+LeRobot (``lerobot/datasets/compute_stats.py``, Apache-2.0, the HuggingFace LeRobot authors) computes them per
+episode and feature, over the frames of the episode, then folds the episodes in order:
 
     min, max               per dimension
     mean                   np.mean in the array's dtype (float32 for float32 features)
@@ -13,85 +11,141 @@ checks this against LeRobot itself). Per episode and feature, over the frames of
 
 An episode with fewer than 2 frames gets np.std and quantiles equal to the mean (LeRobot's ``_compute_basic_stats``).
 
+Here the same numbers come from whole columns at once (``episode_stats``): the episodes of one length are stacked
+into an (episodes, frames, dims) array and reduced along the frames, the way ``np.mean(batch, axis=0)`` reduces
+one episode (the same additions in the same order, so the same bits). No histogram is built: a quantile only needs
+the bin its target count falls in and the counts below that bin's two edges, and the m-th smallest value of an
+episode finds the bin (a search over the edges ``np.linspace`` would return, computed one at a time with its
+arithmetic). ``tests/test_export_stats.py`` checks every statistic, dtype included, against a copy of the
+per-episode port (``tests/lerobot_stats_reference.py``); ``tests/test_export_lerobot_judge.py`` against LeRobot.
+
 Images: ``estimate_num_samples`` frames spread evenly over the episode are decoded to uint8 (C, H, W), strided down
 when a side is >= 300 px, and reduced per channel; the results are divided by 255 and have shape (3, 1, 1).
 LeRobot squares the *uint8* pixels in its running mean of squares, which wraps around modulo 256, so its image
 ``std`` is not the pixels' standard deviation; we reproduce it, as the brief is to match LeRobot (docs/export.md).
+A uint8 channel is its 256 value counts: every sum is an exact integer, so the counts (``image_counts``) give the
+same statistics as the decoded pixels.
 
 The dataset statistics fold the episodes in order, ``stats = aggregate(stats, episode)``, as LeRobot does after
-each ``save_episode``: count-weighted mean, pooled variance, min of mins, max of maxes, count-weighted quantiles.
+each ``save_episode``: count-weighted mean, pooled variance, min of mins, max of maxes, count-weighted quantiles
+(``aggregate``: one pass over the episodes with every feature's numbers side by side).
 """
 
 from __future__ import annotations
 
 import io
-import warnings
+import math
 
 import numpy as np
+
+from carf_data.core.errors import CarfError
 
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QUANTILE_KEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)
 NUM_BINS = 5000
+STATS = ("min", "max", "mean", "std", "count", *QUANTILE_KEYS)  # the order LeRobot's dicts have
 
 
-def _quantiles(hist: np.ndarray, edges: np.ndarray, targets: list[float]) -> list:
-    """LeRobot's ``_compute_single_quantile`` for each target count (the cumulative sum computed once)."""
-    cumsum = np.cumsum(hist)
-    out = []
-    for target in targets:
-        idx = np.searchsorted(cumsum, target)
-        if idx == 0:
-            out.append(edges[0])
-        elif idx >= len(cumsum):
-            out.append(edges[-1])
-        else:
-            before = cumsum[idx - 1]
-            in_bin = cumsum[idx] - before
-            out.append(edges[idx] if in_bin == 0 else edges[idx] + (target - before) / in_bin * (edges[idx + 1] - edges[idx]))
-    return out
+# ---- the histogram quantiles, without the histogram ----------------------------------------------
+class _Edges:
+    """``np.linspace(start, stop, NUM_BINS + 1)`` for arrays of starts and stops, one edge at a time
+    (numpy's own arithmetic: ``j * (delta / div) + start``, or ``j / div * delta + start`` for a zero step)."""
+
+    def __init__(self, start: np.ndarray, stop: np.ndarray):
+        self.dt = np.result_type(start, stop, 1.0)
+        self.start, self.stop = start.astype(self.dt), stop.astype(self.dt)
+        self.delta = np.subtract(self.stop, self.start, dtype=self.dt)
+        self.step = self.delta / NUM_BINS
+        self.zero = self.step == 0
+
+    def at(self, j: np.ndarray) -> np.ndarray:
+        y = j.astype(self.dt)
+        e = np.where(self.zero, (y / NUM_BINS) * self.delta, y * self.step) + self.start
+        return np.where(j == NUM_BINS, self.stop, e)
+
+    def bin_of(self, v: np.ndarray) -> np.ndarray:
+        """The largest j <= NUM_BINS - 1 with edge j <= v (edges do not decrease; edge 0 <= v)."""
+        lo = np.zeros(v.shape, np.int64)
+        hi = np.full(v.shape, NUM_BINS - 1, np.int64)
+        while (lo < hi).any():
+            mid = (lo + hi + 1) // 2
+            ok = self.at(mid) <= v
+            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid - 1)
+        return lo
 
 
-def _running_stats(batch: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot's RunningQuantileStats after a single ``update(batch)`` on an (N, D) array, N >= 2."""
-    n, d = batch.shape
-    mean = np.mean(batch, axis=0)
-    mean_sq = np.mean(batch**2, axis=0)
-    lo = np.min(batch, axis=0)
-    hi = np.max(batch, axis=0)
-    edges = [np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, NUM_BINS + 1) for i in range(d)]
-    # The running update of a first batch: mean += (batch_mean - mean) * (n / n), a no-op kept for the dtype.
-    mean += (np.mean(batch, axis=0) - mean) * (n / n)
-    mean_sq += (np.mean(batch**2, axis=0) - mean_sq) * (n / n)
-    with warnings.catch_warnings():  # np.histogram of a bool feature (next.success) converts it, and says so
-        warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
-        hists = [np.zeros(NUM_BINS) + np.histogram(batch[:, i], bins=edges[i])[0] for i in range(d)]
-    stats = {"min": lo.copy(), "max": hi.copy(), "mean": mean.copy(),
-             "std": np.sqrt(np.maximum(0, mean_sq - mean**2)), "count": np.array([n])}
-    per_dim = [_quantiles(h, e, [q * n for q in QUANTILES]) for h, e in zip(hists, edges, strict=True)]
-    for j, key in enumerate(QUANTILE_KEYS):
-        stats[key] = np.array([v[j] for v in per_dim])
-    return stats
+def _quantile(edges: _Edges, target: np.ndarray, n: np.ndarray, kth: np.ndarray, below) -> np.ndarray:
+    """LeRobot's ``_compute_single_quantile`` on its histogram, per element, for the target count q * n.
+
+    With cumsum[k] = #(x < edge k+1) (k < NUM_BINS - 1) and n for the last bin, the bin of target t is the first k
+    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e)`` counts the values
+    < e (float64); ``target`` and ``n`` have one entry per row (episode)."""
+    target, n = target.reshape(-1, *([1] * (kth.ndim - 1))), n.reshape(-1, *([1] * (kth.ndim - 1)))
+    idx = edges.bin_of(kth)
+    lo_e, hi_e = edges.at(idx), edges.at(idx + 1)
+    before = below(lo_e)
+    after = np.where(idx < NUM_BINS - 1, below(hi_e), n)
+    in_bin = after - before
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = lo_e + (target - before) / in_bin * (hi_e - lo_e)
+    v = np.where(in_bin == 0, lo_e, v)
+    return np.where(idx == 0, edges.start, v).astype(np.float64)
 
 
-def _basic_stats(batch: np.ndarray, count: int) -> dict[str, np.ndarray]:
-    stats = {"min": np.min(batch, axis=0), "max": np.max(batch, axis=0), "mean": np.mean(batch, axis=0),
-             "std": np.std(batch, axis=0), "count": np.array([count])}
+# ---- vector features ------------------------------------------------------------------------------
+def episode_stats(values: np.ndarray, bounds: np.ndarray) -> dict[str, np.ndarray]:
+    """Stats of one feature over each episode's frames: episode e is ``values[bounds[e]:bounds[e + 1]]``, in the
+    dtype LeRobot holds it in (float64 for ``timestamp``, int64 for the indices, the feature's dtype otherwise),
+    (N,) or (N, D). Every result has one row per episode: (E, D), or (E, 1) for a 1-D feature; quantiles in float64
+    (their dtype changes no value and no output); ``count`` (E, 1).
+
+    LeRobot's RunningQuantileStats after one ``update(batch)`` per episode (``_compute_basic_stats`` for an episode
+    of one frame). The means are sums in the feature's dtype, whose bits depend on the order of the additions:
+    they are taken over the episodes of one length at a time, stacked (S, n, D) and reduced along the frames as
+    ``np.mean(batch, axis=0)`` reduces one (n, D) episode. Min, max and the quantiles do not depend on an order:
+    they are computed for every episode at once."""
+    flat = values.reshape(len(values), -1)
+    n_eps, d = len(bounds) - 1, flat.shape[1]
+    lengths, starts = np.diff(bounds), bounds[:-1]
+    targets = {key: [q * int(n) for n in lengths] for q, key in zip(QUANTILES, QUANTILE_KEYS, strict=True)}
+    kth = {key: np.zeros((n_eps, d), flat.dtype) for key in QUANTILE_KEYS}  # the ceil(q n)-th smallest value
+    mean = std = None
+    for n in np.unique(lengths):
+        eps = np.flatnonzero(lengths == n)
+        x = flat[starts[eps][:, None] + np.arange(n)]  # (S, n, D), one episode per row
+        if n >= 2:
+            m = np.mean(x, axis=1)
+            sq = x**2
+            m_sq = np.mean(sq, axis=1)
+            # The running update of a first batch: mean += (batch_mean - mean) * (n / n), a no-op kept for the dtype.
+            m += (np.mean(x, axis=1) - m) * (n / n)
+            m_sq += (np.mean(sq, axis=1) - m_sq) * (n / n)
+            s = np.sqrt(np.maximum(0, m_sq - m**2))
+            ordered = np.sort(x, axis=1)
+            for key in QUANTILE_KEYS:
+                kth[key][eps] = ordered[:, math.ceil(targets[key][eps[0]]) - 1]
+        else:  # LeRobot's basic stats
+            m, s = np.mean(x, axis=1), np.std(x, axis=1)
+        if mean is None:
+            mean, std = np.empty((n_eps, d), m.dtype), np.empty((n_eps, d), s.dtype)
+        mean[eps], std[eps] = m, s
+    stats = {"min": np.minimum.reduceat(flat, starts, axis=0), "max": np.maximum.reduceat(flat, starts, axis=0),
+             "mean": mean, "std": std, "count": lengths.astype(np.int64)[:, None]}
+    # The quantiles from the histogram between min - 1e-10 and max + 1e-10, every episode at once.
+    edges = _Edges(stats["min"] - 1e-10, stats["max"] + 1e-10)
+    rows = np.repeat(np.arange(n_eps), lengths)
+
+    def below(e: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(flat < e[rows], starts, axis=0, dtype=np.int64).astype(np.float64)
+
+    one = lengths < 2
     for key in QUANTILE_KEYS:
-        stats[key] = stats["mean"].copy()
+        got = _quantile(edges, np.asarray(targets[key]), lengths.astype(np.float64), kth[key], below)
+        stats[key] = np.where(one[:, None], mean, got)  # one frame: the mean (basic stats)
     return stats
 
 
-def vector_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """Stats of one feature over one episode's frames: ``values`` is (N,) or (N, D), in the dtype LeRobot holds
-    it in (float64 for ``timestamp``, int64 for the indices, the feature's dtype otherwise). Shapes: (D,) or (1,)."""
-    flat = values.reshape(-1, 1) if values.ndim == 1 else values
-    stats = _basic_stats(flat, values.shape[0]) if flat.shape[0] < 2 else _running_stats(flat)
-    stats["count"] = np.array([values.shape[0]])
-    if values.ndim == 1:  # keepdims for a 1-D array: every stat becomes shape (1,)
-        stats = {k: v if k == "count" else v.reshape(1) for k, v in stats.items()}
-    return stats
-
-
+# ---- images ---------------------------------------------------------------------------------------
 def estimate_num_samples(n: int, min_num_samples: int = 100, max_num_samples: int = 10_000,
                          power: float = 0.75) -> int:
     if n < min_num_samples:
@@ -104,7 +158,8 @@ def sample_indices(n: int) -> list[int]:
     return np.round(np.linspace(0, n - 1, estimate_num_samples(n))).astype(int).tolist()
 
 
-def _decode_chw(data: bytes) -> np.ndarray:
+def decode_chw(data: bytes) -> np.ndarray:
+    """An image as LeRobot reads it for its statistics: uint8 (C, H, W), strided down when a side is >= 300 px."""
     from PIL import Image
 
     img = np.array(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.uint8)
@@ -116,45 +171,107 @@ def _decode_chw(data: bytes) -> np.ndarray:
     return img
 
 
-def image_stats(images: list[bytes]) -> dict[str, np.ndarray]:
-    """Stats of one camera over one episode, from the encoded image of every frame (shapes (3, 1, 1))."""
-    picked = sample_indices(len(images))
-    arr = None
-    for i, idx in enumerate(picked):
-        img = _decode_chw(images[idx])
-        if arr is None:
-            arr = np.empty((len(picked), *img.shape), dtype=np.uint8)
-        arr[i] = img
-    b, c, _, _ = arr.shape
-    flat = arr.transpose(0, 2, 3, 1).reshape(-1, c)
-    stats = _basic_stats(flat, b) if flat.shape[0] < 2 else _running_stats(flat)
-    stats["count"] = np.array([b])
-    return {k: v if k == "count" else np.squeeze(v.reshape(1, -1, 1, 1) / 255.0, axis=0) for k, v in stats.items()}
+def image_counts(data: bytes) -> np.ndarray:
+    """(3, 256) int64: how many pixels of each channel of the image, as ``decode_chw`` reads it, have each value.
+    (Decoded here in (H, W, C) order and strided the same way: the same pixels, without the transpose; an image
+    already RGB is not converted, which would copy the same pixels.)"""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        rgb = img if img.mode == "RGB" else img.convert("RGB")
+        px = np.asarray(rgb, dtype=np.uint8)
+    h, w, _ = px.shape
+    if max(w, h) >= 300:  # as decode_chw
+        f = int(w / 150) if w > h else int(h / 150)
+        px = px[::f, ::f]
+    return np.stack([np.bincount(px[..., c].ravel(), minlength=256) for c in range(3)]).astype(np.int64)
 
 
-def _aggregate_feature(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    means = np.stack([s["mean"] for s in parts])
-    variances = np.stack([s["std"] ** 2 for s in parts])
-    counts = np.stack([s["count"] for s in parts])
-    total = counts.sum(axis=0)
-    while counts.ndim < means.ndim:
-        counts = np.expand_dims(counts, axis=-1)
-    mean = (means * counts).sum(axis=0) / total
-    var = ((variances + (means - mean) ** 2) * counts).sum(axis=0) / total
-    out = {"min": np.min(np.stack([s["min"] for s in parts]), axis=0),
-           "max": np.max(np.stack([s["max"] for s in parts]), axis=0),
-           "mean": mean, "std": np.sqrt(var), "count": total}
-    for key in [k for k in parts[0] if k.startswith("q") and k[1:].isdigit()]:
-        if all(key in s for s in parts):
-            out[key] = (np.stack([s[key] for s in parts]) * counts).sum(axis=0) / total
+_VALUES = np.arange(256, dtype=np.int64)
+_SQUARES = (_VALUES * _VALUES) % 256  # uint8 x**2 wraps around
+
+
+def image_stats(counts: np.ndarray, frames: np.ndarray) -> dict[str, np.ndarray]:
+    """Stats of one camera per episode from ``counts`` (E, 3, 256), the value counts of each episode's sampled
+    frames together, and ``frames`` (E,) how many frames were sampled: every result (E, 3, 1, 1), count (E, 1)."""
+    e = len(counts)
+    pixels = counts[:, 0].sum(axis=1)  # per episode: sampled frames x height x width
+    if (pixels < 2).any():  # LeRobot's basic-stats branch (one frame of one pixel), not ported
+        raise CarfError("an episode's sampled images hold fewer than 2 pixels", hint="leave the camera out with --no-cameras")
+    n = pixels[:, None]
+    mean = (counts * _VALUES).sum(axis=2).astype(np.float64) / n
+    mean_sq = (counts * _SQUARES).sum(axis=2).astype(np.float64) / n
+    present = counts > 0
+    lo = np.argmax(present, axis=2).astype(np.uint8)
+    hi = (255 - np.argmax(present[:, :, ::-1], axis=2)).astype(np.uint8)
+    mean += (mean - mean) * 1.0  # the running update's no-op (n / n), kept as LeRobot has it
+    stats = {"min": lo, "max": hi, "mean": mean, "std": np.sqrt(np.maximum(0, mean_sq - mean**2))}
+    below_value = np.concatenate([np.zeros((e, 3, 1), np.int64), np.cumsum(counts, axis=2)], axis=2)  # #(x < v)
+    edges = _Edges(lo - 1e-10, hi + 1e-10)
+    at_or_below = below_value[:, :, 1:]  # #(x <= v)
+    rows, channels = np.arange(e)[:, None], np.arange(3)[None, :]
+
+    def below(edge: np.ndarray) -> np.ndarray:
+        k = np.clip(np.ceil(edge), 0, 256).astype(np.int64)  # the integers v < edge: v <= ceil(edge) - 1
+        return below_value[rows, channels, k].astype(np.float64)
+
+    qs = {}
+    for q, key in zip(QUANTILES, QUANTILE_KEYS, strict=True):
+        target = np.array([q * int(p) for p in pixels])
+        m = np.array([math.ceil(t) for t in target])
+        kth = np.argmax(at_or_below >= m[:, None, None], axis=2)  # the m-th smallest value of each channel
+        qs[key] = _quantile(edges, target, pixels.astype(np.float64), kth, below)
+    stats.update({"count": np.asarray(frames, np.int64).reshape(e, 1)})
+    stats.update(qs)
+    return {k: v if k == "count" else (v.reshape(e, -1, 1, 1) / 255.0) for k, v in stats.items()}
+
+
+# ---- the dataset statistics -----------------------------------------------------------------------
+def episode(stats: dict[str, dict[str, np.ndarray]], e: int) -> dict[str, dict[str, np.ndarray]]:
+    """Episode ``e``'s stats, shaped as LeRobot's per-episode dicts ((D,) or (3, 1, 1); count (1,))."""
+    return {k: {s: v[e] for s, v in ft.items()} for k, ft in stats.items()}
+
+
+def aggregate(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
+    """The dataset stats: LeRobot's ``aggregate_stats([total, episode])`` after each episode in turn.
+
+    Each fold is ``(a * ca + b * cb) / (ca + cb)`` for means and quantiles and the pooled variance for std, all in
+    float64 (the first episode's float32 numbers, and its std squared in float32, enter converted); min and max
+    are the min and max over every episode in the feature's dtype."""
+    keys = list(stats)
+    n_eps = len(next(iter(stats.values()))["count"])
+    if n_eps == 1:
+        return episode(stats, 0)
+    shapes = {k: stats[k]["mean"].shape[1:] for k in keys}
+    sizes = [int(np.prod(shapes[k])) for k in keys]
+
+    def side_by_side(name: str, f=lambda v: v) -> np.ndarray:  # (E, sum of sizes), float64
+        return np.concatenate([f(stats[k][name]).reshape(n_eps, -1).astype(np.float64) for k in keys], axis=1)
+
+    mean, var = side_by_side("mean"), side_by_side("std", lambda s: s**2)
+    qs = {q: side_by_side(q) for q in QUANTILE_KEYS}
+    count = np.concatenate([np.repeat(stats[k]["count"].reshape(n_eps, 1), s, axis=1) for k, s in
+                            zip(keys, sizes, strict=True)], axis=1)
+    m, v, c = mean[0], var[0], count[0]
+    q = {k: x[0] for k, x in qs.items()}
+    std = None
+    for e in range(1, n_eps):
+        ce = count[e]
+        total = c + ce
+        new_m = (m * c + mean[e] * ce) / total
+        new_var = ((v + (m - new_m) ** 2) * c + (var[e] + (mean[e] - new_m) ** 2) * ce) / total
+        std = np.sqrt(new_var)
+        q = {k: (x * c + qs[k][e] * ce) / total for k, x in q.items()}
+        m, v, c = new_m, std**2, total
+    out, at = {}, 0
+    for k, size in zip(keys, sizes, strict=True):
+        cut = slice(at, at + size)
+        at += size
+        ft = {"min": np.min(stats[k]["min"], axis=0), "max": np.max(stats[k]["max"], axis=0),
+              "mean": m[cut].reshape(shapes[k]), "std": std[cut].reshape(shapes[k]), "count": c[cut][:1].copy()}
+        ft.update({key: q[key][cut].reshape(shapes[k]) for key in QUANTILE_KEYS})
+        out[k] = ft
     return out
-
-
-def aggregate(a: dict[str, dict[str, np.ndarray]] | None, b: dict[str, dict[str, np.ndarray]]):
-    """Dataset stats after one more episode: LeRobot's ``aggregate_stats([a, b])`` (``b`` alone if ``a`` is None)."""
-    if a is None:
-        return b
-    return {key: _aggregate_feature([s[key] for s in (a, b) if key in s]) for key in {**a, **b}}
 
 
 def to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
