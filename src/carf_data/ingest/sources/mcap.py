@@ -19,7 +19,16 @@ import numpy as np
 from carf_data.core.errors import CarfError, MappingMismatch
 from carf_data.ingest import labels_source
 from carf_data.ingest.labels_source import parse_label
-from carf_data.ingest.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem, mcap_check
+from carf_data.ingest.sources import (
+    JPEG_QUALITY,
+    EpisodeData,
+    Frames,
+    Unit,
+    cdr_fast,
+    episode_stem,
+    mcap_check,
+    mcap_chunks,
+)
 from carf_data.ingest.sources import fields as F
 from carf_data.ingest.sources.mcap_file import McapFile, corrupt
 
@@ -107,6 +116,69 @@ def _metadata(reader: Any) -> dict[str, dict[str, str]]:
     return out
 
 
+def _decode_fast(file: McapFile, topic: str, channels: list[int], datas: list[bytes],
+                 specs: list[tuple[tuple[F.Segment, ...], str]] | None, values: dict[tuple[str, str], Any],
+                 cam_data: list[bytes] | None, cam_media: list[str] | None) -> bool:
+    """Decode a topic's messages at once with ``cdr_fast`` (False: it cannot; decode them one by one)."""
+    cid = channels[0]
+    if any(c != cid for c in channels):
+        return False
+    ch = file.summary.channels[cid]
+    schema = file.summary.schemas.get(ch.schema_id)
+    if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
+        return False
+    targets = [cdr_fast.Target((topic, spec), segs) for segs, spec in specs or []]
+    if cam_data is not None:
+        if specs or "CompressedImage" not in schema.name:
+            return False  # a raw image is encoded to JPEG message by message anyway
+        targets += [cdr_fast.Target("data", (F.Segment("data"),), "raw"),
+                    cdr_fast.Target("format", (F.Segment("format"),), "raw")]
+    try:
+        blob, out = cdr_fast.decode(schema.name, schema.data.decode(), datas, targets)
+    except (cdr_fast.Unsupported, UnicodeDecodeError):
+        return False
+    for t in targets:
+        if t.kind == "num":
+            values[t.key] = out[t.key]
+    if cam_data is not None:
+        (a, b), (fa, fb) = out["data"], out["format"]
+        cam_data.extend(blob[i:j] for i, j in zip(a.tolist(), b.tolist(), strict=True))
+        formats = {}
+        for i, j in zip(fa.tolist(), fb.tolist(), strict=True):
+            fmt = blob[i:j]
+            media = formats.get(fmt)
+            if media is None:
+                media = formats[fmt] = _media_type(fmt.decode())
+            cam_media.append(media)
+    return True
+
+
+def _decode_each(file: McapFile, topic: str, channels: list[int], datas: list[bytes],
+                 specs: list[tuple[tuple[F.Segment, ...], str]] | None, values: dict[tuple[str, str], Any],
+                 image_of: Callable[[Any], tuple[bytes, str]] | None, cam_data: list[bytes] | None,
+                 cam_media: list[str] | None, *, path: str, episode: str) -> None:
+    """Decode a topic's messages one by one with the library's decoder and pick the mapped fields."""
+    pairs = None
+    for i, (cid, data) in enumerate(zip(channels, datas, strict=True)):
+        msg = file.decoder(cid)(data)
+        if cam_data is not None:
+            img, media = image_of(msg)
+            cam_data.append(img)
+            cam_media.append(media)
+        if specs is None:
+            continue
+        if pairs is None:  # first message of this topic: check every path, with errors that list fields
+            for segs, spec in specs:
+                F.check_path(msg, segs, spec=spec, path=path, topic=topic)
+            pairs = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in specs]
+        try:
+            for get, out in pairs:
+                out.append(get(msg))
+        except (AttributeError, KeyError, IndexError, TypeError) as e:
+            raise CarfError(f"topic {topic}: message {i} lacks a mapped field ({e})", path=path,
+                            episode=episode) from None
+
+
 class McapSource:
     name = "mcap"
 
@@ -159,45 +231,36 @@ class McapSource:
         use_publish = mapping.clock.time == "publish_time"
 
         with corrupt(unit.path, episode):
-            # The one loop over messages: decode, then pick the mapped fields (no per-step work after this).
-            # File order, not log-time order: the reader's merge heap costs as much as decoding; topics are
-            # sorted by time afterwards with one argsort each.
-            fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
-            decoders: dict[int, Callable[[bytes], Any]] = {}
+            # The one loop over messages: each mapped topic's raw messages and times. File order, not log-time
+            # order: the reader's merge heap costs as much as decoding; topics are sorted by time afterwards with
+            # one argsort each. Then each topic is decoded at once (cdr_fast), or message by message with the
+            # library's decoder where cdr_fast cannot read it.
+            raw: dict[str, list[bytes]] = {t: [] for t in [*uniq, *cam_topics]}
+            channel_of: dict[str, list[int]] = {t: [] for t in raw}  # each message's channel
             seen: set[tuple[int, int, int, int, int]] = set()
-            for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
-                                                                       log_time_order=False):
-                topic = channel.topic
+            channels = file.summary.channels
+            for cid, seq, log_time, publish_time, data in mcap_chunks.iter_messages(file.stream, file.reader, file.summary,
+                                                                                   set(raw)):
+                topic = channels[cid].topic
                 # A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step.
-                key = (channel.id, message.log_time, message.publish_time, message.sequence, hash(message.data))
+                key = (cid, log_time, publish_time, seq, hash(data))
                 if key in seen:
-                    raise CarfError(f"topic {topic}: a message at log time {message.log_time} is stored twice",
+                    raise CarfError(f"topic {topic}: a message at log time {log_time} is stored twice",
                                     path=path, episode=episode, hint=mcap_check.HINT)
                 seen.add(key)
-                dec = decoders.get(channel.id)
-                if dec is None:
-                    dec = decoders[channel.id] = file.decoder(channel.id)
-                msg = dec(message.data)
-                t = message.publish_time if use_publish else message.log_time
+                t = publish_time if use_publish else log_time
                 if topic in cam_topics:
-                    data, media = image_of[topic](msg)
                     cam_times[topic].append(t)
-                    cam_data[topic].append(data)
-                    cam_media[topic].append(media)
-                    if topic not in uniq:
-                        continue
-                times[topic].append(t)
-                pairs = fast.get(topic)
-                if pairs is None:  # first message of this topic: check every path, with errors that list fields
-                    for segs, spec in uniq[topic]:
-                        F.check_path(msg, segs, spec=spec, path=path, topic=topic)
-                    pairs = fast[topic] = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in uniq[topic]]
-                try:
-                    for get, out in pairs:
-                        out.append(get(msg))
-                except (AttributeError, KeyError, IndexError, TypeError) as e:
-                    raise CarfError(f"topic {topic}: message {len(times[topic]) - 1} lacks a mapped field ({e})",
-                                    path=path, episode=episode) from None
+                if topic in uniq:
+                    times[topic].append(t)
+                raw[topic].append(data)
+                channel_of[topic].append(cid)
+            for topic, datas in raw.items():
+                if datas and not _decode_fast(file, topic, channel_of[topic], datas, uniq.get(topic), values,
+                                              cam_data.get(topic), cam_media.get(topic)):
+                    _decode_each(file, topic, channel_of[topic], datas, uniq.get(topic), values, image_of.get(topic),
+                                 cam_data.get(topic), cam_media.get(topic), path=path, episode=episode)
+            del raw
             records = _metadata(file.reader)
             meta = records.get(mapping.labels.metadata_name)
 
@@ -230,7 +293,8 @@ class McapSource:
                     else:
                         index_of[topic] = F.align_asof(step_t, tt, staleness_ns, topic=topic, path=path,
                                                        episode=episode)
-                arr = F.stack_values(values[(topic, spec)], spec=spec, path=path, episode=episode)
+                got = values[(topic, spec)]  # cdr_fast's (n, d) float64, or the library's values one per message
+                arr = got if isinstance(got, np.ndarray) else F.stack_values(got, spec=spec, path=path, episode=episode)
                 if col in ("state", "action"):
                     dims[spec] = F.require_values(arr, spec=spec, col=col, path=path, episode=episode).shape[1]
                 if topic in order:

@@ -91,6 +91,11 @@ class McapFile:
     def close(self) -> None:
         self._f.close()
 
+    @property
+    def stream(self) -> Any:
+        """The open file (seekable), for readers of its records (``mcap_chunks``)."""
+        return self._f
+
     def schema_name(self, topic: str) -> str:
         ch = self.topics[topic]
         s = self.summary.schemas.get(ch.schema_id)
