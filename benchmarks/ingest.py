@@ -13,7 +13,12 @@ Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState,
 validation and Parquet writing; and once more through the Python API (``carf_data.ingest.stage.ingest``) in
 a bare subprocess, to separate the CLI's start-up (it imports every stage's module) from ingest itself. Each is run ``--repeat`` times, alternating, and the best time of each
 is reported (the machine may be shared). Peak RSS is the ingest subprocess's ``ru_maxrss`` (``os.wait4``).
-Targets (issue 2): ingest / bare decode <= 1.5; RSS(2000) / RSS(200) <= 1.2.
+Targets: bare decode / ingest >= 3 (issue 30: carf decodes the mapped fields of a topic at once,
+``sources/cdr_fast.py``, and walks the chunks' records itself, ``sources/mcap_chunks.py``; it was ingest / bare
+decode <= 1.5 in issue 2); RSS(2000) / RSS(200) <= 1.2. The new floor is printed too: every message of the
+mapped topics read out of its chunk (decompressed, CRC-checked, the records walked by ``mcap_chunks``) and
+nothing decoded, in this process; ingest / floor is what carf pays beyond reading the bytes. The machine's load
+average (``os.getloadavg``) before and after is printed with the ratios.
 With ``--compare-workers N`` the CLI also runs with ``--workers N`` in the same alternation, and the
 speed-up wall(1) / wall(N) and the CPU ratio cpu(N) / cpu(1) are printed with the load average before
 and after (issue 14: N = 2 must beat 1 on 2 otherwise quiet cores; on a loaded machine the wall times
@@ -85,6 +90,23 @@ def bare_decode(folder: Path) -> tuple[float, float, int]:
             for _schema, _channel, _message, _decoded in reader.iter_decoded_messages():
                 n += 1
     return time.perf_counter() - t, time.process_time() - c, n
+
+
+def floor_read(folder: Path) -> tuple[float, float]:
+    """Wall and CPU seconds to read every message's bytes out of every file's chunks, decoding nothing."""
+    from mcap.reader import make_reader
+
+    from carf_data.ingest.sources import mcap_chunks
+
+    files = sorted(folder.rglob("*.mcap"))
+    t, c = time.perf_counter(), time.process_time()
+    for p in files:
+        with open(p, "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            summary = reader.get_summary()
+            for _item in mcap_chunks.iter_messages(f, reader, summary, {ch.topic for ch in summary.channels.values()}):
+                pass
+    return time.perf_counter() - t, time.process_time() - c
 
 
 _API = ("import sys; from carf_data.ingest.stage import IngestConfig, ingest; from carf_data.ingest.mapping import load_mapping; "
@@ -175,18 +197,19 @@ def main() -> None:
         return
     # Alternate the two and keep each one's best run: the machine may be shared, and noise only adds time.
     # CPU seconds are reported next to wall seconds: on a loaded machine they are the steadier measure.
-    best = {k: float("inf") for k in ("bare", "bare_cpu", "wall", "cpu", "start", "start_cpu", "api", "api_cpu",
-                                      "wall_n", "cpu_n")}
+    best = {k: float("inf") for k in ("bare", "bare_cpu", "floor", "floor_cpu", "wall", "cpu", "start", "start_cpu",
+                                      "api", "api_cpu", "wall_n", "cpu_n")}
     rss = 0
     load_before = os.getloadavg()[0]
     for _ in range(args.repeat):
         b, bc, messages = bare_decode(small)
+        fl, flc = floor_read(small)
         w, wc, r = run_ingest(small, args.data / "ds", mapping, args.workers)
         st, stc = cli_startup()
         a, ac, _ = run_ingest(small, args.data / "ds_api", mapping, args.workers, api=True)
         wn, wnc = (run_ingest(small, args.data / "ds_n", mapping, args.compare_workers)[:2] if args.compare_workers
                    else (float("inf"), float("inf")))
-        for k, v in zip(best, (b, bc, w, wc, st, stc, a, ac, wn, wnc), strict=True):
+        for k, v in zip(best, (b, bc, fl, flc, w, wc, st, stc, a, ac, wn, wnc), strict=True):
             best[k] = min(best[k], v)
         rss = max(rss, r)
     load_after = os.getloadavg()[0]
@@ -196,16 +219,24 @@ def main() -> None:
     result = {"episodes": args.episodes, "steps": args.steps, "messages": messages, "workers": args.workers,
               "repeat": args.repeat, **{f"{k}_s": round(v, 2) for k, v in best.items()},
               "ratio_wall": round(wall / bare, 3), "ratio_cpu": round(best["cpu"] / best["bare_cpu"], 3),
+              "speedup_wall": round(bare / wall, 3), "speedup_cpu": round(best["bare_cpu"] / best["cpu"], 3),
+              "ratio_floor_wall": round(wall / best["floor"], 3), "ratio_floor_cpu": round(best["cpu"] / best["floor_cpu"], 3),
+              "load_before": round(load_before, 2), "load_after": round(load_after, 2),
               "ratio_cpu_without_startup": round((best["cpu"] - best["start_cpu"]) / best["bare_cpu"], 3),
               "ratio_api_wall": round(best["api"] / bare, 3), "ratio_api_cpu": round(best["api_cpu"] / best["bare_cpu"], 3),
               "peak_rss_mib": round(rss / 2**20, 1)}
-    print(f"bare decode: {bare:.2f} s wall / {best['bare_cpu']:.2f} s CPU for {messages} messages")
+    print(f"bare decode: {bare:.2f} s wall / {best['bare_cpu']:.2f} s CPU for {messages} messages; floor (read the "
+          f"bytes, decode nothing): {best['floor']:.2f} s wall / {best['floor_cpu']:.2f} s CPU")
     print(f"carf ingest --workers {args.workers}: {wall:.2f} s wall / {best['cpu']:.2f} s CPU "
           f"(CLI start-up alone {startup:.2f} s / {best['start_cpu']:.2f} s CPU); peak RSS {rss / 2**20:.0f} MiB")
     print(f"ingest through the Python API (no CLI start-up): {best['api']:.2f} s wall / {best['api_cpu']:.2f} s CPU")
     print(f"ratio ingest / bare decode: CLI wall {result['ratio_wall']:.2f}, CLI CPU {result['ratio_cpu']:.2f}, "
           f"CLI CPU without start-up {result['ratio_cpu_without_startup']:.2f}, API wall {result['ratio_api_wall']:.2f}, "
-          f"API CPU {result['ratio_api_cpu']:.2f} (target <= 1.5)")
+          f"API CPU {result['ratio_api_cpu']:.2f}")
+    print(f"speed-up bare decode / ingest: CLI wall {result['speedup_wall']:.2f}x, CLI CPU {result['speedup_cpu']:.2f}x "
+          f"(target >= 3); ingest / new floor: CLI wall {result['ratio_floor_wall']:.2f}, CLI CPU "
+          f"{result['ratio_floor_cpu']:.2f}; load average {load_before:.1f} before, {load_after:.1f} after, "
+          f"{os.cpu_count()} cores")
     if args.compare_workers:
         n = args.compare_workers
         result.update(compare_workers=n, speedup_wall=round(wall / best["wall_n"], 3),

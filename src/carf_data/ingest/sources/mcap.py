@@ -1,10 +1,11 @@
 """MCAP recordings, one episode per file: ROS 2 (CDR), JSON and protobuf channels.
 
-Messages are decoded with the libraries' decoder factories (``mcap_ros2``, ``mcap_protobuf``, and a
-JSON one here), one decode per message of a mapped topic; each mapped field is gathered per topic into
-a list and stacked into a numpy array in one call, then aligned to the clock topic (``fields.align_asof``).
-Message times are ``log_time`` by default (``[clock] time = "publish_time"`` to change).
-"""
+The messages of the mapped topics are read out of the file's chunks (``mcap_chunks``), kept encoded per topic,
+then decoded a topic at a time: ROS 2 topics by ``cdr_fast`` (only the mapped fields, every message at once with
+numpy), everything else, and what ``cdr_fast`` hands back, message by message with the libraries' decoder
+factories (``mcap_ros2``, ``mcap_protobuf``, and a JSON one here), each mapped field gathered into a list and
+stacked into a numpy array in one call. Then every field is aligned to the clock topic (``fields.align_asof``).
+Message times are ``log_time`` by default (``[clock] time = "publish_time"`` to change)."""
 
 from __future__ import annotations
 
