@@ -60,6 +60,28 @@ def test_align_asof_matches_reference(steps, msgs, tol):
         np.testing.assert_array_equal(msgs[got], msgs[want])
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, 60), min_size=1, max_size=30), st.lists(st.integers(0, 60), min_size=1, max_size=30),
+       st.integers(0, 12))
+def test_align_asof_is_polars_join_asof_to_the_message(steps, msgs, tol):
+    """The numpy as-of (issue 30) picks the very message polars' backward join_asof picked (the last of equal
+    times), wherever that finds one within the tolerance."""
+    import polars as pl
+
+    steps, msgs = np.sort(np.array(steps, np.int64)), np.sort(np.array(msgs, np.int64))
+    joined = pl.DataFrame({"t": steps}).join_asof(pl.DataFrame({"t": msgs}).with_row_index("msg"), on="t",
+                                                  strategy="backward", tolerance=tol, check_sortedness=False)
+    want = joined["msg"].to_numpy(allow_copy=True).astype(np.float64)
+    try:
+        got = F.align_asof(steps, msgs, tol, topic="/t", path="f.mcap", episode="e").astype(np.float64)
+    except CarfError:
+        lead = np.isnan(want) & (steps < msgs[0]) & (msgs[0] - steps <= tol)
+        assert (np.isnan(want) & ~lead).any()
+        return
+    found = ~np.isnan(want)
+    np.testing.assert_array_equal(got[found], want[found])
+
+
 def test_frame_steps_is_latest_step_at_or_before():
     steps = np.array([0, 10, 20, 30])
     np.testing.assert_array_equal(F.frame_steps(steps, np.array([-1, 0, 5, 10, 29, 31])), [-1, 0, 0, 1, 2, 3])

@@ -19,6 +19,7 @@ bounds-checked, also those after the mapped ones, as the library reads them all.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -39,8 +40,10 @@ _PRIMITIVES = {"bool": ("u1", 1), "byte": ("u1", 1), "char": ("i1", 1), "int8": 
                "int64": ("<i8", 8), "uint64": ("<u8", 8), "float32": ("<f4", 4), "float64": ("<f8", 8)}
 
 
+@functools.lru_cache(maxsize=256)
 def message_definitions(schema_name: str, schema_text: str) -> tuple[Any, dict[str, Any]]:
-    """The root message definition and every definition by name, as ``mcap_ros2.generate_dynamic`` builds them."""
+    """The root message definition and every definition by name, as ``mcap_ros2.generate_dynamic`` builds them
+    (parsed once per schema text: the files of one rig share their schemas; nothing here changes them)."""
     try:
         from mcap_ros2._dynamic import TimeDefinition, _for_each_msgdef
     except ImportError as e:  # pragma: no cover - a future mcap_ros2 without these

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import polars as pl
 
 from carf_data.core.errors import CarfError, MappingMismatch
 
@@ -257,12 +256,15 @@ def align_asof(step_times: np.ndarray, topic_times: np.ndarray, max_staleness_ns
                episode: str) -> np.ndarray:
     """Index of the message of ``topic`` each step uses: the latest at or before the step time.
 
-    polars ``join_asof`` (backward) with ``tolerance = max_staleness``; a step left without a match is a
-    CarfError naming the step and how stale the freshest message was. ``topic_times`` must be sorted."""
-    left = pl.DataFrame({"t": step_times.astype(np.int64)}).with_row_index("step")
-    right = pl.DataFrame({"t": topic_times.astype(np.int64)}).with_row_index("msg")
-    joined = left.join_asof(right, on="t", strategy="backward", tolerance=int(max_staleness_ns), check_sortedness=False)
-    idx = joined["msg"].to_numpy(allow_copy=True).astype(np.float64)
+    What polars ``join_asof`` (backward, ``tolerance = max_staleness``) gives, the last of equal times included,
+    with one ``np.searchsorted`` (the polars frames cost ~1 ms a topic and file; issue 30,
+    ``tests/test_ingest_fields.py`` compares both); a step left without a match is a CarfError naming the step and
+    how stale the freshest message was. ``topic_times`` must be sorted."""
+    steps, msgs = step_times.astype(np.int64), topic_times.astype(np.int64)
+    at = np.searchsorted(msgs, steps, side="right") - 1
+    fresh = at >= 0
+    fresh[fresh] = steps[fresh] - msgs[at[fresh]] <= int(max_staleness_ns)
+    idx = np.where(fresh, at, np.nan)
     # Recorders start topics a few ms apart: steps before a topic's first message take that first
     # message when it comes within max_staleness (the only forward look).
     lead = np.isnan(idx) & (step_times < topic_times[0]) & (topic_times[0] - step_times <= max_staleness_ns)

@@ -154,6 +154,33 @@ def _decode_fast(file: McapFile, topic: str, channels: list[int], datas: list[by
     return True
 
 
+def _no_copies(got: mcap_chunks.Messages, file: McapFile, *, path: str, episode: str) -> None:
+    """A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step: refused,
+    naming the first copy in file order."""
+    keys = np.stack([got.channel.astype(np.uint64), got.log_time, got.publish_time, got.sequence.astype(np.uint64)], 1)
+    if len(keys) < 2:
+        return
+    order = np.lexsort(keys.T[::-1])  # stable: equal keys stay in file order
+    same = (keys[order[1:]] == keys[order[:-1]]).all(axis=1)
+    copies = []
+    k = 0
+    while k < len(same):
+        if not same[k]:
+            k += 1
+            continue
+        run = [int(order[k])]
+        while k < len(same) and same[k]:
+            run.append(int(order[k + 1]))
+            k += 1
+        for n, j in enumerate(run[1:], 1):
+            if any(got.data[j] == got.data[i] for i in run[:n]):
+                copies.append(j)
+    if copies:
+        j = min(copies)
+        raise CarfError(f"topic {file.summary.channels[int(got.channel[j])].topic}: a message at log time "
+                        f"{int(got.log_time[j])} is stored twice", path=path, episode=episode, hint=mcap_check.HINT)
+
+
 def _decode_each(file: McapFile, topic: str, channels: list[int], datas: list[bytes],
                  specs: list[tuple[tuple[F.Segment, ...], str]] | None, values: dict[tuple[str, str], Any],
                  image_of: Callable[[Any], tuple[bytes, str]] | None, cam_data: list[bytes] | None,
@@ -236,26 +263,25 @@ class McapSource:
             # order: the reader's merge heap costs as much as decoding; topics are sorted by time afterwards with
             # one argsort each. Then each topic is decoded at once (cdr_fast), or message by message with the
             # library's decoder where cdr_fast cannot read it.
-            raw: dict[str, list[bytes]] = {t: [] for t in [*uniq, *cam_topics]}
-            channel_of: dict[str, list[int]] = {t: [] for t in raw}  # each message's channel
-            seen: set[tuple[int, int, int, int, int]] = set()
-            channels = file.summary.channels
-            for cid, seq, log_time, publish_time, data in mcap_chunks.iter_messages(file.stream, file.reader, file.summary,
-                                                                                   set(raw)):
-                topic = channels[cid].topic
-                # A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step.
-                key = (cid, log_time, publish_time, seq, hash(data))
-                if key in seen:
-                    raise CarfError(f"topic {topic}: a message at log time {log_time} is stored twice",
-                                    path=path, episode=episode, hint=mcap_check.HINT)
-                seen.add(key)
-                t = publish_time if use_publish else log_time
+            wanted = [*uniq, *cam_topics]
+            got = mcap_chunks.read_messages(file.stream, file.reader, file.summary, set(wanted))
+            _no_copies(got, file, path=path, episode=episode)
+            at = got.publish_time if use_publish else got.log_time
+            raw: dict[str, list[bytes]] = {}
+            channel_of: dict[str, list[int]] = {}  # each message's channel
+            by_topic: dict[str, list[int]] = {}
+            for c in np.unique(got.channel).tolist():
+                by_topic.setdefault(file.summary.channels[c].topic, []).append(c)
+            for topic in wanted:
+                idx = np.flatnonzero(np.isin(got.channel, by_topic.get(topic, [])))
+                t = at[idx].astype(np.int64)
                 if topic in cam_topics:
-                    cam_times[topic].append(t)
+                    cam_times[topic] = t
                 if topic in uniq:
-                    times[topic].append(t)
-                raw[topic].append(data)
-                channel_of[topic].append(cid)
+                    times[topic] = t
+                raw[topic] = [got.data[i] for i in idx.tolist()]
+                channel_of[topic] = got.channel[idx].tolist()
+            del got
             for topic, datas in raw.items():
                 if datas and not _decode_fast(file, topic, channel_of[topic], datas, uniq.get(topic), values,
                                               cam_data.get(topic), cam_media.get(topic)):

@@ -15,7 +15,10 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 _MESSAGE = 0x05
 _HEAD = struct.Struct("<BQ")  # opcode, record length
@@ -40,6 +43,28 @@ def _chunk_data(chunk: Any) -> bytes:
         if crc != chunk.uncompressed_crc:
             raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
     return data
+
+
+@dataclass
+class Messages:
+    """The messages of some topics, in file order, as columns."""
+
+    channel: np.ndarray  # uint16 channel ids
+    sequence: np.ndarray  # uint32
+    log_time: np.ndarray  # uint64 ns
+    publish_time: np.ndarray
+    data: list[bytes]
+
+
+def read_messages(f: Any, reader: Any, summary: Any, topics: set[str]) -> Messages:
+    """Every message of ``topics`` in file ``f`` (open, seekable; ``reader`` its ``mcap`` reader), as columns."""
+    heads: list[tuple[int, int, int, int]] = []
+    datas: list[bytes] = []
+    for cid, seq, log_time, publish_time, data in iter_messages(f, reader, summary, topics):
+        heads.append((cid, seq, log_time, publish_time))
+        datas.append(data)
+    cols = np.array(heads, np.uint64).reshape(-1, 4)
+    return Messages(cols[:, 0].astype(np.uint16), cols[:, 1].astype(np.uint32), cols[:, 2], cols[:, 3], datas)
 
 
 def iter_messages(f: Any, reader: Any, summary: Any, topics: set[str]) -> Iterator[tuple[int, int, int, int, bytes]]:
