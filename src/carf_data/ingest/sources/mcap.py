@@ -1,10 +1,11 @@
 """MCAP recordings, one episode per file: ROS 2 (CDR), JSON and protobuf channels.
 
-Messages are decoded with the libraries' decoder factories (``mcap_ros2``, ``mcap_protobuf``, and a
-JSON one here), one decode per message of a mapped topic; each mapped field is gathered per topic into
-a list and stacked into a numpy array in one call, then aligned to the clock topic (``fields.align_asof``).
-Message times are ``log_time`` by default (``[clock] time = "publish_time"`` to change).
-"""
+The messages of the mapped topics are read out of the file's chunks (``mcap_chunks``), kept encoded per topic,
+then decoded a topic at a time: ROS 2 topics by ``cdr_fast`` (only the mapped fields, every message at once with
+numpy), everything else, and what ``cdr_fast`` hands back, message by message with the libraries' decoder
+factories (``mcap_ros2``, ``mcap_protobuf``, and a JSON one here), each mapped field gathered into a list and
+stacked into a numpy array in one call. Then every field is aligned to the clock topic (``fields.align_asof``).
+Message times are ``log_time`` by default (``[clock] time = "publish_time"`` to change)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,16 @@ import numpy as np
 from carf_data.core.errors import CarfError, MappingMismatch
 from carf_data.ingest import labels_source
 from carf_data.ingest.labels_source import parse_label
-from carf_data.ingest.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, episode_stem, mcap_check
+from carf_data.ingest.sources import (
+    JPEG_QUALITY,
+    EpisodeData,
+    Frames,
+    Unit,
+    cdr_fast,
+    episode_stem,
+    mcap_check,
+    mcap_chunks,
+)
 from carf_data.ingest.sources import fields as F
 from carf_data.ingest.sources.mcap_file import McapFile, corrupt
 
@@ -107,6 +117,96 @@ def _metadata(reader: Any) -> dict[str, dict[str, str]]:
     return out
 
 
+def _decode_fast(file: McapFile, topic: str, channels: list[int], datas: list[bytes],
+                 specs: list[tuple[tuple[F.Segment, ...], str]] | None, values: dict[tuple[str, str], Any],
+                 cam_data: list[bytes] | None, cam_media: list[str] | None) -> bool:
+    """Decode a topic's messages at once with ``cdr_fast`` (False: it cannot; decode them one by one)."""
+    cid = channels[0]
+    if any(c != cid for c in channels):
+        return False
+    ch = file.summary.channels[cid]
+    schema = file.summary.schemas.get(ch.schema_id)
+    if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
+        return False
+    targets = [cdr_fast.Target((topic, spec), segs) for segs, spec in specs or []]
+    if cam_data is not None:
+        if specs or "CompressedImage" not in schema.name:
+            return False  # a raw image is encoded to JPEG message by message anyway
+        targets += [cdr_fast.Target("data", (F.Segment("data"),), "raw"),
+                    cdr_fast.Target("format", (F.Segment("format"),), "raw")]
+    try:
+        blob, out = cdr_fast.decode(schema.name, schema.data.decode(), datas, targets)
+    except (cdr_fast.Unsupported, UnicodeDecodeError):
+        return False
+    for t in targets:
+        if t.kind == "num":
+            values[t.key] = out[t.key]
+    if cam_data is not None:
+        (a, b), (fa, fb) = out["data"], out["format"]
+        cam_data.extend(blob[i:j] for i, j in zip(a.tolist(), b.tolist(), strict=True))
+        formats = {}
+        for i, j in zip(fa.tolist(), fb.tolist(), strict=True):
+            fmt = blob[i:j]
+            media = formats.get(fmt)
+            if media is None:
+                media = formats[fmt] = _media_type(fmt.decode())
+            cam_media.append(media)
+    return True
+
+
+def _no_copies(got: mcap_chunks.Messages, file: McapFile, *, path: str, episode: str) -> None:
+    """A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step: refused,
+    naming the first copy in file order."""
+    keys = np.stack([got.channel.astype(np.uint64), got.log_time, got.publish_time, got.sequence.astype(np.uint64)], 1)
+    if len(keys) < 2:
+        return
+    order = np.lexsort(keys.T[::-1])  # stable: equal keys stay in file order
+    same = (keys[order[1:]] == keys[order[:-1]]).all(axis=1)
+    copies = []
+    k = 0
+    while k < len(same):
+        if not same[k]:
+            k += 1
+            continue
+        run = [int(order[k])]
+        while k < len(same) and same[k]:
+            run.append(int(order[k + 1]))
+            k += 1
+        for n, j in enumerate(run[1:], 1):
+            if any(got.data[j] == got.data[i] for i in run[:n]):
+                copies.append(j)
+    if copies:
+        j = min(copies)
+        raise CarfError(f"topic {file.summary.channels[int(got.channel[j])].topic}: a message at log time "
+                        f"{int(got.log_time[j])} is stored twice", path=path, episode=episode, hint=mcap_check.HINT)
+
+
+def _decode_each(file: McapFile, topic: str, channels: list[int], datas: list[bytes],
+                 specs: list[tuple[tuple[F.Segment, ...], str]] | None, values: dict[tuple[str, str], Any],
+                 image_of: Callable[[Any], tuple[bytes, str]] | None, cam_data: list[bytes] | None,
+                 cam_media: list[str] | None, *, path: str, episode: str) -> None:
+    """Decode a topic's messages one by one with the library's decoder and pick the mapped fields."""
+    pairs = None
+    for i, (cid, data) in enumerate(zip(channels, datas, strict=True)):
+        msg = file.decoder(cid)(data)
+        if cam_data is not None:
+            img, media = image_of(msg)
+            cam_data.append(img)
+            cam_media.append(media)
+        if specs is None:
+            continue
+        if pairs is None:  # first message of this topic: check every path, with errors that list fields
+            for segs, spec in specs:
+                F.check_path(msg, segs, spec=spec, path=path, topic=topic)
+            pairs = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in specs]
+        try:
+            for get, out in pairs:
+                out.append(get(msg))
+        except (AttributeError, KeyError, IndexError, TypeError) as e:
+            raise CarfError(f"topic {topic}: message {i} lacks a mapped field ({e})", path=path,
+                            episode=episode) from None
+
+
 class McapSource:
     name = "mcap"
 
@@ -159,45 +259,35 @@ class McapSource:
         use_publish = mapping.clock.time == "publish_time"
 
         with corrupt(unit.path, episode):
-            # The one loop over messages: decode, then pick the mapped fields (no per-step work after this).
-            # File order, not log-time order: the reader's merge heap costs as much as decoding; topics are
-            # sorted by time afterwards with one argsort each.
-            fast: dict[str, list[tuple[Callable[[Any], Any], list[Any]]]] = {}
-            decoders: dict[int, Callable[[bytes], Any]] = {}
-            seen: set[tuple[int, int, int, int, int]] = set()
-            for _schema, channel, message in file.reader.iter_messages(topics=list(uniq) + list(cam_topics),
-                                                                       log_time_order=False):
-                topic = channel.topic
-                # A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step.
-                key = (channel.id, message.log_time, message.publish_time, message.sequence, hash(message.data))
-                if key in seen:
-                    raise CarfError(f"topic {topic}: a message at log time {message.log_time} is stored twice",
-                                    path=path, episode=episode, hint=mcap_check.HINT)
-                seen.add(key)
-                dec = decoders.get(channel.id)
-                if dec is None:
-                    dec = decoders[channel.id] = file.decoder(channel.id)
-                msg = dec(message.data)
-                t = message.publish_time if use_publish else message.log_time
+            # The one loop over messages: each mapped topic's raw messages and times. File order, not log-time
+            # order: the reader's merge heap costs as much as decoding; topics are sorted by time afterwards with
+            # one argsort each. Then each topic is decoded at once (cdr_fast), or message by message with the
+            # library's decoder where cdr_fast cannot read it.
+            wanted = [*uniq, *cam_topics]
+            got = mcap_chunks.read_messages(file.stream, file.reader, file.summary, set(wanted))
+            _no_copies(got, file, path=path, episode=episode)
+            at = got.publish_time if use_publish else got.log_time
+            raw: dict[str, list[bytes]] = {}
+            channel_of: dict[str, list[int]] = {}  # each message's channel
+            by_topic: dict[str, list[int]] = {}
+            for c in np.unique(got.channel).tolist():
+                by_topic.setdefault(file.summary.channels[c].topic, []).append(c)
+            for topic in wanted:
+                idx = np.flatnonzero(np.isin(got.channel, by_topic.get(topic, [])))
+                t = at[idx].astype(np.int64)
                 if topic in cam_topics:
-                    data, media = image_of[topic](msg)
-                    cam_times[topic].append(t)
-                    cam_data[topic].append(data)
-                    cam_media[topic].append(media)
-                    if topic not in uniq:
-                        continue
-                times[topic].append(t)
-                pairs = fast.get(topic)
-                if pairs is None:  # first message of this topic: check every path, with errors that list fields
-                    for segs, spec in uniq[topic]:
-                        F.check_path(msg, segs, spec=spec, path=path, topic=topic)
-                    pairs = fast[topic] = [(F.make_getter(segs), values[(topic, spec)]) for segs, spec in uniq[topic]]
-                try:
-                    for get, out in pairs:
-                        out.append(get(msg))
-                except (AttributeError, KeyError, IndexError, TypeError) as e:
-                    raise CarfError(f"topic {topic}: message {len(times[topic]) - 1} lacks a mapped field ({e})",
-                                    path=path, episode=episode) from None
+                    cam_times[topic] = t
+                if topic in uniq:
+                    times[topic] = t
+                raw[topic] = [got.data[i] for i in idx.tolist()]
+                channel_of[topic] = got.channel[idx].tolist()
+            del got
+            for topic, datas in raw.items():
+                if datas and not _decode_fast(file, topic, channel_of[topic], datas, uniq.get(topic), values,
+                                              cam_data.get(topic), cam_media.get(topic)):
+                    _decode_each(file, topic, channel_of[topic], datas, uniq.get(topic), values, image_of.get(topic),
+                                 cam_data.get(topic), cam_media.get(topic), path=path, episode=episode)
+            del raw
             records = _metadata(file.reader)
             meta = records.get(mapping.labels.metadata_name)
 
@@ -240,7 +330,8 @@ class McapSource:
                             raise CarfError(f"{jump}, so {e.message}", path=path, episode=episode,
                                             hint="the recorder's clock was set back during the recording: "
                                                  "re-record it, or drop the file") from None
-                arr = F.stack_values(values[(topic, spec)], spec=spec, path=path, episode=episode)
+                got = values[(topic, spec)]  # cdr_fast's (n, d) float64, or the library's values one per message
+                arr = got if isinstance(got, np.ndarray) else F.stack_values(got, spec=spec, path=path, episode=episode)
                 if col in ("state", "action"):
                     dims[spec] = F.require_values(arr, spec=spec, col=col, path=path, episode=episode).shape[1]
                 if topic in order:
