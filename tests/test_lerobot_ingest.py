@@ -99,9 +99,10 @@ def test_lerobot_selectors_and_gripper(tmp_path):
     np.testing.assert_allclose(s[S.GRIPPER].to_numpy(), np.clip((ac[:, -1] + 1) / 2, 0, 1), atol=1e-6)
 
 
-def test_lerobot_v2_is_refused_with_a_hint(tmp_path):
-    write_lerobot(tmp_path / "old", version="v2.1")
-    with pytest.raises(CarfError, match="LeRobot dataset version v2.1 is not supported.*convert it to v3"):
+def test_lerobot_v1_is_refused_with_a_hint(tmp_path):
+    # v2.1 is read (tests/test_lerobot_v21_ingest.py); the layout before it is not.
+    write_lerobot(tmp_path / "old", version="v1.6")
+    with pytest.raises(CarfError, match="LeRobot dataset version v1.6 is not supported.*conversion scripts"):
         ingest([tmp_path / "old"], tmp_path / "ds", lerobot_default())
 
 

@@ -1,9 +1,14 @@
-"""LeRobot v3 dataset folders: ``meta/info.json``, ``data/chunk-*/file-*.parquet``.
+"""LeRobot dataset folders, v3 and v2.x, told apart by ``meta/info.json``'s ``codebase_version``:
 
-Each data file is one unit (hashed and written as one part; v3 keeps an episode inside one file). Rows
+- v3: ``data/chunk-*/file-*.parquet`` (many episodes per file), tasks in ``meta/tasks.parquet``;
+- v2.0 / v2.1 (LeRobot up to 0.3.x): ``data/chunk-*/episode_*.parquet`` (one episode per file), tasks in
+  ``meta/tasks.jsonl`` (``{"task_index", "task"}`` per line), episodes in ``meta/episodes.jsonl``.
+
+Both keep the same columns in their data files, so one reader does both. Each data file is one unit (hashed
+and written as one part; an episode never spans two files). Rows
 carry ``episode_index``, ``frame_index``, ``timestamp`` (seconds), ``observation.state``, ``action``, and
 optionally ``next.success`` (the episode succeeded if any of its frames says so) and ``task_index``
-(resolved through ``meta/tasks.parquet``). Field paths are column names with optional selectors
+(resolved through the tasks file). Field paths are column names with optional selectors
 (``action[-1]``); the default mapping is ``state = "observation.state"``, ``action = "action"``.
 Cameras: ``[cameras] name = "observation.images.name"`` maps a LeRobot ``image`` feature (a column of
 ``{bytes, path}`` structs, the encoded images embedded in the data Parquet, as ``carf export --format lerobot``
@@ -28,6 +33,18 @@ from carf_data.ingest.sources import EpisodeData, Frames, Unit
 from carf_data.ingest.sources import fields as F
 
 INFO = Path("meta") / "info.json"
+# The data files of each major version (v1.x, before the chunked layout, is refused).
+DATA_GLOB = {"v3": "chunk-*/file-*.parquet", "v2": "chunk-*/episode_*.parquet"}
+
+
+def version(info: dict[str, Any], root: Path) -> str:
+    """"v3" or "v2" from ``codebase_version``; any other version is a CarfError saying what to do."""
+    v = str(info.get("codebase_version", ""))
+    major = v.split(".", 1)[0]
+    if major not in DATA_GLOB:
+        raise CarfError(f"LeRobot dataset version {v or '?'} is not supported (carf reads v2.0, v2.1 and v3.x)",
+                        path=str(root), hint="convert it to v2.1 or v3 with LeRobot's conversion scripts")
+    return major
 
 
 def _info(root: Path) -> dict[str, Any]:
@@ -59,7 +76,34 @@ def _root_of(data_file: Path) -> Path:
     return data_file.parents[2]  # <root>/data/chunk-000/file-000.parquet
 
 
-def _tasks(root: Path) -> dict[int, str]:
+def _tasks_jsonl(root: Path) -> dict[int, str]:
+    """v2.x ``meta/tasks.jsonl``: one ``{"task_index": i, "task": "..."}`` per line."""
+    p = root / "meta" / "tasks.jsonl"
+    if not p.is_file():
+        return {}
+    out: dict[int, str] = {}
+    try:
+        lines = p.read_text().splitlines()
+    except UnicodeDecodeError as e:
+        raise CarfError(f"meta/tasks.jsonl is not text ({e})", path=str(root), hint="restore it") from None
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise CarfError(f"meta/tasks.jsonl line {i + 1} is not JSON ({e})", path=str(root),
+                            hint="restore it, or delete it to ingest without task names") from None
+        if not isinstance(row, dict) or not isinstance(row.get("task_index"), int) or not isinstance(row.get("task"), str):
+            raise CarfError(f"meta/tasks.jsonl line {i + 1} is not {{\"task_index\": int, \"task\": str}}",
+                            path=str(root), hint="restore it, or delete it to ingest without task names")
+        out[row["task_index"]] = row["task"]
+    return out
+
+
+def _tasks(root: Path, major: str = "v3") -> dict[int, str]:
+    if major == "v2":
+        return _tasks_jsonl(root)
     p = root / "meta" / "tasks.parquet"
     if not p.is_file():
         return {}
@@ -126,10 +170,7 @@ class LeRobotSource:
     def detect(self, path: Path) -> bool:
         if not _is_root(path):
             return False
-        version = str(_info(path).get("codebase_version", ""))
-        if not version.startswith("v3"):
-            raise CarfError(f"LeRobot dataset version {version or '?'} is not supported", path=str(path),
-                            hint="convert it to v3 with LeRobot's conversion script")
+        version(_info(path), path)
         return True
 
     def units(self, root: Path) -> list[Path]:
@@ -137,13 +178,14 @@ class LeRobotSource:
         out = []
         for r in roots:
             if self.detect(r):
-                out.extend(sorted((r / "data").glob("chunk-*/file-*.parquet")))
+                out.extend(sorted((r / "data").glob(DATA_GLOB[version(_info(r), r)])))
         return out
 
     def read(self, unit: Unit, mapping: Any) -> Iterator[EpisodeData]:
         path = str(unit.path)
         root = _root_of(unit.path)
         info = _info(root)
+        major = version(info, root)
         fps = _fps(info, root)
         try:
             table = pq.read_table(unit.path)
@@ -189,7 +231,7 @@ class LeRobotSource:
         ts = table["timestamp"].to_numpy() if "timestamp" in cols else None
         succ = table["next.success"].to_numpy(zero_copy_only=False) if "next.success" in cols else None
         task_idx = table["task_index"].to_numpy() if "task_index" in cols else None
-        tasks = _tasks(root) if task_idx is not None else {}
+        tasks = _tasks(root, major) if task_idx is not None else {}
         # Episode boundaries in the sorted rows: one slice per episode, no per-row Python.
         starts = np.flatnonzero(np.r_[True, ep_idx[1:] != ep_idx[:-1]])
         ends = np.r_[starts[1:], len(ep_idx)]
