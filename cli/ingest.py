@@ -19,8 +19,8 @@ _SHOWN = 10  # warning lines printed (--json lists them all)
 
 
 def ingest_cmd(
-    src: Annotated[list[Path], typer.Argument(help="Recordings: .mcap / .hdf5 files, LeRobot v3 folders, or folders "
-                                                   "of them.")],
+    src: Annotated[list[Path], typer.Argument(help="Recordings: .mcap / .hdf5 / .bag / .db3 files, LeRobot "
+                                                   "folders, Zarr stores, or folders of them.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (created if absent).")],
     mapping: Annotated[Path | None, typer.Option("--mapping", "-m", help="Mapping TOML (see docs/mapping.md). "
                                                  "Optional for LeRobot folders.")] = None,
@@ -47,7 +47,7 @@ def ingest_cmd(
     elif all(p.is_dir() and detect(p) == "lerobot" for p in src):
         m = lerobot_default()
     else:
-        raise CarfError("a mapping file is needed for MCAP and HDF5 recordings",
+        raise CarfError("a mapping file is needed for all but LeRobot recordings",
                         hint="pass --mapping rig.toml; `carf inspect FILE` lists the field paths (docs/mapping.md)")
     if not m.fields.action and m.source.format != "lerobot":
         err_console.print("[yellow]warning:[/] the mapping names no action: steps.action will be empty "
@@ -100,7 +100,8 @@ def _grouped(bad: list[tuple[str, str]]) -> list[tuple[str, list[str]]]:
 
 
 def inspect_cmd(
-    files: Annotated[list[Path], typer.Argument(help="One or more .mcap or .hdf5 files, or a LeRobot v3 folder.")],
+    files: Annotated[list[Path], typer.Argument(help="One or more .mcap, .hdf5, .bag or .db3 files, or a LeRobot folder or a "
+                                                   "Zarr store.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
     draft_mapping: Annotated[Path | None, typer.Option(
         "--draft-mapping", help="Write a commented draft mapping (TOML) guessed from the files to this path "
@@ -150,7 +151,7 @@ def _inspect(files: list[Path], as_json: bool, draft_mapping: Path | None) -> No
 def _print_inspect(info: dict) -> None:
     from carf_data.ingest.sources.field_stats import describe_range
 
-    if info["format"] == "mcap":
+    if "topics" in info:  # MCAP and ROS bags
         t = Table(title=info["path"])
         for c in ("topic", "schema", "encoding", "messages", "rate (Hz)", "duration (s)"):
             t.add_column(c)
@@ -172,6 +173,8 @@ def _print_inspect(info: dict) -> None:
         console.print(f)
         for name, meta in info["metadata"].items():
             console.print(f"metadata {name!r}: {meta}", highlight=False)
+        for k, v in info.get("notes", {}).items():
+            console.print(f"{k}: {v}", highlight=False)
     else:
         t = Table(title=f"{info['path']} ({info['format']})")
         t.add_column("path")

@@ -102,10 +102,11 @@ def test_empty_episode(tmp_path):
 
 
 def test_unknown_format(tmp_path):
-    (tmp_path / "notes.bag").write_bytes(b"ROSBAG")
+    (tmp_path / "notes.rec").write_bytes(b"ROSBAG")  # .bag is read since issue 25
     m = rig(**{'format = "mcap"': ""})
-    with pytest.raises(CarfError, match=r"notes.bag: unknown format \(carf reads .mcap, .hdf5/.h5 and LeRobot"):
-        ingest([tmp_path / "notes.bag"], tmp_path / "ds", m)
+    with pytest.raises(CarfError, match=r"notes.rec: unknown format \(carf reads .mcap, .hdf5/.h5, .bag/.db3, "
+                                        r".zarr/.zarr.zip and LeRobot"):
+        ingest([tmp_path / "notes.rec"], tmp_path / "ds", m)
     (tmp_path / "empty").mkdir()
     with pytest.raises(CarfError, match="no recordings found"):
         ingest([tmp_path / "empty"], tmp_path / "ds", m)
@@ -149,5 +150,6 @@ def test_output_that_is_a_file(tmp_path):
 
 def test_inspect_of_a_folder_of_recordings_says_to_pick_one(tmp_path):
     write_rig_mcap(tmp_path / "rec" / "ep.mcap", n=4)
-    with pytest.raises(CarfError, match=r"rec: a folder that is not a LeRobot v3 dataset \(give one recording in it"):
+    with pytest.raises(CarfError, match=r"rec: a folder that is not a LeRobot dataset or a Zarr store \(give one recording "
+                                        r"in it"):
         inspect_path(tmp_path / "rec")

@@ -60,6 +60,13 @@ def fingerprint(obj: Any) -> str:
 
 
 def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """The sha256 of a file's bytes; of a folder (a Zarr store), of every file's relative path and sha256."""
+    if os.path.isdir(path):
+        h = hashlib.sha256()
+        root = Path(path)
+        for p in sorted(q for q in root.rglob("*") if q.is_file()):
+            h.update(f"{p.relative_to(root).as_posix()}\0{file_sha256(p, chunk)}\n".encode())
+        return h.hexdigest()
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):

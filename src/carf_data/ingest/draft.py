@@ -56,6 +56,10 @@ def draft_mapping(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) ->
         return _mcap(infos, varying)
     if fmt == "hdf5":
         return _hdf5(infos, varying)
+    if fmt == "rosbag":
+        return _rosbag(infos, varying)
+    if fmt == "zarr":
+        return _zarr(infos, varying)
     return _header(infos) + '[source]\nformat = "lerobot"\n\n[fields]\nstate = "observation.state"\naction = "action"\n'
 
 
@@ -385,4 +389,59 @@ def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     else:
         lines += ["# no mask/ lists: raw robosuite demos hold the successful demonstrations only",
                   'all = "success"  # CHECK']
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ---- ROS bags (.db3, .bag): the MCAP draft, with the bag's format and typestore -------------------
+def _rosbag(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    """The MCAP draft (a bag's inspect info has the same topics), under ``format = "rosbag"``; a .db3 without message
+    definitions gets the typestore it was decoded with, marked CHECK."""
+    source = '[source]\nformat = "rosbag"\n'
+    store = next((i.get("typestore") for i in infos if i.get("typestore")), None)
+    if store:
+        source += (f"typestore = {_q(store)}  # CHECK: the bag carries no message definitions; name the ROS distro it "
+                   "was recorded with\n")
+    return _mcap(infos, varying).replace('[source]\nformat = "mcap"\n', source, 1)
+
+
+# ---- Zarr replay buffers (diffusion_policy / UMI) -------------------------------------------------
+def _zarr(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    info = infos[0]
+    stats = {s["path"]: s for s in info.get("stats", [])}
+    types = dict(info["fields"])
+    varies = {v["field"] for v in varying}
+    images = [k for k, d in types.items() if d.startswith("uint8[") and d.count(",") >= 2]
+    numeric = [k for k in stats if k not in images and k not in varies and "min" in stats[k]]
+    action = next((k for k in numeric if _ACTION.search(k)), None)
+    grip = next((k for k in numeric if _GRIPPER.search(k) and k != action), None)
+    state = [k for k in numeric if k not in (action, grip) and not re.search(r"timestamp|demo_(start|end)", k)]
+    lines = [_header(infos), '[source]\nformat = "zarr"',
+             "fps = 10  # CHECK: a replay buffer has no timestamps; its control rate (diffusion_policy Push-T: 10 Hz)\n",
+             "[fields]", f"# keys of data/: {', '.join(types)}"]
+    for k in sorted(varies & set(types)):
+        lines.append(f"# left out: {k} has a per-step length that varies")
+    lines.append(f"state = {_list(state)}" if state else '# state = "<key>"  # CHECK: none found')
+    lines.append(f"action = {_q(action)}" if action else "# action: no action-like key (without it steps.action is empty)")
+    grip_lines: list[str] = []
+    if grip is not None:
+        s = stats[grip]
+        lo, hi = (s["element_min"][0], s["element_max"][0]) if "element_min" in s else (s["min"], s["max"])
+        spec = grip + "[0]" if s.get("len") else grip
+        lines.append(f"gripper = {_q(spec)}  # observed {_num(lo)} .. {_num(hi)}")
+        larger_open = bool(_OPEN_WORDS.search(grip)) and not _CLOSED_WORDS.search(grip)
+        open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
+        grip_lines = ["[gripper]", f"# {grip}: larger = {'open' if larger_open else 'closed'}, from its name (CHECK)",
+                      f"open = {_num(open_v)}  # CHECK", f"closed = {_num(closed_v)}  # CHECK", ""]
+    else:
+        lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
+    lines += [""] + grip_lines
+    if images:
+        lines.append("[cameras]")
+        used: set[str] = set()
+        for k in images:
+            lines.append(f"{_camera_name(k, used)} = {_q(k)}  # {types[k]}")
+        lines.append("")
+    lines += ["[labels]", "# a replay buffer holds no outcome: a CSV with columns episode_index (position in "
+              "meta/episode_ends) and success,", "# or the store's folder (success/ or failure/)",
+              'success = ["csv", "path"]', 'csv = "labels.csv"  # CHECK']
     return "\n".join(lines).rstrip() + "\n"

@@ -4,7 +4,8 @@
 - ``next.success``: LeRobot's per-frame ``next.success`` column (the episode succeeded if any frame says so);
 - ``mask``: robomimic ``mask/<success_mask>`` / ``mask/<failure_mask>`` demo lists;
 - ``csv``: a sidecar CSV (``[labels] csv``, relative to the SRC root) with columns ``file`` or
-  ``episode_id``, and ``success``;
+  ``episode_id``, and ``success``; or ``episode_index`` (an episode's position in its file: a Zarr store's
+  ``meta/episode_ends``), alone or with ``file``;
 - ``path``: regular expressions on the path relative to the SRC root (``success/`` and ``failure/`` folders).
 
 The first source that has a label wins; an episode none of them labels keeps ``success`` null and
@@ -91,15 +92,28 @@ def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
     except pl.exceptions.PolarsError as e:
         raise CarfError(f"cannot read the labels CSV ({e})", path=str(p)) from None
     key = next((c for c in ("file", "episode_id", "path") if c in df.columns), None)
-    if key is None or "success" not in df.columns:
-        raise CarfError(f"labels CSV needs columns `file` (or `episode_id`) and `success`; it has {df.columns}",
-                        path=str(p))
+    if (key is None and "episode_index" not in df.columns) or "success" not in df.columns:
+        raise CarfError(f"labels CSV needs columns `file` (or `episode_id`, or `episode_index`) and `success`; it has "
+                        f"{df.columns}", path=str(p))
+    keys = df[key].to_list() if key is not None else [""] * df.height
+    if "episode_index" in df.columns:  # rows of one episode of a many-episode file: "<file>#<index>"
+        keys = [f"{(k or '').strip()}#{_index(i, p)}" for k, i in zip(keys, df["episode_index"].to_list(), strict=True)]
     out: dict[str, bool] = {}
-    for k, v in zip(df[key].to_list(), df["success"].to_list(), strict=True):
+    for k, v in zip(keys, df["success"].to_list(), strict=True):
         label = parse_label(v, path=str(p), where=f"row {k}", cfg=cfg)
         if label is not None and k is not None:
             out[str(k).strip()] = label
     return out
+
+
+def _index(v: object, p: Path) -> int:
+    try:
+        i = int(str(v).strip())
+    except ValueError:
+        raise CarfError(f"labels CSV: episode_index {v!r} is not an integer", path=str(p)) from None
+    if i < 0:
+        raise CarfError(f"labels CSV: episode_index {i} is negative", path=str(p))
+    return i
 
 
 def from_path(rel: str, cfg: LabelsSection) -> bool | None:
@@ -112,7 +126,7 @@ def from_path(rel: str, cfg: LabelsSection) -> bool | None:
 
 
 def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSection,
-            csv: dict[str, bool]) -> tuple[bool | None, str | None]:
+            csv: dict[str, bool], index: int | None = None) -> tuple[bool | None, str | None]:
     """(success, the label source it came from), or (None, None) when no source labels the episode."""
     if cfg.all is not None:
         return cfg.all == "success", "all"
@@ -121,7 +135,10 @@ def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSec
             if src in recorded:
                 return bool(recorded[src]), src
         elif src == "csv":
-            for key in (episode_id, rel, rel.rsplit("/", 1)[-1]):
+            keys = [episode_id, rel, rel.rsplit("/", 1)[-1]]
+            if index is not None:  # a row keyed by episode_index, with or without the file
+                keys += [f"{rel}#{index}", f"{rel.rsplit('/', 1)[-1]}#{index}", f"#{index}"]
+            for key in keys:
                 if key in csv:
                     return csv[key], src
         elif src == "path":

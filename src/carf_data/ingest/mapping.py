@@ -23,7 +23,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-FORMATS = ("mcap", "hdf5", "lerobot")
+FORMATS = ("mcap", "hdf5", "lerobot", "rosbag", "zarr")
 LABEL_SOURCES = ("metadata", "next.success", "mask", "csv", "path")
 ALL_LABELS = ("success", "failure")  # [labels] all: every episode of the source has this outcome
 
@@ -32,7 +32,8 @@ ALL_LABELS = ("success", "failure")  # [labels] all: every episode of the source
 class SourceSection:
     format: str | None = None  # None: inferred from the path
     task: str | None = None  # used when the recording's metadata names none
-    fps: float | None = None  # HDF5 has no timestamps: steps are 1/fps apart (default 20 Hz, robosuite's)
+    fps: float | None = None  # HDF5 and Zarr have no timestamps: steps are 1/fps apart (HDF5 default 20 Hz, robosuite's)
+    typestore: str | None = None  # rosbag: the ROS distro of a .db3 without message definitions ("ros2_humble")
 
 
 @dataclass(frozen=True)
@@ -187,6 +188,8 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
     src = m.source
     if src.format is not None and src.format not in FORMATS:
         raise CarfError(f"[source] format `{src.format}` is not one of {', '.join(FORMATS)}", path=path)
+    if src.typestore is not None:
+        _check_typestore(src.typestore, path)
     if src.fps is not None and src.fps <= 0:
         raise CarfError(f"[source] fps must be positive, got {src.fps:g}", path=path)
     if m.clock.time not in ("log_time", "publish_time"):
@@ -212,6 +215,19 @@ def parse_mapping(data: dict[str, Any], path: str | None = None) -> Mapping:
         raise CarfError("[fields] state is missing", path=path,
                         hint='add e.g. state = "/topic.field" (list fields with `carf inspect FILE`)')
     return m
+
+
+def _check_typestore(name: str, path: str | None) -> None:
+    """``[source] typestore`` names one of rosbags' typestores (checked when rosbags is installed; else when read)."""
+    try:
+        from rosbags.typesys import Stores
+    except ImportError:
+        return
+    names = tuple(s.value for s in Stores if s.value != "empty")
+    if name not in names:
+        close = difflib.get_close_matches(name, list(names), n=1)
+        raise CarfError(f"[source] typestore {name!r} is not a rosbags typestore; valid: {', '.join(names)}", path=path,
+                        hint=f"did you mean `{close[0]}`?" if close else 'e.g. typestore = "ros2_humble"')
 
 
 def loads_mapping(text: str, path: str | None = None) -> Mapping:

@@ -203,7 +203,8 @@ def _read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, A
                             path=str(unit.path), episode=ep.episode_id)
         dims = ep_dims
         row["_field_dims"] = ep.field_dims
-        success, origin = labels_source.resolve(ep.episode_id, unit.rel, ep.labels, mapping.labels, csv)
+        success, origin = labels_source.resolve(ep.episode_id, unit.rel, ep.labels, mapping.labels, csv,
+                                                 ep.episode_index)
         row[S.SUCCESS] = success
         row[S.SOURCE_SHA256] = sha
         row["_label_source"] = origin
@@ -298,7 +299,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         report_removed = []
     for p, rec in recorded.items():
         root = Path(rec.get("root", Path(p).parent))
-        if p not in listed and Path(p).is_file() and rec.get("mapping") != mfp(root):
+        if p not in listed and Path(p).exists() and rec.get("mapping") != mfp(root):  # a file, or a Zarr folder
             units.append(Unit(Path(p), root, rec.get("format", "mcap")))
     report = IngestReport(units=len(units), removed=report_removed, warnings=skipped)
     if mapping.fields.gripper is None:

@@ -52,6 +52,7 @@ class EpisodeData:
     field_dims: dict[str, int] = field(default_factory=dict)  # values per step of each mapped state/action spec
     label_hint: str | None = None  # why a label source found nothing (shown when the episode stays unlabeled)
     warnings: list[str] = field(default_factory=list)  # what the reader did that the user should hear about
+    episode_index: int | None = None  # its position in a many-episode unit (a Zarr store), for CSV rows keyed by it
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,10 @@ class SourceFormat(Protocol):
     def inspect(self, path: Path) -> dict[str, Any]: ...
 
 
-_MODULES = {"mcap": "carf_data.ingest.sources.mcap", "hdf5": "carf_data.ingest.sources.hdf5", "lerobot": "carf_data.ingest.sources.lerobot"}
+_MODULES = {"mcap": "carf_data.ingest.sources.mcap", "hdf5": "carf_data.ingest.sources.hdf5",
+            "lerobot": "carf_data.ingest.sources.lerobot", "rosbag": "carf_data.ingest.sources.rosbag",
+            "zarr": "carf_data.ingest.sources.zarr_buffer"}
+READS = ".mcap, .hdf5/.h5, .bag/.db3, .zarr/.zarr.zip and LeRobot v2.1/v3 folders"
 REGISTRY: dict[str, SourceFormat] = {}
 
 
@@ -123,7 +127,7 @@ def discover(srcs: list[str | Path], forced: str | None = None, skipped: list[st
             if fmt is None:
                 raise CarfError(
                     "unknown format", path=str(p),
-                    hint="carf reads .mcap, .hdf5/.h5 and LeRobot v3 folders; set [source] format in the mapping",
+                    hint=f"carf reads {READS}; set [source] format in the mapping",
                 )
             units.append(Unit(p, p.parent, fmt))
             continue
@@ -134,10 +138,10 @@ def discover(srcs: list[str | Path], forced: str | None = None, skipped: list[st
         for name in ((forced,) if forced else names()):
             fmt = get(name)
             for u in fmt.units(p):
-                units.append(Unit(u, p, name))
+                units.append(Unit(u, p.parent if u == p else p, name))  # a folder that is itself a unit (Zarr)
                 found += 1
         if not found:
-            raise CarfError("no recordings found (no .mcap, .hdf5/.h5 or LeRobot v3 folder)", path=str(p),
+            raise CarfError(f"no recordings found (carf reads {READS})", path=str(p),
                             hint="check the path, or set [source] format in the mapping")
     seen: set[Path] = set()
     unique = []
@@ -170,7 +174,8 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
     fmt = detect(p)
     if fmt is None:
         hint = ("give one recording in it, e.g. `carf inspect FOLDER/ep_0001.mcap`" if p.is_dir()
-                else "carf reads .mcap, .hdf5/.h5 and LeRobot v3 folders")
-        raise CarfError("a folder that is not a LeRobot v3 dataset" if p.is_dir() else "unknown format", path=str(p),
+                else f"carf reads {READS}")
+        raise CarfError("a folder that is not a LeRobot dataset or a Zarr store" if p.is_dir() else "unknown format",
+                        path=str(p),
                         hint=hint)
     return get(fmt).inspect(p)

@@ -1,0 +1,294 @@
+"""ROS bags through rosbags: rosbag2 SQLite (.db3) and ROS 1 (.bag), written here by rosbags' own writers
+(``rosbags.rosbag2.Writer``, ``rosbags.rosbag1.Writer``), read with the MCAP mapping syntax.
+
+A .db3 recorded before ROS 2 Iron has no ``message_definitions`` table (schema version 3): made here from a
+rosbags-written bag by dropping that table with sqlite3, which is what such a bag is (the rest of the schema is
+the same)."""
+
+from __future__ import annotations
+
+import io
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap_fuzz import _equal, _tables, mutate
+from PIL import Image
+
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.draft import draft_mapping
+from carf_data.ingest.mapping import loads_mapping, parse_mapping
+from carf_data.ingest.sources import Unit, detect, inspect_paths
+from carf_data.ingest.stage import ingest
+
+pytest.importorskip("rosbags", reason="the formats extra (pip install -e '.[formats]')")
+
+from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
+from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+T0 = 1_700_000_000_000_000_000
+N = 24  # steps at 20 Hz
+MAPPING = """
+[source]
+format = "rosbag"
+{extra}
+[clock]
+topic = "/cmd"
+
+[fields]
+state = "/joint_states.position[0:6]"
+action = "/cmd.data"
+gripper = "/joint_states.position[6]"
+
+[gripper]
+open = 0.04
+closed = 0.0
+
+[cameras]
+front = "/camera/image/compressed"
+"""
+
+
+def truth(ep: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(N)[:, None]
+    pos = np.sin(0.2 * t + np.arange(7) + ep)
+    pos[:, 6] = np.where(np.arange(N) < N // 2, 0.04, 0.01)
+    cmd = np.cos(0.1 * t + np.arange(4) - ep)
+    cmd[:, 3] = np.where(np.arange(N) < N // 2 - 2, -1.0, 1.0)
+    return pos, cmd
+
+
+def _jpeg(i: int) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.full((8, 8, 3), 10 * i, np.uint8)).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
+def _messages(store, ep: int):
+    """(topic, msgtype, time, message) of one episode: joint states and commands at 20 Hz, images at 10 Hz."""
+    js, cmd_t = store.types["sensor_msgs/msg/JointState"], store.types["std_msgs/msg/Float64MultiArray"]
+    hdr, stamp = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    layout = store.types["std_msgs/msg/MultiArrayLayout"]
+    img = store.types["sensor_msgs/msg/CompressedImage"]
+    pos, cmd = truth(ep)
+    ros1 = "seq" in hdr.__dataclass_fields__
+
+    def header(t: int):
+        kw = {"seq": 0} if ros1 else {}
+        return hdr(**kw, stamp=stamp(sec=t // 10**9, nanosec=t % 10**9), frame_id="base")
+
+    out = []
+    for i in range(N):
+        t = T0 + i * 50_000_000
+        out.append(("/joint_states", "sensor_msgs/msg/JointState", t + 2_000_000, js(
+            header=header(t), name=[f"j{k}" for k in range(7)], position=pos[i], velocity=np.zeros(7),
+            effort=np.zeros(7))))
+        out.append(("/cmd", "std_msgs/msg/Float64MultiArray", t + 3_000_000,
+                    cmd_t(layout=layout(dim=[], data_offset=0), data=cmd[i])))
+        if i % 2 == 0:
+            out.append(("/camera/image/compressed", "sensor_msgs/msg/CompressedImage", t + 4_000_000,
+                        img(header=header(t), format="jpeg", data=np.frombuffer(_jpeg(i), np.uint8))))
+    return out
+
+
+def write_db3(folder: Path, ep: int) -> Path:
+    """A rosbag2 bag folder (metadata.yaml + one .db3) written by rosbags' rosbag2 Writer; returns the .db3."""
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with Writer2(folder, version=9) as w:
+        conns = {}
+        for topic, msgtype, t, msg in _messages(store, ep):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
+            w.write(conns[topic], t, store.serialize_cdr(msg, msgtype))
+    (db3,) = folder.glob("*.db3")
+    return db3
+
+
+def write_bag(path: Path, ep: int) -> Path:
+    """A ROS 1 bag written by rosbags' rosbag1 Writer."""
+    store = get_typestore(Stores.ROS1_NOETIC)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with Writer1(path) as w:
+        conns = {}
+        for topic, msgtype, t, msg in _messages(store, ep):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=store)
+            w.write(conns[topic], t, store.serialize_ros1(msg, msgtype))
+    return path
+
+
+def strip_definitions(db3: Path) -> None:
+    """Make a rosbag2 .db3 like one recorded before ROS 2 Iron: no message_definitions table, schema version 3."""
+    con = sqlite3.connect(db3)
+    con.execute("DROP TABLE message_definitions")
+    con.execute("UPDATE schema SET schema_version = 3")
+    con.commit()
+    con.close()
+
+
+def check_episode(ds: Dataset, eid: str, ep: int) -> None:
+    steps = ds.read(S.STEPS)
+    s = steps.filter(steps[S.EPISODE_ID] == eid).sort(S.STEP)
+    pos, cmd = truth(ep)
+    assert s.height == N
+    np.testing.assert_allclose(np.asarray(s[S.STATE].to_list()), pos[:, :6], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s[S.ACTION].to_list()), cmd, atol=1e-6)
+    np.testing.assert_allclose(s[S.GRIPPER].to_numpy(), np.clip((pos[:, 6] - 0.04) / -0.04, 0, 1), atol=1e-6)
+    np.testing.assert_array_equal(np.diff(s[S.TIMESTAMP_NS].to_numpy()), 50_000_000)
+    fr = ds.read(S.frames_table("front"))
+    fr = fr.filter(fr[S.EPISODE_ID] == eid).sort(S.STEP)
+    assert fr[S.STEP].to_list() == list(range(0, N, 2))
+    assert fr[S.IMAGE].to_list()[1] == _jpeg(2)
+
+
+@pytest.fixture
+def db3_tree(tmp_path) -> Path:
+    rec = tmp_path / "rec"
+    write_db3(rec / "success" / "ep_0000", 0)
+    write_db3(rec / "failure" / "ep_0001", 1)
+    return rec
+
+
+def test_db3_bags_ingest_with_the_mcap_mapping_syntax(tmp_path, db3_tree):
+    r = ingest([db3_tree], tmp_path / "ds", loads_mapping(MAPPING.format(extra="")))
+    assert r.bad == [] and r.episodes_added == 2
+    ds = Dataset.open(tmp_path / "ds")
+    ep = ds.read(S.EPISODES).sort(S.EPISODE_ID)
+    assert ep[S.EPISODE_ID].to_list() == ["failure/ep_0001", "success/ep_0000"]  # the bag folder, not the .db3
+    assert ep[S.SUCCESS].to_list() == [False, True]  # the path rule
+    check_episode(ds, "success/ep_0000", 0)
+    check_episode(ds, "failure/ep_0001", 1)
+    # Item 7 of issue 25: a file that cannot be checked says so, once per file.
+    unchecked = [w for w in r.warnings if "cannot be checked for corruption" in w]
+    assert len(unchecked) == 2 and all("rosbag2 SQLite .db3 carries no checksum" in w for w in unchecked)
+
+
+def test_ros1_bag_ingests_like_the_db3(tmp_path):
+    bag = write_bag(tmp_path / "rec" / "success" / "ep_0000.bag", 0)
+    assert detect(bag) == "rosbag"
+    r = ingest([tmp_path / "rec"], tmp_path / "ds", loads_mapping(MAPPING.format(extra="")))
+    assert r.bad == [] and r.episodes_added == 1
+    check_episode(Dataset.open(tmp_path / "ds"), "success/ep_0000", 0)
+    assert any("ROS 1 .bag carries no checksum" in w for w in r.warnings)
+
+
+def test_a_db3_without_definitions_needs_the_typestore(tmp_path, db3_tree):
+    for db3 in db3_tree.rglob("*.db3"):
+        strip_definitions(db3)
+    r = ingest([db3_tree], tmp_path / "ds", loads_mapping(MAPPING.format(extra="")))
+    assert r.episodes_added == 0 and len(r.bad) == 2
+    assert "carries no message definitions" in r.bad[0][1] and 'typestore = "ros2_humble"' in r.bad[0][1]
+    r = ingest([db3_tree], tmp_path / "ds", loads_mapping(MAPPING.format(extra='typestore = "ros2_humble"')))
+    assert r.bad == [] and r.episodes_added == 2
+    check_episode(Dataset.open(tmp_path / "ds"), "success/ep_0000", 0)
+
+
+def test_a_typestore_that_is_not_one_is_refused_when_the_mapping_is_read():
+    with pytest.raises(CarfError, match="typestore 'ros2_humbel' is not a rosbags typestore.*did you mean `ros2_humble`"):
+        loads_mapping(MAPPING.format(extra='typestore = "ros2_humbel"'))
+
+
+def test_a_missing_topic_lists_the_bags_topics(tmp_path, db3_tree):
+    m = parse_mapping({"source": {"format": "rosbag"}, "fields": {"state": "/arm/state.position"}})
+    with pytest.raises(CarfError, match=r"mapping fits none of the 2 files.*topics: /camera/image/compressed "
+                                        r"\(sensor_msgs/msg/CompressedImage\), /cmd"):
+        ingest([db3_tree], tmp_path / "ds", m)
+
+
+def test_publish_time_is_refused(tmp_path, db3_tree):
+    m = loads_mapping(MAPPING.format(extra="").replace('topic = "/cmd"', 'topic = "/cmd"\ntime = "publish_time"'))
+    r = ingest([db3_tree], tmp_path / "ds", m)
+    assert len(r.bad) == 2 and "a bag records one time per message" in r.bad[0][1]
+
+
+def test_inspect_and_the_draft_mapping(tmp_path, db3_tree):
+    files = sorted(db3_tree.rglob("*.db3"))
+    found = inspect_paths(files)
+    info = found["files"][0]
+    assert info["format"] == "rosbag"
+    topics = {t["topic"]: t for t in info["topics"]}
+    assert topics["/cmd"]["messages"] == N and topics["/cmd"]["rate_hz"] == pytest.approx(20.0)
+    assert topics["/camera/image/compressed"]["rate_hz"] == pytest.approx(10.0) and topics["/camera/image/compressed"]["image"]
+    stats = {s["path"]: s for s in topics["/joint_states"]["stats"]}
+    assert stats["/joint_states.position"]["len"] == [7, 7]
+    text = draft_mapping(found["files"], found["varying"])
+    assert 'format = "rosbag"' in text and 'topic = "/cmd"' in text and "typestore" not in text
+    m = loads_mapping(text)  # the unedited draft ingests both bags
+    r = ingest([db3_tree], tmp_path / "ds", m)
+    assert r.bad == [] and r.episodes_added == 2
+
+
+def test_the_draft_of_a_db3_without_definitions_names_a_typestore(db3_tree):
+    db3 = next(db3_tree.rglob("*.db3"))
+    strip_definitions(db3)
+    found = inspect_paths([db3])
+    assert "no message definitions" in found["files"][0]["notes"]["typestore"]
+    text = draft_mapping(found["files"], found["varying"])
+    assert 'typestore = "ros2_humble"  # CHECK' in text
+    assert loads_mapping(text).source.typestore == "ros2_humble"
+
+
+def test_the_cli_inspects_a_bag(tmp_path):
+    bag = write_bag(tmp_path / "ep.bag", 0)
+    res = subprocess.run([sys.executable, "-m", "carf_cli.app", "inspect", str(bag)], capture_output=True, text=True,
+                         timeout=180, env={**os.environ, "COLUMNS": "200"})
+    assert res.returncode == 0, res.stderr
+    assert "/joint_states" in res.stdout and "sensor_msgs/msg/JointState" in res.stdout
+
+
+@pytest.mark.parametrize("kind", ["db3", "bag"])
+def test_a_truncated_bag_is_named_and_the_others_land(tmp_path, kind):
+    rec = tmp_path / "rec"
+    if kind == "db3":
+        _good, bad = write_db3(rec / "success" / "a", 0), write_db3(rec / "success" / "b", 1)
+    else:
+        _good, bad = write_bag(rec / "success" / "a.bag", 0), write_bag(rec / "success" / "b.bag", 1)
+    bad.write_bytes(bad.read_bytes()[: len(bad.read_bytes()) // 2])
+    r = ingest([rec], tmp_path / "ds", loads_mapping(MAPPING.format(extra="")))
+    assert [p for p, _ in r.bad] == [str(bad)] and r.episodes_added == 1
+    assert "Traceback" not in r.bad[0][1]
+
+
+def test_a_missing_rosbags_names_the_extra(tmp_path, db3_tree, monkeypatch):
+    monkeypatch.setitem(sys.modules, "rosbags.highlevel", None)  # as if the package were not installed
+    r = ingest([db3_tree], tmp_path / "ds", parse_mapping({"source": {"format": "rosbag"},
+                                                            "fields": {"state": "/cmd.data"}}))
+    assert len(r.bad) == 2 and "needs the `rosbags` package" in r.bad[0][1] and "carf[formats]" in r.bad[0][1]
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("kind, mutants", [("db3", 60), ("bag", 80)])
+def test_fuzzed_bags_read_or_are_refused_never_crash(tmp_path, kind, mutants):
+    """Byte-level mutants (tests/mcap_fuzz.py's operations, fixed seed), read below ingest's catch-all: each is
+    refused with carf's own error or reads to some tables; none escapes as another exception. Neither format has a
+    checksum, so a mutant that reads to other tables is the unprotected case the warning names, not a defect."""
+    src = write_db3(tmp_path / "orig" / "ep", 0) if kind == "db3" else write_bag(tmp_path / "orig" / "ep.bag", 0)
+    m = loads_mapping(MAPPING.format(extra=""))
+    data = src.read_bytes()
+    rng = np.random.default_rng(25)
+    work = tmp_path / "mut"
+    work.mkdir()
+    target = work / src.name  # the file alone (a .db3 without its folder), for the original and every mutant
+    target.write_bytes(data)
+    original = _tables(Unit(target, work, "rosbag"), m)
+    outcomes = {"same": 0, "refused": 0, "unprotected": 0}
+    for i in range(mutants):
+        op, at, mutant = mutate(data, rng)
+        target.write_bytes(mutant)
+        try:
+            got = _tables(Unit(target, work, "rosbag"), m)
+        except CarfError:
+            outcomes["refused"] += 1
+            continue
+        except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
+            pytest.fail(f"{kind} mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
+        outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
+    assert outcomes["refused"] > 0 and sum(outcomes.values()) == mutants, outcomes
