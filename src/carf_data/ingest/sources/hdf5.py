@@ -62,6 +62,16 @@ def _jpeg(px: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+NO_CHECKSUM = ("cannot be checked for corruption: no dataset of this HDF5 file has a checksum (the fletcher32 "
+               "filter), so a flipped byte in its data goes undetected")
+
+
+def _unchecked(demo: Any) -> str | None:
+    """The warning for a file whose datasets carry no checksum (judged on its first demo), else None."""
+    ds = _datasets(demo)
+    return None if ds and all(d.fletcher32 for d in ds.values()) else NO_CHECKSUM
+
+
 class Hdf5Source:
     name = "hdf5"
 
@@ -92,12 +102,17 @@ class Hdf5Source:
             if not demos:
                 raise CarfError("no data/demo_N groups", path=path)
             ok_mask, bad_mask = _mask(f, mapping.labels.success_mask), _mask(f, mapping.labels.failure_mask)
+            unchecked = _unchecked(f["data"][demos[0]])
             for demo in demos:
                 episode = f"{stem}/{demo}"
                 try:
-                    yield self._episode(f["data"][demo], mapping, path, episode, fps, demo, ok_mask, bad_mask)
+                    ep = self._episode(f["data"][demo], mapping, path, episode, fps, demo, ok_mask, bad_mask)
                 except OSError as e:
                     raise CarfError(f"cannot read data/{demo} ({e})", path=path, episode=episode) from None
+                if unchecked:  # once per file, on its first episode
+                    ep.warnings.append(unchecked)
+                    unchecked = None
+                yield ep
 
     def _episode(self, g: Any, mapping: Any, path: str, episode: str, fps: float, demo: str,
                  ok_mask: set[str] | None, bad_mask: set[str] | None) -> EpisodeData:

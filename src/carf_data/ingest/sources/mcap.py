@@ -121,9 +121,14 @@ class McapSource:
         with corrupt(unit.path, episode):
             file = McapFile(unit.path)
         try:
-            yield self._read_open(file, unit, mapping, episode)
+            ep = self._read_open(file, unit, mapping, episode)
+            with corrupt(unit.path, episode):
+                unchecked = mcap_check.unchecked(file._f, file.summary)
+            if unchecked:
+                ep.warnings.append(unchecked)
         finally:
             file.close()
+        yield ep
 
     def _read_open(self, file: McapFile, unit: Unit, mapping: Any, episode: str) -> EpisodeData:
         path = str(unit.path)

@@ -85,3 +85,38 @@ def check_chunk_index(summary: Any, path: Path) -> None:
         if ci.compression not in COMPRESSIONS:
             raise CarfError(f"a chunk has compression {ci.compression!r}, not one MCAP defines "
                             f"({', '.join(repr(c) for c in COMPRESSIONS)})", path=str(path), hint=HINT)
+
+
+CHUNK_CRC_AT = 1 + 8 + 8 + 8 + 8  # opcode, record length, message start / end time, uncompressed size
+
+
+def unchecked(f: IO[bytes], summary: Any) -> str | None:
+    """What of this file no CRC covers, as one warning (None when every message is covered): chunks whose writer
+    left ``uncompressed_crc`` at 0 (rosbag2's MCAP writer does), or messages outside any chunk with no data-section
+    CRC. (Metadata records outside the data-section CRC are the usual case of mcap's writer; docs/reliability.md.)"""
+    chunks = summary.chunk_indexes
+    if not chunks:
+        size = f.seek(0, 2)
+        data_end_at = (_summary_start(f, size) or size - MAGIC_SIZE - FOOTER_SIZE) - DATA_END_SIZE
+        f.seek(data_end_at)
+        op, _length, data_crc = struct.unpack("<BQI", f.read(DATA_END_SIZE))
+        if op == OP_DATA_END and data_crc:
+            return None
+        return ("cannot be checked for corruption: its messages are in no chunk and the file has no data-section CRC, "
+                "so a flipped byte in a message goes undetected")
+    missing = 0
+    for ci in chunks:
+        f.seek(ci.chunk_start_offset + CHUNK_CRC_AT)
+        raw = f.read(4)
+        if len(raw) == 4 and struct.unpack("<I", raw)[0] == 0:
+            missing += 1
+    if not missing:
+        return None
+    return (f"cannot be checked for corruption: {missing} of its {len(chunks)} chunks carry no CRC (written without "
+            "chunk CRCs, as rosbag2's MCAP writer does), so a flipped byte in them goes undetected")
+
+
+def _summary_start(f: IO[bytes], size: int) -> int:
+    f.seek(size - MAGIC_SIZE - FOOTER_SIZE)
+    _op, _length, summary_start, _offset_start, _crc = struct.unpack("<BQQQI", f.read(FOOTER_SIZE))
+    return summary_start
