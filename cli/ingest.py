@@ -174,7 +174,7 @@ def _print_inspect(info: dict) -> None:
         for name, meta in info["metadata"].items():
             console.print(f"metadata {name!r}: {meta}", highlight=False)
         for k, v in info.get("notes", {}).items():
-            console.print(f"{k}: {v}", highlight=False)
+            console.print(escape(f"{k}: {v}"), highlight=False)
     else:
         t = Table(title=f"{info['path']} ({info['format']})")
         t.add_column("path")
@@ -185,7 +185,7 @@ def _print_inspect(info: dict) -> None:
             t.add_row(escape(p), escape(d), escape(describe_range(stats[p])) if p in stats else "")
         console.print(t)
         for k, v in info.get("notes", {}).items():
-            console.print(f"{k}: {v}", highlight=False)
+            console.print(escape(f"{k}: {v}"), highlight=False)
 
 
 def info_cmd(

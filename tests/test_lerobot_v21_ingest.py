@@ -161,6 +161,10 @@ def test_inspect_a_v21_folder(tmp_path):
     info = inspect_path(tmp_path / "so100")
     assert info["notes"]["codebase_version"] == "v2.1" and info["notes"]["data files"] == 3
     assert ("action", "float32[7]") in info["fields"]
+    stats = {x["path"]: x for x in info["stats"]}  # ranges over the rows of the first episode file
+    _st, ac = values(0, LENGTHS[0])
+    assert stats["action"]["len"] == [7, 7] and stats["action"]["min"] == pytest.approx(float(ac.min()))
+    assert stats["timestamp"]["max"] == pytest.approx((LENGTHS[0] - 1) / FPS)
 
 
 @pytest.mark.parametrize("version", ["v1.6", "v4.0", ""])

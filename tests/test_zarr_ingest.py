@@ -246,3 +246,14 @@ def test_fuzzed_zip_stores_read_or_are_refused_never_crash(tmp_path):
             pytest.fail(f"mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
         outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
     assert outcomes["refused"] > 0, outcomes
+
+
+def test_the_docs_zarr_draft_is_what_the_command_writes(tmp_path):
+    import re
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "mapping.md").read_text()
+    block = re.search(r"<!-- zarr-draft -->\n```toml\n(.*?)```", doc, re.S)
+    store = write_buffer(tmp_path / "pusht.zarr")
+    found = inspect_paths([store])
+    written = draft_mapping(found["files"], found["varying"])
+    assert block and written.endswith(block.group(1)) and written.split("\n\n", 1)[1] == block.group(1)

@@ -260,10 +260,38 @@ class LeRobotSource:
         info = _info(path)
         feats = info.get("features", {})
         fields = [(k, f"{v.get('dtype')}{v.get('shape', [])}") for k, v in feats.items()]
+        files = self.units(path)
         notes = {"codebase_version": info.get("codebase_version"), "episodes": info.get("total_episodes"),
-                 "frames": info.get("total_frames"), "fps": info.get("fps"),
-                 "data files": len(self.units(path))}
-        return {"format": "lerobot", "path": str(path), "fields": fields, "notes": notes}
+                 "frames": info.get("total_frames"), "fps": info.get("fps"), "data files": len(files)}
+        stats = _sample_stats(files[0], feats) if files else []
+        if stats:
+            notes["ranges"] = f"over the rows of {files[0].relative_to(path).as_posix()}"
+        return {"format": "lerobot", "path": str(path), "fields": fields, "stats": stats, "notes": notes}
+
+
+def _sample_stats(data_file: Path, feats: dict[str, Any]) -> list[dict[str, Any]]:
+    """min .. max (and lengths) of the numeric features over at most 256 rows of one data file."""
+    from carf_data.ingest.sources import field_stats as FS
+
+    try:
+        table = pq.read_table(data_file)
+    except (pa.ArrowException, OSError) as e:
+        raise CarfError(f"not a readable Parquet file ({e})", path=str(data_file)) from None
+    rows = np.unique(np.linspace(0, table.num_rows - 1, min(256, table.num_rows)).round().astype(np.int64))
+    out = []
+    for name in table.column_names:
+        kind = feats.get(name, {}).get("dtype")
+        if kind in ("image", "video", "string") or name in ("index", "episode_index", "frame_index", "task_index"):
+            continue
+        col = table[name].take(pa.array(rows))
+        if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type)
+                or pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type)):
+            continue
+        values = col.to_pylist()
+        stat = FS.field_stat(name, f"{kind}{feats.get(name, {}).get('shape', [])}", values)
+        stat.pop("values", None)
+        out.append(stat)
+    return out
 
 
 SOURCE = LeRobotSource()
