@@ -291,4 +291,5 @@ def test_fuzzed_bags_read_or_are_refused_never_crash(tmp_path, kind, mutants):
         except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
             pytest.fail(f"{kind} mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
         outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
+    print(f"\nfuzz {kind}: {outcomes}")
     assert outcomes["refused"] > 0 and sum(outcomes.values()) == mutants, outcomes

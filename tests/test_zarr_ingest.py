@@ -245,6 +245,7 @@ def test_fuzzed_zip_stores_read_or_are_refused_never_crash(tmp_path):
         except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
             pytest.fail(f"mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
         outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
+    print(f"\nfuzz .zarr.zip: {outcomes}")
     assert outcomes["refused"] > 0, outcomes
 
 
@@ -257,3 +258,18 @@ def test_the_docs_zarr_draft_is_what_the_command_writes(tmp_path):
     found = inspect_paths([store])
     written = draft_mapping(found["files"], found["varying"])
     assert block and written.endswith(block.group(1)) and written.split("\n\n", 1)[1] == block.group(1)
+
+
+def test_the_store_itself_as_src_and_the_cli_names_a_bad_store(tmp_path):
+    import subprocess
+
+    store = write_buffer(tmp_path / "pusht.zarr")
+    r = ingest([store], tmp_path / "ds", loads_mapping(MAPPING.format(extra="")))
+    assert r.bad == [] and Dataset.open(tmp_path / "ds").read(S.EPISODES)[S.EPISODE_ID].to_list()[0] == \
+        "pusht/episode_000000"  # its folder is the root: the id does not start with "."
+    (tmp_path / "rig.toml").write_text(MAPPING.format(extra=""))
+    zarr.open_group(str(store), mode="r+")["meta/episode_ends"][:] = [9, 5, 28]
+    res = subprocess.run([sys.executable, "-m", "carf_cli.app", "ingest", "pusht.zarr", "--out", "ds2", "--mapping",
+                          "rig.toml"], cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    assert "bad:" in res.stderr and "meta/episode_ends is not increasing" in res.stderr
