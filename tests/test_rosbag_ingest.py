@@ -293,3 +293,18 @@ def test_fuzzed_bags_read_or_are_refused_never_crash(tmp_path, kind, mutants):
         outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
     print(f"\nfuzz {kind}: {outcomes}")
     assert outcomes["refused"] > 0 and sum(outcomes.values()) == mutants, outcomes
+
+
+def test_inspect_goes_on_past_a_topic_that_does_not_decode(tmp_path):
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    with Writer2(tmp_path / "bag", version=9) as w:
+        good = w.add_connection("/cmd", "std_msgs/msg/Float64MultiArray", typestore=store)
+        bad = w.add_connection("/rosout", "rcl_interfaces/msg/Log", typestore=store)
+        for i in range(3):
+            _t, msgtype, t, msg = [m for m in _messages(store, 0) if m[0] == "/cmd"][i]
+            w.write(good, t, store.serialize_cdr(msg, msgtype))
+            w.write(bad, t, b"\x00\x01\x00\x00garbage")  # what rosbags cannot decode as a Log
+    (db3,) = (tmp_path / "bag").glob("*.db3")
+    topics = {t["topic"]: t for t in inspect_paths([db3])["files"][0]["topics"]}
+    assert topics["/rosout"]["note"].startswith("its messages do not decode") and topics["/rosout"]["messages"] == 3
+    assert topics["/cmd"]["stats"] and topics["/cmd"]["rate_hz"] == pytest.approx(20.0)

@@ -75,6 +75,9 @@ def _inspect_open(bag: R.RosbagFile) -> dict[str, Any]:
         except CarfError as e:
             entry["note"] = e.message
             samples = []
+        except R.read_errors() as e:  # one topic that does not decode must not hide the others
+            entry["note"] = f"its messages do not decode ({type(e).__name__}: {e})"
+            samples = []
         entry["sampled"] = len(samples)
         if samples:
             first = samples[0][1]
