@@ -4,7 +4,8 @@
 - ``next.success``: LeRobot's per-frame ``next.success`` column (the episode succeeded if any frame says so);
 - ``mask``: robomimic ``mask/<success_mask>`` / ``mask/<failure_mask>`` demo lists;
 - ``csv``: a sidecar CSV (``[labels] csv``, relative to the SRC root) with columns ``file`` or
-  ``episode_id``, and ``success``;
+  ``episode_id``, and ``success``; or ``episode_index`` (an episode's position in its file: a Zarr store's
+  ``meta/episode_ends``), alone or with ``file``;
 - ``path``: regular expressions on the path relative to the SRC root (``success/`` and ``failure/`` folders).
 
 The first source that has a label wins; an episode none of them labels keeps ``success`` null and
@@ -81,7 +82,7 @@ def csv_path(root: Path, cfg: LabelsSection) -> Path | None:
     return p if p.is_file() else None
 
 
-CSV_COLUMNS = "columns `file` (or `episode_id`) and `success`"  # what a labels CSV needs, for the messages
+CSV_COLUMNS = "columns `file` (or `episode_id`, or `episode_index`) and `success`"  # what a labels CSV needs, for the messages
 
 
 def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
@@ -91,17 +92,31 @@ def load_csv(root: Path, cfg: LabelsSection) -> dict[str, bool]:
         return {}
     header, rows = _read_csv(p)
     key = next((c for c in ("file", "episode_id", "path") if c in header), None)
-    if key is None or "success" not in header:
+    if (key is None and "episode_index" not in header) or "success" not in header:
         raise CarfError(f"line 1 of the labels CSV (the header) has columns {header}; it needs {CSV_COLUMNS}",
                         path=str(p))
-    k_at, s_at = header.index(key), header.index("success")
+    k_at = header.index(key) if key is not None else None
+    i_at = header.index("episode_index") if "episode_index" in header else None
+    s_at = header.index("success")
     out: dict[str, bool] = {}
     for line, row in rows:
-        k, v = row[k_at].strip(), row[s_at]
-        label = parse_label(v, path=str(p), where=f"line {line} ({key} {k})", cfg=cfg)
+        k = row[k_at].strip() if k_at is not None else ""
+        if i_at is not None:  # a row of one episode of a many-episode file: "<file>#<index>"
+            k = f"{k}#{_index(row[i_at], p, line)}"
+        label = parse_label(row[s_at], path=str(p), where=f"line {line} ({key or 'episode_index'} {k})", cfg=cfg)
         if label is not None and k:
             out[k] = label
     return out
+
+
+def _index(v: object, p: Path, line: int) -> int:
+    try:
+        i = int(str(v).strip())
+    except ValueError:
+        raise CarfError(f"line {line} of the labels CSV: episode_index {v!r} is not an integer", path=str(p)) from None
+    if i < 0:
+        raise CarfError(f"line {line} of the labels CSV: episode_index {i} is negative", path=str(p))
+    return i
 
 
 def _read_csv(p: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
@@ -148,7 +163,7 @@ def from_path(rel: str, cfg: LabelsSection) -> bool | None:
 
 
 def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSection,
-            csv: dict[str, bool]) -> tuple[bool | None, str | None]:
+            csv: dict[str, bool], index: int | None = None) -> tuple[bool | None, str | None]:
     """(success, the label source it came from), or (None, None) when no source labels the episode."""
     if cfg.all is not None:
         return cfg.all == "success", "all"
@@ -157,7 +172,10 @@ def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSec
             if src in recorded:
                 return bool(recorded[src]), src
         elif src == "csv":
-            for key in (episode_id, rel, rel.rsplit("/", 1)[-1]):
+            keys = [episode_id, rel, rel.rsplit("/", 1)[-1]]
+            if index is not None:  # a row keyed by episode_index, with or without the file
+                keys += [f"{rel}#{index}", f"{rel.rsplit('/', 1)[-1]}#{index}", f"#{index}"]
+            for key in keys:
                 if key in csv:
                     return csv[key], src
         elif src == "path":
