@@ -69,7 +69,10 @@ def register(app: typer.Typer) -> None:
                 common.console.print(f"apply them: carf score {escape(str(ds))}, with the options it last ran with "
                                      "(re-classifies the stored scores; the scorer is not run)", highlight=False)
             if list_ or not actions:
+                from carf_data.annotate import reviews
+
                 _print_rows(annotations.read(dataset), "annotations of " + str(ds))
+                common.console.print(reviews.summary_line(reviews.counts(dataset)), highlight=False)
 
 
 def _print_rows(rows, title: str) -> None:

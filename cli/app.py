@@ -31,7 +31,7 @@ def _root(
 
 
 # Each module adds its commands to `app` (or a sub-app) in register(app).
-_COMMAND_MODULES = ("ingest", "label", "score", "annotate", "export", "view", "train", "sim", "experiment", "demo")
+_COMMAND_MODULES = ("ingest", "label", "score", "annotate", "export", "view", "review", "train", "sim", "experiment", "demo")
 
 
 def _register_all() -> None:

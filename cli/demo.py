@@ -81,6 +81,7 @@ def register(app: typer.Typer) -> None:
             times["eval"] = _run(app, "eval", ["eval", str(run), "--task", "pick_lift", "--episodes", str(rollouts),
                                                "--seed", "0", "--record", str(min(DEMO_RECORDED, rollouts))])
         _summary(ds, run if train else None, views, times)
+        console.print(f"review the failed episodes in your browser: carf review {ds}", highlight=False, soft_wrap=True)
 
     def _demo_annotation(ds: Path) -> list[str] | None:
         """EPISODE START:END CLASS --note NOTE for the first failed episode, or None if the demo's

@@ -193,7 +193,12 @@ def info_cmd(
     from carf_data.core.info import summary
     from carf_data.core.store import Dataset
 
-    s = summary(Dataset.open(ds))
+    dataset = Dataset.open(ds)
+    s = summary(dataset)
+    if s.get("failed"):
+        from carf_data.annotate import reviews
+
+        s["reviewed"] = reviews.counts(dataset)  # corrected / accepted / open failed episodes (`carf review`)
     if as_json:
         console.print_json(json.dumps(s))
         return

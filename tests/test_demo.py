@@ -36,6 +36,8 @@ def test_demo_runs_ingest_to_view_on_the_sample(tmp_path):
     assert ann["annotations"] == 1 and ann["chunks"] > 0
     assert f"agreement with {ann['chunks']} annotated chunk(s) in 1 episode(s): kappa" in stdout
     assert manifest["metrics"]["audit"]["annotated"]
+    # It ends with the command that opens the review page.
+    assert stdout.rstrip().splitlines()[-1] == f"review the failed episodes in your browser: carf review {out / 'ds'}"
 
 
 @pytest.mark.slow

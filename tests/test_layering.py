@@ -21,7 +21,7 @@ import carf_train
 ROOT = Path(carf_data.__file__).parent
 TRAIN = Path(carf_train.__file__).parent
 # the pipeline's order; every package must be listed (a new one is added here and in its docstring)
-STAGES = ["core", "executor", "ingest", "label", "annotate", "score", "audit", "view", "export"]
+STAGES = ["core", "executor", "ingest", "label", "annotate", "score", "audit", "view", "review", "export"]
 
 
 def _module_name(path: Path, root: Path, top: str) -> str:

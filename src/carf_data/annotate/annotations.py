@@ -21,6 +21,11 @@ Writes go through the store: ``add`` and ``import_rows`` append one part to the 
 with the manifest (atomic); ``remove`` rewrites this table only. Nothing else is rewritten, and
 invalid input (unknown episode, a range outside it, an unknown class, a successful episode) raises
 one ``CarfError`` before anything is written.
+
+One writer at a time (``writing``): every write holds a lock, across the threads of one process (the
+review server's, two browser tabs saving at once) and across processes (``carf annotate`` beside a
+running ``carf review``: an ``flock`` on ``DS/.annotate.lock``), and re-reads the manifest inside it, so
+concurrent saves never lose a row (each reads the parts the other just published).
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ import datetime as _dt
 import getpass
 import os
 import re
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import polars as pl
@@ -47,6 +55,27 @@ IMPORT_COLUMNS = {  # accepted column names of an imported CSV / Parquet file ->
     S.NOTE: S.NOTE, S.AUTHOR: S.AUTHOR,
 }
 _CLASS_HINT = f"the class is one of {', '.join(S.ANNOTATION_CLASSES)}"
+LOCK_FILE = ".annotate.lock"  # in the dataset folder: held by every write of `annotations` and `reviews`
+_THREADS = threading.Lock()  # the same, between the threads of this process
+
+
+@contextmanager
+def writing(ds: Dataset) -> Iterator[None]:
+    """Hold the writers' lock (threads and processes) and re-read the manifest: whatever is read and
+    written inside sees every write published before it."""
+    with _THREADS, open(ds.path / LOCK_FILE, "a+b") as f:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: the thread lock alone
+            fcntl = None
+        if fcntl is not None:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            ds.reload()
+            yield
+        finally:
+            if fcntl is not None:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 def default_author() -> str:
@@ -126,6 +155,11 @@ def _publish(ds: Dataset, parts: list[str], next_id: int) -> None:
 
 
 def _append(ds: Dataset, rows: pl.DataFrame, where: str) -> pl.DataFrame:
+    with writing(ds):
+        return _append_locked(ds, rows, where)
+
+
+def _append_locked(ds: Dataset, rows: pl.DataFrame, where: str) -> pl.DataFrame:
     episodes = ds.read(S.EPISODES)
     _check(rows, episodes, where)
     current = read(ds)
@@ -203,6 +237,11 @@ def import_rows(ds: Dataset, path: Path, author: str | None = None) -> pl.DataFr
 
 def remove(ds: Dataset, ids: list[int]) -> pl.DataFrame:
     """Remove the annotations with these ids (all of them or none); returns the removed rows."""
+    with writing(ds):
+        return _remove_locked(ds, ids)
+
+
+def _remove_locked(ds: Dataset, ids: list[int]) -> pl.DataFrame:
     current = read(ds)
     known = set(current[S.ANNOTATION_ID].to_list())
     unknown = [i for i in ids if i not in known]

@@ -28,6 +28,7 @@ SCORES = "scores"
 SEGMENTS = "segments"
 CURATED = "curated"
 ANNOTATIONS = "annotations"  # a person's classes for step ranges of failed episodes (`carf annotate`)
+REVIEWS = "reviews"  # failed episodes a person accepted as the scorer left them (`carf review`)
 
 
 def frames_table(camera: str) -> str:
@@ -202,6 +203,13 @@ SCHEMAS: dict[str, pa.Schema] = {
             pa.field(AUTHOR, pa.string(), nullable=False),
             pa.field(NOTE, pa.string()),
             pa.field(TIME, pa.timestamp("us", tz="UTC"), nullable=False),  # when it was added
+        ]
+    ),
+    REVIEWS: pa.schema(
+        [
+            pa.field(EPISODE_ID, pa.string(), nullable=False),  # a failed episode, at most one row each
+            pa.field(AUTHOR, pa.string(), nullable=False),
+            pa.field(TIME, pa.timestamp("us", tz="UTC"), nullable=False),  # when it was accepted
         ]
     ),
 }

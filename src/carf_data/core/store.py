@@ -390,7 +390,7 @@ def descendants(stage: str) -> list[str]:
 _WRITTEN_BY = {
     S.EPISODES: "ingest", S.STEPS: "ingest", S.FRAMES: "ingest", S.SUBTASKS: "label", S.LABELS: "label",
     S.SYNTHETIC: "label", S.SCORES: "score", S.SEGMENTS: "score", S.CURATED: "score",
-    S.ANNOTATIONS: "annotate",
+    S.ANNOTATIONS: "annotate", S.REVIEWS: "annotate",
 }
 
 
