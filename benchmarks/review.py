@@ -15,6 +15,11 @@ Datasets:
 
     python benchmarks/review.py                          # sample and 200 episodes, 3 repeats
     python benchmarks/review.py --datasets 200 1000 --json out.json
+    python benchmarks/review.py --datasets sample --repeat 1 --screenshots docs   # docs/review-*.png
+
+``--screenshots DIR`` then saves the page on the first dataset as a user sees it: first opened
+(``review-open.png``), and after a drag over the steps around the recorded failure and the key ``2``
+(failure-critical; ``review-marked.png``). That mark is written to the benchmark's copy of the dataset.
 """
 
 from __future__ import annotations
@@ -79,6 +84,35 @@ def once(browser, ds: Path) -> dict:
             "dom_nodes": int(metrics["Nodes"]), "queue": queue}
 
 
+def screenshots(browser, ds: Path, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    page = browser.new_page(viewport={"width": 1600, "height": 900})
+    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "review", str(ds), "--port", "0", "--no-open",
+                             "--author", "a reviewer"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        page.goto(proc.stdout.readline().split()[3])
+        page.wait_for_selector("body[data-ready='1']", timeout=120_000)
+        page.wait_for_function("[...document.images].every(i => i.complete)")
+        page.screenshot(path=str(folder / "review-open.png"))
+        f = page.evaluate("carfReview.cursor")  # the page opens an episode at its recorded failure
+        y = page.evaluate("carfReview.laneY('g')")
+        page.mouse.move(page.evaluate(f"carfReview.stepX({max(0, f - 6)})"), y)
+        page.mouse.down()
+        page.mouse.move(page.evaluate(f"carfReview.stepX({f + 24})"), y, steps=10)
+        page.mouse.up()
+        page.fill("#note", "grasp slips off here")
+        page.focus("#timeline")
+        page.keyboard.press("2")
+        page.wait_for_function("document.getElementById('status').textContent.startsWith('saved')")
+        page.wait_for_function("[...document.images].every(i => i.complete)")
+        page.screenshot(path=str(folder / "review-marked.png"))
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        page.close()
+    print(f"screenshots: {folder / 'review-open.png'}, {folder / 'review-marked.png'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--datasets", nargs="+", default=["sample", "200"], help="'sample' or a number of episodes")
@@ -86,6 +120,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--work", type=Path, default=None, help="where the datasets are built (default: a temp folder)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--screenshots", type=Path, default=None, help="save the page on the first dataset here")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
     from web_browser import ARGS, CHROMIUM
@@ -103,6 +138,8 @@ def main() -> None:
                   f"to first paint {med['to_first_paint_s']:.2f} s; next episode {med['next_episode_s']:.2f} s; "
                   f"JS heap {med['js_heap_used_mb']:.1f} MB used ({med['js_heap_total_mb']:.1f} MB total), "
                   f"{med['dom_nodes']:.0f} DOM nodes (median of {args.repeat})", flush=True)
+        if args.screenshots:
+            screenshots(browser, build(args.datasets[0], work, args.steps), args.screenshots)
         browser.close()
     if args.json:
         args.json.write_text(json.dumps({"steps": args.steps, "results": results}, indent=2))

@@ -56,14 +56,15 @@ class Review:
         return Dataset.open(self.path)  # afresh: another writer may have published since
 
     def state(self, ds: Dataset | None = None) -> dict:
-        from carf_data.view.style import CLASS_COLORS  # the viewer's one class -> colour map
+        from carf_data.view.colors import CLASS_COLORS, FAILURE_COLOR, GRIPPER_COLOR  # the viewer's colours
 
         ds = ds or self.dataset()
         ann = annotations.read(ds)
         status = reviews.status(ds, ann)
         q = queue.order(self.scored, status, self.cfg)
         return {"dataset": str(self.path), "author": self.author, "classes": list(S.ANNOTATION_CLASSES),
-                "colors": {c: "#{:02x}{:02x}{:02x}".format(*v) for c, v in CLASS_COLORS.items()},
+                "colors": {c: "#{:02x}{:02x}{:02x}".format(*v) for c, v in
+                           {**CLASS_COLORS, "failure": FAILURE_COLOR, "gripper": GRIPPER_COLOR}.items()},
                 "queue": q.to_dicts(), "counts": reviews.counts_of(status),
                 "agreement": summary.agreement_now(self.scored, ann), "score_stale": ds.is_stale("score")}
 

@@ -37,7 +37,8 @@ The package, one idea per file, imports running one way (each file imports only 
 
     paths       entity paths and timelines
     config      ViewConfig, the defaults
-    style       class colours, series styles          (paths)
+    colors      the class and series colours (RGB; no rerun: the review page reads them too)
+    style       series styles, the colours as rerun's (paths, colors)
     arrow       component columns from Arrow          (paths)
     data        ViewData, EpisodeData: the arrays     (style)
     load        load_view: tables + thresholds        (config, data)

@@ -12,6 +12,15 @@ from carf_data.core import schema as S
 from carf_data.score.segments import (
     CODE as CLASS_CODE,  # the score stage's class codes (index into schema.CLASSES)
 )
+from carf_data.view.colors import (  # the colours themselves need no rerun: the review page reads them
+    CLASS_COLORS,
+    FAILURE_COLOR,
+    GRIPPER_COLOR,
+    LABEL_COLOR,
+    PREDICTED_COLOR,
+    TAU1_COLOR,
+    TAU2_COLOR,
+)
 from carf_data.view.paths import (
     FAILURE_MARKER,
     GRIPPER_STATE,
@@ -24,20 +33,6 @@ from carf_data.view.paths import (
     TAU1_LINE,
     TAU2_LINE,
 )
-
-# The one class -> colour map (RGB): green progressive, red failure-critical, grey indeterminate.
-CLASS_COLORS: dict[str, tuple[int, int, int]] = {
-    S.PROGRESSIVE: (46, 160, 67),
-    S.FAILURE_CRITICAL: (218, 54, 51),
-    S.INDETERMINATE: (150, 150, 150),
-    S.SUCCESS_CLASS: (66, 133, 244),
-}
-TAU1_COLOR = CLASS_COLORS[S.PROGRESSIVE]
-TAU2_COLOR = CLASS_COLORS[S.FAILURE_CRITICAL]
-FAILURE_COLOR = (255, 200, 0)
-PREDICTED_COLOR = (66, 133, 244)
-LABEL_COLOR = (255, 255, 255)
-GRIPPER_COLOR = (200, 120, 255)
 
 
 def rgba(rgb: tuple[int, int, int], alpha: int = 255) -> int:

@@ -90,7 +90,7 @@ function drawTimeline() {
   c.fillStyle = "#1e2126"; c.fillRect(x0, ry, x1 - x0, rh);
   c.fillStyle = "#9aa0aa"; c.textAlign = "right"; c.fillText("gripper", x0 - 6, ry + rh / 2);
   if (ep.gripper) {
-    c.strokeStyle = "#c878ff"; c.lineWidth = 1.5; c.beginPath();
+    c.strokeStyle = color("gripper"); c.lineWidth = 1.5; c.beginPath();
     ep.gripper.forEach((v, i) => {
       if (v === null) return;
       const x = stepX(i) + sw / 2, y = ry + rh - 3 - v * (rh - 6);
@@ -109,6 +109,10 @@ function drawTimeline() {
     if (cls === null) return;
     c.fillStyle = color(cls); c.fillRect(stepX(ep.chunk_step[i]), py, sw + 0.5, ph);
   });
+  if (!ep.annotations.length && ep.status !== "accepted") {
+    c.fillStyle = "#6b717c"; c.textAlign = "left";
+    c.fillText("no marks yet: drag over the timeline, then 1 2 3", x0 + 6, py + ph / 2);
+  }
   if (ep.status === "accepted") {
     c.fillStyle = "rgba(127, 209, 139, 0.9)"; c.textAlign = "left";
     c.fillText("accepted as the scorer left it", x0 + 6, py + ph / 2);
@@ -116,7 +120,7 @@ function drawTimeline() {
 
   // subtask boundaries, the recorded failure
   const top = gy, bottom = py + ph;
-  c.setLineDash([3, 3]); c.strokeStyle = "#c878ff"; c.lineWidth = 1;
+  c.setLineDash([3, 3]); c.strokeStyle = color("gripper"); c.lineWidth = 1;
   for (const s of ep.subtask_starts) {
     if (s === 0) continue;
     c.beginPath(); c.moveTo(stepX(s), top); c.lineTo(stepX(s), bottom); c.stroke();
@@ -124,9 +128,9 @@ function drawTimeline() {
   c.setLineDash([]);
   if (ep.failure_step !== null && ep.failure_step !== undefined) {
     const x = stepX(ep.failure_step) + sw / 2;
-    c.strokeStyle = "#ffc800"; c.lineWidth = 2;
+    c.strokeStyle = color("failure"); c.lineWidth = 2;
     c.beginPath(); c.moveTo(x, top); c.lineTo(x, bottom); c.stroke();
-    c.fillStyle = "#ffc800"; c.textAlign = "left"; c.fillText(`failure ${ep.failure_step}`, x + 4, gy + 10);
+    c.fillStyle = color("failure"); c.textAlign = "left"; c.fillText(`failure ${ep.failure_step}`, x + 4, gy + 10);
   }
 
   // the selection and the cursor
@@ -170,7 +174,7 @@ function drawPath() {
   }
   if (ep.failure_step !== null && ep.ee[ep.failure_step]) {
     const f = ep.ee[ep.failure_step];
-    c.strokeStyle = "#ffc800"; c.lineWidth = 2; c.beginPath(); c.arc(X(f), Y(f), 7, 0, 2 * Math.PI); c.stroke();
+    c.strokeStyle = color("failure"); c.lineWidth = 2; c.beginPath(); c.arc(X(f), Y(f), 7, 0, 2 * Math.PI); c.stroke();
   }
   const cur = ep.ee[S.cursor];
   if (cur) { c.fillStyle = "#fff"; c.beginPath(); c.arc(X(cur), Y(cur), 5, 0, 2 * Math.PI); c.fill(); }
@@ -258,7 +262,7 @@ function drawHeader() {
   $("dataset").title = st.dataset;
   $("counts").innerHTML = `<b>${c.reviewed}</b> of ${c.failed} failed episodes reviewed (${c.corrected} corrected, ${c.accepted} accepted as is)`;
   $("kappa").innerHTML = a.chunks
-    ? `person vs scorer: Cohen's κ <b id="kappa-value">${fmt(a.kappa, 2)}</b>, agreement ${fmt(a.agreement, 2)} over ${a.chunks} chunks in ${a.episodes} episode(s)`
+    ? `person vs scorer: Cohen's κ <b id="kappa-value">${fmt(a.kappa, 2)}</b>${a.kappa === null ? " (both use one class only)" : ""}, agreement ${fmt(a.agreement, 2)} over ${a.chunks} chunks in ${a.episodes} episode(s)`
     : '<span class="muted">person vs scorer: no annotated chunks yet</span>';
   $("author").textContent = `marking as ${st.author}` + (st.score_stale ? " · the next carf score applies the marks" : "");
   const q = $("queue");
@@ -268,7 +272,7 @@ function drawHeader() {
     li.dataset.episode = e.episode_id;
     if (S.ep && e.episode_id === S.ep.episode_id) li.className = "current";
     li.innerHTML = `<div class="line"><span class="eid">${esc(e.episode_id)}</span><span class="badge ${e.status}">${e.status}</span></div>
-      <div class="why" title="chunks whose g is near τ1 or τ2 · chunks whose class contradicts the recorded failure step">priority ${e.priority}: ${e.near} chunks near τ1/τ2, ${e.against} against the failure</div>`;
+      <div class="why" title="priority ${e.priority}: chunks whose g is near τ1 or τ2 + chunks whose class contradicts the recorded failure step">${e.near} chunks near τ1/τ2 · ${e.against} against the failure</div>`;
     q.appendChild(li);
   }
 }
