@@ -4,7 +4,8 @@ remove a mark, accept an episode, reload; then the `annotations` and `reviews` t
 row by row. A second test saves from two pages at once and checks that no row is lost.
 
 Needs `apt-get install chromium` and the `browser` extra (playwright, no browser download); skipped
-without them. `CARF_REVIEW_SCREENSHOTS=DIR` saves the page's screenshots there (docs/ uses them)."""
+without them. Marked slow (the default `pytest` leaves them out); `.ci/run` installs both and runs them:
+`python -m pytest -q -m slow tests/test_review_web.py`. `CARF_REVIEW_SCREENSHOTS=DIR` saves the page's screenshots there (docs/ uses them)."""
 
 from __future__ import annotations
 
@@ -24,7 +25,10 @@ from carf_data.annotate import annotations, reviews
 from carf_data.core import schema as S
 from carf_data.core.store import Dataset
 
-pytestmark = pytest.mark.skipif(not Path(CHROMIUM).is_file(), reason="needs Debian's chromium (apt-get install chromium)")
+pytestmark = [
+    pytest.mark.slow,  # about 25 s each on the loaded 2-core machine; .ci/run runs them on their own
+    pytest.mark.skipif(not Path(CHROMIUM).is_file(), reason="needs Debian's chromium (apt-get install chromium)"),
+]
 AUTHOR = "tester"
 
 
@@ -46,8 +50,9 @@ def review_server(ds: Dataset):
             proc.kill()
 
 
-@contextmanager
+@pytest.fixture(scope="module")
 def browser():
+    """One headless Chromium for the module's tests (each test opens pages or contexts of its own)."""
     pw = pytest.importorskip("playwright.sync_api", reason="needs playwright (pip install -e '.[browser]')")
     from web_browser import ARGS
 
@@ -90,9 +95,10 @@ def _shot(page, name: str) -> None:
         page.screenshot(path=str(Path(folder) / name))
 
 
-def test_drag_mark_remove_accept_reload_and_the_tables_hold_every_row(tmp_path):
+def test_drag_mark_remove_accept_reload_and_the_tables_hold_every_row(tmp_path, browser):
+    b = browser
     ds = make_scored_dataset(tmp_path / "ds", n_failed=3, num_steps=60)
-    with review_server(ds) as url, browser() as b:
+    with review_server(ds) as url:
         page = _open(b, url)
         first = page.evaluate("carfReview.episode")
         queue = page.eval_on_selector_all("#queue li", "els => els.map(e => e.dataset.episode)")
@@ -161,10 +167,11 @@ def test_drag_mark_remove_accept_reload_and_the_tables_hold_every_row(tmp_path):
     assert ds.is_stale("score")  # the marks are applied by the next `carf score`, as after `carf annotate`
 
 
-def test_two_pages_saving_at_once_lose_no_row(tmp_path):
+def test_two_pages_saving_at_once_lose_no_row(tmp_path, browser):
+    b = browser
     ds = make_scored_dataset(tmp_path / "ds", n_failed=2, num_steps=60)
     n = 12  # marks per page, all sent at once from both pages
-    with review_server(ds) as url, browser() as b:
+    with review_server(ds) as url:
         pages = [_open(b.new_context(viewport=VIEWPORT), url) for _ in range(2)]
         episode = pages[0].evaluate("carfReview.episode")
         for k, page in enumerate(pages):

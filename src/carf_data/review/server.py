@@ -76,16 +76,13 @@ class Review:
 
     def frame(self, camera: str, episode_id: str, step: int) -> tuple[str, bytes]:
         key = (camera, episode_id)
-        with self._frames_lock:
+        with self._frames_lock:  # one read per episode and camera, however many frames the page asks for at once
             cached = self._frames.get(key)
-            if cached is not None:
-                self._frames.move_to_end(key)
-        if cached is None:
-            cached = data.frames(self.dataset(), camera, episode_id)
-            with self._frames_lock:
-                self._frames[key] = cached
+            if cached is None:
+                cached = self._frames[key] = data.frames(self.dataset(), camera, episode_id)
                 while len(self._frames) > self._cache_size:
                     self._frames.popitem(last=False)
+            self._frames.move_to_end(key)
         if step not in cached:
             raise CarfError(f"no frame at step {step}", episode=episode_id, hint="ask for a step the episode lists")
         return cached[step]
