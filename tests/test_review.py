@@ -97,6 +97,27 @@ def test_threads_adding_at_once_lose_no_row(tmp_path):
     assert sorted(ann[S.START_STEP].to_list()) == list(range(16))
 
 
+def test_processes_adding_at_once_lose_no_row(tmp_path):
+    """`carf annotate` beside a running `carf review`: two processes, each adding in a loop."""
+    import subprocess
+    import sys
+
+    ds = make_scored_dataset(tmp_path / "ds", n_failed=1, num_steps=60)
+    ep, n = _failed(ds)[0], 10
+    code = ("import sys; from carf_data.annotate import annotations; from carf_data.core.store import Dataset\n"
+            "k = int(sys.argv[1]); sys.stdin.readline()\n"
+            f"for i in range({n}): annotations.add(Dataset.open({str(ds.path)!r}), {ep!r}, i, i + 1, 'indeterminate', "
+            "note=str(k), author='p')\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(k)], stdin=subprocess.PIPE, text=True) for k in range(2)]
+    for p in procs:  # both are started (imports done or not): go
+        p.stdin.write("go\n")
+        p.stdin.flush()
+    assert [p.wait(120) for p in procs] == [0, 0]
+    ann = annotations.read(Dataset.open(ds.path))
+    assert ann[S.ANNOTATION_ID].to_list() == list(range(1, 2 * n + 1))
+    assert sorted(ann[S.NOTE].to_list()) == ["0"] * n + ["1"] * n
+
+
 @pytest.fixture
 def served(tmp_path):
     ds = make_scored_dataset(tmp_path / "ds", n_failed=2, num_steps=60)

@@ -24,7 +24,7 @@ one ``CarfError`` before anything is written.
 
 One writer at a time (``writing``): every write holds a lock, across the threads of one process (the
 review server's, two browser tabs saving at once) and across processes (``carf annotate`` beside a
-running ``carf review``: an ``flock`` on ``DS/.annotate.lock``), and re-reads the manifest inside it, so
+running ``carf review``: an ``flock`` on the dataset folder), and re-reads the manifest inside it, so
 concurrent saves never lose a row (each reads the parts the other just published).
 """
 
@@ -55,27 +55,28 @@ IMPORT_COLUMNS = {  # accepted column names of an imported CSV / Parquet file ->
     S.NOTE: S.NOTE, S.AUTHOR: S.AUTHOR,
 }
 _CLASS_HINT = f"the class is one of {', '.join(S.ANNOTATION_CLASSES)}"
-LOCK_FILE = ".annotate.lock"  # in the dataset folder: held by every write of `annotations` and `reviews`
-_THREADS = threading.Lock()  # the same, between the threads of this process
+_THREADS = threading.Lock()  # the writers' lock between the threads of this process
 
 
 @contextmanager
 def writing(ds: Dataset) -> Iterator[None]:
-    """Hold the writers' lock (threads and processes) and re-read the manifest: whatever is read and
-    written inside sees every write published before it."""
-    with _THREADS, open(ds.path / LOCK_FILE, "a+b") as f:
+    """Hold the writers' lock (threads, and processes: an ``flock`` on the dataset folder itself, so a
+    refused write leaves no file behind) and re-read the manifest: whatever is read and written inside
+    sees every write published before it."""
+    with _THREADS:
         try:
             import fcntl
         except ImportError:  # not POSIX: the thread lock alone
             fcntl = None
-        if fcntl is not None:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        fd = os.open(ds.path, os.O_RDONLY) if fcntl is not None else None
         try:
+            if fd is not None:
+                fcntl.flock(fd, fcntl.LOCK_EX)
             ds.reload()
             yield
         finally:
-            if fcntl is not None:
-                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+            if fd is not None:
+                os.close(fd)  # closing the last descriptor releases the lock
 
 
 def default_author() -> str:
