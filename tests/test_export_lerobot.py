@@ -234,3 +234,43 @@ def test_a_killed_export_is_cleaned_up_by_the_next(scored, tmp_path):
     with pytest.raises(CarfError, match="already exists"):  # the earlier export is back in place, so refused
         L.export_lerobot(scored, out, L.ExportConfig())
     assert (out / L.INFO_PATH).is_file() and not stale.exists() and live.exists()
+
+
+def test_a_persons_corrections_reach_the_export_with_their_label_source(tmp_path):
+    """Issue 26: the export takes the person's class where an annotation covers a step (as `curated` does),
+    and says per frame where the class came from (`carf.label_source`)."""
+    import warnings
+
+    from carf_data.annotate import annotations
+    from carf_data.score.stage import apply_thresholds, stored_config
+
+    ds = make_scored(tmp_path / "ds", n_success=2, n_failed=2, num_steps=60, changes=(30,))
+    cls = _classes(ds)
+    failed = cls.filter(pl.col(S.SEGMENT_CLASS) != S.SUCCESS_CLASS)
+    # a run of the scorer's failure-critical steps, corrected to progressive by a person
+    fc = failed.filter(pl.col(S.SEGMENT_CLASS) == S.FAILURE_CRITICAL).row(0, named=True)
+    eid, a = fc[S.EPISODE_ID], fc[S.STEP]
+    annotations.add(ds, eid, a, a + 3, S.PROGRESSIVE, author="t")
+    with pytest.raises(CarfError, match="stale"):  # the marks apply after `carf score`, as for `carf train`
+        L.export_lerobot(Dataset.open(ds.path), tmp_path / "stale", L.ExportConfig(keep=S.CLASSES))
+    cfg = stored_config(Dataset.open(ds.path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        apply_thresholds(Dataset.open(ds.path), cfg.tau1, cfg.tau2)
+    out = tmp_path / "lr"
+    L.export_lerobot(Dataset.open(ds.path), out, L.ExportConfig(keep=S.CLASSES))
+    prov = pl.read_parquet(out / L.CARF_EPISODES_PATH)
+    data = _data(out).join(prov, on="episode_index").select(
+        S.EPISODE_ID, pl.col(L.STEP).cast(pl.Int32).alias(S.STEP), L.CLASS, L.LABEL_SOURCE)
+    meta = json.loads((out / L.CARF_META_PATH).read_text())
+    codes = meta["label_source_codes"]
+    assert codes == {s: i for i, s in enumerate(S.LABEL_SOURCES)}
+    got = data.join(cls, on=[S.EPISODE_ID, S.STEP], how="left")
+    person = (pl.col(S.EPISODE_ID) == eid) & pl.col(S.STEP).is_between(a, a + 2)
+    fixed = got.filter(person)
+    assert fixed[L.CLASS].to_list() == [CLASS_CODE[S.PROGRESSIVE]] * 3
+    assert fixed[L.LABEL_SOURCE].to_list() == [codes[S.FROM_ANNOTATION]] * 3
+    rest = got.filter(~person)
+    assert rest[L.CLASS].to_list() == [CLASS_CODE[c] for c in rest[S.SEGMENT_CLASS]]  # the scorer's elsewhere
+    want = [codes[S.FROM_EPISODE] if c == S.SUCCESS_CLASS else codes[S.FROM_SCORER] for c in rest[S.SEGMENT_CLASS]]
+    assert rest[L.LABEL_SOURCE].to_list() == want

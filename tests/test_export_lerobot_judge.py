@@ -68,6 +68,9 @@ def test_lerobot_loads_the_export_and_sees_carfs_tables(exported):
     assert hf["carf.class"] == [CLASS_CODE[c] for c in rows[S.SEGMENT_CLASS]]
     assert np.array_equal(np.asarray(hf["carf.importance"], np.float32), rows[S.IMPORTANCE].to_numpy())
     assert hf["carf.step"] == rows[S.STEP].to_list()
+    # no annotations here: every frame's class is the episode's (success) or the scorer's
+    want = [L.LABEL_SOURCE_CODE[S.FROM_EPISODE if c == S.SUCCESS_CLASS else S.FROM_SCORER] for c in rows[S.SEGMENT_CLASS]]
+    assert hf["carf.label_source"] == want
     # Episode boundaries: LeRobot's episode table says where each exported run lies, frame_index restarts at 0.
     sizes = (prov[S.END_STEP] - prov[S.START_STEP]).to_numpy()
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])

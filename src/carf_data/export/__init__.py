@@ -5,7 +5,7 @@
 - ``lerobot_stats.py``: LeRobot's per-episode and aggregated statistics, computed as LeRobot computes them;
 - ``lerobot.py``: the LeRobot v3 writer (``meta/``, ``data/``), atomic as a whole folder.
 
-Reads: ``episodes``, ``steps``, ``frames/<camera>``, ``scores``, ``curated``.
+Reads: ``episodes``, ``steps``, ``frames/<camera>``, ``scores``, ``annotations``.
 Writes: a folder outside the dataset (``--out``).
-May import: ``core``.
+May import: ``core``, ``annotate``.
 """

@@ -14,9 +14,11 @@ LeRobot 0.4.4 write (docs/export.md lists them), with these choices:
   the data Parquet as they are (no decoding, no re-encoding; LeRobot decodes them on load). A step takes the
   camera's latest image at or before it (the first image for steps before it). Videos would need an encoder
   pass over every frame and are not written;
-- **carf's columns** per frame: ``carf.class`` (int64 code, the index into ``schema.CLASSES``), ``carf.importance``
-  (g of the chunk starting at the frame, from ``scores``), ``carf.weight`` (selection.frame_weights), ``carf.step``
-  (the step in the carf episode); ``next.success`` is true on the last frame of a successful episode;
+- **carf's columns** per frame: ``carf.class`` (int64 code, the index into ``schema.CLASSES``: the scorer's class,
+  or a person's where an annotation covers the step, as in ``curated``), ``carf.label_source`` (int64 code, the
+  index into ``schema.LABEL_SOURCES``: episode, scorer or annotation), ``carf.importance`` (g of the chunk
+  starting at the frame, from ``scores``), ``carf.weight`` (selection.frame_weights), ``carf.step`` (the step in
+  the carf episode); ``next.success`` is true on the last frame of a successful episode;
 - provenance: ``meta/carf.json`` (what was kept, the class codes, the weights) and ``meta/carf_episodes.parquet``
   (episode_index -> carf episode_id, start_step, end_step); LeRobot ignores both.
 
@@ -41,6 +43,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from carf_data.annotate import annotations
 from carf_data.core import schema as S
 from carf_data.core.defaults import CHUNK_HORIZON, LAMBDA1
 from carf_data.core.errors import CarfError
@@ -71,6 +74,8 @@ CLASS = "carf.class"
 IMPORTANCE = "carf.importance"
 WEIGHT = "carf.weight"
 STEP = "carf.step"
+LABEL_SOURCE = "carf.label_source"
+LABEL_SOURCE_CODE = {name: i for i, name in enumerate(S.LABEL_SOURCES)}  # 0 episode, 1 scorer, 2 annotation
 TIMESTAMP, FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX = "timestamp", "frame_index", "episode_index", "index", "task_index"
 DEFAULT_FEATURES = {k: {"dtype": d, "shape": [1], "names": None} for k, d in (
     (TIMESTAMP, "float32"), (FRAME_INDEX, "int64"), (EPISODE_INDEX, "int64"), (INDEX, "int64"), (TASK_INDEX, "int64"))}
@@ -275,7 +280,9 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     _sweep_stale(out)  # before the check: an earlier export a killed run moved aside is put back first
     _check_out(out, ds, config.overwrite)
     episodes = ds.read(S.EPISODES)
-    sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), ds.read(S.SCORES), config.keep,
+    # The person's class where an annotation covers a step (the rule `curated` follows), with its label_source.
+    scores = annotations.overridden(ds.read(S.SCORES), annotations.read(ds))
+    sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), scores, config.keep,
                            config.class_weights(), config.min_length, path)
     runs, frames = sel.runs, sel.frames
     if sel.dropped_short:
@@ -329,6 +336,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     feats[IMPORTANCE] = {"dtype": "float32", "shape": [1], "names": None}
     feats[WEIGHT] = {"dtype": "float32", "shape": [1], "names": None}
     feats[STEP] = {"dtype": "int64", "shape": [1], "names": None}
+    feats[LABEL_SOURCE] = {"dtype": "int64", "shape": [1], "names": None}
     feats.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
 
     tasks: dict[str, int] = {}
@@ -338,6 +346,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     importance = frames[S.IMPORTANCE].to_numpy().astype(np.float32)
     weight = frames["weight"].to_numpy().astype(np.float32)
     step = frames[S.STEP].to_numpy().astype(np.int64)
+    label_source = frames[S.LABEL_SOURCE].replace_strict(LABEL_SOURCE_CODE, return_dtype=pl.Int64).to_numpy()
     run_of = frames[selection.RUN].to_numpy()
     bounds = np.searchsorted(run_of, np.arange(len(runs) + 1))  # frames are in run order
     hf_meta = json.dumps({"info": {"features": {k: _hf_type(v) for k, v in feats.items()}}})
@@ -393,6 +402,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
             cols[IMPORTANCE] = importance[a:b, None]
             cols[WEIGHT] = weight[a:b, None]
             cols[STEP] = step[a:b, None]
+            cols[LABEL_SOURCE] = label_source[a:b, None]
             # LeRobot's dtypes for its defaults: timestamps as Python floats (float64) until written as float32.
             cols[TIMESTAMP] = frame_index / fps
             cols[FRAME_INDEX] = frame_index
@@ -435,7 +445,8 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
             "fps": fps, "splits": {"train": f"0:{len(runs)}"}, "data_path": DATA_PATH, "video_path": None,
             "features": feats}, tmp / INFO_PATH)
         _write_json({"source": str(ds.path.resolve()), "keep": list(selection.check_classes(config.keep)),
-                     "class_codes": selection.CLASS_CODE, "class_weights": config.class_weights(),
+                     "class_codes": selection.CLASS_CODE, "label_source_codes": LABEL_SOURCE_CODE,
+                     "class_weights": config.class_weights(),
                      "min_length": config.min_length}, tmp / CARF_META_PATH)
         pq.write_table(pa.table({
             EPISODE_INDEX: pa.array(np.arange(len(runs)), pa.int64()), S.EPISODE_ID: runs[S.EPISODE_ID].to_arrow(),

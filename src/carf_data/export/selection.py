@@ -79,13 +79,15 @@ def frame_weights(classes: np.ndarray, class_weights: Mapping[str, float]) -> np
 def select(episodes: pl.DataFrame, steps: pl.DataFrame, scores: pl.DataFrame, keep: Sequence[str],
            class_weights: Mapping[str, float], min_length: int = 1, path: str = "") -> Selection:
     """``episodes`` (episode_id, success, task), ``steps`` (episode_id, step), ``scores`` (episode_id, start_step,
-    importance, segment_class) -> the exported steps. Episodes without a success label are not scored and left out."""
+    importance, segment_class[, label_source]) -> the exported steps (with ``label_source`` when ``scores`` has
+    it). Episodes without a success label are not scored and left out."""
     keep = check_classes(keep)
     if min_length < 1:
         raise CarfError(f"--min-length must be >= 1, got {min_length}")
     eps = episodes.filter(pl.col(S.SUCCESS).is_not_null()).select(S.EPISODE_ID, S.SUCCESS, S.TASK)
     st = steps.select(S.EPISODE_ID, S.STEP).join(eps.select(S.EPISODE_ID), on=S.EPISODE_ID, how="semi")
-    sc = scores.select(S.EPISODE_ID, pl.col(S.START_STEP).alias(S.STEP), S.IMPORTANCE, S.SEGMENT_CLASS)
+    source = [S.LABEL_SOURCE] if S.LABEL_SOURCE in scores.columns else []  # where the class came from (when known)
+    sc = scores.select(S.EPISODE_ID, pl.col(S.START_STEP).alias(S.STEP), S.IMPORTANCE, S.SEGMENT_CLASS, *source)
     df = st.join(sc, on=[S.EPISODE_ID, S.STEP], how="left").sort(S.EPISODE_ID, S.STEP)
     missing = df.filter(pl.col(S.SEGMENT_CLASS).is_null())
     if len(missing):
@@ -103,7 +105,7 @@ def select(episodes: pl.DataFrame, steps: pl.DataFrame, scores: pl.DataFrame, ke
     df = df.join(runs.select("_run", RUN), on="_run", how="inner", maintain_order="left")
     w = frame_weights(df[S.SEGMENT_CLASS].to_numpy(), class_weights)
     frames = df.select(S.EPISODE_ID, S.STEP, pl.col(S.SEGMENT_CLASS).alias(S.CLASS), S.IMPORTANCE,
-                       pl.Series("weight", w), pl.col(RUN).cast(pl.Int64))
+                       pl.Series("weight", w), pl.col(RUN).cast(pl.Int64), *source)
     runs = runs.join(eps, on=S.EPISODE_ID, how="left", maintain_order="left").select(
         pl.col(RUN).cast(pl.Int64), S.EPISODE_ID, pl.col(S.START_STEP).cast(pl.Int32),
         pl.col(S.END_STEP).cast(pl.Int32), S.SUCCESS, S.TASK)
