@@ -221,3 +221,12 @@ def test_review_refuses_a_dataset_that_is_not_scored(tmp_path):
     ds = make_dataset(tmp_path / "ds", n_failed=1)
     out = CliRunner().invoke(app, ["review", str(ds.path), "--no-open", "--port", "0"])
     assert out.exit_code == 2 and "has no scores yet" in out.output and "carf score DS" in out.output
+
+
+def test_a_port_in_use_is_one_line(served):
+    ds, url = served
+    from carf_data.review.config import ReviewConfig
+
+    port = int(url.rsplit(":", 1)[1].strip("/"))
+    with pytest.raises(CarfError, match=f"port {port} on 127.0.0.1 is in use"):
+        make_server(Review(ds.path, cfg=ReviewConfig(port=port)))
