@@ -225,6 +225,10 @@ def info_cmd(
     with user_errors():
         dataset = Dataset.open(ds)
         s = summary(dataset)
+        if s.get("failed"):
+            from carf_data.annotate import reviews
+
+            s["reviewed"] = reviews.counts(dataset)  # corrected / accepted / open failed episodes (`carf review`)
         rows = episode_rows(dataset) if episodes else None
     if as_json:
         console.print_json(json.dumps(s if rows is None else {**s, "episode_list": rows}, default=str))

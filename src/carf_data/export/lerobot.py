@@ -14,9 +14,11 @@ LeRobot 0.4.4 write (docs/export.md lists them), with these choices:
   the data Parquet as they are (no decoding, no re-encoding; LeRobot decodes them on load). A step takes the
   camera's latest image at or before it (the first image for steps before it). Videos would need an encoder
   pass over every frame and are not written;
-- **carf's columns** per frame: ``carf.class`` (int64 code, the index into ``schema.CLASSES``), ``carf.importance``
-  (g of the chunk starting at the frame, from ``scores``), ``carf.weight`` (selection.frame_weights), ``carf.step``
-  (the step in the carf episode); ``next.success`` is true on the last frame of a successful episode;
+- **carf's columns** per frame: ``carf.class`` (int64 code, the index into ``schema.CLASSES``: the scorer's class,
+  or a person's where an annotation covers the step, as in ``curated``), ``carf.label_source`` (int64 code, the
+  index into ``schema.LABEL_SOURCES``: episode, scorer or annotation), ``carf.importance`` (g of the chunk
+  starting at the frame, from ``scores``), ``carf.weight`` (selection.frame_weights), ``carf.step`` (the step in
+  the carf episode); ``next.success`` is true on the last frame of a successful episode;
 - provenance: ``meta/carf.json`` (what was kept, the class codes, the weights) and ``meta/carf_episodes.parquet``
   (episode_index -> carf episode_id, start_step, end_step); LeRobot ignores both.
 
@@ -42,6 +44,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from carf_data.annotate import annotations
 from carf_data.core import outputs
 from carf_data.core import schema as S
 from carf_data.core.defaults import CHUNK_HORIZON
@@ -73,6 +76,8 @@ CLASS = "carf.class"
 IMPORTANCE = "carf.importance"
 WEIGHT = "carf.weight"
 STEP = "carf.step"
+LABEL_SOURCE = "carf.label_source"
+LABEL_SOURCE_CODE = {name: i for i, name in enumerate(S.LABEL_SOURCES)}  # 0 episode, 1 scorer, 2 annotation
 TIMESTAMP, FRAME_INDEX, EPISODE_INDEX, INDEX, TASK_INDEX = "timestamp", "frame_index", "episode_index", "index", "task_index"
 DEFAULT_FEATURES = {k: {"dtype": d, "shape": [1], "names": None} for k, d in (
     (TIMESTAMP, "float32"), (FRAME_INDEX, "int64"), (EPISODE_INDEX, "int64"), (INDEX, "int64"), (TASK_INDEX, "int64"))}
@@ -279,7 +284,9 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     outputs.recover(out)  # before the check: an earlier export a killed run moved aside is put back first
     target = _check_out(out, ds, config.overwrite)
     episodes = ds.read(S.EPISODES)
-    sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), ds.read(S.SCORES), config.keep,
+    # The person's class where an annotation covers a step (the rule `curated` follows), with its label_source.
+    scores = annotations.overridden(ds.read(S.SCORES), annotations.read(ds))
+    sel = selection.select(episodes, ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]), scores, config.keep,
                            config.class_weights(), config.min_length, path)
     runs, frames = sel.runs, sel.frames
     if sel.dropped_short:
@@ -333,6 +340,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     feats[IMPORTANCE] = {"dtype": "float32", "shape": [1], "names": None}
     feats[WEIGHT] = {"dtype": "float32", "shape": [1], "names": None}
     feats[STEP] = {"dtype": "int64", "shape": [1], "names": None}
+    feats[LABEL_SOURCE] = {"dtype": "int64", "shape": [1], "names": None}
     feats.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
 
     tasks: dict[str, int] = {}
@@ -361,6 +369,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
         IMPORTANCE: frames[S.IMPORTANCE].to_numpy().astype(np.float32)[:, None],
         WEIGHT: frames["weight"].to_numpy().astype(np.float32)[:, None],
         STEP: step[:, None],
+        LABEL_SOURCE: frames[S.LABEL_SOURCE].replace_strict(LABEL_SOURCE_CODE, return_dtype=pl.Int64).to_numpy()[:, None],
         TIMESTAMP: frame_index / fps,
         FRAME_INDEX: frame_index,
         EPISODE_INDEX: np.repeat(np.arange(len(runs), dtype=np.int64), lengths),
@@ -443,7 +452,8 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
             "fps": fps, "splits": {"train": f"0:{len(runs)}"}, "data_path": DATA_PATH, "video_path": None,
             "features": feats}, tmp / INFO_PATH)
         _write_json({"source": str(ds.path.resolve()), "keep": list(selection.check_classes(config.keep)),
-                     "class_codes": selection.CLASS_CODE, "class_weights": config.class_weights(),
+                     "class_codes": selection.CLASS_CODE, "label_source_codes": LABEL_SOURCE_CODE,
+                     "class_weights": config.class_weights(),
                      "min_length": config.min_length}, tmp / CARF_META_PATH)
         pq.write_table(pa.table({
             EPISODE_INDEX: pa.array(np.arange(len(runs)), pa.int64()), S.EPISODE_ID: runs[S.EPISODE_ID].to_arrow(),
