@@ -91,7 +91,7 @@ SECONDS = Range(0, 1e6)
 # tests/test_cli_ranges.py fails on a numeric option that has no entry here.
 RANGES: dict[str, Range] = {
     "--seed": SEED, "--label-seed": SEED, "--workers": COUNT, "--jobs": COUNT, "--limit": COUNT,
-    "--web-port": PORT, "--grpc-port": PORT,
+    "--web-port": PORT, "--grpc-port": PORT, "--port": PORT,
     "--tau1": G, "--tau2": G, "--budget": SHARE, "--val-share": SHARE,
     "--progressive-weight": NON_NEGATIVE, "--min-length": COUNT, "--fps": COUNT,
     "--epochs": COUNT, "--steps": COUNT, "--lr": Range(0, 10, lo_open=True), "--batch-size": COUNT,

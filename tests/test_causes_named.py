@@ -29,14 +29,14 @@ def test_a_labels_csv_that_does_not_parse_names_the_file_the_line_and_the_column
         load_csv(rec, cfg)
     msg = str(e.value)
     assert str(rec / "labels.csv") in msg and f"line {line}" in msg, msg
-    assert "`file` (or `episode_id`) and `success`" in msg and "infer_schema" not in msg, msg
+    assert "`file` (or `episode_id`" in msg and "`success`" in msg and "infer_schema" not in msg, msg
 
 
 def test_a_labels_csv_of_binary_bytes_is_named_as_such(tmp_path):
     rec = tmp_path / "rec"
     rec.mkdir()
     (rec / "labels.csv").write_bytes(b"\xff\xfe\x00garbage\x9c\x00" * 20)
-    with pytest.raises(CarfError, match=r"labels.csv: .*not UTF-8 text.*`file` \(or `episode_id`\) and `success`"):
+    with pytest.raises(CarfError, match=r"labels.csv: .*not UTF-8 text.*`file` \(or `episode_id`, or `episode_index`\) and `success`"):
         load_csv(rec, loads_mapping(CSV_MAPPING).labels)
 
 
