@@ -58,7 +58,8 @@ def test_duplicate_timestamps_are_a_warning(tmp_path):
 
 def test_time_going_backwards_in_the_file_is_sorted_with_a_warning(tmp_path):
     (w,) = warnings_of(tmp_path, [1_000, 3_000, 2_000, 4_000])
-    assert "topic /robot: messages are out of time order in the file; sorted by time" in w
+    assert "topic /robot: messages are out of time order in the file (clock topic /robot jumps back 1.0 µs at step 2); " \
+           "sorted by time" in w
 
 
 def test_every_step_at_one_timestamp_is_an_error(tmp_path):

@@ -298,7 +298,8 @@ def describe_jump(topic: str, times: Sequence[int] | np.ndarray, *, clock: bool)
     if jump is None:
         return None
     at, size = jump
-    return f"{'clock topic' if clock else 'topic'} {topic} jumps back {size / 1e6:.1f} ms at {'step' if clock else 'message'} {at}"
+    amount = f"{size / 1e6:.1f} ms" if size >= 100_000 else f"{size / 1e3:.1f} µs"
+    return f"{'clock topic' if clock else 'topic'} {topic} jumps back {amount} at {'step' if clock else 'message'} {at}"
 
 
 CLOCK_RATE_TOLERANCE = 1.25  # a clock this much faster than the action topic repeats each command
