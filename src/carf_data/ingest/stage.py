@@ -1,4 +1,5 @@
-"""The ingest stage: recordings (MCAP / HDF5 / LeRobot v3) -> the `episodes`, `steps`, `frames/<camera>` tables.
+"""The ingest stage: recordings (MCAP / HDF5 / LeRobot / ROS bags / Zarr) -> the `episodes`, `steps`,
+`frames/<camera>` tables.
 
 Incremental and crash-safe:
 - every unit (a file) is hashed (sha256); a unit whose content, mapping and labels CSV are unchanged is skipped, and
