@@ -20,7 +20,8 @@ old / export (the speed-up; issue 30's target is >= 5 at 800 episodes) and expor
 average (``os.getloadavg``) before and after: the machine is shared, so only ratios from one run mean anything.
 With and without the camera.
 
-Measured 2026-12-18, 800 episodes (2 cores shared with ~8 developers): see docs/scale.md.
+Measured 2026-12-18, 800 episodes (2 cores shared with ~8 developers, load 8-26): old/export 12.2x with the
+camera, 4.2x without; the same files both ways (docs/scale.md, "Fast paths").
 """
 
 from __future__ import annotations

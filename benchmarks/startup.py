@@ -9,7 +9,8 @@ other revision's ``src/`` and ``cli/`` are exported with ``git archive`` into a 
 machine's load average (``os.getloadavg``), and the modules of torch, rerun, matplotlib and polars each imports.
 The one-episode view is of a 4-episode scored dataset built by ``tests/export_factory.py``.
 
-Measured 2026-12-18 (2 cores shared with ~8 developers; the load is printed with each line): see docs/scale.md.
+Measured 2026-12-18 (2 cores shared with ~8 developers, load 12-18): `carf --help` 0.55 of a238e81's time,
+the one-episode view 0.92 (docs/scale.md, "Fast paths").
 """
 
 from __future__ import annotations
