@@ -3,11 +3,11 @@ mcap's reader and mcap_ros2's decoder give, on generated layouts, every fixture 
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 from ingest_fixtures import MSGDEFS, RIG_MAPPING, jpeg, write_json_mcap, write_rig_mcap
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
