@@ -173,10 +173,12 @@ def test_every_writer_refuses_a_subfolder_symlinked_out_of_the_dataset(scored_ds
 
 
 # Writing inside the dataset goes through these; anything else that joins a path onto a dataset's folder bypasses
-# the confinement check. (Lines ending in "# compared only" build a path they never write.)
+# the confinement check. (Lines marked "# compared only" build a path they never write; a line that only reads a
+# path, read_text() / exists() ..., is left alone: reading through a symlink changes nothing.)
 _BYPASS = re.compile(r"\b(?:ds|dataset|self\.ds|self)\.path\s*(?:/|\.joinpath)|Path\((?:ds|dataset)\)\s*/"
                      r"|os\.path\.join\((?:ds|dataset)")
 _ALLOWED = {"src/carf_data/core/store.py", "src/carf_data/core/confine.py"}
+_READ = re.compile(r"\.(read_text|read_bytes|is_file|is_dir|exists)\(\)")  # a line that only reads or looks
 
 
 def test_no_writer_builds_a_dataset_path_around_the_confinement():
@@ -187,7 +189,8 @@ def test_no_writer_builds_a_dataset_path_around_the_confinement():
         if rel in _ALLOWED:
             continue
         for n, line in enumerate(path.read_text().splitlines(), 1):
-            if _BYPASS.search(line) and "compared only" not in line:
+            if _BYPASS.search(line) and "compared only" not in line and not _READ.search(line):
                 found.append(f"{rel}:{n}: {line.strip()}")
     assert not found, "use Dataset.subpath(...) or Dataset.table_dir(...) (core/confine.py):\n" + "\n".join(found)
     assert _BYPASS.search("out = ds.path / 'scorer'") and _BYPASS.search("Path(dataset) / 'runs'")  # it can fail
+    assert not _READ.search("(ds.path / 'scorer' / 'config.json').write_text(x)")
