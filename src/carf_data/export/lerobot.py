@@ -227,6 +227,17 @@ def _column(values: Any, ft: dict[str, Any]) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, t.value_type), ft["shape"][0])
 
 
+def _nested_lists(v: np.ndarray) -> pa.Array:
+    """One row per episode of ``v`` (E, ...) as the Arrow column ``pa.array(v.tolist())`` infers (lists of lists of
+    double, int64 or bool), built from the buffer instead of E Python lists."""
+    leaf = {"f": (np.float64, pa.float64()), "i": (np.int64, pa.int64()), "u": (np.int64, pa.int64()),
+            "b": (np.bool_, pa.bool_())}[v.dtype.kind]
+    arr = pa.array(v.reshape(-1).astype(leaf[0]), leaf[1])
+    for dim in reversed(v.shape[1:]):
+        arr = pa.ListArray.from_arrays(pa.array(np.arange(len(arr) // dim + 1, dtype=np.int32) * dim), arr)
+    return arr
+
+
 # pandas' own metadata for a frame indexed by the task string (how LeRobot writes meta/tasks.parquet), so that
 # pandas.read_parquet restores the index LeRobot looks tasks up by.
 _TASKS_PANDAS_META = {
@@ -429,7 +440,7 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
         ep_cols: dict[str, list[Any]] = {EPISODE_INDEX: list(range(len(runs))), "tasks": [[t] for t in runs[S.TASK]],
                                          "length": lengths.tolist()}
         ep_cols.update({k: [m[k] for m in ep_meta] for k in ep_meta[0]})
-        ep_cols.update({f"stats/{k}/{s}": v.tolist() for k, ft in ep_stats.items() for s, v in ft.items()})
+        ep_cols.update({f"stats/{k}/{s}": _nested_lists(v) for k, ft in ep_stats.items() for s, v in ft.items()})
         ep_cols.update({"meta/episodes/chunk_index": [0] * len(runs), "meta/episodes/file_index": [0] * len(runs)})
 
         ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
