@@ -1,4 +1,7 @@
-"""LeRobot's dataset statistics, computed exactly as LeRobot 0.4.4 computes them (numpy only, no lerobot import).
+"""Reference for tests/test_export_stats.py: carf_data/export/lerobot_stats.py as it was before issue 30 (per episode,
+feature and dimension), kept verbatim below this paragraph. The statistics over whole columns must equal it, bit for bit.
+
+LeRobot's dataset statistics, computed exactly as LeRobot 0.4.4 computes them (numpy only, no lerobot import).
 
 Ported from ``lerobot/datasets/compute_stats.py`` (Apache-2.0, the HuggingFace LeRobot authors), keeping every
 numerical step in the same order and dtype, so ``meta/stats.json`` and the ``stats/...`` columns of
