@@ -124,19 +124,19 @@ def _decode_fast(file: McapFile, topic: str, channels: list[int], datas: list[by
     cid = channels[0]
     if any(c != cid for c in channels):
         return False
-    ch = file.summary.channels[cid]
-    schema = file.summary.schemas.get(ch.schema_id)
-    if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
+    schema = file.ros2_schema(cid)
+    if schema is None:
         return False
+    name, text = schema
     targets = [cdr_fast.Target((topic, spec), segs) for segs, spec in specs or []]
     if cam_data is not None:
-        if specs or "CompressedImage" not in schema.name:
+        if specs or "CompressedImage" not in name:
             return False  # a raw image is encoded to JPEG message by message anyway
         targets += [cdr_fast.Target("data", (F.Segment("data"),), "raw"),
                     cdr_fast.Target("format", (F.Segment("format"),), "raw")]
     try:
-        blob, out = cdr_fast.decode(schema.name, schema.data.decode(), datas, targets)
-    except (cdr_fast.Unsupported, UnicodeDecodeError):
+        blob, out = cdr_fast.decode(name, text, datas, targets)
+    except cdr_fast.Unsupported:
         return False
     for t in targets:
         if t.kind == "num":
@@ -177,7 +177,7 @@ def _no_copies(got: mcap_chunks.Messages, file: McapFile, *, path: str, episode:
                 copies.append(j)
     if copies:
         j = min(copies)
-        raise CarfError(f"topic {file.summary.channels[int(got.channel[j])].topic}: a message at log time "
+        raise CarfError(f"topic {file.topic_of(int(got.channel[j]))}: a message at log time "
                         f"{int(got.log_time[j])} is stored twice", path=path, episode=episode, hint=mcap_check.HINT)
 
 
@@ -269,14 +269,14 @@ class McapSource:
             # one argsort each. Then each topic is decoded at once (cdr_fast), or message by message with the
             # library's decoder where cdr_fast cannot read it.
             wanted = [*uniq, *cam_topics]
-            got = mcap_chunks.read_messages(file.stream, file.reader, file.summary, set(wanted))
+            got = file.read_messages(set(wanted))
             _no_copies(got, file, path=path, episode=episode)
             at = got.publish_time if use_publish else got.log_time
             raw: dict[str, list[bytes]] = {}
             channel_of: dict[str, list[int]] = {}  # each message's channel
             by_topic: dict[str, list[int]] = {}
             for c in np.unique(got.channel).tolist():
-                by_topic.setdefault(file.summary.channels[c].topic, []).append(c)
+                by_topic.setdefault(file.topic_of(c), []).append(c)
             for topic in wanted:
                 idx = np.flatnonzero(np.isin(got.channel, by_topic.get(topic, [])))
                 t = at[idx].astype(np.int64)

@@ -55,6 +55,12 @@ class Messages:
     publish_time: np.ndarray
     data: list[bytes]
 
+    @classmethod
+    def from_rows(cls, heads: list[tuple[int, int, int, int]], datas: list[bytes]) -> Messages:
+        """From (channel, sequence, log_time, publish_time) per message and the messages' bytes."""
+        cols = np.array(heads, np.uint64).reshape(-1, 4)
+        return cls(cols[:, 0].astype(np.uint16), cols[:, 1].astype(np.uint32), cols[:, 2], cols[:, 3], datas)
+
 
 def read_messages(f: Any, reader: Any, summary: Any, topics: set[str]) -> Messages:
     """Every message of ``topics`` in file ``f`` (open, seekable; ``reader`` its ``mcap`` reader), as columns."""
@@ -63,8 +69,7 @@ def read_messages(f: Any, reader: Any, summary: Any, topics: set[str]) -> Messag
     for cid, seq, log_time, publish_time, data in iter_messages(f, reader, summary, topics):
         heads.append((cid, seq, log_time, publish_time))
         datas.append(data)
-    cols = np.array(heads, np.uint64).reshape(-1, 4)
-    return Messages(cols[:, 0].astype(np.uint16), cols[:, 1].astype(np.uint32), cols[:, 2], cols[:, 3], datas)
+    return Messages.from_rows(heads, datas)
 
 
 def iter_messages(f: Any, reader: Any, summary: Any, topics: set[str]) -> Iterator[tuple[int, int, int, int, bytes]]:

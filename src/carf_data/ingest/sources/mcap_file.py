@@ -96,6 +96,27 @@ class McapFile:
         """The open file (seekable), for readers of its records (``mcap_chunks``)."""
         return self._f
 
+    def read_messages(self, topics: set[str]) -> Any:
+        """Every message of ``topics``, in file order, as columns (``mcap_chunks.Messages``)."""
+        from carf_data.ingest.sources import mcap_chunks
+
+        return mcap_chunks.read_messages(self._f, self.reader, self.summary, topics)
+
+    def topic_of(self, channel_id: int) -> str:
+        return self.summary.channels[channel_id].topic
+
+    def ros2_schema(self, channel_id: int) -> tuple[str, str] | None:
+        """(type name, .msg definition text) of a CDR channel with a ros2msg schema (what ``cdr_fast`` reads),
+        else None."""
+        ch = self.summary.channels[channel_id]
+        schema = self.summary.schemas.get(ch.schema_id)
+        if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
+            return None
+        try:
+            return schema.name, schema.data.decode()
+        except UnicodeDecodeError:
+            return None
+
     def schema_name(self, topic: str) -> str:
         ch = self.topics[topic]
         s = self.summary.schemas.get(ch.schema_id)

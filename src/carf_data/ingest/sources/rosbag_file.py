@@ -189,3 +189,23 @@ class RosbagFile:
 
     def topic_list(self) -> str:
         return ", ".join(f"{t} ({self.schema_name(t)})" for t in sorted(self.topics))
+
+    def read_messages(self, topics: set[str]) -> Any:
+        """Every message of ``topics`` in the bag's order, as columns (``mcap_chunks.Messages``); a bag keeps one
+        time per message (log and publish time alike) and no sequence: a message's number in the bag stands in."""
+        from carf_data.ingest.sources.mcap_chunks import Messages
+
+        conns = [c for c in self.any.connections if c.topic in topics]
+        heads: list[tuple[int, int, int, int]] = []
+        datas: list[bytes] = []
+        if conns:
+            for i, (conn, t, raw) in enumerate(self.any.messages(connections=conns)):
+                heads.append((conn.id, i, int(t), int(t)))
+                datas.append(bytes(raw))
+        return Messages.from_rows(heads, datas)
+
+    def topic_of(self, channel_id: int) -> str:
+        return self.channel[channel_id].topic
+
+    def ros2_schema(self, channel_id: int) -> tuple[str, str] | None:
+        return None  # decoded message by message through rosbags' own deserialiser (``decoder``)
