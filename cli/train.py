@@ -9,12 +9,14 @@ from typing import Annotated
 
 import typer
 
+from rich.markup import escape
+
 from carf_cli.common import console, err_console, progress_bar
 
 
 def register(app: typer.Typer) -> None:
     """Add `train` and `eval` to the carf app."""
-    from carf_train.config import METHODS, PRESETS, REPELLING, EvalConfig, TrainConfig
+    from carf_train.config import IMAGE_SIZE, METHODS, PRESETS, REPELLING, EvalConfig, TrainConfig
 
     t = TrainConfig()
     e = EvalConfig()
@@ -56,6 +58,11 @@ def register(app: typer.Typer) -> None:
         guidance_scale: Annotated[float | None, typer.Option(help=f"cgfm guidance. {d(t.guidance_scale)}")] = None,
         threads: Annotated[int | None, typer.Option(help=f"torch CPU threads, 0: torch's default. "
                                                     f"{d(t.threads)}")] = None,
+        camera: Annotated[list[str] | None, typer.Option(
+            "--camera", help="A visuomotor policy: it sees this camera's frames (repeat for more) and the "
+                             "proprioceptive state ([fields] proprio), not the whole state.")] = None,
+        image_size: Annotated[int | None, typer.Option(
+            help=f"Frames decoded at this size (--camera). (default: the recorded size, at most {IMAGE_SIZE})")] = None,
     ) -> None:
         """Train a flow-matching policy on DS's chunks (after `carf score`): weights, norm stats, config, metrics, curves."""
         from carf_train.config import make_config
@@ -65,13 +72,16 @@ def register(app: typer.Typer) -> None:
                           fail_batch_size=fail_batch_size,
                           n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
                           blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
-                          guidance_scale=guidance_scale, threads=threads)
+                          guidance_scale=guidance_scale, threads=threads, cameras=tuple(camera or ()) or None,
+                          image_size=image_size)
         run = out or default_run(dataset, method)
         if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 draws and prints
             train(dataset, run, cfg)
             return
         with progress_bar() as bar:
             r = train(dataset, run, cfg, progress=bar)
+        for w in r.warnings or []:
+            err_console.print(f"[yellow]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
         last = r.metrics[-1]
         terms = "  ".join(f"{k} {last[k]:.4g}" for k in ("loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion",
                                                           "classifier") if last.get(k) is not None)
@@ -92,6 +102,8 @@ def register(app: typer.Typer) -> None:
             else:
                 console.print(f"repulsion active in {100 * r.repulsion_active:.1f}% of batches, "
                               f"mean lambda2 R / L_suc {r.repulsion_ratio:.2e}")
+        if cfg.cameras:
+            console.print(f"cameras: {', '.join(cfg.cameras)} at {cfg.image_size} px")
         console.print(f"run: {run}")
 
     @app.command("eval")
@@ -120,6 +132,10 @@ def register(app: typer.Typer) -> None:
         lo, hi = r.wilson95
         console.print(f"{r.method} on {r.task}: {r.successes}/{r.episodes} = {100 * r.success_rate:.1f}% "
                       f"(Wilson 95% {100 * lo:.1f}-{100 * hi:.1f}%), seed {r.seed}, {r.steps_per_s:.0f} steps/s")
+        tm = r.timing or {}
+        if tm.get("render_s"):
+            console.print(f"per step: policy {tm['policy_ms_per_step']:.2f} ms, sim {tm['sim_ms_per_step']:.2f} ms, "
+                          f"render {tm['render_ms_per_step']:.2f} ms")
         if r.recording:
             err_console.print(f"rollouts: {r.recording} (open with `rerun {r.recording}`)")
         console.print(f"saved: {r.saved}")

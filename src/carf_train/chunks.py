@@ -30,6 +30,13 @@ chunk's importance g (``scores``, successful episodes' chunks included).
   form one class (``progressive``). A chunk a person annotated (``annotations``) gets the hard
   weights of their class instead: progressive (1, 0), failure-critical (0, 1), indeterminate: left out.
 
+**Cameras** (``carf train --camera CAM``, issue 29): the observation is then the *proprioceptive*
+part of the state (the columns the mapping names under ``[fields] proprio``; the whole state, with a
+warning, when it names none) and the frames of each camera the n_obs observed steps see
+(``carf_train.camera``: decoded once, (F, 3, S, S) uint8, and each flat step row's frame index). The
+states are normalised with the whole state's statistics (saved whole, so that ``carf eval`` normalises
+the task's state as here) and then cut to those columns.
+
 The chunks are not materialised: the states and actions of the used episodes sit in two flat
 float32 tensors and a chunk is two rows of gather indices (``obs_index`` (N, n_obs) and
 ``act_index`` (N, H)), so a batch is one ``index_select`` per tensor.
@@ -54,8 +61,9 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -67,6 +75,7 @@ from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_train.config import (
     BALANCE_UNIFORM,
+    IMAGE_SIZE,
     FAILED_ALL,
     FAILED_CURATED,
     FAILED_NONE,
@@ -132,6 +141,12 @@ class ChunkData:
     w_att: torch.Tensor | None = None  # (N,) carf_soft's attraction weights (None for other methods)
     w_rep: torch.Tensor | None = None  # (N,) carf_soft's repulsion weights
     importance: torch.Tensor | None = None  # (N,) every chunk's g from `scores` (ra_bc; None otherwise)
+    # -- cameras (None / empty for a state policy): the decoded frames and the frame each flat step row sees
+    images: dict[str, torch.Tensor] | None = None  # camera -> (F, 3, S, S) uint8
+    frame_of_row: dict[str, torch.Tensor] | None = None  # camera -> (num_steps,) int64 rows of images[camera]
+    proprio_columns: list[int] | None = None  # the steps.state columns `states` holds (None: all of them)
+    camera_info: dict[str, Any] = field(default_factory=dict)  # camera -> {"codec", "every"} (camera.CameraFrames)
+    warnings: list[str] = field(default_factory=list)  # said once by `carf train` (e.g. no proprio role)
 
     def __len__(self) -> int:
         return int(self.cls.shape[0])
@@ -144,6 +159,19 @@ class ChunkData:
     @property
     def state_dim(self) -> int:
         return int(self.states.shape[1])
+
+    @property
+    def full_state_dim(self) -> int:
+        """The dimension of the dataset's (and the task's) whole state vector."""
+        return int(self.norm.state_mean.shape[0])
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.images or ())
+
+    @property
+    def image_size(self) -> int | None:
+        return int(next(iter(self.images.values())).shape[-1]) if self.images else None
 
     @property
     def action_dim(self) -> int:
@@ -161,12 +189,18 @@ class ChunkData:
         counts = torch.bincount(self.cls, minlength=len(S.CLASSES)).tolist()
         return dict(zip(S.CLASSES, counts, strict=True))
 
-    def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    def batch(self, idx: torch.Tensor) -> dict[str, Any]:
         """The chunks at ``idx``: obs (B, n_obs*state_dim), actions (B, H, action_dim), cls, success
-        (and carf_soft's w_att, w_rep, ra_bc's importance where the data has them)."""
-        obs = self.states[self.obs_index[idx].reshape(-1)].reshape(len(idx), -1)
+        (and carf_soft's w_att, w_rep, ra_bc's importance where the data has them; with cameras, images
+        {camera: (B, n_obs, 3, S, S) uint8}, the frames the observed steps see)."""
+        rows = self.obs_index[idx].reshape(-1)
+        obs = self.states[rows].reshape(len(idx), -1)
         act = self.actions[self.act_index[idx].reshape(-1)].reshape(len(idx), self.horizon, -1)
         out = {"obs": obs, "actions": act, "cls": self.cls[idx], "success": self.success[idx]}
+        if self.images:
+            assert self.frame_of_row is not None
+            out["images"] = {c: im[self.frame_of_row[c][rows]].reshape(len(idx), self.n_obs, *im.shape[1:])
+                             for c, im in self.images.items()}
         if self.w_att is not None and self.w_rep is not None:
             out["w_att"], out["w_rep"] = self.w_att[idx], self.w_rep[idx]
         if self.importance is not None:
@@ -177,8 +211,9 @@ class ChunkData:
         def pick(x: torch.Tensor | None) -> torch.Tensor | None:
             return None if x is None else x[mask]
 
-        return ChunkData(self.states, self.actions, self.obs_index[mask], self.act_index[mask], self.cls[mask],
-                         self.success[mask], self.norm, pick(self.w_att), pick(self.w_rep), pick(self.importance))
+        return replace(self, obs_index=self.obs_index[mask], act_index=self.act_index[mask], cls=self.cls[mask],
+                       success=self.success[mask], w_att=pick(self.w_att), w_rep=pick(self.w_rep),
+                       importance=pick(self.importance))
 
 
 def _flat(df: pl.DataFrame, column: str, where: str) -> np.ndarray:
@@ -290,10 +325,12 @@ def dataset_norm(path: str | os.PathLike) -> NormStats:
 
 def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "repeat_last",
                 norm: NormStats | None = None, failed: str = FAILED_CURATED, soft_width: float = SOFT_WIDTH,
-                importance: bool = False) -> ChunkData:
+                importance: bool = False, cameras: tuple[str, ...] = (), image_size: int | None = None) -> ChunkData:
     """The training chunks of a dataset: its successful-episode chunks first (sorted, the same for every
     method), then the failed-episode chunks ``failed`` names (``config.FAILED_CHUNKS``; module docstring);
-    ``importance``: every chunk's g from `scores` (ra_bc)."""
+    ``importance``: every chunk's g from `scores` (ra_bc); ``cameras``: the frames of these cameras and
+    the proprioceptive state (module docstring), decoded at ``image_size`` (None: the recorded size, at
+    most ``config.IMAGE_SIZE``)."""
     curated, _ = load_tables(path, steps=False)
     where = str(Path(path))
     cols = [S.EPISODE_ID, S.START_STEP, S.CLASS]
@@ -314,7 +351,36 @@ def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "r
         rows = _with_importance(path, rows)
     steps = _steps_of(path, rows)
     norm = norm or fit_norm(curated, steps)  # the statistics of the curated successes, as for every method
-    return build_chunks(rows, steps, horizon, n_obs, pad, norm=norm, where=where)
+    data = build_chunks(rows, steps, horizon, n_obs, pad, norm=norm, where=where)
+    return with_cameras(data, path, steps, cameras, image_size) if cameras else data
+
+
+def with_cameras(data: ChunkData, path: str | os.PathLike, steps: pl.DataFrame, cameras: tuple[str, ...],
+                 image_size: int | None = None) -> ChunkData:
+    """``data`` (built from ``steps``) with the frames of ``cameras`` and its states cut to the
+    proprioceptive columns (module docstring)."""
+    from carf_data.core.state_layout import role_columns
+    from carf_train.camera import read_camera
+
+    steps = steps.sort([S.EPISODE_ID, S.STEP])  # the order of the flat tensors (build_chunks)
+    ds = Dataset.open(path)
+    found = [read_camera(path, c, steps) for c in cameras]
+    size = image_size or min(IMAGE_SIZE, *(c.recorded_size for c in found))
+    cols = role_columns(ds.manifest, "proprio", str(path))
+    notes = list(data.warnings)
+    if cols is None:
+        notes.append(f"the mapping names no [fields] proprio, so the camera policy sees the whole state "
+                     f"({data.state_dim} values, object poses included if the state has them); name the robot's "
+                     "own fields under [fields] proprio and re-run `carf ingest` to give it the robot state only")
+        cols = np.arange(data.state_dim)
+    if len(cols) and int(cols.max()) >= data.state_dim:
+        raise CarfError(f"[fields] proprio names state column {int(cols.max())}, the state has {data.state_dim}",
+                        path=str(path), hint="re-run `carf ingest` with this mapping")
+    return replace(data, states=data.states[:, torch.from_numpy(cols)].contiguous(),
+                   images={c.camera: c.decode(size) for c in found},
+                   frame_of_row={c.camera: c.frame_of_row for c in found},
+                   proprio_columns=[int(x) for x in cols],
+                   camera_info={c.camera: {"codec": c.codec, "every": c.every} for c in found}, warnings=notes)
 
 
 def every_failed_chunk(path: str | os.PathLike, curated: pl.DataFrame) -> pl.DataFrame:

@@ -61,6 +61,12 @@ RABC_EPS = 1e-6
 # 84 batches before it.
 STEPS = 2500
 
+# A camera policy's frames are decoded at the recorded size, at most this (the measurement: carf_train.vision).
+IMAGE_SIZE = 64
+
+# TrainConfig's fields that exist only for a camera policy (left out of config.json without a camera).
+VISION_FIELDS = ("cameras", "image_size")
+
 BALANCE_QUOTA = "quota"
 BALANCE_UNIFORM = "uniform"
 
@@ -104,12 +110,22 @@ class TrainConfig:
     flow_steps: int = 10  # Euler steps from noise (t=0) to an action chunk (t=1)
     n_action_steps: int = 8  # receding horizon: execute this many of the H actions, then re-plan
     guidance_scale: float = 1.0  # cgfm only: weight of the classifier gradient at sampling time
+    # -- vision (issue 29): the cameras the policy sees, with the proprioceptive state instead of the whole
+    # state; empty: a state policy. image_size None: the recorded size, at most vision.IMAGE_SIZE. Both are
+    # left out of config.json when no camera is named, so a state run's configuration reads as before.
+    cameras: tuple[str, ...] = ()
+    image_size: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)  # provenance (dataset, preset), not hyper-parameters
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
+        self.cameras = tuple(self.cameras)
+        if len(set(self.cameras)) != len(self.cameras):
+            raise CarfError(f"--camera names a camera twice ({', '.join(self.cameras)})", hint="name each camera once")
+        if self.image_size is not None and self.image_size < 8:
+            raise CarfError(f"image_size={self.image_size} must be >= 8")
         if self.method not in METHODS:
             raise CarfError(f"unknown method {self.method!r}", hint=f"use one of {', '.join(METHODS)}")
         if self.pad not in ("repeat_last", "drop"):
@@ -142,7 +158,11 @@ class TrainConfig:
         return BALANCE_QUOTA if self.method in CLASS_AWARE else BALANCE_UNIFORM
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+        d = dataclasses.asdict(self)
+        if not self.cameras:  # a state policy: the configuration reads (and fingerprints) as before issue 29
+            for k in VISION_FIELDS:
+                d.pop(k)
+        return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:

@@ -9,6 +9,15 @@ an episode's rollout does not depend on the batch it runs in, and all methods sh
 Episodes run side by side in groups of ``batch_envs`` task instances so that the policy samples
 one batch of chunks for all of them at each re-plan (receding horizon: ``n_action_steps`` of the H
 actions, then re-plan). An episode ends at its first success or after ``task.max_steps`` steps.
+
+A **camera run** (``carf train --camera``) sees what training showed it: every task instance renders
+its camera at the recorded frame size, every ``every`` control steps as the recordings had frames
+(the run's ``extra.vision``), before acting, as ``carf sim record`` does; each rendered frame is
+encoded as the training frames were stored (``camera.encode_like``: the same JPEG quantization tables
+and chroma subsampling) and decoded by the same ``frames.decode`` to the run's image size; a step sees
+the latest frame, as in training. The recorded rollouts show these decoded frames, what the policy saw.
+The result's ``timing`` splits the wall time into policy (planning), simulation and rendering
+(render + encode + decode), per control step of one episode.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from carf_train.cgfm import guided_velocity
 from carf_train.chunks import NormStats
 from carf_train.config import CGFM, EvalConfig, TrainConfig
 from carf_train.policy import RecedingHorizon, euler_sample
+from carf_train.sim.recorder import SIM_CAMERA
 from carf_train.train import FlowModel
 
 
@@ -42,7 +52,8 @@ def episode_seeds(seed: int, episodes: int) -> list[int]:
 
 
 class Policy:
-    """A trained run, ready to act: raw state history (E, n_obs, state_dim) -> raw chunk (E, H, action_dim)."""
+    """A trained run, ready to act: raw state history (E, n_obs, state_dim) (and, for a camera run,
+    the frames {camera: (E, n_obs, 3, S, S) uint8}) -> raw chunk (E, H, action_dim)."""
 
     def __init__(self, run: str | os.PathLike, flow_steps: int | None = None, guidance_scale: float | None = None,
                  weights: str = "model.safetensors"):
@@ -54,7 +65,15 @@ class Policy:
         self.cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
         self.norm = NormStats.load(run / "norm.safetensors")
         self.state_dim, self.action_dim = int(self.cfg.extra["state_dim"]), int(self.cfg.extra["action_dim"])
-        self.model = FlowModel(self.cfg, self.cfg.n_obs * self.state_dim, self.action_dim)
+        vision = self.cfg.extra.get("vision") or {}
+        if self.cfg.cameras and not vision.get("cameras"):
+            raise CarfError("is a camera run without the cameras' codec in config.json", path=str(run),
+                            hint="train it again with this carf version")
+        cols = vision.get("proprio_columns")
+        self.columns = None if cols is None else torch.as_tensor(cols, dtype=torch.long)  # None: the whole state
+        self.camera_info: dict[str, Any] = vision.get("cameras") or {}
+        obs_width = self.state_dim if self.columns is None else len(self.columns)
+        self.model = FlowModel(self.cfg, self.cfg.n_obs * obs_width, self.action_dim)
         self.model.load_state_dict(load_file(str(run / weights)))
         self.model.eval().requires_grad_(False)
         self.flow_steps = self.cfg.flow_steps if flow_steps is None else flow_steps
@@ -64,9 +83,23 @@ class Policy:
             self.velocity = guided_velocity(self.model.velocity, self.model.classifier, scale)
         self.generator = torch.Generator().manual_seed(0)  # only used when plan() is given no noise
 
-    def plan(self, history: torch.Tensor, x0: torch.Tensor | None = None) -> torch.Tensor:
-        """Chunks for a batch of raw state histories; ``x0``: the initial noise (drawn if None)."""
-        obs = self.norm.norm_state(history.float()).flatten(1)
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.cfg.cameras)
+
+    def plan(self, history: torch.Tensor, x0: torch.Tensor | None = None,
+             images: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Chunks for a batch of raw state histories (and, for a camera run, frame histories);
+        ``x0``: the initial noise (drawn if None)."""
+        obs = self.norm.norm_state(history.float())
+        if self.columns is not None:
+            obs = obs[..., self.columns]
+        obs = obs.flatten(1)
+        if self.cameras:
+            if images is None:
+                raise ValueError("a camera policy plans from frames too")
+            with torch.no_grad():
+                obs = self.model.observe({"obs": obs, "images": images})  # encoded once per plan, not per Euler step
         x = euler_sample(self.velocity, obs, (self.cfg.horizon, self.action_dim), self.flow_steps, self.generator,
                          x0=x0)
         return self.norm.denorm_action(x)
@@ -90,19 +123,20 @@ class EvalResult:
     initial_seeds: list[int] = field(default_factory=list)
     recording: str | None = None
     saved: str | None = None
+    timing: dict[str, float] | None = None  # seconds in policy / sim / render (+ per control step of one episode)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
 
 
-def _default_factory(task: str) -> Callable[[bool], Any]:
+def _default_factory(task: str, image_size: int = 96) -> Callable[[bool], Any]:
     from carf_train.sim import make_task
 
     try:
         make_task(task, render=False)  # fail now, with the list of tasks, rather than inside the loop
     except (ValueError, KeyError, ImportError) as e:
         raise CarfError(f"cannot make task {task!r}: {e}") from None
-    return lambda render=False: make_task(task, render=render)
+    return lambda render=False: make_task(task, render=render, image_size=image_size)
 
 
 def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, progress=None,
@@ -131,9 +165,10 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
                            ours=lambda p: _is_result(out) and Path(json.loads(out.read_text()).get("recording")
                                                                    or "").name == p.name)
     policy = Policy(run, cfg.flow_steps, cfg.guidance_scale)
-    if cfg.record > 0:
+    eyes = Eyes(policy, task, run) if policy.cameras else None
+    if cfg.record > 0 or eyes is not None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
-    factory = task_factory or _default_factory(task)
+    factory = task_factory or _default_factory(task, eyes.render_size if eyes is not None else 96)
     n_act = policy.cfg.n_action_steps if cfg.n_action_steps is None else cfg.n_action_steps
     if not 0 < n_act <= policy.cfg.horizon:
         raise CarfError(f"--n-action-steps {n_act} must be in 1..H={policy.cfg.horizon}", path=str(run))
@@ -141,9 +176,14 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     success = np.zeros(cfg.episodes, bool)
     ep_steps = np.zeros(cfg.episodes, np.int64)
     recorded: list[dict[str, np.ndarray]] = []
-    envs = [factory(False) for _ in range(min(cfg.batch_envs, cfg.episodes))]
-    rec_envs = [_render_env(factory) for _ in range(min(cfg.record, cfg.episodes))]
+    if eyes is not None:  # every instance renders: the policy sees its camera
+        envs = [eyes.make(factory) for _ in range(min(cfg.batch_envs, cfg.episodes))]
+        rec_envs = envs[:min(cfg.record, cfg.episodes)]  # their recordings show the policy's frames
+    else:
+        envs = [factory(False) for _ in range(min(cfg.batch_envs, cfg.episodes))]
+        rec_envs = [_render_env(factory) for _ in range(min(cfg.record, cfg.episodes))]
     _check_dims(envs[0], policy, task, run)
+    t_policy = t_sim = t_render = 0.0
     bar = progress.add_task(f"eval {policy.cfg.method} on {task}", total=cfg.episodes) if progress else None
     start = time.perf_counter()
     for g0 in range(0, cfg.episodes, len(envs)):
@@ -156,18 +196,36 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
         gens = [torch.Generator().manual_seed(seeds[i]) for i in ids]
         shape = (policy.cfg.horizon, policy.action_dim)
 
-        def plan(history: torch.Tensor, gens=gens, shape=shape) -> torch.Tensor:
-            return policy.plan(history, torch.stack([torch.randn(shape, generator=g) for g in gens]))
+        def plan(history: torch.Tensor, images: dict[str, torch.Tensor] | None = None, gens=gens,
+                 shape=shape) -> torch.Tensor:
+            return policy.plan(history, torch.stack([torch.randn(shape, generator=g) for g in gens]), images)
 
         rh = RecedingHorizon(plan, policy.cfg.n_obs, n_act)
-        rh.reset(states)
         done = np.zeros(len(ids), bool)
+        seen = None
+        if eyes is not None:
+            t0 = time.perf_counter()
+            seen = eyes.look(group, done)
+            t_render += time.perf_counter() - t0
+        rh.reset(states, seen)
         keep = [k for k, i in enumerate(ids) if i < cfg.record]
         # per recorded episode: states, actions, frames, ee positions (copies: `states` is updated in place)
-        traj = {k: ([states[k].numpy().copy()], [], [_frame(group[k])], [_ee(group[k])]) for k in keep}
+        traj = {k: ([states[k].numpy().copy()], [], [_frame(group[k]) if eyes is None else eyes.frame(seen, k)],
+                    [_ee(group[k])]) for k in keep}
         max_steps = int(group[0].max_steps)
-        for _ in range(max_steps):
-            actions = rh.act(states).numpy()
+        for t in range(max_steps):
+            if eyes is not None and t > 0:
+                if t % eyes.every == 0:  # a new frame, as the recordings had them; else the latest one
+                    t0 = time.perf_counter()
+                    seen = eyes.look(group, done, seen)
+                    t_render += time.perf_counter() - t0
+                for k in traj:
+                    if not done[k]:  # frame_t pairs with state_t and action_t
+                        traj[k][2].append(eyes.frame(seen, k))
+            t0 = time.perf_counter()
+            actions = rh.act(states, seen).numpy()
+            t1 = time.perf_counter()
+            t_policy += t1 - t0
             for k, env in enumerate(group):
                 if done[k]:
                     continue  # finished episodes keep their last state; the batch stays whole
@@ -176,10 +234,12 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
                 if k in traj:
                     traj[k][0].append(states[k].numpy().copy())
                     traj[k][1].append(actions[k].copy())
-                    traj[k][2].append(_frame(env))
+                    if eyes is None:  # a camera run's frames: what the policy saw, above
+                        traj[k][2].append(_frame(env))
                     traj[k][3].append(_ee(env))
                 if env.success():
                     done[k] = True
+            t_sim += time.perf_counter() - t1
             if done.all():
                 break
         success[ids] = done
@@ -189,7 +249,7 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
             recorded.append({"episode": ids[k], "states": np.stack(st[:n]) if n else np.stack(st),
                              "actions": np.stack(ac) if n else np.zeros((0, policy.action_dim)),
                              "frames": frames[:max(n, 1)], "ee": ee[:max(n, 1)],
-                             "success": bool(done[k])})
+                             "success": bool(done[k]), "media_type": "image/jpeg" if eyes is None else "image/png"})
         if bar is not None:
             progress.advance(bar, len(ids))
     seconds = time.perf_counter() - start
@@ -197,7 +257,8 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     lo, hi = wilson_interval(k, cfg.episodes)
     total = int(ep_steps.sum())
     result = EvalResult(str(run), policy.cfg.method, task, cfg.seed, cfg.episodes, k, k / cfg.episodes, (lo, hi),
-                        total, seconds, total / max(seconds, 1e-9), success.tolist(), ep_steps.tolist(), seeds)
+                        total, seconds, total / max(seconds, 1e-9), success.tolist(), ep_steps.tolist(), seeds,
+                        timing=_timing(t_policy, t_sim, t_render, total, cfg.episodes, len(envs)))
     out.parent.mkdir(parents=True, exist_ok=True)
     if recorded:
         rrd = out.with_suffix(".rrd")
@@ -207,6 +268,66 @@ def evaluate(run: str | os.PathLike, task: str, cfg: EvalConfig | None = None, p
     out.write_text(result.to_json())
     outputs.add_files([out, *([Path(result.recording)] if result.recording else [])])
     return result
+
+
+def _timing(policy: float, sim: float, render: float, steps: int, episodes: int, batch: int) -> dict[str, float]:
+    """Where the rollouts' time went: seconds in all, and milliseconds per control step of one episode
+    (a batched step of ``batch`` episodes shares one plan and one render pass)."""
+    per = 1e3 / max(steps, 1)
+    return {"policy_s": policy, "sim_s": sim, "render_s": render, "policy_ms_per_step": policy * per,
+            "sim_ms_per_step": sim * per, "render_ms_per_step": render * per, "batch_envs": batch}
+
+
+class Eyes:
+    """A camera run's view of the task: renders, encodes and decodes the frames the policy sees (module
+    docstring), {camera: (E, 3, S, S) uint8} for a group of task instances."""
+
+    def __init__(self, policy: Policy, task: str, run: Path):
+        info = policy.camera_info
+        if len(policy.cameras) != 1 or policy.cameras[0] != SIM_CAMERA:
+            raise CarfError(f"the run sees camera(s) {', '.join(policy.cameras)}; task {task} renders one camera, "
+                            f"which its recordings call {SIM_CAMERA!r}", path=str(run),
+                            hint=f"evaluate a run trained with --camera {SIM_CAMERA} on a dataset of this task")
+        self.camera = policy.cameras[0]
+        self.codec = info[self.camera]["codec"]
+        w, h = self.codec["size"]
+        if w != h:
+            raise CarfError(f"the run's {self.camera!r} frames are {w}x{h}; the task renders square frames",
+                            path=str(run), hint="evaluate on a task recorded with this camera")
+        self.render_size, self.every = int(w), int(info[self.camera].get("every", 1))
+        self.size = int(policy.cfg.image_size)
+
+    def make(self, factory: Callable[[bool], Any]) -> Any:
+        try:
+            return factory(True)
+        except Exception as e:  # noqa: BLE001 - mujoco raises FatalError without GL
+            raise CarfError(f"cannot render the task ({e}), which a camera policy needs",
+                            hint="set MUJOCO_GL=egl or osmesa before starting") from None
+
+    def look(self, group: list[Any], done: np.ndarray, seen: dict[str, torch.Tensor] | None = None
+             ) -> dict[str, torch.Tensor]:
+        """The current frames of the instances not done (a finished one keeps its last frame)."""
+        from carf_data.core import frames as F
+        from carf_train.camera import encode_like
+
+        live = [k for k in range(len(group)) if not done[k]]
+        decoded = torch.from_numpy(F.decode([encode_like(np.asarray(group[k].render()), self.codec) for k in live],
+                                            self.size))
+        if seen is None:
+            return {self.camera: decoded}
+        out = seen[self.camera].clone()
+        out[live] = decoded
+        return {self.camera: out}
+
+    def frame(self, seen: dict[str, torch.Tensor], k: int) -> bytes:
+        """Instance k's current frame as the policy sees it, PNG-encoded (lossless) for the recording."""
+        import io
+
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(seen[self.camera][k].permute(1, 2, 0).numpy()).save(buf, format="PNG")
+        return buf.getvalue()
 
 
 def _is_result(path: Path) -> bool:
@@ -276,8 +397,9 @@ def write_recording(path: Path, rollouts: list[dict[str, Any]], method: str, tas
         index = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=steps / control_hz)]
         frames = r["frames"][:n]
         if n and all(f is not None for f in frames):
+            media = r.get("media_type", "image/jpeg")  # PNG: a camera run's frames, as its policy saw them
             rec.send_columns(f"{base}/camera", indexes=index,
-                             columns=rr.EncodedImage.columns(blob=frames, media_type=["image/jpeg"] * n))
+                             columns=rr.EncodedImage.columns(blob=frames, media_type=[media] * n))
         ee = r["ee"][:n]
         if n and all(e is not None for e in ee):
             ee = np.stack(ee)

@@ -100,26 +100,37 @@ class RecedingHorizon:
     Keeps the last ``n_obs`` states of each environment and a queue of planned actions; when the
     queue is empty it samples a new H-step chunk for all environments at once and executes its first
     ``n_action_steps`` actions, then re-plans. ``plan(obs_history) -> (E, H, action_dim)`` maps raw
-    state histories to raw actions (normalisation is the planner's business)."""
+    state histories to raw actions (normalisation is the planner's business). A camera policy also
+    passes each step's frames, {camera: (E, 3, S, S) uint8}, to ``reset`` and ``act``: their last
+    ``n_obs`` are kept the same way and the planner is called as ``plan(obs_history, image_history)``
+    with {camera: (E, n_obs, 3, S, S)}."""
 
     def __init__(self, plan: Callable[[torch.Tensor], torch.Tensor], n_obs: int, n_action_steps: int):
         self.plan, self.n_obs, self.n_action_steps = plan, n_obs, n_action_steps
         self.history: torch.Tensor | None = None
+        self.images: dict[str, torch.Tensor] | None = None
         self.queue: torch.Tensor | None = None
         self.k = 0
         self.replans = 0
 
-    def reset(self, states: torch.Tensor) -> None:
-        """Start all environments at ``states`` (E, state_dim); the history repeats the first state."""
+    def reset(self, states: torch.Tensor, images: dict[str, torch.Tensor] | None = None) -> None:
+        """Start all environments at ``states`` (E, state_dim) (and ``images``); the history repeats the
+        first state (and frame)."""
         self.history = states[:, None, :].repeat(1, self.n_obs, 1)
+        self.images = None if images is None else {
+            c: x[:, None].repeat(1, self.n_obs, *([1] * (x.dim() - 1))) for c, x in images.items()}
         self.queue, self.k = None, 0
 
-    def act(self, states: torch.Tensor) -> torch.Tensor:
-        """The next action (E, action_dim) given the current states (E, state_dim)."""
+    def act(self, states: torch.Tensor, images: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """The next action (E, action_dim) given the current states (E, state_dim) (and frames)."""
         assert self.history is not None, "call reset() first"
         self.history = torch.cat([self.history[:, 1:], states[:, None, :]], dim=1)
+        if self.images is not None:
+            assert images is not None, "a camera policy's act() needs the current frames"
+            self.images = {c: torch.cat([h[:, 1:], images[c][:, None]], dim=1) for c, h in self.images.items()}
         if self.queue is None or self.k >= self.n_action_steps:
-            self.queue, self.k = self.plan(self.history), 0
+            self.queue, self.k = (self.plan(self.history) if self.images is None
+                                  else self.plan(self.history, self.images)), 0
             self.replans += 1
         action = self.queue[:, self.k]
         self.k += 1

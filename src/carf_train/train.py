@@ -23,6 +23,15 @@
                                    batches drew (in all, and per step mean / min / max), the repulsion's activity
        RUN/curves.png              the same, plotted
 
+With ``--camera CAM`` (``cfg.cameras``) the policy is visuomotor (issue 29): a batch carries the frames
+the observed steps see, {camera: (B, n_obs, 3, S, S) uint8}, beside the proprioceptive state, and
+``vision.VisionObs`` (an image encoder per camera, trained from scratch with the policy through the
+method's loss) turns them into the observation the velocity network is conditioned on. Each sub-batch
+draws its random-shift offsets from its own noise generator, after its noise and flow times, so the
+success sub-batch is still the same for every method. The run folder's config.json then holds the
+cameras and the image size, and ``extra.vision`` the proprioceptive state columns and each camera's
+codec and frame interval (what ``carf eval`` needs to show the policy what training showed it).
+
 Under ``torchrun --nproc-per-node N`` the loop runs data-parallel (DDP, gloo backend, CPU): every
 process draws the same epochs of both streams from the same seeds and takes every N-th batch, so an
 epoch is still one pass over the successful chunks and the effective batch is N x (B + F); gradients
@@ -56,6 +65,7 @@ from carf_train.ema import EMA
 from carf_train.losses import TERMS, RunningDelta, method_loss, per_chunk_error
 from carf_train.optim import FusedAdamW, clip_grad_norm
 from carf_train.policy import VelocityNet, flow_path
+from carf_train.vision import SHIFT_PAD, VisionObs, shift_offsets
 
 METRIC_COLUMNS = ("epoch", "loss", *TERMS, "classifier", "seconds", "samples_per_s")
 
@@ -72,24 +82,43 @@ class FlowModel(nn.Module):
     ``forward`` returns the method's loss on a step's success sub-batch and failed sub-batch (or None),
     so that DDP sees one module's forward. A sub-batch is a dict of ``ChunkData.batch``'s tensors plus
     its noise ``x0`` and flow times ``t``. ``share_s``: the successful chunks' share of the method's
-    chunks (all_data, cgfm, ra_bc; set by ``train``)."""
+    chunks (all_data, cgfm, ra_bc; set by ``train``).
+
+    ``obs_dim``: the size of a batch's ``obs`` (n_obs x the state columns it holds). With cameras
+    (``cfg.cameras``), ``vision`` encodes ``obs`` and the batch's ``images`` into the observation the
+    networks see (``observe``); cgfm's classifier sees it detached, so that its loss does not train the
+    encoder and the velocity network stays all_data's."""
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
         super().__init__()
         self.method, self.lambda1, self.lambda2 = cfg.method, cfg.lambda1, cfg.lambda2
+        self.vision = None
+        if cfg.cameras:
+            if cfg.image_size is None:
+                raise ValueError("a camera policy needs cfg.image_size (train() sets it from the data)")
+            self.vision = VisionObs(cfg.cameras, cfg.image_size, cfg.n_obs, obs_dim // cfg.n_obs)
+            obs_dim = self.vision.obs_dim
         self.velocity = VelocityNet(action_dim, cfg.horizon, obs_dim, cfg.hidden, cfg.blocks, cfg.time_embed)
         self.classifier = (ChunkClassifier(action_dim, cfg.horizon, obs_dim, cfg.cls_hidden, cfg.time_embed)
                            if cfg.method == CGFM else None)
         self.share_s = 1.0
         self.rabc = RunningDelta(cfg.rabc_kappa) if cfg.method == RA_BC else None
 
-    def _errors(self, b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        x_t, v_star = flow_path(b["x0"], b["actions"], b["t"])
-        return per_chunk_error(self.velocity(x_t, b["t"], b["obs"]), v_star), x_t
+    def observe(self, b: dict[str, Any]) -> torch.Tensor:
+        """The observation the networks see: the batch's ``obs``, or with cameras its encoding with the
+        batch's ``images`` (random-shifted in train() mode, by ``shift`` where the batch has it)."""
+        if self.vision is None:
+            return b["obs"]
+        return self.vision(b["obs"], b["images"], b.get("shift"))
 
-    def forward(self, s: dict[str, torch.Tensor], f: dict[str, torch.Tensor] | None = None):
-        err_s, xt_s = self._errors(s)
-        err_f, xt_f = self._errors(f) if f is not None else (None, None)
+    def _errors(self, b: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x_t, v_star = flow_path(b["x0"], b["actions"], b["t"])
+        obs = self.observe(b)
+        return per_chunk_error(self.velocity(x_t, b["t"], obs), v_star), x_t, obs
+
+    def forward(self, s: dict[str, Any], f: dict[str, Any] | None = None):
+        err_s, xt_s, obs_s = self._errors(s)
+        err_f, xt_f, obs_f = self._errors(f) if f is not None else (None, None, None)
         rabc = None
         if self.rabc is not None:
             n_s, n_f = len(err_s), 0 if err_f is None else len(err_f)
@@ -102,9 +131,9 @@ class FlowModel(nn.Module):
             self.method, err_s, self.lambda1, self.lambda2, err_f, None if f is None else f["cls"],
             None if f is None else f.get("w_att"), None if f is None else f.get("w_rep"), self.share_s, rabc)
         if self.classifier is not None:
-            c_loss = classifier_loss(self.classifier(xt_s.detach(), s["t"], s["obs"]), s["success"])
+            c_loss = classifier_loss(self.classifier(xt_s.detach(), s["t"], obs_s.detach()), s["success"])
             if f is not None:  # the same chunks as the velocity, each sub-batch at its share of the data
-                c_f = classifier_loss(self.classifier(xt_f.detach(), f["t"], f["obs"]), f["success"])
+                c_f = classifier_loss(self.classifier(xt_f.detach(), f["t"], obs_f.detach()), f["success"])
                 c_loss = self.share_s * c_loss + (1 - self.share_s) * c_f
             loss = loss + c_loss  # separate parameters: the sum trains both independently
             terms, present = {**terms, "classifier": c_loss}, {**present, "classifier": True}
@@ -124,6 +153,7 @@ class RunResult:
     repulsion_active: float | None = None  # share of batches with R > 0 (None: the method has no R)
     repulsion_ratio: float | None = None  # mean over batches of lambda2 R / L_suc
     batch_class_counts: dict[str, Any] | None = None  # the chunks of each class the batches drew (batch_counts)
+    warnings: list[str] | None = None  # probably-unintended settings, said once (e.g. a camera run on the whole state)
 
 
 def _init_distributed() -> tuple[int, int]:
@@ -148,11 +178,15 @@ def check_data(data: ChunkData, method: str, where: str) -> None:
                         hint="use --method all_data")
 
 
-def _sub_batch(data: ChunkData, idx: torch.Tensor, gen: torch.Generator) -> dict[str, torch.Tensor]:
-    """The chunks at ``idx`` with their noise x0 ~ N(0, I) and flow times t ~ U(0, 1), drawn from ``gen``."""
+def _sub_batch(data: ChunkData, idx: torch.Tensor, gen: torch.Generator) -> dict[str, Any]:
+    """The chunks at ``idx`` with their noise x0 ~ N(0, I) and flow times t ~ U(0, 1), drawn from ``gen``
+    (with cameras, then the random-shift offsets ``shift`` (B, cameras, n_obs, 2) too)."""
     b = data.batch(idx)
     b["x0"] = torch.randn(b["actions"].shape, generator=gen, dtype=b["actions"].dtype)
     b["t"] = torch.rand(len(idx), generator=gen, dtype=b["actions"].dtype)
+    if data.images:
+        n = len(idx) * len(data.images) * data.n_obs
+        b["shift"] = shift_offsets(n, SHIFT_PAD, gen).reshape(len(idx), len(data.images), data.n_obs, 2)
     return b
 
 
@@ -171,7 +205,12 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     where = str(dataset)
     if data is None:
         data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad, norm=norm, failed=FAILED_CHUNKS[cfg.method],
-                           soft_width=cfg.soft_width, importance=cfg.method == RA_BC)
+                           soft_width=cfg.soft_width, importance=cfg.method == RA_BC, cameras=cfg.cameras,
+                           image_size=cfg.image_size)
+    if data.cameras != cfg.cameras:
+        raise ValueError(f"the chunks hold cameras {data.cameras}, the configuration names {cfg.cameras}")
+    if cfg.cameras:
+        cfg.image_size = data.image_size  # resolved from the recorded size when not given
     class_counts = data.class_counts()
     check_data(data, cfg.method, where)
     obs_dim = data.n_obs * data.state_dim
@@ -267,11 +306,13 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
                        steps=step, epochs=step / max(per_epoch, 1),
                        repulsion_active=(rep_active / rep_batches if rep_batches else 0.0) if has_r else None,
                        repulsion_ratio=(rep_ratio / rep_batches if rep_batches else 0.0) if has_r else None,
-                       batch_class_counts=drawn_counts)
+                       batch_class_counts=drawn_counts, warnings=list(data.warnings))
     if rank == 0:
-        cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.state_dim,
+        cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.full_state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
                      "class_index": CLASS_INDEX, "replica_spread": spread}
+        if cfg.cameras:  # what `carf eval` needs to rebuild the observation (module docstring)
+            cfg.extra["vision"] = {"proprio_columns": data.proprio_columns, "cameras": data.camera_info}
         write_run(Path(out), cfg, model, ema.model, data, metrics, result, run_folder)
     if world > 1:
         dist.barrier()
@@ -344,7 +385,8 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
             {"method": cfg.method, "steps": result.steps, "epochs": result.epochs, "seconds": result.seconds,
              "class_counts": result.class_counts, "repulsion_active": result.repulsion_active,
              "repulsion_ratio": result.repulsion_ratio, "world_size": result.world_size,
-             "batch_class_counts": result.batch_class_counts}, indent=2))
+             "batch_class_counts": result.batch_class_counts,
+             **({"warnings": result.warnings} if result.warnings else {})}, indent=2))
     _save_weights(ema_model, out / "model.safetensors")
     _save_weights(model, out / "model_last.safetensors")
     data.norm.save(out / "norm.safetensors")

@@ -22,13 +22,23 @@ positions, not a pooled texture, which is what picking needs.
 
 **Augmentation**: a random shift of up to ``pad`` pixels (replicate-pad by ``pad``, random crop back to
 S x S, a new shift per image), the DrQ / Diffusion Policy "random crop" for small images. It acts only
-in ``train()`` mode: ``eval()`` (``carf eval``, validation) sees the frame as recorded.
+in ``train()`` mode: ``eval()`` (``carf eval``, validation) sees the frame as recorded. ``carf train``
+draws the shifts of each sub-batch from that sub-batch's own generator (``shift_offsets``, after its noise
+and flow times), so that the success sub-batch of every method sees the same shifts (common random
+numbers, as for the noise); without given offsets the shift draws from torch's global generator.
+
+**Image size**: frames are decoded at ``image_size`` x ``image_size``; ``carf train --camera`` defaults to
+the recorded size, at most ``IMAGE_SIZE`` = 64. Measured on the shared 2-core machine (one thread,
+forward + backward of 192 images, a step of 64 + 32 chunks x 2 frames): 96 pixels ~6 s, 64 pixels
+~1.1 s, 48 pixels ~0.6 s (noisy: the machine is shared; `benchmarks/vision.py` measures it again).
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+from carf_train.config import IMAGE_SIZE  # noqa: F401 - the default decoded size (module docstring)
 
 IMAGE_FEATURES = 64  # per camera and observed frame
 KEYPOINTS = 32
@@ -71,15 +81,23 @@ class ImageEncoder(nn.Module):
         return self.out(self.keypoints(self.conv(x)))
 
 
-def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+def shift_offsets(n: int, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(n, 2) crop offsets (ox, oy) in [0, 2 pad] for ``random_shift``, in the order it draws them."""
+    ox = torch.randint(0, 2 * pad + 1, (n,), generator=generator)
+    oy = torch.randint(0, 2 * pad + 1, (n,), generator=generator)
+    return torch.stack([ox, oy], 1)
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None,
+                 offsets: torch.Tensor | None = None) -> torch.Tensor:
     """Each image of (B, C, S, S) shifted by its own random (dx, dy) in [-pad, pad]: replicate-pad by
-    ``pad``, crop S x S at a random offset (one gather, no Python loop over images)."""
+    ``pad``, crop S x S at a random offset (one gather, no Python loop over images). ``offsets``: the
+    (B, 2) crop offsets (``shift_offsets``), drawn here from ``generator`` when not given."""
     if pad <= 0:
         return images
     b, c, h, w = images.shape
     padded = nn.functional.pad(images.float(), (pad, pad, pad, pad), mode="replicate")
-    ox = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
-    oy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    ox, oy = (offsets if offsets is not None else shift_offsets(b, pad, generator)).unbind(1)
     rows = (oy[:, None] + torch.arange(h)[None, :])  # (B, S)
     cols = (ox[:, None] + torch.arange(w)[None, :])
     idx_r = rows[:, None, :, None].expand(b, c, h, padded.shape[3])
@@ -94,7 +112,8 @@ class VisionObs(nn.Module):
     ``forward(proprio, images)``: proprio (B, n_obs * proprio_dim) normalised, images
     {camera: (B, n_obs, 3, S, S) uint8} -> (B, obs_dim) with
     ``obs_dim = n_obs * proprio_dim + n_obs * len(cameras) * features``. One encoder per camera, shared
-    over the observed frames; the random shift applies in ``train()`` mode only."""
+    over the observed frames; the random shift applies in ``train()`` mode only, with the crop offsets
+    ``shifts`` (B, cameras, n_obs, 2) when given (``shift_offsets``)."""
 
     def __init__(self, cameras: tuple[str, ...], image_size: int, n_obs: int, proprio_dim: int,
                  features: int = IMAGE_FEATURES, shift: int = SHIFT_PAD):
@@ -103,13 +122,15 @@ class VisionObs(nn.Module):
         self.encoders = nn.ModuleDict({c: ImageEncoder(image_size, features) for c in self.cameras})
         self.obs_dim = n_obs * proprio_dim + n_obs * len(self.cameras) * features
 
-    def forward(self, proprio: torch.Tensor, images: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forward(self, proprio: torch.Tensor, images: dict[str, torch.Tensor],
+                shifts: torch.Tensor | None = None) -> torch.Tensor:
         parts = [proprio]
-        for c in self.cameras:
+        for i, c in enumerate(self.cameras):
             x = images[c]
             b = x.shape[0]
             flat = x.reshape(b * self.n_obs, *x.shape[2:])
             if self.training:
-                flat = random_shift(flat, self.shift)
+                offsets = None if shifts is None else shifts[:, i].reshape(b * self.n_obs, 2)
+                flat = random_shift(flat, self.shift, offsets=offsets)
             parts.append(self.encoders[c](flat).reshape(b, -1))
         return torch.cat(parts, 1)

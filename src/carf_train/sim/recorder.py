@@ -249,6 +249,8 @@ def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
     os.replace(tmp, path)
 
 
+SIM_CAMERA = "front"  # the dataset's name for a task's one camera (`carf eval` renders it for this name)
+
 MAPPING_TOML = """# How `carf ingest` reads the recordings of `carf sim record` (see docs/mapping.md).
 [source]
 format = "mcap"
@@ -271,7 +273,7 @@ action_open = -1.0
 action_closed = 1.0
 
 [cameras]
-front = "{camera}"
+{camera_name} = "{camera}"
 
 [labels]
 success = ["metadata", "path"]
@@ -296,10 +298,10 @@ def write_mapping(out_dir: str | os.PathLike, images: bool = True, gripper_open:
                         if any(f[2] == role for f in state_fields))
     else:
         state, roles = f'"{STATE_TOPIC}.data"', ""
-    text = MAPPING_TOML.format(state_fields=state, roles=roles, state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
+    text = MAPPING_TOML.format(camera_name=SIM_CAMERA, state_fields=state, roles=roles, state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
                                camera=CAMERA_TOPIC, meta=METADATA_NAME, open=gripper_open, closed=gripper_closed)
     if not images:
-        text = text.replace(f'[cameras]\nfront = "{CAMERA_TOPIC}"\n\n', "")
+        text = text.replace(f'[cameras]\n{SIM_CAMERA} = "{CAMERA_TOPIC}"\n\n', "")
     path = Path(out_dir) / "mapping.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
