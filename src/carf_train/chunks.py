@@ -75,11 +75,11 @@ from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_train.config import (
     BALANCE_UNIFORM,
-    IMAGE_SIZE,
     FAILED_ALL,
     FAILED_CURATED,
     FAILED_NONE,
     FAILED_SOFT,
+    IMAGE_SIZE,
     SOFT_WIDTH,
 )
 

@@ -1,0 +1,226 @@
+"""The visuomotor policy (issue 29): `carf train --camera` and `carf eval` on a camera run.
+
+Image batches (shapes, each observed step's frame, the proprioceptive state normalised), the encoder's
+gradient through the flow loss, augmentation off at evaluation, the success sub-batch the same for every
+method, eval's frames encoded as the training frames were, a state run's config unchanged, a tiny train +
+eval end to end on real `carf sim record` MCAPs, a real robomimic-style HDF5 without a simulator, and the
+camera errors as one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from dataset_factory import make_dataset
+from train_factory import add_curated, make_camera_dataset
+from typer.testing import CliRunner
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from carf_cli.app import app  # noqa: E402
+from carf_data.core import schema as S  # noqa: E402
+from carf_data.core.store import Dataset  # noqa: E402
+from carf_train.camera import encode_like, frame_codec  # noqa: E402
+from carf_train.chunks import load_chunks  # noqa: E402
+from carf_train.config import make_config  # noqa: E402
+from carf_train.train import FlowModel, _sub_batch, train  # noqa: E402
+
+torch.set_num_threads(1)
+SIZE = 16  # recorded and decoded frame size of the sim dataset
+TINY = ["--hidden", "32", "--blocks", "1", "--batch-size", "8", "--fail-batch-size", "4"]
+
+
+@pytest.fixture(scope="module")
+def cam_ds(tmp_path_factory):
+    """pick_lift recorded by `carf sim record` (JPEG frames at 10 Hz of a 20 Hz control) and ingested."""
+    return make_camera_dataset(tmp_path_factory.mktemp("cam") / "ds", n_success=3, n_failed=1, image_size=SIZE)
+
+
+def test_image_batches_carry_each_observed_steps_frame_and_the_proprio_state(tmp_path):
+    ds = add_curated(make_dataset(tmp_path / "ds", n_success=2, n_failed=1, num_steps=24, camera="front",
+                                  camera_every=3))
+    data = load_chunks(ds.path, horizon=4, n_obs=2, cameras=("front",), image_size=8)
+    assert data.cameras == ("front",) and data.image_size == 8
+    # the factory's mapping names no [fields] proprio: the whole state, said once
+    assert data.proprio_columns == list(range(6)) and len(data.warnings) == 1 and "proprio" in data.warnings[0]
+    idx = torch.tensor([0, 5, len(data) - 1])
+    b = data.batch(idx)
+    im = b["images"]["front"]
+    assert im.shape == (3, 2, 3, 8, 8) and im.dtype == torch.uint8
+    steps = ds.read(S.STEPS, [S.EPISODE_ID, S.STEP]).sort(S.EPISODE_ID, S.STEP)[S.STEP].to_numpy()
+    for i, chunk in enumerate(idx.tolist()):
+        for j, row in enumerate(data.obs_index[chunk].tolist()):
+            step = int(steps[row])
+            # tiny_jpeg(step) carries its step in the red channel: the latest frame at or before the step
+            assert abs(float(im[i, j, 0].float().mean()) - (step - step % 3)) <= 2
+    assert b["obs"].shape == (3, 2 * 6)
+
+
+def test_the_camera_policy_sees_the_proprio_columns_normalised(cam_ds):
+    data = load_chunks(cam_ds.path, horizon=8, n_obs=2, cameras=("front",))
+    assert data.proprio_columns == [0, 1, 2, 3] and data.warnings == []  # `carf sim record` names the carriage
+    assert data.image_size == SIZE and data.state_dim == 4 and data.full_state_dim == 14
+    assert data.camera_info["front"]["every"] == 2  # 10 Hz frames, 20 Hz control
+    full = load_chunks(cam_ds.path, horizon=8, n_obs=2)
+    torch.testing.assert_close(data.states, full.states[:, :4])  # the whole state's statistics, then cut
+    ok = full.states[: int((full.cls == 0).sum())]
+    assert abs(float(full.states.mean())) < 1.0 and ok.shape[1] == 14
+
+
+def test_the_encoder_learns_through_the_flow_loss_and_sees_frames_as_recorded_at_eval(cam_ds):
+    cfg = make_config(method="success_only", hidden=32, blocks=1, cameras=("front",), image_size=SIZE)
+    data = load_chunks(cam_ds.path, horizon=cfg.horizon, n_obs=cfg.n_obs, cameras=("front",))
+    model = FlowModel(cfg, data.n_obs * data.state_dim, data.action_dim)
+    b = _sub_batch(data, torch.arange(6), torch.Generator().manual_seed(0))
+    assert b["shift"].shape == (6, 1, 2, 2)
+    # The FiLM layers start as the identity modulation (zero weights), so the first step's gradient
+    # reaches the conditioning only through them; from the second step on it reaches the encoder.
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        loss, _, _ = model(b)
+        loss.backward()
+        opt.step()
+    enc = model.vision.encoders["front"]
+    assert enc.conv[0].weight.grad is not None and enc.conv[0].weight.grad.abs().sum() > 0
+    assert enc.keypoints.log_temperature.grad is not None
+    # train(): the shift moves the frames; eval(): the frame as recorded, whatever shift the batch holds
+    other = {**b, "shift": torch.zeros_like(b["shift"])}
+    assert not torch.equal(model.observe(b), model.observe(other))
+    model.eval()
+    a = model.observe(b)
+    assert torch.equal(a, model.observe(other)) and torch.equal(a, model.observe({**b, "shift": None}))
+
+
+def test_the_success_sub_batch_is_the_same_for_every_method_with_a_camera(cam_ds, tmp_path):
+    """Common random numbers survive the camera: success_only's first loss is carf's L_suc (same weights,
+    batches, noise, flow times and shifts; the failed sub-batch draws from its own streams)."""
+    first = {}
+    for method in ("success_only", "carf"):
+        cfg = make_config(method=method, steps=1, hidden=32, blocks=1, batch_size=8, fail_batch_size=4,
+                          cameras=("front",))
+        r = train(cam_ds.path, tmp_path / method, cfg)
+        first[method] = r.metrics[0]["L_suc"]
+    assert first["success_only"] == first["carf"]
+
+
+def test_eval_encodes_a_rendered_frame_exactly_as_the_recorder_did(cam_ds):
+    from carf_train.sim.recorder import RecordConfig, encode_jpeg
+
+    stored = cam_ds.read(S.frames_table("front"))[S.IMAGE][0]
+    codec = frame_codec(stored)
+    assert codec["format"] == "JPEG" and codec["size"] == [SIZE, SIZE]
+    img = np.random.default_rng(0).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    assert encode_like(img, codec) == encode_jpeg(img, RecordConfig().jpeg_quality)  # same bytes
+    assert encode_like(img, codec) != encode_jpeg(img, 95)
+
+
+def test_a_state_run_config_reads_as_before():
+    """cameras / image_size stay out of config.json without a camera: a state run's configuration (which
+    the experiment compares against its records) does not change."""
+    d = json.loads(make_config().to_json())
+    assert "cameras" not in d and "image_size" not in d
+    v = json.loads(make_config(cameras=("front",), image_size=32).to_json())
+    assert v["cameras"] == ["front"] and v["image_size"] == 32 and set(v) - set(d) == {"cameras", "image_size"}
+
+
+def test_train_and_eval_a_camera_policy_end_to_end(cam_ds, tmp_path):
+    runner = CliRunner()
+    run = tmp_path / "run"
+    r = runner.invoke(app, ["train", str(cam_ds.path), "--method", "carf", "--camera", "front", "--steps", "3",
+                            "--out", str(run), *TINY])
+    assert r.exit_code == 0, r.output
+    assert "cameras: front at 16 px" in r.output and "warning" not in r.output
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["cameras"] == ["front"] and cfg["image_size"] == SIZE
+    assert cfg["extra"]["vision"]["proprio_columns"] == [0, 1, 2, 3] and cfg["extra"]["state_dim"] == 14
+    assert cfg["extra"]["vision"]["cameras"]["front"]["codec"]["size"] == [SIZE, SIZE]
+
+    r = runner.invoke(app, ["eval", str(run), "--task", "pick_lift", "--episodes", "2", "--batch-envs", "2",
+                            "--record", "1"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((run / "eval" / "pick_lift_seed0.json").read_text())
+    assert res["episodes"] == 2 and res["timing"]["render_s"] > 0 and res["timing"]["policy_s"] > 0
+
+    import io
+
+    from PIL import Image
+    from rerun.chunk import RrdReader
+
+    chunks = list(RrdReader(res["recording"]).stream().to_chunks())
+    cam = [c for c in chunks if str(c.entity_path) == "/rollouts/episode_000/camera"]
+    assert sum(c.num_rows for c in cam) == res["episode_steps"][0]  # one frame per step: what the policy saw
+    blob = cam[0].to_record_batch().column(next(i for i, n in enumerate(cam[0].to_record_batch().schema.names)
+                                                if "blob" in n.lower()))[0]
+    data = bytes(np.asarray(blob.values.flatten(), np.uint8)) if hasattr(blob, "values") else bytes(blob)
+    assert Image.open(io.BytesIO(data)).size == (SIZE, SIZE)
+
+
+def test_camera_errors_reach_the_cli_as_one_line(tmp_path):
+    ds = add_curated(make_dataset(tmp_path / "ds", n_success=2, n_failed=0, num_steps=30, camera="front",
+                                  camera_every=10))
+    for cam, expect in (("wrist", "no camera 'wrist' in this dataset (cameras: front)"),
+                        ("front", "is 9 steps from the frame it would see (at most 5)")):
+        r = subprocess.run(["carf", "train", str(ds.path), "--camera", cam, "--steps", "1", *TINY,
+                            "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                           env={**os.environ, "COLUMNS": "400"})
+        assert r.returncode == 2 and expect in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1  # one line
+    assert not (tmp_path / "run").exists()
+
+
+def _write_robomimic_with_images(path, lengths=(14, 12, 10)):
+    """A robomimic-layout HDF5 written with h5py: joint and gripper state, end effector, a 12 x 12 agent
+    view with a bright square that moves with the end effector, success / failure masks."""
+    with h5py.File(path, "w") as f:
+        for i, n in enumerate(lengths):
+            g = f.create_group(f"data/demo_{i}")
+            t = np.arange(n)[:, None]
+            img = np.zeros((n, 12, 12, 3), np.uint8)
+            for k in range(n):
+                img[k, 2 + k % 8: 4 + k % 8, 3:6] = 255
+            g.create_dataset("obs/robot0_joint_pos", data=np.sin(0.1 * t + np.arange(7) + i))
+            g.create_dataset("obs/robot0_gripper_qpos", data=np.hstack([0.04 - 0.001 * t, -(0.04 - 0.001 * t)]))
+            g.create_dataset("obs/object", data=np.cos(0.2 * t + np.arange(10)))
+            g.create_dataset("obs/robot0_eef_pos", data=0.01 * t + np.array([i, 0.5, 1.0]))
+            g.create_dataset("obs/agentview_image", data=img)
+            g.create_dataset("actions", data=np.hstack([np.cos(0.1 * t + np.arange(6)), np.where(t < n // 2, -1.0, 1.0)]))
+            g.attrs["num_samples"] = n
+        f.create_dataset("mask/success", data=np.array([b"demo_0", b"demo_1"]))
+        f.create_dataset("mask/failed", data=np.array([b"demo_2"]))
+
+
+def test_a_camera_policy_trains_on_a_real_robot_format_without_a_simulator(tmp_path):
+    from carf_data.ingest.mapping import parse_mapping
+    from carf_data.ingest.stage import ingest
+
+    (tmp_path / "rec").mkdir()
+    _write_robomimic_with_images(tmp_path / "rec" / "lift.hdf5")
+    mapping = parse_mapping({
+        "source": {"task": "lift", "fps": 20},
+        "fields": {"state": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]", "obs/object"],
+                   "proprio": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"], "action": "actions",
+                   "gripper": "obs/robot0_gripper_qpos[0]", "ee_pos": "obs/robot0_eef_pos"},
+        "gripper": {"open": 0.04, "closed": 0.0, "action_index": -1, "action_open": -1.0, "action_closed": 1.0},
+        "cameras": {"agentview": "obs/agentview_image"},
+        "labels": {"success": ["mask"]},
+    })
+    assert ingest([tmp_path / "rec"], tmp_path / "ds", mapping).bad == []
+    add_curated(Dataset.open(tmp_path / "ds"))
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", str(tmp_path / "ds"), "--method", "carf", "--camera", "agentview",
+                                 "--steps", "2", "--out", str(run), *TINY])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["image_size"] == 12 and cfg["extra"]["vision"]["proprio_columns"] == list(range(8))  # no object
+    assert cfg["extra"]["state_dim"] == 18 and (run / "model.safetensors").is_file()
+    from carf_train.evaluate import Policy
+
+    p = Policy(run)  # what `carf eval` loads: it plans from 18-D states and 12-pixel frames
+    chunk = p.plan(torch.zeros(3, 2, 18), images={"agentview": torch.zeros(3, 2, 3, 12, 12, dtype=torch.uint8)})
+    assert chunk.shape == (3, cfg["horizon"], 7) and torch.isfinite(chunk).all()
