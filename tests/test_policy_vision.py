@@ -14,6 +14,7 @@ import subprocess
 
 import h5py
 import numpy as np
+import polars as pl
 import pytest
 import torch
 from dataset_factory import make_dataset
@@ -24,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from carf_cli.app import app  # noqa: E402
 from carf_data.core import schema as S  # noqa: E402
+from carf_data.core.errors import CarfError  # noqa: E402
 from carf_data.core.store import Dataset  # noqa: E402
 from carf_train.camera import encode_like, frame_codec  # noqa: E402
 from carf_train.chunks import load_chunks  # noqa: E402
@@ -127,6 +129,8 @@ def test_a_state_run_config_reads_as_before():
     assert "cameras" not in d and "image_size" not in d
     v = json.loads(make_config(cameras=("front",), image_size=32).to_json())
     assert v["cameras"] == ["front"] and v["image_size"] == 32 and set(v) - set(d) == {"cameras", "image_size"}
+    with pytest.raises(CarfError, match="needs --camera"):
+        make_config(image_size=32)
 
 
 def test_train_and_eval_a_camera_policy_end_to_end(cam_ds, tmp_path):
@@ -224,3 +228,28 @@ def test_a_camera_policy_trains_on_a_real_robot_format_without_a_simulator(tmp_p
     p = Policy(run)  # what `carf eval` loads: it plans from 18-D states and 12-pixel frames
     chunk = p.plan(torch.zeros(3, 2, 18), images={"agentview": torch.zeros(3, 2, 3, 12, 12, dtype=torch.uint8)})
     assert chunk.shape == (3, cfg["horizon"], 7) and torch.isfinite(chunk).all()
+
+
+def test_every_method_trains_with_a_camera(tmp_path):
+    """The camera changes the observation, not the methods: each of them trains a step on a point-mass
+    dataset with `scores` (all_data, cgfm, ra_bc), `curated` and carf_soft's stored thresholds, and a
+    camera whose frames show the point."""
+    import pyarrow as pa
+    from dataset_factory import tiny_jpeg
+    from train_factory import make_train_dataset
+
+    from carf_train.config import METHODS
+
+    ds = make_train_dataset(tmp_path / "pm", n_success=3, n_failed=2, steps=30)
+    st = ds.read(S.STEPS, [S.EPISODE_ID, S.STEP, S.STATE]).filter(pl.col(S.STEP) % 2 == 0)
+    ds.write(S.frames_table("front"), pa.table({
+        S.EPISODE_ID: st[S.EPISODE_ID].to_list(), S.STEP: pa.array(st[S.STEP].to_numpy(), pa.int32()),
+        S.TIMESTAMP_NS: pa.array(st[S.STEP].to_numpy().astype(np.int64) * 50_000_000, pa.int64()),
+        S.MEDIA_TYPE: ["image/jpeg"] * len(st), S.IMAGE: [tiny_jpeg(int(255 * s[0])) for s in st[S.STATE].to_list()]}))
+    ds.record_stage("score", {"thresholds": {"point_mass": {"tau1": 0.05, "tau2": -0.05}}}, "fp")
+    for method in METHODS:
+        cfg = make_config(method=method, steps=2, hidden=16, blocks=1, batch_size=4, fail_batch_size=4,
+                          cameras=("front",))
+        r = train(ds.path, tmp_path / method, cfg)
+        assert r.steps == 2 and np.isfinite(r.metrics[-1]["loss"]), method
+        assert json.loads((tmp_path / method / "config.json").read_text())["image_size"] == 8

@@ -126,6 +126,9 @@ class TrainConfig:
             raise CarfError(f"--camera names a camera twice ({', '.join(self.cameras)})", hint="name each camera once")
         if self.image_size is not None and self.image_size < 8:
             raise CarfError(f"image_size={self.image_size} must be >= 8")
+        if self.image_size is not None and not self.cameras:
+            raise CarfError("--image-size is the size of the camera frames; it needs --camera",
+                            hint="name a camera with --camera, or leave --image-size out")
         if self.method not in METHODS:
             raise CarfError(f"unknown method {self.method!r}", hint=f"use one of {', '.join(METHODS)}")
         if self.pad not in ("repeat_last", "drop"):
