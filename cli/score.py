@@ -29,6 +29,10 @@ _HELP = {
                       "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
     "camera": "The scorer also sees this camera's frames, through a small image encoder trained with it "
               "(decoded to 32 x 32; see docs/method.md §2).",
+    "blind_spot": "Estimate the blind spot without a recorded failure: hold out each synthetic kind in turn, train a "
+                  "scorer on the others and report the share of that kind's post-perturbation chunks it calls "
+                  "progressive (one extra scorer per kind; nothing to do with a single kind, e.g. flips only).",
+    "blind_spot_epochs": "Training epochs of each held-out-kind scorer of --blind-spot.",
     "view": "After scoring, open the segments in the Rerun viewer.",
     "rrd": "After scoring, write the Rerun recordings (one .rrd per episode + dataset.rrd) to this folder.",
     "serve": "After scoring, serve the recording in the Rerun web viewer.",
@@ -76,6 +80,9 @@ def register(app: typer.Typer) -> None:
         object_state: Annotated[bool, typer.Option("--object-state/--no-object-state", help=_HELP["object_state"])] = (
             ScoreConfig.object_state),
         camera: Annotated[str | None, typer.Option(help=_HELP["camera"])] = ScoreConfig.camera,
+        blind_spot: Annotated[bool, typer.Option("--blind-spot/--no-blind-spot", help=_HELP["blind_spot"])] = (
+            ScoreConfig.blind_spot),
+        blind_spot_epochs: Annotated[int, typer.Option(help=_HELP["blind_spot_epochs"])] = ScoreConfig.blind_spot_epochs,
         view: Annotated[bool, typer.Option("--view", help=_HELP["view"])] = False,
         rrd: Annotated[Path | None, typer.Option(help=_HELP["rrd"])] = None,
         serve: Annotated[bool, typer.Option("--serve/--no-serve", help=_HELP["serve"])] = False,
@@ -92,14 +99,15 @@ def register(app: typer.Typer) -> None:
         from carf_data.score.stage import score_dataset
 
         with common.user_errors():
-            if epochs < 1 or batch_size < 1 or hidden < 1 or lr <= 0:
-                raise CarfError("--epochs, --batch-size and --hidden must be >= 1 and --lr > 0")
+            if epochs < 1 or batch_size < 1 or hidden < 1 or lr <= 0 or blind_spot_epochs < 1:
+                raise CarfError("--epochs, --blind-spot-epochs, --batch-size and --hidden must be >= 1 and --lr > 0")
             if not 0 <= val_share < 1:
                 raise CarfError(f"--val-share must lie in [0, 1), got {val_share}")
             config = ScoreConfig(scorer=ScorerConfig(horizon=d.horizon, hidden=hidden, lr=lr, weight_decay=d.weight_decay,
                                                      batch_size=batch_size, epochs=epochs, val_share=val_share, seed=seed),
                                  tau1=tau1, tau2=tau2, use_gripper=gripper, drop_ambiguous_synthetic=drop_ambiguous,
-                                 object_state=object_state, camera=camera, ray=ray)
+                                 object_state=object_state, camera=camera, ray=ray, blind_spot=blind_spot,
+                                 blind_spot_epochs=blind_spot_epochs)
             dataset = Dataset.open(ds)
             if rrd is not None:  # checked before the scorer runs: a folder carf did not write is refused, not emptied
                 from carf_data.core.outputs import claim
@@ -145,6 +153,7 @@ def register(app: typer.Typer) -> None:
             if as_json:
                 _print_json({"dataset": str(ds), "recommended": result.recommended, "in_use": result.current,
                              "annotated": result.annotated, "failure_position": result.failure_position,
+                             "blind_spot": result.blind_spot,
                              "notices": result.notices, "report": str(result.report),
                              "plots": [str(p) for p in result.plots], "sweep": result.table.to_dicts()})
             else:
@@ -198,6 +207,7 @@ def _print_score(path: Path, r) -> None:
               f"recall on real failures with a failure_step {_f(m.get('real_recall'))} "
               f"({m.get('real_failures_with_step', 0)} episodes)", highlight=False)
     _print_position(r.failure_position, f"carf score {path}: classes before / spanning / after the failure_step")
+    _print_blind_spot(m.get("blind_spot"))
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     for w in m.get("warnings") or []:
@@ -226,6 +236,21 @@ def _print_position(summary: dict | None, title: str) -> None:
                               *[_f(v[c]) for c in fp.FAILED_CLASSES], _f(per.get("recall")) if i == 0 else "")
         out.print(table)
     out.print(escape(fp.headline(summary)), highlight=False)
+
+
+def _blind_spot_line(summary: dict | None) -> str:
+    """The estimated blind spot (carf_data.score.blind_spot): its line, and its cost when it was measured."""
+    from carf_data.score import blind_spot as bs
+
+    line = bs.headline(summary)
+    if summary and summary.get(bs.ESTIMATE) is not None and summary.get("seconds") is not None:
+        line += (f"; {len(summary['kinds'])} held-out scorers of {summary['epochs']} epochs, "
+                 f"{summary['seconds']:.1f} s")
+    return line
+
+
+def _print_blind_spot(summary: dict | None) -> None:
+    common.console.print(escape(_blind_spot_line(summary)), highlight=False, soft_wrap=True)
 
 
 def _kappa(v) -> str:
@@ -281,6 +306,9 @@ def _print_audit(path: Path, r, budget: float) -> None:
     if any(r.failure_position.values()):
         for name, summ in r.failure_position.items():
             _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")
+    for name, summ in (r.blind_spot or {}).items():
+        if summ is not None:
+            out.print(f"pair {name}: " + escape(_blind_spot_line(summ)), highlight=False, soft_wrap=True)
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     out.print(f"report: {escape(str(r.report))} with {len(r.plots)} plot(s)", highlight=False)

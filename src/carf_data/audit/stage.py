@@ -16,7 +16,8 @@ false alarm depend on tau2 only, the progressive measures on tau1 only; class fr
 Where failed episodes record a ``failure_step``, the report also gives the class shares before /
 spanning / after the failure per failure mode (``carf_data.score.failure_position``) at the pair in use and
 at the recommended one: a pair can meet the false-alarm budget and still call post-failure chunks
-progressive.
+progressive. The estimated blind spot (``carf_data.score.blind_spot``: how scorers trained without
+one synthetic kind classify it) is given at the same two pairs, from the g `carf score` stored.
 
 With annotations (`carf annotate`), every pair is also scored by its agreement with them on the
 annotated chunks (Cohen's kappa, per-class precision / recall; ``agreement.py``), and
@@ -45,6 +46,7 @@ from carf_data.core import defaults, outputs
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
+from carf_data.score import blind_spot
 from carf_data.score import checks as score_checks
 from carf_data.score import detection, failure_position, segments, thresholds
 from carf_data.score import stage as score
@@ -63,6 +65,8 @@ class AuditResult:
     # "in use" / "recommended" -> failure_position.summary at that pair (None: no failure_step recorded)
     failure_position: dict[str, dict[str, Any] | None] = field(default_factory=dict)
     annotated: dict[str, dict[str, int]] = field(default_factory=dict)  # task -> annotated chunks, episodes
+    # "in use" / "recommended" -> blind_spot.summary at that pair (None: `carf score` never estimated it)
+    blind_spot: dict[str, dict[str, Any] | None] = field(default_factory=dict)
 
 
 def _grid(k: int, grid: tuple[float, ...], sign: float, extra: list[float]) -> list[float]:
@@ -185,6 +189,8 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     table = pl.concat(tables) if tables else pl.DataFrame()
     position = {name: _position(failed, episodes, pairs, horizon)
                 for name, pairs in (("in use", at_current), ("recommended", recommended))}
+    blind = {name: score.blind_spot_at(ds, pairs) for name, pairs in (("in use", at_current),
+                                                                      ("recommended", recommended))}
 
     out = target.path
     outputs.begin(target)
@@ -192,17 +198,17 @@ def audit_dataset(ds: Dataset, config: AuditConfig = AuditConfig(), out: Path | 
     report = out / REPORT
     atomic_write_bytes(report, _markdown(ds, table, current, {"default": at_default, "in use": at_current,
                                                               "recommended": recommended}, plots, config, notices,
-                                         out, position, annotated).encode())
+                                         out, position, annotated, blind).encode())
     outputs.finish(target, [REPORT, *(Path(p).relative_to(out).as_posix() for p in plots)])
     ds.manifest.setdefault("metrics", {})[STAGE] = {"recommended": recommended, "current": at_current,
                                                     "default": at_default,
                                                     "false_alarm_budget": config.false_alarm_budget,
-                                                    failure_position.KEY: position,
+                                                    failure_position.KEY: position, blind_spot.KEY: blind,
                                                     "target": config.target, "annotated": annotated,
                                                     "report": str(report)}
     ds.record_stage(STAGE, asdict(config), fingerprint({"score": st.get("fingerprint"), "audit": asdict(config)}),
                     outputs_changed=False)
-    return AuditResult(table, recommended, at_current, report, plots, notices, position, annotated)
+    return AuditResult(table, recommended, at_current, report, plots, notices, position, annotated, blind)
 
 
 def _position(failed: pl.DataFrame, episodes: pl.DataFrame, pairs: dict[str, dict[str, Any]],
@@ -319,8 +325,25 @@ def _position_markdown(position: dict[str, dict[str, Any] | None]) -> list[str]:
     return lines
 
 
+def _blind_spot_markdown(blind: dict[str, dict[str, Any] | None]) -> list[str]:
+    lines = ["", "## Estimated blind spot (no failure_step needed)", "",
+             "Each synthetic kind held out in turn: a scorer trained on the other kinds scores the held-out "
+             "successful episodes' variants of that kind; the share of their post-perturbation chunks called "
+             "progressive, per kind, and its mean over kinds (docs/method.md §2.7).", ""]
+    lines += [f"- {name}: {blind_spot.headline(summ)}" for name, summ in blind.items()]
+    kinds = list(dict.fromkeys(k for summ in blind.values() for k in (summ or {}).get("kinds", {})))
+    if kinds:
+        lines += ["", "| pair | estimate | " + " | ".join(kinds) + " |", "| --- | --- |" + " --- |" * len(kinds)]
+        for name, summ in blind.items():
+            per = (summ or {}).get("kinds", {})
+            lines.append(f"| {name} | {_fmt((summ or {}).get(blind_spot.ESTIMATE))} | " + " | ".join(
+                _fmt(per.get(k, {}).get(S.PROGRESSIVE)) for k in kinds) + " |")
+    return lines
+
+
 def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices, out: Path,
-              position: dict[str, dict[str, Any] | None], annotated: dict[str, dict[str, int]]) -> str:
+              position: dict[str, dict[str, Any] | None], annotated: dict[str, dict[str, int]],
+              blind: dict[str, dict[str, Any] | None]) -> str:
     cols = ["tau1", "tau2", "progressive", "failure_critical", "indeterminate", "recall", "recall_drop",
             "false_alarm", "progressive_false_alarm", "progressive_recall", *agreement.COLUMNS]
     lines = [f"# Threshold audit: `{ds.path}`", "",
@@ -344,6 +367,8 @@ def _markdown(ds, table, current, pairs: dict[str, dict], plots, config, notices
                       "(re-classifies from the stored scores; no retraining)."]
     if any(position.values()):
         lines += _position_markdown(position)
+    if any(blind.values()):
+        lines += _blind_spot_markdown(blind)
     lines += [""] + [f"![{p.stem}]({p.relative_to(out)})" for p in plots]
     for task in sorted(current):
         t = table.filter(pl.col(S.TASK) == task)

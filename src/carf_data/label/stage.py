@@ -302,12 +302,12 @@ def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, An
                                     action_open=float(gripper_cfg["action_open"]),
                                     action_closed=float(gripper_cfg["action_closed"]), variants=config.variants,
                                     perturbations=config.perturbations, width=config.width, seed=config.seed)
-            grip, out_state, name = out.gripper, None, "syn"  # variant ids <episode>#syn<v>, as before kinds
+            grip, out_state, name = out.gripper, None, SK.variant_name(kind)
         else:
             out = SK.make_kind(kind, action, prog[sel], sub_offsets, keys, action_index=index,
                                variants=config.variants, width=config.width, seed=config.seed, state=state,
                                objects=config.objects)
-            grip, out_state, name = g[sel][out.row], out.state, kind
+            grip, out_state, name = g[sel][out.row], out.state, SK.variant_name(kind)
         tables.append(_variant_table(eids, config.variants, name, out, grip, out_state))
         rows += len(out.step)
         perturbed += int(out.perturbed.sum())

@@ -160,6 +160,20 @@ def make_kind(kind: str, action: np.ndarray, progress: np.ndarray, offsets: np.n
                         progress=p, state=out_state)
 
 
+FLIP_NAME = "syn"  # a flip variant's id is <episode>#syn<v> (as before there were kinds); another kind's <episode>#<kind><v>
+
+
+def variant_name(kind: str) -> str:
+    """The name in a variant id (``<episode>#<name><v>``) of ``kind``'s variants."""
+    return FLIP_NAME if kind == FLIP else kind
+
+
+def kind_of(variant_id: str) -> str:
+    """The kind of the variant named ``variant_id`` (``variant_name``'s inverse)."""
+    name = variant_id.rsplit("#", 1)[-1].rstrip("0123456789")
+    return FLIP if name == FLIP_NAME else name
+
+
 def parse_kinds(text: str) -> tuple[str, ...]:
     """'flip,object_offset' -> ('flip', 'object_offset'); unknown names raise ValueError."""
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())

@@ -10,6 +10,8 @@
 - **No failed episodes**: the classes, the recall on real failures and the failure positions are
   empty; only the scorer's fit and its detection of synthetic failures can be judged, and
   `carf train --method carf` has nothing to repel.
+- **An estimated blind spot above** ``blind_spot.WARN_ABOVE``: a scorer trained without one synthetic kind
+  calls that kind's post-perturbation chunks progressive this often (``blind_spot``).
 - **Few held-out samples**: held-out recall measured on fewer than ``MIN_HELDOUT_FAILURES`` synthetic
   failures (or false alarm on fewer than ``MIN_HELDOUT_CHUNKS`` successful chunks) is given with its
   Wilson 95 % interval, which is then too wide to choose thresholds by.
@@ -23,6 +25,7 @@ import polars as pl
 
 from carf_data.core import schema as S
 from carf_data.core.intervals import wilson_interval
+from carf_data.score import blind_spot
 
 MIN_HELDOUT_FAILURES = 20  # fewer held-out synthetic failures: recall is reported with a warning
 MIN_HELDOUT_CHUNKS = 200  # fewer held-out successful chunks: false alarm is reported with a warning
@@ -76,4 +79,6 @@ def score_warnings(episodes: pl.DataFrame, horizon: int, metrics: dict[str, Any]
                        "chance; do not train on `curated` before fixing the data (longer or more episodes, a "
                        "state that shows the task's progress)")
             break
+    if (w := blind_spot.warning(metrics.get(blind_spot.KEY))) is not None:
+        out.append(w)
     return out

@@ -11,6 +11,8 @@ from carf_data.executor import cluster
 TAU1_SCALE = 0.25  # c1: tau1 = c1 / K (score.thresholds)
 TAU2_SCALE = 0.25  # c2: tau2 = -c2 / K
 
+BLIND_SPOT_EPOCHS = 3  # epochs of each held-out-kind scorer of the estimated blind spot (score.blind_spot)
+
 IMAGE_SIZE = 32  # side of the frames the scorer's image encoder sees (`--camera`; 96-pixel sim frames / 3)
 
 
@@ -46,6 +48,10 @@ class ScoreConfig:
     # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0
     # (after a flipped window ends): see score_bank.unambiguous.
     drop_ambiguous_synthetic: bool = True
+    # The estimated blind spot (score.blind_spot): one extra scorer per synthetic kind, trained without it for
+    # blind_spot_epochs epochs; costs nothing on a dataset with a single kind (the paper's flips).
+    blind_spot: bool = True
+    blind_spot_epochs: int = BLIND_SPOT_EPOCHS
     # Run the inference as Ray tasks, one per group of episodes (an address as in carf_data.executor.cluster); how the
     # work runs, not what it computes: not part of any fingerprint.
     ray: str | None = None

@@ -18,6 +18,7 @@ Three paths, cheapest first:
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -32,6 +33,7 @@ from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
 from carf_data.score import bank as score_bank
+from carf_data.score import blind_spot
 from carf_data.score import checks as score_checks
 from carf_data.score import detection, failure_position, segments, thresholds
 from carf_data.score import parts as score_parts
@@ -94,9 +96,10 @@ def _thresholds(episodes: pl.DataFrame, ds: Dataset, tau1, tau2, c1, c2) -> dict
 
 
 def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame | None, ths, horizon: int,
-             scorer_metrics: dict, summary: pl.DataFrame | None = None) -> dict[str, Any]:
+             scorer_metrics: dict, summary: pl.DataFrame | None = None, blind: dict | None = None) -> dict[str, Any]:
     """The stage's metrics; ``scores`` may hold the failed episodes' chunks alone when ``summary`` (the
-    classes' chunks and episodes over every chunk) is given."""
+    classes' chunks and episodes over every chunk) is given; ``blind``: the estimated blind spot
+    (blind_spot.summary)."""
     out: dict[str, Any] = {k: scorer_metrics.get(k) for k in (
         "val_mse", "constant_mse", "val_mse_success", "constant_mse_success", "val_mse_synthetic",
         "constant_mse_synthetic", "train_mse", "train_seconds", "train_chunks", "val_chunks")}
@@ -110,6 +113,7 @@ def _metrics(scores: pl.DataFrame, episodes: pl.DataFrame, heldout: pl.DataFrame
     out["classes"] = {r["class"]: {"chunks": r["chunks"], "episodes": r["episodes"]}
                       for r in (score_parts.class_summary(scores) if summary is None else summary).iter_rows(named=True)}
     out["thresholds"] = ths
+    out[blind_spot.KEY] = blind
     out["warnings"] = score_checks.score_warnings(episodes, horizon, out)  # probably-wrong results, said out loud
     return out
 
@@ -142,6 +146,7 @@ def _stage_config(config: ScoreConfig, ths: dict) -> dict[str, Any]:
         "scorer": asdict(config.scorer), "use_gripper": config.use_gripper, "horizon": config.scorer.horizon,
         "object_state": config.object_state, "camera": config.camera,
         "drop_ambiguous_synthetic": config.drop_ambiguous_synthetic,
+        "blind_spot": config.blind_spot, "blind_spot_epochs": config.blind_spot_epochs,
         "tau1_scale": config.tau1_scale, "tau2_scale": config.tau2_scale,
         "tau1_override": config.tau1, "tau2_override": config.tau2,
         # The effective pair: one float when every task shares it, else a task -> value mapping.
@@ -167,7 +172,9 @@ def stored_config(ds: Dataset) -> ScoreConfig:
                        tau2=c.get("tau2_override"), tau1_scale=c.get("tau1_scale", thresholds.TAU1_SCALE),
                        tau2_scale=c.get("tau2_scale", thresholds.TAU2_SCALE), use_gripper=c.get("use_gripper", True),
                        object_state=c.get("object_state", False), camera=c.get("camera"),
-                       drop_ambiguous_synthetic=c.get("drop_ambiguous_synthetic", True))
+                       drop_ambiguous_synthetic=c.get("drop_ambiguous_synthetic", True),
+                       blind_spot=c.get("blind_spot", True),
+                       blind_spot_epochs=c.get("blind_spot_epochs", blind_spot.EPOCHS))
 
 
 def apply_thresholds(ds: Dataset, tau1: float, tau2: float, progress: Any = None) -> ScoreResult:
@@ -181,6 +188,50 @@ def apply_thresholds(ds: Dataset, tau1: float, tau2: float, progress: Any = None
 def read_heldout(ds: Dataset) -> pl.DataFrame | None:
     path = ds.subpath(SCORER_DIR, HELDOUT_FILE)
     return pl.read_parquet(path, glob=False) if path.is_file() else None  # a DS path may hold [ ] * ?
+
+
+def read_blind_spot(ds: Dataset) -> tuple[pl.DataFrame | None, dict | None]:
+    """The held-out-kind scorers' g of the counted chunks and what they were computed with (blind_spot.META);
+    (None, None) when `carf score` never estimated it."""
+    meta_path, path = ds.subpath(SCORER_DIR, blind_spot.META), ds.subpath(SCORER_DIR, blind_spot.FILE)
+    if not meta_path.is_file():
+        return None, None
+    meta = json.loads(meta_path.read_text())
+    return (pl.read_parquet(path, glob=False) if path.is_file() else None), meta
+
+
+def blind_spot_at(ds: Dataset, ths: dict[str, dict[str, float]]) -> dict | None:
+    """The estimated blind spot at the per-task thresholds ``ths`` (no model: from the stored g), or None
+    when it was never estimated (the audit's pairs, the viewer's thresholds)."""
+    frame, meta = read_blind_spot(ds)
+    if meta is None:
+        return None
+    return blind_spot.summary(frame, ths, meta.get("kinds", []), meta.get("reason"), epochs=meta.get("epochs"),
+                              seconds=meta.get("seconds"))
+
+
+def _estimate(ds: Dataset, config: ScoreConfig, bs_fp: str | None, bank, train_mask, val_all, keep, held,
+              ths, progress, retrain: bool) -> dict:
+    """The estimated blind spot of this run: recomputed from the stored g when its fingerprint matches (and
+    not ``retrain``), else K held-out-kind scorers are trained (blind_spot.held_out_scores) and their g stored."""
+    if not config.blind_spot:
+        return blind_spot.summary(None, ths, [], "off (`carf score --no-blind-spot`)")
+    frame, meta = read_blind_spot(ds)
+    if retrain or meta is None or meta.get("fingerprint") != bs_fp:
+        kinds = blind_spot.present(blind_spot.kinds_of(bank))
+        reason = blind_spot.no_estimate(kinds, len(held))
+        t0 = time.perf_counter()
+        frame = None if reason else blind_spot.held_out_scores(bank, train_mask, val_all, keep, config.scorer,
+                                                               config.blind_spot_epochs, progress)
+        meta = {"fingerprint": bs_fp, "kinds": kinds, "reason": reason, "epochs": config.blind_spot_epochs,
+                "seconds": None if reason else time.perf_counter() - t0}
+        scorer_dir = ds.subpath(SCORER_DIR)
+        scorer_dir.mkdir(parents=True, exist_ok=True)
+        buf = pa.BufferOutputStream()
+        pq.write_table((blind_spot.empty() if frame is None else frame).to_arrow(), buf, compression="zstd")
+        atomic_write_bytes(scorer_dir / blind_spot.FILE, buf.getvalue().to_pybytes())
+        atomic_write_bytes(scorer_dir / blind_spot.META, json.dumps(meta, indent=2, sort_keys=True).encode())
+    return blind_spot_at(ds, ths)
 
 
 def reclassify(ds: Dataset, tau1: float | None = None, tau2: float | None = None) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -243,7 +294,10 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                              **({"camera": config.camera, "frames": ds.table_fingerprint(S.frames_table(config.camera)),
                                  "image_size": IMAGE_SIZE} if config.camera else {})})
     stage_cfg = _stage_config(config, ths)
-    stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths, "annotations": annotations.fingerprint(ds)})
+    bs_fp = (fingerprint({"scorer": scorer_fp, "epochs": config.blind_spot_epochs, "format": blind_spot.FORMAT})
+             if config.blind_spot else None)
+    stage_fp = fingerprint({"scorer": scorer_fp, "thresholds": ths, "annotations": annotations.fingerprint(ds),
+                            "blind_spot": bs_fp})
     outputs = {"scorer": str(ds.subpath(SCORER_DIR)), **{t: str(ds.table_dir(t)) for t in (S.SCORES, S.SEGMENTS, S.CURATED)}}
     prev = ds.stage(STAGE)
     have_tables = all(ds.has(t) for t in (S.SCORES, S.SEGMENTS, S.CURATED))
@@ -255,13 +309,17 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
         return ScoreResult(path, trained, ths, metrics, score_parts.class_summary(scores), notices, time.perf_counter() - t_start,
                            outputs, position)
 
-    if not retrain and have_tables and prev and prev.get("scorer_fingerprint") == scorer_fp:
+    # The estimate needs the step data only when the stored one is not of this scorer (or was never made).
+    blind_current = not config.blind_spot or (read_blind_spot(ds)[1] or {}).get("fingerprint") == bs_fp
+    if not retrain and have_tables and prev and prev.get("scorer_fingerprint") == scorer_fp and blind_current:
         if ds.is_current(STAGE, stage_fp) and failure_position.KEY in prev:
             return result("unchanged", False, ds.read(S.SCORES, [S.EPISODE_ID, S.SEGMENT_CLASS]), stored,
                           prev[failure_position.KEY])
         # Only the thresholds changed: re-classify the stored importances (no model, no steps).
         scores = score_parts.classified(ds.read(S.SCORES), episodes, ths)
-        metrics = _metrics(scores, episodes, read_heldout(ds), ths, horizon, stored)
+        blind = (blind_spot_at(ds, ths) if config.blind_spot else
+                 blind_spot.summary(None, ths, [], "off (`carf score --no-blind-spot`)"))
+        metrics = _metrics(scores, episodes, read_heldout(ds), ths, horizon, stored, blind=blind)
         position = failure_position.summary(scores, episodes, horizon)
         _write(ds, scores, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp)
         return result("reclassified", False, scores, metrics, position)
@@ -317,9 +375,10 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                                         "held_out_episodes": sorted(held)})
     else:
         heldout = read_heldout(ds)  # the reused scorer's, written when it was trained
+    blind = _estimate(ds, config, bs_fp, bank, train_mask, val_all, keep, held, ths, progress, retrain)
     del bank, keep, val_all, val_mask, train_mask
     summary = score_parts.summary(scored)
-    metrics = _metrics(scored.failed, episodes, heldout, ths, horizon, scorer_metrics, summary)
+    metrics = _metrics(scored.failed, episodes, heldout, ths, horizon, scorer_metrics, summary, blind=blind)
     metrics["annotations"] = scored.annotations
     position = failure_position.summary(scored.failed, episodes, horizon)
     _publish(ds, scored.parts, stage_cfg, stage_fp, metrics, position, scorer_fingerprint=scorer_fp, trained=trained)

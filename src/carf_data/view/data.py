@@ -95,6 +95,7 @@ class ViewData:
     reclassified: bool
     frame_batch: int = 64  # episodes whose frames are in memory at once
     annotations: pl.DataFrame | None = None  # the shown episodes' rows of `annotations` (None: there are none)
+    blind_spot: dict | None = None  # score.blind_spot.summary at these thresholds (None: never estimated)
 
     @property
     def has_annotations(self) -> bool:

@@ -101,6 +101,10 @@ def _summary_markdown(data: ViewData, counts: pl.DataFrame) -> str:
     if len(worst) > 50:
         lines.append(f"| … {len(worst) - 50} more | " + " | ".join("" for _ in cols) + " |")
     lines += ["", "## Classes before / spanning / after the recorded failure_step", ""] + _position_lines(data)
+    if data.blind_spot is not None:
+        from carf_data.score import blind_spot
+
+        lines += ["", "## Estimated blind spot", "", blind_spot.headline(data.blind_spot)]
     return "\n".join(lines)
 
 
