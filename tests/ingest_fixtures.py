@@ -142,16 +142,20 @@ def write_rig_mcap(path: Path, ep: int = 0, n: int = 30, state_dim: int = 10, ac
                    camera_every: int = 3, image_size: int = 16, metadata: dict | None = None, raw_camera: bool = False,
                    state_nan_at: int | None = None, state_len_change_at: int | None = None,
                    skip_topics: tuple[str, ...] = (), images: list[bytes] | None = None,
-                   state_jump_at: int | None = None, state_jump_ns: int = 1_000_000_000) -> Path:
+                   state_jump_at: int | None = None, state_jump_ns: int = 1_000_000_000,
+                   state: np.ndarray | None = None) -> Path:
     """One episode on the contract's topics, written with mcap_ros2's writer.
 
     State/action at ``hz``; gripper and ee_pose at the same times (+1 ms); one camera frame every
     ``camera_every`` steps. ``metadata``: the "carf" record (string values). ``state_jump_at``: from that step
-    on, the state topic's clock runs ``state_jump_ns`` behind (a clock that jumps back)."""
+    on, the state topic's clock runs ``state_jump_ns`` behind (a clock that jumps back). ``state``: (n, D)
+    values of the state topic instead of ``state_of``'s."""
     from mcap_ros2.writer import Writer
 
     path.parent.mkdir(parents=True, exist_ok=True)
     st, ac, gr, ee = state_of(ep, n, state_dim), action_of(ep, n, action_dim), gripper_of(n), ee_of(ep, n)
+    if state is not None:
+        st = np.asarray(state, np.float32)
     if state_nan_at is not None:
         st[state_nan_at, 1] = np.nan
     dt = int(1e9 / hz)

@@ -188,3 +188,41 @@ def test_the_sample_draft_labels_like_the_hand_written_mapping(tmp_path):
         label_dataset(ds, LabelConfig(variants=0))
         k[name] = ds.read(S.EPISODES).sort(S.EPISODE_ID).select(S.EPISODE_ID, S.SUCCESS, S.NUM_STEPS, S.NUM_SUBTASKS)
     assert k["draft"].equals(k["hand"])
+
+
+def _carried_state(ep: int, n: int, carried: bool) -> np.ndarray:
+    """[ee x, y, z (always moving), object x, y, z (still until the gripper has closed, then with the hand when
+    ``carried``), a sensor that drifts all the time]."""
+    from ingest_fixtures import ee_of
+
+    ee = ee_of(ep, n)
+    t = np.arange(n)
+    held = t >= n // 2 + 6  # gripper_of: the opening is below half-way 6 steps after the command closes it
+    obj = np.where(held[:, None] & carried, ee + [0.0, 0.0, -0.02], ee[n // 2 + 6] + [0.0, 0.0, -0.02])
+    drift = 0.01 * np.sin(t / 3 + ep)[:, None]
+    return np.concatenate([ee, obj, drift], 1)
+
+
+@pytest.mark.parametrize("carried", [True, False])
+def test_the_draft_names_the_state_elements_that_move_only_while_the_gripper_is_closed(tmp_path, carried):
+    from ingest_fixtures import write_rig_mcap
+
+    from carf_data.core.state_layout import object_starts
+
+    rec = tmp_path / "rec"
+    for i in range(3):
+        write_rig_mcap(rec / "success" / f"ep_{i}.mcap", ep=i, n=80, state=_carried_state(i, 80, carried),
+                       metadata={"success": "true"})
+    found = inspect_paths(sorted(rec.rglob("*.mcap")))
+    text = draft_mapping(found["files"], found["varying"])
+    if not carried:  # nothing moves only while held: no objects line, and the state is left whole
+        assert "# objects: no state elements move only while the gripper is closed" in text
+        assert 'state = "/carf/state.data"' in text and "\nobjects =" not in text
+        return
+    assert 'state = ["/carf/state.data[0:3]", "/carf/state.data[3:6]", "/carf/state.data[6:7]"]' in text
+    assert 'objects = "/carf/state.data[3:6]"  # CHECK' in text
+    assert re.search(r"/carf/state.data\[3:6\] moves (9\d|100)% of its sampled motion while the gripper is closed", text)
+    m = loads_mapping(text)
+    ingest([rec], tmp_path / "ds", m)
+    ds = Dataset.open(tmp_path / "ds")
+    assert object_starts(ds.manifest) == (3,)  # `carf label` takes the object from here

@@ -20,6 +20,10 @@ Guesses, each written next to its evidence so a person can check it in one read:
   outside the action topic, with its observed range; the direction (does larger mean open?) from the
   sign of its correlation with the gripper command when there is one (assuming the command's larger
   value closes, carf's default), else from its name (width / opening / position: larger = open);
+- **objects**: windows of a fixed-length state array whose elements move only while the gripper is
+  closed (at least ``OBJECT_HELD_SHARE`` of their sampled motion between two closed samples, over every
+  file): an object's pose, x, y, z first, that the hand carries. The state is split at the window so that
+  ``objects`` can name it verbatim (CHECK: the evidence is a correlation over sampled messages);
 - **labels**: the metadata record and key that look like an outcome, with the values seen; with none,
   the path patterns; raw HDF5 demos without masks get ``all = "success"``.
 
@@ -52,6 +56,10 @@ _OUTCOME = re.compile(r"(^|[^a-z])(success\w*|succeeded|fail\w*|done|dones|rewar
 _EE_ARRAY = re.compile(r"cartesian_pos|ee_pos|eef_pos|tcp_pos|end_effector_pos|tool_pos|ee_pose|eef_pose|tcp_pose|"
                        r"cartesian_pose", re.I)
 _TRUEISH = re.compile(r"^(true|1|yes|y|t|success|succeeded|successful|ok|pass|passed|done|complete[d]?)$", re.I)
+
+
+OBJECT_HELD_SHARE = 0.8  # an object candidate moves at least this share of its sampled motion while the gripper is closed
+OBJECT_POSE = 7  # at most this many consecutive elements make one object (x y z + a quaternion)
 
 
 def _q(s: str) -> str:
@@ -210,13 +218,17 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines.append("[fields]")
     state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if grip else None, drop_constant=True)
     lines += state_notes
+    objects = (_object_candidates(infos, state_t, state_specs, grip, action_t, _specs(action_t, varies)[0])
+               if state_t is not None else None)
     if state_specs:
         sure = bool(_STATE.search(state_t["topic"]))
         lines.append(f"# state: the numeric fields of {state_t['topic']} "
                      + ("(its name says " + _STATE.search(state_t["topic"]).group(0) + ")" if sure else
                         "(CHECK: the topic most like a state by its field names)"))
         lines += [f"#   {p}: {_describe(state_t['stats_by_path'][p])}" for p in state_specs]
-        lines.append(f"state = {_list(state_specs)}" + ("" if sure else "  # CHECK"))
+        split = objects["state"] if objects else state_specs
+        lines.append(f"state = {_list(split)}" + ("" if sure else "  # CHECK"))
+        lines += _object_lines(objects)
     else:
         lines.append('# state = "/topic.field"  # CHECK: none found')
     action_specs: list[str] = []
@@ -249,6 +261,94 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
         lines.append("")
     lines += _labels_section(infos, _outcome_fields(list(topics.values())))
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _object_candidates(infos: list[dict[str, Any]], state_t: dict[str, Any], state_specs: list[str], grip,
+                       action_t: dict[str, Any] | None, action_specs: list[str]) -> dict[str, Any] | None:
+    """Object poses in the state: runs of 3 to OBJECT_POSE consecutive elements of a fixed-length state array
+    that each move at least OBJECT_HELD_SHARE of their sampled motion while the gripper is closed (at both ends
+    of a step between two samples), pooled over the files. Returns {"state": the state specs split around
+    them, "objects": their slices, "why": one evidence line each}, or None (no gripper, nothing found, or a
+    gripper that never changes in the samples)."""
+    if not grip or not state_specs:
+        return None
+    g_topic, g_stat, _spec, lo, hi = grip
+    cmd = _command_of(action_t, action_specs)
+    larger_open, _why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [])
+    mid = (lo + hi) / 2
+    moved: dict[str, np.ndarray] = {}  # state spec -> per element: total sampled motion, motion while held
+    closed_pairs = total_pairs = 0
+    for info in infos:
+        topics = {t["topic"]: t for t in info.get("topics", [])}
+        gt, st = topics.get(g_topic["topic"]), topics.get(state_t["topic"])
+        if gt is None or st is None:
+            continue
+        gs = next((x for x in gt.get("stats", []) if x["path"] == g_stat["path"]), {})
+        gv = gs.get("values") or [v[0] for v in gs.get("element_values", [])]
+        g_times = np.asarray(gt.get("sample_times", []), np.int64)
+        s_times = np.asarray(st.get("sample_times", []), np.int64)
+        if len(gv) != len(g_times) or len(g_times) < 2 or len(s_times) < 2:
+            continue
+        i = np.clip(np.searchsorted(g_times, s_times, side="right") - 1, 0, len(g_times) - 1)
+        held = np.asarray(gv, np.float64)[i]
+        held = held < mid if larger_open else held > mid
+        both = held[1:] & held[:-1]
+        closed_pairs, total_pairs = closed_pairs + int(both.sum()), total_pairs + len(both)
+        for x in st.get("stats", []):
+            if x["path"] in state_specs and x.get("element_values") and len(x["element_values"]) == len(s_times):
+                d = np.abs(np.diff(np.asarray(x["element_values"], np.float64), axis=0))
+                acc = moved.setdefault(x["path"], np.zeros((2, d.shape[1])))
+                if acc.shape[1] == d.shape[1]:
+                    acc += np.stack([d.sum(0), d[both].sum(0)])
+    if not total_pairs or not 0 < closed_pairs < total_pairs:
+        return None
+    state, objects, why = [], [], []
+    for spec in state_specs:
+        acc = moved.get(spec)
+        if acc is None:
+            state.append(spec)
+            continue
+        share = np.divide(acc[1], acc[0], out=np.zeros(acc.shape[1]), where=acc[0] > 0)
+        ok = share >= OBJECT_HELD_SHARE
+        cuts: list[tuple[int, int]] = []
+        e = 0
+        while e < len(ok):  # runs of qualifying elements, cut into objects of at most OBJECT_POSE
+            if not ok[e]:
+                e += 1
+                continue
+            end = e
+            while end < len(ok) and ok[end]:
+                end += 1
+            while end - e >= 3:
+                size = OBJECT_POSE if end - e >= OBJECT_POSE + 3 or end - e == OBJECT_POSE else min(end - e, OBJECT_POSE)
+                cuts.append((e, e + size))
+                e += size
+            e = end
+        if not cuts:
+            state.append(spec)
+            continue
+        at = 0
+        for a, b in cuts:
+            if a > at:
+                state.append(f"{spec}[{at}:{a}]")
+            state.append(f"{spec}[{a}:{b}]")
+            objects.append(f"{spec}[{a}:{b}]")
+            why.append(f"{spec}[{a}:{b}] moves {float(acc[1, a:b].sum() / acc[0, a:b].sum()):.0%} of its sampled motion "
+                       f"while the gripper is closed (closed in {closed_pairs / total_pairs:.0%} of the sampled steps)")
+            at = b
+        n = len(ok)
+        if at < n:
+            state.append(f"{spec}[{at}:{n}]")
+    return {"state": state, "objects": objects, "why": why} if objects else None
+
+
+def _object_lines(objects: dict[str, Any] | None) -> list[str]:
+    """The objects line and its evidence (a comment saying none was found otherwise)."""
+    if not objects:
+        return ["# objects: no state elements move only while the gripper is closed (object_offset and --object-state "
+                "need them: name an object's pose fields here, x, y, z first)"]
+    return ([f"# objects: an object the hand carries moves only while the gripper is closed; {w}" for w in objects["why"]]
+            + [f"objects = {_list(objects['objects'])}  # CHECK: x, y, z first (the state is split around them)"])
 
 
 def _mcap_task(infos: list[dict[str, Any]]) -> list[str]:

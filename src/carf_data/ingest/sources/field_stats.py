@@ -8,7 +8,8 @@ A stat is a plain dict (JSON-able)::
 
 ``len`` is [shortest, longest] for arrays (absent for scalars); ``element_min`` / ``element_max`` are
 per element when every sampled array has the same length (at most ``MAX_ELEMENTS``); ``values`` keeps
-the sampled values of a numeric scalar (the draft mapping correlates the gripper with its command).
+the sampled values of a numeric scalar (the draft mapping correlates the gripper with its command) and
+``element_values`` the sampled arrays of such a fixed-length array (the draft's object candidates).
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ def field_stat(path: str, kind: str, values: Sequence[Any]) -> dict[str, Any]:
         m = np.stack(arrays)
         out["element_min"] = np.nanmin(m, 0).tolist()
         out["element_max"] = np.nanmax(m, 0).tolist()
+        out["element_values"] = m.tolist()  # the sampled arrays (the draft looks for objects that move when held)
     return out
 
 
