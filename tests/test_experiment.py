@@ -443,7 +443,9 @@ def test_the_table_config_lists_its_plan_and_an_estimate_without_running_anythin
                "--dry-run", "--jobs", "2")
     assert res.returncode == 0, res.stderr
     out = " ".join((res.stdout + res.stderr).split())
-    assert "plan: 240 run(s)" in out and "estimated from the recorded run times" in out
+    assert "plan: 270 run(s)" in out and "estimated from the recorded run times" in out  # 9 methods x 3 seeds x 10
+    exp = exp_config.load(Path(__file__).resolve().parents[1] / "experiments" / "table2.toml")
+    assert exp.loss("carf_pipeline") == "carf" and "carf" in exp.methods  # beside the faithful carf, same loss
 
 
 # ---- issue 23: variants beside the tiny experiment's records, provenance, stale records, Ray --------------
@@ -468,6 +470,46 @@ def test_a_variant_against_the_tiny_baseline_writes_its_own_record_and_touches_n
     assert "success_only's records come from `exp.toml`" in md
     so = json.loads(before["pick_lift-stop/success_only-s0.json"][1])
     assert f"| success_only | {so['successes']} / 3 |" in md
+
+
+@pytest.mark.parametrize("table,needle", [
+    ('[method.carf_pipeline]\nloss = "crf"\n', "loss = 'crf' is not a training method (did you mean 'carf'?)"),
+    ('[method.carf]\nloss = "carf"\n', "'carf' is a training method already"),
+    ('[method.unused]\nloss = "carf"\n', "[method.unused] is defined but not in [experiment] methods"),
+    ('[method.carf_pipeline]\nloss = "carf"\nlabel_args = ["--force"]\n', "method carf_pipeline: --force is set"),
+    ('[method.carf_pipeline]\nloss = "carf"\nlabels = []\n', "unknown key 'labels' in [method.carf_pipeline]"),
+])
+def test_a_method_table_is_checked_key_by_key(tmp_path, table, needle):
+    text = (TINY if "unused" in table else TINY.replace('"carf"]', '"carf", "carf_pipeline"]')) + table
+    with pytest.raises(CarfError) as e:
+        exp_config.load(write(tmp_path, text))
+    assert needle in str(e.value)
+
+
+def test_a_method_with_its_own_label_options_trains_the_carf_loss_on_a_dataset_variant(tiny):
+    """[method.<name>]: its own dataset per cell (the same recordings, other `carf label` options), the cell's
+    normalisation, the records of the other methods untouched."""
+    from carf_data.core.store import Dataset
+
+    before = _records(tiny)
+    var = tiny.parent / "pipeline.toml"
+    var.write_text(TINY.replace('name = "tiny"', 'name = "pipeline"')
+                   .replace('methods = ["success_only", "carf"]', 'methods = ["carf_pipeline"]\nbaseline = "exp.toml"')
+                   + '[method.carf_pipeline]\nloss = "carf"\nlabel_args = ["--kinds", "flip,replay"]\n')
+    res = carf("experiment", "run", var)
+    assert res.returncode == 0, res.stdout + res.stderr
+    after = _records(tiny)
+    assert set(after) - set(before) == {"pick_lift-stop/dataset+carf_pipeline.json", "pick_lift-stop/carf_pipeline-s0.json"}
+    assert all(after[k] == v for k, v in before.items())  # nothing else rewritten
+    rec = json.loads(after["pick_lift-stop/carf_pipeline-s0.json"][1])
+    assert rec["method"] == "carf_pipeline" and rec["train_config"]["method"] == "carf"
+    assert rec["provenance"]["stage_configs"]["label"]["kinds"] == ["flip", "replay"]
+    data = tiny.parent / "results" / "data" / "pick_lift-stop"
+    assert Dataset.open(data / "dataset").stage("label")["config"]["kinds"] == ["flip"]  # the cell's own: as it was
+    assert (tiny.parent / "results" / "runs" / "pick_lift-stop" / "carf_pipeline-s0" / "norm.safetensors").read_bytes() \
+        == (data / "norm.safetensors").read_bytes()
+    res = carf("experiment", "run", var)  # current: nothing to do
+    assert res.returncode == 0 and "nothing to do" in res.stdout + res.stderr
 
 
 def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_rerun(tiny):

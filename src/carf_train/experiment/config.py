@@ -29,7 +29,18 @@ train = { batch_size = 256 }        # optional: TrainConfig fields for this task
 
 [train.attract_only]                # optional: one method's own options (here in every task)
 batch_size = 130
+
+[method.carf_pipeline]              # optional: a method of this experiment = a training method (loss) on a
+loss = "carf"                       # dataset variant of each cell, labelled / scored with these options
+label_args = ["--kinds", "flip,object_offset"]  # over the task's own label_args / score_args
+score_args = ["--object-state"]
 ```
+
+``[method.<name>]``: an experiment method that trains with ``loss`` (a `carf train --method`) on a dataset of
+its own per cell, made from the cell's recordings with the task's ``label_args`` / ``score_args`` followed by
+the method's (``data/<cell>/dataset+<name>/``; the cell's normalisation, fitted on the same successful
+episodes, is shared). Its runs resolve their training options as ``loss``'s do and are recorded under the
+method's name. Methods without such a table share the cell's dataset, as before.
 
 ``[train]`` (optional) overrides TrainConfig fields (``hidden``, ``lr``, ...) for every run alike; a task's
 own ``train`` goes over it for that task's runs. Inside either, a sub-table named after a method
@@ -61,7 +72,7 @@ from carf_data.core.errors import CarfError
 from carf_train.config import METHODS, SUCCESS_ONLY, TrainConfig
 from carf_train.sim.failures import EPISODE_MODES
 
-__all__ = ["EPISODE_MODES", "ExperimentConfig", "TaskSpec", "load", "own_options", "resolve_train"]
+__all__ = ["EPISODE_MODES", "ExperimentConfig", "MethodSpec", "TaskSpec", "load", "own_options", "resolve_train"]
 
 
 @dataclass(frozen=True)
@@ -80,6 +91,16 @@ class TaskSpec:
 
 
 @dataclass(frozen=True)
+class MethodSpec:
+    """``[method.<name>]``: a training method on a dataset variant labelled / scored with extra options."""
+
+    name: str
+    loss: str  # the training method (TrainConfig.method)
+    label_args: tuple[str, ...] = ()  # after the task's label_args
+    score_args: tuple[str, ...] = ()  # after the task's score_args
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     path: Path  # the experiment file
     name: str
@@ -94,6 +115,12 @@ class ExperimentConfig:
     train: dict[str, Any] = field(default_factory=dict)
     calibration_seed: int | None = None  # None: eval_seed + 1
     baseline_from: Path | None = None  # another experiment file whose success_only records this one pairs against
+    method_specs: dict[str, MethodSpec] = field(default_factory=dict)  # [method.<name>] tables
+
+    def loss(self, method: str) -> str:
+        """The training method a method of this experiment trains with (itself, or its [method] table's loss)."""
+        spec = self.method_specs.get(method)
+        return method if spec is None else spec.loss
 
     @property
     def baseline(self) -> str:
@@ -187,7 +214,8 @@ def load(path: str | Path) -> ExperimentConfig:
         doc = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise _err(path, f"is not valid TOML: {e}") from None
-    _check_keys(path, "the file", doc, ("experiment", "task", "train"))
+    _check_keys(path, "the file", doc, ("experiment", "task", "train", "method"))
+    specs = _method_specs(path, doc.get("method", {}))
     exp = doc.get("experiment")
     if not isinstance(exp, dict):
         raise _err(path, "has no [experiment] table", "see docs/results.md for an example")
@@ -198,10 +226,15 @@ def load(path: str | Path) -> ExperimentConfig:
     e = {k: _typed(path, "[experiment]", k, v, _EXPERIMENT_KEYS[k]) for k, v in exp.items()}
     methods = tuple(e["methods"])
     for m in methods:
-        if m not in METHODS:
-            near = difflib.get_close_matches(str(m), METHODS, n=1)
+        if m not in METHODS and m not in specs:
+            known = [*METHODS, *specs]
+            near = difflib.get_close_matches(str(m), known, n=1)
             raise _err(path, f"[experiment] methods: unknown method {m!r}",
-                       f"did you mean {near[0]!r}?" if near else f"use {', '.join(METHODS)}")
+                       f"did you mean {near[0]!r}?" if near else f"use {', '.join(known)}, or define it in "
+                       f"[method.{m}]")
+    unused = sorted(set(specs) - set(methods))
+    if unused:
+        raise _err(path, f"[method.{unused[0]}] is defined but not in [experiment] methods", "add it or remove the table")
     baseline_from = None
     if "baseline" in e:
         baseline_from = (path.parent / e["baseline"]).resolve()
@@ -261,18 +294,45 @@ def load(path: str | Path) -> ExperimentConfig:
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")
-    for t in tasks:
+    for t in [*tasks, *specs.values()]:
         for a in (*t.label_args, *t.score_args):
             if a.startswith("--") and a.split("=")[0] in ("--out", "--force", "--retrain", "--view", "--serve", "--rrd"):
-                raise _err(path, f"task {t.name}: {a} is set by the experiment itself", "leave it out")
+                raise _err(path, f"{'task' if isinstance(t, TaskSpec) else 'method'} {t.name}: {a} is set by the "
+                           "experiment itself", "leave it out")
     results = path.parent / e.get("results", f"results/{e['name']}")
     exp = ExperimentConfig(path=path, name=e["name"], results=results.resolve(), methods=methods, seeds=seeds,
                            scenes=e["scenes"], eval_seed=e["eval_seed"], steps=e["steps"],
                            record_seed=e.get("record_seed", 0), tasks=tuple(tasks), train=dict(train),
-                           calibration_seed=e.get("calibration_seed"), baseline_from=baseline_from)
+                           calibration_seed=e.get("calibration_seed"), baseline_from=baseline_from,
+                           method_specs=specs)
     if any(t.calibrate for t in tasks):
         _check_disjoint(exp)
     return exp
+
+
+def _method_specs(path: Path, doc: Any) -> dict[str, MethodSpec]:
+    """The [method.<name>] tables, checked: a name of its own, a known loss, lists of strings."""
+    if not isinstance(doc, dict):
+        raise _err(path, "[method] must hold one table per method", "e.g. [method.carf_pipeline] loss = \"carf\"")
+    out = {}
+    for name, t in doc.items():
+        where = f"[method.{name}]"
+        if not isinstance(t, dict):
+            raise _err(path, f"{where} must be a table", 'e.g. loss = "carf"')
+        if name in METHODS:
+            raise _err(path, f"{where}: {name!r} is a training method already", "give the variant a name of its own")
+        _check_keys(path, where, t, {"loss", "label_args", "score_args"})
+        loss = t.get("loss")
+        if loss not in METHODS:
+            near = difflib.get_close_matches(str(loss), METHODS, n=1)
+            raise _err(path, f"{where} loss = {loss!r} is not a training method",
+                       f"did you mean {near[0]!r}?" if near else f"use {', '.join(METHODS)}")
+        args = {k: _typed(path, where, k, t.get(k, []), list) for k in ("label_args", "score_args")}
+        if loss == SUCCESS_ONLY:
+            raise _err(path, f"{where}: success_only trains on no failed chunk, so a dataset variant changes nothing",
+                       "use another loss")
+        out[name] = MethodSpec(name, loss, *(tuple(str(a) for a in args[k]) for k in ("label_args", "score_args")))
+    return out
 
 
 def _check_disjoint(exp: ExperimentConfig) -> None:

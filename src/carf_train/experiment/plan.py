@@ -9,7 +9,9 @@
                                                             success_only at another success count, on the
                                                             calibration scenes (committed)
     <results>/<name>.md, <name>.png, <name>.json            `carf experiment report` (committed)
+    <results>/records/<task>-<setting>/dataset+<method>.json  a [method.<method>]'s dataset variant (committed)
     <results>/data/<task>-<setting>/                        recordings, dataset, norm (not committed)
+    <results>/data/<task>-<setting>/dataset+<method>/       the dataset variant (not committed)
     <results>/runs/<task>-<setting>/<method>-s<seed>/       run folders (not committed)
 
 A record is finished when it exists with the fingerprint of what it was made from (the task's
@@ -75,9 +77,33 @@ class Cell:
 
     def train_for(self, method: str) -> dict:
         """One method's TrainConfig fields in this cell: [train], its setting's and method's tables, then
-        the task's ``train`` and its tables (the more specific wins)."""
-        return {**resolve_train(self.exp.train, self.setting, method),
-                **resolve_train(self.task.train, self.setting, method)}
+        the task's ``train`` and its tables (the more specific wins); a [method] table's method resolves
+        as its loss does."""
+        loss = self.exp.loss(method)
+        return {**resolve_train(self.exp.train, self.setting, loss),
+                **resolve_train(self.task.train, self.setting, loss)}
+
+    # ---- dataset variants ([method.<name>] with label_args / score_args) ----
+    def dataset_args(self, method: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """(`carf label` options, `carf score` options) of the dataset ``method`` trains on."""
+        spec = self.exp.method_specs.get(method)
+        extra = ((), ()) if spec is None else (spec.label_args, spec.score_args)
+        return (*self.task.label_args, *extra[0]), (*self.task.score_args, *extra[1])
+
+    def has_variant(self, method: str) -> bool:
+        return method in self.exp.method_specs
+
+    def dataset_for(self, method: str) -> Path:
+        """The dataset ``method``'s runs train on: the cell's, or its [method] variant's."""
+        return self.data_dir / f"dataset+{method}" if self.has_variant(method) else self.dataset
+
+    def variant_record(self, method: str) -> Path:
+        return self.record_dir / f"dataset+{method}.json"
+
+    def variant_fingerprint(self, method: str) -> str:
+        """What a dataset variant depends on: the cell's dataset and its label / score options."""
+        label, score = self.dataset_args(method)
+        return digest({"cell": self.fingerprint(), "label_args": list(label), "score_args": list(score)})
 
     def variant(self, method: str) -> dict:
         """The options of ``method``'s runs that are not the cell's defaults."""
@@ -95,7 +121,7 @@ class Cell:
         """The TrainConfig a run of ``method`` at ``seed`` trains with, as its record holds it (no ``extra``)."""
         from carf_train.config import make_config
 
-        cfg = json.loads(make_config(method=method, seed=seed, steps=self.steps, threads=1,
+        cfg = json.loads(make_config(method=self.exp.loss(method), seed=seed, steps=self.steps, threads=1,
                                      **self.train_for(method)).to_json())
         cfg.pop("extra", None)
         return cfg
@@ -162,8 +188,33 @@ class Run:
         return self.cell.record_dir / f"{self.name}.json"
 
     def fingerprint(self) -> str:
+        variant = ({"dataset": self.cell.variant_fingerprint(self.method)} if self.cell.has_variant(self.method)
+                   else {})  # only for a variant: the records of the others keep their fingerprints
         return digest({"cell": self.cell.fingerprint(), "method": self.method, "seed": self.seed,
-                       "format": RUN_FORMAT, **self.cell.run_settings(self.method)})
+                       "format": RUN_FORMAT, **self.cell.run_settings(self.method), **variant})
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A cell's dataset variant for one [method.<name>] (prepared after the cell's own dataset)."""
+
+    cell: Cell
+    method: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.cell.key}+{self.method}"
+
+    @property
+    def record(self) -> Path:
+        return self.cell.variant_record(self.method)
+
+    @property
+    def dataset(self) -> Path:
+        return self.cell.dataset_for(self.method)
+
+    def fingerprint(self) -> str:
+        return self.cell.variant_fingerprint(self.method)
 
 
 @dataclass(frozen=True)
@@ -217,6 +268,11 @@ def variant_suffix(options: dict) -> str:
         return re.sub(r"[^A-Za-z0-9._-]", "_", json.dumps(v) if isinstance(v, bool | None | list) else str(v))
 
     return "".join(f"+{safe(k)}={safe(v)}" for k, v in sorted(options.items()))
+
+
+def variants(exp: ExperimentConfig) -> list[Variant]:
+    """Every dataset variant: per cell, one per [method.<name>] table."""
+    return [Variant(c, m) for c in cells(exp) for m in exp.methods if c.has_variant(m)]
 
 
 def cells(exp: ExperimentConfig) -> list[Cell]:

@@ -20,7 +20,7 @@ from typing import Any
 
 from carf_data.core import outputs
 from carf_data.core.errors import CarfError
-from carf_train.experiment.plan import Calibration, Cell
+from carf_train.experiment.plan import Calibration, Cell, Variant
 
 MARKER = ".experiment.json"
 
@@ -89,11 +89,15 @@ def sources(cell: Cell, successes: int) -> list[str]:
     return [str(p) for p in ok + found("failure")]
 
 
-def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path) -> None:
+def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path, method: str | None = None) -> None:
+    """Ingest, label and score ``files`` into ``dataset`` with the task's options (``method``: with that
+    method's dataset variant's, Cell.dataset_args)."""
+    label_args, score_args = (cell.task.label_args, cell.task.score_args) if method is None else \
+        cell.dataset_args(method)
     _carf(["ingest", *files, "--out", str(dataset), "--mapping", str(cell.recordings / "mapping.toml")],
           logs / "ingest.log")
-    _carf(["label", str(dataset), *cell.task.label_args], logs / "label.log")
-    _carf(["score", str(dataset), *cell.task.score_args], logs / "score.log")
+    _carf(["label", str(dataset), *label_args], logs / "label.log")
+    _carf(["score", str(dataset), *score_args], logs / "score.log")
 
 
 def prepare_cell(cell: Cell) -> dict[str, Any]:
@@ -111,6 +115,21 @@ def prepare_cell(cell: Cell) -> dict[str, Any]:
     return {"fingerprint": cell.fingerprint(), "task": cell.task.name, "setting": cell.setting,
             **describe(cell.dataset), "recording": json.loads((cell.recordings / MARKER).read_text()),
             "dataset_digest": prov["dataset_digest"], "provenance": prov}
+
+
+def prepare_variant(variant: Variant) -> dict[str, Any]:
+    """A [method.<name>]'s dataset of a cell: the cell's recordings, ingested, then labelled and scored with
+    the method's options (after the task's); the runs share the cell's normalisation (prepared first)."""
+    from carf_train.experiment.provenance import provenance
+
+    cell = variant.cell
+    record_cell(cell)
+    build_dataset(cell, sources(cell, cell.task.successes), variant.dataset, cell.data_dir / f"logs+{variant.method}",
+                  variant.method)
+    prov = provenance(variant.dataset, cell.norm_path)
+    return {"fingerprint": variant.fingerprint(), "task": cell.task.name, "setting": cell.setting,
+            "method": variant.method, **describe(variant.dataset), "dataset_digest": prov["dataset_digest"],
+            "provenance": prov}
 
 
 def prepare_calibration(cal: Calibration) -> Path:

@@ -147,10 +147,22 @@ def cell_digest(cell: Cell) -> str | None:
 def judge_run(run: Run, digests: dict[str, str | None] | None = None) -> Status:
     """The record of ``run`` against what the experiment makes now (``digests``: a cache by cell key)."""
     digests = {} if digests is None else digests
-    if run.cell.key not in digests:
-        digests[run.cell.key] = cell_digest(run.cell)
-    return judge(read(run.record), run.fingerprint(), run.cell.train_config(run.method, run.seed),
-                 digests[run.cell.key])
+    key = f"{run.cell.key}+{run.method}" if run.cell.has_variant(run.method) else run.cell.key
+    if key not in digests:
+        digests[key] = variant_digest(run.cell, run.method) if run.cell.has_variant(run.method) else cell_digest(run.cell)
+    return judge(read(run.record), run.fingerprint(), run.cell.train_config(run.method, run.seed), digests[key])
+
+
+def variant_digest(cell: Cell, method: str) -> str | None:
+    """cell_digest for the dataset variant of a [method.<name>] (with the cell's normalisation)."""
+    ds = cell.dataset_for(method)
+    if ds.is_dir() and cell.norm_path.is_file():
+        try:
+            return dataset_digest(ds, cell.norm_path)
+        except (OSError, ValueError):
+            pass
+    rec = read(cell.variant_record(method))
+    return rec.get("dataset_digest") if rec and rec.get("fingerprint") == cell.variant_fingerprint(method) else None
 
 
 def judge_calibration(cal: Calibration) -> Status:

@@ -41,6 +41,7 @@ from carf_train.experiment.plan import (
     Calibration,
     Cell,
     Run,
+    Variant,
     baseline_runs,
     calibrations,
     cells,
@@ -93,7 +94,7 @@ def _train_eval(cell: Cell, dataset: Path, norm_path: Path | None, method: str, 
     e = cell.exp
     eval_seed = e.eval_seed if eval_seed is None else eval_seed
     norm = NormStats.load(norm_path) if norm_path is not None else None
-    cfg = make_config(method=method, seed=seed, steps=cell.steps, threads=1, **cell.train_for(method))
+    cfg = make_config(method=e.loss(method), seed=seed, steps=cell.steps, threads=1, **cell.train_for(method))
     t0 = time.perf_counter()
     r = train(dataset, run_dir, cfg, norm=norm)
     train_s = time.perf_counter() - t0
@@ -133,11 +134,18 @@ def job_prepare(path: str, task: str, setting: str) -> dict[str, Any]:
     return prepare_cell(_find_cell(path, task, setting))
 
 
+def job_prepare_variant(path: str, task: str, setting: str, method: str) -> dict[str, Any]:
+    from carf_train.experiment.prepare import prepare_variant
+
+    _one_thread()
+    return prepare_variant(Variant(_find_cell(path, task, setting), method))
+
+
 def job_run(path: str, task: str, setting: str, method: str, seed: int) -> dict[str, Any]:
     cell = _find_cell(path, task, setting)
     run = Run(cell, method, seed)
-    return {"fingerprint": run.fingerprint(), **_train_eval(cell, cell.dataset, cell.norm_path, method, seed,
-                                                            run.run_dir)}
+    return {"fingerprint": run.fingerprint(), **_train_eval(cell, cell.dataset_for(method), cell.norm_path, method,
+                                                            seed, run.run_dir)}
 
 
 def _find_calibration(path: str, task: str, successes: int) -> Calibration:
@@ -157,6 +165,15 @@ def job_calibrate(path: str, task: str, successes: int) -> dict[str, Any]:
 
 def _record_path(item: Any) -> Path:
     return item.dataset_record if isinstance(item, Cell) else item.record
+
+
+def _waits_on(item: Any) -> tuple[str, ...]:
+    """The preparation keys a job waits for: a variant its cell's; a run its cell's and its variant's."""
+    if isinstance(item, Variant):
+        return (item.cell.key,)
+    if isinstance(item, Run):
+        return (item.cell.key, *((Variant(item.cell, item.method).key,) if item.cell.has_variant(item.method) else ()))
+    return ()
 
 
 # ---- where the jobs run: local worker processes, or Ray tasks -----------------------------------------
@@ -326,7 +343,12 @@ def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = 
     ready = {k for k, c in needs_cell.items()
              if read_record(c.dataset_record, c.fingerprint()) is not None and c.norm_path.is_file()
              and c.dataset.is_dir()}
-    to_prepare = [c for k, c in needs_cell.items() if k not in ready]
+    needs_variant = {v.key: v for v in (Variant(r.cell, r.method) for r in todo_runs
+                                        if isinstance(r, Run) and r.cell.has_variant(r.method))}
+    to_prepare: list[Any] = [c for k, c in needs_cell.items() if k not in ready]
+    to_prepare += [v for v in needs_variant.values()  # a cell prepared again prepares its variants again
+                   if v.cell.key not in ready or read_record(v.record, v.fingerprint()) is None
+                   or not v.dataset.is_dir()]
     if exp.baseline_from is not None and what == "runs":
         base = [r for r in baseline_runs(exp).values() if wanted(r.cell)]
         have = sum(judge_run(r).current for r in base)
@@ -371,7 +393,7 @@ def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = 
 
     queue: list[Any] = list(to_prepare) + list(todo_runs)
     inflight: dict[Any, Any] = {}
-    preparing = {c.key for c in to_prepare}
+    preparing = {c.key for c in to_prepare}  # cells' and variants' keys
     failed_cells: set[str] = set()
     room = jobs if ray is None else len(queue)  # Ray queues the tasks by the cluster's free CPUs itself
     with _pool(jobs, ray) as pool:
@@ -382,13 +404,15 @@ def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = 
                 item = queue[i]
                 if isinstance(item, Cell):
                     fut = pool.submit(job_prepare, path, item.task.name, item.setting)
-                elif isinstance(item, Run) and item.cell.key in failed_cells:
+                elif any(k in failed_cells for k in _waits_on(item)):
                     queue.pop(i)
                     out.failed.append((str(item.record), "its dataset could not be prepared"))
                     continue
-                elif isinstance(item, Run) and item.cell.key in preparing:
+                elif any(k in preparing for k in _waits_on(item)):
                     i += 1
                     continue
+                elif isinstance(item, Variant):
+                    fut = pool.submit(job_prepare_variant, path, item.cell.task.name, item.cell.setting, item.method)
                 elif isinstance(item, Run):
                     fut = pool.submit(job_run, path, item.cell.task.name, item.cell.setting, item.method, item.seed)
                 else:
@@ -406,13 +430,13 @@ def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = 
                     msg = str(e) if isinstance(e, CarfError) else "".join(traceback.format_exception_only(e)).strip()
                     out.failed.append((label, msg))
                     note(f"FAILED {label}: {msg}")
-                    if isinstance(item, Cell):
+                    if isinstance(item, Cell | Variant):
                         preparing.discard(item.key)
                         failed_cells.add(item.key)
                 else:
                     out.done.append(label)
                     note(f"done {label}: {_describe(rec)}")
-                    if isinstance(item, Cell):
+                    if isinstance(item, Cell | Variant):
                         preparing.discard(item.key)
                 if bar is not None:
                     progress.advance(bar)
@@ -423,6 +447,8 @@ def run_experiment(exp: config_mod.ExperimentConfig, jobs: int = 1, what: str = 
 def _label(item: Any) -> str:
     if isinstance(item, Cell):
         return f"{item.key} dataset"
+    if isinstance(item, Variant):
+        return f"{item.cell.key} dataset+{item.method}"
     if isinstance(item, Run):
         return f"{item.cell.key} {item.name}"
     return f"{item.cell.task.name} calibration n={item.successes}"
