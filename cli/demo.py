@@ -136,6 +136,9 @@ def register(app: typer.Typer) -> None:
                           f"false alarm {score.get('false_alarm', float('nan')):.3f}", f"{times['score']:.1f}")
             for c in ("success", "progressive", "failure_critical", "indeterminate"):
                 table.add_row(f"  {c}", chunks(c), "")
+            from carf_data.score import blind_spot
+
+            table.add_row("  blind spot", blind_spot.headline(score.get(blind_spot.KEY)), "")
         ann = score.get("annotations") or {}
         if ann.get("annotations"):
             table.add_row("annotate", f"{ann['annotations']} annotation(s): {ann['chunks']} chunks labelled by a person, "

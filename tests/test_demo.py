@@ -30,6 +30,8 @@ def test_demo_runs_ingest_to_view_on_the_sample(tmp_path):
     assert sorted((out / "views").glob("*.rrd"))
     assert (out / "ds" / "audit" / "report.md").is_file()
     assert "carf demo: the bundled pick-and-lift sample" in stdout
+    # The estimated blind spot, or why there is none (the paper's flips only: one synthetic kind).
+    assert "estimated blind spot: none (one synthetic kind (flip)" in " ".join(stdout.split())
     # One annotation, applied by score, and the audit's agreement with it.
     assert manifest["stages"]["annotate"]["status"] == "current"
     ann = manifest["metrics"]["score"]["annotations"]

@@ -46,9 +46,8 @@ from carf_data.core import defaults, outputs
 from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
-from carf_data.score import blind_spot
+from carf_data.score import blind_spot, detection, failure_position, segments, thresholds
 from carf_data.score import checks as score_checks
-from carf_data.score import detection, failure_position, segments, thresholds
 from carf_data.score import stage as score
 
 STAGE = "audit"

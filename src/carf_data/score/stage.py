@@ -33,9 +33,8 @@ from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset, atomic_write_bytes, fingerprint
 from carf_data.score import bank as score_bank
-from carf_data.score import blind_spot
+from carf_data.score import blind_spot, detection, failure_position, segments, thresholds
 from carf_data.score import checks as score_checks
-from carf_data.score import detection, failure_position, segments, thresholds
 from carf_data.score import parts as score_parts
 from carf_data.score.config import IMAGE_SIZE, ScoreConfig, ScorerConfig
 from carf_data.score.curated import curated_table

@@ -93,7 +93,9 @@ def load_view(ds: Dataset, *, include_success: bool = False, name: str | None = 
     frames = {cam: ds.scan(S.frames_table(cam)).filter(sel) for cam in ds.cameras()}
     # Cameras with no frame in the shown episodes get no panel.
     frames = {c: lf for c, lf in frames.items() if lf.select(pl.len()).collect().item()}
-    from carf_data.score.stage import blind_spot_at  # from the stored g of the held-out-kind scorers, no model
+    from carf_data.score.stage import (
+        blind_spot_at,  # from the stored g of the held-out-kind scorers, no model
+    )
 
     blind = blind_spot_at(ds, {t: {"tau1": a, "tau2": b} for t, (a, b) in thresholds.items()})
     return ViewData(name=name, episodes=eps, thresholds=thresholds, scores=scores, segments=segments, steps=steps,
