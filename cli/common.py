@@ -94,7 +94,7 @@ RANGES: dict[str, Range] = {
     "--web-port": PORT, "--grpc-port": PORT,
     "--tau1": G, "--tau2": G, "--budget": SHARE, "--val-share": SHARE,
     "--progressive-weight": NON_NEGATIVE, "--min-length": COUNT, "--fps": COUNT,
-    "--epochs": COUNT, "--steps": COUNT, "--lr": Range(0, 10, lo_open=True), "--batch-size": COUNT,
+    "--epochs": COUNT, "--blind-spot-epochs": COUNT, "--steps": COUNT, "--lr": Range(0, 10, lo_open=True), "--batch-size": COUNT,
     "--hidden": COUNT, "--blocks": COUNT, "--n-obs": COUNT, "--lambda1": NON_NEGATIVE, "--lambda2": NON_NEGATIVE,
     "--flow-steps": COUNT, "--n-action-steps": COUNT, "--guidance-scale": NON_NEGATIVE, "--threads": COUNT0,
     "--episodes": COUNT, "--record": COUNT0, "--batch-envs": COUNT, "--rollouts": COUNT0,

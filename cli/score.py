@@ -306,8 +306,11 @@ def _print_audit(path: Path, r, budget: float) -> None:
     if any(r.failure_position.values()):
         for name, summ in r.failure_position.items():
             _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")
-    for name, summ in (r.blind_spot or {}).items():
-        if summ is not None:
+    blind = {name: summ for name, summ in (r.blind_spot or {}).items() if summ is not None}
+    if blind and all(summ.get("estimated_blind_spot") is None for summ in blind.values()):
+        out.print(escape(_blind_spot_line(next(iter(blind.values())))), highlight=False, soft_wrap=True)  # why: once
+    else:
+        for name, summ in blind.items():
             out.print(f"pair {name}: " + escape(_blind_spot_line(summ)), highlight=False, soft_wrap=True)
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)

@@ -18,6 +18,8 @@ from carf_data.score import blind_spot as bs
 from carf_data.score import detection
 from carf_data.score.config import ScorerConfig
 from carf_data.score.stage import SCORER_DIR, ScoreConfig, read_blind_spot, score_dataset
+from carf_data.view.dataset import _summary_markdown
+from carf_data.view.load import load_view
 
 FAST = ScorerConfig(epochs=1, hidden=32)
 KINDS = (SK.FLIP, SK.ACTION_OFFSET, SK.OBJECT_OFFSET)
@@ -80,6 +82,11 @@ def test_a_threshold_change_recomputes_the_estimate_without_training(tmp_path):
     score_dataset(ds, ScoreConfig(scorer=FAST, blind_spot_epochs=1))
     before = (ds.path / SCORER_DIR / bs.FILE).read_bytes()
     first = json.loads((ds.path / "carf.json").read_text())["metrics"]["score"][bs.KEY]
+    shown = load_view(Dataset.open(ds.path), tau1=0.05, tau2=-0.1)  # the viewer: at the thresholds it shows
+    frame, _ = read_blind_spot(Dataset.open(ds.path))
+    at = frame.group_by(bs.KIND).agg((pl.col(S.IMPORTANCE) >= 0.05).mean())[S.IMPORTANCE].mean()
+    assert shown.blind_spot[bs.ESTIMATE] == pytest.approx(at)
+    assert "## Estimated blind spot" in _summary_markdown(shown, pl.DataFrame({S.EPISODE_ID: []}))
     r = score_dataset(Dataset.open(ds.path), ScoreConfig(scorer=FAST, blind_spot_epochs=1, tau1=1.0, tau2=-0.1))
     assert r.path == "reclassified"
     frame, _ = read_blind_spot(Dataset.open(ds.path))
@@ -89,6 +96,7 @@ def test_a_threshold_change_recomputes_the_estimate_without_training(tmp_path):
     off = score_dataset(Dataset.open(ds.path), ScoreConfig(scorer=FAST, blind_spot=False, tau1=1.0, tau2=-0.1))
     assert off.path == "reclassified" and off.metrics[bs.KEY][bs.ESTIMATE] is None
     assert "--no-blind-spot" in off.metrics[bs.KEY]["reason"]
+    assert load_view(Dataset.open(ds.path), tau1=1.0, tau2=-0.1).blind_spot is None  # off: the viewer shows none
     # Other epochs: the held-out scorers are trained again, the scorer in use is reused.
     again = score_dataset(Dataset.open(ds.path), ScoreConfig(scorer=FAST, blind_spot_epochs=2))
     assert again.path == "scored" and not again.trained and again.metrics[bs.KEY]["epochs"] == 2

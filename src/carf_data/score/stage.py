@@ -199,17 +199,22 @@ def read_blind_spot(ds: Dataset) -> tuple[pl.DataFrame | None, dict | None]:
     return (pl.read_parquet(path, glob=False) if path.is_file() else None), meta
 
 
-def blind_spot_at(ds: Dataset, ths: dict[str, dict[str, float]]) -> dict | None:
+def blind_spot_at(ds: Dataset, ths: dict[str, dict[str, float]], check_stage: bool = True) -> dict | None:
     """The estimated blind spot at the per-task thresholds ``ths`` (no model: from the stored g), or None
-    when it was never estimated (the audit's pairs, the viewer's thresholds)."""
+    when it was never estimated (the audit's pairs, the viewer's thresholds). ``check_stage``: None as well
+    when the last `carf score` ran with --no-blind-spot or with another scorer than the estimate's."""
     frame, meta = read_blind_spot(ds)
     if meta is None:
+        return None
+    st = ds.stage(STAGE) if check_stage else None
+    if st is not None and (not st["config"].get("blind_spot", True)
+                           or meta.get("scorer_fingerprint") != st.get("scorer_fingerprint")):
         return None
     return blind_spot.summary(frame, ths, meta.get("kinds", []), meta.get("reason"), epochs=meta.get("epochs"),
                               seconds=meta.get("seconds"))
 
 
-def _estimate(ds: Dataset, config: ScoreConfig, bs_fp: str | None, bank, train_mask, val_all, keep, held,
+def _estimate(ds: Dataset, config: ScoreConfig, bs_fp: str | None, scorer_fp: str, bank, train_mask, val_all, keep, held,
               ths, progress, retrain: bool) -> dict:
     """The estimated blind spot of this run: recomputed from the stored g when its fingerprint matches (and
     not ``retrain``), else K held-out-kind scorers are trained (blind_spot.held_out_scores) and their g stored."""
@@ -222,7 +227,7 @@ def _estimate(ds: Dataset, config: ScoreConfig, bs_fp: str | None, bank, train_m
         t0 = time.perf_counter()
         frame = None if reason else blind_spot.held_out_scores(bank, train_mask, val_all, keep, config.scorer,
                                                                config.blind_spot_epochs, progress)
-        meta = {"fingerprint": bs_fp, "kinds": kinds, "reason": reason, "epochs": config.blind_spot_epochs,
+        meta = {"fingerprint": bs_fp, "scorer_fingerprint": scorer_fp, "kinds": kinds, "reason": reason, "epochs": config.blind_spot_epochs,
                 "seconds": None if reason else time.perf_counter() - t0}
         scorer_dir = ds.subpath(SCORER_DIR)
         scorer_dir.mkdir(parents=True, exist_ok=True)
@@ -230,7 +235,7 @@ def _estimate(ds: Dataset, config: ScoreConfig, bs_fp: str | None, bank, train_m
         pq.write_table((blind_spot.empty() if frame is None else frame).to_arrow(), buf, compression="zstd")
         atomic_write_bytes(scorer_dir / blind_spot.FILE, buf.getvalue().to_pybytes())
         atomic_write_bytes(scorer_dir / blind_spot.META, json.dumps(meta, indent=2, sort_keys=True).encode())
-    return blind_spot_at(ds, ths)
+    return blind_spot_at(ds, ths, check_stage=False)
 
 
 def reclassify(ds: Dataset, tau1: float | None = None, tau2: float | None = None) -> tuple[pl.DataFrame, pl.DataFrame]:
@@ -316,7 +321,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                           prev[failure_position.KEY])
         # Only the thresholds changed: re-classify the stored importances (no model, no steps).
         scores = score_parts.classified(ds.read(S.SCORES), episodes, ths)
-        blind = (blind_spot_at(ds, ths) if config.blind_spot else
+        blind = (blind_spot_at(ds, ths, check_stage=False) if config.blind_spot else
                  blind_spot.summary(None, ths, [], "off (`carf score --no-blind-spot`)"))
         metrics = _metrics(scores, episodes, read_heldout(ds), ths, horizon, stored, blind=blind)
         position = failure_position.summary(scores, episodes, horizon)
@@ -374,7 +379,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
                                         "held_out_episodes": sorted(held)})
     else:
         heldout = read_heldout(ds)  # the reused scorer's, written when it was trained
-    blind = _estimate(ds, config, bs_fp, bank, train_mask, val_all, keep, held, ths, progress, retrain)
+    blind = _estimate(ds, config, bs_fp, scorer_fp, bank, train_mask, val_all, keep, held, ths, progress, retrain)
     del bank, keep, val_all, val_mask, train_mask
     summary = score_parts.summary(scored)
     metrics = _metrics(scored.failed, episodes, heldout, ths, horizon, scorer_metrics, summary, blind=blind)
