@@ -112,7 +112,8 @@ def run(base: Path, work: Path, task: str, remedy: str, seed: int) -> dict:
             "false_alarm": m.get("false_alarm"), "progressive_false_alarm": m.get("progressive_false_alarm"),
             "recall_synthetic": m.get("recall"), "val_mse_success": m.get("val_mse_success"),
             "train_seconds": m.get("train_seconds"), "train_chunks": m.get("train_chunks"),
-            "false_alarm_recommended": next(iter(a.recommended.values())).get("false_alarm")}
+            "false_alarm_recommended": next(iter(a.recommended.values())).get("false_alarm"),
+            "estimated_blind_spot": (m.get("blind_spot") or {}).get("estimated_blind_spot")}
 
 
 def collect(work: Path) -> list[dict]:
@@ -133,7 +134,8 @@ def collect(work: Path) -> list[dict]:
                         "false_alarm": m.get("false_alarm"), "progressive_false_alarm": m.get("progressive_false_alarm"),
                         "recall_synthetic": m.get("recall"), "val_mse_success": m.get("val_mse_success"),
                         "train_seconds": m.get("train_seconds"), "train_chunks": m.get("train_chunks"),
-                        "false_alarm_recommended": next(iter(audit["recommended"].values())).get("false_alarm")})
+                        "false_alarm_recommended": next(iter(audit["recommended"].values())).get("false_alarm"),
+                        "estimated_blind_spot": (m.get("blind_spot") or {}).get("estimated_blind_spot")})
     order = {r: i for i, r in enumerate(REMEDIES)}
     return sorted(out, key=lambda r: (list(RECORD).index(r["task"]), order.get(r["remedy"], 99), r["seed"]))
 
@@ -187,8 +189,9 @@ def report(results: list[dict]) -> str:
     lines += ["", "Cells: post-failure progressive rate / failure-critical recall, at the default thresholds.", "",
               "## Per task: held-out modes, false alarms, training time", "",
               "| task | remedy | post-failure progressive, held-out modes (vs baseline) | same at the audit's pair | "
-              "false alarm on held-out successes (budget 0.05) | progressive false alarm | scorer training s |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "false alarm on held-out successes (budget 0.05) | progressive false alarm | scorer training s | "
+              "estimated blind spot (no failure step used) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for task in tasks:
         base = _held_out_rate(by.get((task, "baseline"), []))
         for rem in remedies:
@@ -200,7 +203,8 @@ def report(results: list[dict]) -> str:
             lines.append(f"| {task} | {rem} | {_f(rate, 3)}{ratio} | {_f(_held_out_rate(rs, 'position_recommended'), 3)} "
                          f"| {_f(mean([r['false_alarm'] for r in rs]), 3)} "
                          f"| {_f(mean([r['progressive_false_alarm'] for r in rs]), 3)} "
-                         f"| {_f(mean([r['train_seconds'] for r in rs]), 1)} |")
+                         f"| {_f(mean([r['train_seconds'] for r in rs]), 1)} "
+                         f"| {_f(mean([r.get('estimated_blind_spot') for r in rs]), 3)} |")
     lines += ["", "## Summary per remedy (all tasks)", "",
               "| remedy | held-out modes: post-failure progressive (vs baseline) | same at the audit's pair | "
               "worst false alarm over tasks (budget 0.05) | within budget on every task |",
