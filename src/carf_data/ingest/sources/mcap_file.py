@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 import struct
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
 from carf_data.core.errors import CarfError
-from carf_data.ingest.sources import mcap_check
+from carf_data.ingest.sources import mcap_check, unreadable
 
 
 class JsonDecoderFactory:
@@ -52,16 +52,9 @@ def read_errors() -> tuple[type[BaseException], ...]:
     return tuple(errs)
 
 
-@contextmanager
-def corrupt(path: Path, episode: str) -> Iterator[None]:
-    """Turn what a truncated or corrupt file raises inside the reader and decoders into a CarfError."""
-    try:
-        yield
-    except CarfError:
-        raise
-    except read_errors() as e:
-        raise CarfError(f"not a readable MCAP file ({type(e).__name__}: {e})", path=str(path), episode=episode,
-                        hint="the file is truncated or corrupt; pass --skip-bad to go on without it") from None
+def corrupt(path: Path, episode: str) -> AbstractContextManager[None]:
+    """What a truncated or corrupt file raises inside the reader and decoders, as one CarfError."""
+    return unreadable(path, episode, read_errors(), "MCAP file")
 
 
 class McapFile:

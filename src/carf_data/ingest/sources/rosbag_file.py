@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from carf_data.core.errors import CarfError
+from carf_data.ingest.sources import unreadable
 
 SUFFIXES = (".bag", ".db3")
 EXTRA = "formats"
@@ -74,17 +75,9 @@ def kind_of(path: Path) -> str:
     return "a ROS 1 .bag" if path.suffix.lower() == ".bag" else "a rosbag2 SQLite .db3"
 
 
-@contextmanager
-def corrupt(path: Path, episode: str) -> Iterator[None]:
-    """Turn what a truncated or corrupt bag raises inside rosbags into a CarfError naming the file."""
-    try:
-        yield
-    except CarfError:
-        raise
-    except read_errors() as e:
-        raise CarfError(f"not a readable {kind_of(path)[2:]} file ({type(e).__name__}: {e})", path=str(path),
-                        episode=episode, hint="the file is truncated or corrupt; pass --skip-bad to go on without it"
-                        ) from None
+def corrupt(path: Path, episode: str) -> AbstractContextManager[None]:
+    """What a truncated or corrupt bag raises inside rosbags, as one CarfError naming the file."""
+    return unreadable(path, episode, read_errors(), f"{kind_of(path)[2:]} file")
 
 
 def bag_folder(path: Path) -> Path | None:

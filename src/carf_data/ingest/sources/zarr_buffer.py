@@ -28,14 +28,14 @@ from __future__ import annotations
 
 import io
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from carf_data.core.errors import CarfError
-from carf_data.ingest.sources import JPEG_QUALITY, EpisodeData, Frames, Unit
+from carf_data.ingest.sources import JPEG_QUALITY, EpisodeData, Frames, Unit, unreadable
 from carf_data.ingest.sources import fields as F
 
 EXTRA = "formats"
@@ -100,16 +100,11 @@ def _read_errors() -> tuple[type[BaseException], ...]:
     return tuple(errs)
 
 
-@contextmanager
-def corrupt(path: Path, episode: str = "") -> Iterator[None]:
-    try:
-        yield
-    except CarfError:
-        raise
-    except _read_errors() as e:
-        raise CarfError(f"not a readable Zarr store ({type(e).__name__}: {e})", path=str(path), episode=episode,
-                        hint="the store is truncated or corrupt, or an array's codec is not installed (UMI's image "
-                             "codecs: pip install imagecodecs); pass --skip-bad to go on without it") from None
+def corrupt(path: Path, episode: str = "") -> AbstractContextManager[None]:
+    """What a truncated or corrupt store raises inside zarr and its codecs, as one CarfError naming it."""
+    return unreadable(path, episode, _read_errors(), "Zarr store",
+                      hint="the store is truncated or corrupt, or an array's codec is not installed (UMI's image "
+                           "codecs: pip install imagecodecs); pass --skip-bad to go on without it")
 
 
 class Store:
