@@ -20,7 +20,9 @@
        RUN/config.json             the full TrainConfig (+ dataset, dims, class counts in `extra`)
        RUN/metrics.csv             per epoch: loss and each term (L_suc, L_suc|fail, L_fail|fail, repulsion)
        RUN/summary.json            steps, epochs, seconds, class counts, the chunks of each class the
-                                   batches drew (in all, and per step mean / min / max), the repulsion's activity
+                                   batches drew (in all, and per step mean / min / max), the repulsion's activity,
+                                   the margin L_fail|fail / L_suc|fail per epoch and each class's error at the
+                                   end under the EMA weights (``margin``)
        RUN/curves.png              the same, plotted
 
 With ``--camera CAM`` (``cfg.cameras``) the policy is visuomotor (issue 29): a batch carries the frames
@@ -63,6 +65,7 @@ from carf_train.chunks import CLASS_INDEX, SUC, BatchStream, ChunkData, NormStat
 from carf_train.config import BALANCE_UNIFORM, CGFM, FAILED_CHUNKS, FAILED_NONE, RA_BC, REPELLING, TrainConfig
 from carf_train.ema import EMA
 from carf_train.losses import TERMS, RunningDelta, method_loss, per_chunk_error
+from carf_train.margin import chunk_errors, margin_over_training
 from carf_train.optim import FusedAdamW, clip_grad_norm
 from carf_train.policy import VelocityNet, flow_path
 from carf_train.vision import SHIFT_PAD, VisionObs, shift_offsets
@@ -154,6 +157,7 @@ class RunResult:
     repulsion_ratio: float | None = None  # mean over batches of lambda2 R / L_suc
     batch_class_counts: dict[str, Any] | None = None  # the chunks of each class the batches drew (batch_counts)
     warnings: list[str] | None = None  # probably-unintended settings, said once (e.g. a camera run on the whole state)
+    chunk_error: dict[str, Any] | None = None  # per class, the EMA policy's error at the end (margin.chunk_errors)
 
 
 def _init_distributed() -> tuple[int, int]:
@@ -313,6 +317,7 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
                      "class_index": CLASS_INDEX, "replica_spread": spread}
         if cfg.cameras:  # what `carf eval` needs to rebuild the observation (module docstring)
             cfg.extra["vision"] = {"proprio_columns": data.proprio_columns, "cameras": data.camera_info}
+        result.chunk_error = chunk_errors(ema.model, data)  # what the repulsion's margin sees at the end
         write_run(Path(out), cfg, model, ema.model, data, metrics, result, run_folder)
     if world > 1:
         dist.barrier()
@@ -386,6 +391,7 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
              "class_counts": result.class_counts, "repulsion_active": result.repulsion_active,
              "repulsion_ratio": result.repulsion_ratio, "world_size": result.world_size,
              "batch_class_counts": result.batch_class_counts,
+             "margin": margin_over_training(metrics), "chunk_error": result.chunk_error,
              **({"warnings": result.warnings} if result.warnings else {})}, indent=2))
     _save_weights(ema_model, out / "model.safetensors")
     _save_weights(model, out / "model_last.safetensors")
@@ -419,6 +425,13 @@ def plot_curves(metrics: list[dict[str, Any]], path: Path, title: str) -> None:
     b.plot(epochs, [float("nan") if m.get("repulsion") is None else m["repulsion"] for m in metrics], color="C3")
     b.set_xlabel("epoch")
     b.set_title("repulsion ReLU(sg(L_suc|fail) - L_fail|fail)")
+    margin = margin_over_training(metrics)
+    if margin is not None:  # the margin opens (R > 0) only below 1
+        c = b.twinx()
+        c.plot(epochs, [float("nan") if r is None else r for r in margin["fail_over_progressive"]], color="C0",
+               linestyle="--")
+        c.axhline(1.0, color="C0", linewidth=0.6)
+        c.set_ylabel("L_fail|fail / L_suc|fail (dashed)", color="C0")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
