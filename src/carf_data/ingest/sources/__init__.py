@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,15 +154,17 @@ def discover(srcs: list[str | Path], forced: str | None = None, skipped: list[st
 
 
 @contextmanager
-def unreadable(path: str | os.PathLike, episode: str, errors: tuple[type[BaseException], ...], what: str,
-               hint: str = "the file is truncated or corrupt; pass --skip-bad to go on without it") -> Iterator[None]:
-    """Turn what a truncated or corrupt file raises inside a reader library (one of ``errors``) into one
-    CarfError naming the file: "not a readable <what> (<type>: <message>)"."""
+def unreadable(path: str | os.PathLike, episode: str, errors: Callable[[], tuple[type[BaseException], ...]],
+               what: str, hint: str = "the file is truncated or corrupt; pass --skip-bad to go on without it"
+               ) -> Iterator[None]:
+    """Turn what a truncated or corrupt file raises inside a reader library (one of ``errors()``, asked only
+    when something is raised: it may import the library) into one CarfError naming the file: "not a
+    readable <what> (<type>: <message>)"."""
     try:
         yield
     except CarfError:
         raise
-    except errors as e:
+    except errors() as e:
         raise CarfError(f"not a readable {what} ({type(e).__name__}: {e})", path=str(path), episode=episode,
                         hint=hint) from None
 

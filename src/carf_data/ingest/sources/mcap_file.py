@@ -54,7 +54,7 @@ def read_errors() -> tuple[type[BaseException], ...]:
 
 def corrupt(path: Path, episode: str) -> AbstractContextManager[None]:
     """What a truncated or corrupt file raises inside the reader and decoders, as one CarfError."""
-    return unreadable(path, episode, read_errors(), "MCAP file")
+    return unreadable(path, episode, read_errors, "MCAP file")
 
 
 class McapFile:

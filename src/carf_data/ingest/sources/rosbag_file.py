@@ -77,7 +77,7 @@ def kind_of(path: Path) -> str:
 
 def corrupt(path: Path, episode: str) -> AbstractContextManager[None]:
     """What a truncated or corrupt bag raises inside rosbags, as one CarfError naming the file."""
-    return unreadable(path, episode, read_errors(), f"{kind_of(path)[2:]} file")
+    return unreadable(path, episode, read_errors, f"{kind_of(path)[2:]} file")
 
 
 def bag_folder(path: Path) -> Path | None:

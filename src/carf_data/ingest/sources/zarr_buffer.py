@@ -102,7 +102,7 @@ def _read_errors() -> tuple[type[BaseException], ...]:
 
 def corrupt(path: Path, episode: str = "") -> AbstractContextManager[None]:
     """What a truncated or corrupt store raises inside zarr and its codecs, as one CarfError naming it."""
-    return unreadable(path, episode, _read_errors(), "Zarr store",
+    return unreadable(path, episode, _read_errors, "Zarr store",
                       hint="the store is truncated or corrupt, or an array's codec is not installed (UMI's image "
                            "codecs: pip install imagecodecs); pass --skip-bad to go on without it")
 
