@@ -139,3 +139,30 @@ def fuzz(path: Path, mapping: Any, mutants: int, seed: int, work: Path) -> FuzzR
         else:
             result.add(op, "wrong", f"{path.name} mutant {i} ({op} at byte {at}): tables differ from the original's")
     return result
+
+
+def mutant_outcomes(target: Path, data: bytes, unit: Unit, mapping: Any, mutants: int, seed: int = 25,
+                    label: str = "") -> dict[str, int]:
+    """Write ``mutants`` byte-level mutants of ``data`` (``mutate``, fixed seed) to ``target`` in turn and read
+    ``unit`` (which names ``target``) with ``mapping`` after each: "refused" (carf's own error), "same" (the
+    tables of the original ``data``) or "unprotected" (other tables). Any other exception fails the test."""
+    import pytest
+
+    target.write_bytes(data)
+    original = _tables(unit, mapping)
+    rng = np.random.default_rng(seed)
+    outcomes = {"same": 0, "refused": 0, "unprotected": 0}
+    for i in range(mutants):
+        op, at, mutant = mutate(data, rng)
+        target.write_bytes(mutant)
+        try:
+            got = _tables(unit, mapping)
+        except CarfError:
+            outcomes["refused"] += 1
+            continue
+        except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
+            pytest.fail(f"{label} mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
+        outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
+    print(f"\nfuzz {label}: {outcomes}")
+    return outcomes
+

@@ -200,7 +200,7 @@ def test_fuzzed_v21_episode_files_read_or_are_refused_never_crash(tmp_path):
     """tests/mcap_fuzz.py's byte operations on one v2.1 episode file, read below ingest's catch-all: refused with
     carf's own error, or read to some tables (pyarrow writes no page checksums by default: the unprotected case);
     nothing else escapes."""
-    from mcap_fuzz import _equal, _tables, mutate
+    from mcap_fuzz import mutant_outcomes
 
     from carf_data.ingest.sources import Unit
 
@@ -208,20 +208,5 @@ def test_fuzzed_v21_episode_files_read_or_are_refused_never_crash(tmp_path):
     src = tmp_path / "so100" / "data" / "chunk-000" / "episode_000000.parquet"
     m = lerobot_default()
     root = tmp_path / "so100"
-    original = _tables(Unit(src, root, "lerobot"), m)
-    data = src.read_bytes()
-    rng = np.random.default_rng(25)
-    outcomes = {"same": 0, "refused": 0, "unprotected": 0}
-    for i in range(80):
-        op, at, mutant = mutate(data, rng)
-        src.write_bytes(mutant)
-        try:
-            got = _tables(Unit(src, root, "lerobot"), m)
-        except CarfError:
-            outcomes["refused"] += 1
-            continue
-        except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
-            pytest.fail(f"mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
-        outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
-    print(f"\nfuzz v2.1 episode file: {outcomes}")
+    outcomes = mutant_outcomes(src, src.read_bytes(), Unit(src, root, "lerobot"), m, 80, label="v2.1 episode file")
     assert outcomes["refused"] > 0, outcomes

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap_fuzz import _equal, _tables, mutate
+from mcap_fuzz import mutant_outcomes
 from PIL import Image
 
 from carf_data.core import schema as S
@@ -272,26 +272,10 @@ def test_fuzzed_bags_read_or_are_refused_never_crash(tmp_path, kind, mutants):
     checksum, so a mutant that reads to other tables is the unprotected case the warning names, not a defect."""
     src = write_db3(tmp_path / "orig" / "ep", 0) if kind == "db3" else write_bag(tmp_path / "orig" / "ep.bag", 0)
     m = loads_mapping(MAPPING.format(extra=""))
-    data = src.read_bytes()
-    rng = np.random.default_rng(25)
     work = tmp_path / "mut"
     work.mkdir()
     target = work / src.name  # the file alone (a .db3 without its folder), for the original and every mutant
-    target.write_bytes(data)
-    original = _tables(Unit(target, work, "rosbag"), m)
-    outcomes = {"same": 0, "refused": 0, "unprotected": 0}
-    for i in range(mutants):
-        op, at, mutant = mutate(data, rng)
-        target.write_bytes(mutant)
-        try:
-            got = _tables(Unit(target, work, "rosbag"), m)
-        except CarfError:
-            outcomes["refused"] += 1
-            continue
-        except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
-            pytest.fail(f"{kind} mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
-        outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
-    print(f"\nfuzz {kind}: {outcomes}")
+    outcomes = mutant_outcomes(target, src.read_bytes(), Unit(target, work, "rosbag"), m, mutants, label=kind)
     assert outcomes["refused"] > 0 and sum(outcomes.values()) == mutants, outcomes
 
 

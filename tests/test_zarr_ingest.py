@@ -11,10 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap_fuzz import _equal, _tables, mutate
+from mcap_fuzz import mutant_outcomes
 
 from carf_data.core import schema as S
-from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_data.ingest.draft import draft_mapping
 from carf_data.ingest.mapping import loads_mapping
@@ -227,25 +226,10 @@ def test_fuzzed_zip_stores_read_or_are_refused_never_crash(tmp_path):
     error, or read to some tables (no checksum: the unprotected case the warning names); nothing else escapes."""
     src = write_buffer(tmp_path / "orig" / "umi.zarr.zip")
     m = loads_mapping(MAPPING.format(extra=""))
-    original = _tables(Unit(src, src.parent, "zarr"), m)
-    data = src.read_bytes()
-    rng = np.random.default_rng(25)
     work = tmp_path / "mut"
     work.mkdir()
     target = work / src.name
-    outcomes = {"same": 0, "refused": 0, "unprotected": 0}
-    for i in range(80):
-        op, at, mutant = mutate(data, rng)
-        target.write_bytes(mutant)
-        try:
-            got = _tables(Unit(target, work, "zarr"), m)
-        except CarfError:
-            outcomes["refused"] += 1
-            continue
-        except Exception as e:  # noqa: BLE001 - the point: nothing else may escape
-            pytest.fail(f"mutant {i} ({op} at byte {at}): {type(e).__name__}: {e}")
-        outcomes["same" if _equal(original, got)[0] else "unprotected"] += 1
-    print(f"\nfuzz .zarr.zip: {outcomes}")
+    outcomes = mutant_outcomes(target, src.read_bytes(), Unit(target, work, "zarr"), m, 80, label=".zarr.zip")
     assert outcomes["refused"] > 0, outcomes
 
 
