@@ -569,3 +569,39 @@ def test_a_run_as_ray_tasks_on_a_local_ray_gives_the_same_records(tiny):
     assert "as Ray tasks on local" in said and "2 job(s) done" in said
     for n, outcomes in want.items():
         assert json.loads((recs / n).read_text())["outcomes"] == outcomes
+
+
+def test_a_method_table_with_training_options_is_a_variant_of_its_loss_on_the_cells_dataset(tmp_path):
+    """[method.<name>] train = {...} (issue 28: lambda2 per variant): its own options over its loss's, its own
+    record, and the cell's dataset (no label / score options: no dataset of its own)."""
+    from carf_train.experiment.plan import Cell
+
+    text = TINY.replace('"carf"]', '"carf", "carf_l2_1"]') + '[method.carf_l2_1]\nloss = "carf"\ntrain = { lambda2 = 1.0 }\n'
+    exp = exp_config.load(write(tmp_path, text))
+    cell = Cell(exp, exp.tasks[0], "stop")
+    assert cell.train_for("carf_l2_1") == {**cell.train_for("carf"), "lambda2": 1.0}
+    assert not cell.has_variant("carf_l2_1") and cell.dataset_for("carf_l2_1") == cell.dataset
+    by = {r.method: r for r in runs(exp)}
+    assert by["carf_l2_1"].record.name == "carf_l2_1-s0+lambda2=1.0.json" and by["carf"].record.name == "carf-s0.json"
+    assert by["carf_l2_1"].cell.train_config("carf_l2_1", 0)["lambda2"] == 1.0
+    assert by["carf_l2_1"].fingerprint() != by["carf"].fingerprint()
+    for bad, needle in (("train = { lamda2 = 1.0 }", "unknown key 'lamda2' in [method.carf_l2_1] train"),
+                        ("train = { lambda2 = 1.0, stop = { lr = 1.0 } }", "train must be a table of training options"),
+                        ("train = { batch_size = 0 }", "batch_size and steps/epochs must be >= 1")):
+        with pytest.raises(CarfError, match=re.escape(needle)):
+            exp_config.load(write(tmp_path, text.replace("train = { lambda2 = 1.0 }", bad)))
+
+
+def test_a_task_names_the_failure_kinds_it_records_and_a_file_without_them_keeps_its_fingerprints(tmp_path):
+    """``failures = [...]`` (issue 28: keypoint perturbations): checked against the task's expert, part of the
+    recordings' fingerprint only when given."""
+    from carf_train.experiment.plan import Cell
+
+    plain = exp_config.load(write(tmp_path, TINY))
+    (tmp_path / "kp").mkdir()
+    kp = exp_config.load(write(tmp_path / "kp", TINY.replace('name = "pick_lift"',
+                                                             'name = "pick_lift"\nfailures = ["translation", "close_early"]')))
+    assert kp.tasks[0].failures == ("translation", "close_early") and plain.tasks[0].failures == ()
+    assert Cell(kp, kp.tasks[0], "stop").data_fingerprint() != Cell(plain, plain.tasks[0], "stop").data_fingerprint()
+    with pytest.raises(CarfError, match=re.escape("failures: 'open_early' is not a failure kind of pick_lift")):
+        exp_config.load(write(tmp_path, TINY.replace('name = "pick_lift"', 'name = "pick_lift"\nfailures = ["open_early"]')))

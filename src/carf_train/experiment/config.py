@@ -26,6 +26,8 @@ label_args = []                     # extra options for `carf label` / `carf sco
 score_args = []                     # (part of the datasets' fingerprint)
 steps = 6000                        # optional: this task's budget (every method alike), else [experiment] steps
 train = { batch_size = 256 }        # optional: TrainConfig fields for this task's runs (every method alike)
+failures = ["translation"]          # optional: the injected kinds recorded (default: the task's own, in turn;
+                                    # the keypoint perturbations only when named)
 
 [train.attract_only]                # optional: one method's own options (here in every task)
 batch_size = 130
@@ -34,6 +36,10 @@ batch_size = 130
 loss = "carf"                       # dataset variant of each cell, labelled / scored with these options
 label_args = ["--kinds", "flip,object_offset"]  # over the task's own label_args / score_args
 score_args = ["--object-state"]
+
+[method.carf_l2_1]                  # optional: a method = a loss with training options of its own, on the
+loss = "carf"                       # cell's dataset (no label / score options: no dataset variant)
+train = { lambda2 = 1.0 }
 ```
 
 ``[method.<name>]``: an experiment method that trains with ``loss`` (a `carf train --method`) on a dataset of
@@ -88,16 +94,24 @@ class TaskSpec:
     score_args: tuple[str, ...] = ()  # extra `carf score` options (e.g. a scorer remedy)
     steps: int | None = None  # this task's optimiser steps per run (every method alike); None: [experiment] steps
     train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields over [train], for this task's runs
+    failures: tuple[str, ...] = ()  # the injected failure kinds to record (empty: the task's defaults, in turn)
 
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """``[method.<name>]``: a training method on a dataset variant labelled / scored with extra options."""
+    """``[method.<name>]``: a training method with options of its own: a dataset variant labelled / scored
+    with extra options, and / or training options over the ones its loss resolves to."""
 
     name: str
     loss: str  # the training method (TrainConfig.method)
     label_args: tuple[str, ...] = ()  # after the task's label_args
     score_args: tuple[str, ...] = ()  # after the task's score_args
+    train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields over everything else, e.g. lambda2
+
+    @property
+    def has_dataset(self) -> bool:
+        """Whether its runs need a dataset of their own (label or score options of their own)."""
+        return bool(self.label_args or self.score_args)
 
 
 @dataclass(frozen=True)
@@ -140,7 +154,8 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
                     "steps": int, "record_seed": int, "calibration_seed": int, "baseline": str}
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
-              "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object}
+              "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object,
+              "failures": list}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -290,7 +305,8 @@ def load(path: str | Path) -> ExperimentConfig:
                               natural_sigma=v.get("natural_sigma", TaskSpec.natural_sigma),
                               label_args=tuple(str(a) for a in v.get("label_args", ())),
                               score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps"),
-                              train=_train_table(path, f"{where} train", v.get("train", {}), train)))
+                              train=_train_table(path, f"{where} train", v.get("train", {}), train),
+                              failures=_failure_kinds(path, where, v)))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")
@@ -321,18 +337,46 @@ def _method_specs(path: Path, doc: Any) -> dict[str, MethodSpec]:
             raise _err(path, f"{where} must be a table", 'e.g. loss = "carf"')
         if name in METHODS:
             raise _err(path, f"{where}: {name!r} is a training method already", "give the variant a name of its own")
-        _check_keys(path, where, t, {"loss", "label_args", "score_args"})
+        _check_keys(path, where, t, {"loss", "label_args", "score_args", "train"})
         loss = t.get("loss")
         if loss not in METHODS:
             near = difflib.get_close_matches(str(loss), METHODS, n=1)
             raise _err(path, f"{where} loss = {loss!r} is not a training method",
                        f"did you mean {near[0]!r}?" if near else f"use {', '.join(METHODS)}")
         args = {k: _typed(path, where, k, t.get(k, []), list) for k in ("label_args", "score_args")}
-        if loss == SUCCESS_ONLY:
+        if loss == SUCCESS_ONLY and (args["label_args"] or args["score_args"]):
             raise _err(path, f"{where}: success_only trains on no failed chunk, so a dataset variant changes nothing",
                        "use another loss")
-        out[name] = MethodSpec(name, loss, *(tuple(str(a) for a in args[k]) for k in ("label_args", "score_args")))
+        train = t.get("train", {})
+        if not isinstance(train, dict) or any(isinstance(v, dict) for v in train.values()):
+            raise _err(path, f"{where} train must be a table of training options", "e.g. train = { lambda2 = 1.0 }")
+        _check_keys(path, f"{where} train", train, _TRAIN_KEYS)
+        try:
+            TrainConfig(**{**train, "method": loss})
+        except (TypeError, CarfError) as ex:
+            raise _err(path, f"{where} train: {ex}") from None
+        out[name] = MethodSpec(name, loss, *(tuple(str(a) for a in args[k]) for k in ("label_args", "score_args")),
+                               train=dict(train))
     return out
+
+
+def _failure_kinds(path: Path, where: str, task: dict[str, Any]) -> tuple[str, ...]:
+    """A task's ``failures``: kinds its expert supports (keypoint perturbations included), checked here."""
+    from carf_train.sim.recorder import failure_kinds_for
+
+    kinds = _typed(path, where, "failures", task.get("failures", []), list)
+    if not kinds:
+        return ()
+    try:
+        known = failure_kinds_for(task["name"], keypoint=True)
+    except (KeyError, ValueError, ImportError, CarfError):
+        return tuple(str(k) for k in kinds)  # the task's own error comes from the recorder, naming it
+    for kind in kinds:
+        if kind not in known:
+            near = difflib.get_close_matches(str(kind), known, n=1)
+            raise _err(path, f"{where} failures: {kind!r} is not a failure kind of {task['name']}",
+                       f"did you mean {near[0]!r}?" if near else f"use {', '.join(known)}")
+    return tuple(kinds)
 
 
 def _check_disjoint(exp: ExperimentConfig) -> None:

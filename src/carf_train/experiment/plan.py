@@ -80,8 +80,9 @@ class Cell:
         the task's ``train`` and its tables (the more specific wins); a [method] table's method resolves
         as its loss does."""
         loss = self.exp.loss(method)
+        spec = self.exp.method_specs.get(method)
         return {**resolve_train(self.exp.train, self.setting, loss),
-                **resolve_train(self.task.train, self.setting, loss)}
+                **resolve_train(self.task.train, self.setting, loss), **(spec.train if spec else {})}
 
     # ---- dataset variants ([method.<name>] with label_args / score_args) ----
     def dataset_args(self, method: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -91,7 +92,9 @@ class Cell:
         return (*self.task.label_args, *extra[0]), (*self.task.score_args, *extra[1])
 
     def has_variant(self, method: str) -> bool:
-        return method in self.exp.method_specs
+        """Whether ``method`` trains on a dataset of its own (a [method] table with label / score options)."""
+        spec = self.exp.method_specs.get(method)
+        return spec is not None and spec.has_dataset
 
     def dataset_for(self, method: str) -> Path:
         """The dataset ``method``'s runs train on: the cell's, or its [method] variant's."""
@@ -157,7 +160,7 @@ class Cell:
         t = asdict(self.task)
         for key in ("calibrate", "successes", "steps", "train"):  # steps, train: the runs', not the data's
             t.pop(key)
-        for key in ("label_args", "score_args"):  # only when given: files without them keep their records
+        for key in ("label_args", "score_args", "failures"):  # only when given: files without them keep their records
             if not t[key]:
                 t.pop(key)
         return digest({"format": FORMAT, "task": t, "setting": self.setting, "record_seed": self.exp.record_seed})
