@@ -605,3 +605,36 @@ def test_a_task_names_the_failure_kinds_it_records_and_a_file_without_them_keeps
     assert Cell(kp, kp.tasks[0], "stop").data_fingerprint() != Cell(plain, plain.tasks[0], "stop").data_fingerprint()
     with pytest.raises(CarfError, match=re.escape("failures: 'open_early' is not a failure kind of pick_lift")):
         exp_config.load(write(tmp_path, TINY.replace('name = "pick_lift"', 'name = "pick_lift"\nfailures = ["open_early"]')))
+
+
+def test_a_task_with_images_is_a_camera_cell_and_a_file_without_them_keeps_its_fingerprints(tmp_path):
+    from carf_train.experiment.plan import Cell
+
+    plain = exp_config.load(write(tmp_path, TINY))
+    (tmp_path / "cam").mkdir()
+    cam = exp_config.load(write(tmp_path / "cam", TINY.replace('settings = ["stop"]', 'settings = ["stop"]\nimages = true\nimage_size = 16')
+                                .replace("batch_size = 32", 'batch_size = 32\ncameras = ["front"]')))
+    assert cam.tasks[0].images and cam.tasks[0].image_size == 16 and not plain.tasks[0].images
+    assert Cell(cam, cam.tasks[0], "stop").data_fingerprint() != Cell(plain, plain.tasks[0], "stop").data_fingerprint()
+    assert Cell(cam, cam.tasks[0], "stop").train_config("carf", 0)["cameras"] == ["front"]
+    for bad, needle in (("image_size = 16", "image_size needs images = true"),
+                        ("images = true\nimage_size = 4", "image_size = 4 must be 8..512 px")):
+        with pytest.raises(CarfError, match=re.escape(needle)):
+            exp_config.load(write(tmp_path, TINY.replace('settings = ["stop"]', f'settings = ["stop"]\n{bad}')))
+
+
+@pytest.mark.slow
+def test_a_camera_experiment_records_the_camera_trains_on_it_and_evaluates_from_rendered_frames(tmp_path):
+    """issue 29 item 4's machinery: images recorded at the task's size, a camera policy per method, `carf eval`
+    rendering the camera in closed loop (about a minute on an idle core)."""
+    text = (TINY.replace('settings = ["stop"]', 'settings = ["stop"]\nimages = true\nimage_size = 16')
+            .replace("batch_size = 32", 'batch_size = 8\ncameras = ["front"]').replace("steps = 8", "steps = 4")
+            .replace("scenes = 3", "scenes = 2").replace("train = { batch_size = 16 }\n", ""))
+    r = carf("experiment", "run", write(tmp_path, text))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert '[cameras]\nfront = ' in (tmp_path / "results" / "data" / "pick_lift-stop" / "recordings" / "mapping.toml").read_text()
+    for method in ("success_only", "carf"):
+        rec = json.loads((tmp_path / "results" / "records" / "pick_lift-stop" / f"{method}-s0.json").read_text())
+        assert rec["train_config"]["cameras"] == ["front"] and rec["train_config"]["image_size"] == 16
+        ev = json.loads((tmp_path / "results" / "runs" / "pick_lift-stop" / f"{method}-s0" / "eval.json").read_text())
+        assert ev["episodes"] == 2 and ev["timing"]["render_s"] > 0

@@ -28,6 +28,8 @@ steps = 6000                        # optional: this task's budget (every method
 train = { batch_size = 256 }        # optional: TrainConfig fields for this task's runs (every method alike)
 failures = ["translation"]          # optional: the injected kinds recorded (default: the task's own, in turn;
                                     # the keypoint perturbations only when named)
+images = true                       # optional: record the task's camera ("front", at image_size px) for a
+image_size = 64                     # camera policy: train = { cameras = ["front"] } (default: no images)
 
 [train.attract_only]                # optional: one method's own options (here in every task)
 batch_size = 130
@@ -95,6 +97,8 @@ class TaskSpec:
     steps: int | None = None  # this task's optimiser steps per run (every method alike); None: [experiment] steps
     train: dict[str, Any] = field(default_factory=dict)  # TrainConfig fields over [train], for this task's runs
     failures: tuple[str, ...] = ()  # the injected failure kinds to record (empty: the task's defaults, in turn)
+    images: bool = False  # record the task's camera ("front") for a camera policy (train = { cameras = [...] })
+    image_size: int | None = None  # the recorded frames' size (px); None: carf sim record's default
 
 
 @dataclass(frozen=True)
@@ -155,7 +159,7 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
               "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object,
-              "failures": list}
+              "failures": list, "images": bool, "image_size": int}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -295,6 +299,10 @@ def load(path: str | Path) -> ExperimentConfig:
         counts = [v["successes"], v.get("injected", 0), v.get("natural", 0), *v.get("calibrate", [])]
         if any(not isinstance(c, int) or c < 0 for c in counts) or v["successes"] < 1:
             raise _err(path, f"{where}: successes must be >= 1 and injected, natural, calibrate >= 0")
+        if v.get("image_size") is not None and not v.get("images", False):
+            raise _err(path, f"{where} image_size needs images = true", "record the camera with images = true")
+        if not 8 <= v.get("image_size", 8) <= 512:
+            raise _err(path, f"{where} image_size = {v['image_size']} must be 8..512 px")
         if v.get("steps", 1) < 1:
             raise _err(path, f"{where} steps must be >= 1")
         if v.get("injected", 0) + v.get("natural", 0) < 1:
@@ -306,7 +314,8 @@ def load(path: str | Path) -> ExperimentConfig:
                               label_args=tuple(str(a) for a in v.get("label_args", ())),
                               score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps"),
                               train=_train_table(path, f"{where} train", v.get("train", {}), train),
-                              failures=_failure_kinds(path, where, v)))
+                              failures=_failure_kinds(path, where, v), images=v.get("images", False),
+                              image_size=v.get("image_size")))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")

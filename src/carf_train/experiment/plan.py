@@ -160,9 +160,11 @@ class Cell:
         t = asdict(self.task)
         for key in ("calibrate", "successes", "steps", "train"):  # steps, train: the runs', not the data's
             t.pop(key)
-        for key in ("label_args", "score_args", "failures"):  # only when given: files without them keep their records
+        for key in ("label_args", "score_args", "failures", "images"):  # only when given: files without them keep their records
             if not t[key]:
                 t.pop(key)
+        if t.get("image_size") is None:
+            t.pop("image_size")
         return digest({"format": FORMAT, "task": t, "setting": self.setting, "record_seed": self.exp.record_seed})
 
     def fingerprint(self) -> str:
