@@ -191,6 +191,12 @@ def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
     assert "## Table II" in md and "## Table III" in md and "| CARF |" in md and "McNemar" in md
     assert f"{so['successes']} / 3" in md
     assert (tiny.parent / "results" / "tiny.png").stat().st_size > 5000
+    # what the margin saw (issue 28 item 1): carf's final fail / progressive ratio, from its run folder
+    summary = json.loads((runs_dir / "carf-s0" / "summary.json").read_text())
+    ratio = summary["chunk_error"]["fail_over_progressive"]
+    assert "## What the margin sees" in md and f"| pick_lift, stop | carf | 1 | {ratio:.2f} |" in md
+    assert "| pick_lift, stop | success_only |" not in md  # no failed chunk: nothing to measure
+    assert (tiny.parent / "results" / "tiny-margin.png").stat().st_size > 5000
 
 
 def test_calibration_shares_the_recordings_and_its_table_says_the_budget(tiny):

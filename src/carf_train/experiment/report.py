@@ -12,6 +12,9 @@
 - **Table III** (the ablation): success_only, attraction only, repulsion only, both.
 - **Repulsion activity**: per method and cell, the share of batches with R > 0 and the mean of
   lambda2 R / L_suc.
+- **What the margin sees** (``margin_report``, from the run folders present): per method and cell, the
+  failure-critical / progressive error ratio at the end and in the last epoch, and a picture of the
+  per-chunk errors per class.
 - **Datasets** and **calibration**: what each cell trained on; success_only at other success counts.
 
 Nothing here is typed by hand: every figure is computed from the records under ``<results>/records``.
@@ -28,6 +31,7 @@ import numpy as np
 
 from carf_data.core.errors import CarfError
 from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CGFM, METHODS, REPEL_ONLY, SUCCESS_ONLY
+from carf_train.experiment import margin_report
 from carf_train.experiment.config import ExperimentConfig, own_options
 from carf_train.experiment.plan import baseline_runs, calibrations, cells, digest, read_record, runs
 from carf_train.experiment.provenance import Status, judge_calibration, judge_run, read
@@ -417,6 +421,11 @@ def write_report(exp: ExperimentConfig, out: Path | None = None) -> tuple[Path, 
     out.parent.mkdir(parents=True, exist_ok=True)
     png = out.with_suffix(".png")
     plot(exp, numbers, png)
-    out.write_text(md + f"\n![the success rates per cell]({png.name})\n")
+    found = margin_report.collect(exp)
+    lines, numbers["margin"] = margin_report.section(exp, found)
+    margin_png = margin_report.plot(exp, out.with_name(out.stem + "-margin.png"), found)
+    if margin_png is not None:
+        lines.append(f"\n![the per-chunk errors per class]({margin_png.name})")
+    out.write_text(md + f"\n![the success rates per cell]({png.name})\n" + "\n".join(lines) + ("\n" if lines else ""))
     (out.with_name(out.stem + ".json")).write_text(json.dumps(numbers, indent=1, default=float) + "\n")
     return out, png
