@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         epochs: int = typer.Option(DEMO_EPOCHS, help="Policy training epochs (small: this is a demo)."),
         rollouts: int = typer.Option(DEMO_ROLLOUTS, help="Closed-loop evaluation rollouts."),
         train: bool = typer.Option(True, "--train/--no-train", help="Go on to train and evaluate a policy."),
-        fresh: bool = typer.Option(False, "--fresh", help="Delete OUT first (otherwise finished stages are reused)."),
+        fresh: bool = typer.Option(False, "--fresh", help="Remove what an earlier demo wrote in OUT first (otherwise finished stages are reused); nothing else is touched."),
     ) -> None:
         """Run ingest, label, score, audit, view, train and eval on the bundled pick-and-lift sample."""
         from carf_data.core import outputs
