@@ -27,6 +27,7 @@ import warnings
 from pathlib import Path
 
 import torch
+from machine import machine_line  # benchmarks/machine.py (run as python benchmarks/X.py)
 
 from carf_data.core.store import Dataset
 from carf_data.label import synthetic_kinds as SK
@@ -104,6 +105,7 @@ def main() -> None:
     ap.add_argument("--kinds", default=",".join(KIND_SETS))
     ap.add_argument("--epochs", default=str(bs.EPOCHS), help="comma-separated held-out scorer epochs to compare")
     args = ap.parse_args()
+    print(machine_line(), flush=True)
     torch.set_num_threads(1)
     rows = []
     for task in args.tasks.split(","):

@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from ingest_fixtures import MSGDEFS, jpeg  # noqa: E402  (real message definitions, shared with the tests)
+from machine import machine_line  # benchmarks/machine.py (run as python benchmarks/X.py)
 
 from carf_data.ingest.sources import inspect_path  # noqa: E402
 
@@ -80,6 +81,7 @@ def main() -> None:
     ap.add_argument("--hz", type=float, default=100.0)
     ap.add_argument("--camera-hz", type=float, default=10.0)
     args = ap.parse_args()
+    print(machine_line(), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "big.mcap"
         total = write(path, args.seconds, args.hz, args.camera_hz)

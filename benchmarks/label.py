@@ -29,6 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
+from machine import machine_line  # benchmarks/machine.py (run as python benchmarks/X.py)
 
 from carf_data.label import progress as P  # noqa: E402
 from carf_data.label import subtasks as ST  # noqa: E402
@@ -142,6 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeat", type=int, default=3, help="timed runs of benchmarks 1 and 2 (best and median shown)")
     ap.add_argument("--stage-steps", type=int, default=1_000_000, help="steps of the on-disk stage run (0: skip)")
     args = ap.parse_args(argv)
+    print(machine_line(), flush=True)
     cfg = LabelConfig()
     mib = 1 / 2**20
 

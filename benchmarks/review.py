@@ -34,6 +34,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import machine_line  # benchmarks/machine.py (run as python benchmarks/X.py)
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT / "tests")]
 
@@ -122,6 +124,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("--screenshots", type=Path, default=None, help="save the page on the first dataset here")
     args = ap.parse_args()
+    print(machine_line(), flush=True)
     from playwright.sync_api import sync_playwright
     from web_browser import ARGS, CHROMIUM
 

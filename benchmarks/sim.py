@@ -22,6 +22,7 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+from machine import machine_line  # benchmarks/machine.py (run as python benchmarks/X.py)
 
 from carf_train.sim import TASKS, make_task  # noqa: E402
 from carf_train.sim.failures import FailureConfig  # noqa: E402
@@ -122,6 +123,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--mode", choices=["continue", "stop"], default="continue", help="episode mode of the failures (rates)")
     args = ap.parse_args()
+    print(machine_line(), flush=True)
     tasks = [t for t in args.tasks.split(",") if t]
     if args.what in ("speed", "all"):
         speed(tasks, args.steps)

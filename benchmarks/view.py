@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import rerun as rr
+from machine import machine_line  # benchmarks/machine.py (run as python benchmarks/X.py)
 
 from carf_data import view as V
 from carf_data.core import schema as S
@@ -239,6 +240,7 @@ def main(argv: list[str] | None = None) -> dict:
         frames = ds.read(S.frames_table("front"), [S.STEP]).height
         size = sum(f.stat().st_size for f in result.path.glob("*.rrd"))
         out = {
+            "machine": machine_line(),
             "episodes": a.episodes, "steps": a.steps, "frames": frames, "fps": a.fps, "camera_hz": a.camera_hz,
             "dataset_build_s": round(build, 2),
             "columns_show_s": round(columns_s, 2), "columns_mb": round(size / 2**20, 1),
