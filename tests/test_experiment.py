@@ -516,6 +516,10 @@ def test_a_method_with_its_own_label_options_trains_the_carf_loss_on_a_dataset_v
         == (data / "norm.safetensors").read_bytes()
     res = carf("experiment", "run", var)  # current: nothing to do
     assert res.returncode == 0 and "nothing to do" in res.stdout + res.stderr
+    res = carf("experiment", "report", var)  # the file's own method is a row of its tables, beside the baseline
+    assert res.returncode == 0, res.stderr
+    md = (tiny.parent / "results" / "pipeline.md").read_text()
+    assert md.count("| carf_pipeline |") >= 2 and f"| {rec['successes']} / 3 |" in md
 
 
 def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_rerun(tiny):

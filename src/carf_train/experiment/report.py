@@ -99,7 +99,8 @@ def _paired(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]):
 
 
 def _methods(exp: ExperimentConfig) -> list[str]:
-    order = [SUCCESS_ONLY, ALL_DATA, CGFM, CARF, ATTRACT_ONLY, REPEL_ONLY, *METHODS]
+    """The paper's methods in its order, the other training methods, then the file's own [method] ones."""
+    order = [SUCCESS_ONLY, ALL_DATA, CGFM, CARF, ATTRACT_ONLY, REPEL_ONLY, *METHODS, *exp.methods]
     return [m for m in dict.fromkeys(order) if m in exp.methods]
 
 
