@@ -4,9 +4,16 @@
 Incremental and crash-safe:
 - every unit (a file) is hashed (sha256); a unit whose content, mapping and labels CSV are unchanged is skipped, and
   a run where nothing changed does not touch the dataset at all (not even ``carf.json``);
-- each changed unit is read, validated and written as one part per table (``Dataset.write_part``,
-  atomic rename), so memory is bounded by the largest single unit, with ``--workers`` processes in parallel
-  (carf_data.executor.local) or one Ray task per unit on a cluster (``--ray``, carf_data.executor.cluster);
+- the changed units are read and validated in batches of a few files (``batches``: at most ``BATCH_FILES`` and
+  ``BATCH_BYTES``, and at least ``MIN_BATCHES`` batches while there are that many files), and each batch is
+  written as one part per table (``Dataset.write_part``, atomic rename): the fixed cost of a Parquet file is paid
+  once per batch, not three times per file, and memory is bounded by one batch; with ``--workers`` processes in
+  parallel (carf_data.executor.local) or one Ray task per batch on a cluster (``--ray``,
+  carf_data.executor.cluster);
+- each source's record lists the parts that hold its rows (shared with the other files of its batch); when a
+  source is re-read or pruned, the files that shared its parts keep their rows in new parts filtered from the old
+  ones (``_split_shared``), and a file rejected after its batch was written (an episode id clash, other
+  dimensions) is filtered out the same way;
 - the manifest, which lists the parts, is replaced once at the end; a crash before that leaves the previous
   version readable and the orphan parts are swept by the next run.
 
@@ -161,20 +168,59 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
     return row, steps, frames
 
 
-# ---- one unit, in a worker or in-process ---------------------------------------------------------
-def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> dict[str, Any]:
-    """Read one unit and write its parts; returns the source record, or {"error": message} for a bad unit."""
-    try:
-        rows, steps, frames, dims = read_unit(unit, sha, mapping)
-    except MappingMismatch as e:
-        return {"error": str(e), "mismatch": e.message}
-    except CarfError as e:
-        return {"error": str(e)}
+# ---- a batch of units, in a worker or in-process -------------------------------------------------
+BATCH_FILES = 16  # at most this many units are written as one part per table
+BATCH_BYTES = 64 << 20  # and at most this many bytes of recordings (a batch's tables are held in memory)
+MIN_BATCHES = 16  # while there are this many units, at least this many batches (progress, and --workers' balance)
+
+
+def batches(sizes: list[int]) -> list[list[int]]:
+    """The units (by index, in order) of each batch, from their sizes in bytes. Depends on nothing else (not on
+    --workers): the same units always make the same parts."""
+    per = max(1, min(BATCH_FILES, -(-len(sizes) // MIN_BATCHES)))
+    out: list[list[int]] = []
+    size = 0
+    for i, s in enumerate(sizes):
+        if not out or len(out[-1]) >= per or size + s > BATCH_BYTES:
+            out.append([])
+            size = 0
+        out[-1].append(i)
+        size += s
+    return out
+
+
+def ingest_units(units: list[tuple[Unit, str]], mapping: Mapping, out: str, part: str) -> list[dict[str, Any]]:
+    """Read each (unit, sha256) and write the good ones' rows as one part per table named ``part``; returns per unit
+    its source record, or {"error": message} for a bad unit (whose rows are in no part)."""
     ds = Dataset(out)
-    try:
-        return _write_unit(ds, unit, sha, mapping, part, rows, steps, frames, dims)
-    except CarfError as e:  # a name the store refuses (a camera that would leave the dataset)
-        return {"error": str(e)}
+    results: list[dict[str, Any]] = []
+    good: list[tuple[int, Unit, str, tuple]] = []
+    refused: dict[str, str | None] = {}  # camera -> why the store refuses its table's folder (None: it does not)
+    for unit, sha in units:
+        try:
+            got = read_unit(unit, sha, mapping)
+        except MappingMismatch as e:
+            results.append({"error": str(e), "mismatch": e.message})
+            continue
+        except CarfError as e:
+            results.append({"error": str(e)})
+            continue
+        for cam in got[2]:
+            if cam not in refused:
+                try:
+                    ds.table_dir(S.frames_table(cam))
+                    refused[cam] = None
+                except CarfError as e:  # a name the store refuses (a camera that would leave the dataset)
+                    refused[cam] = str(e)
+        why = next((refused[c] for c in got[2] if refused[c]), None)
+        results.append({"error": why} if why else {})
+        if not why:
+            good.append((len(results) - 1, unit, sha, got))
+    if good:
+        parts = _write_batch(ds, part, [g[3] for g in good])
+        for i, unit, sha, (rows, steps, frames, dims) in good:
+            results[i] = _record(unit, sha, mapping, rows, steps, frames, dims, parts)
+    return results
 
 
 def read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, Any]], list[pa.Table],
@@ -225,22 +271,35 @@ def _read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, A
     return rows, steps, frames, dims
 
 
-def _write_unit(ds: Dataset, unit: Unit, sha: str, mapping: Mapping, part: str, rows: list[dict[str, Any]],
-                steps: list[pa.Table], frames: dict[str, list[pa.Table]], dims: tuple[int, int]) -> dict[str, Any]:
-    ep_table = pa.Table.from_pylist([{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
-                                    schema=S.SCHEMAS[S.EPISODES])
-    # No fsync per part (three per episode would dominate small files): _publish syncs once before
+def _write_batch(ds: Dataset, part: str, units: list[tuple]) -> dict[str, str]:
+    """Write the rows of ``units`` (what ``read_unit`` returned for each) as one part per table; {table: part}."""
+    ep_rows = [{k: v for k, v in r.items() if not k.startswith("_")} for rows, *_ in units for r in rows]
+    steps = [t for _rows, st, *_ in units for t in st]
+    frames: dict[str, list[pa.Table]] = {}
+    for _rows, _st, fr, _dims in units:
+        for cam, ts in fr.items():
+            frames.setdefault(cam, []).extend(ts)
+    # No fsync per part (three per batch would dominate small files): _publish syncs once before
     # the manifest lists them, so a listed part is always on disk.
-    parts = {S.EPISODES: ds.write_part(S.EPISODES, ep_table, part, durable=False),
+    parts = {S.EPISODES: ds.write_part(S.EPISODES, pa.Table.from_pylist(ep_rows, schema=S.SCHEMAS[S.EPISODES]),
+                                       part, durable=False),
              S.STEPS: ds.write_part(S.STEPS, pa.concat_tables(steps), part, durable=False)}
     for cam, ts in frames.items():
         parts[S.frames_table(cam)] = ds.write_part(S.frames_table(cam), pa.concat_tables(ts), part, durable=False)
+    return parts
+
+
+def _record(unit: Unit, sha: str, mapping: Mapping, rows: list[dict[str, Any]], steps: list[pa.Table],
+            frames: dict[str, list[pa.Table]], dims: tuple[int, int], parts: dict[str, str]) -> dict[str, Any]:
+    """The source record of one unit whose rows are in ``parts`` (the tables it has rows in)."""
     return {
         "size": unit.path.stat().st_size, "sha256": sha, "format": unit.format, "root": str(unit.root),
         "rel": unit.rel, "mapping": read_fingerprint(mapping, unit.root), "episodes": [r[S.EPISODE_ID] for r in rows],
         "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
-        "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1], "parts": parts,
+        "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1],
+        "parts": {t: p for t, p in parts.items() if t in (S.EPISODES, S.STEPS)
+                  or t[len(S.FRAMES) + 1:] in frames},
         "field_dims": rows[-1]["_field_dims"],
         "warnings": [w for r in rows for w in r["_warnings"]],  # for the report; not kept in carf.json
         **({"label_hint": hint} if (hint := next((r["_label_hint"] for r in rows if r.get("_label_hint")), None))
@@ -263,9 +322,11 @@ def read_fingerprint(mapping: Mapping, root: Path) -> str:
     return fingerprint([mfp, file_sha256(csv)]) if csv is not None else mfp
 
 
-def _part_name(unit: Unit, sha: str, mapping_fp: str) -> str:
-    # Deterministic: the same file with the same mapping always writes the same part names.
-    return fingerprint([unit.rel, sha, mapping_fp])[:20]
+def _part_name(members: list[tuple[Unit, str, str]]) -> str:
+    """A batch's part name from its (unit, sha256, read fingerprint) members. Deterministic: the same files with
+    the same mapping always write the same part names (one file: the name it had before batches)."""
+    keys = [[u.rel, sha, fp] for u, sha, fp in members]
+    return fingerprint(keys[0] if len(keys) == 1 else ["batch", keys])[:20]
 
 
 # ---- the stage -----------------------------------------------------------------------------------
@@ -329,21 +390,25 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         else:
             todo.append((u, sha))
 
-    args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp(u.root))) for u, sha in todo]
-    done = (lambda i: on_unit(str(args[i][0].path))) if on_unit else None
+    sizes = [u.path.stat().st_size for u, _sha in todo]
+    groups = batches(sizes)
+    args = [([todo[i] for i in g], mapping, str(ds.path), _part_name([(*todo[i], mfp(todo[i][0].root)) for i in g]))
+            for g in groups]
+    written = [a[3] for a in args]  # the parts this run's batches write
+    done = (lambda k: [on_unit(str(todo[i][0].path)) for i in groups[k]]) if on_unit else None
     try:
         if config.ray is not None and args:
             with cluster.connected(config.ray, num_cpus=config.workers if config.workers > 1 else None) as ray:
-                out = cluster.run_tasks(ray, ingest_unit, args, done, retries=config.ray_retries)
+                out = cluster.run_tasks(ray, ingest_units, args, done, retries=config.ray_retries)
         else:
-            out = run_tasks(ingest_unit, args, config.workers, done, cost=[u.path.stat().st_size for u, _sha in todo])
+            out = run_tasks(ingest_units, args, config.workers, done, cost=[sum(sizes[i] for i in g) for g in groups])
     except CarfError:  # a worker died: nothing is published; the parts this run wrote go now
-        _discard(ds, [a[4] for a in args], keep={part for rec in recorded.values()
-                                                  for part in rec.get("parts", {}).values()})
+        _discard(ds, written, keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
         if not existed:
             _remove_empty(ds, created)
         raise
-    results = {str(a[0].path): r for a, r in zip(args, out, strict=True)}
+    results = {str(todo[i][0].path): r for g, rs in zip(groups, out, strict=True) for i, r in zip(g, rs, strict=True)}
+    before = dict(ds.manifest["sources"])  # the records as published, to find the parts a re-read source shared
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
     owner = {eid: p for p, rec in recorded.items() for eid in rec.get("episodes", [])}
@@ -390,8 +455,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
 
     # Parts this run wrote that will not be listed (bad units, clashes, dimension mismatches) go now, not on the
     # next success; so do the folders of a new --out that ends up holding no dataset.
-    _discard(ds, [a[4] for a in args if str(a[0].path) not in report.ingested],
-             keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
+    _discard(ds, written, keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
     if not report.ingested and not existed:
         _remove_empty(ds, created)
     causes = {results[str(u.path)].get("mismatch") for u, _sha in todo}
@@ -403,9 +467,55 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         return report
     if not report.ingested and not report.removed and existed and ds.has(S.EPISODES):
         return report  # nothing changed: leave the dataset exactly as it was
+    # A batch part holds the rows of files rejected above (clash, dimensions): the accepted ones get a part
+    # without them. And files whose old parts held a re-read or pruned source's rows get parts without those.
+    accepted = set(report.ingested)
+    for g in groups:
+        wrote = [p for p in (str(todo[i][0].path) for i in g) if "error" not in results[p]]
+        if any(p in accepted for p in wrote) and not all(p in accepted for p in wrote):
+            _filter_parts(ds, [recorded[p] for p in wrote if p in accepted])
+    _split_shared(ds, recorded, before, [*report.ingested, *report.removed])
     _publish(ds, recorded, mapping)
     report.changed = True
     return report
+
+
+def _filter_parts(ds: Dataset, recs: list[dict[str, Any]]) -> None:
+    """Give the source records ``recs``, which share their parts with others, parts of their own rows: each table's
+    part filtered to their episodes, under a new name (the old part is swept once the manifest no longer lists
+    it). A part that is missing or cut short is left as it is (``carf ingest`` re-reads its sources next time)."""
+    keep = sorted(e for rec in recs for e in rec["episodes"])
+    renamed: dict[tuple[str, str], str] = {}
+    for rec in recs:
+        for table, part in rec["parts"].items():
+            key = (table, part)
+            if key not in renamed:
+                path = ds.part_path(table, part)
+                if part_problem(path) is not None:
+                    renamed[key] = part
+                    continue
+                import pyarrow.compute as pc
+                import pyarrow.parquet as pq
+
+                t = pq.read_table(path)
+                t = t.filter(pc.is_in(t[S.EPISODE_ID], value_set=pa.array(keep, pa.string())))
+                renamed[key] = ds.write_part(table, t, fingerprint(["filtered", part, keep])[:20], durable=False)
+            rec["parts"][table] = renamed[key]
+
+
+def _split_shared(ds: Dataset, recorded: dict[str, dict[str, Any]], before: dict[str, dict[str, Any]],
+                  replaced: list[str]) -> None:
+    """The sources kept as they were whose parts also hold rows of the ``replaced`` sources (re-read or pruned) get
+    parts of their own rows (``_filter_parts``, per group of sources that shared them); their records in
+    ``recorded`` are replaced by copies (the published manifest's records stay as they are)."""
+    stale = {(t, part) for p in replaced if p in before for t, part in before[p].get("parts", {}).items()}
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for p, rec in recorded.items():
+        if rec is before.get(p) and any((t, part) in stale for t, part in rec.get("parts", {}).items()):
+            recorded[p] = rec = {**rec, "parts": dict(rec["parts"])}
+            groups.setdefault(rec["parts"].get(S.EPISODES, ""), []).append(rec)
+    for recs in groups.values():
+        _filter_parts(ds, recs)
 
 
 def _missing_dirs(path: Path) -> list[Path]:
@@ -459,15 +569,15 @@ def _publish(ds: Dataset, recorded: dict[str, dict[str, Any]], mapping: Mapping)
     """List every source's parts as the tables, replace the manifest, then sweep parts no longer listed."""
     os.sync()  # the parts were written without fsync: make them durable before the manifest names them
     old_tables = {t: ds.parts(t) for t in ds.tables() if t in (S.EPISODES, S.STEPS) or t.startswith(S.FRAMES + "/")}
-    tables: dict[str, list[str]] = {S.EPISODES: [], S.STEPS: []}
+    tables: dict[str, dict[str, None]] = {S.EPISODES: {}, S.STEPS: {}}
     for p in sorted(recorded):
         for table, part in recorded[p]["parts"].items():
-            tables.setdefault(table, []).append(part)
+            tables.setdefault(table, {})[part] = None  # a batch's part is listed once, where its first source is
     for t in old_tables:
         if t not in tables:
             ds.manifest["tables"].pop(t, None)
     for t, parts in tables.items():
-        ds.set_parts(t, parts)
+        ds.set_parts(t, list(parts))
     ds.manifest["sources"] = recorded
     gripper = asdict(mapping.gripper) if mapping.gripper is not None else None
     config = {"mapping": mapping.to_config(), "gripper": gripper}
@@ -475,4 +585,4 @@ def _publish(ds: Dataset, recorded: dict[str, dict[str, Any]], mapping: Mapping)
     prev = ds.stage(STAGE)
     ds.record_stage(STAGE, config, fp, outputs_changed=not prev or prev.get("fingerprint") != fp)
     for t in set(old_tables) | set(tables):
-        ds.sweep(t, keep=tables.get(t, []))
+        ds.sweep(t, keep=list(tables.get(t, {})))
