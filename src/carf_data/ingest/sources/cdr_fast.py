@@ -2,8 +2,8 @@
 ``mcap_ros2``'s decoder reads them (issue 30).
 
 ``mcap_ros2`` decodes message by message and field by field in Python (about 14 µs a message). Here the messages
-of a topic are joined into one buffer and the schema's message definition (parsed by ``mcap_ros2``'s own parser)
-is walked once for all of them: each field's offset is an array with one entry per message, advanced by the
+of a topic lie in one buffer (the file's chunks, decompressed, as ``mcap_chunks`` reads them; or joined) and the
+schema's message definition (parsed by ``mcap_ros2``'s own parser) is walked once for all of them: each field's offset is an array with one entry per message, advanced by the
 field's size (strings and sequences by the lengths read from the data, arrays of messages element by element),
 with the library's alignment rule (each primitive aligned to its size from the end of the 4-byte encapsulation
 header). A mapped numeric field is then one gather from the buffer; a camera's image bytes are slices of it.
@@ -74,14 +74,23 @@ class Target:
 
 
 class _Batch:
-    def __init__(self, datas: Sequence[bytes]):
-        self.n = len(datas)
-        self.blob = b"".join(datas)
+    """The messages: ``size`` bytes each from ``base`` in ``buf`` (one buffer for all of them)."""
+
+    def __init__(self, blob: bytes, start: np.ndarray, stop: np.ndarray):
+        self.n = len(start)
+        self.blob = blob
         self.buf = np.frombuffer(self.blob, np.uint8)
-        self.size = np.fromiter(map(len, datas), np.int64, self.n)
-        self.base = np.zeros(self.n, np.int64)
-        np.cumsum(self.size[:-1], out=self.base[1:])
+        self.base = np.asarray(start, np.int64)
+        self.size = np.asarray(stop, np.int64) - self.base
         self._high: np.ndarray | None = None
+        self._lo = 0
+
+    @classmethod
+    def joined(cls, datas: Sequence[bytes]) -> _Batch:
+        size = np.fromiter(map(len, datas), np.int64, len(datas))
+        base = np.zeros(len(datas), np.int64)
+        np.cumsum(size[:-1], out=base[1:])
+        return cls(b"".join(datas), base, base + size)
 
     def need(self, rows: np.ndarray, pos: np.ndarray, k: np.ndarray | int) -> None:
         if len(rows) and (pos + k > self.size[rows]).any():
@@ -98,9 +107,11 @@ class _Batch:
         return self.buf[idx].view(dtype).reshape(len(rows), count)
 
     def ascii(self, rows: np.ndarray, start: np.ndarray, stop: np.ndarray) -> bool:
-        if self._high is None:
-            self._high = np.concatenate([[0], np.cumsum(self.buf >= 0x80)])
-        a, b = self.base[rows] + start, self.base[rows] + np.maximum(stop, start)
+        if self._high is None:  # over the span of these messages only (the buffer may hold other topics' too)
+            self._lo = int(self.base.min()) if self.n else 0
+            hi = int((self.base + self.size).max()) if self.n else 0
+            self._high = np.concatenate([[0], np.cumsum(self.buf[self._lo:hi] >= 0x80)])
+        a, b = self.base[rows] + start - self._lo, self.base[rows] + np.maximum(stop, start) - self._lo
         return not (self._high[b] - self._high[a]).any()
 
 
@@ -252,8 +263,18 @@ def decode(schema_name: str, schema_text: str, datas: Sequence[bytes], targets: 
 
     Returns the joined buffer and, per target key, float64 (n, d) (``num``) or (start, stop) arrays into the buffer
     (``raw``). Raises ``Unsupported`` for anything the module docstring leaves to the library."""
+    return _decode(schema_name, schema_text, _Batch.joined(datas), targets)
+
+
+def decode_at(schema_name: str, schema_text: str, blob: bytes, start: np.ndarray, stop: np.ndarray,
+              targets: Sequence[Target]) -> tuple[bytes, dict]:
+    """``decode`` of the messages that lie at ``blob[start[i]:stop[i]]`` (a chunk's records, as ``mcap_chunks``
+    reads them), without copying them out first; (start, stop) of ``raw`` targets index ``blob``."""
+    return _decode(schema_name, schema_text, _Batch(blob, start, stop), targets)
+
+
+def _decode(schema_name: str, schema_text: str, b: _Batch, targets: Sequence[Target]) -> tuple[bytes, dict]:
     root, defs = message_definitions(schema_name, schema_text)
-    b = _Batch(datas)
     if not b.n:
         raise Unsupported("no messages")
     if (b.size < 4).any():

@@ -117,12 +117,13 @@ def _metadata(reader: Any) -> dict[str, dict[str, str]]:
     return out
 
 
-def _decode_fast(file: McapFile, topic: str, channels: list[int], datas: list[bytes],
+def _decode_fast(file: McapFile, topic: str, channels: list[int], got: mcap_chunks.Messages, idx: np.ndarray,
                  specs: list[tuple[tuple[F.Segment, ...], str]] | None, values: dict[tuple[str, str], Any],
                  cam_data: list[bytes] | None, cam_media: list[str] | None) -> bool:
-    """Decode a topic's messages at once with ``cdr_fast`` (False: it cannot; decode them one by one)."""
+    """Decode a topic's messages (``got``'s at ``idx``) at once with ``cdr_fast`` (False: it cannot; decode them
+    one by one)."""
     cid = channels[0]
-    if any(c != cid for c in channels):
+    if channels.count(cid) != len(channels):
         return False
     schema = file.ros2_schema(cid)
     if schema is None:
@@ -135,7 +136,7 @@ def _decode_fast(file: McapFile, topic: str, channels: list[int], datas: list[by
         targets += [cdr_fast.Target("data", (F.Segment("data"),), "raw"),
                     cdr_fast.Target("format", (F.Segment("format"),), "raw")]
     try:
-        blob, out = cdr_fast.decode(name, text, datas, targets)
+        blob, out = cdr_fast.decode_at(name, text, got.buf, got.start[idx], got.stop[idx], targets)
     except cdr_fast.Unsupported:
         return False
     for t in targets:
@@ -173,7 +174,7 @@ def _no_copies(got: mcap_chunks.Messages, file: McapFile, *, path: str, episode:
             run.append(int(order[k + 1]))
             k += 1
         for n, j in enumerate(run[1:], 1):
-            if any(got.data[j] == got.data[i] for i in run[:n]):
+            if any(got.data(j) == got.data(i) for i in run[:n]):
                 copies.append(j)
     if copies:
         j = min(copies)
@@ -272,27 +273,29 @@ class McapSource:
             got = file.read_messages(set(wanted))
             _no_copies(got, file, path=path, episode=episode)
             at = got.publish_time if use_publish else got.log_time
-            raw: dict[str, list[bytes]] = {}
+            raw: dict[str, np.ndarray] = {}  # each topic's messages (indices into got)
             channel_of: dict[str, list[int]] = {}  # each message's channel
             by_topic: dict[str, list[int]] = {}
             for c in np.unique(got.channel).tolist():
                 by_topic.setdefault(file.topic_of(c), []).append(c)
             for topic in wanted:
-                idx = np.flatnonzero(np.isin(got.channel, by_topic.get(topic, [])))
+                cids = by_topic.get(topic, [])
+                idx = (np.flatnonzero(got.channel == cids[0]) if len(cids) == 1
+                       else np.flatnonzero(np.isin(got.channel, cids)))
                 t = at[idx].astype(np.int64)
                 if topic in cam_topics:
                     cam_times[topic] = t
                 if topic in uniq:
                     times[topic] = t
-                raw[topic] = [got.data[i] for i in idx.tolist()]
-                channel_of[topic] = got.channel[idx].tolist()
-            del got
-            for topic, datas in raw.items():
-                if datas and not _decode_fast(file, topic, channel_of[topic], datas, uniq.get(topic), values,
-                                              cam_data.get(topic), cam_media.get(topic)):
-                    _decode_each(file, topic, channel_of[topic], datas, uniq.get(topic), values, image_of.get(topic),
-                                 cam_data.get(topic), cam_media.get(topic), path=path, episode=episode)
-            del raw
+                raw[topic] = idx
+                channel_of[topic] = [cids[0]] * len(idx) if len(cids) == 1 else got.channel[idx].tolist()
+            for topic, idx in raw.items():
+                if len(idx) and not _decode_fast(file, topic, channel_of[topic], got, idx, uniq.get(topic), values,
+                                                 cam_data.get(topic), cam_media.get(topic)):
+                    _decode_each(file, topic, channel_of[topic], got.datas(idx), uniq.get(topic), values,
+                                 image_of.get(topic), cam_data.get(topic), cam_media.get(topic), path=path,
+                                 episode=episode)
+            del got, raw
             records = _metadata(file.reader)
             meta = records.get(mapping.labels.metadata_name)
 
