@@ -236,3 +236,64 @@ def test_fuzz_mutants_have_the_same_outcome_with_and_without_the_fast_decoder(tm
     slow = fuzz(path, mapping, 80, 7, tmp_path / "slow")
     assert fast.outcomes == slow.outcomes and fast.by_operation == slow.by_operation
     assert fast.outcomes["wrong"] == 0 and fast.outcomes["crash"] == 0, "\n".join(fast.failures[:10])
+
+
+def _library_messages(path: Path) -> list[tuple]:
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        topics = [c.topic for c in reader.get_summary().channels.values()]
+        return [(c.id, m.sequence, m.log_time, m.publish_time, m.data)
+                for _s, c, m in reader.iter_messages(topics=topics, log_time_order=False)]
+
+
+def _chunk_messages(path: Path) -> list[tuple]:
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        return list(mcap_chunks.iter_messages(f, reader, summary, {c.topic for c in summary.channels.values()}))
+
+
+def _small_chunks_mcap(path: Path, message_index: bool) -> Path:
+    """Several chunks (a small chunk size), with or without message index records, by mcap's own writer."""
+    from mcap.writer import IndexType, Writer
+
+    index = IndexType.ALL if message_index else IndexType.ALL & ~IndexType.MESSAGE
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=600, index_types=index)
+        w.start(profile="", library="carf-tests")
+        chans = [w.register_channel(f"/t{k}", "json", w.register_schema(f"s{k}", "jsonschema", b"{}")) for k in range(3)]
+        for i in range(120):
+            w.add_message(chans[i % 3], log_time=10**9 + i * 10**6, publish_time=10**9 + i * 10**6, sequence=i,
+                          data=b'{"x": [' + b"1," * (i % 17) + b"0]}")
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize("message_index", [True, False])
+def test_chunk_records_with_and_without_message_indexes(tmp_path, message_index):
+    path = _small_chunks_mcap(tmp_path / "c.mcap", message_index)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) > 5
+    assert bool(summary.chunk_indexes[0].message_index_offsets) == message_index
+    got = _chunk_messages(path)
+    assert got == _library_messages(path) and len(got) == 120
+
+
+@pytest.mark.parametrize("lie", ["half", "shifted", "one_past", "none"])
+def test_a_message_index_that_lies_gives_the_readers_messages_all_the_same(tmp_path, monkeypatch, lie):
+    """The index is only a hint: offsets left out are found by walking the gaps; offsets off the record chain
+    (shifted, or past a record) make the whole chunk be walked. The result is the reader's either way."""
+    path = write_rig_mcap(tmp_path / "rig.mcap", n=45, images=[jpeg(i) for i in range(4)])
+    real = mcap_chunks._index_hint
+    calls = []
+
+    def lying(f, index):
+        hint = real(f, index)
+        assert hint is not None and len(hint) > 10  # the writer's index is there and read
+        calls.append(len(hint))
+        return {"half": hint[::2], "shifted": hint + 1, "one_past": np.append(hint, hint[-1] + 3),
+                "none": None}[lie]
+
+    monkeypatch.setattr(mcap_chunks, "_index_hint", lying)
+    assert _chunk_messages(path) == _library_messages(path) and calls
