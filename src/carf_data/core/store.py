@@ -432,7 +432,9 @@ def _to_arrow(table: str, data: pa.Table | pl.DataFrame) -> pa.Table:
     if missing:
         raise ValueError(f"table {table} is missing columns {missing}")
     # Cast to the declared schema (extra columns are kept after the declared ones).
-    cols = [arrow.column(f.name).cast(f.type) for f in schema]
+    # Only the columns whose type differs (a cast imports pyarrow.compute, ~0.3 s a process, which ingest's
+    # tables of the declared types never need).
+    cols = [c if (c := arrow.column(f.name)).type == f.type else c.cast(f.type) for f in schema]
     extra = [n for n in arrow.column_names if n not in schema.names]
     out = pa.Table.from_arrays(cols + [arrow.column(n) for n in extra],
                                schema=pa.schema(list(schema) + [arrow.schema.field(n) for n in extra]))

@@ -82,8 +82,6 @@ class _Batch:
         self.buf = np.frombuffer(self.blob, np.uint8)
         self.base = np.asarray(start, np.int64)
         self.size = np.asarray(stop, np.int64) - self.base
-        self._high: np.ndarray | None = None
-        self._lo = 0
 
     @classmethod
     def joined(cls, datas: Sequence[bytes]) -> _Batch:
@@ -107,12 +105,14 @@ class _Batch:
         return self.buf[idx].view(dtype).reshape(len(rows), count)
 
     def ascii(self, rows: np.ndarray, start: np.ndarray, stop: np.ndarray) -> bool:
-        if self._high is None:  # over the span of these messages only (the buffer may hold other topics' too)
-            self._lo = int(self.base.min()) if self.n else 0
-            hi = int((self.base + self.size).max()) if self.n else 0
-            self._high = np.concatenate([[0], np.cumsum(self.buf[self._lo:hi] >= 0x80)])
-        a, b = self.base[rows] + start - self._lo, self.base[rows] + np.maximum(stop, start) - self._lo
-        return not (self._high[b] - self._high[a]).any()
+        """No byte >= 0x80 in ``[start, stop)`` of each message: only the strings' own bytes are looked at."""
+        k = np.maximum(stop - start, 0)
+        total = int(k.sum())
+        if not total:
+            return True
+        first = self.base[rows] + start
+        at = np.repeat(first - (np.cumsum(k) - k), k) + np.arange(total)
+        return not (self.buf[at] >= 0x80).any()
 
 
 def _align(pos: np.ndarray, k: int) -> np.ndarray:

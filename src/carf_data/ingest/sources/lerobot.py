@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from carf_data.core.errors import CarfError
@@ -154,6 +153,8 @@ def _matrix(col: pa.ChunkedArray, spec: str, path: str) -> np.ndarray:
             row = int(np.flatnonzero(arr.is_null().to_numpy(zero_copy_only=False))[0])
             raise CarfError(f"column {spec!r} is null at row {row}", path=path)
         # Every row must have the same length: a total that merely divides by n would reshape into shifted rows.
+        import pyarrow.compute as pc  # here, not at the top: detecting a format imports this module (~0.3 s)
+
         lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
         if n and (lengths != lengths[0]).any():
             row = int(np.argmax(lengths != lengths[0]))
