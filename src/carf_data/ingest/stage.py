@@ -123,7 +123,7 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
                                " a scorer or policy learns nothing from it; check the mapping's "
                                f"{name} fields (`carf inspect` flags constant fields)")
     cols: dict[str, Any] = {
-        S.EPISODE_ID: pa.array(np.full(n, ep.episode_id, dtype=object), pa.string()),
+        S.EPISODE_ID: pa.repeat(pa.scalar(ep.episode_id, pa.string()), n),
         S.STEP: pa.array(np.arange(n, dtype=np.int32)),
         S.TIMESTAMP_NS: pa.array(np.asarray(ep.timestamps_ns, np.int64)),
         S.STATE: f32_list_array(ep.state),
@@ -153,11 +153,11 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
         m = len(idx)
         media = fr.media_type if isinstance(fr.media_type, str) else None
         frames[cam] = pa.table({
-            S.EPISODE_ID: pa.array(np.full(m, ep.episode_id, dtype=object), pa.string()),
+            S.EPISODE_ID: pa.repeat(pa.scalar(ep.episode_id, pa.string()), m),
             S.STEP: pa.array(st[idx].astype(np.int32)),
             S.TIMESTAMP_NS: pa.array(np.asarray(fr.timestamps_ns, np.int64)[idx]),
-            S.MEDIA_TYPE: pa.array(np.full(m, media, dtype=object) if media else np.asarray(fr.media_type, object)[idx],
-                                   pa.string()),
+            S.MEDIA_TYPE: (pa.repeat(pa.scalar(media, pa.string()), m) if media
+                           else pa.array(np.asarray(fr.media_type, object)[idx], pa.string())),
             S.IMAGE: pa.array([fr.images[i] for i in idx] if m != len(fr.images) else fr.images, pa.binary()),
         }, schema=S.SCHEMAS[S.FRAMES])
     row = {
@@ -218,8 +218,9 @@ def ingest_units(units: list[tuple[Unit, str]], mapping: Mapping, out: str, part
             good.append((len(results) - 1, unit, sha, got))
     if good:
         parts = _write_batch(ds, part, [g[3] for g in good])
+        fps = {u.root: read_fingerprint(mapping, u.root) for _i, u, _sha, _got in good}  # once per root, not file
         for i, unit, sha, (rows, steps, frames, dims) in good:
-            results[i] = _record(unit, sha, mapping, rows, steps, frames, dims, parts)
+            results[i] = _record(unit, sha, fps[unit.root], rows, steps, frames, dims, parts)
     return results
 
 
@@ -289,12 +290,13 @@ def _write_batch(ds: Dataset, part: str, units: list[tuple]) -> dict[str, str]:
     return parts
 
 
-def _record(unit: Unit, sha: str, mapping: Mapping, rows: list[dict[str, Any]], steps: list[pa.Table],
+def _record(unit: Unit, sha: str, read_fp: str, rows: list[dict[str, Any]], steps: list[pa.Table],
             frames: dict[str, list[pa.Table]], dims: tuple[int, int], parts: dict[str, str]) -> dict[str, Any]:
-    """The source record of one unit whose rows are in ``parts`` (the tables it has rows in)."""
+    """The source record of one unit read as ``read_fp`` says (``read_fingerprint``) whose rows are in ``parts``
+    (the tables it has rows in)."""
     return {
         "size": unit.path.stat().st_size, "sha256": sha, "format": unit.format, "root": str(unit.root),
-        "rel": unit.rel, "mapping": read_fingerprint(mapping, unit.root), "episodes": [r[S.EPISODE_ID] for r in rows],
+        "rel": unit.rel, "mapping": read_fp, "episodes": [r[S.EPISODE_ID] for r in rows],
         "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
         "num_steps": int(sum(len(t) for t in steps)), "state_dim": dims[0], "action_dim": dims[1],

@@ -158,9 +158,14 @@ def _decode_fast(file: McapFile, topic: str, channels: list[int], got: mcap_chun
 def _no_copies(got: mcap_chunks.Messages, file: McapFile, *, path: str, episode: str) -> None:
     """A message record stored twice (same channel, times, sequence and bytes) is a copy, not a step: refused,
     naming the first copy in file order."""
-    keys = np.stack([got.channel.astype(np.uint64), got.log_time, got.publish_time, got.sequence.astype(np.uint64)], 1)
-    if len(keys) < 2:
+    if len(got.channel) < 2:
         return
+    # The usual case first: no two messages with the same channel and sequence, or the same times (one sort each).
+    for key in ((got.channel.astype(np.uint64) << np.uint64(32)) | got.sequence, got.log_time):
+        k = np.sort(key)
+        if not (k[1:] == k[:-1]).any():
+            return
+    keys = np.stack([got.channel.astype(np.uint64), got.log_time, got.publish_time, got.sequence.astype(np.uint64)], 1)
     order = np.lexsort(keys.T[::-1])  # stable: equal keys stay in file order
     same = (keys[order[1:]] == keys[order[:-1]]).all(axis=1)
     copies = []

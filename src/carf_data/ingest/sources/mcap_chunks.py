@@ -119,8 +119,12 @@ def _index_hint(f: Any, index: Any) -> np.ndarray | None:
         if nbytes % 16 or 6 + nbytes > length or r + 15 + nbytes > len(raw):
             return None
         out.append(np.frombuffer(u8[r + 15:r + 15 + nbytes].tobytes(), "<u8").reshape(-1, 2)[:, 1])
-    hint = np.concatenate(out) if out else np.zeros(0, np.uint64)
-    return np.unique(hint).astype(np.int64) if hint.size and int(hint.max()) < 2**62 else None
+    hint = np.sort(np.concatenate(out)) if out else np.zeros(0, np.uint64)
+    if not hint.size or int(hint[-1]) >= 2**62:
+        return None
+    if (hint[1:] == hint[:-1]).any():  # one offset listed twice (a writer's bug): once is enough
+        hint = np.unique(hint)
+    return hint.astype(np.int64)
 
 
 def _message_offsets(data: bytes, hint: np.ndarray | None) -> np.ndarray:
