@@ -30,9 +30,8 @@ import re
 import uuid
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -40,6 +39,9 @@ from carf_data.core import schema as S
 from carf_data.core.confine import confined
 from carf_data.core.errors import CarfError
 from carf_data.core.outputs import output_above
+
+if TYPE_CHECKING:  # imported where a table is read: ingest writes Arrow tables and needs no polars (~0.2 s)
+    import polars as pl
 
 # Which stages consume the outputs of which: recording a stage marks all its descendants stale.
 STAGE_DEPENDS: dict[str, tuple[str, ...]] = {
@@ -269,6 +271,8 @@ class Dataset:
 
     def scan(self, table: str) -> pl.LazyFrame:
         """A lazy polars scan of a table (empty, with the table's schema, if it has no parts)."""
+        import polars as pl
+
         if not self.has(table):
             raise CarfError(f"has no `{table}` table", path=str(self.path), hint=_which_stage_writes(table))
         paths = self.checked_part_paths(table)
@@ -424,7 +428,7 @@ def _which_stage_writes(table: str) -> str:
 
 
 def _to_arrow(table: str, data: pa.Table | pl.DataFrame) -> pa.Table:
-    arrow = data.to_arrow() if isinstance(data, pl.DataFrame) else data
+    arrow = data if isinstance(data, pa.Table) else data.to_arrow()  # a polars DataFrame
     schema = S.schema_for(table) if table.split("/")[0] in S.SCHEMAS else None
     if schema is None:
         return arrow

@@ -77,7 +77,7 @@ class McapFile:
         except BaseException:
             self._f.close()  # a corrupt file among thousands must not leave its handle open
             raise
-        self.factories = factories()
+        self.factories: list[Any] | None = None  # made on the first decoder asked for (protobuf's import: ~0.03 s)
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
         self.topics = {c.topic: c for c in self.summary.channels.values()}
 
@@ -126,6 +126,8 @@ class McapFile:
         if dec is None:
             ch = self.summary.channels[channel_id]
             schema = self.summary.schemas.get(ch.schema_id)
+            if self.factories is None:
+                self.factories = factories()
             for fac in self.factories:
                 try:
                     dec = fac.decoder_for(ch.message_encoding, schema)
