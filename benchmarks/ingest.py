@@ -38,6 +38,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
@@ -95,19 +97,36 @@ def bare_decode(folder: Path) -> tuple[float, float, int]:
 
 
 def floor_read(folder: Path) -> tuple[float, float]:
-    """Wall and CPU seconds to read every message's bytes out of every file's chunks, decoding nothing."""
+    """Wall and CPU seconds of the bare fast decode: every message of the mapped topics read out of every file's
+    chunks (``mcap_chunks``: decompressed, CRC-checked, the records found) and the mapped fields decoded at once
+    (``cdr_fast``: state, action, the gripper's position, the camera's bytes and format), in this process. No
+    alignment, validation, tables or Parquet: what carf cannot do without."""
+    import tomllib
     from mcap.reader import make_reader
 
-    from carf_data.ingest.sources import mcap_chunks
+    from carf_data.ingest.sources import cdr_fast, mcap_chunks
+    from carf_data.ingest.sources.fields import parse_path
 
+    fields = tomllib.loads(MAPPING)["fields"]
+    wanted: dict[str, list] = {}
+    for spec in fields.values():
+        topic, rest = spec.split(".", 1)
+        wanted.setdefault(topic, []).append(cdr_fast.Target(spec, parse_path(rest, spec)))
+    cam = tomllib.loads(MAPPING)["cameras"]["front"]
+    wanted[cam] = [cdr_fast.Target(k, parse_path(k, k), "raw") for k in ("data", "format")]
     files = sorted(folder.rglob("*.mcap"))
     t, c = time.perf_counter(), time.process_time()
     for p in files:
         with open(p, "rb") as f:
             reader = make_reader(f, validate_crcs=True)
             summary = reader.get_summary()
-            for _item in mcap_chunks.iter_messages(f, reader, summary, {ch.topic for ch in summary.channels.values()}):
-                pass
+            got = mcap_chunks.read_messages(f, reader, summary, set(wanted))
+            for cid, ch in summary.channels.items():
+                if ch.topic in wanted:
+                    idx = np.flatnonzero(got.channel == cid)
+                    schema = summary.schemas[ch.schema_id]
+                    cdr_fast.decode_at(schema.name, schema.data.decode(), got.buf, got.start[idx], got.stop[idx],
+                                       wanted[ch.topic])
     return time.perf_counter() - t, time.process_time() - c
 
 
@@ -116,12 +135,13 @@ _API = ("import sys; from carf_data.ingest.stage import IngestConfig, ingest; fr
         "sys.exit(1 if r.bad else 0)")
 
 
-def run_ingest(folder: Path, out: Path, mapping: Path, workers: int, api: bool = False) -> tuple[float, float, int]:
+def run_ingest(folder: Path, out: Path, mapping: Path | None, workers: int, api: bool = False) -> tuple[float, float, int]:
     """Wall seconds, CPU seconds (user + system, with its workers) and peak RSS (bytes) of `carf ingest`
-    (``api``: of ``carf_data.ingest.stage.ingest`` in a bare Python subprocess, without the CLI's start-up)."""
+    (``api``: of ``carf_data.ingest.stage.ingest`` in a bare Python subprocess, without the CLI's start-up;
+    ``mapping`` None: none, for LeRobot folders)."""
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "carf_cli.app", "ingest", str(folder), "--out", str(out), "--mapping", str(mapping),
-           "--workers", str(workers)]
+    cmd = [sys.executable, "-m", "carf_cli.app", "ingest", str(folder), "--out", str(out),
+           *(["--mapping", str(mapping)] if mapping else []), "--workers", str(workers)]
     if api:
         cmd = [sys.executable, "-c", _API, str(folder), str(out), str(mapping), str(workers)]
     t = time.perf_counter()
@@ -165,6 +185,166 @@ def crc_cost(folder: Path, repeat: int) -> dict[str, float]:
     return best
 
 
+# ---- the other formats (issue 25 item 9): `carf ingest` against each format's bare reader, same run ----------
+# Each case writes ``n`` recordings with the writers the tests judge ingest against (tests/test_*_ingest.py: h5py,
+# pyarrow in LeRobot's layouts, zarr, rosbags' own writers) under --data, once, and returns (folder, mapping text or
+# None, bare reader). The bare reader reads in this process what the mapping maps, with the format's library.
+
+HDF5_MAPPING = """
+[source]
+task = "lift"
+fps = 20
+[fields]
+state = ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"]
+action = "actions"
+gripper = "obs/robot0_gripper_qpos[0]"
+ee_pos = "obs/robot0_eef_pos"
+[gripper]
+open = 0.04
+closed = 0.0
+[cameras]
+agentview = "obs/agentview_image"
+[labels]
+success = ["mask"]
+"""
+
+
+LEROBOT_MAPPING = """
+[source]
+format = "lerobot"
+[fields]
+state = "observation.state"
+action = "action"
+"""
+
+
+def _written(folder: Path, n: int, write) -> Path:
+    marker = folder / f".complete-{n}"
+    if not marker.exists():
+        shutil.rmtree(folder, ignore_errors=True)
+        for i in range(n):
+            write(folder, i)
+        marker.write_text("")
+    return folder
+
+
+def case_hdf5(data: Path, n: int) -> tuple[Path, str | None, object]:
+    """n robomimic files of 3 demos of 300 steps (8x8 images), h5py reading every mapped array."""
+    import h5py
+    from test_hdf5_ingest import write_robomimic
+
+    folder = _written(data / f"hdf5_{n}", n, lambda f, i: write_robomimic(f / f"lift_{i:04d}.hdf5",
+                                                                           lengths=(300, 300, 300)))
+
+    def bare() -> None:
+        keys = ("obs/robot0_joint_pos", "obs/robot0_gripper_qpos", "actions", "obs/robot0_eef_pos",
+                "obs/agentview_image")
+        for p in sorted(folder.glob("*.hdf5")):
+            with h5py.File(p, "r") as f:
+                for demo in f["data"].values():
+                    for k in keys:
+                        demo[k][()]
+                f["mask/success"][()], f["mask/failed"][()]
+    return folder, HDF5_MAPPING, bare
+
+
+def case_lerobot(data: Path, n: int, version: str) -> tuple[Path, str | None, object]:
+    """n LeRobot datasets (v3.0: 2 data files of 3 episodes; v2.1: 3 episode files), pyarrow reading every data
+    file."""
+    import pyarrow.parquet as pq
+
+    if version == "v3.0":
+        from test_lerobot_ingest import write_lerobot as write
+    else:
+        from test_lerobot_v21_ingest import write_v21 as write
+    folder = _written(data / f"lerobot_{version}_{n}", n, lambda f, i: write(f / f"set_{i:04d}"))
+
+    def bare() -> None:
+        for p in sorted(folder.glob("*/data/**/*.parquet")):
+            pq.read_table(p)
+    return folder, LEROBOT_MAPPING, bare
+
+
+def case_zarr(data: Path, n: int) -> tuple[Path, str | None, object]:
+    """n replay buffers of 3 episodes (Blosc, one chunk per 16x16 image), zarr reading every array."""
+    import zarr
+    from test_zarr_ingest import MAPPING as ZARR_MAPPING
+    from test_zarr_ingest import write_buffer
+
+    folder = _written(data / f"zarr_{n}", n, lambda f, i: write_buffer(f / ("success" if i % 2 else "failure")
+                                                                       / f"buf_{i:04d}.zarr"))
+    mapping = ZARR_MAPPING.format(extra="").replace('success = ["csv", "path"]\ncsv = "labels.csv"',
+                                                    'success = ["path"]')
+
+    def bare() -> None:
+        for p in sorted(folder.rglob("*.zarr")):
+            root = zarr.open_group(str(p), mode="r")
+            for k in ("state", "action", "robot0_gripper_width", "img"):
+                root["data"][k][:]
+            root["meta"]["episode_ends"][:]
+    return folder, mapping, bare
+
+
+def case_rosbag(data: Path, n: int, kind: str) -> tuple[Path, str | None, object]:
+    """n bags (``db3``: rosbag2 SQLite folders; ``bag``: ROS 1) of 24 steps, rosbags' AnyReader deserialising
+    every message."""
+    from rosbags.highlevel import AnyReader
+    from test_rosbag_ingest import MAPPING as BAG_MAPPING
+    from test_rosbag_ingest import write_bag, write_db3
+
+    if kind == "db3":
+        folder = _written(data / f"db3_{n}", n, lambda f, i: write_db3(f / f"ep_{i:04d}", i))
+        bags = lambda: sorted(p for p in folder.iterdir() if p.is_dir())  # noqa: E731
+    else:
+        folder = _written(data / f"bag_{n}", n, lambda f, i: write_bag(f / f"ep_{i:04d}.bag", i))
+        bags = lambda: sorted(folder.glob("*.bag"))  # noqa: E731
+
+    def bare() -> None:
+        for p in bags():
+            with AnyReader([p]) as r:
+                for conn, _t, raw in r.messages():
+                    r.deserialize(raw, conn.msgtype)
+    return folder, BAG_MAPPING.format(extra=""), bare
+
+
+def other_formats(data: Path, n: int, repeat: int) -> list[dict[str, object]]:
+    """Per format: the best wall and CPU seconds of its bare reader (this process) and of `carf ingest` (CLI, a
+    subprocess) on the same files, alternating; ratios and the load average before and after."""
+    cases = {"hdf5": lambda: case_hdf5(data, n), "lerobot_v3": lambda: case_lerobot(data, n, "v3.0"),
+             "lerobot_v2.1": lambda: case_lerobot(data, n, "v2.1"), "zarr": lambda: case_zarr(data, n),
+             "rosbag_db3": lambda: case_rosbag(data, n, "db3"), "rosbag_bag": lambda: case_rosbag(data, n, "bag")}
+    rows = []
+    for name, make in cases.items():
+        try:
+            folder, mapping_text, bare = make()
+        except ImportError as e:
+            print(f"{name}: skipped ({e})")
+            continue
+        mapping = None
+        if mapping_text is not None:
+            mapping = data / f"{name}.toml"
+            mapping.write_text(mapping_text)
+        load_before = os.getloadavg()[0]
+        best = {"bare": float("inf"), "bare_cpu": float("inf"), "wall": float("inf"), "cpu": float("inf")}
+        for _ in range(repeat):
+            t, c = time.perf_counter(), time.process_time()
+            bare()
+            b, bc = time.perf_counter() - t, time.process_time() - c
+            w, wc, _rss = run_ingest(folder, data / f"ds_{name}", mapping, 1)
+            for k, v in zip(best, (b, bc, w, wc), strict=True):
+                best[k] = min(best[k], v)
+        row = {"format": name, "files": n, **{f"{k}_s": round(v, 3) for k, v in best.items()},
+               "ingest_over_bare_wall": round(best["wall"] / best["bare"], 2),
+               "ingest_over_bare_cpu": round(best["cpu"] / best["bare_cpu"], 2),
+               "load_before": round(load_before, 2), "load_after": round(os.getloadavg()[0], 2)}
+        rows.append(row)
+        print(f"{name}: bare reader {best['bare']:.2f} s wall / {best['bare_cpu']:.2f} s CPU, carf ingest "
+              f"{best['wall']:.2f} s wall / {best['cpu']:.2f} s CPU for {n} recordings; ingest / bare: wall "
+              f"{row['ingest_over_bare_wall']:.1f}, CPU {row['ingest_over_bare_cpu']:.1f}; load average "
+              f"{load_before:.1f} before, {row['load_after']:.1f} after, {os.cpu_count()} cores")
+    return rows
+
+
 def cli_startup() -> tuple[float, float]:
     """Wall and CPU seconds of `carf --version`: the start-up every `carf` command pays (imports of all stages)."""
     t = time.perf_counter()
@@ -184,7 +364,17 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2, help="runs of each; the best time of each is reported")
     ap.add_argument("--data", type=Path, default=Path("/tmp/carf_bench_ingest"))
     ap.add_argument("--crc", action="store_true", help="only measure CRC validation's cost against decoding")
+    ap.add_argument("--formats", type=int, default=0, metavar="N",
+                    help="also `carf ingest` on N recordings of each other format against its bare reader")
+    ap.add_argument("--only-formats", action="store_true", help="only the other formats (with --formats N)")
+    ap.add_argument("--quick", action="store_true", help="20 MCAP episodes, 8 recordings per other format, 1 run")
     args = ap.parse_args()
+    if args.quick:
+        args.episodes, args.repeat, args.formats = 20, 1, args.formats or 8
+    if args.only_formats:
+        args.data.mkdir(parents=True, exist_ok=True)
+        print(json.dumps({"formats": other_formats(args.data, args.formats or 8, args.repeat)}))
+        return
     mapping = args.data / "bench.toml"
     args.data.mkdir(parents=True, exist_ok=True)
     mapping.write_text(MAPPING)
@@ -255,6 +445,8 @@ def main() -> None:
                        "peak_rss_big_mib": round(rss_big / 2**20, 1), "rss_ratio": round(rss_big / rss, 3)})
         print(f"peak RSS: {rss / 2**20:.0f} MiB at {args.episodes} episodes, {rss_big / 2**20:.0f} MiB at "
               f"{args.rss_episodes} ({wall_big:.0f} s); ratio {rss_big / rss:.2f} (target <= 1.2)")
+    if args.formats:
+        result["formats"] = other_formats(args.data, args.formats, args.repeat)
     print(json.dumps(result))
 
 
