@@ -19,8 +19,10 @@ _SHOWN = 10  # warning lines printed (--json lists them all)
 
 
 def ingest_cmd(
-    src: Annotated[list[Path], typer.Argument(help="Recordings: .mcap / .hdf5 / .bag / .db3 files, LeRobot "
-                                                   "folders, Zarr stores, or folders of them.")],
+    src: Annotated[list[str], typer.Argument(help="Recordings: .mcap / .hdf5 / .bag / .db3 files, LeRobot "
+                                                  "folders, Zarr stores, or folders of them; or URLs on object "
+                                                  "storage (s3://bucket/prefix, gs://..., any fsspec URL; needs "
+                                                  "carf[storage]), read in place (docs/mapping.md).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (created if absent).")],
     mapping: Annotated[Path | None, typer.Option("--mapping", "-m", help="Mapping TOML (see docs/mapping.md). "
                                                  "Optional for LeRobot folders.")] = None,
@@ -34,17 +36,24 @@ def ingest_cmd(
                                             "'auto' joins this machine's cluster, or a cluster address (ray://head:"
                                             "10001). Needs carf[ray]; SRC and --out must be paths every node sees "
                                             "(docs/scale.md).")] = _DEFAULTS.ray,
+    storage_option: Annotated[list[str] | None, typer.Option(
+        "--storage-option", metavar="KEY=VALUE", help="An fsspec option for URL sources (repeatable), e.g. "
+        "endpoint_url=http://127.0.0.1:9000 or anon=true; a dotted key nests (client_kwargs.region_name=eu-west-1). "
+        "Credentials are better left to the backend's environment variables (docs/mapping.md).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON on stdout.")] = False,
 ) -> None:
     """Turn recordings into a Parquet dataset; re-running ingests only new or changed files."""
     from carf_data.core.errors import CarfError
     from carf_data.ingest.mapping import lerobot_default, load_mapping
+    from carf_data.ingest.remote import is_url, storage_options
     from carf_data.ingest.sources import detect
     from carf_data.ingest.stage import ingest
 
+    srcs: list[str | Path] = [s if is_url(s) else Path(s) for s in src]
+    options = storage_options(storage_option or [])
     if mapping is not None:
         m = load_mapping(mapping)
-    elif all(p.is_dir() and detect(p) == "lerobot" for p in src):
+    elif all(isinstance(p, Path) and p.is_dir() and detect(p) == "lerobot" for p in srcs):
         m = lerobot_default()
     else:
         raise CarfError("a mapping file is needed for all but LeRobot recordings",
@@ -52,10 +61,10 @@ def ingest_cmd(
     if not m.fields.action and m.source.format != "lerobot":
         err_console.print("[yellow]warning:[/] the mapping names no action: steps.action will be empty "
                           "(fine for viewing, not for training)", highlight=False)
-    cfg = IngestConfig(workers=workers, skip_bad=skip_bad, prune=prune, ray=ray)
+    cfg = IngestConfig(workers=workers, skip_bad=skip_bad, prune=prune, ray=ray, storage_options=options)
     with progress_bar() as bar:
         task = bar.add_task("ingest", total=None)
-        report = ingest(src, out, m, cfg, on_start=lambda n: bar.update(task, total=n),
+        report = ingest(srcs, out, m, cfg, on_start=lambda n: bar.update(task, total=n),
                         on_unit=lambda _p: bar.advance(task))
     if as_json:
         console.print_json(json.dumps(report.to_dict()))

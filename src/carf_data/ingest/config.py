@@ -4,6 +4,7 @@ neither numpy nor pyarrow."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from carf_data.executor import cluster
 
@@ -17,3 +18,5 @@ class IngestConfig:
     prune: bool = False  # drop episodes of sources not found under this run's SRC paths
     ray: str | None = None  # a Ray address ("local", "auto", ray://...): one Ray task per unit (carf_data.executor.cluster)
     ray_retries: int = cluster.RETRIES  # re-runs of a Ray task whose worker died, before the run fails (nothing published)
+    # fsspec options for URL sources (s3://...): (key, value) pairs of --storage-option; carf_data.ingest.remote
+    storage_options: tuple[tuple[str, Any], ...] = ()

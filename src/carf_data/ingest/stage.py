@@ -30,9 +30,10 @@ from carf_data.core.errors import CarfError, MappingMismatch
 from carf_data.core.store import Dataset, check_location, file_sha256, fingerprint, part_problem
 from carf_data.executor import cluster
 from carf_data.executor.local import run_tasks
-from carf_data.ingest import labels_source, sources
+from carf_data.ingest import labels_source, remote, sources
 from carf_data.ingest.config import IngestConfig
 from carf_data.ingest.mapping import Mapping
+from carf_data.ingest.remote import RemoteUnit
 from carf_data.ingest.sources import EpisodeData, Unit
 from carf_data.ingest.sources import fields as F
 
@@ -162,19 +163,37 @@ def episode_tables(ep: EpisodeData, mapping: Mapping) -> tuple[dict[str, Any], p
 
 
 # ---- one unit, in a worker or in-process ---------------------------------------------------------
-def ingest_unit(unit: Unit, sha: str, mapping: Mapping, out: str, part: str) -> dict[str, Any]:
-    """Read one unit and write its parts; returns the source record, or {"error": message} for a bad unit."""
+def ingest_unit(unit: Unit | RemoteUnit, sha: str, mapping: Mapping, out: str, part: str) -> dict[str, Any]:
+    """Read one unit and write its parts; returns the source record, or {"error": message} for a bad unit.
+
+    A unit on object storage is fetched here, by the worker that reads it, into a temporary folder (remote.py)."""
+    if not isinstance(unit, RemoteUnit):
+        return _ingest_local(unit, sha, mapping, out, part)
+    try:
+        with remote.local_copy(unit) as copy:
+            res = _ingest_local(copy.unit, copy.sha256, mapping, out, part, copy.name)
+    except CarfError as e:  # an object that could not be fetched
+        return {"error": str(e)}
+    return copy.record(res, mapping.fingerprint())
+
+
+def _ingest_local(unit: Unit, sha: str, mapping: Mapping, out: str, part: str,
+                  name: Callable[[str], str] = str) -> dict[str, Any]:
+    """``ingest_unit`` of a local unit; ``name`` turns the paths of a fetched copy back into its URLs."""
     try:
         rows, steps, frames, dims = read_unit(unit, sha, mapping)
     except MappingMismatch as e:
-        return {"error": str(e), "mismatch": e.message}
+        return {"error": name(str(e)), "mismatch": name(e.message)}
     except CarfError as e:
-        return {"error": str(e)}
+        return {"error": name(str(e))}
+    for r in rows:
+        r[S.SOURCE] = name(r[S.SOURCE])
+        r["_warnings"] = [name(w) for w in r["_warnings"]]
     ds = Dataset(out)
     try:
         return _write_unit(ds, unit, sha, mapping, part, rows, steps, frames, dims)
     except CarfError as e:  # a name the store refuses (a camera that would leave the dataset)
-        return {"error": str(e)}
+        return {"error": name(str(e))}
 
 
 def read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, Any]], list[pa.Table],
@@ -278,7 +297,14 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
 
     Bad units are reported in the returned report, never half-written; the caller decides the exit status."""
     skipped: list[str] = []
-    units = sources.discover(list(srcs), mapping.source.format, skipped)
+    local = [s for s in srcs if not remote.is_url(s)]
+    units: list[Unit | RemoteUnit] = list(sources.discover(local, mapping.source.format, skipped)) if local else []
+    seen: set[str] = set()
+    for url in (s for s in srcs if remote.is_url(s)):  # listed here; each object is fetched by its worker
+        for u in remote.discover(str(url), mapping.source.format, config.storage_options, mapping.labels.csv):
+            if u.url not in seen:
+                seen.add(u.url)
+                units.append(u)
     ds = Dataset(out)
     if ds.path.exists() and not ds.path.is_dir():
         raise CarfError("the output is a file, not a dataset folder", path=str(ds.path),
@@ -296,8 +322,11 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
             root_fps[root] = read_fingerprint(mapping, root)
         return root_fps[root]
 
+    def unit_fp(u: Unit | RemoteUnit) -> str:
+        return remote.mapping_fingerprint(mapping.fingerprint(), u) if isinstance(u, RemoteUnit) else mfp(u.root)
+
     # Sources ingested earlier under another mapping are re-read with this one (one mapping per dataset).
-    listed = {str(u.path) for u in units}
+    listed = {_src(u) for u in units}
     if config.prune:
         report_removed = sorted(p for p in recorded if p not in listed)
         for p in report_removed:
@@ -306,7 +335,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         report_removed = []
     for p, rec in recorded.items():
         root = Path(rec.get("root", Path(p).parent))
-        if p not in listed and Path(p).exists() and rec.get("mapping") != mfp(root):  # a file, or a Zarr folder
+        if (p not in listed and not remote.is_url(p) and Path(p).exists()  # a file, or a Zarr folder
+                and rec.get("mapping") != mfp(root)):
             units.append(Unit(Path(p), root, rec.get("format", "mcap")))
     report = IngestReport(units=len(units), removed=report_removed, warnings=skipped)
     if mapping.fields.gripper is None:
@@ -316,45 +346,46 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     # One progress step per unit: unchanged ones advance as soon as their hash matches.
     if on_start:
         on_start(len(units))
-    todo: list[tuple[Unit, str]] = []
+    todo: list[tuple[Unit | RemoteUnit, str]] = []
     listed_parts = {t: set(ds.parts(t)) for t in ds.tables()}
     for u in units:
-        sha = file_sha256(u.path)
-        rec = recorded.get(str(u.path))
-        if (rec and rec.get("sha256") == sha and rec.get("mapping") == mfp(u.root)
-                and _parts_present(ds, listed_parts, rec)):
+        # A local file by its content's sha256; an object by its listed ETag / size / mtime (nothing fetched).
+        sha = u.stamp if isinstance(u, RemoteUnit) else file_sha256(u.path)
+        rec = recorded.get(_src(u))
+        if (rec and rec.get("object" if isinstance(u, RemoteUnit) else "sha256") == sha
+                and rec.get("mapping") == unit_fp(u) and _parts_present(ds, listed_parts, rec)):
             report.unchanged += 1
             if on_unit:
-                on_unit(str(u.path))
+                on_unit(_src(u))
         else:
             todo.append((u, sha))
 
-    args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, mfp(u.root))) for u, sha in todo]
-    done = (lambda i: on_unit(str(args[i][0].path))) if on_unit else None
+    args = [(u, sha, mapping, str(ds.path), _part_name(u, sha, unit_fp(u))) for u, sha in todo]
+    done = (lambda i: on_unit(_src(args[i][0]))) if on_unit else None
     try:
         if config.ray is not None and args:
             with cluster.connected(config.ray, num_cpus=config.workers if config.workers > 1 else None) as ray:
                 out = cluster.run_tasks(ray, ingest_unit, args, done, retries=config.ray_retries)
         else:
-            out = run_tasks(ingest_unit, args, config.workers, done, cost=[u.path.stat().st_size for u, _sha in todo])
+            out = run_tasks(ingest_unit, args, config.workers, done, cost=[_size(u) for u, _sha in todo])
     except CarfError:  # a worker died: nothing is published; the parts this run wrote go now
         _discard(ds, [a[4] for a in args], keep={part for rec in recorded.values()
                                                   for part in rec.get("parts", {}).values()})
         if not existed:
             _remove_empty(ds, created)
         raise
-    results = {str(a[0].path): r for a, r in zip(args, out, strict=True)}
+    results = {_src(a[0]): r for a, r in zip(args, out, strict=True)}
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
     owner = {eid: p for p, rec in recorded.items() for eid in rec.get("episodes", [])}
     # The dimensions to match are those of the sources this run keeps as they are: a source being re-read
     # (changed, or under a new mapping that may change the dimensions) does not hold the others to its old ones.
-    rereading = {str(u.path) for u, _sha in todo}
+    rereading = {_src(u) for u, _sha in todo}
     dims = next(((r["state_dim"], r["action_dim"]) for p, r in recorded.items()
                  if p not in rereading and "state_dim" in r), None)
     same_dims = [p for p, r in recorded.items() if p not in rereading and (r.get("state_dim"), r.get("action_dim")) == dims]
     for u, _sha in todo:
-        p = str(u.path)
+        p = _src(u)
         res = results[p]
         if "error" not in res:
             clash = [e for e in res["episodes"] if owner.get(e, p) != p]
@@ -390,11 +421,11 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
 
     # Parts this run wrote that will not be listed (bad units, clashes, dimension mismatches) go now, not on the
     # next success; so do the folders of a new --out that ends up holding no dataset.
-    _discard(ds, [a[4] for a in args if str(a[0].path) not in report.ingested],
+    _discard(ds, [a[4] for a in args if _src(a[0]) not in report.ingested],
              keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
     if not report.ingested and not existed:
         _remove_empty(ds, created)
-    causes = {results[str(u.path)].get("mismatch") for u, _sha in todo}
+    causes = {results[_src(u)].get("mismatch") for u, _sha in todo}
     if len(todo) > 1 and not report.ingested and len(report.bad) == len(todo) and len(causes) == 1 and None not in causes:
         # Every file lacks the same mapped topic or field: the mapping is wrong, say so once (not once per file).
         raise CarfError(f"the mapping fits none of the {len(todo)} files: {causes.pop()}", path=mapping.path,
@@ -406,6 +437,15 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     _publish(ds, recorded, mapping)
     report.changed = True
     return report
+
+
+def _src(u: Unit | RemoteUnit) -> str:
+    """A unit's key in the manifest's sources: its path, or its URL."""
+    return u.url if isinstance(u, RemoteUnit) else str(u.path)
+
+
+def _size(u: Unit | RemoteUnit) -> int:
+    return u.size if isinstance(u, RemoteUnit) else u.path.stat().st_size
 
 
 def _missing_dirs(path: Path) -> list[Path]:
