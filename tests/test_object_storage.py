@@ -1,0 +1,265 @@
+"""`carf ingest s3://bucket/prefix` (and any fsspec URL): recordings read in place from a real S3 endpoint (moto's
+server on 127.0.0.1, dummy credentials set for this module only) through real s3fs; the tables equal a local
+ingest of the same files bit for bit; re-runs go by the objects' ETag / size / mtime; `--workers` and `--ray`
+workers fetch their own objects; a bad URL, bucket, endpoint or credentials is one CarfError line."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from ingest_fixtures import RIG_MAPPING, write_rig_mcap
+from test_hdf5_ingest import ROBOMIMIC, write_robomimic
+
+from carf_data.core import schema as S
+from carf_data.core.errors import CarfError
+from carf_data.core.store import Dataset
+from carf_data.ingest.config import IngestConfig
+from carf_data.ingest.mapping import load_mapping, parse_mapping
+from carf_data.ingest.stage import ingest
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("moto") is None or importlib.util.find_spec("s3fs") is None,
+                                reason="needs moto[server] (the dev extra) and s3fs (carf[storage])")
+
+BUCKET = "recordings"
+DUMMY = {"AWS_ACCESS_KEY_ID": "carf-test", "AWS_SECRET_ACCESS_KEY": "carf-test-secret",
+         "AWS_DEFAULT_REGION": "us-east-1", "AWS_EC2_METADATA_DISABLED": "true"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    """A local S3 endpoint (moto's server, 127.0.0.1 only) with one bucket; the dummy credentials and the
+    endpoint in the environment for this module (spawned --workers inherit them), restored afterwards."""
+    from moto.server import ThreadedMotoServer
+
+    port = _free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port)
+    server.start()
+    url = f"http://127.0.0.1:{port}"
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in {**DUMMY, "AWS_ENDPOINT_URL": url}.items():
+            mp.setenv(k, v)
+        _s3().mkdir(BUCKET)
+        yield url
+    server.stop()
+
+
+def _s3():
+    import s3fs
+
+    return s3fs.S3FileSystem(skip_instance_cache=True)
+
+
+def _upload(local: Path, prefix: str) -> str:
+    """Every file under ``local`` to s3://BUCKET/<prefix>/ (same relative names); the prefix's URL."""
+    fs = _s3()
+    for p in sorted(q for q in local.rglob("*") if q.is_file()):
+        fs.put_file(str(p), f"{BUCKET}/{prefix}/{p.relative_to(local).as_posix()}")
+    return f"s3://{BUCKET}/{prefix}"
+
+
+def _recordings(root: Path, n: int = 4, steps: int = 20) -> Path:
+    for i in range(n):
+        write_rig_mcap(root / ("success" if i % 2 else "failure") / f"ep_{i:04d}.mcap", ep=i, n=steps, camera_every=3)
+    return root
+
+
+def _same_tables(local: Dataset, remote: Dataset) -> None:
+    """steps and frames: the same part files byte for byte; episodes: the same rows, but for `source` (a path
+    there, the object's URL here)."""
+    assert local.tables() == remote.tables()
+    for t in local.tables():
+        if t == S.EPISODES:
+            continue
+        a, b = local.part_paths(t), remote.part_paths(t)
+        assert len(a) == len(b) and a, t
+        for pa_, pb in zip(a, b, strict=True):
+            assert Path(pa_).read_bytes() == Path(pb).read_bytes(), (t, pa_, pb)
+    ea, eb = local.read(S.EPISODES), remote.read(S.EPISODES)
+    assert ea.drop(S.SOURCE).equals(eb.drop(S.SOURCE))
+    assert all(s.startswith("s3://") for s in eb[S.SOURCE].to_list())
+    assert [s.rsplit("/", 1)[-1] for s in ea[S.SOURCE].to_list()] == [s.rsplit("/", 1)[-1]
+                                                                       for s in eb[S.SOURCE].to_list()]
+
+
+def _mcap_mapping(tmp_path: Path):
+    """The rig's mapping, with the sidecar CSV first among the label sources."""
+    text = RIG_MAPPING.replace('success = ["metadata", "path"]', 'success = ["csv", "metadata", "path"]')
+    assert text != RIG_MAPPING
+    (tmp_path / "rig.toml").write_text(text)
+    return load_mapping(tmp_path / "rig.toml")
+
+
+def test_mcap_on_s3_matches_a_local_ingest_and_reruns_by_etag(tmp_path, endpoint):
+    rec = _recordings(tmp_path / "rec")
+    (rec / "labels.csv").write_text("file,success\nfailure/ep_0000.mcap,true\n")  # the sidecar is fetched too
+    url = _upload(rec, "mcap")
+    m = _mcap_mapping(tmp_path)
+    local = ingest([rec], tmp_path / "local", m)
+    r = ingest([url], tmp_path / "remote", m)
+    assert r.bad == [] and len(r.ingested) == 4 and r.episodes_added == 4
+    assert sorted(r.ingested) == [f"{url}/{p}" for p in ("failure/ep_0000.mcap", "failure/ep_0002.mcap",
+                                                          "success/ep_0001.mcap", "success/ep_0003.mcap")]
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "remote"))
+    ep = Dataset.open(tmp_path / "remote").read(S.EPISODES)
+    assert dict(zip(ep[S.EPISODE_ID].to_list(), ep[S.SUCCESS].to_list(), strict=True))["failure/ep_0000"] is True
+    assert local.episodes_added == 4
+    manifest = json.loads((tmp_path / "remote" / "carf.json").read_text())
+    rec0 = manifest["sources"][f"{url}/failure/ep_0000.mcap"]
+    assert rec0["root"] == url and rec0["object"].startswith("etag=") and "size=" in rec0["object"]
+    assert rec0["sha256"] == json.loads((tmp_path / "local" / "carf.json").read_text())["sources"][
+        str((rec / "failure" / "ep_0000.mcap").resolve())]["sha256"]
+
+    # Nothing changed: nothing read, the dataset untouched.
+    before = (tmp_path / "remote" / "carf.json").read_bytes()
+    again = ingest([url], tmp_path / "remote", m)
+    assert again.ingested == [] and again.unchanged == 4 and not again.changed
+    assert (tmp_path / "remote" / "carf.json").read_bytes() == before
+
+    # One object replaced: only it is read again, and the tables still equal a local ingest of the same files.
+    write_rig_mcap(rec / "success" / "ep_0001.mcap", ep=7, n=25, camera_every=3)
+    _s3().put_file(str(rec / "success" / "ep_0001.mcap"), f"{BUCKET}/mcap/success/ep_0001.mcap")
+    changed = ingest([url], tmp_path / "remote", m)
+    assert changed.ingested == [f"{url}/success/ep_0001.mcap"] and changed.unchanged == 3
+    assert ingest([rec], tmp_path / "local", m).ingested == [str((rec / "success" / "ep_0001.mcap").resolve())]
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "remote"))
+
+    # An edited labels CSV re-reads the files under it (as a local ingest does).
+    (rec / "labels.csv").write_text("file,success\nfailure/ep_0000.mcap,false\n")
+    _s3().put_file(str(rec / "labels.csv"), f"{BUCKET}/mcap/labels.csv")
+    relabelled = ingest([url], tmp_path / "remote", m)
+    assert len(relabelled.ingested) == 4
+    ep = Dataset.open(tmp_path / "remote").read(S.EPISODES)
+    assert dict(zip(ep[S.EPISODE_ID].to_list(), ep[S.SUCCESS].to_list(), strict=True))["failure/ep_0000"] is False
+
+
+def test_hdf5_on_s3_with_two_workers_matches_a_local_ingest(tmp_path, endpoint):
+    rec = tmp_path / "rec"
+    write_robomimic(rec / "lift_ph.hdf5")
+    write_robomimic(rec / "more" / "lift_mh.hdf5", lengths=(8, 6, 5))
+    url = _upload(rec, "hdf5")
+    m = parse_mapping(ROBOMIMIC)
+    ingest([rec], tmp_path / "local", m)
+    r = ingest([url], tmp_path / "remote", m, IngestConfig(workers=2))
+    assert r.bad == [] and sorted(r.ingested) == [f"{url}/lift_ph.hdf5", f"{url}/more/lift_mh.hdf5"]
+    assert r.episodes_added == 6
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "remote"))
+    assert ingest([url], tmp_path / "remote", m, IngestConfig(workers=2)).unchanged == 2
+
+
+def test_one_object_url_and_a_corrupt_object(tmp_path, endpoint):
+    rec = _recordings(tmp_path / "rec", n=2)
+    (rec / "failure" / "broken.mcap").write_bytes(b"not an mcap at all")
+    url = _upload(rec, "corrupt")
+    m = _mcap_mapping(tmp_path)
+    r = ingest([url], tmp_path / "ds", m)
+    assert len(r.ingested) == 2 and [p for p, _ in r.bad] == [f"{url}/failure/broken.mcap"]
+    cause = r.bad[0][1]
+    assert cause.startswith(f"{url}/failure/broken.mcap: ") and "carf-fetch" not in cause and "\n" not in cause
+    one = ingest([f"{url}/success/ep_0001.mcap"], tmp_path / "one", m)
+    assert one.ingested == [f"{url}/success/ep_0001.mcap"]
+    assert Dataset.open(tmp_path / "one").read(S.EPISODES)[S.EPISODE_ID].to_list() == ["ep_0001"]  # as for a file
+
+
+def test_ray_workers_fetch_their_own_objects(tmp_path, endpoint):
+    if importlib.util.find_spec("ray") is None:
+        pytest.skip("needs carf[ray]")
+    from carf_data.executor import cluster
+
+    rec = _recordings(tmp_path / "rec", n=3)
+    url = _upload(rec, "ray")
+    m = _mcap_mapping(tmp_path)
+    ingest([rec], tmp_path / "local", m)
+    # The endpoint and credentials as storage options: they travel with each task, whatever Ray's workers' env.
+    opts = (("endpoint_url", endpoint), ("key", DUMMY["AWS_ACCESS_KEY_ID"]), ("secret", DUMMY["AWS_SECRET_ACCESS_KEY"]))
+    try:
+        ctx = cluster.connected(cluster.LOCAL, num_cpus=2)
+        ray = ctx.__enter__()
+    except CarfError:  # Ray gives its agents a fixed 15 s to start, which a loaded 2-core machine can miss
+        ctx = cluster.connected(cluster.LOCAL, num_cpus=2)
+        ray = ctx.__enter__()
+    try:
+        assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
+        r = ingest([url], tmp_path / "ray", m, IngestConfig(ray=cluster.LOCAL, storage_options=opts))
+    finally:
+        ctx.__exit__(None, None, None)
+    assert r.bad == [] and len(r.ingested) == 3
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "ray"))
+
+
+def test_any_fsspec_url_memory_and_file(tmp_path):
+    import fsspec
+
+    rec = _recordings(tmp_path / "rec", n=2)
+    m = _mcap_mapping(tmp_path)
+    ingest([rec], tmp_path / "local", m)
+    mem = fsspec.filesystem("memory")
+    for p in sorted(q for q in rec.rglob("*.mcap")):
+        mem.pipe_file(f"/carf-test/{p.relative_to(rec).as_posix()}", p.read_bytes())
+    try:
+        r = ingest(["memory://carf-test"], tmp_path / "mem", m)  # one process: the memory filesystem is its own
+    finally:
+        mem.rm("/carf-test", recursive=True)
+    assert r.bad == [] and len(r.ingested) == 2
+    ea = Dataset.open(tmp_path / "local").read(S.EPISODES)
+    assert Dataset.open(tmp_path / "mem").read(S.STEPS).equals(Dataset.open(tmp_path / "local").read(S.STEPS))
+    f = ingest([f"file://{rec}"], tmp_path / "file", m)
+    assert f.bad == [] and len(f.ingested) == 2
+    assert Dataset.open(tmp_path / "file").read(S.EPISODES).drop(S.SOURCE).equals(ea.drop(S.SOURCE))
+    assert ingest([f"file://{rec}"], tmp_path / "file", m).unchanged == 2
+
+
+def _carf(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "carf_cli.app", *args], capture_output=True, text=True, env=env,
+                          timeout=120)
+
+
+@pytest.mark.parametrize("case", ["no bucket", "no scheme", "no credentials", "no endpoint", "bad option"])
+def test_a_bad_url_bucket_endpoint_or_credentials_is_one_line(tmp_path, endpoint, case):
+    (tmp_path / "rig.toml").write_text(RIG_MAPPING)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    env.update(DUMMY, AWS_ENDPOINT_URL=endpoint, AWS_CONFIG_FILE=str(tmp_path / "none"),
+               AWS_SHARED_CREDENTIALS_FILE=str(tmp_path / "none"))
+    url, extra, want = f"s3://{BUCKET}-missing/prefix", [], "no such bucket"
+    if case == "no scheme":
+        url, want = "nosuch://bucket/prefix", "unknown URL scheme nosuch://"
+    elif case == "no credentials":
+        env.pop("AWS_ACCESS_KEY_ID")
+        env.pop("AWS_SECRET_ACCESS_KEY")
+        url, want = f"s3://{BUCKET}/prefix", "no credentials"
+    elif case == "no endpoint":
+        env["AWS_ENDPOINT_URL"] = f"http://127.0.0.1:{_free_port()}"
+        url, want = f"s3://{BUCKET}/prefix", "cannot reach the storage endpoint"
+        extra = ["--storage-option", "config_kwargs.retries.max_attempts=1",
+                 "--storage-option", "config_kwargs.connect_timeout=2"]
+    elif case == "bad option":
+        extra, want = ["--storage-option", "endpoint_url"], "is not key=value"
+    out = _carf(["ingest", url, "--out", str(tmp_path / "ds"), "--mapping", str(tmp_path / "rig.toml"), *extra], env)
+    lines = [ln for ln in out.stderr.strip().splitlines() if not ln.startswith("ingest ")]  # but the progress bar
+    assert out.returncode == 2, out.stderr
+    assert len(lines) == 1 and want in lines[0] and "Traceback" not in out.stderr, out.stderr
+    if case != "bad option":
+        assert url in lines[0]
+    assert not (tmp_path / "ds").exists()  # nothing half-written
+
+
+def test_a_local_ingest_imports_no_storage_library(tmp_path):
+    rec = _recordings(tmp_path / "rec", n=1)
+    (tmp_path / "rig.toml").write_text(RIG_MAPPING)
+    probe = ("import sys; from carf_data.ingest.mapping import load_mapping; from carf_data.ingest.stage import ingest; "
+             f"ingest([{str(rec)!r}], {str(tmp_path / 'ds')!r}, load_mapping({str(tmp_path / 'rig.toml')!r})); "
+             "print([m for m in ('s3fs', 'gcsfs', 'botocore', 'aiobotocore') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]"
