@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_data.ingest.config import IngestConfig
 from carf_data.ingest.mapping import load_mapping, parse_mapping
+from carf_data.ingest.remote import storage_options
 from carf_data.ingest.stage import ingest
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("moto") is None or importlib.util.find_spec("s3fs") is None,
@@ -221,37 +221,43 @@ def test_any_fsspec_url_memory_and_file(tmp_path):
     assert ingest([f"file://{rec}"], tmp_path / "file", m).unchanged == 2
 
 
-def _carf(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "carf_cli.app", *args], capture_output=True, text=True, env=env,
-                          timeout=120)
-
-
-@pytest.mark.parametrize("case", ["no bucket", "no scheme", "no credentials", "no endpoint", "bad option"])
-def test_a_bad_url_bucket_endpoint_or_credentials_is_one_line(tmp_path, endpoint, case):
+def test_a_missing_bucket_is_one_line_from_the_cli(tmp_path, endpoint):
     (tmp_path / "rig.toml").write_text(RIG_MAPPING)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
-    env.update(DUMMY, AWS_ENDPOINT_URL=endpoint, AWS_CONFIG_FILE=str(tmp_path / "none"),
-               AWS_SHARED_CREDENTIALS_FILE=str(tmp_path / "none"))
-    url, extra, want = f"s3://{BUCKET}-missing/prefix", [], "no such bucket"
+    url = f"s3://{BUCKET}-missing/prefix"
+    out = subprocess.run([sys.executable, "-m", "carf_cli.app", "ingest", url, "--out", str(tmp_path / "ds"),
+                          "--mapping", str(tmp_path / "rig.toml")], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in out.stderr.strip().splitlines() if not ln.startswith("ingest ")]  # but the progress bar
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"error: {url}: no such bucket"), out.stderr
+    assert not (tmp_path / "ds").exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("case", ["no prefix", "no scheme", "no credentials", "no endpoint", "bad option",
+                                  "lerobot"])
+def test_a_bad_url_prefix_endpoint_or_credentials_is_one_carf_error(tmp_path, endpoint, monkeypatch, case):
+    url, opts, want = f"s3://{BUCKET}/no/such/prefix", (), "no such bucket, prefix or object"
     if case == "no scheme":
         url, want = "nosuch://bucket/prefix", "unknown URL scheme nosuch://"
     elif case == "no credentials":
-        env.pop("AWS_ACCESS_KEY_ID")
-        env.pop("AWS_SECRET_ACCESS_KEY")
+        for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
+            monkeypatch.delenv(k)
+        monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+        monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
         url, want = f"s3://{BUCKET}/prefix", "no credentials"
     elif case == "no endpoint":
-        env["AWS_ENDPOINT_URL"] = f"http://127.0.0.1:{_free_port()}"
+        monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")
         url, want = f"s3://{BUCKET}/prefix", "cannot reach the storage endpoint"
-        extra = ["--storage-option", "config_kwargs.retries.max_attempts=1",
-                 "--storage-option", "config_kwargs.connect_timeout=2"]
-    elif case == "bad option":
-        extra, want = ["--storage-option", "endpoint_url"], "is not key=value"
-    out = _carf(["ingest", url, "--out", str(tmp_path / "ds"), "--mapping", str(tmp_path / "rig.toml"), *extra], env)
-    lines = [ln for ln in out.stderr.strip().splitlines() if not ln.startswith("ingest ")]  # but the progress bar
-    assert out.returncode == 2, out.stderr
-    assert len(lines) == 1 and want in lines[0] and "Traceback" not in out.stderr, out.stderr
-    if case != "bad option":
-        assert url in lines[0]
+        opts = storage_options(["config_kwargs.retries.max_attempts=1", "config_kwargs.connect_timeout=2"])
+    elif case == "lerobot":
+        _s3().pipe_file(f"{BUCKET}/lerobot/ds/meta/info.json", b"{}")
+        url, want = f"s3://{BUCKET}/lerobot", "LeRobot folder"
+    with pytest.raises(CarfError) as e:
+        if case == "bad option":
+            url, want = "", "is not key=value"
+            storage_options(["endpoint_url"])
+        ingest([url], tmp_path / "ds", _mcap_mapping(tmp_path), IngestConfig(storage_options=opts))
+    text = str(e.value)
+    assert want in text and url in text and "\n" not in text, text
     assert not (tmp_path / "ds").exists()  # nothing half-written
 
 

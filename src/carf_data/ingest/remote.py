@@ -107,7 +107,8 @@ def _filesystem(url: str, options: tuple[tuple[str, Any], ...]) -> tuple[Any, st
                         hint=f"pip install 'carf[{EXTRA}]'") from None
     scheme = url.split("://", 1)[0].lower()
     try:
-        return fsspec.core.url_to_fs(url, **_kwargs(options))
+        # A fresh instance: fsspec's cached one would answer from the listings (and credentials) of an earlier run
+        return fsspec.core.url_to_fs(url, skip_instance_cache=True, **_kwargs(options))
     except ImportError as e:
         pkg = _PACKAGES.get(scheme)
         raise CarfError(f"{scheme}:// needs {pkg or 'its fsspec backend'} ({e})", path=url,
@@ -178,9 +179,11 @@ def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] 
     except Exception as e:  # noqa: BLE001 - the backend's errors (botocore, aiohttp, ...) named for the user
         raise storage_error(e, src, "list the recordings") from None
     objects = {p: i for p, i in sorted(listing.items()) if i.get("type", "file") == "file"}
-    if any(p.endswith("/meta/info.json") for p in objects) and forced is None:
-        raise CarfError("this looks like a LeRobot folder, which carf does not read from object storage",
-                        path=src, hint="copy the dataset to a local or shared path first (e.g. `aws s3 sync`)")
+    lerobot = CarfError("a LeRobot folder (meta/info.json) is under this URL; carf does not read LeRobot folders "
+                        "from object storage", path=src,
+                        hint="copy the dataset to a local or shared path first (e.g. `aws s3 sync`)")
+    if forced is None and any(p.endswith("/meta/info.json") for p in objects):
+        raise lerobot  # a local ingest of the same folder would read it: never leave it out silently
     if any(root_path.lower().endswith(".zarr") and f"{root_path}/{m}" in objects for m in ZARR_MARKERS):
         root_path = root_path.rsplit("/", 1)[0]  # the URL is a store itself: its id is relative to its folder
     root = url_of(root_path)
@@ -226,6 +229,8 @@ def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] 
             claimed.update(files)
             continue
         add(p, [p], fmt)
+    if not units and any(p.endswith("/meta/info.json") for p in objects):
+        raise lerobot
     if not units:
         raise CarfError(f"no recordings found under this URL (carf reads {', '.join(SUFFIXES)} objects and .zarr "
                         "folder stores from object storage)", path=src,
