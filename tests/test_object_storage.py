@@ -159,6 +159,33 @@ def test_hdf5_on_s3_with_two_workers_matches_a_local_ingest(tmp_path, endpoint):
     assert ingest([url], tmp_path / "remote", m, IngestConfig(workers=2)).unchanged == 2
 
 
+def test_ros_bags_and_zarr_stores_on_s3_match_a_local_ingest(tmp_path, endpoint):
+    """A rosbag2 folder (its .db3 with metadata.yaml), a ROS 1 .bag, a .zarr.zip and a .zarr folder store."""
+    pytest.importorskip("rosbags", reason="the formats extra")
+    pytest.importorskip("zarr", reason="the formats extra")
+    from test_rosbag_ingest import MAPPING as BAGS
+    from test_rosbag_ingest import write_bag, write_db3
+    from test_zarr_ingest import MAPPING as ZARR
+    from test_zarr_ingest import write_buffer
+
+    from carf_data.ingest.mapping import loads_mapping
+
+    bags = tmp_path / "bags"
+    write_db3(bags / "success" / "ep_0000", 0)
+    write_bag(bags / "failure" / "ep_0001.bag", 1)
+    stores = tmp_path / "stores"
+    write_buffer(stores / "success" / "umi.zarr.zip")
+    write_buffer(stores / "failure" / "v3.zarr", zarr_format=3)
+    for rec, text, n in ((bags, BAGS, 2), (stores, ZARR, 6)):
+        m = loads_mapping(text.format(extra=""))
+        ingest([rec], tmp_path / f"local_{rec.name}", m)
+        url = _upload(rec, rec.name)
+        r = ingest([url], tmp_path / f"remote_{rec.name}", m)
+        assert r.bad == [] and r.episodes_added == n, r.bad
+        _same_tables(Dataset.open(tmp_path / f"local_{rec.name}"), Dataset.open(tmp_path / f"remote_{rec.name}"))
+        assert ingest([url], tmp_path / f"remote_{rec.name}", m).unchanged == 2
+
+
 def test_one_object_url_and_a_corrupt_object(tmp_path, endpoint):
     rec = _recordings(tmp_path / "rec", n=2)
     (rec / "failure" / "broken.mcap").write_bytes(b"not an mcap at all")
