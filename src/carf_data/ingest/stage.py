@@ -37,9 +37,10 @@ from carf_data.core.errors import CarfError, MappingMismatch
 from carf_data.core.store import Dataset, check_location, file_sha256, fingerprint, part_problem
 from carf_data.executor import cluster
 from carf_data.executor.local import run_tasks
-from carf_data.ingest import labels_source, sources
+from carf_data.ingest import labels_source, remote, sources
 from carf_data.ingest.config import IngestConfig
 from carf_data.ingest.mapping import Mapping
+from carf_data.ingest.remote import RemoteUnit
 from carf_data.ingest.sources import EpisodeData, Unit
 from carf_data.ingest.sources import fields as F
 
@@ -189,21 +190,34 @@ def batches(sizes: list[int]) -> list[list[int]]:
     return out
 
 
-def ingest_units(units: list[tuple[Unit, str]], mapping: Mapping, out: str, part: str) -> list[dict[str, Any]]:
+def ingest_units(units: list[tuple[Unit | RemoteUnit, str]], mapping: Mapping, out: str,
+                 part: str) -> list[dict[str, Any]]:
     """Read each (unit, sha256) and write the good ones' rows as one part per table named ``part``; returns per unit
-    its source record, or {"error": message} for a bad unit (whose rows are in no part)."""
+    its source record, or {"error": message} for a bad unit (whose rows are in no part).
+
+    A unit on object storage is fetched here, by the worker that reads it, into a temporary folder (remote.py),
+    read, and the folder removed before the batch is written."""
     ds = Dataset(out)
     results: list[dict[str, Any]] = []
-    good: list[tuple[int, Unit, str, tuple]] = []
+    good: list[tuple[int, Unit, str, tuple, remote.LocalCopy | None]] = []
     refused: dict[str, str | None] = {}  # camera -> why the store refuses its table's folder (None: it does not)
     for unit, sha in units:
+        copy: remote.LocalCopy | None = None
         try:
-            got = read_unit(unit, sha, mapping)
+            if isinstance(unit, RemoteUnit):
+                with remote.local_copy(unit) as copy:  # a CarfError naming the URL if an object cannot be fetched
+                    got = read_unit(copy.unit, copy.sha256, mapping)
+                unit, sha = copy.unit, copy.sha256
+                for r in got[0]:  # the rows name the URLs, not the temporary folder
+                    r[S.SOURCE] = copy.name(r[S.SOURCE])
+                    r["_warnings"] = [copy.name(w) for w in r["_warnings"]]
+            else:
+                got = read_unit(unit, sha, mapping)
         except MappingMismatch as e:
-            results.append({"error": str(e), "mismatch": e.message})
+            results.append({"error": _named(copy, str(e)), "mismatch": _named(copy, e.message)})
             continue
         except CarfError as e:
-            results.append({"error": str(e)})
+            results.append({"error": _named(copy, str(e))})
             continue
         for cam in got[2]:
             if cam not in refused:
@@ -213,15 +227,24 @@ def ingest_units(units: list[tuple[Unit, str]], mapping: Mapping, out: str, part
                 except CarfError as e:  # a name the store refuses (a camera that would leave the dataset)
                     refused[cam] = str(e)
         why = next((refused[c] for c in got[2] if refused[c]), None)
-        results.append({"error": why} if why else {})
+        results.append({"error": _named(copy, why)} if why else {})
         if not why:
-            good.append((len(results) - 1, unit, sha, got))
+            good.append((len(results) - 1, unit, sha, got, copy))
     if good:
         parts = _write_batch(ds, part, [g[3] for g in good])
-        fps = {u.root: read_fingerprint(mapping, u.root) for _i, u, _sha, _got in good}  # once per root, not file
-        for i, unit, sha, (rows, steps, frames, dims) in good:
-            results[i] = _record(unit, sha, fps[unit.root], rows, steps, frames, dims, parts)
+        fps = {u.root: read_fingerprint(mapping, u.root) for _i, u, _sha, _got, c in good if c is None}  # once per root
+        for i, unit, sha, (rows, steps, frames, dims), copy in good:
+            if copy is None:
+                results[i] = _record(unit, sha, fps[unit.root], rows, steps, frames, dims, parts)
+            else:
+                rec = _record(unit, sha, "", rows, steps, frames, dims, parts, size=copy.remote.size)
+                results[i] = copy.record(rec, mapping.fingerprint())
     return results
+
+
+def _named(copy: remote.LocalCopy | None, text: str) -> str:
+    """``text`` with a fetched copy's temporary folder named by its URL again."""
+    return copy.name(text) if copy else text
 
 
 def read_unit(unit: Unit, sha: str, mapping: Mapping) -> tuple[list[dict[str, Any]], list[pa.Table],
@@ -291,11 +314,12 @@ def _write_batch(ds: Dataset, part: str, units: list[tuple]) -> dict[str, str]:
 
 
 def _record(unit: Unit, sha: str, read_fp: str, rows: list[dict[str, Any]], steps: list[pa.Table],
-            frames: dict[str, list[pa.Table]], dims: tuple[int, int], parts: dict[str, str]) -> dict[str, Any]:
+            frames: dict[str, list[pa.Table]], dims: tuple[int, int], parts: dict[str, str],
+            size: int | None = None) -> dict[str, Any]:
     """The source record of one unit read as ``read_fp`` says (``read_fingerprint``) whose rows are in ``parts``
-    (the tables it has rows in)."""
+    (the tables it has rows in); ``size`` for a fetched copy, whose file is gone by now."""
     return {
-        "size": unit.path.stat().st_size, "sha256": sha, "format": unit.format, "root": str(unit.root),
+        "size": unit.path.stat().st_size if size is None else size, "sha256": sha, "format": unit.format, "root": str(unit.root),
         "rel": unit.rel, "mapping": read_fp, "episodes": [r[S.EPISODE_ID] for r in rows],
         "unlabeled": [r[S.EPISODE_ID] for r in rows if r[S.SUCCESS] is None],
         "label_sources": sorted({r["_label_source"] for r in rows if r["_label_source"]}),
@@ -341,7 +365,14 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
 
     Bad units are reported in the returned report, never half-written; the caller decides the exit status."""
     skipped: list[str] = []
-    units = sources.discover(list(srcs), mapping.source.format, skipped)
+    local = [s for s in srcs if not remote.is_url(s)]
+    units: list[Unit | RemoteUnit] = list(sources.discover(local, mapping.source.format, skipped)) if local else []
+    seen: set[str] = set()
+    for url in (s for s in srcs if remote.is_url(s)):  # listed here; each object is fetched by its worker
+        for u in remote.discover(str(url), mapping.source.format, config.storage_options, mapping.labels.csv):
+            if u.url not in seen:
+                seen.add(u.url)
+                units.append(u)
     ds = Dataset(out)
     if ds.path.exists() and not ds.path.is_dir():
         raise CarfError("the output is a file, not a dataset folder", path=str(ds.path),
@@ -359,8 +390,11 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
             root_fps[root] = read_fingerprint(mapping, root)
         return root_fps[root]
 
+    def unit_fp(u: Unit | RemoteUnit) -> str:
+        return remote.mapping_fingerprint(mapping.fingerprint(), u) if isinstance(u, RemoteUnit) else mfp(u.root)
+
     # Sources ingested earlier under another mapping are re-read with this one (one mapping per dataset).
-    listed = {str(u.path) for u in units}
+    listed = {_src(u) for u in units}
     if config.prune:
         report_removed = sorted(p for p in recorded if p not in listed)
         for p in report_removed:
@@ -369,7 +403,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         report_removed = []
     for p, rec in recorded.items():
         root = Path(rec.get("root", Path(p).parent))
-        if p not in listed and Path(p).exists() and rec.get("mapping") != mfp(root):  # a file, or a Zarr folder
+        if (p not in listed and not remote.is_url(p) and Path(p).exists()  # a file, or a Zarr folder
+                and rec.get("mapping") != mfp(root)):
             units.append(Unit(Path(p), root, rec.get("format", "mcap")))
     report = IngestReport(units=len(units), removed=report_removed, warnings=skipped)
     if mapping.fields.gripper is None:
@@ -379,25 +414,26 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     # One progress step per unit: unchanged ones advance as soon as their hash matches.
     if on_start:
         on_start(len(units))
-    todo: list[tuple[Unit, str]] = []
+    todo: list[tuple[Unit | RemoteUnit, str]] = []
     listed_parts = {t: set(ds.parts(t)) for t in ds.tables()}
     for u in units:
-        sha = file_sha256(u.path)
-        rec = recorded.get(str(u.path))
-        if (rec and rec.get("sha256") == sha and rec.get("mapping") == mfp(u.root)
-                and _parts_present(ds, listed_parts, rec)):
+        # A local file by its content's sha256; an object by its listed ETag / size / mtime (nothing fetched).
+        sha = u.stamp if isinstance(u, RemoteUnit) else file_sha256(u.path)
+        rec = recorded.get(_src(u))
+        if (rec and rec.get("object" if isinstance(u, RemoteUnit) else "sha256") == sha
+                and rec.get("mapping") == unit_fp(u) and _parts_present(ds, listed_parts, rec)):
             report.unchanged += 1
             if on_unit:
-                on_unit(str(u.path))
+                on_unit(_src(u))
         else:
             todo.append((u, sha))
 
-    sizes = [u.path.stat().st_size for u, _sha in todo]
+    sizes = [_size(u) for u, _sha in todo]
     groups = batches(sizes)
-    args = [([todo[i] for i in g], mapping, str(ds.path), _part_name([(*todo[i], mfp(todo[i][0].root)) for i in g]))
+    args = [([todo[i] for i in g], mapping, str(ds.path), _part_name([(*todo[i], unit_fp(todo[i][0])) for i in g]))
             for g in groups]
     written = [a[3] for a in args]  # the parts this run's batches write
-    done = (lambda k: [on_unit(str(todo[i][0].path)) for i in groups[k]]) if on_unit else None
+    done = (lambda k: [on_unit(_src(todo[i][0])) for i in groups[k]]) if on_unit else None
     try:
         if config.ray is not None and args:
             with cluster.connected(config.ray, num_cpus=config.workers if config.workers > 1 else None) as ray:
@@ -409,19 +445,19 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
         if not existed:
             _remove_empty(ds, created)
         raise
-    results = {str(todo[i][0].path): r for g, rs in zip(groups, out, strict=True) for i, r in zip(g, rs, strict=True)}
+    results = {_src(todo[i][0]): r for g, rs in zip(groups, out, strict=True) for i, r in zip(g, rs, strict=True)}
     before = dict(ds.manifest["sources"])  # the records as published, to find the parts a re-read source shared
 
     # Merge in a stable order; a duplicate episode id (same relative path under two roots) is a bad unit.
     owner = {eid: p for p, rec in recorded.items() for eid in rec.get("episodes", [])}
     # The dimensions to match are those of the sources this run keeps as they are: a source being re-read
     # (changed, or under a new mapping that may change the dimensions) does not hold the others to its old ones.
-    rereading = {str(u.path) for u, _sha in todo}
+    rereading = {_src(u) for u, _sha in todo}
     dims = next(((r["state_dim"], r["action_dim"]) for p, r in recorded.items()
                  if p not in rereading and "state_dim" in r), None)
     same_dims = [p for p, r in recorded.items() if p not in rereading and (r.get("state_dim"), r.get("action_dim")) == dims]
     for u, _sha in todo:
-        p = str(u.path)
+        p = _src(u)
         res = results[p]
         if "error" not in res:
             clash = [e for e in res["episodes"] if owner.get(e, p) != p]
@@ -460,7 +496,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     _discard(ds, written, keep={part for rec in recorded.values() for part in rec.get("parts", {}).values()})
     if not report.ingested and not existed:
         _remove_empty(ds, created)
-    causes = {results[str(u.path)].get("mismatch") for u, _sha in todo}
+    causes = {results[_src(u)].get("mismatch") for u, _sha in todo}
     if len(todo) > 1 and not report.ingested and len(report.bad) == len(todo) and len(causes) == 1 and None not in causes:
         # Every file lacks the same mapped topic or field: the mapping is wrong, say so once (not once per file).
         raise CarfError(f"the mapping fits none of the {len(todo)} files: {causes.pop()}", path=mapping.path,
@@ -473,7 +509,7 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     # without them. And files whose old parts held a re-read or pruned source's rows get parts without those.
     accepted = set(report.ingested)
     for g in groups:
-        wrote = [p for p in (str(todo[i][0].path) for i in g) if "error" not in results[p]]
+        wrote = [p for p in (_src(todo[i][0]) for i in g) if "error" not in results[p]]
         if any(p in accepted for p in wrote) and not all(p in accepted for p in wrote):
             _filter_parts(ds, [recorded[p] for p in wrote if p in accepted])
     _split_shared(ds, recorded, before, [*report.ingested, *report.removed])
@@ -518,6 +554,15 @@ def _split_shared(ds: Dataset, recorded: dict[str, dict[str, Any]], before: dict
             groups.setdefault(rec["parts"].get(S.EPISODES, ""), []).append(rec)
     for recs in groups.values():
         _filter_parts(ds, recs)
+
+
+def _src(u: Unit | RemoteUnit) -> str:
+    """A unit's key in the manifest's sources: its path, or its URL."""
+    return u.url if isinstance(u, RemoteUnit) else str(u.path)
+
+
+def _size(u: Unit | RemoteUnit) -> int:
+    return u.size if isinstance(u, RemoteUnit) else u.path.stat().st_size
 
 
 def _missing_dirs(path: Path) -> list[Path]:
