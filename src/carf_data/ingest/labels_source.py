@@ -6,7 +6,9 @@
 - ``csv``: a sidecar CSV (``[labels] csv``, relative to the SRC root) with columns ``file`` or
   ``episode_id``, and ``success``; or ``episode_index`` (an episode's position in its file: a Zarr store's
   ``meta/episode_ends``), alone or with ``file``;
-- ``path``: regular expressions on the path relative to the SRC root (``success/`` and ``failure/`` folders).
+- ``path``: regular expressions on the path relative to the SRC root (``success/`` and ``failure/`` folders), or
+  on the path an episode names itself when its reader records one (RLDS: ``episode_metadata/file_path``);
+- ``reward``: the last step's reward > 0 (RLDS ``steps/reward``), only when named.
 
 The first source that has a label wins; an episode none of them labels keeps ``success`` null and
 ingest reports it, with what it found instead (``metadata_hint``). ``[labels] all = "success"`` (or
@@ -168,7 +170,7 @@ def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSec
     if cfg.all is not None:
         return cfg.all == "success", "all"
     for src in cfg.success:
-        if src in ("metadata", "next.success", "mask"):
+        if src in ("metadata", "next.success", "mask", "reward"):
             if src in recorded:
                 return bool(recorded[src]), src
         elif src == "csv":
@@ -179,7 +181,7 @@ def resolve(episode_id: str, rel: str, recorded: dict[str, bool], cfg: LabelsSec
                 if key in csv:
                     return csv[key], src
         elif src == "path":
-            label = from_path(rel, cfg)
+            label = recorded["path"] if "path" in recorded else from_path(rel, cfg)
             if label is not None:
                 return label, src
     return None, None

@@ -23,8 +23,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-FORMATS = ("mcap", "hdf5", "lerobot", "rosbag", "zarr")
-LABEL_SOURCES = ("metadata", "next.success", "mask", "csv", "path")
+FORMATS = ("mcap", "hdf5", "lerobot", "rosbag", "zarr", "rlds")
+DEFAULT_LABEL_ORDER = ("metadata", "next.success", "mask", "csv", "path")
+# `reward` (RLDS: the last step's reward > 0) is tried only when named: left out of the default order, so that the
+# mappings written before it keep their fingerprint (and their datasets are not re-read).
+LABEL_SOURCES = (*DEFAULT_LABEL_ORDER, "reward")
 ALL_LABELS = ("success", "failure")  # [labels] all: every episode of the source has this outcome
 
 
@@ -70,7 +73,7 @@ class GripperSection:
 
 @dataclass(frozen=True)
 class LabelsSection:
-    success: tuple[str, ...] = LABEL_SOURCES  # tried in order; the first that gives a label wins
+    success: tuple[str, ...] = DEFAULT_LABEL_ORDER  # tried in order; the first that gives a label wins
     all: str | None = None  # "success" / "failure": every episode has this outcome (no source is read)
     metadata_name: str = "carf"
     metadata_key: str = "success"  # the key of that record holding the outcome
