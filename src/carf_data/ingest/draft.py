@@ -85,6 +85,8 @@ def draft_mapping(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) ->
         return _rosbag(infos, varying)
     if fmt == "zarr":
         return _zarr(infos, varying)
+    if fmt == "rlds":
+        return _rlds(infos, varying)
     return _header(infos) + '[source]\nformat = "lerobot"\n\n[fields]\nstate = "observation.state"\naction = "action"\n'
 
 
@@ -691,4 +693,83 @@ def _zarr(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines += ["[labels]", "# a replay buffer holds no outcome: a CSV with columns episode_index (position in "
               "meta/episode_ends) and success,", "# or the store's folder (success/ or failure/)",
               'success = ["csv", "path"]', 'csv = "labels.csv"  # CHECK']
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ---- RLDS / TFDS builder folders (Open X-Embodiment, DROID) ---------------------------------------
+def _rlds(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    """State from the numeric ``steps/observation/*`` tensors, action ``steps/action``, the Image features as
+    cameras, the gripper by name (else a two-valued last action dimension: a gripper command), and success from
+    what the dataset has: ``episode_metadata/file_path`` folders, an outcome flag, the last reward."""
+    info = infos[0]
+    stats = {s["path"]: s for s in info.get("stats", [])}
+    types = dict(info["fields"])
+    varies = {v["field"] for v in varying}
+    obs = "steps/observation/"
+    numeric = [k for k in types if k.startswith(obs) and k in stats and "min" in stats[k] and k not in varies]
+    constant = [k for k in numeric if _constant(stats[k])]
+    state = [k for k in numeric if k not in constant and not _OUTCOME.search(k[len(obs):])]
+    action = "steps/action" if "steps/action" in stats else next(
+        (k for k in stats if k.startswith("steps/") and _ACTION.search(k[6:]) and k not in varies), None)
+    images = [k for k, d in types.items() if d.startswith("image ") and d.endswith(" per step")]
+    lines = [_header(infos), '[source]\nformat = "rlds"',
+             "fps = 15  # CHECK: RLDS steps have no timestamps; the control rate (DROID: 15 Hz)",
+             "# task: each episode's steps/language_instruction" if "steps/language_instruction" in types else
+             f"task = {_q(info.get('notes', {}).get('dataset', 'rlds').split(' ')[0])}  # CHECK: no language_instruction",
+             "", "[fields]"]
+    for k in sorted(varies & set(types)):
+        lines.append(f"# left out: {k} has a per-step length that varies")
+    for k in constant:
+        lines.append(f"# left out: {k} is {_num(stats[k]['min'])} in every sampled step")
+    lines += [f"#   {k}: {_describe(stats[k])}" for k in state]
+    lines.append(f"state = {_list(state)}" if state else '# state = "steps/observation/<feature>"  # CHECK: none found')
+    lines.append(f"action = {_q(action)}  # {_describe(stats[action])}" if action else
+                 "# action: no steps/action (without it steps.action is empty)")
+    grip = next((k for k in state if _GRIPPER.search(k[len(obs):])), None)
+    grip_lines: list[str] = []
+    if grip is not None:
+        s = stats[grip]
+        lo, hi = (s["element_min"][0], s["element_max"][0]) if "element_min" in s else (s["min"], s["max"])
+        larger_open = bool(_OPEN_WORDS.search(grip[len(obs):])) and not _CLOSED_WORDS.search(grip[len(obs):]) and \
+            "position" not in grip  # DROID's gripper_position: 0 open .. 1 closed
+        lines.append(f"gripper = {_q(grip + '[0]' if s.get('len') else grip)}  # named like a gripper; observed "
+                     f"{_num(lo)} .. {_num(hi)}")
+        open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
+        grip_lines = ["[gripper]", f"open = {_num(open_v)}  # CHECK", f"closed = {_num(closed_v)}  # CHECK", ""]
+    elif action is not None and len(levels := sorted({round(float(v[-1]), 6) for v in
+                                                       stats[action].get("element_values", [])})) == 2:
+        lines.append(f"gripper = {_q(action + '[-1]')}  # takes two values only, {_num(levels[0])} and "
+                     f"{_num(levels[1])}: a gripper command (CHECK)")
+        grip_lines = ["[gripper]", f"open = {_num(levels[0])}  # CHECK", f"closed = {_num(levels[1])}  # CHECK",
+                      f"action_open = {_num(levels[0])}", f"action_closed = {_num(levels[1])}", ""]
+    else:
+        lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
+    lines += [""] + grip_lines
+    if images:
+        lines.append("[cameras]")
+        used: set[str] = set()
+        for k in images:
+            lines.append(f"{_camera_name(k[len(obs):] if k.startswith(obs) else k, used)} = {_q(k)}  # {types[k]}")
+        lines.append("")
+    rules, why = [], []
+    outcome = info.get("notes", {}).get("outcome")
+    if outcome:
+        rules.append("path")
+        why.append(f"# {outcome}")
+    flags = [k for k, d in types.items() if k.startswith("episode_metadata/") and _OUTCOME.search(k[17:])
+             and not d.startswith(("image", "text"))]
+    if flags:
+        rules.append("metadata")
+        why.append(f"# {flags[0]}: an outcome flag ({types[flags[0]]})")
+    if "steps/reward" in types:
+        rules.append("reward")
+        why.append("# steps/reward: the last step's reward > 0 means success (CHECK: sparse rewards only)")
+    lines += ["[labels]", *why]
+    if rules:
+        lines.append(f"success = {_list(rules)}")
+        if flags:
+            lines.append(f"metadata_key = {_q(flags[0][17:])}")
+    else:
+        lines += ["# no outcome in the dataset: a CSV sidecar (columns episode_id, success)", 'success = ["csv"]',
+                  'csv = "labels.csv"  # CHECK']
     return "\n".join(lines).rstrip() + "\n"
