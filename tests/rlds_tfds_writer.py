@@ -57,12 +57,12 @@ def episodes() -> list[dict]:
     return out
 
 
-def write(data_dir: Path) -> Path:
+def write(data_dir: Path, shards: int = 2) -> Path:
     """Write the episodes with tensorflow-datasets into ``data_dir``; returns the builder folder
-    (``data_dir/carf_rlds/1.0.0``), two shards of the train split."""
+    (``data_dir/carf_rlds/1.0.0``), ``shards`` shards of the train split."""
     import tensorflow_datasets as tfds
 
-    class CarfRlds(tfds.core.GeneratorBasedBuilder):
+    class CarfRlds(tfds.core.GeneratorBasedBuilder, skip_registration=True):  # written once per call
         VERSION = tfds.core.Version(VERSION)
 
         def _info(self) -> tfds.core.DatasetInfo:
@@ -106,11 +106,7 @@ def write(data_dir: Path) -> Path:
 
     CarfRlds.name = NAME
     builder = CarfRlds(data_dir=str(data_dir))
-    try:
-        config = tfds.download.DownloadConfig(num_shards=2)
-    except TypeError:  # pragma: no cover - an older tfds without num_shards
-        config = tfds.download.DownloadConfig()
-    builder.download_and_prepare(download_config=config)
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(num_shards=shards))
     return Path(builder.data_dir)
 
 

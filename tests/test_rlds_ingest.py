@@ -163,8 +163,18 @@ def test_an_episode_without_file_path_gets_the_hash_of_its_record(tmp_path):
                                                             '"is_episode_successful"'))
     assert r.bad == [] and r.unlabeled == []
     ids = sorted(read(tmp_path / "ds")[0][S.EPISODE_ID].to_list())
+    # the hash of the record's features in key order, whatever order its writer put them in
     assert ids == sorted(f"{NAME}/episode_{hashlib.sha256(('record:' + hashlib.sha256(x).hexdigest()).encode()).hexdigest()[:12]}"
                          for x in stripped)
+    shuffled = []
+    for x in stripped:  # the same features written in reverse key order: other bytes, the same episode
+        feats = R.parse_example(x, path="", record=0)
+        shuffled.append(b"".join(R.encode_example({k: feats[k]}) for k in sorted(feats, reverse=True)))
+    assert shuffled != stripped
+    reshard(shuffled, src, [6])
+    ingest([tmp_path / "data"], tmp_path / "ds2", mapping('success = ["metadata"]\nmetadata_key = '
+                                                         '"is_episode_successful"'))
+    assert sorted(read(tmp_path / "ds2")[0][S.EPISODE_ID].to_list()) == ids
 
 
 @pytest.mark.parametrize("damage, needle", [

@@ -29,8 +29,8 @@ Success, as ``[labels] success`` says:
 
 Each shard is one unit (hashed and written as one part). TFDS shuffles episodes into shards, so the shard and
 the position in it mean nothing: an episode's id is "<dataset name>/episode_<12 hex digits>", a hash of its
-``episode_metadata/file_path`` when it has one, else of its record's bytes; it does not change when the same
-episodes are written into other shards. A shard holding fewer records than ``dataset_info.json``'s
+``episode_metadata/file_path`` when it has one, else of its record's features in key order (protobuf writes a
+map in any order); it does not change when the same episodes are written into other shards. A shard holding fewer records than ``dataset_info.json``'s
 ``shardLengths`` says is truncated (an error, as a CRC that does not match is). ``crc32c`` comes with the
 ``formats`` extra; protobuf is a main dependency.
 """
@@ -172,8 +172,7 @@ class Episode:
 
     def __init__(self, builder: Builder, data: bytes, *, path: str, record: int):
         self.builder, self.path, self.record = builder, path, record
-        self.raw = R.parse_example(data, path=path, record=record)
-        self.digest = hashlib.sha256(data).hexdigest()
+        self.raw, self.digest = R.parse_canonical(data, path=path, record=record)
         self.n = self._steps()
 
     def _steps(self) -> int:

@@ -136,6 +136,14 @@ def example_class() -> Any:
 
 def parse_example(data: bytes, *, path: str, record: int) -> dict[str, tuple[str, Any]]:
     """The features of one serialized Example: name -> ("bytes" | "float" | "int64" | "none", values)."""
+    return parse_canonical(data, path=path, record=record)[0]
+
+
+def parse_canonical(data: bytes, *, path: str, record: int) -> tuple[dict[str, tuple[str, Any]], str]:
+    """The features of one serialized Example and the sha256 of its canonical form (the features in key order:
+    protobuf writes a map in any order, so two writers of one episode need not write the same bytes)."""
+    import hashlib
+
     from google.protobuf.message import DecodeError
 
     msg = example_class()()
@@ -151,7 +159,7 @@ def parse_example(data: bytes, *, path: str, record: int) -> dict[str, tuple[str
             out[name] = ("none", [])
         else:
             out[name] = (kind.split("_", 1)[0], getattr(feat, kind).value)
-    return out
+    return out, hashlib.sha256(msg.SerializeToString(deterministic=True)).hexdigest()
 
 
 def encode_example(features: dict[str, tuple[str, Any]]) -> bytes:
@@ -159,4 +167,4 @@ def encode_example(features: dict[str, tuple[str, Any]]) -> bytes:
     msg = example_class()()
     for name, (kind, values) in features.items():
         getattr(msg.features.feature[name], f"{kind}_list").value.extend(values)
-    return msg.SerializeToString()
+    return msg.SerializeToString(deterministic=True)
