@@ -275,3 +275,29 @@ def test_the_cli_inspects_and_names_a_bad_shard_in_one_line(tmp_path):
     res = subprocess.run([sys.executable, "-m", "carf_cli.app", "inspect", str(bad)], capture_output=True, text=True,
                          timeout=180)
     assert res.returncode == 2 and "Traceback" not in res.stderr and bad.name in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("name, text, needle", [
+    ("features.json", "[]", "the root is not a feature"),
+    ("features.json", '{"featuresDict": []}', "featuresDict is a list, not an object"),
+    ("features.json", '{"featuresDict": {"features": {"steps": {"sequence": {"feature": {"tensor": '
+                      '{"shape": {"dimensions": ["x"]}}}}}}}}', "has shape"),
+    ("dataset_info.json", "[1, 2]", "dataset_info.json is not a JSON object"),
+    ("dataset_info.json", '{"name": "carf_rlds", "splits": ["train"]}', "a split that is not"),
+    ("dataset_info.json", "\xff\xfe", "dataset_info.json is not valid JSON"),
+])
+def test_a_broken_builder_file_is_one_line_naming_it(tmp_path, name, text, needle):
+    src = copy(tmp_path)
+    (src / name).write_text(text, encoding="latin-1")
+    (tmp_path / "rig.toml").write_text(MAPPING.format(labels=""))
+    res = subprocess.run([sys.executable, "-m", "carf_cli.app", "ingest", "data", "--out", "ds", "--mapping",
+                          "rig.toml"], cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    assert res.returncode == 1 and "Traceback" not in res.stderr and needle in " ".join(res.stderr.split()), res.stderr
+    assert name in res.stderr and not (tmp_path / "ds" / "carf.json").exists()  # nothing half-written
+
+
+def test_a_missing_crc32c_names_the_extra(tmp_path, monkeypatch):
+    copy(tmp_path)
+    monkeypatch.setitem(sys.modules, "crc32c", None)  # as if the package were not installed
+    r = ingest([tmp_path / "data"], tmp_path / "ds", mapping(), IngestConfig(skip_bad=True))
+    assert len(r.bad) == 2 and "needs the `crc32c` package" in r.bad[0][1] and "carf[formats]" in r.bad[0][1]

@@ -87,7 +87,7 @@ class SourceFormat(Protocol):
 _MODULES = {"mcap": "carf_data.ingest.sources.mcap", "hdf5": "carf_data.ingest.sources.hdf5",
             "lerobot": "carf_data.ingest.sources.lerobot", "rosbag": "carf_data.ingest.sources.rosbag",
             "zarr": "carf_data.ingest.sources.zarr_buffer", "rlds": "carf_data.ingest.sources.rlds"}
-READS = ".mcap, .hdf5/.h5, .bag/.db3, .zarr/.zarr.zip, LeRobot v2.1/v3 folders and RLDS (TFDS) builder folders"
+READS = ".mcap, .hdf5/.h5, .bag/.db3, .zarr/.zarr.zip and LeRobot v2.1/v3 or RLDS (TFDS builder) folders"
 REGISTRY: dict[str, SourceFormat] = {}
 
 
@@ -194,7 +194,7 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
     if fmt is None:
         hint = ("give one recording in it, e.g. `carf inspect FOLDER/ep_0001.mcap`" if p.is_dir()
                 else f"carf reads {READS}")
-        raise CarfError("a folder that is not a LeRobot dataset, a Zarr store or a TFDS builder folder" if p.is_dir() else "unknown format",
+        raise CarfError("a folder that is not a LeRobot dataset or a Zarr store" if p.is_dir() else "unknown format",
                         path=str(p),
                         hint=hint)
     return get(fmt).inspect(p)

@@ -96,17 +96,27 @@ class Feature:
 def _walk(node: Any, prefix: str, out: dict[str, Feature], path: str) -> None:
     if not isinstance(node, dict):
         raise CarfError(f"features.json: {prefix or 'the root'} is not a feature", path=path)
+    def table(key: str) -> dict[str, Any]:
+        v = node[key]
+        if not isinstance(v, dict):
+            raise CarfError(f"features.json: {prefix or 'the root'}'s {key} is a {type(v).__name__}, not an object",
+                            path=path, hint="restore the builder's features.json")
+        return v
+
     if "featuresDict" in node:
-        for name, child in (node["featuresDict"].get("features") or {}).items():
+        children = table("featuresDict").get("features") or {}
+        if not isinstance(children, dict):
+            raise CarfError(f"features.json: {prefix or 'the root'} lists no features", path=path)
+        for name, child in children.items():
             _walk(child, f"{prefix}/{name}" if prefix else name, out, path)
     elif "sequence" in node:
-        _walk(node["sequence"].get("feature"), prefix, out, path)
+        _walk(table("sequence").get("feature"), prefix, out, path)
     elif "tensor" in node or "image" in node:
         kind = "tensor" if "tensor" in node else "image"
-        t = node[kind]
+        t = table(kind)
         try:
             shape = tuple(int(d) for d in (t.get("shape") or {}).get("dimensions", []))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, AttributeError):
             raise CarfError(f"features.json: {prefix} has shape {t.get('shape')!r}", path=path) from None
         enc = str(t.get("encoding", "none")) if kind == "tensor" else str(t.get("encodingFormat") or "png")
         out[prefix] = Feature(prefix, kind, str(t.get("dtype", "?")), shape, enc)
@@ -151,11 +161,13 @@ class Builder:
         self.name = str(info.get("name") or folder.parent.name)
         self.version = str(info.get("version", "?"))
         self.lengths: dict[str, list[int]] = {}
-        for split in info.get("splits") or []:
+        splits = info.get("splits") or []
+        for split in splits if isinstance(splits, list) else []:
             try:
                 self.lengths[str(split["name"])] = [int(x) for x in split.get("shardLengths", [])]
-            except (KeyError, TypeError, ValueError):
-                continue
+            except (KeyError, TypeError, ValueError, AttributeError):
+                raise CarfError(f"{INFO}: a split that is not {{\"name\", \"shardLengths\": [...]}} ({split!r:.80})",
+                                path=str(folder / INFO), hint="restore the builder's dataset_info.json") from None
 
     def expected(self, shard: Path) -> int | None:
         """The records ``shard`` holds, as dataset_info.json's shardLengths say (None when it does not say)."""
