@@ -4,6 +4,7 @@
     python benchmarks/ingest.py --rss-episodes 2000   # also peak RSS at 2000 episodes (generated once)
     python benchmarks/ingest.py --crc                 # only the cost of MCAP CRC validation (issue 13)
     python benchmarks/ingest.py --compare-workers 2   # also `carf ingest --workers 2` against --workers 1
+    python benchmarks/ingest.py --rlds                # only RLDS: `carf ingest` against the bare TFRecord reader
 
 Episodes: 300 steps of 10-D state and 7-D action at 30 Hz, a gripper JointState, one 96x96 JPEG camera at
 10 Hz, as ROS 2 MCAP written with mcap_ros2's writer (tests/ingest_fixtures.py). Generated once under
@@ -184,7 +185,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2, help="runs of each; the best time of each is reported")
     ap.add_argument("--data", type=Path, default=Path("/tmp/carf_bench_ingest"))
     ap.add_argument("--crc", action="store_true", help="only measure CRC validation's cost against decoding")
+    ap.add_argument("--rlds", action="store_true", help="only RLDS: carf ingest against the bare TFRecord reader")
     args = ap.parse_args()
+    if args.rlds:
+        return rlds_case(args)
     mapping = args.data / "bench.toml"
     args.data.mkdir(parents=True, exist_ok=True)
     mapping.write_text(MAPPING)
@@ -255,6 +259,114 @@ def main() -> None:
                        "peak_rss_big_mib": round(rss_big / 2**20, 1), "rss_ratio": round(rss_big / rss, 3)})
         print(f"peak RSS: {rss / 2**20:.0f} MiB at {args.episodes} episodes, {rss_big / 2**20:.0f} MiB at "
               f"{args.rss_episodes} ({wall_big:.0f} s); ratio {rss_big / rss:.2f} (target <= 1.2)")
+    print(json.dumps(result))
+
+
+# ---- RLDS / TFDS builder folders (issue 25) -------------------------------------------------------
+RLDS_MAPPING = """
+[source]
+format = "rlds"
+fps = 15
+[fields]
+state = "steps/observation/state"
+action = "steps/action"
+gripper = "steps/observation/state[7]"
+[cameras]
+front = "steps/observation/image"
+[labels]
+success = ["path"]
+"""
+RLDS_PER_SHARD = 25
+
+
+def rlds_generate(folder: Path, episodes: int, steps: int) -> Path:
+    """A TFDS builder folder of ``episodes`` RLDS episodes (the layout and features of
+    tests/fixtures/rlds, written by tfds; here framed by carf's ``rlds_records`` so that no TensorFlow is needed):
+    8-D state, 7-D action, one 96x96 JPEG per step, language, reward; 25 episodes a shard."""
+    import copy
+
+    import numpy as np
+    from ingest_fixtures import jpeg
+
+    from carf_data.ingest.sources import rlds_records as R
+
+    marker = folder / f".complete-{episodes}x{steps}"
+    if marker.exists():
+        return folder
+    shutil.rmtree(folder, ignore_errors=True)
+    builder = folder / "carf_rlds" / "1.0.0"
+    builder.mkdir(parents=True)
+    fixture = ROOT / "tests" / "fixtures" / "rlds" / "carf_rlds" / "1.0.0"
+    feats = json.loads((fixture / "features.json").read_text())
+    obs = feats["featuresDict"]["features"]["steps"]["sequence"]["feature"]["featuresDict"]["features"]["observation"]
+    obs["featuresDict"]["features"]["image"]["image"]["shape"]["dimensions"] = ["96", "96", "3"]
+    obs["featuresDict"]["features"].pop("wrist_image")
+    (builder / "features.json").write_text(json.dumps(feats))
+    images = [jpeg(i * 25, size=96) for i in range(10)]
+    rng = np.random.default_rng(0)
+    shards = [list(range(i, min(i + RLDS_PER_SHARD, episodes))) for i in range(0, episodes, RLDS_PER_SHARD)]
+    for k, eps in enumerate(shards):
+        with open(builder / f"carf_rlds-train.tfrecord-{k:05d}-of-{len(shards):05d}", "wb") as f:
+            for i in eps:
+                flag = [1] + [0] * (steps - 1)
+                f.write(R.frame(R.encode_example({
+                    "steps/observation/state": ("float", rng.normal(size=steps * 8).astype(np.float32)),
+                    "steps/observation/image": ("bytes", [images[t % 10] for t in range(steps)]),
+                    "steps/action": ("float", rng.normal(size=steps * 7).astype(np.float32)),
+                    "steps/reward": ("float", [0.0] * (steps - 1) + [float(i % 3 != 0)]),
+                    "steps/discount": ("float", [1.0] * steps),
+                    "steps/is_first": ("int64", flag), "steps/is_last": ("int64", flag[::-1]),
+                    "steps/is_terminal": ("int64", flag[::-1]),
+                    "steps/language_instruction": ("bytes", [b"put the cup in the bin"] * steps),
+                    "episode_metadata/file_path": ("bytes", [f"/r2d2/{'success' if i % 3 else 'failure'}/ep_{i}/"
+                                                             "trajectory.h5".encode()]),
+                    "episode_metadata/is_episode_successful": ("int64", [int(i % 3 != 0)]),
+                })))
+    info = copy.deepcopy(json.loads((fixture / "dataset_info.json").read_text()))
+    info["splits"][0]["shardLengths"] = [str(len(e)) for e in shards]
+    (builder / "dataset_info.json").write_text(json.dumps(info))
+    marker.write_text("")
+    return folder
+
+
+def rlds_bare(folder: Path) -> tuple[float, float, int]:
+    """Wall and CPU seconds to read every record (framing and CRC-32C) and parse its Example with protobuf."""
+    from carf_data.ingest.sources import rlds_records as R
+
+    t, c = time.perf_counter(), time.process_time()
+    n = 0
+    for p in sorted(folder.rglob("*.tfrecord-*")):
+        for _at, data in R.records(p):
+            R.parse_example(data, path=str(p), record=n)
+            n += 1
+    return time.perf_counter() - t, time.process_time() - c, n
+
+
+def rlds_case(args: argparse.Namespace) -> None:
+    """`carf ingest` of an RLDS builder folder against the bare reader (the best of --repeat runs each)."""
+    folder = rlds_generate(args.data / f"rlds_{args.episodes}", args.episodes, args.steps)
+    mapping = args.data / "bench_rlds.toml"
+    mapping.write_text(RLDS_MAPPING)
+    best = {k: float("inf") for k in ("bare", "bare_cpu", "wall", "cpu", "api", "api_cpu")}
+    load_before = os.getloadavg()[0]
+    for _ in range(args.repeat):
+        b, bc, n = rlds_bare(folder)
+        w, wc, _rss = run_ingest(folder, args.data / "ds_rlds", mapping, args.workers)
+        a, ac, _rss = run_ingest(folder, args.data / "ds_rlds_api", mapping, args.workers, api=True)
+        for k, v in zip(best, (b, bc, w, wc, a, ac), strict=True):
+            best[k] = min(best[k], v)
+    load_after = os.getloadavg()[0]
+    result = {"format": "rlds", "episodes": n, "steps": args.steps, "repeat": args.repeat,
+              **{f"{k}_s": round(v, 2) for k, v in best.items()}, "ratio_wall": round(best["wall"] / best["bare"], 3),
+              "ratio_cpu": round(best["cpu"] / best["bare_cpu"], 3),
+              "ratio_api_cpu": round(best["api_cpu"] / best["bare_cpu"], 3), "load_before": round(load_before, 2),
+              "load_after": round(load_after, 2)}
+    print(f"RLDS bare read (framing, CRC-32C, protobuf): {best['bare']:.2f} s wall / {best['bare_cpu']:.2f} s CPU "
+          f"for {n} episodes; carf ingest --workers {args.workers}: {best['wall']:.2f} s wall / {best['cpu']:.2f} s "
+          f"CPU (through the Python API, no CLI start-up: {best['api']:.2f} s / {best['api_cpu']:.2f} s CPU); ratio "
+          f"ingest / bare: wall {result['ratio_wall']:.2f}, CPU {result['ratio_cpu']:.2f}, API CPU "
+          f"{result['ratio_api_cpu']:.2f}; load average "
+          f"{load_before:.1f} before, {load_after:.1f} after")
     print(json.dumps(result))
 
 
