@@ -301,3 +301,10 @@ def test_a_missing_crc32c_names_the_extra(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "crc32c", None)  # as if the package were not installed
     r = ingest([tmp_path / "data"], tmp_path / "ds", mapping(), IngestConfig(skip_bad=True))
     assert len(r.bad) == 2 and "needs the `crc32c` package" in r.bad[0][1] and "carf[formats]" in r.bad[0][1]
+
+
+def test_inspect_of_the_folder_above_names_the_builder_folder(tmp_path):
+    src = copy(tmp_path)
+    with pytest.raises(CarfError, match="the TFDS builder folder: `carf inspect .*carf_rlds/1.0.0`"):
+        inspect_paths([tmp_path / "data"])
+    assert inspect_paths([src])["files"][0]["format"] == "rlds"

@@ -194,6 +194,10 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
     if fmt is None:
         hint = ("give one recording in it, e.g. `carf inspect FOLDER/ep_0001.mcap`" if p.is_dir()
                 else f"carf reads {READS}")
+        builder = next((f.parent for f in sorted(p.rglob("features.json")) if get("rlds").detect(f.parent)),
+                       None) if p.is_dir() else None
+        if builder is not None:  # a folder above an RLDS dataset's builder folder
+            hint = f"give one recording in it, or the TFDS builder folder: `carf inspect {builder}`"
         raise CarfError("a folder that is not a LeRobot dataset or a Zarr store" if p.is_dir() else "unknown format",
                         path=str(p),
                         hint=hint)
