@@ -308,3 +308,18 @@ def test_inspect_of_the_folder_above_names_the_builder_folder(tmp_path):
     with pytest.raises(CarfError, match="the TFDS builder folder: `carf inspect .*carf_rlds/1.0.0`"):
         inspect_paths([tmp_path / "data"])
     assert inspect_paths([src])["files"][0]["format"] == "rlds"
+
+
+def test_a_nan_in_a_step_names_the_shard_the_episode_and_the_step(tmp_path):
+    src = copy(tmp_path)
+    recs = all_records(src)
+    feats = R.parse_example(recs[0], path="", record=0)
+    values = list(feats["steps/observation/state"][1])
+    values[8 + 3] = float("nan")  # step 1, dimension 3
+    feats["steps/observation/state"] = ("float", values)
+    nan_id = f"{NAME}/episode_{hashlib.sha256(b'file_path:' + feats['episode_metadata/file_path'][1][0]).hexdigest()[:12]}"
+    recs[0] = R.encode_example(feats)
+    reshard(recs, src, [3, 3])
+    r = ingest([tmp_path / "data"], tmp_path / "ds", mapping(), IngestConfig(skip_bad=True))
+    assert len(r.bad) == 1 and r.bad[0][0].endswith("tfrecord-00000-of-00002") and r.episodes_added == 3
+    assert f"episode {nan_id}: state has nan at step 1 (dimension 3)" in r.bad[0][1], r.bad
