@@ -10,6 +10,18 @@ key ``result``, optionally no gripper at all, and a velocity array that can be e
 Every episode opens, closes on the block at ``CLOSE_S`` and opens again at ``OPEN_S``: K = 3. With
 ``bounce_s`` the width springs back open for that long, ``bounce_after_s`` after the grasp (chatter),
 before it settles closed.
+
+``write_hand_mcap`` writes a second, held-out-style layout (issue 25, item 6) with mcap_ros2's writer, whose
+gripper no field name gives away:
+
+    /arm/joint_states  sensor_msgs/JointState: position [6], velocity [6], effort [] (empty)   at 50 Hz
+    /teleop/cmd        teleop_msgs/Command: joint_velocity float64[6], grip (0 open | 1 close)  at 20 Hz
+    /hand/status       hand_msgs/Status: opening_mm (80 open .. the object's width, a ramp between),
+                       force_limit_n (constant), temperature_c (drifting), grasp_success (1.0 while
+                       the jaw rests on an object: it follows the command, but is named like an outcome)  at 30 Hz
+
+Episode ``ep`` has ``hand_subtasks(ep)`` subtasks (2 to 5): the command switches K - 1 times, and the jaw
+starts to move a few command steps later and ramps to its level at a finite speed.
 """
 
 from __future__ import annotations
@@ -131,3 +143,89 @@ def _write_protobuf(path: Path, streams: list[tuple[int, str, dict]], outcome: s
         if outcome is not None:
             w.add_metadata("outcome", {"result": outcome, "operator": "lab"})
         w.finish()
+
+
+# ---- the held-out-style hand layout (issue 25, item 6) ------------------------------------------------
+HAND_OPEN_MM = 80.0
+HAND_MSGDEFS = {
+    "teleop_msgs/msg/Command": "float64[6] joint_velocity\nfloat64 grip\n",
+    "hand_msgs/msg/Status": "float64 opening_mm\nfloat64 force_limit_n\nfloat32 temperature_c\nfloat64 grasp_success\n",
+}
+
+
+def hand_subtasks(ep: int) -> int:
+    """K of episode ``ep`` of the hand layout: 2, 3, 4, 5, 2, ..."""
+    return 2 + ep % 4
+
+
+def hand_timeline(ep: int) -> dict:
+    """The command's switch times (s), the episode's duration, the jaw's lag (s), speed (mm/s) and closed level."""
+    rng = np.random.default_rng(2500 + ep)
+    k = hand_subtasks(ep)
+    switches, t = [], 0.8 + rng.uniform(0, 0.6)
+    for _ in range(k - 1):
+        switches.append(t)
+        t += rng.uniform(1.2, 2.2)
+    return {"switches": np.asarray(switches), "duration_s": switches[-1] + rng.uniform(1.2, 2.0),
+            "lag_s": (3 + ep % 3) / 20.0, "speed_mm_s": rng.uniform(180, 320),
+            "closed_mm": 3.0 if ep % 6 == 5 else rng.uniform(20, 45), "rng": rng}
+
+
+def hand_opening(t_s: np.ndarray, switches: np.ndarray, lag_s: float, speed_mm_s: float, closed_mm: float) -> np.ndarray:
+    """The jaw opening (mm) at ``t_s``: from HAND_OPEN_MM, it moves toward the commanded level at ``speed_mm_s``
+    once ``lag_s`` has passed since the command switched (simulated in 1 ms steps)."""
+    dt = 0.001
+    grid = np.arange(0.0, float(np.max(t_s)) + 2 * dt, dt)
+    target = np.where(np.searchsorted(switches + lag_s, grid, side="right") % 2 == 1, closed_mm, HAND_OPEN_MM)
+    pos = np.empty(len(grid))
+    p = HAND_OPEN_MM
+    for i, goal in enumerate(target):
+        p += float(np.clip(goal - p, -speed_mm_s * dt, speed_mm_s * dt))
+        pos[i] = p
+    return np.interp(t_s, grid, pos)
+
+
+def write_hand_mcap(path: Path, ep: int = 0, *, follows: bool = True, constant: bool = False) -> Path:
+    """Episode ``ep`` of the hand layout (module docstring). ``follows=False``: the jaw still switches between two
+    levels, but at times of its own (the command's switches shifted by seconds); ``constant``: the jaw reports
+    HAND_OPEN_MM throughout (a status that is not streamed)."""
+    from ingest_fixtures import MSGDEFS
+    from mcap_ros2.writer import Writer
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tl = hand_timeline(ep)
+    rng, sw, dur = tl["rng"], tl["switches"], tl["duration_s"]
+    jaw_sw = sw if follows else np.sort((sw + rng.uniform(0.7, 1.1, len(sw)) * rng.choice([-1, 1], len(sw))
+                                         ).clip(0.3, dur - 0.5))
+    streams: list[tuple[int, str, dict]] = []
+    for i, t in enumerate(_times(50.0, dur)):
+        q = [float(0.4 * np.sin(0.02 * i + j + ep)) for j in range(6)]
+        streams.append((int(t), "/arm/joint_states", {
+            "header": {"stamp": {"sec": int(t // 1_000_000_000), "nanosec": int(t % 1_000_000_000)}, "frame_id": "base"},
+            "name": [f"joint{j + 1}" for j in range(6)], "position": q,
+            "velocity": [float(0.008 * np.cos(0.02 * i + j + ep)) for j in range(6)], "effort": []}))
+    for i, t in enumerate(_times(20.0, dur)):
+        ts = (t - T0) / 1e9
+        grip = float(np.searchsorted(sw, ts, side="right") % 2)
+        streams.append((int(t) + 1_000_000, "/teleop/cmd", {
+            "joint_velocity": [float(0.4 * np.cos(0.02 * 2.5 * i + j + ep)) for j in range(6)], "grip": grip}))
+    ht = _times(30.0, dur)
+    opening = hand_opening((ht - T0) / 1e9, jaw_sw, tl["lag_s"], tl["speed_mm_s"], tl["closed_mm"])
+    opening = np.clip(opening + rng.normal(0, 0.15, len(ht)), 0, None)
+    if constant:
+        opening = np.full(len(ht), HAND_OPEN_MM)
+    for i, (t, w) in enumerate(zip(ht, opening, strict=True)):
+        held = float(tl["closed_mm"] > 10 and w < tl["closed_mm"] + 1.0)  # the hand's own grasp flag: an outcome
+        streams.append((int(t) + 3_000_000, "/hand/status", {
+            "opening_mm": float(w), "force_limit_n": 40.0, "temperature_c": float(31.0 + 0.02 * i + 0.1 * ep),
+            "grasp_success": held}))
+    streams.sort(key=lambda r: r[0])
+    with open(path, "wb") as f:
+        w = Writer(f)
+        sch = {"/arm/joint_states": w.register_msgdef("sensor_msgs/msg/JointState", MSGDEFS["sensor_msgs/msg/JointState"]),
+               "/teleop/cmd": w.register_msgdef("teleop_msgs/msg/Command", HAND_MSGDEFS["teleop_msgs/msg/Command"]),
+               "/hand/status": w.register_msgdef("hand_msgs/msg/Status", HAND_MSGDEFS["hand_msgs/msg/Status"])}
+        for t, topic, msg in streams:
+            w.write_message(topic, sch[topic], msg, log_time=t, publish_time=t)
+        w.finish()
+    return path

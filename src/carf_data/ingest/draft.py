@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from carf_data.ingest.gripper_signal import follows, two_levels
 from carf_data.ingest.mapping import ClockSection, GripperSection, LabelsSection
 from carf_data.ingest.sources import field_stats as FS
 
@@ -195,7 +196,7 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     action_t, action_why, action_sure = _action_topic(data)
     state_cands = [t for t in data if t is not action_t]
     state_t = max(state_cands, key=lambda t: _score(t, _STATE) - _score(t, _GRIPPER) * 2, default=None)
-    grip = _gripper_candidate([t for t in data if t is not action_t], action_t)
+    grip, signal, grip_notes = _gripper_candidate(infos, [t for t in data if t is not action_t], action_t)
 
     def rate(t: dict[str, Any]) -> float | None:
         return float(np.median(t["rates"])) if t["rates"] else None
@@ -218,7 +219,7 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines.append("[fields]")
     state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if grip else None, drop_constant=True)
     lines += state_notes
-    objects = (_object_candidates(infos, state_t, state_specs, grip, action_t, _specs(action_t, varies)[0])
+    objects = (_object_candidates(infos, state_t, state_specs, grip, action_t, _specs(action_t, varies)[0], signal)
                if state_t is not None else None)
     if state_specs:
         sure = bool(_STATE.search(state_t["topic"]))
@@ -243,15 +244,16 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
         lines.append(f"action = {_list(action_specs)}" + ("" if action_sure and not const else "  # CHECK"))
     else:
         lines.append('# action = "/topic.field"  # CHECK: no action-like topic found (without it steps.action is empty)')
+    lines += grip_notes
     if grip:
-        lines.append(f"gripper = {_q(grip[2])}  # named like a gripper; observed {_num(grip[3])} .. {_num(grip[4])}")
+        lines.append(f"gripper = {_q(grip[2])}  # {_gripper_evidence(grip, signal, action_t)}")
     else:
         lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
     lines += _ee_lines(data)
     lines.append("")
 
     if grip:
-        lines += _gripper_section(grip, action_t, action_specs)
+        lines += _gripper_section(grip, action_t, action_specs, signal)
     if cams:
         lines.append("[cameras]")
         used: set[str] = set()
@@ -264,7 +266,8 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
 
 
 def _object_candidates(infos: list[dict[str, Any]], state_t: dict[str, Any], state_specs: list[str], grip,
-                       action_t: dict[str, Any] | None, action_specs: list[str]) -> dict[str, Any] | None:
+                       action_t: dict[str, Any] | None, action_specs: list[str],
+                       signal: dict[str, Any] | None = None) -> dict[str, Any] | None:
     """Object poses in the state: runs of 3 to OBJECT_POSE consecutive elements of a fixed-length state array
     that each move at least OBJECT_HELD_SHARE of their sampled motion while the gripper is closed (at both ends
     of a step between two samples), pooled over the files. Returns {"state": the state specs split around
@@ -273,8 +276,9 @@ def _object_candidates(infos: list[dict[str, Any]], state_t: dict[str, Any], sta
     if not grip or not state_specs:
         return None
     g_topic, g_stat, _spec, lo, hi = grip
-    cmd = _command_of(action_t, action_specs)
-    larger_open, _why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [])
+    cmd = _command_of(action_t, action_specs, signal["dim"] if signal else None)
+    larger_open, _why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [],
+                                   signal["follow"] if signal else None)
     mid = (lo + hi) / 2
     moved: dict[str, np.ndarray] = {}  # state spec -> per element: total sampled motion, motion while held
     closed_pairs = total_pairs = 0
@@ -396,30 +400,132 @@ def _specs(topic: dict[str, Any] | None, varies: dict[str, Any], exclude: str | 
     return specs, notes
 
 
-def _gripper_candidate(topics: list[dict[str, Any]], action_t: dict[str, Any] | None):
-    """(topic, stat, spec, lo, hi) of the field that looks most like the gripper, or None."""
+def _gripper_candidate(infos: list[dict[str, Any]], topics: list[dict[str, Any]], action_t: dict[str, Any] | None):
+    """((topic, stat, spec, lo, hi) of the field that looks most like the gripper, or None; its signal evidence
+    (``_signal_of``) or None; with no gripper, comment lines on the two-level fields that were not taken). Name and signal combine:
+    a field named like a gripper, or a scalar whose signal has two levels and follows an action dimension."""
     best = None
+    dims = _action_dims(infos, action_t)
+    notes: list[str] = []
     for t in topics:
         for s in _numeric_fields(t):
-            if not _GRIPPER.search(s["path"]) or "min" not in s:
+            if "min" not in s:
                 continue
             ln = s.get("len")
             if ln and (ln[0] != ln[1] or ln[0] == 0):
                 continue
+            named = bool(_GRIPPER.search(s["path"]))
+            signal = _signal_of(infos, t, s, dims) if not ln or ln[0] == 1 else None
+            if signal is not None and signal["follow"] is None and not named:
+                notes.append(f"# {s['path']} switches between two levels ({_levels_text(signal)}) but follows no action "
+                             "dimension: not taken as the gripper (map it by hand if it is one)")
+            if not named and (signal is None or signal["follow"] is None):
+                continue
             spec = s["path"] if not ln else f"{s['path']}[0]"
             lo, hi = ((s["element_min"][0], s["element_max"][0]) if ln and "element_min" in s else (s["min"], s["max"]))
-            score = (2 if not ln or ln[0] == 1 else 1) + (1 if hi > lo else -5)
-            if best is None or score > best[0]:
-                best = (score, t, s, spec, lo, hi)
-    return best[1:] if best else None
+            score = ((2 if not ln or ln[0] == 1 else 1) + (1 if hi > lo else -5) + (1 if named else 0)
+                     + (2 if signal else 0) + (4 if signal and signal["follow"] else 0))
+            tie = abs(signal["follow"].kappa) if signal and signal["follow"] else 0.0
+            if best is None or (score, tie) > (best[0], best[1]):
+                best = (score, tie, (t, s, spec, lo, hi), signal)
+    return (best[2], best[3], []) if best else (None, None, notes)  # the notes only where no gripper was found
 
 
-def _command_of(action_t: dict[str, Any] | None, action_specs: list[str]):
+def _per_file_stats(info: dict[str, Any], topic: str, path: str) -> tuple[list[int], dict[str, Any]] | None:
+    t = next((x for x in info.get("topics", []) if x["topic"] == topic), None)
+    s = next((x for x in t.get("stats", []) if x["path"] == path), None) if t else None
+    return (t.get("sample_times", []), s) if s else None
+
+
+def _series(infos: list[dict[str, Any]], topic: str, path: str, element: int | None):
+    """Per file: (sampled log times, sampled values) of a scalar field, or of one element of an array field; None
+    where the file lacks it."""
+    out = []
+    for info in infos:
+        found = _per_file_stats(info, topic, path)
+        if found is None:
+            out.append(None)
+            continue
+        times, s = found
+        vals = s.get("values") if element is None else [v[element] for v in s.get("element_values", [])
+                                                       if len(v) > element]
+        if element is None and vals is None and s.get("element_values"):
+            vals = [v[0] for v in s["element_values"] if v]
+        out.append((np.asarray(times, np.int64), np.asarray(vals, np.float64))
+                   if vals is not None and len(vals) == len(times) else None)
+    return out
+
+
+def _action_dims(infos: list[dict[str, Any]], action_t: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The action topic's dimensions that switch between two levels (a gripper command is one): per dimension its
+    field path, element (None for a scalar), a label and its per-file series."""
+    if action_t is None:
+        return []
+    dims = []
+    for s in _numeric_fields(action_t):
+        ln = s.get("len")
+        if ln and (ln[0] != ln[1] or not s.get("element_values")):
+            continue
+        for j in ([None] if not ln else range(ln[0])):
+            series = _series(infos, action_t["topic"], s["path"], j)
+            if two_levels([x[1] for x in series if x is not None]) is not None:
+                dims.append({"path": s["path"], "element": j, "series": series,
+                             "label": s["path"] if j is None else f"{s['path']}[{j}]"})
+    return dims
+
+
+def _signal_of(infos: list[dict[str, Any]], topic: dict[str, Any], stat: dict[str, Any],
+               dims: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """{"levels": the field's two levels, "follow": how it follows the action dimension ``dim`` (the one it agrees
+    with most) or None} for a scalar (or length-1) field that switches between two levels; None otherwise."""
+    series = _series(infos, topic["topic"], stat["path"], None)
+    levels = two_levels([x[1] for x in series if x is not None])
+    if levels is None:
+        return None
+    best = None
+    for d in dims:
+        f = follows(series, d["series"])
+        if f is not None and (best is None or abs(f.kappa) > abs(best[0].kappa)):
+            best = (f, d)
+    return {"levels": levels, "follow": best[0] if best else None, "dim": best[1] if best else None}
+
+
+def _levels_text(signal: dict[str, Any]) -> str:
+    lv = signal["levels"]
+    return (f"about {lv.high:.3g} and {lv.low:.3g}, {lv.near_share:.0%} of the samples at one; "
+            f"{lv.transitions_per_file:.1f} transitions per episode")
+
+
+def _gripper_evidence(grip, signal: dict[str, Any] | None, action_t: dict[str, Any] | None) -> str:
+    """The comment on the gripper line: the name, the two levels, the command it follows and the lag."""
+    named = _GRIPPER.search(grip[1]["path"])
+    parts = ["named like a gripper"] if named else []
+    if signal is not None:
+        parts.append("two levels, " + _levels_text(signal))
+        f = signal["follow"]
+        if f is not None:
+            rates = action_t.get("rates") if action_t else None
+            steps = round(f.lag_s * float(np.median(rates))) if rates else None
+            parts.append(f"follows {signal['dim']['label']} "
+                         + (f"{steps} step{'s' if steps != 1 else ''} ({f.lag_s:.2f} s) later" if steps is not None
+                            else f"{f.lag_s:.2f} s later")
+                         + f" (kappa {f.kappa:+.2f}: agreement beyond chance, negative when it falls as the command rises)")
+        else:
+            parts.append("follows no action dimension")
+    return "; ".join(parts) + f"; observed {_num(grip[3])} .. {_num(grip[4])}"
+
+
+def _command_of(action_t: dict[str, Any] | None, action_specs: list[str], followed: dict[str, Any] | None = None):
     """(index in the action vector counted from its end, min, max, sampled values or None, why) of the action
-    dimension that commands the gripper: a scalar field named like a gripper, else a last element that
-    only takes values in [-1, 1] (the usual +-1 command); None when neither is there."""
+    dimension that commands the gripper: the one the gripper's signal follows (``_signal_of``), else a scalar
+    field named like a gripper, else a last element that only takes values in [-1, 1] (the usual +-1 command);
+    None when none is there."""
     if action_t is None or not action_specs:
         return None
+    if followed is not None and followed["path"] in action_specs:
+        found = _followed_dim(action_t, action_specs, followed)
+        if found is not None:
+            return found
     offset, found = 0, None
     for spec in action_specs:
         s = action_t["stats_by_path"].get(spec, {})
@@ -436,8 +542,36 @@ def _command_of(action_t: dict[str, Any] | None, action_specs: list[str]):
     return None
 
 
-def _direction(grip, command, command_times) -> tuple[bool, str]:
-    """(larger means open, the reason)."""
+def _followed_dim(action_t: dict[str, Any], action_specs: list[str], followed: dict[str, Any]):
+    """``_command_of``'s tuple for the action dimension the gripper follows."""
+    offset = 0
+    widths = []
+    for spec in action_specs:
+        s = action_t["stats_by_path"].get(spec, {})
+        widths.append(s["len"][0] if s.get("len") else 1)
+    total = sum(widths)
+    for spec, width in zip(action_specs, widths, strict=True):
+        if spec == followed["path"]:
+            s = action_t["stats_by_path"].get(spec, {})
+            j = followed["element"]
+            if j is None:
+                if "min" not in s:
+                    return None
+                lo, hi, values = s["min"], s["max"], s.get("values")
+            else:
+                if "element_min" not in s or j >= len(s["element_min"]):
+                    return None
+                lo, hi = s["element_min"][j], s["element_max"][j]
+                values = [v[j] for v in s.get("element_values", [])] or None
+            return (offset + (j or 0) - total, lo, hi, values, f"{followed['label']}, which the gripper follows")
+        offset += width
+    return None
+
+
+def _direction(grip, command, command_times, follow=None) -> tuple[bool, str]:
+    """(larger means open, the reason): from the correlation with the gripper command's sampled values, else from
+    the sign of ``follow`` (``gripper_signal.Follow``: the command is the dimension the gripper follows), else from
+    the name."""
     _t, s, spec, _lo, _hi = grip
     if command is not None and s.get("values") and command[3]:
         corr = _correlation(np.asarray(grip[0].get("sample_times", []), np.int64), np.asarray(s["values"]),
@@ -446,6 +580,10 @@ def _direction(grip, command, command_times) -> tuple[bool, str]:
             larger_open = corr < 0
             return larger_open, (f"it {'falls' if larger_open else 'rises'} when the gripper command rises "
                                  f"(correlation {corr:+.2f}; the command's larger value is taken to close)")
+    if follow is not None:
+        larger_open = follow.kappa < 0
+        return larger_open, (f"it {'falls' if larger_open else 'rises'} when the command it follows rises "
+                             f"(kappa {follow.kappa:+.2f}; the command's larger value is taken to close)")
     name = spec[len(grip[0]["topic"]):]
     if _CLOSED_WORDS.search(name) and not _OPEN_WORDS.search(name):
         return False, "its name reads like a closing command or force (larger = more closed)"
@@ -468,10 +606,11 @@ def _correlation(gt: np.ndarray, gv: np.ndarray, ct: np.ndarray, cv: np.ndarray)
     return float(np.corrcoef(a, b)[0, 1])
 
 
-def _gripper_section(grip, action_t, action_specs) -> list[str]:
+def _gripper_section(grip, action_t, action_specs, signal: dict[str, Any] | None = None) -> list[str]:
     t, s, spec, lo, hi = grip
-    cmd = _command_of(action_t, action_specs)
-    larger_open, why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [])
+    cmd = _command_of(action_t, action_specs, signal["dim"] if signal else None)
+    larger_open, why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [],
+                                  signal["follow"] if signal else None)
     open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
     d = GripperSection()
     out = ["[gripper]", f"# {spec}: observed {_num(lo)} .. {_num(hi)}; larger = {'open' if larger_open else 'closed'}: "
