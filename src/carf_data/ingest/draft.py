@@ -16,10 +16,14 @@ Guesses, each written next to its evidence so a person can check it in one read:
 - **ee_pos**: x / y / z of a pose topic, else the first three elements of a field named like
   ``cartesian_position`` / ``eef_pos`` / ``tcp_pos`` (CHECK: metres, in that order);
 - **task**: the HDF5 ``env`` attribute, a metadata record's ``task``, else the recordings' folder (CHECK);
-- **gripper**: a scalar (or the first element of an array) whose name says grip / finger / claw,
-  outside the action topic, with its observed range; the direction (does larger mean open?) from the
-  sign of its correlation with the gripper command when there is one (assuming the command's larger
-  value closes, carf's default), else from its name (width / opening / position: larger = open);
+- **gripper**: outside the action topic, a scalar (or the first element of an array) whose name says grip /
+  finger / claw / jaw, or a scalar (or length-1 field) whose signal switches between two levels a few times
+  per episode and follows a two-level action dimension a few steps later (``gripper_signal``: the levels, the
+  transitions per episode, the dimension and the lag are on its line; name and signal combine, a field named
+  like an outcome is never one); its observed range; the direction (does larger mean open?) from the sign of
+  its correlation with the gripper command when there is one (assuming the command's larger value closes,
+  carf's default), else from the sign of its agreement with the dimension it follows, else from its name
+  (width / opening / position: larger = open); ``action_index`` is the dimension it follows when it follows one;
 - **objects**: windows of a fixed-length state array whose elements move only while the gripper is
   closed (at least ``OBJECT_HELD_SHARE`` of their sampled motion between two closed samples, over every
   file): an object's pose, x, y, z first, that the hand carries. The state is split at the window so that
