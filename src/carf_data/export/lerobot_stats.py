@@ -64,32 +64,71 @@ class _Edges:
         return np.where(j == NUM_BINS, self.stop, e)
 
     def bin_of(self, v: np.ndarray) -> np.ndarray:
-        """The largest j <= NUM_BINS - 1 with edge j <= v (edges do not decrease; edge 0 <= v)."""
-        lo = np.zeros(v.shape, np.int64)
-        hi = np.full(v.shape, NUM_BINS - 1, np.int64)
-        while (lo < hi).any():
-            mid = (lo + hi + 1) // 2
-            ok = self.at(mid) <= v
-            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid - 1)
-        return lo
+        """The largest j <= NUM_BINS - 1 with edge j <= v (edges do not decrease; edge 0 <= v).
+
+        The guess ``(v - start) / step`` is checked against the edges themselves and moved by one where it is
+        off; where that does not settle it (edges that rounding collapses onto few values), a binary search."""
+        shape = np.broadcast_shapes(v.shape, self.start.shape)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            guess = np.floor((v - self.start) / np.where(self.zero, 1, self.step))
+        j = np.clip(np.nan_to_num(guess, nan=0.0), 0, NUM_BINS - 1).astype(np.int64)
+        j = np.broadcast_to(np.where(self.zero, NUM_BINS - 1, j), shape).copy()
+        for _ in range(2):
+            j -= (j > 0) & (self.at(j) > v)
+            j += (j < NUM_BINS - 1) & (self.at(j + 1) <= v)
+        bad = ((j > 0) & (self.at(j) > v)) | ((j < NUM_BINS - 1) & (self.at(j + 1) <= v))
+        if bad.any():
+            lo = np.zeros(shape, np.int64)
+            hi = np.full(shape, NUM_BINS - 1, np.int64)
+            while (lo < hi).any():
+                mid = (lo + hi + 1) // 2
+                ok = self.at(mid) <= v
+                lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid - 1)
+            j = np.where(bad, lo, j)
+        return j
 
 
 def _quantile(edges: _Edges, target: np.ndarray, n: np.ndarray, kth: np.ndarray, below) -> np.ndarray:
     """LeRobot's ``_compute_single_quantile`` on its histogram, per element, for the target count q * n.
 
     With cumsum[k] = #(x < edge k+1) (k < NUM_BINS - 1) and n for the last bin, the bin of target t is the first k
-    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e)`` counts the values
-    < e (float64); ``target`` and ``n`` have one entry per row (episode)."""
-    target, n = target.reshape(-1, *([1] * (kth.ndim - 1))), n.reshape(-1, *([1] * (kth.ndim - 1)))
+    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e, m)`` counts the values
+    < e (float64), for edges e whose count is near m; ``target`` and ``n`` broadcast against ``kth``."""
+    m = np.ceil(target).astype(np.int64)
     idx = edges.bin_of(kth)
     lo_e, hi_e = edges.at(idx), edges.at(idx + 1)
-    before = below(lo_e)
-    after = np.where(idx < NUM_BINS - 1, below(hi_e), n)
+    before = below(lo_e, m - 1)
+    after = np.where(idx < NUM_BINS - 1, below(hi_e, m), n)
     in_bin = after - before
     with np.errstate(divide="ignore", invalid="ignore"):
         v = lo_e + (target - before) / in_bin * (hi_e - lo_e)
     v = np.where(in_bin == 0, lo_e, v)
     return np.where(idx == 0, edges.start, v).astype(np.float64)
+
+
+def _count_below(ordered: np.ndarray, starts: np.ndarray, lengths: np.ndarray, e: np.ndarray,
+                 hint: np.ndarray) -> np.ndarray:
+    """#(x < e) over each episode's sorted values: ``ordered[starts[r]:starts[r] + lengths[r], c]`` holds episode r's
+    values of dimension c in ascending order; ``e`` is (..., E, D), ``hint`` the likely count (checked: the answer
+    is it where the values on either side of it say so, else a binary search over the episode)."""
+    e = np.broadcast_to(e, np.broadcast_shapes(e.shape, hint.shape))
+    n = lengths[:, None]
+    col = np.arange(ordered.shape[1])
+    base = starts[:, None]
+    k = np.clip(np.broadcast_to(hint, e.shape), 0, n)
+
+    def value(i: np.ndarray) -> np.ndarray:  # ordered at position i of the episode (i < n)
+        return ordered[base + np.minimum(i, n - 1), col]
+
+    ok = ((k == 0) | (value(k - 1) < e)) & ((k == n) | ~(value(k) < e))
+    if not ok.all():
+        lo, hi = np.zeros(e.shape, np.int64), np.broadcast_to(n, e.shape).astype(np.int64)
+        for _ in range(int(lengths.max()).bit_length() + 1):
+            mid = (lo + hi) // 2
+            less = (mid < hi) & (value(mid) < e)
+            lo, hi = np.where(less, mid + 1, lo), np.where(less | (mid >= hi), hi, mid)
+        k = np.where(ok, k, lo)
+    return k.astype(np.float64)
 
 
 # ---- vector features ------------------------------------------------------------------------------
@@ -102,46 +141,48 @@ def episode_stats(values: np.ndarray, bounds: np.ndarray) -> dict[str, np.ndarra
     LeRobot's RunningQuantileStats after one ``update(batch)`` per episode (``_compute_basic_stats`` for an episode
     of one frame). The means are sums in the feature's dtype, whose bits depend on the order of the additions:
     they are taken over the episodes of one length at a time, stacked (S, n, D) and reduced along the frames as
-    ``np.mean(batch, axis=0)`` reduces one (n, D) episode. Min, max and the quantiles do not depend on an order:
-    they are computed for every episode at once."""
+    ``np.mean(batch, axis=0)`` reduces one (n, D) episode; each episode's values are sorted on the way. Min, max and
+    the quantiles do not depend on an order: they are computed for every episode and quantile at once."""
     flat = values.reshape(len(values), -1)
     n_eps, d = len(bounds) - 1, flat.shape[1]
     lengths, starts = np.diff(bounds), bounds[:-1]
-    targets = {key: [q * int(n) for n in lengths] for q, key in zip(QUANTILES, QUANTILE_KEYS, strict=True)}
-    kth = {key: np.zeros((n_eps, d), flat.dtype) for key in QUANTILE_KEYS}  # the ceil(q n)-th smallest value
+    ordered = np.empty_like(flat)  # each episode's values, sorted per dimension
     mean = std = None
     for n in np.unique(lengths):
         eps = np.flatnonzero(lengths == n)
-        x = flat[starts[eps][:, None] + np.arange(n)]  # (S, n, D), one episode per row
+        at = starts[eps][:, None] + np.arange(n)
+        x = flat[at]  # (S, n, D), one episode per row
         if n >= 2:
             m = np.mean(x, axis=1)
             sq = x**2
             m_sq = np.mean(sq, axis=1)
-            # The running update of a first batch: mean += (batch_mean - mean) * (n / n), a no-op kept for the dtype.
-            m += (np.mean(x, axis=1) - m) * (n / n)
-            m_sq += (np.mean(sq, axis=1) - m_sq) * (n / n)
+            # The running update of a first batch: mean += (batch_mean - mean) * (n / n), a no-op kept for the
+            # dtype (and for what it makes of inf: NaN); batch_mean is m again, the same sum in the same order.
+            m += (m - m) * (n / n)
+            m_sq += (m_sq - m_sq) * (n / n)
             s = np.sqrt(np.maximum(0, m_sq - m**2))
-            ordered = np.sort(x, axis=1)
-            for key in QUANTILE_KEYS:
-                kth[key][eps] = ordered[:, math.ceil(targets[key][eps[0]]) - 1]
+            ordered[at] = np.sort(x, axis=1)
         else:  # LeRobot's basic stats
             m, s = np.mean(x, axis=1), np.std(x, axis=1)
+            ordered[at] = x
         if mean is None:
             mean, std = np.empty((n_eps, d), m.dtype), np.empty((n_eps, d), s.dtype)
         mean[eps], std[eps] = m, s
     stats = {"min": np.minimum.reduceat(flat, starts, axis=0), "max": np.maximum.reduceat(flat, starts, axis=0),
              "mean": mean, "std": std, "count": lengths.astype(np.int64)[:, None]}
-    # The quantiles from the histogram between min - 1e-10 and max + 1e-10, every episode at once.
+    # The quantiles from the histogram between min - 1e-10 and max + 1e-10, every episode and quantile at once
+    # (axis 0: the quantile).
     edges = _Edges(stats["min"] - 1e-10, stats["max"] + 1e-10)
-    rows = np.repeat(np.arange(n_eps), lengths)
+    target = np.asarray(QUANTILES)[:, None, None] * lengths.astype(np.float64)[None, :, None]  # q * n, (Q, E, 1)
+    kth = ordered[starts[None, :, None] + np.ceil(target).astype(np.int64) - 1, np.arange(d)]  # m-th smallest
 
-    def below(e: np.ndarray) -> np.ndarray:
-        return np.add.reduceat(flat < e[rows], starts, axis=0, dtype=np.int64).astype(np.float64)
+    def below(e: np.ndarray, hint: np.ndarray) -> np.ndarray:
+        return _count_below(ordered, starts, lengths, e, hint)
 
+    got = _quantile(edges, target, lengths.astype(np.float64)[:, None], kth, below)
     one = lengths < 2
-    for key in QUANTILE_KEYS:
-        got = _quantile(edges, np.asarray(targets[key]), lengths.astype(np.float64), kth[key], below)
-        stats[key] = np.where(one[:, None], mean, got)  # one frame: the mean (basic stats)
+    for i, key in enumerate(QUANTILE_KEYS):
+        stats[key] = np.where(one[:, None], mean, got[i])  # one frame: the mean (basic stats)
     return stats
 
 
@@ -211,7 +252,7 @@ def image_stats(counts: np.ndarray, frames: np.ndarray) -> dict[str, np.ndarray]
     at_or_below = below_value[:, :, 1:]  # #(x <= v)
     rows, channels = np.arange(e)[:, None], np.arange(3)[None, :]
 
-    def below(edge: np.ndarray) -> np.ndarray:
+    def below(edge: np.ndarray, hint: np.ndarray) -> np.ndarray:
         k = np.clip(np.ceil(edge), 0, 256).astype(np.int64)  # the integers v < edge: v <= ceil(edge) - 1
         return below_value[rows, channels, k].astype(np.float64)
 
@@ -220,7 +261,7 @@ def image_stats(counts: np.ndarray, frames: np.ndarray) -> dict[str, np.ndarray]
         target = np.array([q * int(p) for p in pixels])
         m = np.array([math.ceil(t) for t in target])
         kth = np.argmax(at_or_below >= m[:, None, None], axis=2)  # the m-th smallest value of each channel
-        qs[key] = _quantile(edges, target, pixels.astype(np.float64), kth, below)
+        qs[key] = _quantile(edges, target[:, None], pixels.astype(np.float64)[:, None], kth, below)
     stats.update({"count": np.asarray(frames, np.int64).reshape(e, 1)})
     stats.update(qs)
     return {k: v if k == "count" else (v.reshape(e, -1, 1, 1) / 255.0) for k, v in stats.items()}
