@@ -233,6 +233,13 @@ def _column(values: Any, ft: dict[str, Any]) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, t.value_type), ft["shape"][0])
 
 
+def _nbytes(ft: dict[str, Any], frames: np.ndarray) -> np.ndarray:
+    """The Arrow size (``Array.nbytes``) of a fixed-width feature's column as ``_column`` builds it, for columns of
+    ``frames`` frames: one buffer of values (bits for a bool), no offsets, no validity."""
+    bits = 1 if ft["dtype"] == "bool" else 8 * np.dtype(ft["dtype"]).itemsize
+    return (frames.astype(np.int64) * int(np.prod(ft["shape"])) * bits + 7) // 8
+
+
 def _nested_lists(v: np.ndarray) -> pa.Array:
     """One row per episode of ``v`` (E, ...) as the Arrow column ``pa.array(v.tolist())`` infers (lists of lists of
     double, int64 or bool), built from the buffer instead of E Python lists."""
@@ -390,51 +397,59 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
     # LeRobot's per-episode statistics of every feature but the cameras, over whole columns (lerobot_stats).
     vector_stats = {k: stats.episode_stats(v, bounds) for k, v in cols.items()}
     image_counts = {cam: np.zeros((len(runs), 3, 256), np.int64) for cam in cameras}
-    sampled = np.array([len(stats.sample_indices(int(n))) for n in lengths], np.int64)
+    sampled = np.array([stats.estimate_num_samples(int(n)) for n in lengths], np.int64) if cameras else None
+    # Every other column as one Arrow array over all frames: an episode's part is a slice of it.
+    whole = {k: _column(cols[k], ft) for k, ft in feats.items() if ft["dtype"] != "image"}
+    fixed_bytes = sum(_nbytes(ft, lengths) for ft in feats.values() if ft["dtype"] != "image")
 
     tmp = outputs.scratch(target)
     try:
-        ep_meta: list[dict[str, int]] = []
-        pending: list[pa.Table] = []
-        pending_bytes, chunk_idx, file_idx = 0, 0, 0
+        file_of = np.zeros(len(runs), np.int64)  # the data file (counted over chunks) of each exported episode
+        pending: list[int] = []  # the episodes of the data file being filled
+        images: dict[str, list[pa.Array]] = {cam: [] for cam in cameras}  # their images, per camera
+        pending_bytes, files = 0, 0
 
         def flush() -> None:
             nonlocal pending, pending_bytes
             if pending:
+                chunk_idx, file_idx = divmod(files, CHUNKS_SIZE)
                 p = tmp / DATA_PATH.format(chunk_index=chunk_idx, file_index=file_idx)
                 p.parent.mkdir(parents=True, exist_ok=True)
-                pq.write_table(pa.concat_tables(pending), p, compression="snappy")
+                a, n = int(bounds[pending[0]]), int(bounds[pending[-1] + 1] - bounds[pending[0]])
+                parts = [pa.concat_arrays(images[k[len(IMAGES):]]) if ft["dtype"] == "image" else whole[k].slice(a, n)
+                         for k, ft in feats.items()]
+                pq.write_table(pa.Table.from_arrays(parts, schema=schema), p, compression="snappy")
             pending, pending_bytes = [], 0
+            for cam in cameras:
+                images[cam] = []
 
-        # Per exported episode: its images (as of each step), their size check and value counts, and its table
-        # (the data files split at episode boundaries as LeRobot's writer splits them).
+        # Per exported episode: its images (as of each step), their size check and value counts, and its size
+        # (the data files split at episode boundaries as LeRobot's writer splits them: by the episode tables'
+        # Arrow sizes).
         for e, (eid, a, b) in enumerate(zip(runs[S.EPISODE_ID].to_list(), bounds[:-1].tolist(), bounds[1:].tolist(),
                                             strict=True)):
-            n = b - a
-            arrays = [None if feats[k]["dtype"] == "image" else _column(cols[k][a:b], feats[k]) for k in feats]
+            n, nbytes, own = b - a, int(fixed_bytes[e]), {}
             for cam in cameras:
                 reader = readers[cam]
                 f = reader.episode(eid, sources[eid])
                 if f is None:
                     raise CarfError(f"has no images of camera {cam!r}", path=path, episode=eid,
                                     hint="leave the camera out with --no-cameras or another --camera")
-                images = _images_at(f, step[a:b])
-                reader.check_sizes(images, tuple(feats[IMAGES + cam]["shape"]), eid, path)
-                image_counts[cam][e] = reader.counts([images[i] for i in stats.sample_indices(n)])
-                ext = "png" if images[0][:4] == b"\x89PNG" else "jpg"
-                arrays[list(feats).index(IMAGES + cam)] = pa.StructArray.from_arrays(
-                    [pa.array(images, pa.binary()), pa.array(_frame_paths(n, ext), pa.string())],
-                    names=["bytes", "path"])
-            table = pa.Table.from_arrays(arrays, schema=schema)
-            if pending and pending_bytes + table.nbytes >= config.data_file_size_mb * 1024**2:
+                at = _images_at(f, step[a:b])
+                reader.check_sizes(at, tuple(feats[IMAGES + cam]["shape"]), eid, path)
+                image_counts[cam][e] = reader.counts([at[i] for i in stats.sample_indices(n)])
+                ext = "png" if at[0][:4] == b"\x89PNG" else "jpg"
+                own[cam] = pa.StructArray.from_arrays(
+                    [pa.array(at, pa.binary()), pa.array(_frame_paths(n, ext), pa.string())], names=["bytes", "path"])
+                nbytes += own[cam].nbytes
+            if pending and pending_bytes + nbytes >= config.data_file_size_mb * 1024**2:
                 flush()
-                file_idx += 1
-                if file_idx == CHUNKS_SIZE:
-                    chunk_idx, file_idx = chunk_idx + 1, 0
-            ep_meta.append({"data/chunk_index": chunk_idx, "data/file_index": file_idx, "dataset_from_index": a,
-                            "dataset_to_index": b})
-            pending.append(table)
-            pending_bytes += table.nbytes
+                files += 1
+            file_of[e] = files
+            pending.append(e)
+            for cam in cameras:
+                images[cam].append(own[cam])
+            pending_bytes += nbytes
             if on_episode:
                 on_episode(e + 1, len(runs))
         flush()
@@ -443,11 +458,16 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
                     for k in feats}
         total_stats = stats.aggregate(ep_stats)
         # meta/episodes: one row per episode, built column by column (what Table.from_pylist of the rows does).
-        ep_cols: dict[str, list[Any]] = {EPISODE_INDEX: list(range(len(runs))), "tasks": [[t] for t in runs[S.TASK]],
-                                         "length": lengths.tolist()}
-        ep_cols.update({k: [m[k] for m in ep_meta] for k in ep_meta[0]})
+        ep_cols: dict[str, Any] = {
+            EPISODE_INDEX: np.arange(len(runs), dtype=np.int64),
+            "tasks": pa.ListArray.from_arrays(pa.array(np.arange(len(runs) + 1, dtype=np.int32)),
+                                              pa.array(runs[S.TASK].to_list(), pa.string())),
+            "length": lengths.astype(np.int64)}
+        ep_cols.update({"data/chunk_index": file_of // CHUNKS_SIZE, "data/file_index": file_of % CHUNKS_SIZE,
+                        "dataset_from_index": bounds[:-1], "dataset_to_index": bounds[1:]})
         ep_cols.update({f"stats/{k}/{s}": _nested_lists(v) for k, ft in ep_stats.items() for s, v in ft.items()})
-        ep_cols.update({"meta/episodes/chunk_index": [0] * len(runs), "meta/episodes/file_index": [0] * len(runs)})
+        ep_cols.update({"meta/episodes/chunk_index": np.zeros(len(runs), np.int64),
+                        "meta/episodes/file_index": np.zeros(len(runs), np.int64)})
 
         ep_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
         ep_path.parent.mkdir(parents=True, exist_ok=True)
