@@ -110,24 +110,28 @@ def _count_below(ordered: np.ndarray, starts: np.ndarray, lengths: np.ndarray, e
                  hint: np.ndarray) -> np.ndarray:
     """#(x < e) over each episode's sorted values: ``ordered[starts[r]:starts[r] + lengths[r], c]`` holds episode r's
     values of dimension c in ascending order; ``e`` is (..., E, D), ``hint`` the likely count (checked: the answer
-    is it where the values on either side of it say so, else a binary search over the episode)."""
+    is it where the values on either side of it say so, else a binary search over the episode, for those only)."""
     e = np.broadcast_to(e, np.broadcast_shapes(e.shape, hint.shape))
-    n = lengths[:, None]
-    col = np.arange(ordered.shape[1])
-    base = starts[:, None]
-    k = np.clip(np.broadcast_to(hint, e.shape), 0, n)
+    n = np.broadcast_to(lengths[:, None], e.shape[-2:])
+    base = np.broadcast_to(starts[:, None], e.shape[-2:])
+    col = np.broadcast_to(np.arange(ordered.shape[1]), e.shape[-2:])
+    k = np.clip(np.broadcast_to(hint, e.shape), 0, n).astype(np.int64)
 
-    def value(i: np.ndarray) -> np.ndarray:  # ordered at position i of the episode (i < n)
-        return ordered[base + np.minimum(i, n - 1), col]
+    def value(i: np.ndarray, at: tuple[np.ndarray, ...] | None = None) -> np.ndarray:  # position i (< n) of the episode
+        b, c, m = (base, col, n) if at is None else (base[at[-2:]], col[at[-2:]], n[at[-2:]])
+        return ordered[b + np.minimum(i, m - 1), c]
 
     ok = ((k == 0) | (value(k - 1) < e)) & ((k == n) | ~(value(k) < e))
     if not ok.all():
-        lo, hi = np.zeros(e.shape, np.int64), np.broadcast_to(n, e.shape).astype(np.int64)
+        at = np.nonzero(~ok)
+        x, top = e[at], n[at[-2:]]
+        lo, hi = np.zeros(len(x), np.int64), top.astype(np.int64)
         for _ in range(int(lengths.max()).bit_length() + 1):
             mid = (lo + hi) // 2
-            less = (mid < hi) & (value(mid) < e)
+            less = (mid < hi) & (value(mid, at) < x)
             lo, hi = np.where(less, mid + 1, lo), np.where(less | (mid >= hi), hi, mid)
-        k = np.where(ok, k, lo)
+        k = k.copy()
+        k[at] = lo
     return k.astype(np.float64)
 
 
@@ -289,21 +293,22 @@ def aggregate(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np
     def side_by_side(name: str, f=lambda v: v) -> np.ndarray:  # (E, sum of sizes), float64
         return np.concatenate([f(stats[k][name]).reshape(n_eps, -1).astype(np.float64) for k in keys], axis=1)
 
-    mean, var = side_by_side("mean"), side_by_side("std", lambda s: s**2)
-    qs = {q: side_by_side(q) for q in QUANTILE_KEYS}
+    # The count-weighted means: the mean and every quantile, side by side (E, 1 + quantiles, sum of sizes).
+    weighted = np.stack([side_by_side(name) for name in ("mean", *QUANTILE_KEYS)], axis=1)
+    var = side_by_side("std", lambda s: s**2)
     count = np.concatenate([np.repeat(stats[k]["count"].reshape(n_eps, 1), s, axis=1) for k, s in
                             zip(keys, sizes, strict=True)], axis=1)
-    m, v, c = mean[0], var[0], count[0]
-    q = {k: x[0] for k, x in qs.items()}
+    w, v, c = weighted[0], var[0], count[0]
     std = None
     for e in range(1, n_eps):
         ce = count[e]
         total = c + ce
-        new_m = (m * c + mean[e] * ce) / total
-        new_var = ((v + (m - new_m) ** 2) * c + (var[e] + (mean[e] - new_m) ** 2) * ce) / total
+        new_w = (w * c + weighted[e] * ce) / total  # row 0: the new mean
+        m, new_m, mean_e = w[0], new_w[0], weighted[e, 0]
+        new_var = ((v + (m - new_m) ** 2) * c + (var[e] + (mean_e - new_m) ** 2) * ce) / total
         std = np.sqrt(new_var)
-        q = {k: (x * c + qs[k][e] * ce) / total for k, x in q.items()}
-        m, v, c = new_m, std**2, total
+        w, v, c = new_w, std**2, total
+    m, q = w[0], {key: w[1 + i] for i, key in enumerate(QUANTILE_KEYS)}
     out, at = {}, 0
     for k, size in zip(keys, sizes, strict=True):
         cut = slice(at, at + size)

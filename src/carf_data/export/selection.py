@@ -61,19 +61,18 @@ def check_classes(keep: Sequence[str]) -> tuple[str, ...]:
     return tuple(c for c in S.CLASSES if c in keep)
 
 
-def frame_weights(classes: np.ndarray, class_weights: Mapping[str, float]) -> np.ndarray:
-    """w_i of the module docstring for an array of class names."""
+def frame_weights(classes: np.ndarray | pl.Series, class_weights: Mapping[str, float]) -> np.ndarray:
+    """w_i of the module docstring for an array (or polars column) of class names."""
     lam = {c: float(class_weights.get(c, 0.0)) for c in S.CLASSES}
-    names, counts = np.unique(classes, return_counts=True)
-    n = dict(zip(names.tolist(), counts.tolist(), strict=True))
+    names = pl.Series(classes, dtype=pl.String)
+    counts = names.value_counts()
+    n = dict(zip(counts[names.name].to_list(), counts["count"].to_list(), strict=True))
     mass = sum(n[c] for c in n if lam[c] > 0)
     lam_sum = sum(lam[c] for c in n)
-    w = np.zeros(len(classes), np.float32)
     if mass == 0 or lam_sum == 0:
-        return w
-    for c, nc in n.items():
-        w[classes == c] = lam[c] / nc * mass / lam_sum
-    return w
+        return np.zeros(len(names), np.float32)
+    w = {c: lam[c] / nc * mass / lam_sum for c, nc in n.items()}  # a Python float, rounded once to float32
+    return names.replace_strict(w, return_dtype=pl.Float64).to_numpy().astype(np.float32)
 
 
 def select(episodes: pl.DataFrame, steps: pl.DataFrame, scores: pl.DataFrame, keep: Sequence[str],
@@ -103,7 +102,7 @@ def select(episodes: pl.DataFrame, steps: pl.DataFrame, scores: pl.DataFrame, ke
     short = runs.filter(pl.col("_len") < min_length)
     runs = runs.filter(pl.col("_len") >= min_length).with_row_index(RUN)
     df = df.join(runs.select("_run", RUN), on="_run", how="inner", maintain_order="left")
-    w = frame_weights(df[S.SEGMENT_CLASS].to_numpy(), class_weights)
+    w = frame_weights(df[S.SEGMENT_CLASS], class_weights)
     frames = df.select(S.EPISODE_ID, S.STEP, pl.col(S.SEGMENT_CLASS).alias(S.CLASS), S.IMPORTANCE,
                        pl.Series("weight", w), pl.col(RUN).cast(pl.Int64), *source)
     runs = runs.join(eps, on=S.EPISODE_ID, how="left", maintain_order="left").select(
