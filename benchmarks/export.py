@@ -5,7 +5,7 @@ floor, measured in the same run.
     python benchmarks/export.py --episodes 800 --repeats 1
     python benchmarks/export.py --episodes 40 --steps 150 --size 8
 
-Three things run on the same dataset, alternating, ``--repeats`` times each (median reported):
+Four things run on the same dataset, alternating, ``--repeats`` times each (median reported):
 
 - **export**: ``carf_data.export.lerobot.export_lerobot``, this tree;
 - **old**: the same function as it was at ``--old`` (default ``a238e81``, main before issue 30): its
@@ -13,10 +13,16 @@ Three things run on the same dataset, alternating, ``--repeats`` times each (med
   (nothing of it is kept in ``src/``): per episode, feature and dimension a 5000-bin ``np.histogram``, Pillow
   opening every frame for its size, a per-episode fold of the statistics;
 - **floor**: what any exporter pays: read the exported steps and the camera table and write the same frames
-  (state, action, the image bytes of every step) to one Parquet file with pyarrow, no statistics.
+  (state, action, the image bytes of every step) to one Parquet file with pyarrow, no statistics;
+- **write**: pyarrow alone writing the export's own Parquet tables (data, meta/episodes, tasks, provenance), read
+  back into memory beforehand: the part of an export that is writing once every number is known.
 
-Both exports must write the same files, byte for byte (checked after each pair). Printed: each time, the ratios
-old / export (the speed-up; issue 30's target is >= 5 at 800 episodes) and export / floor, and the machine's load
+Both exports must hold the same things (``same_export``, checked after each pair): the same files, the same
+numbers in each JSON file and the same table (values, types, metadata) in each Parquet file, leaving out what the
+old exporter did not write (the ``carf.label_source`` column with its feature and stats, the output marker,
+``meta/carf.json``). A data file's bytes are not compared: since issue 30 the export writes it from whole columns,
+not one Arrow chunk per episode, so its pages can fall elsewhere. Printed: each time, the ratios old / export (the
+speed-up; issue 30's target is >= 5 at 800 episodes), export / floor and export / write, and the machine's load
 average (``os.getloadavg``) before and after: the machine is shared, so only ratios from one run mean anything.
 With and without the camera.
 
@@ -91,10 +97,67 @@ def baseline(ds, out: Path, camera: bool) -> float:
     return time.perf_counter() - t0
 
 
-def same_files(a: Path, b: Path) -> bool:
-    fa = {p.relative_to(a): p.read_bytes() for p in a.rglob("*") if p.is_file() and p.name != "carf.json"}
-    fb = {p.relative_to(b): p.read_bytes() for p in b.rglob("*") if p.is_file() and p.name != "carf.json"}
-    return fa == fb  # meta/carf.json names the source folder only, identical too
+def write_floor(out: Path, tmp: Path) -> float:
+    """Seconds pyarrow alone takes to write the export's own Parquet tables (data, meta/episodes, tasks, ...),
+    already in memory, with the export's compression: what is left of an export once every number is known."""
+    tables = {p.relative_to(out): pq.read_table(p) for p in out.rglob("*.parquet")}
+    shutil.rmtree(tmp, ignore_errors=True)
+    t0 = time.perf_counter()
+    for rel, table in tables.items():
+        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, tmp / rel, compression="snappy")
+    return time.perf_counter() - t0
+
+
+LABEL_SOURCE = "carf.label_source"  # added to the export after the old exporter (a238e81): left out of the check
+
+
+def _without_label_source(obj):
+    if isinstance(obj, dict):
+        return {k: _without_label_source(v) for k, v in obj.items() if LABEL_SOURCE not in k}
+    if isinstance(obj, list):
+        return [_without_label_source(v) for v in obj]
+    return obj
+
+
+def _table(path: Path, drop: bool):
+    import json
+
+    t = pq.read_table(path)
+    meta = dict(t.schema.metadata or {})
+    if drop:
+        t = t.drop_columns([c for c in t.column_names if LABEL_SOURCE in c])
+        if b"huggingface" in meta:
+            meta[b"huggingface"] = json.dumps(_without_label_source(json.loads(meta[b"huggingface"])))
+    return t.replace_schema_metadata(None), {k: json.loads(v) if k == b"huggingface" else v for k, v in meta.items()}
+
+
+def same_export(new: Path, old: Path) -> str | None:
+    """None when the two exports hold the same things, else what differs. The same files; each JSON file the same
+    numbers (floats exactly) and each Parquet file the same table (values, types, metadata), leaving out what the
+    old exporter did not write: the ``carf.label_source`` column with its feature and stats, the output marker
+    ``.carf-output.json``, and ``meta/carf.json`` (the source folder, the label-source codes). Whether a Parquet
+    file's pages fall in the same places is not compared (the export writes each data file from whole columns)."""
+    import json
+
+    skip = {".carf-output.json", "carf.json"}
+    fn = {p.relative_to(new) for p in new.rglob("*") if p.is_file() and p.name not in skip}
+    fo = {p.relative_to(old) for p in old.rglob("*") if p.is_file() and p.name not in skip}
+    if fn != fo:
+        return f"files {sorted(map(str, fn ^ fo))}"
+    drop = LABEL_SOURCE not in (old / "meta/info.json").read_text()
+    for rel in sorted(fn):
+        if rel.suffix == ".json":
+            a = json.loads((new / rel).read_text())
+            if (_without_label_source(a) if drop else a) != json.loads((old / rel).read_text()):
+                return str(rel)
+        elif rel.suffix == ".parquet":
+            (ta, ma), (tb, mb) = _table(new / rel, drop), _table(old / rel, False)
+            if not (ta.equals(tb) and ma == mb):
+                return str(rel)
+        elif (new / rel).read_bytes() != (old / rel).read_bytes():
+            return str(rel)
+    return None
 
 
 def main() -> None:
@@ -114,7 +177,7 @@ def main() -> None:
         print(f"dataset: {args.episodes} episodes x {args.steps} steps, {args.size}x{args.size} JPEG per step, "
               f"scored in {time.perf_counter() - t0:.1f} s", flush=True)
         for camera in (True, False):
-            times: dict[str, list[float]] = {"export": [], "old": [], "floor": []}
+            times: dict[str, list[float]] = {"export": [], "old": [], "floor": [], "write": []}
             load0 = os.getloadavg()
             for _ in range(args.repeats):
                 shutil.rmtree(tmp / "out", ignore_errors=True)
@@ -126,17 +189,20 @@ def main() -> None:
                     t = time.perf_counter()
                     old.export_lerobot(ds, tmp / "out_old", old.ExportConfig(cameras=None if camera else ()))
                     times["old"].append(time.perf_counter() - t)
-                    if not same_files(tmp / "out", tmp / "out_old"):
-                        raise SystemExit("the two exports differ")
+                    differs = same_export(tmp / "out", tmp / "out_old")
+                    if differs:
+                        raise SystemExit(f"the two exports differ: {differs}")
                 shutil.rmtree(tmp / "base", ignore_errors=True)
                 times["floor"].append(baseline(ds, tmp / "base", camera))
+                times["write"].append(write_floor(tmp / "out", tmp / "write"))
             load1 = os.getloadavg()
-            e, b = float(np.median(times["export"])), float(np.median(times["floor"]))
+            e, b, w = (float(np.median(times[k])) for k in ("export", "floor", "write"))
             line = (f"camera {'yes' if camera else 'no '}: export {e:.2f} s ({r.episodes} episodes, {r.frames} frames, "
-                    f"{r.frames / e:,.0f} frames/s), floor {b:.2f} s, export/floor {e / b:.1f}x")
+                    f"{r.frames / e:,.0f} frames/s), floor {b:.2f} s, export/floor {e / b:.1f}x, pyarrow writing "
+                    f"the export's tables {w:.2f} s, export/write {e / w:.1f}x")
             if times["old"]:
                 o = float(np.median(times["old"]))
-                line += f"; old {o:.2f} s, old/export {o / e:.1f}x (same files)"
+                line += f"; old {o:.2f} s, old/export {o / e:.1f}x (the same export)"
             print(f"{line}; load {load0[0]:.1f} -> {load1[0]:.1f} (1-min), {load0[1]:.1f} -> {load1[1]:.1f} (5-min)",
                   flush=True)
 
