@@ -168,15 +168,25 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--old", default="a238e81", help="the git revision of the exporter to compare with")
     ap.add_argument("--no-old", action="store_true", help="skip the old exporter (it takes ~10x as long)")
+    ap.add_argument("--camera", choices=("both", "yes", "no"), default="both", help="export with the camera, "
+                    "without it, or both (in that order)")
+    ap.add_argument("--data", type=Path, help="keep the scored dataset here (made when absent, reused when present: "
+                                               "its size is the one it was made with)")
     args = ap.parse_args()
     old = None if args.no_old else old_exporter(args.old)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
-        ds = make(tmp / "ds", args.episodes, args.steps, args.size)
-        print(f"dataset: {args.episodes} episodes x {args.steps} steps, {args.size}x{args.size} JPEG per step, "
-              f"scored in {time.perf_counter() - t0:.1f} s", flush=True)
-        for camera in (True, False):
+        if args.data is not None and (args.data / "carf.json").exists():
+            from carf_data.core.store import Dataset
+
+            ds = Dataset.open(args.data)
+            print(f"dataset: {args.data} (made earlier; {len(ds.read(S.EPISODES))} episodes)", flush=True)
+        else:
+            ds = make(args.data or tmp / "ds", args.episodes, args.steps, args.size)
+            print(f"dataset: {args.episodes} episodes x {args.steps} steps, {args.size}x{args.size} JPEG per step, "
+                  f"scored in {time.perf_counter() - t0:.1f} s", flush=True)
+        for camera in {"both": (True, False), "yes": (True,), "no": (False,)}[args.camera]:
             times: dict[str, list[float]] = {"export": [], "old": [], "floor": [], "write": []}
             load0 = os.getloadavg()
             for _ in range(args.repeats):
