@@ -27,7 +27,12 @@ average (``os.getloadavg``) before and after: the machine is shared, so only rat
 With and without the camera.
 
 Measured 2026-12-18, 800 episodes (2 cores shared with ~8 developers, load 8-26): old/export 12.2x with the
-camera, 4.2x without; the same files both ways (docs/scale.md, "Fast paths").
+camera, 4.2x without (the files compared byte for byte, before label_source). After the second pass, the same day,
+``--data DIR --camera no --repeats 1`` on the same 800-episode dataset (docs/scale.md, "Fast paths"):
+
+    camera no : export 26.09 s (3789 episodes, 168000 frames, 6,439 frames/s), floor 3.47 s, export/floor 7.5x, pyarrow writing the export's tables 5.65 s, export/write 4.6x; old 667.11 s, old/export 25.6x (the same export); load 13.6 -> 18.5 (1-min), 13.3 -> 16.2 (5-min)
+
+The camera was not re-measured then.
 """
 
 from __future__ import annotations
