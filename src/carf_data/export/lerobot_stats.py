@@ -92,13 +92,13 @@ def _quantile(edges: _Edges, target: np.ndarray, n: np.ndarray, kth: np.ndarray,
     """LeRobot's ``_compute_single_quantile`` on its histogram, per element, for the target count q * n.
 
     With cumsum[k] = #(x < edge k+1) (k < NUM_BINS - 1) and n for the last bin, the bin of target t is the first k
-    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e, m)`` counts the values
-    < e (float64), for edges e whose count is near m; ``target`` and ``n`` broadcast against ``kth``."""
-    m = np.ceil(target).astype(np.int64)
+    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e, upper)`` counts the
+    values < e (float64), e the lower or the upper edge of the bin of ``kth``; ``target`` and ``n`` broadcast
+    against ``kth``."""
     idx = edges.bin_of(kth)
     lo_e, hi_e = edges.at(idx), edges.at(idx + 1)
-    before = below(lo_e, m - 1)
-    after = np.where(idx < NUM_BINS - 1, below(hi_e, m), n)
+    before = below(lo_e, False)
+    after = np.where(idx < NUM_BINS - 1, below(hi_e, True), n)
     in_bin = after - before
     with np.errstate(divide="ignore", invalid="ignore"):
         v = lo_e + (target - before) / in_bin * (hi_e - lo_e)
@@ -109,8 +109,10 @@ def _quantile(edges: _Edges, target: np.ndarray, n: np.ndarray, kth: np.ndarray,
 def _count_below(ordered: np.ndarray, starts: np.ndarray, lengths: np.ndarray, e: np.ndarray,
                  hint: np.ndarray) -> np.ndarray:
     """#(x < e) over each episode's sorted values: ``ordered[starts[r]:starts[r] + lengths[r], c]`` holds episode r's
-    values of dimension c in ascending order; ``e`` is (..., E, D), ``hint`` the likely count (checked: the answer
-    is it where the values on either side of it say so, else a binary search over the episode, for those only)."""
+    values of dimension c in ascending order; ``e`` is (..., E, D), ``hint`` where in ``ordered`` the first value
+    >= e likely lies (checked: the answer is it where the values on either side of it say so, else a binary search
+    over the episode, for those only)."""
+    hint = hint - starts[:, None]
     e = np.broadcast_to(e, np.broadcast_shapes(e.shape, hint.shape))
     n = np.broadcast_to(lengths[:, None], e.shape[-2:])
     base = np.broadcast_to(starts[:, None], e.shape[-2:])
@@ -133,6 +135,21 @@ def _count_below(ordered: np.ndarray, starts: np.ndarray, lengths: np.ndarray, e
         k = k.copy()
         k[at] = lo
     return k.astype(np.float64)
+
+
+def _runs(ordered: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each position of ``ordered`` (episodes' values sorted per dimension, episode r from ``starts[r]``): where
+    its run of equal values within the episode begins, and where it ends (one past its last)."""
+    n = len(ordered)
+    it = np.int32 if n < 2**31 - 1 else np.int64
+    new = np.ones(ordered.shape, bool)  # a run begins here
+    new[1:] = ordered[1:] != ordered[:-1]
+    new[starts] = True
+    first = np.maximum.accumulate(np.where(new, np.arange(n, dtype=it)[:, None], 0), axis=0)
+    last = np.ones(ordered.shape, bool)  # a run ends here
+    last[:-1] = new[1:]
+    end = np.minimum.accumulate(np.where(last, np.arange(1, n + 1, dtype=it)[:, None], n)[::-1], axis=0)[::-1]
+    return first, end
 
 
 # ---- vector features ------------------------------------------------------------------------------
@@ -180,8 +197,14 @@ def episode_stats(values: np.ndarray, bounds: np.ndarray) -> dict[str, np.ndarra
     target = np.asarray(QUANTILES)[:, None, None] * lengths.astype(np.float64)[None, :, None]  # q * n, (Q, E, 1)
     kth = ordered[starts[None, :, None] + np.ceil(target).astype(np.int64) - 1, np.arange(d)]  # m-th smallest
 
-    def below(e: np.ndarray, hint: np.ndarray) -> np.ndarray:
-        return _count_below(ordered, starts, lengths, e, hint)
+    # The likely counts below the edges of the k-th value's bin: the values before its run of equal values, and up
+    # to its end (a bin narrower than the gaps between the values holds that run only).
+    pos = starts[None, :, None] + np.ceil(target).astype(np.int64) - 1  # (Q, E, 1): where the k-th value lies
+    first, end = _runs(ordered, starts)
+    run = (first[pos, np.arange(d)], end[pos, np.arange(d)])  # (Q, E, D), positions in ordered
+
+    def below(e: np.ndarray, upper: bool) -> np.ndarray:
+        return _count_below(ordered, starts, lengths, e, run[upper])
 
     got = _quantile(edges, target, lengths.astype(np.float64)[:, None], kth, below)
     one = lengths < 2
@@ -256,7 +279,7 @@ def image_stats(counts: np.ndarray, frames: np.ndarray) -> dict[str, np.ndarray]
     at_or_below = below_value[:, :, 1:]  # #(x <= v)
     rows, channels = np.arange(e)[:, None], np.arange(3)[None, :]
 
-    def below(edge: np.ndarray, hint: np.ndarray) -> np.ndarray:
+    def below(edge: np.ndarray, upper: bool) -> np.ndarray:
         k = np.clip(np.ceil(edge), 0, 256).astype(np.int64)  # the integers v < edge: v <= ceil(edge) - 1
         return below_value[rows, channels, k].astype(np.float64)
 
