@@ -64,32 +64,92 @@ class _Edges:
         return np.where(j == NUM_BINS, self.stop, e)
 
     def bin_of(self, v: np.ndarray) -> np.ndarray:
-        """The largest j <= NUM_BINS - 1 with edge j <= v (edges do not decrease; edge 0 <= v)."""
-        lo = np.zeros(v.shape, np.int64)
-        hi = np.full(v.shape, NUM_BINS - 1, np.int64)
-        while (lo < hi).any():
-            mid = (lo + hi + 1) // 2
-            ok = self.at(mid) <= v
-            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid - 1)
-        return lo
+        """The largest j <= NUM_BINS - 1 with edge j <= v (edges do not decrease; edge 0 <= v).
+
+        The guess ``(v - start) / step`` is checked against the edges themselves and moved by one where it is
+        off; where that does not settle it (edges that rounding collapses onto few values), a binary search."""
+        shape = np.broadcast_shapes(v.shape, self.start.shape)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            guess = np.floor((v - self.start) / np.where(self.zero, 1, self.step))
+        j = np.clip(np.nan_to_num(guess, nan=0.0), 0, NUM_BINS - 1).astype(np.int64)
+        j = np.broadcast_to(np.where(self.zero, NUM_BINS - 1, j), shape).copy()
+        for _ in range(2):
+            j -= (j > 0) & (self.at(j) > v)
+            j += (j < NUM_BINS - 1) & (self.at(j + 1) <= v)
+        bad = ((j > 0) & (self.at(j) > v)) | ((j < NUM_BINS - 1) & (self.at(j + 1) <= v))
+        if bad.any():
+            lo = np.zeros(shape, np.int64)
+            hi = np.full(shape, NUM_BINS - 1, np.int64)
+            while (lo < hi).any():
+                mid = (lo + hi + 1) // 2
+                ok = self.at(mid) <= v
+                lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid - 1)
+            j = np.where(bad, lo, j)
+        return j
 
 
 def _quantile(edges: _Edges, target: np.ndarray, n: np.ndarray, kth: np.ndarray, below) -> np.ndarray:
     """LeRobot's ``_compute_single_quantile`` on its histogram, per element, for the target count q * n.
 
     With cumsum[k] = #(x < edge k+1) (k < NUM_BINS - 1) and n for the last bin, the bin of target t is the first k
-    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e)`` counts the values
-    < e (float64); ``target`` and ``n`` have one entry per row (episode)."""
-    target, n = target.reshape(-1, *([1] * (kth.ndim - 1))), n.reshape(-1, *([1] * (kth.ndim - 1)))
+    with cumsum[k] >= t: the bin of the m-th smallest value ``kth``, m = ceil(t). ``below(e, upper)`` counts the
+    values < e (float64), e the lower or the upper edge of the bin of ``kth``; ``target`` and ``n`` broadcast
+    against ``kth``."""
     idx = edges.bin_of(kth)
     lo_e, hi_e = edges.at(idx), edges.at(idx + 1)
-    before = below(lo_e)
-    after = np.where(idx < NUM_BINS - 1, below(hi_e), n)
+    before = below(lo_e, False)
+    after = np.where(idx < NUM_BINS - 1, below(hi_e, True), n)
     in_bin = after - before
     with np.errstate(divide="ignore", invalid="ignore"):
         v = lo_e + (target - before) / in_bin * (hi_e - lo_e)
     v = np.where(in_bin == 0, lo_e, v)
     return np.where(idx == 0, edges.start, v).astype(np.float64)
+
+
+def _count_below(ordered: np.ndarray, starts: np.ndarray, lengths: np.ndarray, e: np.ndarray,
+                 hint: np.ndarray) -> np.ndarray:
+    """#(x < e) over each episode's sorted values: ``ordered[starts[r]:starts[r] + lengths[r], c]`` holds episode r's
+    values of dimension c in ascending order; ``e`` is (..., E, D), ``hint`` where in ``ordered`` the first value
+    >= e likely lies (checked: the answer is it where the values on either side of it say so, else a binary search
+    over the episode, for those only)."""
+    hint = hint - starts[:, None]
+    e = np.broadcast_to(e, np.broadcast_shapes(e.shape, hint.shape))
+    n = np.broadcast_to(lengths[:, None], e.shape[-2:])
+    base = np.broadcast_to(starts[:, None], e.shape[-2:])
+    col = np.broadcast_to(np.arange(ordered.shape[1]), e.shape[-2:])
+    k = np.clip(np.broadcast_to(hint, e.shape), 0, n).astype(np.int64)
+
+    def value(i: np.ndarray, at: tuple[np.ndarray, ...] | None = None) -> np.ndarray:  # position i (< n) of the episode
+        b, c, m = (base, col, n) if at is None else (base[at[-2:]], col[at[-2:]], n[at[-2:]])
+        return ordered[b + np.minimum(i, m - 1), c]
+
+    ok = ((k == 0) | (value(k - 1) < e)) & ((k == n) | ~(value(k) < e))
+    if not ok.all():
+        at = np.nonzero(~ok)
+        x, top = e[at], n[at[-2:]]
+        lo, hi = np.zeros(len(x), np.int64), top.astype(np.int64)
+        for _ in range(int(lengths.max()).bit_length() + 1):
+            mid = (lo + hi) // 2
+            less = (mid < hi) & (value(mid, at) < x)
+            lo, hi = np.where(less, mid + 1, lo), np.where(less | (mid >= hi), hi, mid)
+        k = k.copy()
+        k[at] = lo
+    return k.astype(np.float64)
+
+
+def _runs(ordered: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each position of ``ordered`` (episodes' values sorted per dimension, episode r from ``starts[r]``): where
+    its run of equal values within the episode begins, and where it ends (one past its last)."""
+    n = len(ordered)
+    it = np.int32 if n < 2**31 - 1 else np.int64
+    new = np.ones(ordered.shape, bool)  # a run begins here
+    new[1:] = ordered[1:] != ordered[:-1]
+    new[starts] = True
+    first = np.maximum.accumulate(np.where(new, np.arange(n, dtype=it)[:, None], 0), axis=0)
+    last = np.ones(ordered.shape, bool)  # a run ends here
+    last[:-1] = new[1:]
+    end = np.minimum.accumulate(np.where(last, np.arange(1, n + 1, dtype=it)[:, None], n)[::-1], axis=0)[::-1]
+    return first, end
 
 
 # ---- vector features ------------------------------------------------------------------------------
@@ -102,46 +162,54 @@ def episode_stats(values: np.ndarray, bounds: np.ndarray) -> dict[str, np.ndarra
     LeRobot's RunningQuantileStats after one ``update(batch)`` per episode (``_compute_basic_stats`` for an episode
     of one frame). The means are sums in the feature's dtype, whose bits depend on the order of the additions:
     they are taken over the episodes of one length at a time, stacked (S, n, D) and reduced along the frames as
-    ``np.mean(batch, axis=0)`` reduces one (n, D) episode. Min, max and the quantiles do not depend on an order:
-    they are computed for every episode at once."""
+    ``np.mean(batch, axis=0)`` reduces one (n, D) episode; each episode's values are sorted on the way. Min, max and
+    the quantiles do not depend on an order: they are computed for every episode and quantile at once."""
     flat = values.reshape(len(values), -1)
     n_eps, d = len(bounds) - 1, flat.shape[1]
     lengths, starts = np.diff(bounds), bounds[:-1]
-    targets = {key: [q * int(n) for n in lengths] for q, key in zip(QUANTILES, QUANTILE_KEYS, strict=True)}
-    kth = {key: np.zeros((n_eps, d), flat.dtype) for key in QUANTILE_KEYS}  # the ceil(q n)-th smallest value
+    ordered = np.empty_like(flat)  # each episode's values, sorted per dimension
     mean = std = None
     for n in np.unique(lengths):
         eps = np.flatnonzero(lengths == n)
-        x = flat[starts[eps][:, None] + np.arange(n)]  # (S, n, D), one episode per row
+        at = starts[eps][:, None] + np.arange(n)
+        x = flat[at]  # (S, n, D), one episode per row
         if n >= 2:
             m = np.mean(x, axis=1)
             sq = x**2
             m_sq = np.mean(sq, axis=1)
-            # The running update of a first batch: mean += (batch_mean - mean) * (n / n), a no-op kept for the dtype.
-            m += (np.mean(x, axis=1) - m) * (n / n)
-            m_sq += (np.mean(sq, axis=1) - m_sq) * (n / n)
+            # The running update of a first batch: mean += (batch_mean - mean) * (n / n), a no-op kept for the
+            # dtype (and for what it makes of inf: NaN); batch_mean is m again, the same sum in the same order.
+            m += (m - m) * (n / n)
+            m_sq += (m_sq - m_sq) * (n / n)
             s = np.sqrt(np.maximum(0, m_sq - m**2))
-            ordered = np.sort(x, axis=1)
-            for key in QUANTILE_KEYS:
-                kth[key][eps] = ordered[:, math.ceil(targets[key][eps[0]]) - 1]
+            ordered[at] = np.sort(x, axis=1)
         else:  # LeRobot's basic stats
             m, s = np.mean(x, axis=1), np.std(x, axis=1)
+            ordered[at] = x
         if mean is None:
             mean, std = np.empty((n_eps, d), m.dtype), np.empty((n_eps, d), s.dtype)
         mean[eps], std[eps] = m, s
     stats = {"min": np.minimum.reduceat(flat, starts, axis=0), "max": np.maximum.reduceat(flat, starts, axis=0),
              "mean": mean, "std": std, "count": lengths.astype(np.int64)[:, None]}
-    # The quantiles from the histogram between min - 1e-10 and max + 1e-10, every episode at once.
+    # The quantiles from the histogram between min - 1e-10 and max + 1e-10, every episode and quantile at once
+    # (axis 0: the quantile).
     edges = _Edges(stats["min"] - 1e-10, stats["max"] + 1e-10)
-    rows = np.repeat(np.arange(n_eps), lengths)
+    target = np.asarray(QUANTILES)[:, None, None] * lengths.astype(np.float64)[None, :, None]  # q * n, (Q, E, 1)
+    kth = ordered[starts[None, :, None] + np.ceil(target).astype(np.int64) - 1, np.arange(d)]  # m-th smallest
 
-    def below(e: np.ndarray) -> np.ndarray:
-        return np.add.reduceat(flat < e[rows], starts, axis=0, dtype=np.int64).astype(np.float64)
+    # The likely counts below the edges of the k-th value's bin: the values before its run of equal values, and up
+    # to its end (a bin narrower than the gaps between the values holds that run only).
+    pos = starts[None, :, None] + np.ceil(target).astype(np.int64) - 1  # (Q, E, 1): where the k-th value lies
+    first, end = _runs(ordered, starts)
+    run = (first[pos, np.arange(d)], end[pos, np.arange(d)])  # (Q, E, D), positions in ordered
 
+    def below(e: np.ndarray, upper: bool) -> np.ndarray:
+        return _count_below(ordered, starts, lengths, e, run[upper])
+
+    got = _quantile(edges, target, lengths.astype(np.float64)[:, None], kth, below)
     one = lengths < 2
-    for key in QUANTILE_KEYS:
-        got = _quantile(edges, np.asarray(targets[key]), lengths.astype(np.float64), kth[key], below)
-        stats[key] = np.where(one[:, None], mean, got)  # one frame: the mean (basic stats)
+    for i, key in enumerate(QUANTILE_KEYS):
+        stats[key] = np.where(one[:, None], mean, got[i])  # one frame: the mean (basic stats)
     return stats
 
 
@@ -211,7 +279,7 @@ def image_stats(counts: np.ndarray, frames: np.ndarray) -> dict[str, np.ndarray]
     at_or_below = below_value[:, :, 1:]  # #(x <= v)
     rows, channels = np.arange(e)[:, None], np.arange(3)[None, :]
 
-    def below(edge: np.ndarray) -> np.ndarray:
+    def below(edge: np.ndarray, upper: bool) -> np.ndarray:
         k = np.clip(np.ceil(edge), 0, 256).astype(np.int64)  # the integers v < edge: v <= ceil(edge) - 1
         return below_value[rows, channels, k].astype(np.float64)
 
@@ -220,7 +288,7 @@ def image_stats(counts: np.ndarray, frames: np.ndarray) -> dict[str, np.ndarray]
         target = np.array([q * int(p) for p in pixels])
         m = np.array([math.ceil(t) for t in target])
         kth = np.argmax(at_or_below >= m[:, None, None], axis=2)  # the m-th smallest value of each channel
-        qs[key] = _quantile(edges, target, pixels.astype(np.float64), kth, below)
+        qs[key] = _quantile(edges, target[:, None], pixels.astype(np.float64)[:, None], kth, below)
     stats.update({"count": np.asarray(frames, np.int64).reshape(e, 1)})
     stats.update(qs)
     return {k: v if k == "count" else (v.reshape(e, -1, 1, 1) / 255.0) for k, v in stats.items()}
@@ -248,21 +316,22 @@ def aggregate(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np
     def side_by_side(name: str, f=lambda v: v) -> np.ndarray:  # (E, sum of sizes), float64
         return np.concatenate([f(stats[k][name]).reshape(n_eps, -1).astype(np.float64) for k in keys], axis=1)
 
-    mean, var = side_by_side("mean"), side_by_side("std", lambda s: s**2)
-    qs = {q: side_by_side(q) for q in QUANTILE_KEYS}
+    # The count-weighted means: the mean and every quantile, side by side (E, 1 + quantiles, sum of sizes).
+    weighted = np.stack([side_by_side(name) for name in ("mean", *QUANTILE_KEYS)], axis=1)
+    var = side_by_side("std", lambda s: s**2)
     count = np.concatenate([np.repeat(stats[k]["count"].reshape(n_eps, 1), s, axis=1) for k, s in
                             zip(keys, sizes, strict=True)], axis=1)
-    m, v, c = mean[0], var[0], count[0]
-    q = {k: x[0] for k, x in qs.items()}
+    w, v, c = weighted[0], var[0], count[0]
     std = None
     for e in range(1, n_eps):
         ce = count[e]
         total = c + ce
-        new_m = (m * c + mean[e] * ce) / total
-        new_var = ((v + (m - new_m) ** 2) * c + (var[e] + (mean[e] - new_m) ** 2) * ce) / total
+        new_w = (w * c + weighted[e] * ce) / total  # row 0: the new mean
+        m, new_m, mean_e = w[0], new_w[0], weighted[e, 0]
+        new_var = ((v + (m - new_m) ** 2) * c + (var[e] + (mean_e - new_m) ** 2) * ce) / total
         std = np.sqrt(new_var)
-        q = {k: (x * c + qs[k][e] * ce) / total for k, x in q.items()}
-        m, v, c = new_m, std**2, total
+        w, v, c = new_w, std**2, total
+    m, q = w[0], {key: w[1 + i] for i, key in enumerate(QUANTILE_KEYS)}
     out, at = {}, 0
     for k, size in zip(keys, sizes, strict=True):
         cut = slice(at, at + size)
