@@ -19,6 +19,8 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from carf_train.config import MAX_HOLDOUT  # cheap (no torch): the held-out share's bound, defined there
+
 console = Console()
 err_console = Console(stderr=True)
 
@@ -34,6 +36,16 @@ def progress_bar(transient: bool = False) -> Progress:
         console=err_console,
         transient=transient,
     )
+
+
+JSON_HELP = "Print the result as one JSON object on stdout (the progress bar and warnings stay on stderr)."
+
+
+def print_json(obj: dict) -> None:
+    """``--json``: one JSON object on stdout, what the command's human output says (paths as strings)."""
+    import json
+
+    console.print_json(json.dumps(obj, default=str))
 
 
 @contextmanager
@@ -103,7 +115,7 @@ RANGES: dict[str, Range] = {
     "--success": COUNT0, "--failures": COUNT0, "--natural": COUNT0, "--natural-sigma": NON_NEGATIVE,
     "--stop-after": COUNT, "--image-size": Range(16, 4096), "--image-hz": Range(0.1, 1e3),
     "--jpeg-quality": Range(1, 95), "--noise": NON_NEGATIVE, "--remove": Range(0, 2**63 - 1),
-    "--port": PORT, "--fail-batch-size": COUNT,
+    "--port": PORT, "--fail-batch-size": COUNT, "--holdout-fraction": Range(0, MAX_HOLDOUT), "--samples": COUNT,
 }
 
 

@@ -147,6 +147,8 @@ class ChunkData:
     proprio_columns: list[int] | None = None  # the steps.state columns `states` holds (None: all of them)
     camera_info: dict[str, Any] = field(default_factory=dict)  # camera -> {"codec", "every"} (camera.CameraFrames)
     warnings: list[str] = field(default_factory=list)  # said once by `carf train` (e.g. no proprio role)
+    # the episodes left out of these chunks (held_out_episodes): {"success": [...], "failed": [...]}; empty: none
+    held_out: dict[str, list[str]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.cls.shape[0])
@@ -323,16 +325,46 @@ def dataset_norm(path: str | os.PathLike) -> NormStats:
     return fit_norm(curated, steps)
 
 
+def held_out_episodes(path: str | os.PathLike, curated: pl.DataFrame, fraction: float) -> dict[str, list[str]]:
+    """The episodes a run with ``holdout_fraction`` does not train on (`carf eval RUN --dataset DS` evaluates
+    on them): of the successful episodes (those with `success` chunks in ``curated``) and of the failed
+    episodes (`episodes`), each, ``max(1, round(fraction * n))`` but never all of a kind (none of a kind with
+    fewer than 2 episodes, none when ``fraction`` is 0): those whose sha256(episode_id) sorts first. The
+    choice depends on the episode ids alone, so every method and seed trained on a dataset holds out the same
+    episodes, and adding recordings moves an episode into the held-out set only if its hash sorts before."""
+    import hashlib
+
+    if not fraction:
+        return {}
+    ok = sorted(curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).get_column(S.EPISODE_ID).unique().to_list())
+    eps = Dataset.open(path).read(S.EPISODES, [S.EPISODE_ID, S.SUCCESS])
+    bad = sorted(eps.filter(pl.col(S.SUCCESS) == False).get_column(S.EPISODE_ID).to_list())  # noqa: E712
+
+    def pick(ids: list[str]) -> list[str]:
+        if len(ids) < 2:
+            return []
+        k = min(len(ids) - 1, max(1, round(fraction * len(ids))))
+        return sorted(sorted(ids, key=lambda e: hashlib.sha256(e.encode()).hexdigest())[:k])
+
+    return {"success": pick(ok), "failed": pick(bad)}
+
+
 def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "repeat_last",
                 norm: NormStats | None = None, failed: str = FAILED_CURATED, soft_width: float = SOFT_WIDTH,
-                importance: bool = False, cameras: tuple[str, ...] = (), image_size: int | None = None) -> ChunkData:
+                importance: bool = False, cameras: tuple[str, ...] = (), image_size: int | None = None,
+                holdout: float = 0.0) -> ChunkData:
     """The training chunks of a dataset: its successful-episode chunks first (sorted, the same for every
     method), then the failed-episode chunks ``failed`` names (``config.FAILED_CHUNKS``; module docstring);
     ``importance``: every chunk's g from `scores` (ra_bc); ``cameras``: the frames of these cameras and
     the proprioceptive state (module docstring), decoded at ``image_size`` (None: the recorded size, at
-    most ``config.IMAGE_SIZE``)."""
+    most ``config.IMAGE_SIZE``); ``holdout``: the episodes ``held_out_episodes`` picks at this fraction are
+    left out (of the chunks and of the normalisation), and named in the result's ``held_out``."""
     curated, _ = load_tables(path, steps=False)
     where = str(Path(path))
+    held = held_out_episodes(path, curated, holdout)
+    left_out = [e for ids in held.values() for e in ids]
+    if left_out:
+        curated = curated.filter(~pl.col(S.EPISODE_ID).is_in(left_out))
     cols = [S.EPISODE_ID, S.START_STEP, S.CLASS]
     ok = curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).select(cols).sort(cols[:2])
     if failed == FAILED_NONE:
@@ -347,11 +379,19 @@ def load_chunks(path: str | os.PathLike, horizon: int, n_obs: int, pad: str = "r
     else:
         raise ValueError(f"unknown failed-chunk set {failed!r}")
     rows = pl.concat([ok, fail.select(ok.columns)])
+    if left_out:  # the failed chunks of every_failed_chunk / soft_rows come from `scores` too
+        rows = rows.filter(~pl.col(S.EPISODE_ID).is_in(left_out))
     if importance:
         rows = _with_importance(path, rows)
     steps = _steps_of(path, rows)
     norm = norm or fit_norm(curated, steps)  # the statistics of the curated successes, as for every method
     data = build_chunks(rows, steps, horizon, n_obs, pad, norm=norm, where=where)
+    data.held_out = held
+    if holdout and not held["success"]:
+        n_ok = curated.filter(pl.col(S.CLASS) == S.SUCCESS_CLASS).get_column(S.EPISODE_ID).n_unique()
+        data.warnings.append(f"--holdout-fraction {holdout:g} holds out no successful episode (the dataset has "
+                             f"{n_ok}; at least 2 are needed): `carf eval RUN --dataset DS` will have nothing to "
+                             "evaluate on")
     return with_cameras(data, path, steps, cameras, image_size) if cameras else data
 
 

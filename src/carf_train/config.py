@@ -67,6 +67,9 @@ IMAGE_SIZE = 64
 # TrainConfig's fields that exist only for a camera policy (left out of config.json without a camera).
 VISION_FIELDS = ("cameras", "image_size")
 
+# The most of a kind of episode (successful, failed) a run may hold out for `carf eval RUN --dataset DS`.
+MAX_HOLDOUT = 0.5
+
 BALANCE_QUOTA = "quota"
 BALANCE_UNIFORM = "uniform"
 
@@ -115,6 +118,11 @@ class TrainConfig:
     # left out of config.json when no camera is named, so a state run's configuration reads as before.
     cameras: tuple[str, ...] = ()
     image_size: int | None = None
+    # -- held out (issue 24): this share of the successful and of the failed episodes is left out of training,
+    # the same episodes for every method and seed (chunks.held_out_episodes), for `carf eval RUN --dataset DS`;
+    # 0: every episode trains (and offline evaluation is refused). Left out of config.json when 0, so that a
+    # run's configuration reads (and fingerprints) as before; the episodes held out are in extra.held_out.
+    holdout_fraction: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)  # provenance (dataset, preset), not hyper-parameters
 
     def __post_init__(self) -> None:
@@ -146,6 +154,9 @@ class TrainConfig:
             raise CarfError(f"soft_width={self.soft_width} must be > 0")
         if self.fail_batch_size is not None and self.fail_batch_size < 1:
             raise CarfError(f"fail_batch_size={self.fail_batch_size} must be >= 1")
+        if not 0 <= self.holdout_fraction <= MAX_HOLDOUT:
+            raise CarfError(f"holdout_fraction={self.holdout_fraction} must be in [0, {MAX_HOLDOUT}]",
+                            hint="e.g. --holdout-fraction 0.2")
 
     @property
     def fail_size(self) -> int:
@@ -165,6 +176,8 @@ class TrainConfig:
         if not self.cameras:  # a state policy: the configuration reads (and fingerprints) as before issue 29
             for k in VISION_FIELDS:
                 d.pop(k)
+        if not self.holdout_fraction:  # nothing held out: as before issue 24's held-out split
+            d.pop("holdout_fraction")
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
@@ -189,6 +202,7 @@ class EvalConfig:
     guidance_scale: float | None = None  # cgfm only; None: the run's TrainConfig.guidance_scale
     task: str = "pick_lift"
     threads: int = 1  # torch CPU threads (0: torch's default)
+    samples: int = 4  # offline (--dataset): chunks sampled per recorded chunk, each from its own noise
 
 
 # The paper's optimiser settings (section IV-A): a budget in epochs, so its step count grows with the data.

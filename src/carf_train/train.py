@@ -17,7 +17,8 @@
        RUN/model.safetensors       EMA weights (what `carf eval` runs)
        RUN/model_last.safetensors  the raw weights after the last step
        RUN/norm.safetensors        state/action mean and std
-       RUN/config.json             the full TrainConfig (+ dataset, dims, class counts in `extra`)
+       RUN/config.json             the full TrainConfig (+ dataset, dims, class counts, and with
+                                   --holdout-fraction the episodes held out, in `extra`)
        RUN/metrics.csv             per epoch: loss and each term (L_suc, L_suc|fail, L_fail|fail, repulsion)
        RUN/summary.json            steps, epochs, seconds, class counts, the chunks of each class the
                                    batches drew (in all, and per step mean / min / max), the repulsion's activity,
@@ -210,7 +211,9 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     if data is None:
         data = load_chunks(dataset, cfg.horizon, cfg.n_obs, cfg.pad, norm=norm, failed=FAILED_CHUNKS[cfg.method],
                            soft_width=cfg.soft_width, importance=cfg.method == RA_BC, cameras=cfg.cameras,
-                           image_size=cfg.image_size)
+                           image_size=cfg.image_size, holdout=cfg.holdout_fraction)
+    if cfg.holdout_fraction and not data.held_out:
+        raise ValueError("cfg.holdout_fraction > 0 but the chunks given hold nothing out (load_chunks(holdout=...))")
     if data.cameras != cfg.cameras:
         raise ValueError(f"the chunks hold cameras {data.cameras}, the configuration names {cfg.cameras}")
     if cfg.cameras:
@@ -314,7 +317,8 @@ def train(dataset: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig, 
     if rank == 0:
         cfg.extra = {**cfg.extra, "dataset": str(dataset), "state_dim": data.full_state_dim,
                      "action_dim": data.action_dim, "class_counts": class_counts, "world_size": world,
-                     "class_index": CLASS_INDEX, "replica_spread": spread}
+                     "class_index": CLASS_INDEX, "replica_spread": spread,
+                     **({"held_out": data.held_out} if data.held_out else {})}
         if cfg.cameras:  # what `carf eval` needs to rebuild the observation (module docstring)
             cfg.extra["vision"] = {"proprio_columns": data.proprio_columns, "cameras": data.camera_info}
         result.chunk_error = chunk_errors(ema.model, data)  # what the repulsion's margin sees at the end
@@ -392,6 +396,7 @@ def write_run(out: Path, cfg: TrainConfig, model: nn.Module, ema_model: nn.Modul
              "repulsion_ratio": result.repulsion_ratio, "world_size": result.world_size,
              "batch_class_counts": result.batch_class_counts,
              "margin": margin_over_training(metrics), "chunk_error": result.chunk_error,
+             **({"held_out": cfg.extra["held_out"]} if cfg.extra.get("held_out") else {}),
              **({"warnings": result.warnings} if result.warnings else {})}, indent=2))
     _save_weights(ema_model, out / "model.safetensors")
     _save_weights(model, out / "model_last.safetensors")
