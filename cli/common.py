@@ -115,7 +115,7 @@ RANGES: dict[str, Range] = {
     "--success": COUNT0, "--failures": COUNT0, "--natural": COUNT0, "--natural-sigma": NON_NEGATIVE,
     "--stop-after": COUNT, "--image-size": Range(16, 4096), "--image-hz": Range(0.1, 1e3),
     "--jpeg-quality": Range(1, 95), "--noise": NON_NEGATIVE, "--remove": Range(0, 2**63 - 1),
-    "--port": PORT, "--fail-batch-size": COUNT, "--holdout-fraction": Range(0, MAX_HOLDOUT), "--samples": COUNT,
+    "--port": PORT, "--fail-batch-size": COUNT, "--holdout-fraction": Range(0, MAX_HOLDOUT), "--samples-per-chunk": COUNT,
 }
 
 

@@ -137,7 +137,8 @@ def register(app: typer.Typer) -> None:
                                                "every method.")] = e.seed,
         record: Annotated[int, typer.Option(help="Write this many rollouts as a Rerun .rrd.")] = e.record,
         batch_envs: Annotated[int, typer.Option(help="Task instances stepped side by side.")] = e.batch_envs,
-        samples: Annotated[int, typer.Option(help="--dataset: chunks sampled per recorded chunk.")] = e.samples,
+        samples_per_chunk: Annotated[int, typer.Option(help="--dataset: chunks sampled per recorded chunk, each "
+                                                       "from its own noise.")] = e.samples,
         flow_steps: Annotated[int | None, typer.Option(help="Euler steps. (default: the run's)")] = None,
         n_action_steps: Annotated[int | None, typer.Option(help="Actions per plan. (default: the run's)")] = None,
         guidance_scale: Annotated[float | None, typer.Option(help="cgfm only. (default: the run's)")] = None,
@@ -155,7 +156,7 @@ def register(app: typer.Typer) -> None:
                             "episodes), not both", hint="see `carf eval --help`")
         cfg = EvalConfig(episodes=episodes, seed=seed, record=record, batch_envs=batch_envs, flow_steps=flow_steps,
                          n_action_steps=n_action_steps, guidance_scale=guidance_scale, task=task or e.task,
-                         threads=threads, samples=samples)
+                         threads=threads, samples=samples_per_chunk)
         if dataset is not None:
             _offline(run, dataset, cfg, out, as_json)
             return

@@ -134,14 +134,14 @@ def test_a_policy_that_returns_the_recorded_chunk_scores_zero(held_run, tmp_path
 
 def test_eval_dataset_prints_json_and_one_line_refusals(held_run, tmp_path):
     ds, run = held_run
-    res = CliRunner().invoke(app, ["eval", str(run), "--dataset", str(ds.path), "--json", "--samples", "1",
+    res = CliRunner().invoke(app, ["eval", str(run), "--dataset", str(ds.path), "--json", "--samples-per-chunk", "1",
                                    "--seed", "7", "--out", str(tmp_path / "cli.json")])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
     assert out["kind"] == "offline" and out["method"] == "carf" and out["saved"] == str(tmp_path / "cli.json")
     assert out["success"] == json.loads((tmp_path / "cli.json").read_text())["success"]
     assert set(out["failed"]) >= {"failure_critical", "progressive", "ratio", "baseline_ratio", "episodes"}
-    human = CliRunner().invoke(app, ["eval", str(run), "--dataset", str(ds.path), "--samples", "1",
+    human = CliRunner().invoke(app, ["eval", str(run), "--dataset", str(ds.path), "--samples-per-chunk", "1",
                                      "--out", str(tmp_path / "h.json")], env={"COLUMNS": "200"})
     assert human.exit_code == 0, human.output
     assert "held-out successful episodes" in human.stdout and "ratio failure-critical / progressive" in human.stdout
