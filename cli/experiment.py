@@ -17,7 +17,7 @@ def register(app: typer.Typer) -> None:
 
     def _run(config: Path, jobs: int, what: str, limit: int | None, task: list[str] | None = None,
              setting: list[str] | None = None, rerun_stale: bool = False, dry_run: bool = False,
-             ray: str | None = None) -> None:
+             ray: str | None = None, as_json: bool = False) -> None:
         from carf_train.experiment.config import load
         from carf_train.experiment.runner import run_experiment
 
@@ -27,6 +27,14 @@ def register(app: typer.Typer) -> None:
                                  say=lambda s: bar.console.print(s, highlight=False), limit=limit,
                                  tasks=tuple(task or ()), settings=tuple(setting or ()), rerun_stale=rerun_stale,
                                  dry_run=dry_run, ray=ray)
+        if as_json:
+            from dataclasses import asdict
+
+            common.print_json({"config": str(config), "what": what, "results": str(exp.results), "dry_run": dry_run,
+                               **asdict(out)})
+            if out.failed:
+                raise typer.Exit(1)
+            return
         if dry_run:
             for label in out.planned:
                 common.console.print(f"  would do: {label}", highlight=False)
@@ -54,10 +62,11 @@ def register(app: typer.Typer) -> None:
         ray: Annotated[str | None, typer.Option("--ray", metavar="ADDRESS", help="Run the jobs as Ray tasks, one "
                                                 "per run (local, auto, or a cluster address); the experiment "
                                                 "file and its results must be on paths every node sees.")] = None,
+        as_json: Annotated[bool, typer.Option("--json", help=common.JSON_HELP)] = False,
     ) -> None:
         """Record, label and score every dataset, train every method at every seed and evaluate it; finished
         records are skipped, so a killed run continues where it stopped."""
-        _run(config, jobs, "runs", limit, task, setting, rerun_stale, dry_run, ray)
+        _run(config, jobs, "runs", limit, task, setting, rerun_stale, dry_run, ray, as_json)
 
     @exp_app.command("calibrate")
     def calibrate_cmd(
@@ -66,15 +75,18 @@ def register(app: typer.Typer) -> None:
         task: Annotated[list[str] | None, typer.Option(help="Only this task (repeatable).")] = None,
         rerun_stale: Annotated[bool, typer.Option("--rerun-stale", help="Also redo stale calibration records.")] = False,
         dry_run: Annotated[bool, typer.Option("--dry-run", help="Say what would run; run nothing.")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help=common.JSON_HELP)] = False,
     ) -> None:
         """success_only at each of a task's `calibrate` success counts (training seed 0), evaluated on the
         calibration scenes (calibration_seed, disjoint from the test scenes): choose the regime."""
-        _run(config, jobs, "calibration", None, task, None, rerun_stale, dry_run)
+        _run(config, jobs, "calibration", None, task, None, rerun_stale, dry_run, as_json=as_json)
 
     @exp_app.command("report")
     def report_cmd(
         config: Annotated[Path, typer.Argument(help="The experiment file (TOML).")],
         out: Annotated[Path | None, typer.Option("--out", "-o", help="Markdown file. (default: <results>/<name>.md)")] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the report's paths and its Markdown as one "
+                                              "JSON object on stdout.")] = False,
     ) -> None:
         """The tables (success rates, relative change, Wilson intervals, seed spread, paired tests, repulsion
         activity) as Markdown, and the figure as PNG, from the records."""
@@ -83,6 +95,9 @@ def register(app: typer.Typer) -> None:
 
         exp = load(config)
         md, png = write_report(exp, out)
+        if as_json:
+            common.print_json({"config": str(config), "markdown": str(md), "figure": str(png), "report": md.read_text()})
+            return
         typer.echo(md.read_text())  # plain: Markdown that a terminal's width must not fold
         common.console.print(f"wrote {md} and {png}")
 

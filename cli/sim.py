@@ -43,6 +43,7 @@ def register(app: typer.Typer) -> None:
         jpeg_quality: int = typer.Option(d.jpeg_quality, "--jpeg-quality", help="JPEG quality."),
         noise: float | None = typer.Option(d.noise, "--noise",
                                            help="Expert action noise std in m. (default: the expert's own)"),
+        as_json: bool = typer.Option(False, "--json", help=common.JSON_HELP),
     ) -> None:
         """Record N successful and M failed episodes of a task, one MCAP per episode, plus mapping.toml."""
         from dataclasses import replace
@@ -80,6 +81,13 @@ def register(app: typer.Typer) -> None:
                                      n_natural=natural)
             except (ValueError, ImportError) as e:  # a task/failure that does not fit, a missing extra
                 raise CarfError(str(e), path=str(out)) from e
+        if as_json:
+            from dataclasses import asdict
+
+            common.print_json({"task": task, "out": str(out), "mapping": str(Path(out) / "mapping.toml"),
+                               "success": success, "failures": failures, "natural": natural,
+                               **asdict(summary)})
+            return
         common.console.print(
             f"wrote {len(summary.paths)} episodes to {out} ({success} success, {failures} failure"
             f"{f', {natural} natural failure' if natural else ''}) + mapping.toml; "

@@ -23,6 +23,7 @@ _HELP = {
     "web_port": "With --serve: the web viewer's port on 127.0.0.1.",
     "grpc_port": "With --serve: the port the recordings are served from (gRPC) on 127.0.0.1.",
     "screenshot": "Also save a PNG of the default layout of the first episode (headless viewer; needs Vulkan).",
+    "json": common.JSON_HELP,
 }
 
 
@@ -42,6 +43,7 @@ def register(app: typer.Typer) -> None:
         screenshot: Annotated[Path | None, typer.Option("--screenshot", help=_HELP["screenshot"])] = None,
         web_port: Annotated[int, typer.Option("--web-port", help=_HELP["web_port"])] = _CFG.web_port,
         grpc_port: Annotated[int, typer.Option("--grpc-port", help=_HELP["grpc_port"])] = _CFG.grpc_port,
+        as_json: Annotated[bool, typer.Option("--json", help=_HELP["json"])] = False,
     ) -> None:
         """Inspect the segments of failed episodes in Rerun: importance g with the thresholds, the
         class of every chunk, progress, gripper, camera and the 3D path; one recording per episode."""
@@ -56,7 +58,12 @@ def register(app: typer.Typer) -> None:
                                      tau1=tau1, tau2=tau2, episodes=episode or None,
                                      on_episode=lambda i, n: bar.update(task, completed=i, total=n),
                                      cfg=replace(_CFG, web_port=web_port, grpc_port=grpc_port))
-            common.console.print(escape(result.message), highlight=False, soft_wrap=True)
-            if screenshot is not None:
-                png = viewer.screenshot(result.path, screenshot)
+            if not as_json:
+                common.console.print(escape(result.message), highlight=False, soft_wrap=True)
+            png = viewer.screenshot(result.path, screenshot) if screenshot is not None else None
+            if as_json:
+                common.print_json({"dataset": str(ds), "message": result.message, "path": result.path,
+                                   "recordings": result.recordings, "url": result.url, "pid": result.pid,
+                                   "screenshot": png})
+            elif png is not None:
                 common.console.print(f"screenshot: {escape(str(png))}", highlight=False)

@@ -3,6 +3,7 @@ value, arguments are in capitals (DS, RUN), one default style, every option has 
 
 from __future__ import annotations
 
+import json
 import re
 
 import pytest
@@ -57,3 +58,72 @@ def test_the_dataset_is_ds_everywhere_and_serve_can_be_turned_off():
         assert "{DS}" in usage, path
     for path in (("view",), ("score",)):
         assert "--no-serve" in CliRunner().invoke(app, [*path, "--help"], env={"COLUMNS": "200"}).stdout
+
+
+# ---- issue 24: --json on every command that prints a result ----------------------------------------------------
+# The commands without --json, each with the reason; a new command that prints a result fails the test below.
+NO_JSON = {
+    ("demo",): "a walk-through: it prints each command's own output as that command does (each has --json), "
+               "then a summary table of what they wrote",
+}
+
+
+def _json_option(path: tuple[str, ...]):
+    cmd = typer.main.get_command(app)
+    for name in path:
+        cmd = cmd.commands[name]
+    return next((p for p in cmd.params if "--json" in getattr(p, "opts", ())), None)
+
+
+def test_every_command_that_prints_a_result_has_json():
+    missing = [" ".join(p) for p in COMMANDS if p not in NO_JSON and _json_option(p) is None]
+    assert not missing, f"add --json (one JSON object on stdout) to: {missing}, or list it in NO_JSON with a reason"
+    assert all(p in COMMANDS for p in NO_JSON)  # no stale exemption
+    for p in COMMANDS:
+        opt = _json_option(p)
+        if opt is not None:
+            assert opt.is_flag and not opt.secondary_opts and opt.default is False, p  # a plain flag, off
+
+
+def _json(args: list[str]) -> dict:
+    res = CliRunner().invoke(app, args, env={"COLUMNS": "80"})
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)  # one JSON object, nothing else on stdout
+
+
+def test_train_and_closed_loop_eval_print_json(tmp_path):
+    from train_factory import make_train_dataset
+
+    ds = make_train_dataset(tmp_path / "pm", n_success=4, n_failed=2)
+    run = tmp_path / "run"
+    out = _json(["train", str(ds.path), "--method", "carf", "--steps", "5", "--hidden", "16", "--blocks", "1",
+                 "--batch-size", "16", "--out", str(run), "--holdout-fraction", "0.25", "--json"])
+    cfg = json.loads((run / "config.json").read_text())
+    assert out["method"] == "carf" and out["steps"] == 5 and out["run"] == str(run)
+    assert out["class_counts"] == cfg["extra"]["class_counts"] and out["held_out"] == cfg["extra"]["held_out"]
+    assert set(out["last_epoch"]) >= {"loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion"}
+    human = CliRunner().invoke(app, ["train", str(ds.path), "--method", "carf", "--steps", "5", "--hidden", "16",
+                                     "--blocks", "1", "--batch-size", "16", "--out", str(run)])
+    assert human.exit_code == 0 and "trained carf on chunks" in human.stdout and "{" not in human.stdout
+
+
+def test_sim_record_view_and_experiment_print_json(tmp_path):
+    from pathlib import Path
+
+    from view_factory import make_scored_dataset
+
+    rec = _json(["sim", "record", "--task", "pick_lift", "--success", "1", "--no-images", "--out",
+                 str(tmp_path / "rec"), "--json"])
+    assert rec["task"] == "pick_lift" and len(rec["paths"]) == 1 and Path(rec["paths"][0]).is_file()
+    assert rec["tried"] >= 1 and Path(rec["mapping"]).is_file()
+
+    ds = make_scored_dataset(tmp_path / "ds", n_success=1, n_failed=1, num_steps=40, camera=None, ee_pos=False)
+    view = _json(["view", str(ds.path), "--rrd", str(tmp_path / "views"), "--json"])
+    assert view["recordings"] >= 1 and Path(view["path"]).is_dir() and view["message"]
+
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    report = _json(["experiment", "report", str(root / "pick_place.toml"), "--out", str(tmp_path / "r.md"), "--json"])
+    assert report["markdown"] == str(tmp_path / "r.md") and Path(report["figure"]).is_file()
+    assert report["report"] == (tmp_path / "r.md").read_text() and "Success-only IL" in report["report"]
+    plan = _json(["experiment", "run", str(root / "pick_place.toml"), "--dry-run", "--json"])
+    assert plan["dry_run"] is True and plan["done"] == [] and isinstance(plan["planned"], list)
