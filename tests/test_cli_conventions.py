@@ -92,19 +92,25 @@ def _json(args: list[str]) -> dict:
 
 
 def test_train_and_closed_loop_eval_print_json(tmp_path):
-    from train_factory import make_train_dataset
+    from train_factory import make_pick_lift_dataset
 
-    ds = make_train_dataset(tmp_path / "pm", n_success=4, n_failed=2)
+    ds = make_pick_lift_dataset(tmp_path / "pl", n_success=3, n_failed=2)
     run = tmp_path / "run"
-    out = _json(["train", str(ds.path), "--method", "carf", "--steps", "5", "--hidden", "16", "--blocks", "1",
-                 "--batch-size", "16", "--out", str(run), "--holdout-fraction", "0.25", "--json"])
+    tiny = ["--steps", "5", "--hidden", "16", "--blocks", "1", "--batch-size", "16", "--out", str(run)]
+    out = _json(["train", str(ds.path), "--method", "carf", *tiny, "--holdout-fraction", "0.25", "--json"])
     cfg = json.loads((run / "config.json").read_text())
     assert out["method"] == "carf" and out["steps"] == 5 and out["run"] == str(run)
     assert out["class_counts"] == cfg["extra"]["class_counts"] and out["held_out"] == cfg["extra"]["held_out"]
+    assert len(out["held_out"]["success"]) == 1 and len(out["held_out"]["failed"]) == 1
     assert set(out["last_epoch"]) >= {"loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion"}
-    human = CliRunner().invoke(app, ["train", str(ds.path), "--method", "carf", "--steps", "5", "--hidden", "16",
-                                     "--blocks", "1", "--batch-size", "16", "--out", str(run)])
-    assert human.exit_code == 0 and "trained carf on chunks" in human.stdout and "{" not in human.stdout
+    human = CliRunner().invoke(app, ["train", str(ds.path), "--method", "carf", *tiny, "--holdout-fraction", "0.25"])
+    assert human.exit_code == 0 and "trained carf on chunks" in human.stdout and "held out for" in human.stdout
+    assert "{" not in human.stdout  # the human output is unchanged by --json's existence
+
+    res = _json(["eval", str(run), "--task", "pick_lift", "--episodes", "2", "--batch-envs", "2", "--json"])
+    saved = json.loads((run / "eval" / "pick_lift_seed0.json").read_text())
+    assert res["saved"] == str(run / "eval" / "pick_lift_seed0.json") and res["successes"] == saved["successes"]
+    assert res["episodes"] == 2 and res["wilson95"] == saved["wilson95"]
 
 
 def test_sim_record_view_and_experiment_print_json(tmp_path):
@@ -127,3 +133,34 @@ def test_sim_record_view_and_experiment_print_json(tmp_path):
     assert report["report"] == (tmp_path / "r.md").read_text() and "Success-only IL" in report["report"]
     plan = _json(["experiment", "run", str(root / "pick_place.toml"), "--dry-run", "--json"])
     assert plan["dry_run"] is True and plan["done"] == [] and isinstance(plan["planned"], list)
+
+
+def test_review_prints_its_address_as_json_then_serves(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    from view_factory import make_scored_dataset
+
+    ds = make_scored_dataset(tmp_path / "ds", n_success=1, n_failed=1, num_steps=40, camera=None, ee_pos=False)
+    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "review", str(ds.path), "--port", "0", "--no-open",
+                             "--author", "tester", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "COLUMNS": "80"})
+    try:
+        lines = []
+        while not lines or lines[-1].rstrip() != "}":  # print_json: one indented object, closed by "}"
+            line = proc.stdout.readline()
+            assert line, "".join(lines) + proc.stderr.read()
+            lines.append(line)
+        out = json.loads("".join(lines))
+        assert out["author"] == "tester" and out["url"].startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(out["url"], timeout=10) as page:
+            assert page.status == 200
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
