@@ -37,6 +37,11 @@ warning, when it names none) and the frames of each camera the n_obs observed st
 states are normalised with the whole state's statistics (saved whole, so that ``carf eval`` normalises
 the task's state as here) and then cut to those columns.
 
+**Held out** (``load_chunks(holdout=f)``, ``carf train --holdout-fraction``): the episodes
+``held_out_episodes`` picks (a share of the successful and of the failed episodes, by the hash of their
+ids: the same for every method and seed) are left out of the chunks and of the normalisation, for
+``carf eval RUN --dataset DS`` (``offline_eval.py``).
+
 The chunks are not materialised: the states and actions of the used episodes sit in two flat
 float32 tensors and a chunk is two rows of gather indices (``obs_index`` (N, n_obs) and
 ``act_index`` (N, H)), so a batch is one ``index_select`` per tensor.
