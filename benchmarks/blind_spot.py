@@ -21,8 +21,14 @@ Remedies (REMEDIES below): the paper's flips (baseline); the action kinds of `ca
 object_offset; the object-aware state (`carf score --object-state`); both; all of them; the camera
 encoder (`carf score --camera front`) alone and with all the others.
 
-    python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence]
-                                    [--remedies baseline,...] [--seeds 0]
+    python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence,sample]
+                                    [--remedies baseline,...] [--seeds 0] [--small] [--no-blind-spot]
+
+``--small`` records fewer episodes (RECORD_SMALL) without camera frames (no camera remedies then);
+the task ``sample`` is the bundled sample (``samples/``, ingested with ``samples/mapping.toml``), reported
+beside the tasks but left out of the all-task summary. The objects are the ones each recording's mapping
+names (``[fields] objects``), as `carf label` takes them by default. ``--no-blind-spot`` skips the
+estimated blind spot (K extra scorers per run).
 
 Recordings and ingested datasets are cached under --work (delete it to re-record). The tasks are
 independent: run them side by side with one --work each and print one report with --merge.
@@ -54,9 +60,9 @@ from carf_data.score.stage import ScoreConfig, score_dataset
 # Episodes per task: successes, injected failures (split evenly over the task's modes by the recorder),
 # natural failures (a near-miss expert's own, `--natural`), seed.
 RECORD = {"pick_lift": (40, 30, 10, 1000), "pick_place": (30, 30, 10, 2000), "sequence": (20, 24, 8, 3000)}
-# The state index of each task-relevant object's x (docs/sim.md: [ee xyz, opening, block_i (x y z q), goals]);
-# pick_place's green and blue blocks are distractors, so only the red block (block 0) is named.
-OBJECTS = {"pick_lift": (4,), "pick_place": (4,), "sequence": (4, 11, 18)}
+RECORD_SMALL = {"pick_lift": (24, 16, 6, 1000), "pick_place": (24, 20, 6, 2000), "sequence": (16, 20, 6, 3000)}
+SAMPLE = "sample"  # the bundled sample (pick_lift, 40 successes, 16 failures with their failure steps)
+SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 BUDGET = AuditConfig().false_alarm_budget  # carf audit's default false-alarm budget
 DESIGN = {("pick_lift", "offset")}  # the case the remedies were designed on; every other (task, mode) is held out
 ACTIONS = (SK.FLIP, SK.ACTION_OFFSET, SK.TIME_SHIFT, SK.REPLAY)
@@ -69,6 +75,7 @@ REMEDIES = {
     "object_state": ((SK.FLIP,), True, None),
     "object_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True, None),
     "all": (ACTIONS + (SK.OBJECT_OFFSET,), True, None),
+    "all_kinds": (ACTIONS + (SK.OBJECT_OFFSET,), False, None),
     "camera": ((SK.FLIP,), False, CAMERA),
     "all+camera": (ACTIONS + (SK.OBJECT_OFFSET,), True, CAMERA),
 }
@@ -79,32 +86,34 @@ def _carf(*args: str) -> None:
     subprocess.run([str(carf), *args], check=True, stdout=subprocess.DEVNULL)
 
 
-def prepare(work: Path, task: str) -> Path:
+def prepare(work: Path, task: str, small: bool = False) -> Path:
     """Record (once) and ingest (once) a task's episodes; returns the ingested dataset folder."""
     rec, base = work / "rec" / task, work / "ingested" / task
-    n_ok, n_fail, n_natural, seed = RECORD[task]
-    if not (rec / "mapping.toml").is_file():
+    if task == SAMPLE:
+        rec = SAMPLES
+    elif not (rec / "mapping.toml").is_file():
+        n_ok, n_fail, n_natural, seed = (RECORD_SMALL if small else RECORD)[task]
         _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--natural",
-              str(n_natural), "--seed", str(seed), "--out", str(rec))
+              str(n_natural), "--seed", str(seed), *(["--no-images"] if small else []), "--out", str(rec))
     if not (base / "carf.json").is_file():
         _carf("ingest", str(rec), "--mapping", str(rec / "mapping.toml"), "--out", str(base))
     return base
 
 
-def run(base: Path, work: Path, task: str, remedy: str, seed: int) -> dict:
+def run(base: Path, work: Path, task: str, remedy: str, seed: int, blind_spot: bool = True) -> dict:
     kinds, object_state, cam = REMEDIES[remedy]
     path = work / "runs" / task / f"{remedy}_s{seed}"
     if path.exists():
         shutil.rmtree(path)
     shutil.copytree(base, path)
     ds = Dataset.open(path)
-    objects = OBJECTS[task] if (object_state or SK.OBJECT_OFFSET in kinds) else ()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        label_dataset(ds, LabelConfig(kinds=kinds, objects=objects))
+        # kinds and object state given explicitly (not the defaults); objects: those the mapping names
+        label_dataset(ds, LabelConfig(kinds=kinds))
     ds = Dataset.open(path)
     r = score_dataset(ds, ScoreConfig(scorer=replace(ScorerConfig(), seed=seed), object_state=object_state,
-                                      camera=cam))
+                                      camera=cam, blind_spot=blind_spot))
     a = audit_dataset(Dataset.open(path), out=path / "audit")
     m = r.metrics
     return {"task": task, "remedy": remedy, "seed": seed, "position": r.failure_position,
@@ -137,7 +146,8 @@ def collect(work: Path) -> list[dict]:
                         "false_alarm_recommended": next(iter(audit["recommended"].values())).get("false_alarm"),
                         "estimated_blind_spot": (m.get("blind_spot") or {}).get("estimated_blind_spot")})
     order = {r: i for i, r in enumerate(REMEDIES)}
-    return sorted(out, key=lambda r: (list(RECORD).index(r["task"]), order.get(r["remedy"], 99), r["seed"]))
+    tasks = [*RECORD, SAMPLE]
+    return sorted(out, key=lambda r: (tasks.index(r["task"]), order.get(r["remedy"], 99), r["seed"]))
 
 
 def _after(position: dict | None, mode: str) -> tuple[float | None, int]:
@@ -205,25 +215,52 @@ def report(results: list[dict]) -> str:
                          f"| {_f(mean([r['progressive_false_alarm'] for r in rs]), 3)} "
                          f"| {_f(mean([r['train_seconds'] for r in rs]), 1)} "
                          f"| {_f(mean([r.get('estimated_blind_spot') for r in rs]), 3)} |")
-    lines += ["", "## Summary per remedy (all tasks)", "",
+    sim = [r for r in results if r["task"] != SAMPLE]  # the sample is pick_lift again: reported, not pooled
+    lines += ["", "## Summary per remedy (all simulated tasks; false alarms: worst task, mean over seeds)", "",
               "| remedy | held-out modes: post-failure progressive (vs baseline) | same at the audit's pair | "
-              "worst false alarm over tasks (budget 0.05) | within budget on every task |",
-              "| --- | --- | --- | --- | --- |"]
-    base_rate = _held_out_rate([r for r in results if r["remedy"] == "baseline"])
+              "worst false alarm over tasks (budget 0.05) | within budget on every task | "
+              "worst false alarm at the audit's pair |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    base_rate = _held_out_rate([r for r in sim if r["remedy"] == "baseline"])
     for rem in remedies:
-        rs = [r for r in results if r["remedy"] == rem]
+        rs = [r for r in sim if r["remedy"] == rem]
+        if not rs:
+            continue
         rate = _held_out_rate(rs)
-        fa = max((r["false_alarm"] or 0.0) for r in rs)
+        fa = max(mean([r["false_alarm"] or 0.0 for r in rs if r["task"] == t]) or 0.0 for t in tasks if t != SAMPLE
+                 and any(r["task"] == t for r in rs))
+        fa_rec = max(mean([r["false_alarm_recommended"] or 0.0 for r in rs if r["task"] == t]) or 0.0
+                     for t in tasks if t != SAMPLE and any(r["task"] == t for r in rs))
         ratio = f" ({rate / base_rate:.2f}x)" if rate is not None and base_rate else ""
         lines.append(f"| {rem} | {_f(rate, 3)}{ratio} | {_f(_held_out_rate(rs, 'position_recommended'), 3)} | "
-                     f"{_f(fa, 3)} | {'yes' if fa <= BUDGET else 'no'} |")
+                     f"{_f(fa, 3)} | {'yes' if fa <= BUDGET else 'no'} | {_f(fa_rec, 3)} |")
+    samp = [r for r in results if r["task"] == SAMPLE]
+    if samp:
+        lines += ["", "## The bundled sample (all its failures; targets of issue 27: <= 0.10 overall, <= 0.15 offset, "
+                      "false alarm <= 0.05)", "",
+                  "| remedy | post-failure progressive, all modes | offset mode | same at the audit's pair (all / "
+                  "offset) | false alarm on held-out successes | at the audit's pair | estimated blind spot |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for rem in remedies:
+            rs = [r for r in samp if r["remedy"] == rem]
+            if not rs:
+                continue
+            cell = {k: _f(mean([_after(r[k], m)[0] for r in rs])) for k in ("position", "position_recommended")
+                    for m in (fp.ALL_MODES,)}
+            off = {k: _f(mean([_after(r[k], "offset")[0] for r in rs])) for k in ("position", "position_recommended")}
+            lines.append(f"| {rem} | {cell['position']} | {off['position']} | {cell['position_recommended']} / "
+                         f"{off['position_recommended']} | {_f(mean([r['false_alarm'] for r in rs]), 3)} | "
+                         f"{_f(mean([r['false_alarm_recommended'] for r in rs]), 3)} | "
+                         f"{_f(mean([r.get('estimated_blind_spot') for r in rs]), 3)} |")
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/blind_spot"))
-    ap.add_argument("--tasks", default=",".join(RECORD))
+    ap.add_argument("--tasks", default=",".join([*RECORD, SAMPLE]))
+    ap.add_argument("--small", action="store_true", help="record RECORD_SMALL's episodes, without camera frames")
+    ap.add_argument("--no-blind-spot", action="store_true", help="skip the estimated blind spot (K extra scorers)")
     ap.add_argument("--remedies", default=",".join(REMEDIES))
     ap.add_argument("--seeds", default="0", help="scorer seeds, comma-separated")
     ap.add_argument("--merge", type=Path, nargs="*", help="only print the report of these results.json files "
@@ -242,10 +279,12 @@ def main() -> None:
     results = []
     t0 = time.perf_counter()
     for task in args.tasks.split(","):
-        base = prepare(work, task)
+        base = prepare(work, task, args.small)
         for remedy in args.remedies.split(","):
+            if args.small and REMEDIES[remedy][2] is not None:
+                raise SystemExit(f"--small records no camera frames: remedy {remedy} needs them")
             for seed in (int(s) for s in args.seeds.split(",")):
-                r = run(base, work, task, remedy, seed)
+                r = run(base, work, task, remedy, seed, blind_spot=not args.no_blind_spot)
                 results.append(r)
                 (work / "results.json").write_text(json.dumps(results, indent=1))  # kept if the run is cut short
                 print(f"{task} {remedy} seed {seed}: post-failure progressive "

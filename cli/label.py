@@ -12,6 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from carf_cli import common
+from carf_data.label.config import OBJECT_KINDS, PAPER_KINDS
 from carf_data.label.synthetic_kinds import KINDS
 
 _HELP = {
@@ -28,7 +29,9 @@ _HELP = {
     "width": "Steps per flipped window.",
     "seed": "Seed of the synthetic perturbations.",
     "kinds": "Comma-separated synthetic failure kinds, --variants of each: " + ", ".join(KINDS) + " (flip: the "
-             "paper's gripper flips; object_offset needs --objects); see docs/method.md §1.",
+             "paper's gripper flips; object_offset needs the objects). Default: " + ",".join(OBJECT_KINDS) + " where "
+             "the objects are known (the mapping's [fields] objects, or --objects), else " + ",".join(PAPER_KINDS) +
+             "; --kinds " + ",".join(PAPER_KINDS) + " is the paper's setup. See docs/method.md §1 and §2.7.",
     "objects": "Comma-separated state index of each object's x (x, y, z follow), e.g. 4 or 4,11,18: for the "
                "object_offset kind and `carf score --object-state`.",
 }
@@ -53,7 +56,7 @@ def register(app: typer.Typer) -> None:
         perturbations: Annotated[int, typer.Option(help=_HELP["perturbations"])] = d.perturbations,
         width: Annotated[int, typer.Option(help=_HELP["width"])] = d.width,
         seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
-        kinds: Annotated[str, typer.Option(help=_HELP["kinds"])] = ",".join(d.kinds),
+        kinds: Annotated[str, typer.Option(help=_HELP["kinds"], show_default=False)] = ",".join(d.kinds or ()),
         objects: Annotated[str, typer.Option(help=_HELP["objects"])] = ",".join(map(str, d.objects)),
         force: Annotated[bool, typer.Option("--force", help="Relabel even if the labels are current.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout.")] = False,
@@ -73,7 +76,7 @@ def register(app: typer.Typer) -> None:
 
         with common.user_errors():
             try:
-                kind_names = parse_kinds(kinds)
+                kind_names = parse_kinds(kinds) if kinds.strip() else None  # None: the default of the objects
                 object_idx = tuple(int(x) for x in objects.split(",") if x.strip())
             except ValueError as e:
                 raise CarfError(f"--kinds / --objects: {e}", hint="see `carf label --help`") from None
@@ -92,10 +95,10 @@ def register(app: typer.Typer) -> None:
             if as_json:
                 common.console.print_json(json.dumps({**summary.to_json(), "skipped": summary.skipped}))
             else:
-                _print_summary(ds, summary, config)
+                _print_summary(ds, summary, config, (dataset.stage("label") or {}).get("config", {}).get("kinds"))
 
 
-def _print_summary(path: Path, s, config) -> None:
+def _print_summary(path: Path, s, config, kinds: list[str] | None = None) -> None:
     from carf_data.label.stage import no_change_message, no_gripper_message
 
     out = common.console
@@ -113,6 +116,8 @@ def _print_summary(path: Path, s, config) -> None:
     table.add_row("steps", str(s.steps))
     table.add_row("label rows", str(s.label_rows))
     table.add_row("synthetic variants", str(s.variants))
+    if kinds:
+        table.add_row("synthetic kinds", ",".join(kinds))
     table.add_row("synthetic rows (perturbed)", f"{s.synthetic_rows} ({s.perturbed_steps})")
     out.print(table)
     hist = Table(title="subtasks per episode (K)")

@@ -24,7 +24,9 @@ _HELP = {
     "seed": "Seed of the held-out split and of training.",
     "gripper": "Append the gripper state to the observation (so the scorer sees synthetic gripper flips).",
     "object_state": "Append each object's position minus the end effector's to the observation (the objects "
-                    "`carf label --objects` names; needs ee_pos).",
+                    "`carf label` recorded: the mapping's [fields] objects or --objects; needs ee_pos). Default: on "
+                    "where the dataset's synthetic kinds include object_offset (carf label's default where the objects "
+                    "are known), else off; `carf label --kinds flip` and --no-object-state are the paper's setup.",
     "drop_ambiguous": "Leave out of scorer training the synthetic chunks after a flipped window, whose inputs equal "
                       "the source episode's but whose label is 0 (--keep-ambiguous: train on them, as the paper).",
     "camera": "The scorer also sees this camera's frames, through a small image encoder trained with it "
@@ -77,8 +79,8 @@ def register(app: typer.Typer) -> None:
         gripper: Annotated[bool, typer.Option("--gripper/--no-gripper", help=_HELP["gripper"])] = ScoreConfig.use_gripper,
         drop_ambiguous: Annotated[bool, typer.Option("--drop-ambiguous/--keep-ambiguous", help=_HELP["drop_ambiguous"])] = (
             ScoreConfig.drop_ambiguous_synthetic),
-        object_state: Annotated[bool, typer.Option("--object-state/--no-object-state", help=_HELP["object_state"])] = (
-            ScoreConfig.object_state),
+        object_state: Annotated[bool | None, typer.Option("--object-state/--no-object-state", help=_HELP["object_state"],
+                                                          show_default=False)] = ScoreConfig.object_state,
         camera: Annotated[str | None, typer.Option(help=_HELP["camera"])] = ScoreConfig.camera,
         blind_spot: Annotated[bool, typer.Option("--blind-spot/--no-blind-spot", help=_HELP["blind_spot"])] = (
             ScoreConfig.blind_spot),

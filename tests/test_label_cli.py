@@ -14,7 +14,9 @@ from typer.testing import CliRunner
 from carf_cli.app import app
 from carf_data.core import schema as S
 from carf_data.core.store import Dataset
+from carf_data.label.config import OBJECT_KINDS, PAPER_KINDS
 from carf_data.label.stage import LabelConfig, NoGripperChangeWarning, label_dataset
+from carf_data.label.synthetic_kinds import FLIP_NAME
 
 runner = CliRunner()
 
@@ -181,8 +183,11 @@ def test_label_after_real_ingest_of_sample_mcaps(tmp_path):
     labels = ds.read(S.LABELS)
     last = labels.group_by(S.EPISODE_ID).agg(pl.col(S.PROGRESS).sort_by(S.STEP).last())
     assert last.height == 2 and (last[S.PROGRESS] == 1.0).all()
+    # The sample's mapping names its block ([fields] objects): the default kinds are carf's, not the paper's.
+    assert ds.stage("label")["config"]["kinds"] == list(OBJECT_KINDS) and ds.stage("label")["config"]["objects"]
     # The sample rig commands the gripper with -1 (open) / +1 (close) in the last action dimension.
     syn = ds.read(S.SYNTHETIC).join(ds.read(S.STEPS), on=[S.EPISODE_ID, S.STEP], suffix="_src")
+    syn = syn.filter(pl.col(S.VARIANT_ID).str.contains("#" + FLIP_NAME))  # the flips (object_offset: the state)
     cmd = np.array([a[-1] for a in syn[S.ACTION].to_list()])
     src_cmd = np.array([a[-1] for a in syn[S.ACTION + "_src"].to_list()])
     np.testing.assert_allclose(cmd, np.where(syn[S.PERTURBED].to_numpy(), -src_cmd, src_cmd), atol=1e-6)
@@ -199,3 +204,22 @@ def test_episode_without_success_label_gets_subtasks_only(tmp_path):
     assert set(ds.read(S.LABELS)[S.EPISODE_ID]) == {"success/ep_000"}
     assert set(ds.read(S.SYNTHETIC)[S.EPISODE_ID]) == {"success/ep_000"}
     assert "success/ep_001" in set(ds.read(S.SUBTASKS)[S.EPISODE_ID])
+
+
+def test_default_kinds_follow_the_objects_and_the_paper_setup_is_one_flag_away(tmp_path):
+    """Without objects the default is the paper's flips; with objects (the mapping's or --objects) carf's
+    OBJECT_KINDS; --kinds flip gives the paper's setup back. What the stage records is the resolved list."""
+    assert LabelConfig().resolved().kinds == PAPER_KINDS
+    assert LabelConfig(objects=(3,)).resolved().kinds == OBJECT_KINDS
+    assert LabelConfig(kinds=PAPER_KINDS, objects=(3,)).resolved().kinds == PAPER_KINDS
+    path = tmp_path / "ds"
+    make_dataset(path, n_success=3, n_failed=1, num_steps=80, changes=(40,))
+    for flags, want in (((), PAPER_KINDS), (("--objects", 3), OBJECT_KINDS), (("--objects", 3, "--kinds", "flip"),
+                                                                              PAPER_KINDS)):
+        res = carf("label", path, "--variants", 1, "--force", *flags)
+        assert res.exit_code == 0, res.output
+        assert Dataset.open(path).stage("label")["config"]["kinds"] == list(want), flags
+        assert ",".join(want) in res.stdout  # the summary says which kinds it made
+        ids = Dataset.open(path).read(S.SYNTHETIC)[S.VARIANT_ID].unique().to_list()
+        assert {v.rsplit("#", 1)[1].rstrip("0123456789") for v in ids} == {
+            FLIP_NAME if k == "flip" else k for k in want}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -230,3 +231,27 @@ def test_bundled_sample_end_to_end(tmp_path):
     assert rec["budget_met"] and m["false_alarm"] <= 0.05
     assert m["recall"] >= d.manifest["metrics"]["audit"]["default"]["pick_lift"]["recall"]
     assert m["real_recall"] >= 0.5  # measured 0.94
+
+
+def test_object_state_default_follows_the_labelled_kinds(tmp_path):
+    """`carf score` without --object-state/--no-object-state: the object-aware state where the synthetic kinds
+    move an object (carf label's default with objects), off for the paper's flips; an explicit flag wins.
+    The stage records the resolved value."""
+    from carf_data.label.config import OBJECT_KINDS, PAPER_KINDS
+
+    path = tmp_path / "ds"
+    make_dataset(path, n_success=4, n_failed=2, num_steps=80, changes=(40,))
+    fast = ("--epochs", 1, "--hidden", 16, "--no-blind-spot", "--retrain")
+    for label_flags, score_flags, want in ((("--objects", 3), (), True), (("--objects", 3), ("--no-object-state",), False),
+                                           (("--objects", 3, "--kinds", ",".join(PAPER_KINDS)), (), False),
+                                           ((), (), False)):
+        res = carf("label", path, "--variants", 1, "--force", *label_flags)
+        assert res.exit_code == 0, res.output
+        res = carf("score", path, *fast, *score_flags)
+        assert res.exit_code == 0, res.output
+        ds = Dataset.open(path)
+        kinds = ds.stage("label")["config"]["kinds"]
+        assert ds.stage("score")["config"]["object_state"] is want, (label_flags, score_flags, kinds)
+        assert (kinds == list(OBJECT_KINDS)) == (bool(label_flags) and "--kinds" not in label_flags)
+        cfg = json.loads((path / "scorer" / "config.json").read_text())
+        assert cfg["obs_dim"] == 6 + 1 + (3 if want else 0)

@@ -3,13 +3,27 @@ neither polars nor pyarrow (the constants come from the modules that use them, w
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from carf_data.core.errors import CarfError
 from carf_data.label import progress as P
 from carf_data.label import subtasks as ST
 from carf_data.label import synthetic as SY
 from carf_data.label import synthetic_kinds as SK
+
+
+# The paper's synthetic failures: gripper flips only (`carf label --kinds flip`).
+PAPER_KINDS: tuple[str, ...] = (SK.FLIP,)
+# carf's default where the objects are known (the mapping's `[fields] objects`, or --objects): chosen in
+# docs/method.md §2.7 by the rule of issue 16 (the lowest held-out post-failure progressive rate whose false
+# alarms stay within `carf audit`'s budget on every task), with `carf score`'s object-aware state
+# (score.config.ScoreConfig.object_state: on by default where these kinds move an object).
+OBJECT_KINDS: tuple[str, ...] = (SK.FLIP, SK.OBJECT_OFFSET)
+
+
+def default_kinds(objects: tuple[int, ...]) -> tuple[str, ...]:
+    """The synthetic kinds `carf label` uses when none are given: OBJECT_KINDS where objects are known."""
+    return OBJECT_KINDS if objects else PAPER_KINDS
 
 
 @dataclass(frozen=True)
@@ -27,11 +41,16 @@ class LabelConfig:
     perturbations: int = SY.PERTURBATIONS  # flipped windows per variant
     width: int = SY.WIDTH  # steps per flipped window (and per window of the action kinds)
     seed: int = 0
-    # Which synthetic failures, `variants` of each (carf_data.label.synthetic_kinds.KINDS); the paper's: flips only.
-    kinds: tuple[str, ...] = (SK.FLIP,)
+    # Which synthetic failures, `variants` of each (carf_data.label.synthetic_kinds.KINDS). None: default_kinds()
+    # of the objects (resolved() fills it in before anything records or fingerprints the config).
+    kinds: tuple[str, ...] | None = None
     # State index of each object's position x (x, y, z follow): for the object_offset kind and the
     # scorer's object-aware state (`carf score --object-state`). Empty: the state names no object.
     objects: tuple[int, ...] = ()
+
+    def resolved(self) -> LabelConfig:
+        """This config with ``kinds`` filled in (default_kinds of ``objects`` when None)."""
+        return self if self.kinds is not None else replace(self, kinds=default_kinds(self.objects))
 
     def validate(self) -> None:
         def bad(flag: str, why: str) -> CarfError:
@@ -54,11 +73,12 @@ class LabelConfig:
             raise bad("perturbations", f"must be >= 1 (got {self.perturbations})")
         if self.width < 1:
             raise bad("width", f"must be >= 1 (got {self.width})")
+        kinds = self.resolved().kinds
         try:
-            SK.parse_kinds(",".join(self.kinds))
+            SK.parse_kinds(",".join(kinds))
         except ValueError as e:
             raise bad("kinds", str(e)) from None
-        if any(k in SK.NEEDS_OBJECTS for k in self.kinds) and not self.objects:
+        if any(k in SK.NEEDS_OBJECTS for k in kinds) and not self.objects:
             raise bad("kinds", "object_offset needs the objects' positions: name their state fields in the mapping "
                       "([fields] objects) or give each one's state index (--objects 4)")
         if any(i < 0 for i in self.objects):

@@ -183,6 +183,7 @@ def label_dataset(ds: Dataset, config: LabelConfig | None = None, *, force: bool
     if not config.objects:  # the objects the mapping names ([fields] objects), when --objects gives none
         named = object_starts(ds.manifest, str(ds.path))
         config = replace(config, objects=named) if named else config
+    config = config.resolved()  # the default kinds follow the objects: recorded and fingerprinted as resolved
     config.validate()
     done = on_phase or (lambda name: None)
     gripper_cfg = _gripper_convention(ds)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from carf_data.core import defaults
 from carf_data.executor import cluster
+from carf_data.label import synthetic_kinds as SK
 
 TAU1_SCALE = 0.25  # c1: tau1 = c1 / K (score.thresholds)
 TAU2_SCALE = 0.25  # c2: tau2 = -c2 / K
@@ -14,6 +15,13 @@ TAU2_SCALE = 0.25  # c2: tau2 = -c2 / K
 BLIND_SPOT_EPOCHS = 3  # epochs of each held-out-kind scorer of the estimated blind spot (score.blind_spot)
 
 IMAGE_SIZE = 32  # side of the frames the scorer's image encoder sees (`--camera`; 96-pixel sim frames / 3)
+
+
+def default_object_state(kinds: tuple[str, ...] | list[str], objects: tuple[int, ...] | list[int]) -> bool:
+    """`carf score`'s object-aware state when neither --object-state nor --no-object-state is given: on where
+    the dataset's synthetic failures move an object (`carf label`'s default where the objects are known,
+    label.config.OBJECT_KINDS; chosen together in docs/method.md §2.7), off for the paper's flips."""
+    return bool(objects) and SK.OBJECT_OFFSET in kinds
 
 
 @dataclass(frozen=True)
@@ -40,9 +48,10 @@ class ScoreConfig:
     tau1_scale: float = TAU1_SCALE
     tau2_scale: float = TAU2_SCALE
     use_gripper: bool = True  # append `gripper` to the observation
-    # Object-aware state: append, for each object `carf label --objects` names, its position minus the
-    # end effector's (`ee_pos`), so "the object is in the hand" is one feature away (issue 16).
-    object_state: bool = False
+    # Object-aware state: append, for each object `carf label` recorded (the mapping's or --objects), its position
+    # minus the end effector's (`ee_pos`), so "the object is in the hand" is one feature away (issue 16).
+    # None: default_object_state() of the labelled dataset's kinds (resolved before anything is recorded).
+    object_state: bool | None = None
     # The scorer also sees this camera's frame of o_t through a small image encoder (scorer.ImageEncoder).
     camera: str | None = None
     # Train/validate without the synthetic chunks whose inputs equal their source's but whose label is 0

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,7 @@ from carf_data.score import bank as score_bank
 from carf_data.score import blind_spot, detection, failure_position, segments, thresholds
 from carf_data.score import checks as score_checks
 from carf_data.score import parts as score_parts
-from carf_data.score.config import IMAGE_SIZE, ScoreConfig, ScorerConfig
+from carf_data.score.config import IMAGE_SIZE, ScoreConfig, ScorerConfig, default_object_state
 from carf_data.score.curated import curated_table
 
 SCORER_DIR = "scorer"
@@ -65,6 +65,15 @@ def _objects(ds: Dataset) -> tuple[int, ...]:
     """The state index of each object's x, as `carf label --objects` recorded them."""
     st = ds.stage("label") or {}
     return tuple(int(i) for i in st.get("config", {}).get("objects") or ())
+
+
+def resolved(ds: Dataset, config: ScoreConfig) -> ScoreConfig:
+    """``config`` with ``object_state`` filled in where it is None (default_object_state of the label stage's
+    kinds and objects): what the stage records and fingerprints."""
+    if config.object_state is not None:
+        return config
+    kinds = ((ds.stage("label") or {}).get("config") or {}).get("kinds") or ()
+    return replace(config, object_state=default_object_state(tuple(kinds), _objects(ds)))
 
 
 def _split(episodes: pl.DataFrame, share: float, seed: int) -> set[str]:
@@ -179,8 +188,6 @@ def stored_config(ds: Dataset) -> ScoreConfig:
 def apply_thresholds(ds: Dataset, tau1: float, tau2: float, progress: Any = None) -> ScoreResult:
     """Re-run the stage with the scorer settings it last used and a new pair (for `carf audit --apply`):
     a re-classification of the stored scores while the scorer's inputs are unchanged."""
-    from dataclasses import replace
-
     return score_dataset(ds, replace(stored_config(ds), tau1=float(tau1), tau2=float(tau2)), progress=progress)
 
 
@@ -266,6 +273,7 @@ def score_dataset(ds: Dataset, config: ScoreConfig = ScoreConfig(), retrain: boo
     t_start = time.perf_counter()
     ds.require_stage("label", S.LABELS, "labelled: the scorer trains on progress labels",
                      "labels are stale (the episodes changed after `carf label`)")
+    config = resolved(ds, config)
     episodes = ds.read(S.EPISODES)
     notices: list[str] = []
     n_unknown = episodes[S.SUCCESS].null_count()

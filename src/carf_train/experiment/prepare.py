@@ -90,11 +90,28 @@ def sources(cell: Cell, successes: int) -> list[str]:
     return [str(p) for p in ok + found("failure")]
 
 
+def paper_setup(label_args: tuple[str, ...] | list[str], score_args: tuple[str, ...] | list[str]) -> tuple[
+        list[str], list[str]]:
+    """The options with the paper's scorer setup pinned where they leave it to carf's defaults: `carf label` /
+    `carf score` default to object-aware kinds and state when the mapping names objects (docs/method.md §2.7),
+    and the experiment's methods keep the paper's flips without object state unless their task or method says
+    otherwise (`carf_pipeline`'s label_args / score_args). Pinned here, not in the experiment file, so that
+    no fingerprint changes."""
+    from carf_data.label.config import PAPER_KINDS
+
+    label, score = list(label_args), list(score_args)
+    if not any(a == "--kinds" or a.startswith("--kinds=") for a in label):
+        label += ["--kinds", ",".join(PAPER_KINDS)]
+    if not any(a in ("--object-state", "--no-object-state") for a in score):
+        score += ["--no-object-state"]
+    return label, score
+
+
 def build_dataset(cell: Cell, files: list[str], dataset: Path, logs: Path, method: str | None = None) -> None:
     """Ingest, label and score ``files`` into ``dataset`` with the task's options (``method``: with that
-    method's dataset variant's, Cell.dataset_args)."""
-    label_args, score_args = (cell.task.label_args, cell.task.score_args) if method is None else \
-        cell.dataset_args(method)
+    method's dataset variant's, Cell.dataset_args), the paper's setup where they give none (paper_setup)."""
+    label_args, score_args = paper_setup(*((cell.task.label_args, cell.task.score_args) if method is None else
+                                           cell.dataset_args(method)))
     _carf(["ingest", *files, "--out", str(dataset), "--mapping", str(cell.recordings / "mapping.toml")],
           logs / "ingest.log")
     _carf(["label", str(dataset), *label_args], logs / "label.log")
