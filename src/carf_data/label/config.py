@@ -11,7 +11,6 @@ from carf_data.label import subtasks as ST
 from carf_data.label import synthetic as SY
 from carf_data.label import synthetic_kinds as SK
 
-
 # The paper's synthetic failures: gripper flips only (`carf label --kinds flip`).
 PAPER_KINDS: tuple[str, ...] = (SK.FLIP,)
 # carf's default where the objects are known (the mapping's `[fields] objects`, or --objects): chosen in
