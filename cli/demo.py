@@ -128,7 +128,8 @@ def register(app: typer.Typer) -> None:
 
         table.add_row("ingest", f"{len(manifest.get('sources', {}))} recordings -> {ds}", f"{times['ingest']:.1f}")
         label_cfg = manifest.get("stages", {}).get("label", {}).get("config", {})
-        table.add_row("label", f"beta {label_cfg.get('beta')}, t0 {label_cfg.get('t0')}", f"{times['label']:.1f}")
+        table.add_row("label", f"beta {label_cfg.get('beta')}, t0 {label_cfg.get('t0')}; synthetic kinds "
+                      f"{','.join(label_cfg.get('kinds') or [])}", f"{times['label']:.1f}")
         if score:
             table.add_row("score", f"val MSE {score.get('val_mse', float('nan')):.4f} "
                           f"(constant predictor {score.get('constant_mse', float('nan')):.4f}); "
@@ -138,7 +139,15 @@ def register(app: typer.Typer) -> None:
                 table.add_row(f"  {c}", chunks(c), "")
             from carf_data.score import blind_spot
 
+            from carf_data.score import failure_position as fp
+
             table.add_row("  blind spot", blind_spot.headline(score.get(blind_spot.KEY)), "")
+            stage = manifest.get("stages", {}).get("score", {})
+            rate = (stage.get(fp.KEY) or {}).get(fp.HEADLINE)
+            if rate is not None:  # the sample records its failure steps: the estimate's truth
+                table.add_row("  post-failure", f"{rate:.2f} of the chunks after a recorded failure step called "
+                              f"progressive (object-aware state "
+                              f"{'on' if stage.get('config', {}).get('object_state') else 'off'})", "")
         ann = score.get("annotations") or {}
         if ann.get("annotations"):
             table.add_row("annotate", f"{ann['annotations']} annotation(s): {ann['chunks']} chunks labelled by a person, "

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from carf_data.label.config import OBJECT_KINDS
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -30,8 +32,16 @@ def test_demo_runs_ingest_to_view_on_the_sample(tmp_path):
     assert sorted((out / "views").glob("*.rrd"))
     assert (out / "ds" / "audit" / "report.md").is_file()
     assert "carf demo: the bundled pick-and-lift sample" in stdout
-    # The estimated blind spot, or why there is none (the paper's flips only: one synthetic kind).
-    assert "estimated blind spot: none (one synthetic kind (flip)" in " ".join(stdout.split())
+    # The sample's mapping names the block: carf's default kinds and object-aware state, so there is an
+    # estimated blind spot (two kinds), printed with the rate at the recorded failure steps it estimates.
+    words = " ".join(stdout.split())
+    assert manifest["stages"]["label"]["config"]["kinds"] == list(OBJECT_KINDS)
+    assert manifest["stages"]["score"]["config"]["object_state"] is True
+    est = manifest["metrics"]["score"]["blind_spot"]["estimated_blind_spot"]
+    assert est is not None and f"estimated blind spot {est:.2f}:" in words
+    assert "synthetic kinds " + ",".join(OBJECT_KINDS) in words
+    rate = manifest["stages"]["score"]["failure_position"]["post_failure_progressive_rate"]
+    assert f"{rate:.2f} of the chunks after a recorded failure step called progressive (object-aware state on)" in words
     # One annotation, applied by score, and the audit's agreement with it.
     assert manifest["stages"]["annotate"]["status"] == "current"
     ann = manifest["metrics"]["score"]["annotations"]
