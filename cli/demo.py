@@ -138,7 +138,6 @@ def register(app: typer.Typer) -> None:
             for c in ("success", "progressive", "failure_critical", "indeterminate"):
                 table.add_row(f"  {c}", chunks(c), "")
             from carf_data.score import blind_spot
-
             from carf_data.score import failure_position as fp
 
             table.add_row("  blind spot", blind_spot.headline(score.get(blind_spot.KEY)), "")
