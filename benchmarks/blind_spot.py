@@ -18,8 +18,10 @@ the truth. Reported per remedy, relative to the baseline (flips only) measured i
 - scorer training time (seconds, on this machine, in this run).
 
 Remedies (REMEDIES below): the paper's flips (baseline); the action kinds of `carf label --kinds`;
-object_offset; the object-aware state (`carf score --object-state`); both; all of them; the camera
-encoder (`carf score --camera front`) alone and with all the others.
+object_offset; the object-aware state (`carf score --object-state`); both (carf's default where the
+mapping names the objects, issue 27); all of them; all five kinds without the object state (all_kinds);
+the camera encoder (`carf score --camera front`) alone and with all the others. Every remedy names its
+kinds and object state explicitly, so the defaults of `carf label` / `carf score` do not enter.
 
     python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence,sample]
                                     [--remedies baseline,...] [--seeds 0] [--small] [--no-blind-spot]
