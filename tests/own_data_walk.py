@@ -128,7 +128,11 @@ SUMMARY = """## What the walk shows (issue 24, item by item)
 8. `carf inspect` flags the constant fields and the `/tf` topic stamped 0; ingest warns about an episode
    whose whole action or state is constant.
 
-Not done: offline evaluation of a policy on recorded data (`carf eval RUN --dataset DS`, item 9).
+9. A policy trained on these recordings is evaluated offline: `carf train DS --holdout-fraction 0.2`
+   leaves a fifth of the successful and of the failed episodes out, and `carf eval RUN --dataset DS`
+   gives the action RMSE on them and, on the failed ones, the RMSE at failure-critical vs progressive
+   chunks (docs/method.md, "Offline evaluation on recorded episodes": what it does and does not predict).
+   Not re-walked on these three data sets here.
 """
 
 
