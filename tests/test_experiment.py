@@ -648,3 +648,29 @@ def test_a_camera_experiment_records_the_camera_trains_on_it_and_evaluates_from_
         assert rec["train_config"]["cameras"] == ["front"] and rec["train_config"]["image_size"] == 16
         ev = json.loads((tmp_path / "results" / "runs" / "pick_lift-stop" / f"{method}-s0" / "eval.json").read_text())
         assert ev["episodes"] == 2 and ev["timing"]["render_s"] > 0
+
+
+def test_provenance_dirty_means_code_not_the_experiments_own_records(tmp_path):
+    """A run records the tree as dirty when tracked code differs from the commit, not when only records or
+    reports under an experiment's results folder do (each run of a table rewrites them)."""
+    import subprocess
+
+    from carf_train.experiment.provenance import checkout_state
+
+    def git(*a):
+        subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)
+
+    (tmp_path / "src").mkdir()
+    (tmp_path / "src" / "x.py").write_text("a = 1\n")
+    rec = tmp_path / "experiments" / "results" / "records" / "cell"
+    rec.mkdir(parents=True)
+    (rec / "m-s0.json").write_text("{}")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+    assert checkout_state(tmp_path / "src")["git_dirty"] is False
+    (rec / "m-s0.json").write_text('{"success_rate": 0.5}')
+    assert checkout_state(tmp_path / "src")["git_dirty"] is False
+    (tmp_path / "src" / "x.py").write_text("a = 2\n")
+    state = checkout_state(tmp_path / "src")
+    assert state["git_dirty"] is True and state["git_changed"] == ["src/x.py"]

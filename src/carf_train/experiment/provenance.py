@@ -29,22 +29,33 @@ from carf_train.experiment.plan import Calibration, Cell, Run, digest
 CURRENT, STALE, MISSING = "current", "stale", "missing"
 
 
+# What `carf experiment` itself writes (records, reports) is not the code that made a result: a tree whose only
+# changes are under an experiment's results folder is not dirty.
+OUTPUTS = ":(top,glob,exclude)experiments/**/results/**"
+
+
 @cache
 def code_state() -> dict[str, Any]:
-    """The git commit of the checkout carf runs from, and whether its tracked files differ from it
-    (None for both outside a git checkout, e.g. an installed wheel)."""
-    here = Path(__file__).resolve().parent
+    """The git commit of the checkout carf runs from, and whether its tracked files other than experiment outputs
+    differ from it, with the first such files (None outside a git checkout, e.g. an installed wheel)."""
+    return checkout_state(Path(__file__).resolve().parent)
+
+
+def checkout_state(here: Path) -> dict[str, Any]:
+    """``code_state`` of the git checkout holding ``here``."""
 
     def git(*args: str) -> str | None:
         try:
             res = subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=30)
         except (OSError, subprocess.TimeoutExpired):
             return None
-        return res.stdout.strip() if res.returncode == 0 else None
+        return res.stdout.rstrip("\n") if res.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain", "--untracked-files=no") if commit else None
-    return {"git_commit": commit, "git_dirty": None if status is None else bool(status)}
+    status = git("status", "--porcelain", "--untracked-files=no", "--", ":/", OUTPUTS) if commit else None
+    changed = [line[3:] for line in (status or "").splitlines() if line.strip()]
+    return {"git_commit": commit, "git_dirty": None if status is None else bool(changed),
+            **({"git_changed": changed[:20]} if changed else {})}
 
 
 def versions() -> dict[str, str | None]:
