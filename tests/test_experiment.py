@@ -427,16 +427,26 @@ def test_a_baseline_from_another_file_replaces_success_only(tmp_path):
             exp_config.load(other)
 
 
-# ---- issue 23: the committed records, without provenance, still make a report ----------------------------
-def test_the_committed_records_make_a_report_that_marks_them_stale_and_without_provenance():
+# ---- issue 23: the committed records, old and new, make a report that tells them apart ---------------------
+def test_the_committed_records_make_a_report_that_marks_the_old_ones_stale_and_without_provenance():
+    """pick_place.toml shares its cells with table2.toml: the table's re-run (issue 23) replaced its records of
+    the methods both files list; carf_chunk (not in the table) keeps its format-1 records, from before."""
+    import json
+
     from carf_train.experiment.report import build
 
     root = Path(__file__).resolve().parents[1] / "experiments"
-    md, numbers = build(exp_config.load(root / "pick_place.toml"))
-    assert numbers["records"]["total"] == 48 and numbers["records"]["without_provenance"] == 48
-    assert numbers["records"]["current"] == 0  # format-1 records: made before issue 23's training and provenance
-    assert "made before records carried provenance (record format 1) | 48 |" in md
-    assert "| Success-only IL | 0.310 † |" in md  # shown, and marked
+    exp = exp_config.load(root / "pick_place.toml")
+    files = [root / "results" / "records" / f"pick_place-{s}" / f"{m}-s{seed}.json"
+             for s in ("continue", "stop") for m in exp.methods for seed in exp.seeds]
+    old = [f for f in files if "provenance" not in json.loads(f.read_text())]
+    assert old and {f.name.split("-s")[0] for f in old} == {"carf_chunk"}
+    md, numbers = build(exp)
+    assert numbers["records"]["total"] == len(files)
+    assert numbers["records"]["without_provenance"] == len(old) == numbers["records"]["stale"]
+    assert numbers["records"]["current"] == len(files) - len(old)
+    assert f"made before records carried provenance (record format 1) | {len(old)} |" in md
+    assert "| carf_chunk (extension) | 0.252 (-19.3%) † |" in md  # shown, and marked
     assert "† before issue 23, on the test scenes" in md  # the old calibration: it chose on the test scenes
 
 

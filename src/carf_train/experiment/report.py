@@ -10,6 +10,7 @@
 - **Records**: current, stale (with the reasons) and without provenance. A (cell, method) shows its
   current records only; one with none shows its stale records, marked †, and says so.
 - **Table III** (the ablation): success_only, attraction only, repulsion only, both.
+- **The paper's claims, per cell** (``claims``): supported / contradicted / cannot tell, from current records only.
 - **Repulsion activity**: per method and cell, the share of batches with R > 0 and the mean of
   lambda2 R / L_suc.
 - **What the margin sees** (``margin_report``, from the run folders present): per method and cell, the
@@ -31,7 +32,7 @@ import numpy as np
 
 from carf_data.core.errors import CarfError
 from carf_train.config import ALL_DATA, ATTRACT_ONLY, CARF, CGFM, METHODS, REPEL_ONLY, SUCCESS_ONLY
-from carf_train.experiment import margin_report
+from carf_train.experiment import claims, margin_report
 from carf_train.experiment.config import ExperimentConfig, own_options
 from carf_train.experiment.plan import baseline_runs, calibrations, cells, digest, read_record, runs
 from carf_train.experiment.provenance import Status, judge_calibration, judge_run, read
@@ -274,6 +275,14 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
                 row.append(f"{_pooled(recs)[0] / _pooled(recs)[1]:.3f}{mark(c.key, m)}" if recs else "–")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
+
+    # ---- the paper's claims ---------------------------------------------------------------------------
+    current: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    for (key, m, seed), (_, s_) in st.items():
+        if s_.current and s_.record is not None:
+            current.setdefault((key, m), {})[seed] = s_.record
+    claim_lines, numbers["claims"] = claims.section(cs, current, _paired, nseeds)
+    lines += claim_lines
 
     # ---- datasets -----------------------------------------------------------------------------------
     lines += ["## Datasets", "", "| cell | episodes (success / failed) | failure modes | curated chunks "
