@@ -387,7 +387,7 @@ def _score_metrics(stage: dict[str, Any]) -> dict[str, str]:
 
 def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
     """Per cell with records, each method's pooled rate with its Wilson interval, and its per-seed rates
-    as dots (four cells to a row)."""
+    as dots (four cells to a row); a method shown from stale records only is hatched and its cell's title says so."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -409,7 +409,8 @@ def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
                 continue
             lo, hi = v["wilson95"]
             color = "C2" if m == SUCCESS_ONLY else "C3" if m == CARF else "C0"
-            ax.bar(i, 100 * v["rate"], color=color, alpha=0.6)
+            ax.bar(i, 100 * v["rate"], color=color, alpha=0.3 if v.get("stale") else 0.6,
+                   hatch="//" if v.get("stale") else None, edgecolor="0.4" if v.get("stale") else None)
             err = [[100 * max(0.0, v["rate"] - lo)], [100 * max(0.0, hi - v["rate"])]]  # no -1e-17 at k = 0
             ax.errorbar(i, 100 * v["rate"], yerr=err, color="k", capsize=3)
             ax.plot([i] * len(v["per_seed"]), [100 * x for x in v["per_seed"]], "k.", ms=4)
@@ -419,7 +420,10 @@ def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
         ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=8)
         ax.set_ylim(0, 100)
         ax.set_ylabel("success rate % (Wilson 95 %, dots: seeds)")
-        ax.set_title(f"{c.task.name}, {c.setting}")
+        n_stale = sum(1 for m in methods if (cell.get(m) or {}).get("stale"))
+        ax.set_title(f"{c.task.name}, {c.setting}" + (f"\n{STALE_MARK} hatched: stale records only ({n_stale} of "
+                                                      f"{sum(1 for m in methods if cell.get(m))} methods)"
+                                                      if n_stale else ""), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
