@@ -196,6 +196,9 @@ def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
     ratio = summary["chunk_error"]["fail_over_progressive"]
     assert "## What the margin sees" in md and f"| pick_lift, stop | carf | 1 | {ratio:.2f} |" in md
     assert "| pick_lift, stop | success_only |" not in md  # no failed chunk: nothing to measure
+    # the record keeps what the margin saw, without the per-chunk errors (run folders are not committed)
+    assert cf["chunk_error"]["fail_over_progressive"] == ratio and "errors" not in cf["chunk_error"]["progressive"]
+    assert "chunk_error" not in so
     assert (tiny.parent / "results" / "tiny-margin.png").stat().st_size > 5000
 
 

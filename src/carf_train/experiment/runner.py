@@ -113,6 +113,10 @@ def _train_eval(cell: Cell, dataset: Path, norm_path: Path | None, method: str, 
         "outcomes": [int(x) for x in ev.per_episode], "initial_seeds_digest": _seeds_digest(ev.initial_seeds),
         "repulsion_active": r.repulsion_active, "repulsion_ratio": r.repulsion_ratio,
         "last_epoch": {k: last.get(k) for k in ("loss", "L_suc", "L_suc|fail", "L_fail|fail", "repulsion")},
+        # what the margin sees at the end (margin.chunk_errors without the per-chunk errors): run folders are not
+        # committed, so the record keeps the per-class means and the failure-critical / progressive ratio
+        **({"chunk_error": {k: ({kk: vv for kk, vv in v.items() if kk != "errors"} if isinstance(v, dict) else v)
+                            for k, v in ce.items()}} if isinstance(ce := summary.get("chunk_error"), dict) else {}),
         "train_config": json.loads(cfg.to_json()), "variant": cell.variant(method), "machine": machine(),
         "provenance": provenance(dataset, run_dir / "norm.safetensors"),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
