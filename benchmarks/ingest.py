@@ -19,9 +19,9 @@ Targets: bare decode / ingest >= 3 (issue 30: carf decodes the mapped fields of 
 decode <= 1.5 in issue 2); RSS(2000) / RSS(200) <= 1.2. The new floor is printed too: every message of the
 mapped topics read out of its chunk (decompressed, CRC-checked, the records walked by ``mcap_chunks``) and
 nothing decoded, in this process; ingest / floor is what carf pays beyond reading the bytes. The machine's load
-average (``os.getloadavg``) before and after is printed with the ratios. Measured 2026-12-18, 200 episodes, load
-about 19 on 2 shared cores: bare decode / ingest 1.79x wall, 1.69x CPU (short of 3x); ingest / floor 18 (CPU);
-docs/scale.md, "Fast paths".
+average (``os.getloadavg``) before and after is printed with the ratios. Measured 2026-12-18 14:45 after the batched parts,
+200 episodes, load about 3.5 on 2 shared cores: bare decode / ingest 2.80x wall, 2.76x CPU through the CLI (short of
+3x; 3.9x / 3.5x through the API, without the CLI's start-up); ingest / floor 4.3 (CPU); docs/scale.md, "Fast paths".
 With ``--compare-workers N`` the CLI also runs with ``--workers N`` in the same alternation, and the
 speed-up wall(1) / wall(N) and the CPU ratio cpu(N) / cpu(1) are printed with the load average before
 and after (issue 14: N = 2 must beat 1 on 2 otherwise quiet cores; on a loaded machine the wall times
