@@ -100,7 +100,8 @@ def lift(work: Path, out: list[str], sidecar: bool) -> None:
         run(work, f"carf annotate {ds} 0000_lift_demo_3 20:40 failure_critical", out)
         run(work, f"carf annotate {ds} lift/demo_3 20:40 failure_critical --note 'drops the cube'", out)
         run(work, f"carf score {ds}", out)
-        run(work, f"carf train {ds} --method carf --out {name}_runs/carf --steps 200", out)
+        run(work, f"carf train {ds} --method carf --holdout-fraction 0.2 --out {name}_runs/carf --steps 200", out)
+        run(work, f"carf eval {name}_runs/carf --dataset {ds}", out)
         run(work, f"carf export {ds} --format lerobot --out {name}_lerobot", out)
     del res
 
@@ -131,8 +132,9 @@ SUMMARY = """## What the walk shows (issue 24, item by item)
 9. A policy trained on these recordings is evaluated offline: `carf train DS --holdout-fraction 0.2`
    leaves a fifth of the successful and of the failed episodes out, and `carf eval RUN --dataset DS`
    gives the action RMSE on them and, on the failed ones, the RMSE at failure-critical vs progressive
-   chunks (docs/method.md, "Offline evaluation on recorded episodes": what it does and does not predict).
-   Not re-walked on these three data sets here.
+   chunks (docs/method.md, "Offline evaluation on recorded episodes": what it does and does not predict);
+   section 3 trains with `--holdout-fraction 0.2` and runs `carf eval RUN --dataset DS` (10 demos, 200
+   steps: a smoke run of the commands, not a policy worth measuring).
 """
 
 
@@ -144,8 +146,13 @@ def main() -> None:
            "`tests/own_data_walk.py` ran it (files written by `tests/own_data_fixtures.py` with mcap's writer and "
            "h5py; every output below is pasted by that script, at 100 columns, long outputs cut at "
            f"their first {HEAD} and last {TAIL} lines). `carf view` is run with `--rrd` (no display here), and "
-           "`--screenshot` needs a Vulkan driver, which this machine lacks (`tests/test_viewer.py` checks the step "
-           "it pauses at on a dataset without a failure_step). Regenerate: `python tests/own_data_walk.py`.", ""]
+           "`--screenshot` needs a Vulkan driver, which the walk does not assume (`tests/test_viewer.py` checks the "
+           "step it pauses at on a dataset without a failure_step, and takes a real screenshot where "
+           "`mesa-vulkan-drivers` is installed). Regenerate: `python tests/own_data_walk.py`.", "",
+           "The mappings below, as this walk wrote them, name no objects (`[fields] objects`), so `carf label` makes "
+           "the paper's gripper flips only and `carf score` observes state and gripper; a mapping that names the "
+           "objects gets carf's default, `flip,object_offset` with the object-aware state ([method.md](method.md) "
+           "§2.7; `carf label --kinds flip` keeps the paper's setup).", ""]
     franka(work, out)
     lift(work, out, sidecar=False)
     lift(work, out, sidecar=True)
