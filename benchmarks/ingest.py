@@ -421,8 +421,8 @@ def main() -> None:
               "ratio_cpu_without_startup": round((best["cpu"] - best["start_cpu"]) / best["bare_cpu"], 3),
               "ratio_api_wall": round(best["api"] / bare, 3), "ratio_api_cpu": round(best["api_cpu"] / best["bare_cpu"], 3),
               "peak_rss_mib": round(rss / 2**20, 1)}
-    print(f"bare decode: {bare:.2f} s wall / {best['bare_cpu']:.2f} s CPU for {messages} messages; floor (read the "
-          f"bytes, decode nothing): {best['floor']:.2f} s wall / {best['floor_cpu']:.2f} s CPU")
+    print(f"bare decode: {bare:.2f} s wall / {best['bare_cpu']:.2f} s CPU for {messages} messages; floor (the bare fast "
+          f"decode: mcap_chunks + cdr_fast of the mapped fields): {best['floor']:.2f} s wall / {best['floor_cpu']:.2f} s CPU")
     print(f"carf ingest --workers {args.workers}: {wall:.2f} s wall / {best['cpu']:.2f} s CPU "
           f"(CLI start-up alone {startup:.2f} s / {best['start_cpu']:.2f} s CPU); peak RSS {rss / 2**20:.0f} MiB")
     print(f"ingest through the Python API (no CLI start-up): {best['api']:.2f} s wall / {best['api_cpu']:.2f} s CPU")
