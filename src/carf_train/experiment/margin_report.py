@@ -88,17 +88,10 @@ def plot(exp: ExperimentConfig, path: Path, found: dict | None = None) -> Path |
     cs = [c for c in cells(exp) if found.get(c.key)]
     if not cs:
         return None
-    import matplotlib
+    from carf_train.experiment.figure import cell_axes, close
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ncol = min(4, len(cs))
-    nrow = math.ceil(len(cs) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(max(5.5, 4.8 * ncol), 4.2 * nrow), squeeze=False)
-    for ax in axes.flat[len(cs):]:
-        ax.axis("off")
-    for ax, c in zip(axes.flat, cs, strict=False):
+    fig, axes = cell_axes(len(cs))
+    for ax, c in zip(axes, cs, strict=True):
         methods = [m for m in exp.methods if m in found[c.key]]
         for i, m in enumerate(methods):
             for j, cls in enumerate(CLASSES):
@@ -120,5 +113,5 @@ def plot(exp: ExperimentConfig, path: Path, found: dict | None = None) -> Path |
     fig.suptitle("What the margin sees:\nR can act only where failure-critical sits below progressive", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    close(fig)
     return path

@@ -388,20 +388,13 @@ def _score_metrics(stage: dict[str, Any]) -> dict[str, str]:
 def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
     """Per cell with records, each method's pooled rate with its Wilson interval, and its per-seed rates
     as dots (four cells to a row); a method shown from stale records only is hatched and its cell's title says so."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from carf_train.experiment.figure import cell_axes, close
 
     cs = [c for c in cells(exp) if numbers["cells"].get(c.key)] or cells(exp)[:1]  # cells with records only
     methods = _methods(exp)
     methods = methods if SUCCESS_ONLY in methods else [SUCCESS_ONLY, *methods]
-    ncol = min(4, len(cs))
-    nrow = math.ceil(len(cs) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(max(5.5, 4.8 * ncol), 4.2 * nrow), squeeze=False)
-    for ax in axes.flat[len(cs):]:
-        ax.axis("off")
-    for ax, c in zip(axes.flat, cs, strict=False):
+    fig, axes = cell_axes(len(cs))
+    for ax, c in zip(axes, cs, strict=True):
         cell = numbers["cells"].get(c.key, {})
         for i, m in enumerate(methods):
             v = cell.get(m)
@@ -426,7 +419,7 @@ def plot(exp: ExperimentConfig, numbers: dict[str, Any], path: Path) -> None:
                                                       if n_stale else ""), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    close(fig)
 
 
 def write_report(exp: ExperimentConfig, out: Path | None = None) -> tuple[Path, Path]:
