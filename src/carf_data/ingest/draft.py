@@ -654,6 +654,15 @@ def _ee_lines(topics: list[dict[str, Any]]) -> list[str]:
     return ["# ee_pos: no end-effector position found (the viewer's 3D path and object_state need one)"]
 
 
+def _camera_lines(keys: list[str], types: dict[str, str], strip: str = "") -> list[str]:
+    """The draft's [cameras] table: one named line per image key (``strip``: a prefix left out of the names)."""
+    if not keys:
+        return []
+    used: set[str] = set()
+    return ["[cameras]", *[f"{_camera_name(k[len(strip):] if strip and k.startswith(strip) else k, used)} = {_q(k)}"
+                           f"  # {types[k]}" for k in keys], ""]
+
+
 def _camera_name(topic: str, used: set[str]) -> str:
     parts = [p for p in re.split(r"[/_.]", topic) if p and p.lower() not in
              ("camera", "cameras", "image", "images", "compressed", "raw", "image_raw", "color", "rgb", "cam")]
@@ -827,12 +836,7 @@ def _zarr(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     else:
         lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
     lines += [""] + grip_lines
-    if images:
-        lines.append("[cameras]")
-        used: set[str] = set()
-        for k in images:
-            lines.append(f"{_camera_name(k, used)} = {_q(k)}  # {types[k]}")
-        lines.append("")
+    lines += _camera_lines(images, types)
     lines += ["[labels]", "# a replay buffer holds no outcome: a CSV with columns episode_index (position in "
               "meta/episode_ends) and success,", "# or the store's folder (success/ or failure/)",
               'success = ["csv", "path"]', 'csv = "labels.csv"  # CHECK']
@@ -888,12 +892,7 @@ def _rlds(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     else:
         lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
     lines += [""] + grip_lines
-    if images:
-        lines.append("[cameras]")
-        used: set[str] = set()
-        for k in images:
-            lines.append(f"{_camera_name(k[len(obs):] if k.startswith(obs) else k, used)} = {_q(k)}  # {types[k]}")
-        lines.append("")
+    lines += _camera_lines(images, types, strip=obs)
     rules, why = [], []
     outcome = info.get("notes", {}).get("outcome")
     if outcome:
