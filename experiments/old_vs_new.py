@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from carf_train.config import SUCCESS_ONLY as SUCCESS
 from carf_train.experiment import config as exp_config
-from carf_train.experiment.report import _methods, statuses
-from carf_train.experiment.stats import paired_test
+from carf_train.experiment.report import _methods, _paired, statuses
 
 HERE = Path(__file__).resolve().parent
 OLD_COMMIT = "80632e1"  # main before the table's first re-run records (0f24c87)
@@ -50,10 +50,9 @@ def _old_records(commit: str, cell: str) -> dict[str, dict[int, dict]]:
 def _row(recs: dict[int, dict], base: dict[int, dict]) -> str:
     k = sum(r["successes"] for r in recs.values())
     n = sum(r["scenes"] for r in recs.values())
-    seeds = sorted(set(recs) & set(base))
-    if recs is base or not seeds:
+    t = None if recs is base else _paired(recs, base)  # the report's paired test: scenes as clusters
+    if t is None:
         return f"{100 * k / n:.1f}"
-    t = paired_test(np.array([recs[s]["outcomes"] for s in seeds]), np.array([base[s]["outcomes"] for s in seeds]))
     return f"{100 * k / n:.1f} ({100 * t.diff:+.1f}: {100 * t.ci95[0]:+.1f} .. {100 * t.ci95[1]:+.1f})"
 
 
@@ -99,8 +98,6 @@ def main() -> None:
     print("\n".join(lines))
     print(f"wrote {args.out}")
 
-
-SUCCESS = "success_only"
 
 if __name__ == "__main__":
     main()
