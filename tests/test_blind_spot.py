@@ -47,6 +47,19 @@ def test_summary_is_the_mean_over_kinds_of_the_share_called_progressive():
     assert out[bs.ESTIMATE] == pytest.approx(0.75)  # (0.5 + 1.0) / 2, each kind once however many chunks
     assert "above 0.2" in bs.warning(out)
     assert bs.warning(bs.summary(frame, {"t": {"tau1": 0.7, "tau2": -0.2}}, ["flip", "replay"])) is None
+    assert "reads high" not in bs.warning(out) + bs.headline(out)  # three kinds: no two-kind caveat
+
+
+def test_a_two_kind_estimate_says_it_reads_high():
+    """carf's default where objects are named is two kinds, where the estimate overestimates most (docs/method.md
+    §2.7): its warning and its headline say so; three kinds or more do not get the caveat."""
+    frame = pl.DataFrame({bs.KIND: ["flip", "object_offset"], detection.SEQUENCE: ["a", "b"], S.TASK: ["t"] * 2,
+                          S.START_STEP: pl.Series([0, 0], dtype=pl.Int32),
+                          S.IMPORTANCE: pl.Series([0.3, 0.5], dtype=pl.Float32)})
+    two = bs.summary(frame, {"t": {"tau1": 0.2, "tau2": -0.2}}, ["flip", "object_offset"])
+    assert "above 0.2" in bs.warning(two) and "reads high" in bs.warning(two) and "reads high" in bs.headline(two)
+    three = bs.summary(frame, {"t": {"tau1": 0.2, "tau2": -0.2}}, ["flip", "object_offset", "replay"])
+    assert "reads high" not in bs.warning(three)
 
 
 def test_one_kind_gives_no_estimate_and_says_why(tmp_path):

@@ -148,7 +148,16 @@ def headline(summary_dict: dict[str, Any] | None) -> str:
         return f"estimated blind spot: none ({summary_dict.get('reason')})"
     per = _per_kind(summary_dict)
     return (f"estimated blind spot {est:.2f}: a scorer trained without one synthetic kind calls this share of that "
-            f"kind's post-perturbation chunks progressive (mean over kinds; {per})")
+            f"kind's post-perturbation chunks progressive (mean over kinds; {per}){_two_kinds(summary_dict)}")
+
+
+def _two_kinds(summary_dict: dict[str, Any]) -> str:
+    """The caveat of an estimate from two kinds (carf's default where objects are named): each held-out scorer
+    learns from the other kind alone, far weaker than the scorer in use, which has both; "" otherwise."""
+    if len(summary_dict.get("kinds", {})) != 2:
+        return ""
+    return ("; with two kinds each held-out scorer learns from one kind alone, so the estimate reads high (it was "
+            "3-4x the true post-failure rate on the two-kind sets measured: docs/method.md §2.7, 'Against the truth')")
 
 
 def _per_kind(summary_dict: dict[str, Any]) -> str:
@@ -165,4 +174,4 @@ def warning(summary_dict: dict[str, Any] | None) -> str | None:
             f"chunks are called progressive this often ({_per_kind(summary_dict)}), "
             "so real failures unlike every kind may be too, and the attraction term would imitate them; add kinds "
             "(`carf label --kinds`, with the objects named in the mapping for object_offset) or check the segments "
-            "with `carf view DS`")
+            f"with `carf view DS`{_two_kinds(summary_dict)}")
