@@ -202,6 +202,27 @@ def test_a_tiny_experiment_runs_end_to_end_and_reports(tiny):
     assert (tiny.parent / "results" / "tiny-margin.png").stat().st_size > 5000
 
 
+def test_the_margin_section_reads_the_records_where_the_run_folders_are_gone(tiny, tmp_path):
+    """A clone has the committed records but no run folders: the margin table comes from each record's
+    chunk_error (issue 28); a record whose fingerprint is not the run's (stale) is not read."""
+    import shutil
+
+    copy = tmp_path / "clone"
+    shutil.copytree(tiny.parent, copy, ignore=shutil.ignore_patterns("runs", "data", "tiny-margin.png"))
+    cf = json.loads((copy / "results" / "records" / "pick_lift-stop" / "carf-s0.json").read_text())
+    ratio = cf["chunk_error"]["fail_over_progressive"]
+    res = carf("experiment", "report", copy / tiny.name)
+    assert res.returncode == 0, res.stderr
+    md = (copy / "results" / "tiny.md").read_text()
+    assert f"| pick_lift, stop | carf | 1 | {ratio:.2f} | – |" in md and "its record (1 runs" in md
+    assert not (copy / "results" / "tiny-margin.png").exists()  # no per-chunk errors: no picture
+    cf["fingerprint"] = "not-this-run"
+    (copy / "results" / "records" / "pick_lift-stop" / "carf-s0.json").write_text(json.dumps(cf))
+    res = carf("experiment", "report", copy / tiny.name)
+    assert res.returncode == 0, res.stderr
+    assert "| pick_lift, stop | carf | 1 |" not in (copy / "results" / "tiny.md").read_text()
+
+
 def test_calibration_shares_the_recordings_and_its_table_says_the_budget(tiny):
     """A second file on the same results folder, with calibration counts and its own budget: the
     calibration takes the recorded successes, and the report's table shows each record's steps and epochs

@@ -9,7 +9,9 @@ Per cell and method, pooled over the seeds whose run folders are present: the me
 ratio (and its range over seeds), the ratio over training's last epoch, and the share of batches with
 R > 0. The picture shows, per cell, the distributions of the per-chunk errors of the
 progressive and failure-critical chunks, method by method. Run folders are not committed (they are rebuilt
-by ``carf experiment run``), so the section says how many runs it read.
+by ``carf experiment run``); where a run's folder is absent, its committed record's ``chunk_error`` (the
+per-class summary the runner keeps, issue 28) gives the table's final ratio, not the picture. The section says
+how many runs it read from each.
 """
 
 from __future__ import annotations
@@ -25,12 +27,25 @@ from carf_train.experiment.plan import Run, cells, runs
 CLASSES = ("progressive", "failure_critical")
 
 
-def _summary(run: Run) -> dict[str, Any] | None:
+def _read(path: Path) -> dict[str, Any] | None:
     try:
-        s = json.loads((run.run_dir / "summary.json").read_text())
+        s = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return s if isinstance(s.get("chunk_error"), dict) else None
+    return s if isinstance(s, dict) and isinstance(s.get("chunk_error"), dict) else None
+
+
+def _summary(run: Run) -> dict[str, Any] | None:
+    """The run folder's summary.json where it is present (the per-chunk errors too), else the committed record's
+    ``chunk_error`` (per class n / mean / median and the ratio, no per-chunk errors: table only, no boxes), else
+    None. A record is read only when its fingerprint is the run's: a stale record says nothing of this run."""
+    s = _read(run.run_dir / "summary.json")
+    if s is not None:
+        return s
+    rec = _read(run.record)
+    if rec is None or rec.get("fingerprint") != run.fingerprint():
+        return None
+    return {"chunk_error": rec["chunk_error"], "repulsion_active": rec.get("repulsion_active"), "from_record": True}
 
 
 def collect(exp: ExperimentConfig) -> dict[str, dict[str, list[tuple[Run, dict[str, Any]]]]]:
@@ -52,12 +67,16 @@ def section(exp: ExperimentConfig, found: dict | None = None) -> tuple[list[str]
     found = collect(exp) if found is None else found
     if not found:
         return [], {}
+    n_recs = sum(1 for m in found.values() for v in m.values() for _, s in v if s.get("from_record"))
+    n_dirs = sum(len(v) for m in found.values() for v in m.values()) - n_recs
     lines = ["", "## What the margin sees", "",
              "The repulsion R = ReLU(sg(L_suc|fail) − L_fail|fail) acts only while the failure-critical chunks are "
              "fitted better than the progressive ones: fail / progressive < 1. Per method, the mean of its runs' "
              "final ratio (range over seeds) under the weights `carf eval` runs, the ratio in training's last "
              "epoch, and the share of batches with R > 0 (methods with R). From the run folders present "
-             f"({sum(len(v) for m in found.values() for v in m.values())} runs; they are not committed).", "",
+             f"({n_dirs} runs; they are not committed)"
+             + (f" and, where a run's folder is absent, its record ({n_recs} runs: no last epoch, no per-chunk "
+                "errors for the picture)" if n_recs else "") + ".", "",
              "| cell | method | runs | fail / progressive at the end | last epoch | batches with R > 0 |",
              "|---|---|---|---|---|---|"]
     numbers: dict[str, Any] = {}
@@ -85,6 +104,8 @@ def plot(exp: ExperimentConfig, path: Path, found: dict | None = None) -> Path |
     """Per cell, the per-chunk error of progressive (light) and failure-critical (dark) chunks, method by
     method, pooled over seeds (log scale); None when no run folder has the errors."""
     found = collect(exp) if found is None else found
+    found = {k: {m: kept for m, v in ms.items() if (kept := [x for x in v if not x[1].get("from_record")])}
+             for k, ms in found.items()}  # a record keeps no per-chunk errors
     cs = [c for c in cells(exp) if found.get(c.key)]
     if not cs:
         return None
