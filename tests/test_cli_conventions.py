@@ -136,19 +136,14 @@ def test_sim_record_view_and_experiment_print_json(tmp_path):
 
 
 def test_review_prints_its_address_as_json_then_serves(tmp_path):
-    import os
-    import signal
     import subprocess
-    import sys
     import urllib.request
 
+    from review_process import review_process
     from view_factory import make_scored_dataset
 
     ds = make_scored_dataset(tmp_path / "ds", n_success=1, n_failed=1, num_steps=40, camera=None, ee_pos=False)
-    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "review", str(ds.path), "--port", "0", "--no-open",
-                             "--author", "tester", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "COLUMNS": "80"})
-    try:
+    with review_process(ds.path, "--author", "tester", "--json", columns=80, stderr=subprocess.PIPE) as proc:
         lines = []
         while not lines or lines[-1].rstrip() != "}":  # print_json: one indented object, closed by "}"
             line = proc.stdout.readline()
@@ -158,9 +153,3 @@ def test_review_prints_its_address_as_json_then_serves(tmp_path):
         assert out["author"] == "tester" and out["url"].startswith("http://127.0.0.1:")
         with urllib.request.urlopen(out["url"], timeout=10) as page:
             assert page.status == 200
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()

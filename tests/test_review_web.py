@@ -10,14 +10,12 @@ without them. Marked slow (the default `pytest` leaves them out); `.ci/run` inst
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import sys
 from contextlib import contextmanager
 from pathlib import Path
 
 import polars as pl
 import pytest
+from review_process import review_process
 from view_factory import make_scored_dataset
 from web_browser import CHROMIUM
 
@@ -35,19 +33,10 @@ AUTHOR = "tester"
 @contextmanager
 def review_server(ds: Dataset):
     """`carf review DS --port 0 --no-open` in a subprocess; yields the page's address."""
-    proc = subprocess.Popen([sys.executable, "-m", "carf_cli.app", "review", str(ds.path), "--port", "0", "--no-open",
-                             "--author", AUTHOR], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "COLUMNS": "400"})
-    try:
+    with review_process(ds.path, "--author", AUTHOR) as proc:
         line = proc.stdout.readline()
         assert line.startswith("review page at http://127.0.0.1:"), line + proc.stdout.read()
         yield line.split()[3]
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 @pytest.fixture(scope="module")
