@@ -131,6 +131,7 @@ def test_round_trip_through_carf_ingest(scored, tmp_path):
     (tmp_path / "rt.toml").write_text(ROUND_TRIP_MAPPING)
     rep = ingest([out], tmp_path / "back", load_mapping(tmp_path / "rt.toml"))
     assert rep.bad == [] and rep.unlabeled == []
+    assert not [w for w in rep.warnings if "cannot be checked" in w]  # carf writes page CRCs, and reads them
     back = Dataset.open(tmp_path / "back")
     prov = pl.read_parquet(out / L.CARF_EPISODES_PATH).with_columns(
         (f"{out.name}/episode_" + pl.col("episode_index").cast(pl.String).str.zfill(6)).alias("back_id"))

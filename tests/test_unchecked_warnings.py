@@ -61,3 +61,30 @@ def test_hdf5_without_checksums_is_named_once_per_file(tmp_path):
     assert r.bad == [] and r.episodes_added == 4
     (w,) = unchecked(r)  # two demos in the plain file, one warning; none for the checksummed file
     assert w.startswith(str(tmp_path / "rec" / "plain.hdf5")) and "the fletcher32 filter" in w
+
+
+def test_lerobot_parquet_without_page_crcs_is_named_and_a_flipped_byte_under_a_crc_is_refused(tmp_path):
+    """LeRobot data files: pages without a CRC (pyarrow's default, the Hub's datasets) warn once per file; a
+    file written with page CRCs is read with them checked, so a flipped byte in a page is a bad file."""
+    import pyarrow.parquet as pq
+    from test_lerobot_ingest import write_lerobot
+
+    from carf_data.ingest.mapping import lerobot_default
+    from carf_data.ingest.sources.parquet_check import has_page_crcs, header_has_crc
+
+    root = tmp_path / "koch"
+    write_lerobot(root)
+    plain, summed = root / "data" / "chunk-000" / "file-000.parquet", root / "data" / "chunk-000" / "file-001.parquet"
+    pq.write_table(pq.read_table(summed), summed, write_page_checksum=True)
+    assert has_page_crcs(plain) is False and has_page_crcs(summed) is True
+    assert header_has_crc(b"\xff\xff") is None and header_has_crc(b"") is None  # not a page header: no verdict
+    r = ingest([root], tmp_path / "ds", lerobot_default())
+    assert r.bad == [] and r.episodes_added == 3
+    (w,) = unchecked(r)  # two episodes in the plain file, one warning; none for the file with CRCs
+    assert w.startswith(str(plain)) and "Parquet pages carry no CRC" in w
+    meta = pq.ParquetFile(summed).metadata.row_group(0).column(0)
+    data = bytearray(summed.read_bytes())
+    data[meta.data_page_offset + meta.total_compressed_size // 2] ^= 0x5A  # inside the first column's pages
+    summed.write_bytes(bytes(data))
+    r = ingest([root], tmp_path / "ds2", lerobot_default())
+    assert [str(b[0]) for b in r.bad] == [str(summed)] and "CRC" in r.bad[0][1] and r.episodes_added == 2

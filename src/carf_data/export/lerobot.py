@@ -418,7 +418,9 @@ def export_lerobot(ds: Dataset, out: str | os.PathLike, config: ExportConfig = E
                 a, n = int(bounds[pending[0]]), int(bounds[pending[-1] + 1] - bounds[pending[0]])
                 parts = [pa.concat_arrays(images[k[len(IMAGES):]]) if ft["dtype"] == "image" else whole[k].slice(a, n)
                          for k, ft in feats.items()]
-                pq.write_table(pa.Table.from_arrays(parts, schema=schema), p, compression="snappy")
+                # page CRCs: a reader that checks them (carf ingest does) refuses a flipped byte
+                pq.write_table(pa.Table.from_arrays(parts, schema=schema), p, compression="snappy",
+                               write_page_checksum=True)
             pending, pending_bytes = [], 0
             for cam in cameras:
                 images[cam] = []

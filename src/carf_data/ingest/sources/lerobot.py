@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 from carf_data.core.errors import CarfError
 from carf_data.ingest.sources import EpisodeData, Frames, Unit
 from carf_data.ingest.sources import fields as F
+from carf_data.ingest.sources.parquet_check import NO_CHECKSUM, has_page_crcs
 
 INFO = Path("meta") / "info.json"
 # The data files of each major version (v1.x, before the chunked layout, is refused).
@@ -189,9 +190,11 @@ class LeRobotSource:
         major = version(info, root)
         fps = _fps(info, root)
         try:
-            table = pq.read_table(unit.path)
+            crcs = has_page_crcs(unit.path)  # where the pages carry CRCs they are checked as the file is read
+            table = pq.read_table(unit.path, page_checksum_verification=bool(crcs))
         except (pa.ArrowException, OSError) as e:
             raise CarfError(f"not a readable Parquet file ({e})", path=path) from None
+        unchecked = NO_CHECKSUM if crcs is False else None
         cols = table.column_names
         for need in ("episode_index", "frame_index"):
             if need not in cols:
@@ -255,6 +258,9 @@ class LeRobotSource:
                 ep.labels["next.success"] = bool(np.asarray(succ[a:b], bool).any())
             if task_idx is not None:
                 ep.task = tasks.get(int(task_idx[a]))
+            if unchecked:  # once per file, on its first episode
+                ep.warnings.append(unchecked)
+                unchecked = None
             yield ep
 
     def inspect(self, path: Path) -> dict[str, Any]:
