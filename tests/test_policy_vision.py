@@ -193,6 +193,9 @@ def _write_robomimic_with_images(path, lengths=(14, 12, 10)):
             g.create_dataset("obs/object", data=np.cos(0.2 * t + np.arange(10)))
             g.create_dataset("obs/robot0_eef_pos", data=0.01 * t + np.array([i, 0.5, 1.0]))
             g.create_dataset("obs/agentview_image", data=img)
+            wrist = np.zeros((n, 12, 12, 3), np.uint8)  # the second camera: brighter as the gripper closes
+            wrist[..., 1] = (255 * np.linspace(0, 1, n))[:, None, None].astype(np.uint8)
+            g.create_dataset("obs/robot0_eye_in_hand_image", data=wrist)
             g.create_dataset("actions", data=np.hstack([np.cos(0.1 * t + np.arange(6)), np.where(t < n // 2, -1.0, 1.0)]))
             g.attrs["num_samples"] = n
         f.create_dataset("mask/success", data=np.array([b"demo_0", b"demo_1"]))
@@ -228,6 +231,64 @@ def test_a_camera_policy_trains_on_a_real_robot_format_without_a_simulator(tmp_p
     p = Policy(run)  # what `carf eval` loads: it plans from 18-D states and 12-pixel frames
     chunk = p.plan(torch.zeros(3, 2, 18), images={"agentview": torch.zeros(3, 2, 3, 12, 12, dtype=torch.uint8)})
     assert chunk.shape == (3, cfg["horizon"], 7) and torch.isfinite(chunk).all()
+
+
+def test_two_cameras_train_and_plan_from_both(tmp_path):
+    """`--camera` twice: the policy encodes both views (one encoder each, recorded in the run's config) and
+    plans only when given both."""
+    from carf_data.ingest.mapping import parse_mapping
+    from carf_data.ingest.stage import ingest
+    from carf_train.evaluate import Policy
+
+    (tmp_path / "rec").mkdir()
+    _write_robomimic_with_images(tmp_path / "rec" / "lift.hdf5")
+    mapping = parse_mapping({
+        "source": {"task": "lift", "fps": 20},
+        "fields": {"state": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"], "action": "actions",
+                   "gripper": "obs/robot0_gripper_qpos[0]"},
+        "gripper": {"open": 0.04, "closed": 0.0},
+        "cameras": {"agentview": "obs/agentview_image", "wrist": "obs/robot0_eye_in_hand_image"},
+        "labels": {"success": ["mask"]},
+    })
+    assert ingest([tmp_path / "rec"], tmp_path / "ds", mapping).bad == []
+    add_curated(Dataset.open(tmp_path / "ds"))
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", str(tmp_path / "ds"), "--method", "carf", "--camera", "agentview",
+                                 "--camera", "wrist", "--steps", "2", "--out", str(run), *TINY])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["cameras"] == ["agentview", "wrist"] and set(cfg["extra"]["vision"]["cameras"]) == {"agentview", "wrist"}
+    p = Policy(run)
+    views = {c: torch.zeros(2, 2, 3, 12, 12, dtype=torch.uint8) for c in ("agentview", "wrist")}
+    x0 = torch.randn(2, cfg["horizon"], 7, generator=torch.Generator().manual_seed(0))
+    chunk = p.plan(torch.zeros(2, 2, 8), x0, images=views)
+    assert chunk.shape == (2, cfg["horizon"], 7) and torch.isfinite(chunk).all()
+    assert torch.equal(p.plan(torch.zeros(2, 2, 8), x0, images=views), chunk)  # same noise, same plan
+    views["wrist"] = torch.full_like(views["wrist"], 255)  # the second view reaches the plan
+    assert not torch.equal(p.plan(torch.zeros(2, 2, 8), x0, images=views), chunk)
+    with pytest.raises(KeyError, match="wrist"):  # a view it was trained on is missing
+        p.plan(torch.zeros(2, 2, 8), images={"agentview": views["agentview"]})
+
+
+def test_a_lerobot_camera_dataset_trains_a_camera_policy(tmp_path):
+    """A LeRobot v3 folder with an image feature (carf's export, the layout lerobot 0.4.4 reads:
+    tests/test_export_lerobot_judge.py) ingested back and trained from its camera."""
+    from export_factory import make_scored
+    from test_export_lerobot import ROUND_TRIP_MAPPING
+
+    from carf_data.export import lerobot as L
+    from carf_data.ingest.mapping import loads_mapping
+    from carf_data.ingest.stage import ingest
+
+    src = make_scored(tmp_path / "src", n_success=3, n_failed=2, num_steps=40, changes=(20,))
+    L.export_lerobot(src, tmp_path / "lr", L.ExportConfig())
+    assert ingest([tmp_path / "lr"], tmp_path / "ds", loads_mapping(ROUND_TRIP_MAPPING)).bad == []
+    add_curated(Dataset.open(tmp_path / "ds"))
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", str(tmp_path / "ds"), "--method", "success_only", "--camera", "front",
+                                 "--steps", "2", "--out", str(run), *TINY])
+    assert r.exit_code == 0, r.output
+    assert json.loads((run / "config.json").read_text())["cameras"] == ["front"]
 
 
 def test_every_method_trains_with_a_camera(tmp_path):
