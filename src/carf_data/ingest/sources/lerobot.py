@@ -34,9 +34,12 @@ from carf_data.ingest.sources import fields as F
 INFO = Path("meta") / "info.json"
 # The data files of each major version (v1.x, before the chunked layout, is refused).
 DATA_GLOB = {"v3": "chunk-*/file-*.parquet", "v2": "chunk-*/episode_*.parquet"}
+TASKS = {"v3": "meta/tasks.parquet", "v2": "meta/tasks.jsonl"}
+# What the reader of one data file reads besides it (a copy from object storage fetches these with it).
+META_READ = {v: (INFO.as_posix(), t) for v, t in TASKS.items()}
 
 
-def version(info: dict[str, Any], root: Path) -> str:
+def version(info: dict[str, Any], root: str | Path) -> str:
     """"v3" or "v2" from ``codebase_version``; any other version is a CarfError saying what to do."""
     v = str(info.get("codebase_version", ""))
     major = v.split(".", 1)[0]
@@ -47,8 +50,13 @@ def version(info: dict[str, Any], root: Path) -> str:
 
 
 def _info(root: Path) -> dict[str, Any]:
+    return parse_info((root / INFO).read_bytes(), root)
+
+
+def parse_info(data: bytes, root: str | Path) -> dict[str, Any]:
+    """``meta/info.json``'s bytes as a dict; CarfError naming the dataset ``root`` (a path or a URL)."""
     try:
-        info = json.loads((root / INFO).read_text())
+        info = json.loads(data)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CarfError(f"meta/info.json is not valid JSON ({e})", path=str(root)) from None
     if not isinstance(info, dict):
@@ -77,7 +85,7 @@ def _root_of(data_file: Path) -> Path:
 
 def _tasks_jsonl(root: Path) -> dict[int, str]:
     """v2.x ``meta/tasks.jsonl``: one ``{"task_index": i, "task": "..."}`` per line."""
-    p = root / "meta" / "tasks.jsonl"
+    p = root / TASKS["v2"]
     if not p.is_file():
         return {}
     out: dict[int, str] = {}
@@ -103,7 +111,7 @@ def _tasks_jsonl(root: Path) -> dict[int, str]:
 def _tasks(root: Path, major: str = "v3") -> dict[int, str]:
     if major == "v2":
         return _tasks_jsonl(root)
-    p = root / "meta" / "tasks.parquet"
+    p = root / TASKS["v3"]
     if not p.is_file():
         return {}
     try:
