@@ -20,7 +20,7 @@ from carf_data.core import schema as S
 from carf_data.core.errors import CarfError
 from carf_data.core.store import Dataset
 from carf_data.ingest.config import IngestConfig
-from carf_data.ingest.mapping import load_mapping, parse_mapping
+from carf_data.ingest.mapping import lerobot_default, load_mapping, parse_mapping
 from carf_data.ingest.remote import storage_options
 from carf_data.ingest.stage import ingest
 
@@ -275,17 +275,164 @@ def test_a_bad_url_prefix_endpoint_or_credentials_is_one_carf_error(tmp_path, en
         monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")
         url, want = f"s3://{BUCKET}/prefix", "cannot reach the storage endpoint"
         opts = storage_options(["config_kwargs.retries.max_attempts=1", "config_kwargs.connect_timeout=2"])
-    elif case == "lerobot":
+    elif case == "lerobot":  # read as a local ingest would: its version is refused before anything is fetched
         _s3().pipe_file(f"{BUCKET}/lerobot/ds/meta/info.json", b"{}")
-        url, want = f"s3://{BUCKET}/lerobot", "LeRobot folder"
+        url, want = f"s3://{BUCKET}/lerobot", "LeRobot dataset version ? is not supported"
     with pytest.raises(CarfError) as e:
         if case == "bad option":
             url, want = "", "is not key=value"
             storage_options(["endpoint_url"])
-        ingest([url], tmp_path / "ds", _mcap_mapping(tmp_path), IngestConfig(storage_options=opts))
+        m = lerobot_default() if case == "lerobot" else _mcap_mapping(tmp_path)
+        ingest([url], tmp_path / "ds", m, IngestConfig(storage_options=opts))
     text = str(e.value)
     assert want in text and url in text and "\n" not in text, text
     assert not (tmp_path / "ds").exists()  # nothing half-written
+
+
+def _episodes(ds: Path) -> dict[str, tuple]:
+    """episode id -> (success, steps, task) of a dataset."""
+    ep = Dataset.open(ds).read(S.EPISODES)
+    return {e: (ok, n, t) for e, ok, n, t in ep.select(S.EPISODE_ID, S.SUCCESS, S.NUM_STEPS, S.TASK).iter_rows()}
+
+
+def test_an_rlds_builder_folder_on_s3_matches_a_local_ingest_and_reruns_by_etag(tmp_path, endpoint):
+    """One unit per shard, fetched with the builder's dataset_info.json and features.json; the same episode ids
+    as a local ingest of the folder; a re-run fetches nothing; a rewritten shard is read again alone."""
+    pytest.importorskip("crc32c", reason="the formats extra")
+    from rlds_tfds_writer import episodes
+    from test_rlds_ingest import NAME, copy, expected_id, mapping
+
+    from carf_data.ingest.sources import rlds_records as R
+
+    src = copy(tmp_path)
+    shards = sorted(p.name for p in src.glob("*.tfrecord-*"))
+    url = _upload(src, f"rlds/{NAME}/1.0.0")
+    m = mapping()
+    ingest([src], tmp_path / "local", m)
+    r = ingest([url], tmp_path / "remote", m)
+    assert r.bad == [] and sorted(r.ingested) == [f"{url}/{s}" for s in shards] and r.episodes_added == 6, r.bad
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "remote"))
+    want = {expected_id(e): (e["success"], len(e["state"]), e["task"]) for e in episodes()}
+    assert _episodes(tmp_path / "remote") == want == _episodes(tmp_path / "local")
+    manifest = json.loads((tmp_path / "remote" / "carf.json").read_text())
+    rec0 = manifest["sources"][f"{url}/{shards[0]}"]
+    assert rec0["root"] == url and rec0["object"].startswith("3 objects ")  # the shard and the two JSON files
+    assert rec0["sha256"] == json.loads((tmp_path / "local" / "carf.json").read_text())["sources"][
+        str(src / shards[0])]["sha256"]
+
+    before = (tmp_path / "remote" / "carf.json").read_bytes()
+    again = ingest([url], tmp_path / "remote", m)
+    assert again.ingested == [] and again.unchanged == 2 and not again.changed
+    assert (tmp_path / "remote" / "carf.json").read_bytes() == before
+
+    # One shard rewritten (its records in the other order: other bytes, the same episodes): only it is read again.
+    shard = src / shards[1]
+    shard.write_bytes(b"".join(R.frame(x) for x in [d for _at, d in R.records(shard)][::-1]))
+    _s3().put_file(str(shard), f"{BUCKET}/rlds/{NAME}/1.0.0/{shards[1]}")
+    changed = ingest([url], tmp_path / "remote", m)
+    assert changed.ingested == [f"{url}/{shards[1]}"] and changed.unchanged == 1, changed.bad
+    assert ingest([src], tmp_path / "local", m).ingested == [str(shard)]
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "remote"))
+
+    # An edited dataset_info.json is read by every shard's unit: all are read again.
+    info = json.loads((src / "dataset_info.json").read_text())
+    _s3().pipe_file(f"{BUCKET}/rlds/{NAME}/1.0.0/dataset_info.json", json.dumps(info, indent=1).encode())
+    assert len(ingest([url], tmp_path / "remote", m).ingested) == 2
+
+
+def test_rlds_from_the_folder_above_with_two_workers_one_shard_and_no_name(tmp_path, endpoint):
+    pytest.importorskip("crc32c", reason="the formats extra")
+    from test_rlds_ingest import NAME, copy, mapping
+
+    src = copy(tmp_path)
+    shards = sorted(p.name for p in src.glob("*.tfrecord-*"))
+    url = _upload(tmp_path / "data", "rlds_above")
+    m = mapping()
+    ingest([tmp_path / "data"], tmp_path / "local", m)
+    r = ingest([url], tmp_path / "remote", m, IngestConfig(workers=2))
+    assert r.bad == [] and sorted(r.ingested) == [f"{url}/{NAME}/1.0.0/{s}" for s in shards], r.bad
+    _same_tables(Dataset.open(tmp_path / "local"), Dataset.open(tmp_path / "remote"))
+    assert ingest([url], tmp_path / "remote", m, IngestConfig(workers=2)).unchanged == 2
+
+    # One shard's URL: its builder's files are found beside it, as for a local shard.
+    one = ingest([f"{url}/{NAME}/1.0.0/{shards[0]}"], tmp_path / "one", m)
+    ingest([src / shards[0]], tmp_path / "one_local", m)
+    assert one.bad == [] and one.episodes_added == 3
+    assert _episodes(tmp_path / "one") == _episodes(tmp_path / "one_local")
+
+    # A dataset_info.json without a name: the builder is named by the folder above its version folder, here too.
+    info = json.loads((src / "dataset_info.json").read_text())
+    (src / "dataset_info.json").write_text(json.dumps({k: v for k, v in info.items() if k != "name"}))
+    bare = _upload(tmp_path / "data", "rlds_nameless")
+    ingest([src], tmp_path / "nameless_local", m)
+    ingest([f"{bare}/{NAME}/1.0.0"], tmp_path / "nameless", m)
+    ids = _episodes(tmp_path / "nameless")
+    assert ids == _episodes(tmp_path / "nameless_local") and all(e.startswith(f"{NAME}/") for e in ids)
+
+
+def test_a_bad_rlds_shard_or_builder_file_on_s3_is_one_line(tmp_path, endpoint):
+    pytest.importorskip("crc32c", reason="the formats extra")
+    from test_rlds_ingest import NAME, copy, mapping
+
+    src = copy(tmp_path)
+    shards = sorted(p.name for p in src.glob("*.tfrecord-*"))
+    b = bytearray((src / shards[1]).read_bytes())
+    b[len(b) // 2] ^= 0x10
+    (src / shards[1]).write_bytes(bytes(b))
+    url = _upload(src, f"rlds_bad/{NAME}/1.0.0")
+    r = ingest([url], tmp_path / "ds", mapping(), IngestConfig(skip_bad=True))
+    assert [p for p, _ in r.bad] == [f"{url}/{shards[1]}"] and r.episodes_added == 3  # the other shard lands
+    cause = r.bad[0][1]
+    assert cause.startswith(f"{url}/{shards[1]}: ") and "does not match" in cause, cause
+    assert "carf-fetch" not in cause and "\n" not in cause
+
+    _s3().pipe_file(f"{BUCKET}/rlds_bad/{NAME}/1.0.0/features.json", b"{not json")
+    r = ingest([url], tmp_path / "ds2", mapping(), IngestConfig(skip_bad=True))
+    assert len(r.bad) == 2 and all(f"{url}/features.json: features.json is not valid JSON" in c for _p, c in r.bad)
+    assert not any("carf-fetch" in c or "\n" in c for _p, c in r.bad), r.bad
+
+    # A shard given alone, with no builder files beside it: one line from the CLI, nothing written.
+    _s3().put_file(str(src / shards[0]), f"{BUCKET}/rlds_lone/{shards[0]}")
+    lone = f"s3://{BUCKET}/rlds_lone/{shards[0]}"
+    from test_rlds_ingest import MAPPING
+
+    (tmp_path / "rlds.toml").write_text(MAPPING.format(labels=""))
+    out = subprocess.run([sys.executable, "-m", "carf_cli.app", "ingest", lone, "--out", str(tmp_path / "lone"),
+                          "--mapping", str(tmp_path / "rlds.toml")], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in out.stderr.strip().splitlines() if not ln.startswith("ingest ")]
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"error: {lone}: a TFRecord shard with no dataset_info.json"), lines
+    assert not (tmp_path / "lone").exists()
+
+
+def test_lerobot_v3_and_v21_datasets_on_s3_match_a_local_ingest(tmp_path, endpoint):
+    """One unit per data file, fetched with its dataset's meta/info.json and tasks file; the episode ids, tasks
+    and labels of a local ingest; a v3 dataset given by its own URL, a v2.1 one by the folder above it."""
+    from test_lerobot_ingest import write_lerobot
+    from test_lerobot_v21_ingest import write_v21
+
+    m = lerobot_default()
+    write_lerobot(tmp_path / "v3" / "koch_pick")
+    write_v21(tmp_path / "v21" / "so100_pick")
+    v3 = _upload(tmp_path / "v3" / "koch_pick", "lerobot_v3/koch_pick")
+    v21 = _upload(tmp_path / "v21", "lerobot_v21")
+    for src, url, n, workers in ((tmp_path / "v3" / "koch_pick", v3, 2, 1), (tmp_path / "v21", v21, 3, 2)):
+        ingest([src], tmp_path / f"local_{src.name}", m)
+        r = ingest([url], tmp_path / f"remote_{src.name}", m, IngestConfig(workers=workers))
+        assert r.bad == [] and len(r.ingested) == n and r.episodes_added == 3, r.bad
+        _same_tables(Dataset.open(tmp_path / f"local_{src.name}"), Dataset.open(tmp_path / f"remote_{src.name}"))
+        assert _episodes(tmp_path / f"remote_{src.name}") == _episodes(tmp_path / f"local_{src.name}")
+        assert ingest([url], tmp_path / f"remote_{src.name}", m).unchanged == n
+    ids = sorted(_episodes(tmp_path / "remote_v21"))
+    assert ids == [f"so100_pick/episode_{e:06d}" for e in range(3)]
+    assert {t for _ok, _n, t in _episodes(tmp_path / "remote_koch_pick").values()} == {"pick cube", "open drawer"}
+
+    # An edited tasks file is read with every data file: all of that dataset's units are read again.
+    tasks = (tmp_path / "v21" / "so100_pick" / "meta" / "tasks.jsonl")
+    tasks.write_text(tasks.read_text().replace("pick the cube", "pick the red cube"))
+    _s3().put_file(str(tasks), f"{BUCKET}/lerobot_v21/so100_pick/meta/tasks.jsonl")
+    assert len(ingest([v21], tmp_path / "remote_v21", m).ingested) == 3
+    assert _episodes(tmp_path / "remote_v21")["so100_pick/episode_000000"][2] == "pick the red cube"
 
 
 def test_a_local_ingest_imports_no_storage_library(tmp_path):

@@ -5,19 +5,31 @@ fetched by the worker that reads it.
   is downloaded: each unit carries its *stamp*, the object's ETag, size and modification time from the listing,
   and an unchanged stamp is what makes a re-run skip it (a local file is hashed instead).
 - :func:`local_copy`, in the worker (``--workers`` process or Ray task): the unit's objects (the recording; a
-  rosbag2 folder's ``metadata.yaml``; every object of a ``.zarr`` folder; the ``[labels] csv``) are fetched
-  into a temporary folder, read there by the format's own reader, and removed. Each worker holds the objects of
-  one unit at a time on its local disk (``$TMPDIR``).
+  rosbag2 folder's ``metadata.yaml``; every object of a ``.zarr`` folder; an RLDS shard's builder files; a
+  LeRobot data file's ``meta/`` files; the ``[labels] csv``) are fetched into a temporary folder laid out as
+  the SRC root is (its own name and its parent's too), read there by the format's own reader, and removed.
+  Each worker holds the objects of one unit at a time on its local disk (``$TMPDIR``).
 
-Formats: one object per unit (``.mcap``, ``.hdf5``/``.h5``, ``.bag``, ``.zarr.zip``), a ``.db3`` with its
-folder's ``metadata.yaml``, and ``.zarr`` folder stores. LeRobot folders are not read from object storage (a
-data file needs its dataset's ``meta/`` folder): copy them to a local or shared path.
+Formats, with the units of a local ingest of the same folder (so the same episode ids):
+
+- one object per unit: ``.mcap``, ``.hdf5``/``.h5``, ``.bag``, ``.zarr.zip``;
+- a rosbag2 folder: its ``.db3`` files with its ``metadata.yaml``;
+- a ``.zarr`` folder store: every object under it;
+- an RLDS / TFDS builder folder: each ``<name>-<split>.tfrecord-NNNNN-of-MMMMM`` shard with the folder's
+  ``dataset_info.json`` and ``features.json`` (a shard URL given alone finds them beside it);
+- a LeRobot dataset (v2.x, v3): each data file with the ``meta/`` files its reader reads (``info.json``, the
+  tasks file), not ``meta/episodes`` or ``videos/``. The driver reads each dataset's ``meta/info.json`` (its
+  version says which objects are data files), the one object it fetches.
+
+A unit of several objects is stamped by all of them: an edited ``dataset_info.json`` or tasks file re-reads
+every unit that fetches it.
 
 ``fsspec`` and its backends (``s3fs``, ``gcsfs``, ...) are imported only when a source is a URL.
 """
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import re
 import shutil
@@ -30,7 +42,7 @@ from typing import Any
 
 from carf_data.core.errors import CarfError
 from carf_data.core.store import file_sha256, fingerprint
-from carf_data.ingest.sources import Unit
+from carf_data.ingest.sources import Unit, lerobot, rlds
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]+://")
 # Object names -> format, for the formats whose unit is one object (a folder store is found by its marker).
@@ -166,24 +178,20 @@ def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] 
         return fs.unstrip_protocol(p) if hasattr(fs, "unstrip_protocol") else f"{proto}://{p}"
 
     try:
-        if forced == "lerobot":
-            raise CarfError("LeRobot folders are not read from object storage", path=src,
-                            hint="copy the dataset to a local or shared path first (e.g. `aws s3 sync`)")
         info = fs.info(path)
         if info.get("type") == "file":
             root_path, listing = path.rsplit("/", 1)[0], {path: info}
+            if rlds.SHARD.match(path.rsplit("/", 1)[-1]):  # one shard: its builder's files are beside it
+                listing.update(_beside(fs, root_path, (rlds.INFO, rlds.FEATURES)))
         else:
             root_path, listing = path.rstrip("/"), fs.find(path, detail=True)
-    except CarfError:
-        raise
     except Exception as e:  # noqa: BLE001 - the backend's errors (botocore, aiohttp, ...) named for the user
         raise storage_error(e, src, "list the recordings") from None
     objects = {p: i for p, i in sorted(listing.items()) if i.get("type", "file") == "file"}
-    lerobot = CarfError("a LeRobot folder (meta/info.json) is under this URL; carf does not read LeRobot folders "
-                        "from object storage", path=src,
-                        hint="copy the dataset to a local or shared path first (e.g. `aws s3 sync`)")
-    if forced is None and any(p.endswith("/meta/info.json") for p in objects):
-        raise lerobot  # a local ingest of the same folder would read it: never leave it out silently
+    if (forced in (None, "rlds") and info.get("type") == "file" and len(objects) < 3
+            and rlds.SHARD.match(path.rsplit("/", 1)[-1])):
+        raise CarfError(f"a TFRecord shard with no {rlds.INFO} and {rlds.FEATURES} beside it", path=src,
+                        hint="give the TFDS builder folder, with its two JSON files, or the shard beside them")
     if any(root_path.lower().endswith(".zarr") and f"{root_path}/{m}" in objects for m in ZARR_MARKERS):
         root_path = root_path.rsplit("/", 1)[0]  # the URL is a store itself: its id is relative to its folder
     root = url_of(root_path)
@@ -214,6 +222,23 @@ def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] 
     if forced in (None, "zarr"):
         for s in stores:
             add(s, [p for p in objects if p.startswith(s + "/")], "zarr")
+    if forced in (None, "rlds"):  # a TFDS builder folder: each shard with the builder's two JSON files
+        for b in sorted({p.rsplit("/", 1)[0] for p in objects}):
+            meta = [f"{b}/{rlds.INFO}", f"{b}/{rlds.FEATURES}"]
+            if all(m in objects for m in meta):
+                for p in objects:
+                    if p.rsplit("/", 1)[0] == b and rlds.SHARD.match(p.rsplit("/", 1)[-1]):
+                        add(p, [p, *meta], "rlds")
+    if forced in (None, "lerobot"):  # a LeRobot dataset: each data file with the meta/ files its reader reads
+        marker = "/" + lerobot.INFO.as_posix()
+        for r in sorted(p[:-len(marker)] for p in objects if p.endswith(marker)):
+            major = lerobot.version(_lerobot_info(fs, r, url_of(r)), url_of(r))
+            meta = [f"{r}/{m}" for m in lerobot.META_READ[major] if f"{r}/{m}" in objects]
+            pattern = f"data/{lerobot.DATA_GLOB[major]}"  # as Path.glob: "*" within one name
+            for p in objects:
+                rel = p[len(r) + 1:] if p.startswith(r + "/") else ""
+                if rel.count("/") == pattern.count("/") and fnmatch.fnmatchcase(rel, pattern):
+                    add(p, [p, *meta], "lerobot")
     for p in objects:
         if p in claimed:
             continue
@@ -229,13 +254,31 @@ def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] 
             claimed.update(files)
             continue
         add(p, [p], fmt)
-    if not units and any(p.endswith("/meta/info.json") for p in objects):
-        raise lerobot
     if not units:
-        raise CarfError(f"no recordings found under this URL (carf reads {', '.join(SUFFIXES)} objects and .zarr "
-                        "folder stores from object storage)", path=src,
+        raise CarfError(f"no recordings found under this URL (carf reads {', '.join(SUFFIXES)} objects, .zarr "
+                        "folder stores, TFDS builder folders and LeRobot datasets from object storage)", path=src,
                         hint="check the prefix, or set [source] format in the mapping")
     return units
+
+
+def _beside(fs: Any, folder: str, names: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """The listing entries of the objects ``folder/<name>`` that exist (a shard given alone needs its builder's)."""
+    out = {}
+    for name in names:
+        try:
+            out[f"{folder}/{name}"] = fs.info(f"{folder}/{name}")
+        except FileNotFoundError:
+            continue
+    return out
+
+
+def _lerobot_info(fs: Any, root: str, url: str) -> dict[str, Any]:
+    """A LeRobot dataset's ``meta/info.json``, read by the driver: its version says which objects are data files."""
+    try:
+        data = fs.cat_file(f"{root}/{lerobot.INFO.as_posix()}")
+    except Exception as e:  # noqa: BLE001 - the backend's errors, named for the user
+        raise storage_error(e, f"{url}/{lerobot.INFO.as_posix()}", "fetch the object") from None
+    return lerobot.parse_info(data, url)
 
 
 def mapping_fingerprint(mapping_fp: str, unit: RemoteUnit) -> str:
@@ -269,7 +312,11 @@ class LocalCopy:
 def local_copy(unit: RemoteUnit) -> Iterator[LocalCopy]:
     """Fetch ``unit``'s objects into a temporary folder (removed afterwards); CarfError naming the URL when one
     cannot be fetched."""
-    folder = str(Path(tempfile.mkdtemp(prefix="carf-fetch-")).resolve())
+    top = Path(tempfile.mkdtemp(prefix="carf-fetch-")).resolve()
+    # The root under its own name and its parent's, as a local SRC has them: a LeRobot dataset's episode ids are
+    # its folder's name, an RLDS builder without a name in dataset_info.json is named by the folder above it.
+    tail = [n for n in unit.root.split("://", 1)[-1].rstrip("/").split("/")[-2:] if n not in ("", ".", "..")]
+    folder = str(Path(top, *tail))
     try:
         fs, _path = _filesystem(unit.url, unit.options)
         todo = list(unit.objects)
@@ -287,4 +334,4 @@ def local_copy(unit: RemoteUnit) -> Iterator[LocalCopy]:
         path = Path(folder, *unit.rel.split("/"))
         yield LocalCopy(Unit(path, Path(folder), unit.format), file_sha256(path), folder, unit)
     finally:
-        shutil.rmtree(folder, ignore_errors=True)
+        shutil.rmtree(top, ignore_errors=True)
