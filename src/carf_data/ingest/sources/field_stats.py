@@ -10,6 +10,13 @@ A stat is a plain dict (JSON-able)::
 per element when every sampled array has the same length (at most ``MAX_ELEMENTS``); ``values`` keeps
 the sampled values of a numeric scalar (the draft mapping correlates the gripper with its command) and
 ``element_values`` the sampled arrays of such a fixed-length array (the draft's object candidates).
+
+Formats without log times (HDF5, Zarr, RLDS, LeRobot) also give ``series``: per sampled episode (at most
+``SERIES_EPISODES``, spread over the file), the values of its numeric fields at up to ``SERIES_STEPS`` steps spread
+over the episode, with their step indices, so that the draft can test a field's signal episode by episode
+(``gripper_signal``)::
+
+    {"episode": "demo_3", "steps": [0, 2, 4, ...], "values": {"obs/joint_pos": [[...], ...], "actions": [...]}}
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ from typing import Any
 import numpy as np
 
 MAX_ELEMENTS = 64  # per-element ranges only for arrays this short (a state vector, not an image)
+SERIES_EPISODES = 16  # per-episode series of at most this many episodes of a file (or dataset)
+SERIES_STEPS = 128  # ... at most this many steps of each, spread over the episode
 
 
 def _numeric(v: Any) -> bool:
@@ -71,6 +80,24 @@ def field_stat(path: str, kind: str, values: Sequence[Any]) -> dict[str, Any]:
         out["element_max"] = np.nanmax(m, 0).tolist()
         out["element_values"] = m.tolist()  # the sampled arrays (the draft looks for objects that move when held)
     return out
+
+
+def spread(n: int, most: int) -> np.ndarray:
+    """At most ``most`` indices of ``range(n)``, evenly spread, first and last included (all of them when n <= most)."""
+    return np.unique(np.linspace(0, n - 1, min(most, n)).round().astype(np.int64)) if n > 0 else np.zeros(0, np.int64)
+
+
+def episode_series(episode: str, steps: Sequence[int] | np.ndarray, columns: dict[str, np.ndarray]) -> dict[str, Any]:
+    """One episode's entry of ``series``: ``columns`` maps a field path to its values at ``steps`` (1-D for a scalar,
+    (len(steps), width) for an array); only numeric columns of at most MAX_ELEMENTS values per step are kept."""
+    values: dict[str, Any] = {}
+    for path, v in columns.items():
+        a = np.asarray(v)
+        if a.dtype.kind not in "biuf" or a.ndim > 2 or len(a) != len(steps) or (a.ndim == 2 and not
+                                                                                0 < a.shape[1] <= MAX_ELEMENTS):
+            continue
+        values[path] = a.astype(np.float64).tolist()
+    return {"episode": episode, "steps": [int(x) for x in steps], "values": values}
 
 
 def varies(stat: dict[str, Any]) -> bool:

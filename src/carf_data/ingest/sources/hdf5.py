@@ -204,13 +204,13 @@ class Hdf5Source:
 
         with self._open(path) as f:
             demos = _demos(f["data"]) if "data" in f else []
-            fields, stats = [], []
+            fields, stats, series = [], [], []
             notes: dict[str, Any] = {"demos": len(demos),
                                      "layout": "data/demo_N/<key>; keys of " + (demos[0] if demos else "-")}
             if demos:
                 keys0 = _datasets(f["data"][demos[0]])
                 fields = [(k, f"{d.dtype}{list(d.shape)}") for k, d in sorted(keys0.items())]
-                picked = [demos[int(i)] for i in np.unique(np.linspace(0, len(demos) - 1, min(16, len(demos))).round())]
+                picked = [demos[int(i)] for i in FS.spread(len(demos), FS.SERIES_EPISODES)]
                 shapes: dict[str, set[tuple[int, ...]]] = {}
                 lengths = []
                 for demo in demos:  # shapes are metadata: every demo, cheaply
@@ -222,6 +222,8 @@ class Hdf5Source:
                         lengths.append(first.shape[0])
                 if lengths:
                     notes["steps per demo"] = f"{min(lengths)} .. {max(lengths)}"
+                per_demo: dict[str, dict[str, np.ndarray]] = {demo: {} for demo in picked}  # key -> rows read
+                strides: dict[str, int] = {}
                 for k, d in sorted(keys0.items()):
                     if d.dtype.kind not in "biuf" or d.ndim > 2 or d.ndim == 0:
                         continue
@@ -229,8 +231,9 @@ class Hdf5Source:
                     for demo in picked:
                         ds = _datasets(f["data"][demo]).get(k)
                         if ds is not None and ds.ndim == d.ndim:
-                            stride = max(1, -(-ds.shape[0] // 256))
+                            stride = strides.setdefault(demo, max(1, -(-ds.shape[0] // 256)))
                             rows.append(np.asarray(ds[::stride], np.float64).reshape(-1, 1 if ds.ndim == 1 else ds.shape[1]))
+                            per_demo[demo][k] = rows[-1] if ds.ndim == 2 else rows[-1][:, 0]
                     values = [r for block in rows for r in block]
                     stat = FS.field_stat(k, f"{d.dtype}{list(d.shape[1:])}", values if d.ndim == 2 else
                                          [float(v[0]) for v in values])
@@ -239,6 +242,12 @@ class Hdf5Source:
                         stat["len"] = [widths[0], widths[-1]]
                     stat.pop("values", None)
                     stats.append(stat)
+                for demo in picked:
+                    cols = per_demo[demo]
+                    n = min((len(v) for v in cols.values()), default=0)
+                    at = FS.spread(n, FS.SERIES_STEPS)
+                    series.append(FS.episode_series(demo, at * strides.get(demo, 1),
+                                                    {k: v[at] for k, v in cols.items() if len(v) == n}))
                 notes["varying"] = ", ".join(f"{k} {sorted(v)}" for k, v in sorted(shapes.items()) if len(v) > 1) or "-"
                 if env_name(f["data"]):
                     notes["env"] = env_name(f["data"])
@@ -246,6 +255,7 @@ class Hdf5Source:
                     notes["env_args"] = str(f["data"].attrs["env_args"])[:200]
             if "mask" in f:
                 notes["masks"] = ", ".join(f"{k} ({len(f['mask'][k])})" for k in f["mask"])
-            return {"format": "hdf5", "path": str(path), "fields": fields, "stats": stats, "notes": notes}
+            return {"format": "hdf5", "path": str(path), "fields": fields, "stats": stats, "notes": notes,
+                    "series": series}
 
 SOURCE = Hdf5Source()

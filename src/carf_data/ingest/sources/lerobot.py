@@ -34,6 +34,7 @@ from carf_data.ingest.sources import fields as F
 INFO = Path("meta") / "info.json"
 # The data files of each major version (v1.x, before the chunked layout, is refused).
 DATA_GLOB = {"v3": "chunk-*/file-*.parquet", "v2": "chunk-*/episode_*.parquet"}
+FPS_WITHOUT_INFO = 30.0  # the frame rate taken when info.json names none and the rows have no timestamp
 
 
 def version(info: dict[str, Any], root: Path) -> str:
@@ -242,7 +243,7 @@ class LeRobotSource:
             if ts is not None:
                 t = np.round(ts[a:b].astype(np.float64) * 1e9).astype(np.int64)
             else:
-                t = (np.arange(b - a) * (1e9 / (fps or 30.0))).astype(np.int64)
+                t = (np.arange(b - a) * (1e9 / (fps or FPS_WITHOUT_INFO))).astype(np.int64)
             ep = EpisodeData(
                 episode_id=episode, source=path, timestamps_ns=t, state=data["state"][a:b], action=data["action"][a:b],
                 gripper_raw=data["gripper"][a:b] if "gripper" in data else None,
@@ -267,7 +268,54 @@ class LeRobotSource:
         stats = _sample_stats(files[0], feats) if files else []
         if stats:
             notes["ranges"] = f"over the rows of {files[0].relative_to(path).as_posix()}"
-        return {"format": "lerobot", "path": str(path), "fields": fields, "stats": stats, "notes": notes}
+        names = {k: n for k, v in feats.items() if isinstance(v, dict) and (n := _element_names(v.get("names")))}
+        return {"format": "lerobot", "path": str(path), "fields": fields, "stats": stats, "notes": notes,
+                "names": names, "series": _sample_series(files, feats)}
+
+
+def _element_names(names: Any) -> list[str] | None:
+    """A feature's per-element names from info.json: a list of strings, or a dict holding one (``{"motors": [...]}``)."""
+    if isinstance(names, dict):
+        names = next((v for v in names.values() if isinstance(v, list)), None)
+    return [str(x) for x in names] if isinstance(names, list) and all(isinstance(x, str) for x in names) else None
+
+
+def _sample_series(files: list[Path], feats: dict[str, Any]) -> list[dict[str, Any]]:
+    """``field_stats.episode_series`` of at most SERIES_EPISODES episodes spread over the data files (only the numeric
+    columns are read)."""
+    from carf_data.ingest.sources import field_stats as FS
+
+    picked = [files[int(i)] for i in FS.spread(len(files), FS.SERIES_EPISODES)]
+    quota = -(-FS.SERIES_EPISODES // max(len(picked), 1))  # episodes per file (v3: a file holds many)
+    out = []
+    for data_file in picked:
+        try:
+            schema = pq.read_schema(data_file)
+            numeric = [f.name for f in schema if feats.get(f.name, {}).get("dtype") not in ("image", "video", "string")
+                       and (pa.types.is_integer(f.type) or pa.types.is_floating(f.type) or pa.types.is_boolean(f.type)
+                            or pa.types.is_list(f.type) or pa.types.is_fixed_size_list(f.type))]
+            if "episode_index" not in numeric or "frame_index" not in numeric:
+                continue
+            table = pq.read_table(data_file, columns=numeric)
+        except (pa.ArrowException, OSError) as e:
+            raise CarfError(f"not a readable Parquet file ({e})", path=str(data_file)) from None
+        ep = table["episode_index"].to_numpy()
+        order = np.lexsort((table["frame_index"].to_numpy(), ep))
+        ep = ep[order]
+        cols = {}
+        for name in numeric:
+            if name not in ("index", "episode_index", "frame_index", "task_index"):
+                try:
+                    cols[name] = _matrix(table[name], name, str(data_file))[order]
+                except CarfError:
+                    continue  # a column whose length varies: no series
+        starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+        ends = np.r_[starts[1:], len(ep)]
+        for i in FS.spread(len(starts), quota):
+            a, b = int(starts[i]), int(ends[i])
+            at = FS.spread(b - a, FS.SERIES_STEPS)
+            out.append(FS.episode_series(f"episode_{int(ep[a]):06d}", at, {k: v[a + at] for k, v in cols.items()}))
+    return out[:FS.SERIES_EPISODES]
 
 
 def _sample_stats(data_file: Path, feats: dict[str, Any]) -> list[dict[str, Any]]:

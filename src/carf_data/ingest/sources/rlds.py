@@ -406,14 +406,19 @@ class RldsSource:
                 break
         fields = [(k, f.describe()) for k, f in builder.features.items()]
         stats = []
+        at = [FS.spread(ep.n, FS.SERIES_STEPS) for ep in sample[:FS.SERIES_EPISODES]]
+        columns: list[dict[str, np.ndarray]] = [{} for _ in at]  # per sampled episode: feature -> its series
         for k, f in builder.features.items():
             if f.kind != "tensor" or f.encoding != "none" or -1 in f.shape or f.size > FS.MAX_ELEMENTS:
                 continue
-            rows = [r for ep in sample if k in ep.raw
-                    for r in ep.tensor(k, spec=k, episode="")]
+            tensors = [ep.tensor(k, spec=k, episode="") if k in ep.raw else None for ep in sample]
+            rows = [r for t in tensors if t is not None for r in t]
             if not rows:
                 continue
-            pick = np.unique(np.linspace(0, len(rows) - 1, min(256, len(rows))).round().astype(np.int64))
+            for t, a, cols in zip(tensors, at, columns, strict=False):
+                if f.per_step and t is not None:
+                    cols[k] = t[a, 0] if not f.shape else t[a]
+            pick = FS.spread(len(rows), 256)
             values = [float(rows[i][0]) if not f.shape else rows[i] for i in pick]
             stat = FS.field_stat(k, f.describe(), values)
             stat.pop("values", None)
@@ -439,7 +444,9 @@ class RldsSource:
             notes["language_instruction"] = "; ".join(repr(t) for t in instructions[:4]) + (
                 f" and {len(instructions) - 4} more" if len(instructions) > 4 else "")
         notes["integrity"] = "every record carries CRC-32C of its length and bytes (checked)"
-        return {"format": "rlds", "path": str(path), "fields": fields, "stats": stats, "notes": notes}
+        series = [FS.episode_series(f"record {ep.record}", a, cols) for ep, a, cols in zip(sample, at, columns,
+                                                                                          strict=False)]
+        return {"format": "rlds", "path": str(path), "fields": fields, "stats": stats, "notes": notes, "series": series}
 
 
 SOURCE = RldsSource()

@@ -297,7 +297,12 @@ class ZarrSource:
                                          "timestamps": "none: set [source] fps"}
                 fields, stats = [], []
                 total = int(store.ends[-1])
-                rows = np.unique(np.linspace(0, total - 1, min(256, total)).round().astype(np.int64))
+                rows = FS.spread(total, 256)
+                starts = np.r_[0, store.ends[:-1]]
+                picked = FS.spread(len(store.ends), FS.SERIES_EPISODES)  # the episodes whose series are kept
+                at = [FS.spread(int(store.ends[e] - starts[e]), FS.SERIES_STEPS) for e in picked]
+                series_rows = np.concatenate([starts[e] + a for e, a in zip(picked, at, strict=True)])
+                columns: dict[str, np.ndarray] = {}
                 for k, arr in store.arrays.items():
                     codecs = ", ".join(codec_ids(arr)) or "none"
                     fields.append((k, f"{arr.dtype}{list(arr.shape)} ({codecs})"))
@@ -312,11 +317,17 @@ class ZarrSource:
                         stat = FS.field_stat(k, f"{dt}{list(arr.shape[1:])}", list(block))
                     stat.pop("values", None)
                     stats.append(stat)
+                    if arr.ndim == 1 or arr.shape[1] <= FS.MAX_ELEMENTS:
+                        columns[k] = np.asarray(arr.get_orthogonal_selection((series_rows,) + (slice(None),) *
+                                                                             (arr.ndim - 1)), np.float64)
+                cut = np.cumsum([0, *map(len, at)])
+                series = [FS.episode_series(f"episode_{int(e):06d}", a, {k: v[cut[i]:cut[i + 1]] for k, v in columns.items()})
+                          for i, (e, a) in enumerate(zip(picked, at, strict=True))]
                 if not store.checksummed():
                     notes["integrity"] = "no checksum codec: corrupt chunks cannot be detected"
             finally:
                 store.close()
-        return {"format": "zarr", "path": str(path), "fields": fields, "stats": stats, "notes": notes}
+        return {"format": "zarr", "path": str(path), "fields": fields, "stats": stats, "notes": notes, "series": series}
 
 
 SOURCE = ZarrSource()
