@@ -46,11 +46,18 @@ def values(e: int, n: int) -> tuple[np.ndarray, np.ndarray]:
     return (np.sin(0.3 * t + np.arange(6) + e).astype(np.float32), np.cos(0.2 * t + np.arange(7) - e).astype(np.float32))
 
 
-def write_v21(root, *, images: bool = False, version: str = "v2.1") -> None:
-    """A LeRobot v2.1 dataset as lerobot 0.3.3 leaves it on disk after three ``save_episode`` calls."""
+def write_v21(root, *, images: bool = False, version: str = "v2.1", episodes: list | None = None,
+              names: dict[str, list[str]] | None = None, fps: float = FPS) -> None:
+    """A LeRobot v2.1 dataset as lerobot 0.3.3 leaves it on disk after ``save_episode`` calls: three (``values``,
+    ``LENGTHS``, ``SUCCESS``), or ``episodes`` ((state (n, d), action (n, m), success) each) with the feature
+    ``names`` given."""
+    episodes = episodes or [(*values(e, n), SUCCESS[e]) for e, n in enumerate(LENGTHS)]
+    ds, da = episodes[0][0].shape[1], episodes[0][1].shape[1]
+    names = names or {"observation.state": [f"j{i}" for i in range(ds)], "action": [f"a{i}" for i in range(da)]}
+    lengths = [len(st) for st, _ac, _ok in episodes]
     features = {
-        "observation.state": {"dtype": "float32", "shape": [6], "names": [f"j{i}" for i in range(6)]},
-        "action": {"dtype": "float32", "shape": [7], "names": [f"a{i}" for i in range(7)]},
+        "observation.state": {"dtype": "float32", "shape": [ds], "names": names["observation.state"]},
+        "action": {"dtype": "float32", "shape": [da], "names": names["action"]},
         "next.success": {"dtype": "bool", "shape": [1], "names": None},
         **({"observation.images.front": {"dtype": "image", "shape": [4, 6, 3],
                                          "names": ["height", "width", "channels"]}} if images else {}),
@@ -61,36 +68,37 @@ def write_v21(root, *, images: bool = False, version: str = "v2.1") -> None:
         "task_index": {"dtype": "int64", "shape": [1], "names": None},
     }
     (root / "meta").mkdir(parents=True)
-    info = {"codebase_version": version, "robot_type": "so100", "total_episodes": len(LENGTHS),
-            "total_frames": sum(LENGTHS), "total_tasks": len(TASKS), "total_videos": 0, "total_chunks": 1,
-            "chunks_size": 1000, "fps": FPS, "splits": {"train": f"0:{len(LENGTHS)}"},
+    info = {"codebase_version": version, "robot_type": "so100", "total_episodes": len(lengths),
+            "total_frames": sum(lengths), "total_tasks": len(TASKS), "total_videos": 0, "total_chunks": 1,
+            "chunks_size": 1000, "fps": fps, "splits": {"train": f"0:{len(lengths)}"},
             "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
             "video_path": None, "features": features}
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
                                                        for i, t in enumerate(TASKS)))
     hf = {"info": {"features": {
-        "observation.state": {"feature": {"dtype": "float32", "_type": "Value"}, "length": 6, "_type": "Sequence"},
-        "action": {"feature": {"dtype": "float32", "_type": "Value"}, "length": 7, "_type": "Sequence"},
+        "observation.state": {"feature": {"dtype": "float32", "_type": "Value"}, "length": ds, "_type": "Sequence"},
+        "action": {"feature": {"dtype": "float32", "_type": "Value"}, "length": da, "_type": "Sequence"},
         "next.success": {"dtype": "bool", "_type": "Value"},
         **({"observation.images.front": {"_type": "Image"}} if images else {}),
         **{k: {"dtype": features[k]["dtype"], "_type": "Value"} for k in
            ("timestamp", "frame_index", "episode_index", "index", "task_index")}}}}
     index = 0
-    episodes, stats = [], []
-    for e, n in enumerate(LENGTHS):
-        st, ac = values(e, n)
+    rows, stats = [], []
+    for e, (st, ac, ok) in enumerate(episodes):
+        n = len(st)
+        st, ac = np.asarray(st, np.float32), np.asarray(ac, np.float32)
         cols = {
-            "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(st.reshape(-1)), 6),
-            "action": pa.FixedSizeListArray.from_arrays(pa.array(ac.reshape(-1)), 7),
-            "next.success": pa.array([SUCCESS[e] and i == n - 1 for i in range(n)]),
+            "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(st.reshape(-1)), ds),
+            "action": pa.FixedSizeListArray.from_arrays(pa.array(ac.reshape(-1)), da),
+            "next.success": pa.array([ok and i == n - 1 for i in range(n)]),
         }
         if images:
             cols["observation.images.front"] = pa.array(
                 [{"bytes": _png(i), "path": f"frame_{i:06d}.png"} for i in range(n)],
                 pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
         cols.update({
-            "timestamp": pa.array(np.arange(n, dtype=np.float32) / FPS),
+            "timestamp": pa.array(np.arange(n, dtype=np.float32) / fps),
             "frame_index": pa.array(np.arange(n), pa.int64()),
             "episode_index": pa.array(np.full(n, e), pa.int64()),
             "index": pa.array(np.arange(index, index + n), pa.int64()),
@@ -101,10 +109,10 @@ def write_v21(root, *, images: bool = False, version: str = "v2.1") -> None:
         path = root / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, path)
-        episodes.append({"episode_index": e, "tasks": [TASKS[e % 2]], "length": n})
+        rows.append({"episode_index": e, "tasks": [TASKS[e % 2]], "length": n})
         stats.append({"episode_index": e, "stats": {"action": {"min": ac.min(0).tolist(), "max": ac.max(0).tolist(),
                                                                "count": [n]}}})
-    (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in episodes))
+    (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in rows))
     (root / "meta" / "episodes_stats.jsonl").write_text("".join(json.dumps(x) + "\n" for x in stats))
 
 
@@ -210,3 +218,27 @@ def test_fuzzed_v21_episode_files_read_or_are_refused_never_crash(tmp_path):
     root = tmp_path / "so100"
     outcomes = mutant_outcomes(src, src.read_bytes(), Unit(src, root, "lerobot"), m, 80, label="v2.1 episode file")
     assert outcomes["refused"] > 0, outcomes
+
+
+def test_the_docs_lerobot_draft_is_what_the_command_writes(tmp_path):
+    """docs/mapping.md's v2.1 draft is the one `carf inspect --draft-mapping` writes for ``write_v21``'s folder, and
+    the unedited draft ingests it with every episode labelled from next.success."""
+    import re
+    from pathlib import Path
+
+    from carf_data.ingest.draft import draft_mapping
+    from carf_data.ingest.mapping import loads_mapping
+    from carf_data.ingest.sources import inspect_paths
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "mapping.md").read_text()
+    block = re.search(r"<!-- lerobot-draft -->\n```toml\n(.*?)```", doc, re.S)
+    write_v21(tmp_path / "so100_pick")
+    found = inspect_paths([tmp_path / "so100_pick"])
+    written = draft_mapping(found["files"], found["varying"])
+    assert block and written.split("\n\n", 1)[1] == block.group(1)
+    m = loads_mapping(written)
+    assert m.labels.success == ("next.success",)
+    r = ingest([tmp_path / "so100_pick"], tmp_path / "ds", m)
+    assert r.bad == [] and r.unlabeled == [] and r.episodes_added == 3
+    ep = Dataset.open(tmp_path / "ds").read(S.EPISODES).sort(S.EPISODE_ID)
+    assert ep[S.SUCCESS].to_list() == SUCCESS and ep[S.TASK].to_list() == [TASKS[0], TASKS[1], TASKS[0]]

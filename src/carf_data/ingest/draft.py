@@ -23,13 +23,19 @@ Guesses, each written next to its evidence so a person can check it in one read:
   like an outcome is never one); its observed range; the direction (does larger mean open?) from the sign of
   its correlation with the gripper command when there is one (assuming the command's larger value closes,
   carf's default), else from the sign of its agreement with the dimension it follows, else from its name
-  (width / opening / position: larger = open); ``action_index`` is the dimension it follows when it follows one;
+  (width / opening / position: larger = open); ``action_index`` is the dimension it follows when it follows one.
+  Every format reads the signal: MCAP and rosbag from the sampled messages and their log times; HDF5, Zarr, RLDS
+  and LeRobot from the inspect info's ``series`` (``field_stats.episode_series``: per sampled episode, the values at
+  spread steps, a step one period of the draft's fps), where every element of a fixed-length array is a candidate
+  too and LeRobot's feature ``names`` count as names (``_step_gripper``); without a signal they keep their
+  conventions (HDF5: robosuite's ``actions[-1]``; RLDS: a two-valued last action dimension; LeRobot: an action
+  element named like a gripper);
 - **objects**: windows of a fixed-length state array whose elements move only while the gripper is
   closed (at least ``OBJECT_HELD_SHARE`` of their sampled motion between two closed samples, over every
   file): an object's pose, x, y, z first, that the hand carries. The state is split at the window so that
   ``objects`` can name it verbatim (CHECK: the evidence is a correlation over sampled messages);
 - **labels**: the metadata record and key that look like an outcome, with the values seen; with none,
-  the path patterns; raw HDF5 demos without masks get ``all = "success"``.
+  the path patterns; raw HDF5 demos without masks get ``all = "success"``; LeRobot's ``next.success`` column.
 
 A line with no CHECK mark is one the evidence decides; every other guess carries CHECK.
 """
@@ -63,6 +69,11 @@ _EE_ARRAY = re.compile(r"cartesian_pos|ee_pos|eef_pos|tcp_pos|end_effector_pos|t
 _TRUEISH = re.compile(r"^(true|1|yes|y|t|success|succeeded|successful|ok|pass|passed|done|complete[d]?)$", re.I)
 
 
+# The rate a draft assumes for a format without timestamps (its `fps` line, marked CHECK); the gripper's lag is
+# counted in these steps.
+HDF5_FPS = 20  # robosuite records at 20 Hz
+ZARR_FPS = 10  # diffusion_policy Push-T
+RLDS_FPS = 15  # DROID
 OBJECT_HELD_SHARE = 0.8  # an object candidate moves at least this share of its sampled motion while the gripper is closed
 OBJECT_POSE = 7  # at most this many consecutive elements make one object (x y z + a quaternion)
 
@@ -92,7 +103,7 @@ def draft_mapping(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) ->
         return _zarr(infos, varying)
     if fmt == "rlds":
         return _rlds(infos, varying)
-    return _header(infos) + '[source]\nformat = "lerobot"\n\n[fields]\nstate = "observation.state"\naction = "action"\n'
+    return _lerobot(infos, varying)
 
 
 def _header(infos: list[dict[str, Any]]) -> str:
@@ -423,18 +434,28 @@ def _gripper_candidate(infos: list[dict[str, Any]], topics: list[dict[str, Any]]
             named = bool(_GRIPPER.search(s["path"]))
             signal = _signal_of(infos, t, s, dims) if not ln or ln[0] == 1 else None
             if signal is not None and signal["follow"] is None and not named:
-                notes.append(f"# {s['path']} switches between two levels ({_levels_text(signal)}) but follows no action "
-                             "dimension: not taken as the gripper (map it by hand if it is one)")
+                notes.append(_not_taken_note(s["path"], signal))
             if not named and (signal is None or signal["follow"] is None):
                 continue
             spec = s["path"] if not ln else f"{s['path']}[0]"
             lo, hi = ((s["element_min"][0], s["element_max"][0]) if ln and "element_min" in s else (s["min"], s["max"]))
-            score = ((2 if not ln or ln[0] == 1 else 1) + (1 if hi > lo else -5) + (1 if named else 0)
-                     + (2 if signal else 0) + (4 if signal and signal["follow"] else 0))
-            tie = abs(signal["follow"].kappa) if signal and signal["follow"] else 0.0
+            score, tie = _grip_score(not ln or ln[0] == 1, lo, hi, named, signal)
             if best is None or (score, tie) > (best[0], best[1]):
                 best = (score, tie, (t, s, spec, lo, hi), signal)
     return (best[2], best[3], []) if best else (None, None, notes)  # the notes only where no gripper was found
+
+
+def _grip_score(scalar: bool, lo: float, hi: float, named: bool, signal: dict[str, Any] | None) -> tuple[int, float]:
+    """How much a candidate looks like the gripper, and a tie-break (the size of its kappa): a scalar over an element of
+    an array, a field that moves, a gripper-like name, two levels, and (most) following an action dimension."""
+    follow = signal["follow"] if signal else None
+    score = (2 if scalar else 1) + (1 if hi > lo else -5) + (1 if named else 0) + (2 if signal else 0) + (4 if follow else 0)
+    return score, abs(follow.kappa) if follow else 0.0
+
+
+def _not_taken_note(label: str, signal: dict[str, Any]) -> str:
+    return (f"# {label} switches between two levels ({_levels_text(signal)}) but follows no action dimension: not taken "
+            "as the gripper (map it by hand if it is one)")
 
 
 def _per_file_stats(info: dict[str, Any], topic: str, path: str) -> tuple[list[int], dict[str, Any]] | None:
@@ -484,7 +505,11 @@ def _signal_of(infos: list[dict[str, Any]], topic: dict[str, Any], stat: dict[st
                dims: list[dict[str, Any]]) -> dict[str, Any] | None:
     """{"levels": the field's two levels, "follow": how it follows the action dimension ``dim`` (the one it agrees
     with most) or None} for a scalar (or length-1) field that switches between two levels; None otherwise."""
-    series = _series(infos, topic["topic"], stat["path"], None)
+    return _signal(_series(infos, topic["topic"], stat["path"], None), dims)
+
+
+def _signal(series: list, dims: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """``_signal_of`` for a field's per-file (times, values) series (None where a file lacks it)."""
     levels = two_levels([x[1] for x in series if x is not None])
     if levels is None:
         return None
@@ -504,21 +529,27 @@ def _levels_text(signal: dict[str, Any]) -> str:
 
 def _gripper_evidence(grip, signal: dict[str, Any] | None, action_t: dict[str, Any] | None) -> str:
     """The comment on the gripper line: the name, the two levels, the command it follows and the lag."""
-    named = _GRIPPER.search(grip[1]["path"])
-    parts = ["named like a gripper"] if named else []
+    rates = action_t.get("rates") if action_t else None
+    return _evidence_text("named like a gripper" if _GRIPPER.search(grip[1]["path"]) else None, signal,
+                          float(np.median(rates)) if rates else None, grip[3], grip[4])
+
+
+def _evidence_text(named: str | None, signal: dict[str, Any] | None, rate_hz: float | None, lo: float, hi: float) -> str:
+    """The gripper line's comment: ``named`` (why the name says gripper), the two levels, the action dimension it
+    follows and the lag (in steps at ``rate_hz``, the clock's rate), and the observed range."""
+    parts = [named] if named else []
     if signal is not None:
         parts.append("two levels, " + _levels_text(signal))
         f = signal["follow"]
         if f is not None:
-            rates = action_t.get("rates") if action_t else None
-            steps = round(f.lag_s * float(np.median(rates))) if rates else None
+            steps = round(f.lag_s * rate_hz) if rate_hz else None
             parts.append(f"follows {signal['dim']['label']} "
                          + (f"{steps} step{'s' if steps != 1 else ''} ({f.lag_s:.2f} s) later" if steps is not None
                             else f"{f.lag_s:.2f} s later")
                          + f" (kappa {f.kappa:+.2f}: agreement beyond chance, negative when it falls as the command rises)")
         else:
             parts.append("follows no action dimension")
-    return "; ".join(parts) + f"; observed {_num(grip[3])} .. {_num(grip[4])}"
+    return "; ".join(parts) + f"; observed {_num(lo)} .. {_num(hi)}"
 
 
 def _command_of(action_t: dict[str, Any] | None, action_specs: list[str], followed: dict[str, Any] | None = None):
@@ -586,11 +617,18 @@ def _direction(grip, command, command_times, follow=None) -> tuple[bool, str]:
             larger_open = corr < 0
             return larger_open, (f"it {'falls' if larger_open else 'rises'} when the gripper command rises "
                                  f"(correlation {corr:+.2f}; the command's larger value is taken to close)")
+    return _direction_by(follow, spec[len(grip[0]["topic"]):])
+
+
+def _direction_by(follow, name: str, closed_name: tuple[re.Pattern, str] | None = None) -> tuple[bool, str]:
+    """``_direction`` without the command's values: from the sign of ``follow``, else from the name (``closed_name``:
+    a pattern of names that mean larger = closed in this format, tried before the usual words, and why)."""
     if follow is not None:
         larger_open = follow.kappa < 0
         return larger_open, (f"it {'falls' if larger_open else 'rises'} when the command it follows rises "
                              f"(kappa {follow.kappa:+.2f}; the command's larger value is taken to close)")
-    name = spec[len(grip[0]["topic"]):]
+    if closed_name is not None and closed_name[0].search(name):
+        return False, closed_name[1]
     if _CLOSED_WORDS.search(name) and not _OPEN_WORDS.search(name):
         return False, "its name reads like a closing command or force (larger = more closed)"
     if _OPEN_WORDS.search(name):
@@ -617,6 +655,13 @@ def _gripper_section(grip, action_t, action_specs, signal: dict[str, Any] | None
     cmd = _command_of(action_t, action_specs, signal["dim"] if signal else None)
     larger_open, why = _direction(grip, cmd, action_t.get("sample_times", []) if action_t else [],
                                   signal["follow"] if signal else None)
+    return _section_lines(spec, lo, hi, larger_open, why, cmd[:3] + cmd[4:] if cmd is not None else None)
+
+
+def _section_lines(spec: str, lo: float, hi: float, larger_open: bool, why: str,
+                   cmd: tuple[int, float, float, str] | None) -> list[str]:
+    """The [gripper] section: the raw open / closed values (``why``: the direction's evidence) and the command's
+    (index counted from the end of the action, observed min, max, which dimension) or carf's defaults commented out."""
     open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
     d = GripperSection()
     out = ["[gripper]", f"# {spec}: observed {_num(lo)} .. {_num(hi)}; larger = {'open' if larger_open else 'closed'}: "
@@ -625,7 +670,7 @@ def _gripper_section(grip, action_t, action_specs, signal: dict[str, Any] | None
            f"closed = {_num(closed_v)}  # CHECK: the raw value when fully closed (a grasp on an object stops short; "
            "carf rescales each episode)"]
     if cmd is not None:
-        idx, lo_c, hi_c, _values, where = cmd
+        idx, lo_c, hi_c, where = cmd
         out += [f"action_index = {idx}  # {where}; observed {_num(lo_c)} .. {_num(hi_c)}",
                 f"action_open = {_num(lo_c)}  # CHECK: taken as the smaller value (carf's default convention)",
                 f"action_closed = {_num(hi_c)}"]
@@ -722,22 +767,132 @@ def _labels_section(infos: list[dict[str, Any]], outcomes: list[dict[str, Any]] 
     return out + [""]
 
 
+# ---- the gripper of formats without log times (HDF5, Zarr, RLDS, LeRobot) -------------------------
+# Their inspect infos carry ``series`` (``field_stats.episode_series``): per sampled episode, the values of each numeric
+# field at spread steps. A step is 1 / fps of the draft's rate, so the lag is exact in steps whatever the fps.
+def _step_series(infos: list[dict[str, Any]], key: str, element: int | None, fps: float) -> list:
+    """Per sampled episode (of every file): (the steps' times at ``fps``, in ns, the values) of a scalar field, or of
+    one element of an array field; None where the episode lacks it."""
+    out = []
+    for info in infos:
+        for ep in info.get("series", []):
+            v = ep["values"].get(key)
+            a = np.asarray(v if v is not None else [], np.float64)
+            if a.ndim == 2 and a.shape[1] == 1 and element is None:
+                a = a[:, 0]
+            elif a.ndim == 2 and element is not None and element < a.shape[1]:
+                a = a[:, element]
+            if v is None or a.ndim != 1 or len(a) != len(ep["steps"]):
+                out.append(None)
+                continue
+            out.append(((np.asarray(ep["steps"], np.float64) * (1e9 / fps)).astype(np.int64), a))
+    return out
+
+
+def _width(stat: dict[str, Any]) -> int | None:
+    """The fixed length of an array field (None for a scalar; 0 when its length varies or it is empty)."""
+    ln = stat.get("len")
+    return None if not ln else (ln[0] if ln[0] == ln[1] else 0)
+
+
+def _step_dims(infos: list[dict[str, Any]], action: str | None, stat: dict[str, Any], fps: float) -> list[dict[str, Any]]:
+    """``_action_dims`` for the action field of a format without log times."""
+    width = _width(stat) if action else 0
+    dims = []
+    for j in ([None] if width is None else range(width)):
+        series = _step_series(infos, action, j, fps)
+        if two_levels([x[1] for x in series if x is not None]) is not None:
+            dims.append({"path": action, "element": j, "series": series,
+                         "label": action if j is None else f"{action}[{j}]"})
+    return dims
+
+
+def _step_gripper(infos: list[dict[str, Any]], stats: dict[str, dict[str, Any]], keys: list[str], action: str | None,
+                  fps: float, names: dict[str, list[str]] | None = None) -> tuple[dict[str, Any] | None, list[str]]:
+    """(the gripper candidate among ``keys`` or None, comment lines on the two-level fields not taken when there is
+    none), by ``_gripper_candidate``'s rules, every element of a fixed-length array a candidate as well: a key named
+    like a gripper (its first element), an element whose name in ``names`` (LeRobot's feature names) is, or a scalar /
+    element whose signal has two levels and follows a dimension of ``action``."""
+    dims = _step_dims(infos, action, stats.get(action, {}), fps)
+    best, notes = None, []
+    for k in keys:
+        s = stats.get(k, {})
+        width = _width(s)
+        if "min" not in s or width == 0 or (width or 0) > FS.MAX_ELEMENTS:
+            continue
+        el_names = (names or {}).get(k) or []
+        for j in [None] if width is None else range(width):
+            el = el_names[j] if j is not None and len(el_names) == width else None
+            named = (f"{k} names it {el}" if el and _GRIPPER.search(el) else
+                     "named like a gripper" if _GRIPPER.search(k) and not j else None)
+            spec = k if j is None else f"{k}[{j}]"
+            series = _step_series(infos, k, j, fps)
+            signal = _signal(series, dims)
+            if signal is not None and signal["follow"] is None and not named:
+                notes.append(_not_taken_note(spec, signal))
+            if not named and (signal is None or signal["follow"] is None):
+                continue
+            lo, hi = _range(series, s, j)
+            score, tie = _grip_score(width in (None, 1), lo, hi, bool(named), signal)
+            if best is None or (score, tie) > (best[0], best[1]):
+                best = (score, tie, {"key": k, "element": j, "spec": spec, "lo": lo, "hi": hi, "named": named,
+                                     "name": el or k, "signal": signal, "whole": width in (None, 1)})
+    return (best[2], []) if best else (None, notes)
+
+
+def _range(series: list, stat: dict[str, Any], element: int | None) -> tuple[float, float]:
+    """min, max over the episodes' series (LeRobot's stats cover the first data file only), else over the stat."""
+    vals = [v for x in series if x is not None for v in (x[1][np.isfinite(x[1])],) if len(v)]
+    if vals:
+        return float(min(v.min() for v in vals)), float(max(v.max() for v in vals))
+    if element is not None and "element_min" in stat:
+        return stat["element_min"][element], stat["element_max"][element]
+    return stat["min"], stat["max"]
+
+
+def _whole_key(grip: dict[str, Any] | None) -> str | None:
+    """The key a gripper candidate takes whole (a scalar, a length-1 array, an array named like a gripper): left out of
+    the state; None when the gripper is one element of a wider array (the state keeps the array)."""
+    return grip["key"] if grip and (grip["whole"] or _GRIPPER.search(grip["key"])) else None
+
+
+def _step_gripper_lines(grip: dict[str, Any], action: str | None, action_stat: dict[str, Any], fps: float,
+                        closed_name: tuple[re.Pattern, str] | None = None, default_cmd: tuple[int, float, float, str] | None = None
+                        ) -> tuple[str, list[str]]:
+    """(the [fields] gripper line, the [gripper] section) of ``_step_gripper``'s candidate: the command is the action
+    dimension it follows, else ``default_cmd`` (the format's convention), else carf's defaults commented out."""
+    signal = grip["signal"]
+    follow = signal["follow"] if signal else None
+    line = f"gripper = {_q(grip['spec'])}  # {_evidence_text(grip['named'], signal, fps, grip['lo'], grip['hi'])}"
+    larger_open, why = _direction_by(follow, grip["name"], closed_name)
+    cmd = default_cmd
+    if follow is not None:
+        j, width = signal["dim"]["element"], _width(action_stat)
+        lo_c, hi_c = _range(signal["dim"]["series"], action_stat, j)
+        cmd = ((j or 0) - (width or 1), lo_c, hi_c, f"{signal['dim']['label']}, which the gripper follows")
+    return line, _section_lines(grip["spec"], grip["lo"], grip["hi"], larger_open, why, cmd)
+
+
 # ---- HDF5 -----------------------------------------------------------------------------------------
 def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     info = infos[0]
     stats = {s["path"]: s for s in info.get("stats", [])}
     varies = {v["field"] for v in varying}
     keys = [k for k, _ in info["fields"]]
-    usable = [k for k in keys if k.startswith("obs/") and k in stats and "image" not in k and k not in varies
-              and not _GRIPPER.search(k) and not _OUTCOME.search(k[4:])]
+    numeric = [k for k in keys if k.startswith("obs/") and k in stats and "image" not in k and k not in varies
+               and not _OUTCOME.search(k[4:])]
+    action = "actions" if "actions" in stats else None
+    grip, grip_notes = _step_gripper(infos, stats, [k for k in numeric if not _constant(stats[k])] or
+                                     [k for k in ("states",) if k in stats], action, HDF5_FPS)
+    usable = [k for k in numeric if not _GRIPPER.search(k) and k != _whole_key(grip)]
     constant = [k for k in usable if _constant(stats[k])]
     obs = [k for k in usable if k not in constant]
     state = obs or [k for k in ("states",) if k in stats and not _constant(stats[k])]
     env = info.get("notes", {}).get("env")
     task = (f"task = {_q(env)}  # the `env` attribute of data/ (ingest takes it from each file)" if env else
             f"task = {_q(Path(info['path']).stem)}  # CHECK: the file names no env; `carf export` needs a task")
-    lines = [_header(infos), '[source]\nformat = "hdf5"', task, 'fps = 20  # CHECK: HDF5 has no timestamps; robosuite '
-             'records at 20 Hz\n', "[fields]"]
+    lines = [_header(infos), '[source]\nformat = "hdf5"', task, f'fps = {HDF5_FPS}  # CHECK: HDF5 has no timestamps; '
+             f'robosuite records at {HDF5_FPS} Hz\n', "[fields]"]
     for k in sorted(varies & set(keys)):
         lines.append(f"# left out: {k} has a per-step length that varies between demos")
     for k in constant:
@@ -749,7 +904,6 @@ def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
                                     "no obs/ keys: the simulator state vector (CHECK)"))
         lines += [f"#   {k}: {_describe(stats[k])}" for k in state]
     lines.append(f"state = {_list(state)}" if state else '# state = "obs/<key>"  # CHECK: none found')
-    action = "actions" if "actions" in stats else None
     if action:
         lines.append(f"action = {_q(action)}  # the robomimic / robosuite key; {_describe(stats[action])}")
     else:
@@ -758,14 +912,14 @@ def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
                and stats[k].get("len") in ([3, 3], None)), None)
     if ee:
         lines.append(f"ee_pos = {_q(ee)}  # named like an end-effector position; {_describe(stats[ee])}")
-    qpos = next((k for k in keys if _GRIPPER.search(k) and k in stats and "min" in stats[k]), None)
+    lines += grip_notes
     grip_lines: list[str] = []
-    if qpos is not None:
-        s = stats[qpos]
-        lo, hi = (s["element_min"][0], s["element_max"][0]) if "element_min" in s else (s["min"], s["max"])
-        lines.append(f"gripper = {_q(qpos + '[0]' if s.get('len') else qpos)}  # observed {_num(lo)} .. {_num(hi)}")
-        grip_lines = ["[gripper]", f"# {qpos}: a finger position (larger = more open)",
-                      f"open = {_num(hi)}  # CHECK", f"closed = {_num(lo)}  # CHECK"]
+    if grip is not None:
+        a = stats[action] if action else {}
+        robosuite = (-1, a["element_min"][-1], a["element_max"][-1], "CHECK: actions[-1], robosuite's gripper command") \
+            if "element_min" in a else None
+        line, grip_lines = _step_gripper_lines(grip, action, a, HDF5_FPS, default_cmd=robosuite)
+        lines.append(line)
     elif action is not None:
         s = stats[action]
         lo = s["element_min"][-1] if "element_min" in s else -1.0
@@ -773,11 +927,14 @@ def _hdf5(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
         lines.append('gripper = "actions[-1]"  # the gripper command (robosuite: -1 open, +1 closed)')
         grip_lines = ["[gripper]", f"# actions[-1]: observed {_num(lo)} .. {_num(hi)}",
                       f"open = {_num(lo)}", f"closed = {_num(hi)}"]
+    else:
+        lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
     lines.append("")
     if grip_lines:
         d = GripperSection()
-        lines += grip_lines + [f"action_index = {d.action_index}  # CHECK: the gripper command in `actions`",
-                               f"action_open = {d.action_open:g}", f"action_closed = {d.action_closed:g}", ""]
+        lines += grip_lines if grip is not None else grip_lines + [
+            f"action_index = {d.action_index}  # CHECK: the gripper command in `actions`",
+            f"action_open = {d.action_open:g}", f"action_closed = {d.action_closed:g}", ""]
     masks = info.get("notes", {}).get("masks")
     lines.append("[labels]")
     if outcomes:
@@ -814,25 +971,22 @@ def _zarr(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     images = [k for k, d in types.items() if d.startswith("uint8[") and d.count(",") >= 2]
     numeric = [k for k in stats if k not in images and k not in varies and "min" in stats[k]]
     action = next((k for k in numeric if _ACTION.search(k)), None)
-    grip = next((k for k in numeric if _GRIPPER.search(k) and k != action), None)
-    state = [k for k in numeric if k not in (action, grip) and not re.search(r"timestamp|demo_(start|end)", k)]
+    steps = [k for k in numeric if k != action and not re.search(r"timestamp|demo_(start|end)", k)]
+    grip, grip_notes = _step_gripper(infos, stats, [k for k in steps if not _constant(stats[k]) and not _OUTCOME.search(k)],
+                                     action, ZARR_FPS)
+    state = [k for k in steps if k != _whole_key(grip)]
     lines = [_header(infos), '[source]\nformat = "zarr"',
-             "fps = 10  # CHECK: a replay buffer has no timestamps; its control rate (diffusion_policy Push-T: 10 Hz)\n",
-             "[fields]", f"# keys of data/: {', '.join(types)}"]
+             f"fps = {ZARR_FPS}  # CHECK: a replay buffer has no timestamps; its control rate (diffusion_policy Push-T: "
+             f"{ZARR_FPS} Hz)\n", "[fields]", f"# keys of data/: {', '.join(types)}"]
     for k in sorted(varies & set(types)):
         lines.append(f"# left out: {k} has a per-step length that varies")
     lines.append(f"state = {_list(state)}" if state else '# state = "<key>"  # CHECK: none found')
     lines.append(f"action = {_q(action)}" if action else "# action: no action-like key (without it steps.action is empty)")
+    lines += grip_notes
     grip_lines: list[str] = []
     if grip is not None:
-        s = stats[grip]
-        lo, hi = (s["element_min"][0], s["element_max"][0]) if "element_min" in s else (s["min"], s["max"])
-        spec = grip + "[0]" if s.get("len") else grip
-        lines.append(f"gripper = {_q(spec)}  # observed {_num(lo)} .. {_num(hi)}")
-        larger_open = bool(_OPEN_WORDS.search(grip)) and not _CLOSED_WORDS.search(grip)
-        open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
-        grip_lines = ["[gripper]", f"# {grip}: larger = {'open' if larger_open else 'closed'}, from its name (CHECK)",
-                      f"open = {_num(open_v)}  # CHECK", f"closed = {_num(closed_v)}  # CHECK", ""]
+        line, grip_lines = _step_gripper_lines(grip, action, stats.get(action, {}), ZARR_FPS)
+        lines.append(line)
     else:
         lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
     lines += [""] + grip_lines
@@ -858,9 +1012,11 @@ def _rlds(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     state = [k for k in numeric if k not in constant and not _OUTCOME.search(k[len(obs):])]
     action = "steps/action" if "steps/action" in stats else next(
         (k for k in stats if k.startswith("steps/") and _ACTION.search(k[6:]) and k not in varies), None)
+    grip, grip_notes = _step_gripper(infos, stats, state, action, RLDS_FPS)
+    state = [k for k in state if k != _whole_key(grip)]
     images = [k for k, d in types.items() if d.startswith("image ") and d.endswith(" per step")]
     lines = [_header(infos), '[source]\nformat = "rlds"',
-             "fps = 15  # CHECK: RLDS steps have no timestamps; the control rate (DROID: 15 Hz)",
+             f"fps = {RLDS_FPS}  # CHECK: RLDS steps have no timestamps; the control rate (DROID: {RLDS_FPS} Hz)",
              "# task: each episode's steps/language_instruction" if "steps/language_instruction" in types else
              f"task = {_q(info.get('notes', {}).get('dataset', 'rlds').split(' ')[0])}  # CHECK: no language_instruction",
              "", "[fields]"]
@@ -872,17 +1028,12 @@ def _rlds(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines.append(f"state = {_list(state)}" if state else '# state = "steps/observation/<feature>"  # CHECK: none found')
     lines.append(f"action = {_q(action)}  # {_describe(stats[action])}" if action else
                  "# action: no steps/action (without it steps.action is empty)")
-    grip = next((k for k in state if _GRIPPER.search(k[len(obs):])), None)
+    lines += grip_notes
     grip_lines: list[str] = []
     if grip is not None:
-        s = stats[grip]
-        lo, hi = (s["element_min"][0], s["element_max"][0]) if "element_min" in s else (s["min"], s["max"])
-        larger_open = bool(_OPEN_WORDS.search(grip[len(obs):])) and not _CLOSED_WORDS.search(grip[len(obs):]) and \
-            "position" not in grip  # DROID's gripper_position: 0 open .. 1 closed
-        lines.append(f"gripper = {_q(grip + '[0]' if s.get('len') else grip)}  # named like a gripper; observed "
-                     f"{_num(lo)} .. {_num(hi)}")
-        open_v, closed_v = (hi, lo) if larger_open else (lo, hi)
-        grip_lines = ["[gripper]", f"open = {_num(open_v)}  # CHECK", f"closed = {_num(closed_v)}  # CHECK", ""]
+        line, grip_lines = _step_gripper_lines(grip, action, stats.get(action, {}), RLDS_FPS, closed_name=(
+            re.compile("position"), "its name says position: DROID's gripper_position is 0 open .. 1 closed"))
+        lines.append(line)
     elif action is not None and len(levels := sorted({round(float(v[-1]), 6) for v in
                                                        stats[action].get("element_values", [])})) == 2:
         lines.append(f"gripper = {_q(action + '[-1]')}  # takes two values only, {_num(levels[0])} and "
@@ -914,4 +1065,73 @@ def _rlds(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     else:
         lines += ["# no outcome in the dataset: a CSV sidecar (columns episode_id, success)", 'success = ["csv"]',
                   'csv = "labels.csv"  # CHECK']
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ---- LeRobot (v2.x, v3) ---------------------------------------------------------------------------
+def _lerobot(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
+    """State ``observation.state`` (else the numeric ``observation.*`` features), action ``action``, the gripper by
+    its signal or its name (a feature's, or an element's in info.json's ``names``), else a gripper-named element of the
+    action (the command), the image features as cameras, and success from ``next.success`` when the data have it."""
+    from carf_data.ingest.sources.lerobot import FPS_WITHOUT_INFO
+
+    info = infos[0]
+    stats = {s["path"]: s for s in info.get("stats", [])}
+    types = dict(info["fields"])
+    names = info.get("names", {})
+    varies = {v["field"] for v in varying}
+    fps = float(info.get("notes", {}).get("fps") or FPS_WITHOUT_INFO)
+    obs = [k for k in stats if k.startswith("observation.") and k not in varies and "min" in stats[k]
+           and not types.get(k, "").startswith(("image", "video")) and not _OUTCOME.search(k[12:])]
+    action = "action" if "action" in stats else None
+    grip, grip_notes = _step_gripper(infos, stats, [k for k in obs if not _constant(stats[k])], action, fps, names)
+    state = [k for k in (["observation.state"] if "observation.state" in obs else obs) if k != _whole_key(grip)]
+    folder = re.sub(r"\W+", "_", Path(info["path"]).name).strip("_") or "task"
+    lines = [_header(infos), '[source]\nformat = "lerobot"',
+             f"# fps: {_num(fps)}, from meta/info.json" if info.get("notes", {}).get("fps") else
+             f"# fps: meta/info.json names none: the frames' timestamps (else {_num(fps)})",
+             "# task: each episode's task_index in the tasks file" if "task_index" in types else
+             f"task = {_q(folder)}  # CHECK: no task_index column (the folder's name); `carf export` needs one",
+             "", "[fields]"]
+    for k in sorted(varies & set(types)):
+        lines.append(f"# left out: {k} has a per-frame length that varies")
+    lines += [f"#   {k}: {_describe(stats[k])}" + (f" ({', '.join(names[k])})" if names.get(k) else "") for k in state]
+    lines.append(f"state = {_list(state)}" if state else '# state = "observation.<feature>"  # CHECK: none found')
+    lines.append(f"action = {_q(action)}  # {_describe(stats[action])}" + (
+        f" ({', '.join(names['action'])})" if names.get("action") else "") if action else
+        "# action: no `action` feature (without it steps.action is empty)")
+    lines += grip_notes
+    grip_lines: list[str] = []
+    a = stats.get(action, {})
+    cmd = next((j for j, n in enumerate(names.get("action") or []) if _GRIPPER.search(n)), None) \
+        if _width(a) == len(names.get("action") or []) else None
+    if grip is not None:
+        line, grip_lines = _step_gripper_lines(grip, action, a, fps, default_cmd=None if cmd is None else (
+            cmd - _width(a), a["element_min"][cmd], a["element_max"][cmd], f"action[{cmd}], named {names['action'][cmd]}"))
+        lines.append(line)
+    elif cmd is not None and "element_min" in a:
+        lo, hi = a["element_min"][cmd], a["element_max"][cmd]
+        lines.append(f"gripper = {_q(f'action[{cmd}]')}  # the action names it {names['action'][cmd]}: the gripper "
+                     "command (CHECK)")
+        grip_lines = ["[gripper]", f"open = {_num(lo)}  # CHECK", f"closed = {_num(hi)}  # CHECK",
+                      f"action_index = {cmd - _width(a)}", f"action_open = {_num(lo)}", f"action_closed = {_num(hi)}", ""]
+    else:
+        lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
+    lines += [""] + grip_lines
+    lines += _camera_lines([k for k, d in types.items() if d.startswith("image")], types)
+    videos = [k for k, d in types.items() if d.startswith("video")]
+    if videos:
+        lines += [f"# video features, not ingested yet: {', '.join(videos)}", ""]
+    lines.append("[labels]")
+    if "next.success" in types:
+        s = stats.get("next.success", {})
+        seen = f", {_num(s['min'])} .. {_num(s['max'])} {info.get('notes', {}).get('ranges', '')}".rstrip() \
+            if "min" in s else ""
+        lines += [f"# next.success: {types['next.success']} per frame{seen}; an episode succeeded if any of its frames "
+                  "says so", 'success = ["next.success"]']
+    else:
+        lines += ["# no next.success column: labels from the folder names (success/ or failure/ above the dataset)",
+                  'success = ["path"]',
+                  '# success = ["csv"]  # instead: a CSV sidecar (columns episode_id, success; ids "<folder>/episode_NNNNNN")',
+                  '# csv = "labels.csv"']
     return "\n".join(lines).rstrip() + "\n"
