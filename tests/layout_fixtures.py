@@ -185,6 +185,18 @@ def hand_opening(t_s: np.ndarray, switches: np.ndarray, lag_s: float, speed_mm_s
     return np.interp(t_s, grid, pos)
 
 
+def hand_jaw(ep: int, t_s: np.ndarray, *, follows: bool = True, constant: bool = False) -> np.ndarray:
+    """The jaw opening (mm, with sensor noise) of episode ``ep`` at ``t_s`` s; ``follows`` and ``constant`` as in
+    ``write_hand_mcap``."""
+    tl = hand_timeline(ep)
+    rng, sw, dur = tl["rng"], tl["switches"], tl["duration_s"]
+    jaw_sw = sw if follows else np.sort((sw + rng.uniform(0.7, 1.1, len(sw)) * rng.choice([-1, 1], len(sw))
+                                         ).clip(0.3, dur - 0.5))
+    opening = hand_opening(t_s, jaw_sw, tl["lag_s"], tl["speed_mm_s"], tl["closed_mm"])
+    opening = np.clip(opening + rng.normal(0, 0.15, len(t_s)), 0, None)
+    return np.full(len(t_s), HAND_OPEN_MM) if constant else opening
+
+
 def write_hand_mcap(path: Path, ep: int = 0, *, follows: bool = True, constant: bool = False) -> Path:
     """Episode ``ep`` of the hand layout (module docstring). ``follows=False``: the jaw still switches between two
     levels, but at times of its own (the command's switches shifted by seconds); ``constant``: the jaw reports
@@ -194,9 +206,7 @@ def write_hand_mcap(path: Path, ep: int = 0, *, follows: bool = True, constant: 
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tl = hand_timeline(ep)
-    rng, sw, dur = tl["rng"], tl["switches"], tl["duration_s"]
-    jaw_sw = sw if follows else np.sort((sw + rng.uniform(0.7, 1.1, len(sw)) * rng.choice([-1, 1], len(sw))
-                                         ).clip(0.3, dur - 0.5))
+    sw, dur = tl["switches"], tl["duration_s"]
     streams: list[tuple[int, str, dict]] = []
     for i, t in enumerate(_times(50.0, dur)):
         q = [float(0.4 * np.sin(0.02 * i + j + ep)) for j in range(6)]
@@ -210,10 +220,7 @@ def write_hand_mcap(path: Path, ep: int = 0, *, follows: bool = True, constant: 
         streams.append((int(t) + 1_000_000, "/teleop/cmd", {
             "joint_velocity": [float(0.4 * np.cos(0.02 * 2.5 * i + j + ep)) for j in range(6)], "grip": grip}))
     ht = _times(30.0, dur)
-    opening = hand_opening((ht - T0) / 1e9, jaw_sw, tl["lag_s"], tl["speed_mm_s"], tl["closed_mm"])
-    opening = np.clip(opening + rng.normal(0, 0.15, len(ht)), 0, None)
-    if constant:
-        opening = np.full(len(ht), HAND_OPEN_MM)
+    opening = hand_jaw(ep, (ht - T0) / 1e9, follows=follows, constant=constant)
     for i, (t, w) in enumerate(zip(ht, opening, strict=True)):
         held = float(tl["closed_mm"] > 10 and w < tl["closed_mm"] + 1.0)  # the hand's own grasp flag: an outcome
         streams.append((int(t) + 3_000_000, "/hand/status", {
@@ -229,3 +236,107 @@ def write_hand_mcap(path: Path, ep: int = 0, *, follows: bool = True, constant: 
             w.write_message(topic, sch[topic], msg, log_time=t, publish_time=t)
         w.finish()
     return path
+
+
+# ---- the hand layout in formats without timestamps (HDF5, Zarr, RLDS, LeRobot v2.1) -------------------
+# One step per control period at ``fps``: the joints, the command (6 joint velocities + grip, 0 open | 1 close) and the
+# jaw's opening in mm (``hand_jaw``), under a name no gripper pattern matches. Failed episodes: ``ep % 6 == 5``.
+def hand_steps(ep: int, fps: float, *, follows: bool = True) -> dict[str, np.ndarray]:
+    """Episode ``ep`` of the hand layout sampled at ``fps``: joint_pos (n, 6), action (n, 7), opening_mm (n,)."""
+    tl = hand_timeline(ep)
+    t = np.arange(int(round(tl["duration_s"] * fps))) / fps
+    i = np.arange(len(t))[:, None]
+    grip = (np.searchsorted(tl["switches"], t, side="right") % 2).astype(np.float64)
+    return {"joint_pos": 0.4 * np.sin(0.02 * 50 / fps * i + np.arange(6) + ep),
+            "action": np.hstack([0.4 * np.cos(0.05 * 20 / fps * i + np.arange(6) + ep), grip[:, None]]),
+            "opening_mm": hand_jaw(ep, t, follows=follows)}
+
+
+def hand_success(ep: int) -> bool:
+    return ep % 6 != 5
+
+
+def write_hand_hdf5(path: Path, episodes: int, *, follows: bool = True) -> Path:
+    """A robomimic-style file: data/demo_N/{actions, obs/joint_pos, obs/hand_opening_mm (n, 1)} at 20 Hz, and
+    mask/success, mask/failed."""
+    import h5py
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        for ep in range(episodes):
+            v = hand_steps(ep, 20.0, follows=follows)
+            g = f.create_group(f"data/demo_{ep}")
+            g.create_dataset("actions", data=v["action"])
+            g.create_dataset("obs/joint_pos", data=v["joint_pos"])
+            g.create_dataset("obs/hand_opening_mm", data=v["opening_mm"][:, None])
+        for name, ok in (("success", True), ("failed", False)):
+            f.create_dataset(f"mask/{name}", data=np.array([f"demo_{e}".encode() for e in range(episodes)
+                                                            if hand_success(e) == ok]))
+    return path
+
+
+def write_hand_zarr(path: Path, episodes: int, *, follows: bool = True) -> Path:
+    """A diffusion_policy-style replay buffer at 10 Hz whose data/state holds the joints and, last, the opening (the
+    gripper is one column of the state), and a labels.csv beside it."""
+    import zarr
+
+    eps = [hand_steps(ep, 10.0, follows=follows) for ep in range(episodes)]
+    root = zarr.open_group(str(path), mode="w", zarr_format=2)
+    state = np.concatenate([np.hstack([v["joint_pos"], v["opening_mm"][:, None]]) for v in eps]).astype(np.float32)
+    action = np.concatenate([v["action"] for v in eps]).astype(np.float32)
+    for k, a in (("state", state), ("action", action)):
+        root.require_group("data").create_array(k, shape=a.shape, chunks=(100, a.shape[1]), dtype=a.dtype)[:] = a
+    root.require_group("meta").create_array("episode_ends", shape=(episodes,), dtype="i8")[:] = np.cumsum(
+        [len(v["action"]) for v in eps])
+    (path.parent / "labels.csv").write_text("episode_index,success\n" + "".join(
+        f"{e},{str(hand_success(e)).lower()}\n" for e in range(episodes)))
+    return path
+
+
+def _tfds(kind: str, dtype: str = "float32", shape: tuple[int, ...] = ()) -> dict:
+    if kind == "text":
+        return {"pythonClassName": "tensorflow_datasets.core.features.text_feature.Text", "text": {}}
+    dims = {"dimensions": [str(d) for d in shape]} if shape else {}
+    return {"pythonClassName": "tensorflow_datasets.core.features.tensor_feature.Tensor",
+            "tensor": {"dtype": dtype, "encoding": "none", "shape": dims}}
+
+
+def _tfds_dict(features: dict) -> dict:
+    return {"pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict",
+            "featuresDict": {"features": features}}
+
+
+def write_hand_rlds(folder: Path, episodes: int, *, follows: bool = True) -> Path:
+    """A TFDS builder folder (features.json, dataset_info.json, one shard, carf's own TFRecord framing and
+    tf.train.Example encoding) at 15 Hz: steps/action float32[7], steps/observation/joint_pos float64[6],
+    steps/observation/hand_opening_mm float32 (a scalar), episode_metadata/file_path under success/ or failure/."""
+    from carf_data.ingest.sources import rlds_records as R
+
+    folder.mkdir(parents=True, exist_ok=True)
+    steps = _tfds_dict({"action": _tfds("tensor", "float32", (7,)), "is_first": _tfds("tensor", "bool"),
+                        "is_last": _tfds("tensor", "bool"), "language_instruction": _tfds("text"),
+                        "observation": _tfds_dict({"joint_pos": _tfds("tensor", "float64", (6,)),
+                                                   "hand_opening_mm": _tfds("tensor", "float32")})})
+    features = _tfds_dict({"episode_metadata": _tfds_dict({"file_path": _tfds("text")}),
+                           "steps": {"pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset",
+                                     "sequence": {"feature": steps, "length": "-1"}}})
+    (folder / "features.json").write_text(json.dumps(features))
+    (folder / "dataset_info.json").write_text(json.dumps({
+        "name": "hand_rlds", "version": "1.0.0", "fileFormat": "tfrecord",
+        "splits": [{"name": "train", "shardLengths": [str(episodes)],
+                    "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"}]}))
+    records = []
+    for ep in range(episodes):
+        v = hand_steps(ep, 15.0, follows=follows)
+        n = len(v["action"])
+        outcome = "success" if hand_success(ep) else "failure"
+        records.append(R.encode_example({
+            "steps/action": ("float", v["action"].reshape(-1).tolist()),
+            "steps/observation/joint_pos": ("float", v["joint_pos"].reshape(-1).tolist()),
+            "steps/observation/hand_opening_mm": ("float", v["opening_mm"].tolist()),
+            "steps/is_first": ("int64", [int(i == 0) for i in range(n)]),
+            "steps/is_last": ("int64", [int(i == n - 1) for i in range(n)]),
+            "steps/language_instruction": ("bytes", [b"hand the part over"] * n),
+            "episode_metadata/file_path": ("bytes", [f"/data/hand/{outcome}/ep_{ep:02d}/trajectory.h5".encode()])}))
+    (folder / "hand_rlds-train.tfrecord-00000-of-00001").write_bytes(b"".join(R.frame(r) for r in records))
+    return folder
