@@ -76,6 +76,7 @@ ZARR_FPS = 10  # diffusion_policy Push-T
 RLDS_FPS = 15  # DROID
 OBJECT_HELD_SHARE = 0.8  # an object candidate moves at least this share of its sampled motion while the gripper is closed
 OBJECT_POSE = 7  # at most this many consecutive elements make one object (x y z + a quaternion)
+MAX_GRIPPER_ELEMENTS = 32  # the elements of a fixed-length array up to this length are gripper candidates too
 
 
 def _q(s: str) -> str:
@@ -234,7 +235,8 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines.append(f"max_staleness_ms = {staleness:g}  # covers 2.5 periods of the slowest mapped topic\n")
 
     lines.append("[fields]")
-    state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if grip else None, drop_constant=True)
+    whole = grip is not None and _grip_element(grip) is None  # a vector the gripper is one element of stays state
+    state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if whole else None, drop_constant=True)
     lines += state_notes
     objects = (_object_candidates(infos, state_t, state_specs, grip, action_t, _specs(action_t, varies)[0], signal)
                if state_t is not None else None)
@@ -305,7 +307,7 @@ def _object_candidates(infos: list[dict[str, Any]], state_t: dict[str, Any], sta
         if gt is None or st is None:
             continue
         gs = next((x for x in gt.get("stats", []) if x["path"] == g_stat["path"]), {})
-        gv = gs.get("values") or [v[0] for v in gs.get("element_values", [])]
+        gv = gs.get("values") or [v[_grip_element(grip) or 0] for v in gs.get("element_values", [])]
         g_times = np.asarray(gt.get("sample_times", []), np.int64)
         s_times = np.asarray(st.get("sample_times", []), np.int64)
         if len(gv) != len(g_times) or len(g_times) < 2 or len(s_times) < 2:
@@ -378,8 +380,20 @@ def _mcap_task(infos: list[dict[str, Any]]) -> list[str]:
     named = sorted({str(kv["task"]) for info in infos for kv in info.get("metadata", {}).values() if kv.get("task")})
     if named:
         return [f"# task: from each recording's metadata record (seen: {', '.join(named[:4])})"]
-    folder = re.sub(r"\W+", "_", Path(infos[0]["path"]).parent.name).strip("_") or "task"
+    folder = re.sub(r"\W+", "_", _task_folder(Path(infos[0]["path"]))).strip("_") or "task"
     return [f"task = {_q(folder)}  # CHECK: no recording names its task (the folder's name); `carf export` needs one"]
+
+
+def _task_folder(path: Path) -> str:
+    """The name of the folder the recordings are in, above a rosbag2 bag folder (``metadata.yaml``) and above
+    outcome folders (``success/``, ``failure/``: the [labels] path rule's default patterns), which name no task."""
+    d = path.parent
+    if (d / "metadata.yaml").is_file():
+        d = d.parent
+    rule = LabelsSection()
+    while d.name and (re.search(rule.success_pattern, d.name + "/") or re.search(rule.failure_pattern, d.name + "/")):
+        d = d.parent
+    return d.name
 
 
 def _specs(topic: dict[str, Any] | None, varies: dict[str, Any], exclude: str | None = None,
@@ -442,7 +456,28 @@ def _gripper_candidate(infos: list[dict[str, Any]], topics: list[dict[str, Any]]
             score, tie = _grip_score(not ln or ln[0] == 1, lo, hi, named, signal)
             if best is None or (score, tie) > (best[0], best[1]):
                 best = (score, tie, (t, s, spec, lo, hi), signal)
+        for s in _numeric_fields(t):  # one element of a fixed-length array (/joint_states.position[6]): by its signal
+            ln = s.get("len")
+            if not ln or ln[0] != ln[1] or not 1 < ln[0] <= MAX_GRIPPER_ELEMENTS or "element_min" not in s:
+                continue
+            for k in range(ln[0]):
+                signal = _signal(_series(infos, t["topic"], s["path"], k), dims)
+                if signal is None:
+                    continue
+                if signal["follow"] is None:
+                    notes.append(_not_taken_note(f"{s['path']}[{k}]", signal))
+                    continue
+                lo, hi = s["element_min"][k], s["element_max"][k]
+                score, tie = _grip_score(False, lo, hi, bool(_GRIPPER.search(s["path"])), signal)
+                if best is None or (score, tie) > (best[0], best[1]):
+                    best = (score, tie, (t, s, f"{s['path']}[{k}]", lo, hi), signal)
     return (best[2], best[3], []) if best else (None, None, notes)  # the notes only where no gripper was found
+
+
+def _grip_element(grip) -> int | None:
+    """The element the gripper is of its array field (``/joint_states.position[6]`` -> 6), None for a whole field."""
+    _t, s, spec, _lo, _hi = grip
+    return int(spec[len(s["path"]) + 1:-1]) if spec.startswith(s["path"] + "[") and spec.endswith("]") else None
 
 
 def _grip_score(scalar: bool, lo: float, hi: float, named: bool, signal: dict[str, Any] | None) -> tuple[int, float]:
@@ -450,7 +485,8 @@ def _grip_score(scalar: bool, lo: float, hi: float, named: bool, signal: dict[st
     an array, a field that moves, a gripper-like name, two levels, and (most) following an action dimension."""
     follow = signal["follow"] if signal else None
     score = (2 if scalar else 1) + (1 if hi > lo else -5) + (1 if named else 0) + (2 if signal else 0) + (4 if follow else 0)
-    return score, abs(follow.kappa) if follow else 0.0
+    # ties: the closer agreement (to two decimals), then the cleaner two levels (more samples at one)
+    return score, ((round(abs(follow.kappa), 2), signal["levels"].near_share) if follow else (0.0, 0.0))
 
 
 def _not_taken_note(label: str, signal: dict[str, Any]) -> str:
