@@ -340,3 +340,83 @@ def write_hand_rlds(folder: Path, episodes: int, *, follows: bool = True) -> Pat
             "episode_metadata/file_path": ("bytes", [f"/data/hand/{outcome}/ep_{ep:02d}/trajectory.h5".encode()])}))
     (folder / "hand_rlds-train.tfrecord-00000-of-00001").write_bytes(b"".join(R.frame(r) for r in records))
     return folder
+
+
+DROID_IMAGE = (180, 320, 3)  # DROID's camera frames, as its features.json gives them
+
+
+def write_droid_layout(folder: Path, episodes: int) -> Path:
+    """A TFDS builder folder with DROID's feature layout (the names, dtypes and shapes of the DROID release's
+    features.json, as its documentation prints it): steps/observation/{gripper_position float64[1],
+    cartesian_position float64[6], joint_position float64[7], exterior_image_1_left / wrist_image_left jpeg
+    180x320}, steps/action float64[7] (6 joint velocities + the gripper position), steps/action_dict/*, three
+    language instructions and their 512-d embeddings, reward / discount / is_first / is_last / is_terminal,
+    episode_metadata/{file_path, recording_folderpath}: success from .../success/... or .../failure/...; the values
+    are the hand layout's at 15 Hz (the gripper position 0 open .. 1 closed, following action[6])."""
+    import io
+
+    from PIL import Image
+
+    from carf_data.ingest.sources import rlds_records as R
+
+    folder.mkdir(parents=True, exist_ok=True)
+    image = {"pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
+             "image": {"shape": {"dimensions": [str(d) for d in DROID_IMAGE]}, "dtype": "uint8",
+                       "encodingFormat": "jpeg"}}
+    obs = {"gripper_position": _tfds("tensor", "float64", (1,)), "cartesian_position": _tfds("tensor", "float64", (6,)),
+           "joint_position": _tfds("tensor", "float64", (7,)), "exterior_image_1_left": image, "wrist_image_left": image}
+    act = {k: _tfds("tensor", "float64", (n,)) for k, n in (("gripper_position", 1), ("cartesian_velocity", 6),
+                                                           ("cartesian_position", 6), ("gripper_velocity", 1),
+                                                           ("joint_position", 7), ("joint_velocity", 7))}
+    steps = {"is_terminal": _tfds("tensor", "bool"), "is_last": _tfds("tensor", "bool"),
+             "is_first": _tfds("tensor", "bool"), "observation": _tfds_dict(obs), "action_dict": _tfds_dict(act),
+             "discount": _tfds("tensor", "float32"), "reward": _tfds("tensor", "float32"),
+             "action": _tfds("tensor", "float64", (7,)),
+             **{f"language_instruction{s}": _tfds("text") for s in ("", "_2", "_3")},
+             **{f"language_embedding{s}": _tfds("tensor", "float32", (512,)) for s in ("", "_2", "_3")}}
+    features = _tfds_dict({"steps": {"pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset",
+                                     "sequence": {"feature": _tfds_dict(steps), "length": "-1"}},
+                           "episode_metadata": _tfds_dict({"recording_folderpath": _tfds("text"),
+                                                           "file_path": _tfds("text")})})
+    (folder / "features.json").write_text(json.dumps(features))
+    (folder / "dataset_info.json").write_text(json.dumps({
+        "name": "droid", "version": "1.0.0", "fileFormat": "tfrecord",
+        "splits": [{"name": "train", "shardLengths": [str(episodes)],
+                    "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"}]}))
+
+    def jpeg(level: int) -> bytes:
+        buf = io.BytesIO()
+        Image.fromarray(np.full(DROID_IMAGE, level, np.uint8)).save(buf, format="JPEG")
+        return buf.getvalue()
+
+    records = []
+    for ep in range(episodes):
+        v = hand_steps(ep, 15.0)
+        n = len(v["action"])
+        closed = 1.0 - (v["opening_mm"] - v["opening_mm"].min()) / max(np.ptp(v["opening_mm"]), 1e-9)
+        cart = np.hstack([0.3 * np.sin(0.05 * np.arange(n)[:, None] + np.arange(6) + ep)])
+        joints = np.hstack([v["joint_pos"], 0.1 * np.ones((n, 1))])
+        outcome = "success" if hand_success(ep) else "failure"
+        where = f"gs://xembodiment_data/r2d2/r2d2-data-full/LAB/{outcome}/2023-07-0{ep % 9 + 1}/ep_{ep:03d}"
+        frames = [jpeg(10 * (i % 20)) for i in range(n)]
+        records.append(R.encode_example({
+            "steps/observation/gripper_position": ("float", closed.tolist()),
+            "steps/observation/cartesian_position": ("float", cart.reshape(-1).tolist()),
+            "steps/observation/joint_position": ("float", joints.reshape(-1).tolist()),
+            "steps/observation/exterior_image_1_left": ("bytes", frames),
+            "steps/observation/wrist_image_left": ("bytes", frames),
+            "steps/action": ("float", v["action"].reshape(-1).tolist()),
+            **{f"steps/action_dict/{k}": ("float", np.zeros(n * m).tolist())
+               for k, m in (("gripper_position", 1), ("cartesian_velocity", 6), ("cartesian_position", 6),
+                            ("gripper_velocity", 1), ("joint_position", 7), ("joint_velocity", 7))},
+            "steps/is_first": ("int64", [int(i == 0) for i in range(n)]),
+            "steps/is_last": ("int64", [int(i == n - 1) for i in range(n)]),
+            "steps/is_terminal": ("int64", [int(i == n - 1) for i in range(n)]),
+            "steps/reward": ("float", [float(i == n - 1 and outcome == "success") for i in range(n)]),
+            "steps/discount": ("float", [1.0] * n),
+            **{f"steps/language_instruction{s}": ("bytes", [b"put the marker in the cup"] * n) for s in ("", "_2", "_3")},
+            **{f"steps/language_embedding{s}": ("float", np.zeros(n * 512).tolist()) for s in ("", "_2", "_3")},
+            "episode_metadata/file_path": ("bytes", [f"{where}/trajectory.h5".encode()]),
+            "episode_metadata/recording_folderpath": ("bytes", [f"{where}/recordings/MP4".encode()])}))
+    (folder / "droid-train.tfrecord-00000-of-00001").write_bytes(b"".join(R.frame(r) for r in records))
+    return folder
