@@ -107,7 +107,7 @@ RANGES: dict[str, Range] = {
     "--tau1": G, "--tau2": G, "--budget": SHARE, "--val-share": SHARE,
     "--progressive-weight": NON_NEGATIVE, "--min-length": COUNT, "--fps": COUNT,
     "--epochs": COUNT, "--blind-spot-epochs": COUNT, "--steps": COUNT, "--lr": POSITIVE, "--batch-size": COUNT,
-    "--hidden": COUNT, "--blocks": COUNT, "--n-obs": COUNT, "--lambda1": NON_NEGATIVE, "--lambda2": NON_NEGATIVE,
+    "--hidden": COUNT, "--blocks": COUNT, "--n-obs": COUNT, "--lambda1": NON_NEGATIVE, "--lambda2": NON_NEGATIVE, "--repulsion-margin": POSITIVE,
     "--flow-steps": COUNT, "--n-action-steps": COUNT, "--guidance-scale": NON_NEGATIVE, "--threads": COUNT0,
     "--episodes": COUNT, "--record": COUNT0, "--batch-envs": COUNT, "--rollouts": COUNT0,
     "--beta": POSITIVE, "--t0": COUNT0, "--close-threshold": SHARE, "--open-threshold": SHARE,

@@ -50,6 +50,10 @@ def register(app: typer.Typer) -> None:
                                                     "else uniform)")] = None,
         lambda1: Annotated[float | None, typer.Option(help=f"Attraction weight. {d(t.lambda1)}")] = None,
         lambda2: Annotated[float | None, typer.Option(help=f"Repulsion weight. {d(t.lambda2)}")] = None,
+        repulsion_margin: Annotated[float | None, typer.Option(
+            help="The repulsion's reference m: R = ReLU(m sg(L_suc|fail) - L_fail|fail); 1 is the paper's, larger "
+                 f"lets R act while failure-critical chunks are fitted less than m times worse. {d(t.repulsion_margin)}"
+        )] = None,
         hidden: Annotated[int | None, typer.Option(help=f"Velocity network width. {d(t.hidden)}")] = None,
         blocks: Annotated[int | None, typer.Option(help=f"FiLM residual blocks. {d(t.blocks)}")] = None,
         flow_steps: Annotated[int | None, typer.Option(help=f"Euler steps when sampling. {d(t.flow_steps)}")] = None,
@@ -74,7 +78,8 @@ def register(app: typer.Typer) -> None:
 
         cfg = make_config(preset, method=method, seed=seed, steps=steps, epochs=epochs, lr=lr, batch_size=batch_size,
                           fail_batch_size=fail_batch_size,
-                          n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2, hidden=hidden,
+                          n_obs=n_obs, pad=pad, balance=balance, lambda1=lambda1, lambda2=lambda2,
+                          repulsion_margin=repulsion_margin, hidden=hidden,
                           blocks=blocks, flow_steps=flow_steps, n_action_steps=n_action_steps,
                           guidance_scale=guidance_scale, threads=threads, cameras=tuple(camera or ()) or None,
                           image_size=image_size, holdout_fraction=holdout_fraction or None)

@@ -7,6 +7,7 @@ from carf_train.chunks import FAIL_FAIL, INDET, SUC, SUC_FAIL
 from carf_train.config import LAMBDA1, LAMBDA2, METHODS, RA_BC
 from carf_train.losses import (
     RunningDelta,
+    chunk_repulsion,
     class_terms,
     masked_mean,
     method_loss,
@@ -238,3 +239,46 @@ def test_carf_soft_weights_the_failed_chunks():
     assert all(present.values())
     with pytest.raises(ValueError):
         _loss("carf_soft", err, cls)
+
+
+def test_the_repulsion_margin_scales_the_reference_and_one_is_the_papers():
+    """R = ReLU(m sg(L_suc|fail) - L_fail|fail) (issue 28): at m = 1 the paper's R, closed once the failure-critical
+    chunks are fitted worse than the progressive ones; m = 3 keeps it open until they are 3 times worse."""
+    err = torch.tensor([1.0, 1.0, 2.0, 2.0])
+    cls = torch.tensor([SUC_FAIL, SUC_FAIL, FAIL_FAIL, FAIL_FAIL])
+    assert class_terms(err, cls)[0]["repulsion"].item() == 0.0
+    assert class_terms(err, cls, margin=3.0)[0]["repulsion"].item() == pytest.approx(1.0)
+    assert chunk_repulsion(err, cls, torch.tensor(1.0), margin=3.0).item() == pytest.approx(1.0)
+    loss, terms, _ = method_loss("carf", torch.ones(2), 1.0, 0.5, err, cls, margin=3.0)
+    assert loss.item() == pytest.approx(1.0 + 1.0 + 0.5 * 1.0) and terms["repulsion"].item() == pytest.approx(1.0)
+    assert method_loss("carf", torch.ones(2), 1.0, 0.5, err, cls)[0].item() == pytest.approx(2.0)
+
+
+def test_the_repulsion_margin_is_left_out_of_the_config_at_the_papers_value_and_checked():
+    import json
+
+    from carf_data.core.errors import CarfError
+    from carf_train.config import make_config
+
+    assert "repulsion_margin" not in json.loads(make_config(method="carf").to_json())  # fingerprints as before
+    assert json.loads(make_config(method="carf", repulsion_margin=4.0).to_json())["repulsion_margin"] == 4.0
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(CarfError, match="repulsion_margin"):
+            make_config(method="carf", repulsion_margin=bad)
+
+
+def test_a_margin_with_room_makes_the_repulsion_act_in_training(tmp_path):
+    """On the point-mass dataset the paper's R is rarely positive; with m = 50 it acts in every batch that has both
+    failed classes, and the run's config says which margin trained it."""
+    import json
+
+    from train_factory import make_train_dataset
+
+    from carf_train.config import TrainConfig
+    from carf_train.train import train
+
+    ds = make_train_dataset(tmp_path / "ds")
+    kw = dict(method="carf", steps=6, batch_size=16, threads=1, hidden=32, blocks=1)
+    wide = train(ds.path, tmp_path / "wide", TrainConfig(**kw, repulsion_margin=50.0))
+    assert wide.repulsion_active == pytest.approx(1.0)
+    assert json.loads((tmp_path / "wide" / "config.json").read_text())["repulsion_margin"] == 50.0

@@ -49,6 +49,10 @@ FAILED_CHUNKS = {SUCCESS_ONLY: FAILED_NONE, CARF: FAILED_CURATED, ATTRACT_ONLY: 
                  ALL_DATA: FAILED_ALL, CGFM: FAILED_ALL, RA_BC: FAILED_ALL}
 
 LAMBDA2 = 0.01  # repulsion weight (paper, shared across tasks)
+# The repulsion's reference: R = ReLU(m sg(L_suc|fail) - L_fail|fail); m = 1 is the paper's. carf's extension (issue 28):
+# with m > 1, R acts until the failure-critical chunks' error is m times the progressive ones' (the table's runs end
+# at 3-20 times, where the paper's margin is closed), and R can exceed L_suc|fail.
+REPULSION_MARGIN = 1.0
 
 SOFT_WIDTH = 0.25  # carf_soft: w_att = sigmoid((g - tau1) / s), w_rep = sigmoid((tau2 - g) / s), s = 0.25 (tau1 - tau2)
 
@@ -92,6 +96,7 @@ class TrainConfig:
     # -- loss
     lambda1: float = LAMBDA1
     lambda2: float = LAMBDA2
+    repulsion_margin: float = REPULSION_MARGIN  # left out of config.json at the paper's 1 (fingerprints as before)
     soft_width: float = SOFT_WIDTH  # carf_soft: sigmoid width as a fraction of tau1 - tau2
     rabc_kappa: float = RABC_KAPPA  # ra_bc: chunks with g above this get weight 1
     # -- model (an MLP with FiLM conditioning, sized for a 2-core CPU)
@@ -152,6 +157,9 @@ class TrainConfig:
             raise CarfError("n_obs, horizon, flow_steps, batch_size and steps/epochs must be >= 1")
         if self.soft_width <= 0:
             raise CarfError(f"soft_width={self.soft_width} must be > 0")
+        if not 0 < self.repulsion_margin < float("inf"):
+            raise CarfError(f"repulsion_margin={self.repulsion_margin} must be > 0 and finite",
+                            hint="1 is the paper's repulsion")
         if self.fail_batch_size is not None and self.fail_batch_size < 1:
             raise CarfError(f"fail_batch_size={self.fail_batch_size} must be >= 1")
         if not 0 <= self.holdout_fraction <= MAX_HOLDOUT:
@@ -178,6 +186,8 @@ class TrainConfig:
                 d.pop(k)
         if not self.holdout_fraction:  # nothing held out: as before issue 24's held-out split
             d.pop("holdout_fraction")
+        if self.repulsion_margin == REPULSION_MARGIN:  # the paper's margin: as before issue 28's option
+            d.pop("repulsion_margin")
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod

@@ -49,6 +49,8 @@ running statistics are LeRobot's Welford mean and sample variance.
 
 carf's extensions (not in the paper; docs/method.md section 3)::
 
+    repulsion_margin m (any method with R): R = ReLU(m stopgrad(L_suc|fail) - L_fail|fail); m = 1 is the paper's
+
     carf_chunk:  L = L_suc + lambda1 L_suc|fail + lambda2 R_chunk,
                  R_chunk = mean_{i in failure_critical} ReLU(stopgrad(L_suc|fail) - e_i)
     carf_soft:   every chunk i of a failed episode has weights a_i = sigmoid((g_i - tau1) / s) and
@@ -78,6 +80,7 @@ from carf_train.config import (
     RABC_EPS,
     RABC_KAPPA,
     REPEL_ONLY,
+    REPULSION_MARGIN,
     SUCCESS_ONLY,
 )
 
@@ -95,9 +98,9 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * m).sum() / m.sum().clamp(min=1.0)
 
 
-def repulsion(l_suc_fail: torch.Tensor, l_fail_fail: torch.Tensor) -> torch.Tensor:
-    """R = ReLU(stopgrad(L_suc|fail) - L_fail|fail)."""
-    return torch.relu(l_suc_fail.detach() - l_fail_fail)
+def repulsion(l_suc_fail: torch.Tensor, l_fail_fail: torch.Tensor, margin: float = REPULSION_MARGIN) -> torch.Tensor:
+    """R = ReLU(m stopgrad(L_suc|fail) - L_fail|fail), m = ``margin`` (1: the paper's)."""
+    return torch.relu(margin * l_suc_fail.detach() - l_fail_fail)
 
 
 def weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -105,28 +108,30 @@ def weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return (values * weights).sum() / weights.sum().clamp(min=1e-12)
 
 
-def chunk_repulsion(err: torch.Tensor, cls: torch.Tensor, l_suc_fail: torch.Tensor) -> torch.Tensor:
-    """R_chunk = mean over failure-critical chunks i of ReLU(stopgrad(L_suc|fail) - e_i)."""
-    return masked_mean(torch.relu(l_suc_fail.detach() - err), cls == FAIL_FAIL)
+def chunk_repulsion(err: torch.Tensor, cls: torch.Tensor, l_suc_fail: torch.Tensor,
+                    margin: float = REPULSION_MARGIN) -> torch.Tensor:
+    """R_chunk = mean over failure-critical chunks i of ReLU(m stopgrad(L_suc|fail) - e_i)."""
+    return masked_mean(torch.relu(margin * l_suc_fail.detach() - err), cls == FAIL_FAIL)
 
 
-def soft_terms(err: torch.Tensor, w_att: torch.Tensor, w_rep: torch.Tensor
+def soft_terms(err: torch.Tensor, w_att: torch.Tensor, w_rep: torch.Tensor, margin: float = REPULSION_MARGIN
                ) -> tuple[dict[str, torch.Tensor], dict[str, bool]]:
     """carf_soft's failure terms over a failed sub-batch's errors, weighted by w_att / w_rep."""
     l_sf, l_ff = weighted_mean(err, w_att), weighted_mean(err, w_rep)
     has_a, has_r = bool(w_att.sum() > 0), bool(w_rep.sum() > 0)
     both = has_a and has_r
-    terms = {"L_suc|fail": l_sf, "L_fail|fail": l_ff, "repulsion": repulsion(l_sf, l_ff) * float(both)}
+    terms = {"L_suc|fail": l_sf, "L_fail|fail": l_ff, "repulsion": repulsion(l_sf, l_ff, margin) * float(both)}
     return terms, {"L_suc|fail": has_a, "L_fail|fail": has_r, "repulsion": both}
 
 
-def class_terms(err: torch.Tensor, cls: torch.Tensor) -> tuple[dict[str, torch.Tensor], dict[str, bool]]:
+def class_terms(err: torch.Tensor, cls: torch.Tensor, margin: float = REPULSION_MARGIN
+                ) -> tuple[dict[str, torch.Tensor], dict[str, bool]]:
     """The failure terms of a failed sub-batch and which of them are defined (their classes are present)."""
     has = {c: bool((cls == c).any()) for c in (SUC_FAIL, FAIL_FAIL)}
     l_sf = masked_mean(err, cls == SUC_FAIL)
     l_ff = masked_mean(err, cls == FAIL_FAIL)
     both = has[SUC_FAIL] and has[FAIL_FAIL]
-    r = repulsion(l_sf, l_ff) * float(both)  # no reference or nothing to repel: contributes nothing
+    r = repulsion(l_sf, l_ff, margin) * float(both)  # no reference or nothing to repel: contributes nothing
     terms = {"L_suc|fail": l_sf, "L_fail|fail": l_ff, "repulsion": r}
     present = {"L_suc|fail": has[SUC_FAIL], "L_fail|fail": has[FAIL_FAIL], "repulsion": both}
     return terms, present
@@ -174,11 +179,13 @@ class RunningDelta:
 def method_loss(method: str, err_s: torch.Tensor, lambda1: float, lambda2: float,
                 err_f: torch.Tensor | None = None, cls_f: torch.Tensor | None = None,
                 w_att: torch.Tensor | None = None, w_rep: torch.Tensor | None = None, share_s: float = 1.0,
-                rabc: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, bool]]:
+                rabc: torch.Tensor | None = None, margin: float = REPULSION_MARGIN
+                ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, bool]]:
     """The training loss of ``method`` from the success chunks' errors ``err_s`` (B,) and the failed
     sub-batch's errors ``err_f`` (F,) with their classes ``cls_f`` (None: no failed sub-batch); carf_soft:
     their weights ``w_att``, ``w_rep``; all_data / cgfm / ra_bc: ``share_s`` = p_s; ra_bc: the weights
-    ``rabc`` (B + F,) of ``RunningDelta.weights``, success chunks first.
+    ``rabc`` (B + F,) of ``RunningDelta.weights``, success chunks first; ``margin``: the repulsion's m (1: the
+    paper's R).
 
     Returns (loss, terms, present): the terms are always computed, for the metrics, whether or not
     the method's loss uses them."""
@@ -190,15 +197,15 @@ def method_loss(method: str, err_s: torch.Tensor, lambda1: float, lambda2: float
     elif method == CARF_SOFT:
         if w_att is None or w_rep is None:
             raise ValueError("carf_soft needs the chunks' soft weights")
-        fail_terms, fail_present = soft_terms(err_f, w_att, w_rep)
+        fail_terms, fail_present = soft_terms(err_f, w_att, w_rep, margin)
     else:
         if cls_f is None:
             raise ValueError("a failed sub-batch needs its classes")
-        fail_terms, fail_present = class_terms(err_f, cls_f)
+        fail_terms, fail_present = class_terms(err_f, cls_f, margin)
     terms = {"L_suc": l_suc, **fail_terms}
     present = {"L_suc": True, **fail_present}
     if method == CARF_CHUNK and err_f is not None and cls_f is not None:
-        terms["repulsion"] = chunk_repulsion(err_f, cls_f, terms["L_suc|fail"]) * float(present["repulsion"])
+        terms["repulsion"] = chunk_repulsion(err_f, cls_f, terms["L_suc|fail"], margin) * float(present["repulsion"])
     if method in (CARF, CARF_CHUNK, CARF_SOFT):
         loss = l_suc + lambda1 * terms["L_suc|fail"] + lambda2 * terms["repulsion"]
     elif method == ATTRACT_ONLY:

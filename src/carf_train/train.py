@@ -95,7 +95,7 @@ class FlowModel(nn.Module):
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
         super().__init__()
-        self.method, self.lambda1, self.lambda2 = cfg.method, cfg.lambda1, cfg.lambda2
+        self.method, self.lambda1, self.lambda2, self.margin = cfg.method, cfg.lambda1, cfg.lambda2, cfg.repulsion_margin
         self.vision = None
         if cfg.cameras:
             if cfg.image_size is None:
@@ -133,7 +133,8 @@ class FlowModel(nn.Module):
             rabc = self.rabc.weights(delta, pi)
         loss, terms, present = method_loss(
             self.method, err_s, self.lambda1, self.lambda2, err_f, None if f is None else f["cls"],
-            None if f is None else f.get("w_att"), None if f is None else f.get("w_rep"), self.share_s, rabc)
+            None if f is None else f.get("w_att"), None if f is None else f.get("w_rep"), self.share_s, rabc,
+            margin=self.margin)
         if self.classifier is not None:
             c_loss = classifier_loss(self.classifier(xt_s.detach(), s["t"], obs_s.detach()), s["success"])
             if f is not None:  # the same chunks as the velocity, each sub-batch at its share of the data
