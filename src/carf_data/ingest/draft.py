@@ -235,7 +235,9 @@ def _mcap(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     lines.append(f"max_staleness_ms = {staleness:g}  # covers 2.5 periods of the slowest mapped topic\n")
 
     lines.append("[fields]")
-    whole = grip is not None and _grip_element(grip) is None  # a vector the gripper is one element of stays state
+    # a field the gripper takes whole, or an array named like a gripper, leaves the state; a vector it is one
+    # element of stays (as _whole_key in the other formats' drafts)
+    whole = grip is not None and (_grip_element(grip) is None or bool(_GRIPPER.search(grip[1]["path"])))
     state_specs, state_notes = _specs(state_t, varies, exclude=grip[1]["path"] if whole else None, drop_constant=True)
     lines += state_notes
     objects = (_object_candidates(infos, state_t, state_specs, grip, action_t, _specs(action_t, varies)[0], signal)
