@@ -242,3 +242,10 @@ def test_the_docs_lerobot_draft_is_what_the_command_writes(tmp_path):
     assert r.bad == [] and r.unlabeled == [] and r.episodes_added == 3
     ep = Dataset.open(tmp_path / "ds").read(S.EPISODES).sort(S.EPISODE_ID)
     assert ep[S.SUCCESS].to_list() == SUCCESS and ep[S.TASK].to_list() == [TASKS[0], TASKS[1], TASKS[0]]
+
+
+def test_the_docs_lerobot_inspect_is_what_the_command_prints(tmp_path):
+    from doc_examples import doc_block, inspect_output
+
+    write_v21(tmp_path / "so100_pick")
+    assert doc_block("lerobot-inspect") == inspect_output(tmp_path, "so100_pick")

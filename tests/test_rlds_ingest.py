@@ -323,3 +323,10 @@ def test_a_nan_in_a_step_names_the_shard_the_episode_and_the_step(tmp_path):
     r = ingest([tmp_path / "data"], tmp_path / "ds", mapping(), IngestConfig(skip_bad=True))
     assert len(r.bad) == 1 and r.bad[0][0].endswith("tfrecord-00000-of-00002") and r.episodes_added == 3
     assert f"episode {nan_id}: state has nan at step 1 (dimension 3)" in r.bad[0][1], r.bad
+
+
+def test_the_docs_rlds_inspect_is_what_the_command_prints(tmp_path):
+    from doc_examples import doc_block, inspect_output
+
+    shutil.copytree(FIXTURE, tmp_path / "carf_rlds" / "1.0.0")
+    assert doc_block("rlds-inspect") == inspect_output(tmp_path, "carf_rlds/1.0.0")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from doc_examples import doc_block, inspect_output
 from mcap_fuzz import mutant_outcomes
 from PIL import Image
 
@@ -295,30 +296,15 @@ def test_inspect_goes_on_past_a_topic_that_does_not_decode(tmp_path):
     assert topics["/cmd"]["stats"] and topics["/cmd"]["rate_hz"] == pytest.approx(20.0)
 
 
-def _doc_block(marker: str) -> str:
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "mapping.md").read_text()
-    block = re.search(rf"<!-- {marker} -->\n```(?:toml)?\n(.*?)```", doc, re.S)
-    assert block, f"docs/mapping.md has no {marker} block"
-    return block.group(1)
-
-
-def _inspect_output(cwd: Path, rel: str) -> str:
-    res = subprocess.run([sys.executable, "-m", "carf_cli.app", "inspect", rel], cwd=cwd, capture_output=True,
-                         text=True, timeout=180, env={**os.environ, "COLUMNS": "110"})
-    assert res.returncode == 0, res.stderr
-    return "".join(line.rstrip() + "\n" for line in res.stdout.splitlines())
-
-
 def test_the_docs_db3_example_is_what_the_commands_write(tmp_path):
     """docs/mapping.md's `.db3` example: the inspect output and the draft are what the commands give on the
     test's bag (definitions stripped), and the unedited draft ingests it with the gripper its signal found."""
     db3 = write_db3(tmp_path / "rec_humble" / "ep_0000", 0)
     strip_definitions(db3)
-    assert _doc_block("db3-inspect") == "$ carf inspect rec_humble/ep_0000/ep_0000.db3\n" + _inspect_output(
-        tmp_path, "rec_humble/ep_0000/ep_0000.db3")
+    assert doc_block("db3-inspect") == inspect_output(tmp_path, "rec_humble/ep_0000/ep_0000.db3")
     found = inspect_paths([db3])
     written = draft_mapping(found["files"], found["varying"])
-    assert written.split("\n\n", 1)[1] == _doc_block("db3-draft")
+    assert written.split("\n\n", 1)[1] == doc_block("db3-draft")
     r = ingest([tmp_path / "rec_humble"], tmp_path / "ds", loads_mapping(written))
     assert r.bad == [] and r.episodes_added == 1
     s = Dataset.open(tmp_path / "ds").read(S.STEPS).sort(S.STEP)
@@ -331,11 +317,10 @@ def test_the_docs_bag_example_is_what_the_commands_write(tmp_path):
     """The ROS 1 `.bag` example: its inspect output, and its draft is the `.db3` one without the typestore line."""
     write_bag(tmp_path / "rec1" / "success" / "ep_0000.bag", 0)
     write_bag(tmp_path / "rec1" / "failure" / "ep_0001.bag", 1)
-    assert _doc_block("bag-inspect") == "$ carf inspect rec1/success/ep_0000.bag\n" + _inspect_output(
-        tmp_path, "rec1/success/ep_0000.bag")
+    assert doc_block("bag-inspect") == inspect_output(tmp_path, "rec1/success/ep_0000.bag")
     found = inspect_paths(sorted((tmp_path / "rec1").rglob("*.bag")))
     written = draft_mapping(found["files"], found["varying"])
-    want = re.sub(r"typestore = .*\n", "", _doc_block("db3-draft")).replace('task = "rec_humble"', 'task = "rec1"')
+    want = re.sub(r"typestore = .*\n", "", doc_block("db3-draft")).replace('task = "rec_humble"', 'task = "rec1"')
     assert written.split("\n\n", 1)[1] == want
     r = ingest([tmp_path / "rec1"], tmp_path / "ds", loads_mapping(written))
     assert r.bad == [] and r.episodes_added == 2

@@ -257,3 +257,10 @@ def test_the_store_itself_as_src_and_the_cli_names_a_bad_store(tmp_path):
                           "rig.toml"], cwd=tmp_path, capture_output=True, text=True, timeout=180)
     assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
     assert "bad:" in res.stderr and "meta/episode_ends is not increasing" in res.stderr
+
+
+def test_the_docs_zarr_inspect_is_what_the_command_prints(tmp_path):
+    from doc_examples import doc_block, inspect_output
+
+    write_buffer(tmp_path / "pusht.zarr")
+    assert doc_block("zarr-inspect") == inspect_output(tmp_path, "pusht.zarr")
