@@ -223,19 +223,16 @@ def test_fuzzed_v21_episode_files_read_or_are_refused_never_crash(tmp_path):
 def test_the_docs_lerobot_draft_is_what_the_command_writes(tmp_path):
     """docs/mapping.md's v2.1 draft is the one `carf inspect --draft-mapping` writes for ``write_v21``'s folder, and
     the unedited draft ingests it with every episode labelled from next.success."""
-    import re
-    from pathlib import Path
+    from doc_examples import doc_block
 
     from carf_data.ingest.draft import draft_mapping
     from carf_data.ingest.mapping import loads_mapping
     from carf_data.ingest.sources import inspect_paths
 
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "mapping.md").read_text()
-    block = re.search(r"<!-- lerobot-draft -->\n```toml\n(.*?)```", doc, re.S)
     write_v21(tmp_path / "so100_pick")
     found = inspect_paths([tmp_path / "so100_pick"])
     written = draft_mapping(found["files"], found["varying"])
-    assert block and written.split("\n\n", 1)[1] == block.group(1)
+    assert written.split("\n\n", 1)[1] == doc_block("lerobot-draft")
     m = loads_mapping(written)
     assert m.labels.success == ("next.success",)
     r = ingest([tmp_path / "so100_pick"], tmp_path / "ds", m)

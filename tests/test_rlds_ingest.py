@@ -256,13 +256,11 @@ def test_inspect_lists_the_features_and_the_draft_ingests_unedited(tmp_path):
 
 
 def test_the_docs_rlds_draft_is_what_the_command_writes(tmp_path):
-    import re
+    from doc_examples import doc_block
 
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "mapping.md").read_text()
-    block = re.search(r"<!-- rlds-draft -->\n```toml\n(.*?)```", doc, re.S)
     found = inspect_paths([FIXTURE])
     written = draft_mapping(found["files"], found["varying"])
-    assert block and written.split("\n\n", 1)[1] == block.group(1)
+    assert written.split("\n\n", 1)[1] == doc_block("rlds-draft")
 
 
 def test_the_cli_inspects_and_names_a_bad_shard_in_one_line(tmp_path):

@@ -234,14 +234,12 @@ def test_fuzzed_zip_stores_read_or_are_refused_never_crash(tmp_path):
 
 
 def test_the_docs_zarr_draft_is_what_the_command_writes(tmp_path):
-    import re
+    from doc_examples import doc_block
 
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "mapping.md").read_text()
-    block = re.search(r"<!-- zarr-draft -->\n```toml\n(.*?)```", doc, re.S)
     store = write_buffer(tmp_path / "pusht.zarr")
     found = inspect_paths([store])
     written = draft_mapping(found["files"], found["varying"])
-    assert block and written.endswith(block.group(1)) and written.split("\n\n", 1)[1] == block.group(1)
+    assert written.split("\n\n", 1)[1] == doc_block("zarr-draft")
 
 
 def test_the_store_itself_as_src_and_the_cli_names_a_bad_store(tmp_path):
