@@ -140,3 +140,54 @@ def test_carf_ingest_reads_lerobots_v21_value_for_value(written, tmp_path):
         assert f.height == n and f[S.MEDIA_TYPE].unique().to_list() == ["image/png"]
         for i, blob in enumerate(f[S.IMAGE].to_list()):
             np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(blob)).convert("RGB")), image(e, i))
+
+
+VH, VW = 64, 96  # video frames (AV1 by LeRobot's default encoder, libsvtav1)
+
+
+def frame(e: int, i: int) -> np.ndarray:
+    """A smooth frame whose level says its episode and index (AV1 keeps it within a few levels; neighbours are 6
+    levels apart, so a frame taken from the wrong row shows)."""
+    ramp = np.linspace(-20, 20, VW)[None, :, None]
+    return np.clip(60 + 40 * e + 6 * i + ramp + np.zeros((VH, VW, 3)), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def written_video(tmp_path_factory):
+    """A v2.1 dataset with a video feature, as LeRobot 0.3.3's writer encodes it (one MP4 per episode)."""
+    root = tmp_path_factory.mktemp("lerobot21v") / "so100_video"
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (6,), "names": [f"j{i}" for i in range(6)]},
+        "action": {"dtype": "float32", "shape": (7,), "names": [f"a{i}" for i in range(7)]},
+        "observation.images.front": {"dtype": "video", "shape": (VH, VW, 3), "names": ["height", "width", "channels"]},
+    }
+    ds = LeRobotDataset.create("local/so100_video", fps=FPS, root=root, robot_type="so100", features=features,
+                               use_videos=True, image_writer_threads=0, image_writer_processes=0)
+    for e, n in enumerate(LENGTHS):
+        st, ac = values(e, n)
+        for i in range(n):
+            ds.add_frame({"observation.state": st[i], "action": ac[i], "observation.images.front": frame(e, i)},
+                         task=TASKS[e % 2])
+        ds.save_episode()
+    return root
+
+
+def test_carf_ingest_decodes_the_videos_lerobot_033_writes(written_video, tmp_path):
+    info = json.loads((written_video / "meta" / "info.json").read_text())
+    assert info["features"]["observation.images.front"]["dtype"] == "video"
+    assert len(list((written_video / "videos").rglob("*.mp4"))) == len(LENGTHS)
+    mapping = tmp_path / "so100.toml"
+    mapping.write_text(MAPPING)
+    res = CliRunner().invoke(app, ["ingest", str(written_video), "--mapping", str(mapping), "--out", str(tmp_path / "ds")])
+    assert res.exit_code == 0, res.output
+    frames = Dataset.open(tmp_path / "ds").read(S.frames_table("front"))
+    worst = 0.0
+    for e, n in enumerate(LENGTHS):
+        f = frames.filter(frames[S.EPISODE_ID] == f"so100_video/episode_{e:06d}").sort(S.STEP)
+        assert f.height == n
+        for i, blob in enumerate(f[S.IMAGE].to_list()):
+            got = np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), np.float64)
+            err = float(np.abs(got - frame(e, i)).mean())
+            assert got.shape == (VH, VW, 3) and err < 2.5, (e, i, err)
+            worst = max(worst, err)
+    print(f"\nLeRobot 0.3.3's AV1 videos through carf ingest: mean absolute error at most {worst:.2f} levels per frame")

@@ -10,6 +10,7 @@ import json
 import socket
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -443,3 +444,18 @@ def test_a_local_ingest_imports_no_storage_library(tmp_path):
              "print([m for m in ('s3fs', 'gcsfs', 'botocore', 'aiobotocore') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_a_lerobot_video_camera_on_object_storage_is_refused_with_the_fix(tmp_path, endpoint):
+    """Video features are decoded from videos/, which a remote unit does not fetch: refused before any work,
+    naming the feature and the fix (the same dataset without the camera ingests)."""
+    pytest.importorskip("av")
+    from test_lerobot_video import MAPPING, write_v21
+
+    url = _upload(write_v21(tmp_path / "koch_video"), "lerobot_video/koch_video")
+    with pytest.raises(CarfError, match=r"maps the video feature\(s\) observation.images.front: LeRobot videos are "
+                                        r"read from a local or shared path only"):
+        ingest([url], tmp_path / "ds", MAPPING)
+    assert not (tmp_path / "ds").exists()
+    r = ingest([url], tmp_path / "ds", replace(MAPPING, cameras={}))
+    assert r.bad == [] and r.episodes_added == 3

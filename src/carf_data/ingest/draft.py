@@ -1156,10 +1156,8 @@ def _lerobot(infos: list[dict[str, Any]], varying: list[dict[str, Any]]) -> str:
     else:
         lines.append("# gripper: none found; without one every episode is one subtask (K = 1)")
     lines += [""] + grip_lines
-    lines += _camera_lines([k for k, d in types.items() if d.startswith("image")], types)
-    videos = [k for k, d in types.items() if d.startswith("video")]
-    if videos:
-        lines += [f"# video features, not ingested yet: {', '.join(videos)}", ""]
+    # image features (embedded) and video features (decoded from videos/ at each frame's time) alike
+    lines += _camera_lines([k for k, d in types.items() if d.startswith(("image", "video"))], types)
     lines.append("[labels]")
     if "next.success" in types:
         s = stats.get("next.success", {})

@@ -167,10 +167,11 @@ def _stamp(info: dict[str, Any]) -> str:
 
 
 def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] = (),
-             csv: str | None = None) -> list[RemoteUnit]:
+             csv: str | None = None, cameras: tuple[str, ...] = ()) -> list[RemoteUnit]:
     """The units under the URL ``src`` (a prefix, searched recursively, or one object), in a stable order.
 
-    ``csv``: the mapping's ``[labels] csv``; when relative and present under the root, every unit fetches it."""
+    ``csv``: the mapping's ``[labels] csv``; when relative and present under the root, every unit fetches it.
+    ``cameras``: the mapping's camera specs (a LeRobot video feature among them is refused: its MP4s are not fetched)."""
     fs, path = _filesystem(src, options)
     proto = src.split("://", 1)[0]
 
@@ -232,7 +233,13 @@ def discover(src: str, forced: str | None, options: tuple[tuple[str, Any], ...] 
     if forced in (None, "lerobot"):  # a LeRobot dataset: each data file with the meta/ files its reader reads
         marker = "/" + lerobot.INFO.as_posix()
         for r in sorted(p[:-len(marker)] for p in objects if p.endswith(marker)):
-            major = lerobot.version(_lerobot_info(fs, r, url_of(r)), url_of(r))
+            info = _lerobot_info(fs, r, url_of(r))
+            major = lerobot.version(info, url_of(r))
+            videos = [c for c in cameras if info.get("features", {}).get(c, {}).get("dtype") == "video"]
+            if videos:
+                raise CarfError(f"[cameras] maps the video feature(s) {', '.join(videos)}: LeRobot videos are read "
+                                "from a local or shared path only, not from object storage", path=url_of(r),
+                                hint="copy the dataset to a local or shared path, or leave the video out of [cameras]")
             meta = [f"{r}/{m}" for m in lerobot.META_READ[major] if f"{r}/{m}" in objects]
             pattern = f"data/{lerobot.DATA_GLOB[major]}"  # as Path.glob: "*" within one name
             for p in objects:

@@ -369,7 +369,8 @@ def ingest(srcs: list[str | os.PathLike], out: str | os.PathLike, mapping: Mappi
     units: list[Unit | RemoteUnit] = list(sources.discover(local, mapping.source.format, skipped)) if local else []
     seen: set[str] = set()
     for url in (s for s in srcs if remote.is_url(s)):  # listed here; each object is fetched by its worker
-        for u in remote.discover(str(url), mapping.source.format, config.storage_options, mapping.labels.csv):
+        for u in remote.discover(str(url), mapping.source.format, config.storage_options, mapping.labels.csv,
+                                 tuple(mapping.cameras.values())):
             if u.url not in seen:
                 seen.add(u.url)
                 units.append(u)

@@ -12,8 +12,9 @@ optionally ``next.success`` (the episode succeeded if any of its frames says so)
 (``action[-1]``); the default mapping is ``state = "observation.state"``, ``action = "action"``.
 Cameras: ``[cameras] name = "observation.images.name"`` maps a LeRobot ``image`` feature (a column of
 ``{bytes, path}`` structs, the encoded images embedded in the data Parquet, as ``carf export --format lerobot``
-writes them) to ``frames/<name>``, one image per frame at the frame's time, bytes kept as they are. Video
-features (``videos/``) are not ingested yet. Episode ids: "<folder name>/episode_000012".
+writes them) to ``frames/<name>``, one image per frame at the frame's time, bytes kept as they are; a ``video``
+feature (``videos/``, most Hub datasets' cameras) is decoded from its MP4 at each frame's time and stored as JPEG
+(``lerobot_video``). Episode ids: "<folder name>/episode_000012".
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import pyarrow.parquet as pq
 from carf_data.core.errors import CarfError
 from carf_data.ingest.sources import EpisodeData, Frames, Unit
 from carf_data.ingest.sources import fields as F
+from carf_data.ingest.sources.lerobot_video import VideoFrames
 from carf_data.ingest.sources.parquet_check import NO_CHECKSUM, has_page_crcs
 
 INFO = Path("meta") / "info.json"
@@ -128,12 +130,12 @@ def _tasks(root: Path, major: str = "v3") -> dict[int, str]:
     return dict(zip(t["task_index"].to_pylist(), t[text].to_pylist(), strict=True))
 
 
+def _is_video(info: dict[str, Any], spec: str) -> bool:
+    return info.get("features", {}).get(spec, {}).get("dtype") == "video"
+
+
 def _image_column(table: pa.Table, spec: str, info: dict[str, Any], path: str) -> pa.Array:
     """The encoded images of an ``image`` feature column (struct ``{bytes, path}``)."""
-    dtype = info.get("features", {}).get(spec, {}).get("dtype")
-    if dtype == "video":
-        raise CarfError(f"camera column {spec!r} is a video feature: LeRobot videos are not ingested yet", path=path,
-                        hint="leave it out of [cameras]")
     if spec not in table.column_names:
         raise CarfError(f"camera column {spec!r} is not in the data; columns: {', '.join(table.column_names)}",
                         path=path, hint="fix [cameras] in the mapping")
@@ -240,7 +242,10 @@ class LeRobotSource:
         if "gripper" in data:
             data["gripper"] = F.gripper_values(data["gripper"], spec=fm.gripper, path=path, episode="",
                                                hint='select one dimension, e.g. "action[-1]"')
-        cams = {name: _image_column(table, spec, info, path) for name, spec in mapping.cameras.items()}
+        videos = {name: spec for name, spec in mapping.cameras.items() if _is_video(info, spec)}
+        cams = {name: _image_column(table, spec, info, path) for name, spec in mapping.cameras.items()
+                if name not in videos}
+        video = VideoFrames(root, info, major) if videos else None
         ts = table["timestamp"].to_numpy() if "timestamp" in cols else None
         succ = table["next.success"].to_numpy(zero_copy_only=False) if "next.success" in cols else None
         task_idx = table["task_index"].to_numpy() if "task_index" in cols else None
@@ -263,6 +268,9 @@ class LeRobotSource:
             for name, images in cams.items():
                 blobs = images.slice(a, b - a).to_pylist()
                 ep.frames[name] = Frames(timestamps_ns=t, images=blobs, media_type=[_media_type(x) for x in blobs])
+            for name, spec in videos.items():  # a video feature: the frame at each row's time, from its MP4
+                blobs = video.frames(spec, e, t / 1e9, fps or FPS_WITHOUT_INFO)
+                ep.frames[name] = Frames(timestamps_ns=t, images=blobs, media_type=["image/jpeg"] * len(blobs))
             if succ is not None:
                 ep.labels["next.success"] = bool(np.asarray(succ[a:b], bool).any())
             if task_idx is not None:
