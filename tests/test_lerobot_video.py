@@ -131,6 +131,8 @@ def test_video_frames_are_decoded_at_each_rows_time(tmp_path, version):
     r = ingest([root], tmp_path / "ds", MAPPING)
     assert r.bad == [] and r.episodes_added == len(LENGTHS)
     _check_frames(tmp_path / "ds", "koch_video")
+    unchecked = [w for w in r.warnings if "MP4s of its video features carry no checksum" in w]
+    assert len(unchecked) == (2 if version == "v3" else 3)  # once per data file
 
 
 def test_a_missing_or_damaged_video_is_that_data_files_one_line_and_the_others_land(tmp_path):
@@ -169,3 +171,17 @@ def test_the_draft_maps_the_video_and_ingests_it(tmp_path):
     r = ingest([root], tmp_path / "ds", m)
     assert r.bad == [] and r.episodes_added == len(LENGTHS)
     assert len(Dataset.open(tmp_path / "ds").read(S.frames_table(name))) == sum(LENGTHS)
+
+
+def test_fuzzed_videos_are_refused_or_read_never_crash(tmp_path):
+    """tests/mcap_fuzz.py's byte operations on one episode's MP4, read below ingest's catch-all: carf's own error
+    or some frames (an MP4 carries no checksum), never another exception."""
+    from mcap_fuzz import mutant_outcomes
+
+    from carf_data.ingest.sources import Unit
+
+    root = write_v21(tmp_path / "koch_video")
+    mp4 = root / "videos" / "chunk-000" / KEY / "episode_000001.mp4"
+    unit = Unit(root / "data" / "chunk-000" / "episode_000001.parquet", root.parent, "lerobot")
+    outcomes = mutant_outcomes(mp4, mp4.read_bytes(), unit, MAPPING, 40, label="LeRobot video")
+    assert outcomes["refused"] > 0, outcomes

@@ -31,6 +31,7 @@ import pyarrow.parquet as pq
 from carf_data.core.errors import CarfError
 from carf_data.ingest.sources import EpisodeData, Frames, Unit
 from carf_data.ingest.sources import fields as F
+from carf_data.ingest.sources.lerobot_video import NO_CHECKSUM as VIDEO_UNCHECKED
 from carf_data.ingest.sources.lerobot_video import VideoFrames
 from carf_data.ingest.sources.parquet_check import NO_CHECKSUM, has_page_crcs
 
@@ -278,6 +279,8 @@ class LeRobotSource:
             if unchecked:  # once per file, on its first episode
                 ep.warnings.append(unchecked)
                 unchecked = None
+            if videos and a == starts[0]:
+                ep.warnings.append(VIDEO_UNCHECKED)
             yield ep
 
     def inspect(self, path: Path) -> dict[str, Any]:

@@ -30,6 +30,8 @@ EXTRA = "formats"  # PyAV comes with pip install 'carf[formats]'
 TOLERANCE_FRAMES = 0.5  # a row's frame may be at most this many frame periods from its time
 JPEG_QUALITY = 95
 EPISODES_GLOB = "meta/episodes/chunk-*/file-*.parquet"  # v3's per-episode metadata
+NO_CHECKSUM = ("cannot be checked for corruption: the MP4s of its video features carry no checksum, so a damaged "
+               "frame that still decodes goes undetected")
 
 
 def _av():
