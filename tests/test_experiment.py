@@ -534,7 +534,7 @@ def test_a_method_with_its_own_label_options_trains_the_carf_loss_on_a_dataset_v
     before = _records(tiny)
     var = tiny.parent / "pipeline.toml"
     var.write_text(TINY.replace('name = "tiny"', 'name = "pipeline"')
-                   .replace('methods = ["success_only", "carf"]', 'methods = ["carf_pipeline"]\nbaseline = "exp.toml"')
+                   .replace('methods = ["success_only", "carf"]', 'methods = ["carf", "carf_pipeline"]\nbaseline = "exp.toml"')
                    + '[method.carf_pipeline]\nloss = "carf"\nlabel_args = ["--kinds", "flip,replay"]\n')
     res = carf("experiment", "run", var)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -554,6 +554,8 @@ def test_a_method_with_its_own_label_options_trains_the_carf_loss_on_a_dataset_v
     assert res.returncode == 0, res.stderr
     md = (tiny.parent / "results" / "pipeline.md").read_text()
     assert md.count("| carf_pipeline |") >= 2 and f"| {rec['successes']} / 3 |" in md
+    # paired against the method whose loss it trains with (carf: the cell's record the tiny file made), scene for scene
+    assert "carf_pipeline against carf, whose loss it trains with (paired, 3 pairs on 3 scenes)" in md, md
 
 
 def test_records_carry_provenance_and_a_changed_dataset_makes_them_stale_until_rerun(tiny):

@@ -256,6 +256,16 @@ def build(exp: ExperimentConfig) -> tuple[str, dict[str, Any]]:
                           f"{', '.join(f'{100 * d:+.1f}' for d in t.seed_diffs)}; McNemar p = {t.p_mcnemar:.3g} "
                           f"({t.a_only} / {t.b_only} discordant)."]
             numbers["cells"][c.key]["carf_vs_attract_only"] = t.__dict__
+        for m in exp.methods:  # a [method] variant against the method whose loss it trains with, scene for scene
+            loss = exp.loss(m)
+            mine, theirs = data.get((c.key, m), {}), data.get((c.key, loss), {})
+            t = _paired(mine, theirs) if loss != m and mine and theirs else None
+            if t is not None:
+                lines += ["", f"{m} against {loss}, whose loss it trains with (paired, {t.pairs} pairs on {t.scenes} "
+                              f"scenes): {100 * t.diff:+.1f} points ({100 * t.ci95[0]:+.1f} .. {100 * t.ci95[1]:+.1f}), "
+                              f"per seed {', '.join(f'{100 * d:+.1f}' for d in t.seed_diffs)}; McNemar p = "
+                              f"{t.p_mcnemar:.3g} ({t.a_only} / {t.b_only} discordant)."]
+                numbers["cells"][c.key][f"{m}_vs_{loss}"] = t.__dict__
         hidden = {m: n for (k, m), n in stale.items() if k == c.key and n > 0}
         if hidden:
             lines += ["", "Not shown, stale beside current records: "
