@@ -653,6 +653,40 @@ def test_a_task_names_the_failure_kinds_it_records_and_a_file_without_them_keeps
         exp_config.load(write(tmp_path, TINY.replace('name = "pick_lift"', 'name = "pick_lift"\nfailures = ["open_early"]')))
 
 
+def test_a_tasks_translation_range_reaches_the_recorder_and_is_part_of_the_recordings_fingerprint(tmp_path,
+                                                                                                 monkeypatch):
+    """``translation_range = [MIN, MAX]`` (issue 28 item 2: a magnitude sweep down to near misses): checked, part
+    of the recordings' fingerprint only when given, and the recorder's FailureConfig carries it."""
+    from carf_train.experiment import prepare
+    from carf_train.experiment.plan import Cell
+    from carf_train.sim import recorder
+
+    plain = exp_config.load(write(tmp_path, TINY))
+    (tmp_path / "near").mkdir()
+    near = exp_config.load(write(tmp_path / "near", TINY.replace(
+        'name = "pick_lift"', 'name = "pick_lift"\nfailures = ["translation"]\ntranslation_range = [0.005, 0.01]')))
+    assert near.tasks[0].translation_range == (0.005, 0.01) and plain.tasks[0].translation_range is None
+    wide = exp_config.load(write(tmp_path / "near", TINY.replace(
+        'name = "pick_lift"', 'name = "pick_lift"\nfailures = ["translation"]\ntranslation_range = [0.02, 0.03]')))
+    fps = {Cell(e, e.tasks[0], "stop").data_fingerprint() for e in (plain, near, wide)}
+    assert len(fps) == 3
+    for bad in ("[0.01]", "[0.02, 0.01]", "[-0.01, 0.01]", "[0.01, 1.5]", '["a", "b"]'):
+        with pytest.raises(CarfError, match="translation_range"):
+            exp_config.load(write(tmp_path, TINY.replace('name = "pick_lift"',
+                                                         f'name = "pick_lift"\ntranslation_range = {bad}')))
+    seen = {}
+
+    def fake_record(task, n, n_failed, out, cfg, n_natural=0):  # the recorder's own test is tests/test_sim.py
+        seen["failure"] = cfg.failure
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(recorder, "record", fake_record)
+    with pytest.raises(RuntimeError, match="stop here"):
+        prepare.record_cell(Cell(near, near.tasks[0], "stop"))
+    assert (seen["failure"].translation_min, seen["failure"].translation_max) == (0.005, 0.01)
+    assert seen["failure"].mode == "stop"
+
+
 def test_a_task_with_images_is_a_camera_cell_and_a_file_without_them_keeps_its_fingerprints(tmp_path):
     from carf_train.experiment.plan import Cell
 

@@ -28,6 +28,8 @@ steps = 6000                        # optional: this task's budget (every method
 train = { batch_size = 256 }        # optional: TrainConfig fields for this task's runs (every method alike)
 failures = ["translation"]          # optional: the injected kinds recorded (default: the task's own, in turn;
                                     # the keypoint perturbations only when named)
+translation_range = [0.005, 0.01]   # optional: the translation kind's magnitude, MIN and MAX metres (default:
+                                    # carf sim record's --translation-range); part of the recordings' fingerprint
 images = true                       # optional: record the task's camera ("front", at image_size px) for a
 image_size = 64                     # camera policy: train = { cameras = ["front"] } (default: no images)
 
@@ -99,6 +101,9 @@ class TaskSpec:
     failures: tuple[str, ...] = ()  # the injected failure kinds to record (empty: the task's defaults, in turn)
     images: bool = False  # record the task's camera ("front") for a camera policy (train = { cameras = [...] })
     image_size: int | None = None  # the recorded frames' size (px); None: carf sim record's default
+    # the keypoint translation's magnitude (m), min and max (issue 28 item 2: a sweep down to near misses);
+    # None: carf sim record's default (FailureConfig.translation_min / translation_max)
+    translation_range: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -159,7 +164,7 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
               "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object,
-              "failures": list, "images": bool, "image_size": int}
+              "failures": list, "images": bool, "image_size": int, "translation_range": list}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -307,6 +312,11 @@ def load(path: str | Path) -> ExperimentConfig:
             raise _err(path, f"{where} steps must be >= 1")
         if v.get("injected", 0) + v.get("natural", 0) < 1:
             raise _err(path, f"{where} has no failed episodes", "give injected and/or natural > 0")
+        tr = v.get("translation_range")
+        if tr is not None and (len(tr) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                       for x in tr) or not 0 <= tr[0] <= tr[1] < 1):
+            raise _err(path, f"{where} translation_range = {tr!r} must be [MIN, MAX] metres, 0 <= MIN <= MAX < 1",
+                       "e.g. translation_range = [0.005, 0.01]")
         tasks.append(TaskSpec(name=v["name"], successes=v["successes"], injected=v.get("injected", 0),
                               natural=v.get("natural", 0), settings=settings,
                               calibrate=tuple(v.get("calibrate", ())),
@@ -315,7 +325,8 @@ def load(path: str | Path) -> ExperimentConfig:
                               score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps"),
                               train=_train_table(path, f"{where} train", v.get("train", {}), train),
                               failures=_failure_kinds(path, where, v), images=v.get("images", False),
-                              image_size=v.get("image_size")))
+                              image_size=v.get("image_size"),
+                              translation_range=None if tr is None else (float(tr[0]), float(tr[1]))))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):
         raise _err(path, "a task is listed twice")

@@ -163,8 +163,9 @@ class Cell:
         for key in ("label_args", "score_args", "failures", "images"):  # only when given: files without them keep their records
             if not t[key]:
                 t.pop(key)
-        if t.get("image_size") is None:
-            t.pop("image_size")
+        for key in ("image_size", "translation_range"):  # only when given, as above
+            if t.get(key) is None:
+                t.pop(key)
         return digest({"format": FORMAT, "task": t, "setting": self.setting, "record_seed": self.exp.record_seed})
 
     def fingerprint(self) -> str:

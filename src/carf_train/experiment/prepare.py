@@ -63,9 +63,12 @@ def record_cell(cell: Cell) -> Path:
             raise CarfError(f"the recordings folder still holds files carf did not write (e.g. {left[0]})",
                             path=str(rec), hint="move them out of the experiment's results folder")
     t = cell.task
+    failure = replace(FailureConfig(), mode=cell.setting)
+    if t.translation_range is not None:
+        failure = replace(failure, translation_min=t.translation_range[0], translation_max=t.translation_range[1])
     cfg = replace(RecordConfig(), seed=cell.exp.record_seed, images=t.images,
                   image_size=t.image_size or RecordConfig.image_size, natural_grasp_sigma=t.natural_sigma,
-                  failure_kinds=t.failures, failure=replace(FailureConfig(), mode=cell.setting))
+                  failure_kinds=t.failures, failure=failure)
     summary = record(t.name, cell.recorded_successes, t.injected, rec, cfg, n_natural=t.natural)
     marker.write_text(json.dumps({"fingerprint": fp, "successes": cell.recorded_successes, "tried": summary.tried, "expert_misses": summary.expert_misses,
                                   "failures_that_succeeded": summary.failures_that_succeeded,
