@@ -172,11 +172,19 @@ STEP_FORMATS = {
              "steps/action[6]"),
     "lerobot": (lambda d, n, **kw: write_hand_lerobot(d / "hand_lr", n, **kw), "observation.state[6]", "action[6]"),
 }
+NEEDS = {"zarr": "zarr", "rlds": "crc32c"}  # the formats extra (pip install -e '.[formats]')
+
+
+def _format(fmt: str):
+    """STEP_FORMATS[fmt], or a skip when its reader's package (the formats extra) is not installed."""
+    if fmt in NEEDS:
+        pytest.importorskip(NEEDS[fmt], reason="the formats extra (pip install -e '.[formats]')")
+    return STEP_FORMATS[fmt]
 
 
 @pytest.mark.parametrize("fmt", list(STEP_FORMATS))
 def test_the_unedited_draft_of_a_format_without_timestamps_finds_the_opening_and_labels_k_right(tmp_path, fmt):
-    write, spec, command = STEP_FORMATS[fmt]
+    write, spec, command = _format(fmt)
     rec = tmp_path / "rec"
     rec.mkdir()
     src = write(rec, EPISODES)
@@ -210,7 +218,7 @@ def test_the_unedited_draft_of_a_format_without_timestamps_finds_the_opening_and
 
 @pytest.mark.parametrize("fmt", list(STEP_FORMATS))
 def test_a_format_without_timestamps_does_not_take_an_opening_that_follows_no_command(tmp_path, fmt):
-    write, spec, _command = STEP_FORMATS[fmt]
+    write, spec, _command = _format(fmt)
     src = write(tmp_path, 12, follows=False)
     text = _draft([src])
     line = _line(text, "gripper =")

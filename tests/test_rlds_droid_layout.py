@@ -9,6 +9,10 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import pytest
+
+pytest.importorskip("crc32c", reason="the formats extra (pip install -e '.[formats]')")
+
 from layout_fixtures import DROID_IMAGE, hand_subtasks, hand_success, write_droid_layout
 from typer.testing import CliRunner
 
