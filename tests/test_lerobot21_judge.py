@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from PIL import Image
 from typer.testing import CliRunner
+from video_frames import frame, worst_error  # noqa: E402
 
 from carf_cli.app import app
 from carf_data.core import schema as S
@@ -145,13 +146,6 @@ def test_carf_ingest_reads_lerobots_v21_value_for_value(written, tmp_path):
 VH, VW = 64, 96  # video frames (AV1 by LeRobot's default encoder, libsvtav1)
 
 
-def frame(e: int, i: int) -> np.ndarray:
-    """A smooth frame whose level says its episode and index (AV1 keeps it within a few levels; neighbours are 6
-    levels apart, so a frame taken from the wrong row shows)."""
-    ramp = np.linspace(-20, 20, VW)[None, :, None]
-    return np.clip(60 + 40 * e + 6 * i + ramp + np.zeros((VH, VW, 3)), 0, 255).astype(np.uint8)
-
-
 @pytest.fixture(scope="module")
 def written_video(tmp_path_factory):
     """A v2.1 dataset with a video feature, as LeRobot 0.3.3's writer encodes it (one MP4 per episode)."""
@@ -166,7 +160,7 @@ def written_video(tmp_path_factory):
     for e, n in enumerate(LENGTHS):
         st, ac = values(e, n)
         for i in range(n):
-            ds.add_frame({"observation.state": st[i], "action": ac[i], "observation.images.front": frame(e, i)},
+            ds.add_frame({"observation.state": st[i], "action": ac[i], "observation.images.front": frame(e, i, VH, VW)},
                          task=TASKS[e % 2])
         ds.save_episode()
     return root
@@ -181,13 +175,5 @@ def test_carf_ingest_decodes_the_videos_lerobot_033_writes(written_video, tmp_pa
     res = CliRunner().invoke(app, ["ingest", str(written_video), "--mapping", str(mapping), "--out", str(tmp_path / "ds")])
     assert res.exit_code == 0, res.output
     frames = Dataset.open(tmp_path / "ds").read(S.frames_table("front"))
-    worst = 0.0
-    for e, n in enumerate(LENGTHS):
-        f = frames.filter(frames[S.EPISODE_ID] == f"so100_video/episode_{e:06d}").sort(S.STEP)
-        assert f.height == n
-        for i, blob in enumerate(f[S.IMAGE].to_list()):
-            got = np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), np.float64)
-            err = float(np.abs(got - frame(e, i)).mean())
-            assert got.shape == (VH, VW, 3) and err < 2.5, (e, i, err)
-            worst = max(worst, err)
+    worst = worst_error(frames, [f"so100_video/episode_{e:06d}" for e in range(len(LENGTHS))], LENGTHS, VH, VW)
     print(f"\nLeRobot 0.3.3's AV1 videos through carf ingest: mean absolute error at most {worst:.2f} levels per frame")

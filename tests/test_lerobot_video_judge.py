@@ -9,7 +9,6 @@ layouts written by hand; tests/test_lerobot21_judge.py has LeRobot 0.3.3's v2.1 
 from __future__ import annotations
 
 import importlib.metadata
-import io
 import json
 import os
 
@@ -22,8 +21,8 @@ if not importlib.metadata.version("lerobot").startswith("0.4."):
     pytest.skip(f"lerobot {importlib.metadata.version('lerobot')} does not write v3.0 (.ci/lerobot has 0.4.4)",
                 allow_module_level=True)
 
-from PIL import Image  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
+from video_frames import frame, worst_error  # noqa: E402
 
 from carf_cli.app import app  # noqa: E402
 from carf_data.core import schema as S  # noqa: E402
@@ -49,12 +48,6 @@ all = "success"
 """
 
 
-def frame(e: int, i: int) -> np.ndarray:
-    """A smooth frame whose level says its episode and index (neighbours 6 levels apart, episodes 40)."""
-    ramp = np.linspace(-20, 20, W)[None, :, None]
-    return np.clip(60 + 40 * e + 6 * i + ramp + np.zeros((H, W, 3)), 0, 255).astype(np.uint8)
-
-
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("lerobot_v3_video") / "koch_video"
@@ -68,7 +61,7 @@ def written(tmp_path_factory):
     for e, n in enumerate(LENGTHS):
         for i in range(n):
             ds.add_frame({"task": "pick the cube", "observation.state": np.array([e, i], np.float32),
-                          "action": np.array([0.1 * i, -0.1 * i], np.float32), "observation.images.front": frame(e, i)})
+                          "action": np.array([0.1 * i, -0.1 * i], np.float32), "observation.images.front": frame(e, i, H, W)})
         ds.save_episode()
     ds.finalize()
     return root
@@ -81,13 +74,5 @@ def test_carf_ingest_takes_each_rows_frame_from_lerobots_v3_videos(written, tmp_
     res = CliRunner().invoke(app, ["ingest", str(written), "--mapping", str(tmp_path / "m.toml"), "--out", str(tmp_path / "ds")])
     assert res.exit_code == 0, res.output
     frames = Dataset.open(tmp_path / "ds").read(S.frames_table("front"))
-    worst = 0.0
-    for e, n in enumerate(LENGTHS):
-        f = frames.filter(frames[S.EPISODE_ID] == f"koch_video/episode_{e:06d}").sort(S.STEP)
-        assert f.height == n
-        for i, blob in enumerate(f[S.IMAGE].to_list()):
-            got = np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"), np.float64)
-            err = float(np.abs(got - frame(e, i)).mean())
-            assert got.shape == (H, W, 3) and err < 2.5, (e, i, err)
-            worst = max(worst, err)
+    worst = worst_error(frames, [f"koch_video/episode_{e:06d}" for e in range(len(LENGTHS))], LENGTHS, H, W)
     print(f"\nLeRobot 0.4.4's v3 AV1 videos through carf ingest: mean absolute error at most {worst:.2f} levels per frame")
