@@ -24,9 +24,11 @@ the camera encoder (`carf score --camera front`) alone and with all the others. 
 kinds and object state explicitly, so the defaults of `carf label` / `carf score` do not enter.
 
     python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence,sample]
-                                    [--remedies baseline,...] [--seeds 0] [--small] [--no-blind-spot]
+                                    [--remedies baseline,...] [--seeds 0] [--small] [--no-images]
+                                    [--no-blind-spot]
 
 ``--small`` records fewer episodes (RECORD_SMALL) without camera frames (no camera remedies then);
+``--no-images`` records RECORD's episodes without camera frames (the same episodes, no camera remedies);
 the task ``sample`` is the bundled sample (``samples/``, ingested with ``samples/mapping.toml``), reported
 beside the tasks but left out of the all-task summary. The objects are the ones each recording's mapping
 names (``[fields] objects``), as `carf label` takes them by default. ``--no-blind-spot`` skips the
@@ -88,7 +90,7 @@ def _carf(*args: str) -> None:
     subprocess.run([str(carf), *args], check=True, stdout=subprocess.DEVNULL)
 
 
-def prepare(work: Path, task: str, small: bool = False) -> Path:
+def prepare(work: Path, task: str, small: bool = False, images: bool = True) -> Path:
     """Record (once) and ingest (once) a task's episodes; returns the ingested dataset folder."""
     rec, base = work / "rec" / task, work / "ingested" / task
     if task == SAMPLE:
@@ -96,7 +98,7 @@ def prepare(work: Path, task: str, small: bool = False) -> Path:
     elif not (rec / "mapping.toml").is_file():
         n_ok, n_fail, n_natural, seed = (RECORD_SMALL if small else RECORD)[task]
         _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--natural",
-              str(n_natural), "--seed", str(seed), *(["--no-images"] if small else []), "--out", str(rec))
+              str(n_natural), "--seed", str(seed), *(["--no-images"] if small or not images else []), "--out", str(rec))
     if not (base / "carf.json").is_file():
         _carf("ingest", str(rec), "--mapping", str(rec / "mapping.toml"), "--out", str(base))
     return base
@@ -262,6 +264,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/blind_spot"))
     ap.add_argument("--tasks", default=",".join([*RECORD, SAMPLE]))
     ap.add_argument("--small", action="store_true", help="record RECORD_SMALL's episodes, without camera frames")
+    ap.add_argument("--no-images", action="store_true", help="record RECORD's episodes without camera frames")
     ap.add_argument("--no-blind-spot", action="store_true", help="skip the estimated blind spot (K extra scorers)")
     ap.add_argument("--remedies", default=",".join(REMEDIES))
     ap.add_argument("--seeds", default="0", help="scorer seeds, comma-separated")
@@ -276,15 +279,16 @@ def main() -> None:
     if args.merge:
         print(report([r for p in args.merge for r in json.loads(p.read_text())]))
         return
+    for remedy in args.remedies.split(","):
+        if (args.small or args.no_images) and REMEDIES[remedy][2] is not None:
+            raise SystemExit(f"--small and --no-images record no camera frames: remedy {remedy} needs them")
     torch.set_num_threads(1)
     work = args.work
     results = []
     t0 = time.perf_counter()
     for task in args.tasks.split(","):
-        base = prepare(work, task, args.small)
+        base = prepare(work, task, args.small, images=not args.no_images)
         for remedy in args.remedies.split(","):
-            if args.small and REMEDIES[remedy][2] is not None:
-                raise SystemExit(f"--small records no camera frames: remedy {remedy} needs them")
             for seed in (int(s) for s in args.seeds.split(",")):
                 r = run(base, work, task, remedy, seed, blind_spot=not args.no_blind_spot)
                 results.append(r)
