@@ -37,7 +37,10 @@ def register(app: typer.Typer) -> None:
                                   "open_early, which are recorded only when named; docs/sim.md)."),
         translation: str = typer.Option(f"{fd.translation_min},{fd.translation_max}", "--translation-range",
                                         help="MIN,MAX: the size of a `translation` keypoint perturbation, m."),
-        images: bool = typer.Option(d.images, "--images/--no-images", help="Record the front camera."),
+        images: bool = typer.Option(d.images, "--images/--no-images", help="Record camera frames."),
+        camera: list[str] | None = typer.Option(None, "--camera", help="A camera to record (repeat for more): front "
+                                                 "or wrist, the gripper's eye-in-hand view (MetaWorld: front only). "
+                                                 f"(default: {', '.join(d.cameras)})"),
         image_size: int = typer.Option(d.image_size, "--image-size", help="Camera image side (pixels)."),
         image_hz: float = typer.Option(d.image_hz, "--image-hz", help="Camera rate (Hz), at most the control rate."),
         jpeg_quality: int = typer.Option(d.jpeg_quality, "--jpeg-quality", help="JPEG quality."),
@@ -67,7 +70,8 @@ def register(app: typer.Typer) -> None:
         if not (0 <= t_lo <= t_hi < 1):
             raise CarfError(f"--translation-range {translation!r}: need 0 <= MIN <= MAX < 1 (metres)",
                             hint="e.g. 0.005,0.03")
-        cfg = replace(d, seed=seed, images=images, image_size=image_size, image_hz=image_hz, jpeg_quality=jpeg_quality,
+        cameras = tuple(dict.fromkeys(camera)) if camera else d.cameras
+        cfg = replace(d, seed=seed, images=images, cameras=cameras, image_size=image_size, image_hz=image_hz, jpeg_quality=jpeg_quality,
                       noise=noise, failure_kinds=kind_list, natural_grasp_sigma=natural_sigma,
                       failure=replace(fd, mode=mode, stop_after=stop_after, translation_min=t_lo,
                                       translation_max=t_hi))

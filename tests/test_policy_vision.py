@@ -270,6 +270,59 @@ def test_two_cameras_train_and_plan_from_both(tmp_path):
         p.plan(torch.zeros(2, 2, 8), images={"agentview": views["agentview"]})
 
 
+def test_a_two_camera_sim_run_is_evaluated_from_both_cameras(tmp_path):
+    """pick_lift recorded with its front and wrist cameras, trained on both: `carf eval` renders both (the
+    recording shows them side by side, as the policy saw them); a run whose camera the task does not have
+    (the robomimic run's agentview) is one line naming the task's cameras."""
+    ds = make_camera_dataset(tmp_path / "ds", n_success=2, n_failed=1, image_size=SIZE, cameras=("front", "wrist"))
+    run = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", str(ds.path), "--method", "carf", "--camera", "front", "--camera", "wrist",
+                                 "--steps", "2", "--out", str(run), *TINY])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["eval", str(run), "--task", "pick_lift", "--episodes", "2", "--batch-envs", "2",
+                                 "--record", "1"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((run / "eval" / "pick_lift_seed0.json").read_text())
+    assert res["episodes"] == 2 and res["timing"]["render_s"] > 0
+
+    import io
+
+    from PIL import Image
+    from rerun.chunk import RrdReader
+
+    cam = [c for c in RrdReader(res["recording"]).stream().to_chunks()
+           if str(c.entity_path) == "/rollouts/episode_000/camera"]
+    batch = cam[0].to_record_batch()
+    blob = batch.column(next(i for i, n in enumerate(batch.schema.names) if "blob" in n.lower()))[0]
+    data = bytes(np.asarray(blob.values.flatten(), np.uint8)) if hasattr(blob, "values") else bytes(blob)
+    view = np.asarray(Image.open(io.BytesIO(data)))
+    assert view.shape == (SIZE, 2 * SIZE, 3)  # front | wrist
+    assert np.abs(view[:, :SIZE].astype(int) - view[:, SIZE:]).mean() > 5  # two different views
+
+    (tmp_path / "rec").mkdir()
+    _write_robomimic_with_images(tmp_path / "rec" / "lift.hdf5")
+    from carf_data.ingest.mapping import parse_mapping
+    from carf_data.ingest.stage import ingest
+
+    mapping = parse_mapping({
+        "source": {"task": "lift", "fps": 20},
+        "fields": {"state": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"], "action": "actions",
+                   "gripper": "obs/robot0_gripper_qpos[0]"},
+        "gripper": {"open": 0.04, "closed": 0.0},
+        "cameras": {"agentview": "obs/agentview_image"},
+        "labels": {"success": ["mask"]},
+    })
+    assert ingest([tmp_path / "rec"], tmp_path / "rds", mapping).bad == []
+    add_curated(Dataset.open(tmp_path / "rds"))
+    r = CliRunner().invoke(app, ["train", str(tmp_path / "rds"), "--method", "carf", "--camera", "agentview",
+                                 "--steps", "1", "--out", str(tmp_path / "rrun"), *TINY])
+    assert r.exit_code == 0, r.output
+    r = subprocess.run(["carf", "eval", str(tmp_path / "rrun"), "--task", "pick_lift", "--episodes", "1"],
+                       capture_output=True, text=True, env={**os.environ, "COLUMNS": "400"})
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+    assert "task pick_lift renders front, wrist, not agentview" in r.stderr, r.stderr
+
+
 def test_a_lerobot_camera_dataset_trains_a_camera_policy(tmp_path):
     """A LeRobot v3 folder with an image feature (carf's export, the layout lerobot 0.4.4 reads:
     tests/test_export_lerobot_judge.py) ingested back and trained from its camera."""

@@ -9,6 +9,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from carf_data.core.errors import CarfError  # noqa: E402
 from carf_train.sim import (  # noqa: E402
     TASKS,
     make_task,
@@ -25,6 +26,7 @@ from carf_train.sim.recorder import (  # noqa: E402
     failure_kinds_for,
     record,
     run_episode,
+    write_mapping,
     write_mcap,
 )
 
@@ -127,7 +129,44 @@ def test_recording_reads_back_and_is_deterministic(tmp_path):
     assert times == [m[0] for m in msgs[ACTION_TOPIC]] and np.all(np.diff(times) == 50_000_000)
     imgs = msgs[CAMERA_TOPIC]
     assert len(imgs) == len(range(0, ep.num_steps, 2)) and imgs[0][2].format == "jpeg"
-    assert bytes(imgs[0][2].data) == ep.images[0] and bytes(imgs[0][2].data[:2]) == b"\xff\xd8"
+    assert bytes(imgs[0][2].data) == ep.images["front"][0] and bytes(imgs[0][2].data[:2]) == b"\xff\xd8"
+
+
+def test_the_wrist_camera_is_recorded_beside_the_front_one_and_mapped(tmp_path):
+    """`--camera front --camera wrist`: a topic and a [cameras] line per camera, the same steps for both; the
+    wrist camera moves with the end effector (its view changes as the carriage moves, the front one's geometry
+    does not); the default records and maps the front camera alone, as before; an unknown camera is refused
+    before anything is written."""
+    import tomllib
+    from mcap.reader import make_reader
+
+    from carf_train.sim.recorder import camera_topic
+
+    cfg = RecordConfig(image_size=24, image_hz=10.0, cameras=("front", "wrist"))
+    summary = record("pick_lift", 1, 0, tmp_path / "two", cfg)
+    with open(summary.paths[0], "rb") as f:
+        topics: dict[str, list] = {}
+        for _, channel, message in make_reader(f).iter_messages():
+            topics.setdefault(channel.topic, []).append(message.log_time)
+    assert camera_topic("front") == CAMERA_TOPIC
+    assert topics[camera_topic("wrist")] == topics[CAMERA_TOPIC] and len(topics[CAMERA_TOPIC]) > 3
+    cams = tomllib.loads((tmp_path / "two" / "mapping.toml").read_text())["cameras"]
+    assert cams == {"front": CAMERA_TOPIC, "wrist": camera_topic("wrist")}
+    assert list(tomllib.loads(write_mapping(tmp_path / "one").read_text())["cameras"]) == ["front"]
+
+    task = make_task("pick_lift", render=True, image_size=24)
+    task.reset(0)
+    front0, wrist0 = task.render("front"), task.render("wrist")
+    assert front0.shape == wrist0.shape == (24, 24, 3) and np.abs(front0.astype(int) - wrist0).mean() > 5
+    for _ in range(8):
+        task.step(np.array([0.02, 0.0, 0.0, -1.0]))
+    assert np.abs(task.render("wrist").astype(int) - wrist0).mean() > np.abs(task.render("front").astype(int) - front0).mean()
+    with pytest.raises(ValueError, match="no camera 'side'"):
+        task.render("side")
+    task.close()
+    with pytest.raises(CarfError, match="has no camera side"):
+        record("pick_lift", 1, 0, tmp_path / "bad", RecordConfig(cameras=("side",)))
+    assert not (tmp_path / "bad").exists()
 
 
 def test_kept_success_labels_are_true(tmp_path):

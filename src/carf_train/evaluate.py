@@ -11,11 +11,12 @@ one batch of chunks for all of them at each re-plan (receding horizon: ``n_actio
 actions, then re-plan). An episode ends at its first success or after ``task.max_steps`` steps.
 
 A **camera run** (``carf train --camera``) sees what training showed it: every task instance renders
-its camera at the recorded frame size, every ``every`` control steps as the recordings had frames
+each of its cameras (by the recordings' names: ``front``, ``wrist``, the task's ``cameras``) at the recorded frame size, every ``every`` control steps as the recordings had frames
 (the run's ``extra.vision``), before acting, as ``carf sim record`` does; each rendered frame is
 encoded as the training frames were stored (``camera.encode_like``: the same JPEG quantization tables
 and chroma subsampling) and decoded by the same ``frames.decode`` to the run's image size; a step sees
-the latest frame, as in training. The recorded rollouts show these decoded frames, what the policy saw.
+the latest frame, as in training. The recorded rollouts show these decoded frames, what the policy saw (two cameras side by side, in the run's
+order).
 The result's ``timing`` splits the wall time into policy (planning), simulation and rendering
 (render + encode + decode), per control step of one episode.
 """
@@ -42,7 +43,6 @@ from carf_train.cgfm import guided_velocity
 from carf_train.chunks import NormStats
 from carf_train.config import CGFM, EvalConfig, TrainConfig
 from carf_train.policy import RecedingHorizon, euler_sample
-from carf_train.sim.recorder import SIM_CAMERA
 from carf_train.train import FlowModel
 
 
@@ -284,25 +284,38 @@ class Eyes:
 
     def __init__(self, policy: Policy, task: str, run: Path):
         info = policy.camera_info
-        if len(policy.cameras) != 1 or policy.cameras[0] != SIM_CAMERA:
-            raise CarfError(f"the run sees camera(s) {', '.join(policy.cameras)}; task {task} renders one camera, "
-                            f"which its recordings call {SIM_CAMERA!r}", path=str(run),
-                            hint=f"evaluate a run trained with --camera {SIM_CAMERA} on a dataset of this task")
-        self.camera = policy.cameras[0]
-        self.codec = info[self.camera]["codec"]
-        w, h = self.codec["size"]
+        self.task, self.run = task, run
+        self.cameras = tuple(policy.cameras)
+        self.codecs = {c: info[c]["codec"] for c in self.cameras}
+        sizes = {tuple(int(v) for v in self.codecs[c]["size"]) for c in self.cameras}
+        every = {int(info[c].get("every", 1)) for c in self.cameras}
+        if len(sizes) > 1 or len(every) > 1:
+            seen = ", ".join(f"{c}: {self.codecs[c]['size']} every {info[c].get('every', 1)}" for c in self.cameras)
+            raise CarfError(f"the run's cameras were recorded at different sizes or rates ({seen}); a task renders "
+                            "every camera at one size and rate", path=str(run),
+                            hint="evaluate on a task recorded with these cameras")
+        (w, h), = sizes
         if w != h:
-            raise CarfError(f"the run's {self.camera!r} frames are {w}x{h}; the task renders square frames",
+            raise CarfError(f"the run's frames are {w}x{h}; the task renders square frames",
                             path=str(run), hint="evaluate on a task recorded with this camera")
-        self.render_size, self.every = int(w), int(info[self.camera].get("every", 1))
+        self.render_size, self.every = int(w), every.pop()
         self.size = int(policy.cfg.image_size)
 
     def make(self, factory: Callable[[bool], Any]) -> Any:
         try:
-            return factory(True)
+            env = factory(True)
         except Exception as e:  # noqa: BLE001 - mujoco raises FatalError without GL
             raise CarfError(f"cannot render the task ({e}), which a camera policy needs",
                             hint="set MUJOCO_GL=egl or osmesa before starting") from None
+        has = tuple(getattr(env, "cameras", ()))
+        missing = [c for c in self.cameras if c not in has]
+        if missing:
+            env.close()
+            raise CarfError(f"the run sees camera(s) {', '.join(self.cameras)}; task {self.task} renders "
+                            f"{', '.join(has) or 'none'}, not {', '.join(missing)}", path=str(self.run),
+                            hint="evaluate on the task whose recordings the run was trained on "
+                                 "(`carf sim record --camera` names them)")
+        return env
 
     def look(self, group: list[Any], done: np.ndarray, seen: dict[str, torch.Tensor] | None = None
              ) -> dict[str, torch.Tensor]:
@@ -311,13 +324,16 @@ class Eyes:
         from carf_train.camera import encode_like
 
         live = [k for k in range(len(group)) if not done[k]]
-        decoded = torch.from_numpy(F.decode([encode_like(np.asarray(group[k].render()), self.codec) for k in live],
-                                            self.size))
-        if seen is None:
-            return {self.camera: decoded}
-        out = seen[self.camera].clone()
-        out[live] = decoded
-        return {self.camera: out}
+        out = {}
+        for c in self.cameras:
+            decoded = torch.from_numpy(F.decode(
+                [encode_like(np.asarray(group[k].render(c)), self.codecs[c]) for k in live], self.size))
+            if seen is None:
+                out[c] = decoded
+            else:
+                out[c] = seen[c].clone()
+                out[c][live] = decoded
+        return out
 
     def frame(self, seen: dict[str, torch.Tensor], k: int) -> bytes:
         """Instance k's current frame as the policy sees it, PNG-encoded (lossless) for the recording."""
@@ -326,7 +342,8 @@ class Eyes:
         from PIL import Image
 
         buf = io.BytesIO()
-        Image.fromarray(seen[self.camera][k].permute(1, 2, 0).numpy()).save(buf, format="PNG")
+        view = np.concatenate([seen[c][k].permute(1, 2, 0).numpy() for c in self.cameras], axis=1)
+        Image.fromarray(view).save(buf, format="PNG")
         return buf.getvalue()
 
 

@@ -127,7 +127,11 @@ class MetaWorldTask:
         d = self.env.data
         return float(np.linalg.norm(d.body("rightclaw").xpos - d.body("leftclaw").xpos))
 
-    def render(self) -> np.ndarray:
+    cameras = ("front",)  # the recordings' name for MetaWorld's corner camera (CAMERA), its only one here
+
+    def render(self, camera: str | None = None) -> np.ndarray:
+        if camera not in (None, *self.cameras):
+            raise ValueError(f"{self.name} has no camera {camera!r} (cameras: {', '.join(self.cameras)})")
         if self._renderer is None:
             raise RuntimeError(f"{self.name}: made with render=False; use make_task(..., render=True)")
         import mujoco

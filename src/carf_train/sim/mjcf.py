@@ -1,4 +1,4 @@
-"""MJCF for the carf tasks: a table, a Cartesian carriage with a parallel-jaw gripper, one camera.
+"""MJCF for the carf tasks: a table, a Cartesian carriage with a parallel-jaw gripper, two cameras.
 
 Everything is built as a string here (no external assets), so the scene runs unchanged on
 mujoco 3.3 and on the newest release. Geometry, in metres, world frame z up, table top at z = 0:
@@ -7,6 +7,9 @@ mujoco 3.3 and on the newest release. Geometry, in metres, world frame z up, tab
   effector point (the centre between the finger pads), so ``ee_pos = (q_x, q_y, q_z)``;
 - gripper: two fingers sliding along y, each by ``q`` in [0, FINGER_TRAVEL]; the raw opening is the
   gap between the pads, ``q_left + q_right`` in [0, 2 * FINGER_TRAVEL] (``OPEN`` .. ``CLOSED``);
+- cameras (``CAMERAS``): ``front``, fixed above the table's front edge, and ``wrist``, on the carriage 8 cm to
+  the fingers' -x side and 6 cm up, looking down across them (it moves with the end effector: an eye-in-hand
+  camera that sees the block between the fingers);
 - blocks: free bodies of half size ``BLOCK_HALF``, narrow enough that a grasped block leaves the
   gripper well past half closed (the labeler splits subtasks at normalised gripper 0.5).
 """
@@ -23,6 +26,7 @@ FINGER_HALF = (0.008, 0.005, 0.010)  # x, y, z half sizes of a finger pad
 WORKSPACE_LO = (-0.30, -0.30, 0.005)
 WORKSPACE_HI = (0.30, 0.30, 0.35)
 TIMESTEP = 0.002
+CAMERAS = ("front", "wrist")  # the scene's cameras, by their MJCF names
 
 COLORS = {
     "red": "0.85 0.15 0.15 1",
@@ -101,6 +105,7 @@ def scene_xml(blocks: list[tuple[str, str]], bins: tuple[Bin, ...] = (), markers
       <geom name="mast" type="cylinder" pos="0 0 {fz + 0.12}" size="0.008 0.1" mass="0.01" rgba="0.3 0.3 0.32 1"
             contype="0" conaffinity="0"/>
       <site name="ee" pos="0 0 0" size="0.004" rgba="1 1 1 0.4"/>
+      <camera name="wrist" pos="-0.08 0 0.06" xyaxes="0 -1 0 0.6 0 0.8" fovy="80"/>
       <body name="finger_left" pos="0 {fy} 0" gravcomp="1">
         <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL}" damping="4"/>
         <geom name="finger_left" type="box" size="{fx} {fy} {fz}" mass="0.02" rgba="0.15 0.15 0.15 1"

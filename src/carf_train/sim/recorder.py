@@ -9,7 +9,10 @@ One file per episode, written with ``mcap_ros2.writer``; per control step, all a
 | ``/carf/action`` | std_msgs/msg/Float32MultiArray | the action applied at this step |
 | ``/gripper/joint_states`` | sensor_msgs/msg/JointState | name ["gripper"], position [opening, m] |
 | ``/ee_pose`` | geometry_msgs/msg/PoseStamped | end-effector position, frame "world" |
-| ``/camera/front/image/compressed`` | sensor_msgs/msg/CompressedImage | JPEG, every ``image_every`` steps |
+| ``/camera/<name>/image/compressed`` | sensor_msgs/msg/CompressedImage | JPEG, every ``image_every`` steps, per camera |
+
+The cameras are ``RecordConfig.cameras`` (``carf sim record --camera``): ``front`` by default, and ``wrist``, the
+carf tasks' eye-in-hand camera (``mjcf.CAMERAS``); each is mapped under its name in ``[cameras]``.
 
 and a metadata record ``carf`` with task, success, failure_mode, failure_step, seed (strings).
 Successes go to ``DIR/success/``, failures to ``DIR/failure/``; ``DIR/mapping.toml`` tells
@@ -51,6 +54,11 @@ GRIPPER_TOPIC = "/gripper/joint_states"
 EE_TOPIC = "/ee_pose"
 CAMERA_TOPIC = "/camera/front/image/compressed"
 
+
+def camera_topic(camera: str) -> str:
+    """The MCAP topic of a camera's frames (``CAMERA_TOPIC`` for ``front``)."""
+    return f"/camera/{camera}/image/compressed"
+
 _SEP = "\n" + "=" * 80 + "\n"
 _TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
 _HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
@@ -91,6 +99,7 @@ class RecordConfig:
     noise: float | None = None  # expert action noise; None: the expert's default
     failure_kinds: tuple[str, ...] = ()  # empty: every kind the task supports, in turn
     failure: FailureConfig = FailureConfig()
+    cameras: tuple[str, ...] = ("front",)  # recorded when images is on: the task's `cameras` (mjcf.CAMERAS)
     max_tries: int = 5  # seeds tried per episode before giving up (expert miss / failure that succeeded)
     natural_grasp_sigma: float = 0.012  # m: the near-miss expert's grasp-point error (std per horizontal axis)
     natural_place_sigma: float = 0.02  # m: its place-point error
@@ -111,7 +120,7 @@ class Episode:
     success: bool
     failure_mode: str | None = None
     failure_step: int | None = None
-    images: dict[int, bytes] = field(default_factory=dict)  # step -> JPEG
+    images: dict[str, dict[int, bytes]] = field(default_factory=dict)  # camera -> step -> JPEG
 
     @property
     def num_steps(self) -> int:
@@ -156,11 +165,13 @@ def run_episode(task, task_name: str, seed: int, failure: str | None = None, con
     lost = 0  # natural: consecutive steps without the object the plan expects in the gripper
     natural_step: int | None = None
     every = max(1, round(task.control_hz / config.image_hz))
-    states, actions, grip, ee, images = [], [], [], [], {}
+    states, actions, grip, ee = [], [], [], []
+    images: dict[str, dict[int, bytes]] = {c: {} for c in config.cameras} if render else {}
     state = task.reset(seed)
     for t in range(task.max_steps):
         if render and t % every == 0:
-            images[t] = encode_jpeg(task.render(), config.jpeg_quality)
+            for c in images:
+                images[c][t] = encode_jpeg(task.render(c), config.jpeg_quality)
         action = expert.act(task)
         states.append(state)
         actions.append(action)
@@ -182,7 +193,7 @@ def run_episode(task, task_name: str, seed: int, failure: str | None = None, con
     if failure in KEYPOINT_KINDS and fc.mode == "stop" and expert.failure_step is not None:
         cut = expert.failure_step + fc.stop_after
         states, actions, grip, ee = states[:cut], actions[:cut], grip[:cut], ee[:cut]
-        images = {k: v for k, v in images.items() if k < cut}
+        images = {c: {k: v for k, v in frames.items() if k < cut} for c, frames in images.items()}
     return Episode(
         task=task_name, seed=seed, control_hz=task.control_hz,
         states=np.asarray(states, np.float32), actions=np.asarray(actions, np.float32),
@@ -234,9 +245,10 @@ def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
             w.write_message(EE_TOPIC, pose, {"header": _header(ts, "world"), "pose": {
                 "position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}},
                 log_time=ts, publish_time=ts, sequence=t)
-            if t in ep.images:
-                w.write_message(CAMERA_TOPIC, img, {"header": _header(ts, "camera_front"), "format": "jpeg",
-                                                    "data": ep.images[t]}, log_time=ts, publish_time=ts, sequence=t)
+            for cam, frames in ep.images.items():
+                if t in frames:
+                    w.write_message(camera_topic(cam), img, {"header": _header(ts, f"camera_{cam}"), "format": "jpeg",
+                                                             "data": frames[t]}, log_time=ts, publish_time=ts, sequence=t)
         w.add_metadata(METADATA_NAME, {
             "task": ep.task,
             "success": "true" if ep.success else "false",
@@ -249,7 +261,7 @@ def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
     os.replace(tmp, path)
 
 
-SIM_CAMERA = "front"  # the dataset's name for a task's one camera (`carf eval` renders it for this name)
+SIM_CAMERA = "front"  # the dataset's name for a task's default camera (MetaWorld's only one)
 
 MAPPING_TOML = """# How `carf ingest` reads the recordings of `carf sim record` (see docs/mapping.md).
 [source]
@@ -272,10 +284,7 @@ action_index = -1
 action_open = -1.0
 action_closed = 1.0
 
-[cameras]
-{camera_name} = "{camera}"
-
-[labels]
+{cameras}[labels]
 success = ["metadata", "path"]
 metadata_name = "{meta}"
 success_pattern = "(^|/)success/"
@@ -284,9 +293,9 @@ failure_pattern = "(^|/)fail(ure|ed)?/"
 
 
 def write_mapping(out_dir: str | os.PathLike, images: bool = True, gripper_open: float = mjcf.OPEN,
-                  gripper_closed: float = mjcf.CLOSED, state_fields: list[tuple[int, int, str | None]] | None = None
-                  ) -> Path:
-    """Write ``mapping.toml`` beside the recordings (without [cameras] when there are no images).
+                  gripper_closed: float = mjcf.CLOSED, state_fields: list[tuple[int, int, str | None]] | None = None,
+                  cameras: tuple[str, ...] = (SIM_CAMERA,)) -> Path:
+    """Write ``mapping.toml`` beside the recordings (its [cameras], one line per camera, only with images).
     ``state_fields`` (the task's ``state_fields()``): the state is mapped part by part, and the parts
     with a role are named under ``proprio`` and ``objects`` (the same state either way)."""
     if state_fields:
@@ -298,10 +307,10 @@ def write_mapping(out_dir: str | os.PathLike, images: bool = True, gripper_open:
                         if any(f[2] == role for f in state_fields))
     else:
         state, roles = f'"{STATE_TOPIC}.data"', ""
-    text = MAPPING_TOML.format(camera_name=SIM_CAMERA, state_fields=state, roles=roles, state=STATE_TOPIC, action=ACTION_TOPIC, gripper=GRIPPER_TOPIC, ee=EE_TOPIC,
-                               camera=CAMERA_TOPIC, meta=METADATA_NAME, open=gripper_open, closed=gripper_closed)
-    if not images:
-        text = text.replace(f'[cameras]\n{SIM_CAMERA} = "{CAMERA_TOPIC}"\n\n', "")
+    cams = "[cameras]\n" + "".join(f'{c} = "{camera_topic(c)}"\n' for c in cameras) + "\n" if images else ""
+    text = MAPPING_TOML.format(cameras=cams, state_fields=state, roles=roles, state=STATE_TOPIC, action=ACTION_TOPIC,
+                               gripper=GRIPPER_TOPIC, ee=EE_TOPIC, meta=METADATA_NAME, open=gripper_open,
+                               closed=gripper_closed)
     path = Path(out_dir) / "mapping.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -341,8 +350,17 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CarfError("is a file, not a folder for the recordings", path=str(out), hint="pass another --out")
-    target = outputs.claim(out, "sim record", "--out")  # new, empty or carf's recordings: never a user's folder
     task = make_task(task_name, render=config.images, image_size=config.image_size)
+    missing = [c for c in config.cameras if c not in task.cameras] if config.images else []
+    if missing or config.images and not config.cameras:  # before anything is written
+        task.close()
+        raise CarfError(f"task {task_name} has no camera {', '.join(missing) or '(none named)'}",
+                        hint=f"name its cameras: {', '.join(task.cameras)}")
+    try:
+        target = outputs.claim(out, "sim record", "--out")  # new, empty or carf's recordings: never a user's folder
+    except BaseException:
+        task.close()
+        raise
     summary = RecordSummary(paths=[])
     jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
     jobs += [(f"failure/{task_name}_{j:04d}_{kinds[j % len(kinds)]}.mcap", config.seed + 100_000 + j, kinds[j % len(kinds)])
@@ -382,6 +400,6 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     finally:
         task.close()
     write_mapping(out, images=config.images, gripper_open=task.gripper_open, gripper_closed=task.gripper_closed,
-                  state_fields=task.state_fields())
+                  state_fields=task.state_fields(), cameras=config.cameras)
     outputs.finish(target, [p.relative_to(out).as_posix() for p in summary.paths] + ["mapping.toml"])
     return summary

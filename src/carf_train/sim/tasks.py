@@ -127,10 +127,16 @@ class CarriageTask:
         q = self.data.qpos
         return float(q[self._jnt["finger_left"]] + q[self._jnt["finger_right"]])
 
-    def render(self) -> np.ndarray:
+    cameras = mjcf.CAMERAS  # what render() can show, by name
+
+    def render(self, camera: str | None = None) -> np.ndarray:
+        """The scene from ``camera`` (one of ``cameras``; default ``config.camera``), (S, S, 3) uint8."""
         if self._renderer is None:
             raise RuntimeError(f"{self.name}: made with render=False; use make_task(..., render=True)")
-        self._renderer.update_scene(self.data, camera=self.config.camera)
+        camera = camera or self.config.camera
+        if camera not in self.cameras:
+            raise ValueError(f"{self.name} has no camera {camera!r} (cameras: {', '.join(self.cameras)})")
+        self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render()
 
     def close(self) -> None:
