@@ -16,10 +16,12 @@ The machine's load average is printed beside every figure: on a shared machine t
 (contention only ever slows a round down; compare the best of the rounds).
 
     python benchmarks/vision.py [--dataset DS --camera front] [--steps 10] [--rounds 3] [--episodes 2]
-        [--sizes 64,96] [--json out.json]
+        [--sizes 64,96] [--image-size N] [--record-size N] [--json out.json]
 
 Without --dataset it records a small pick_lift dataset with 96-pixel frames (`carf sim record`, ingest;
-tests/train_factory.py) and trains at the default image size (the recorded size, at most 64).
+tests/train_factory.py; ``--record-size`` other than 96) and trains at the default image size (the recorded
+size, at most 64), or at ``--image-size``: e.g. ``--record-size 32 --image-size 32 --sizes 32`` for the
+visuomotor comparison's regime (experiments/visuomotor.toml).
 """
 
 from __future__ import annotations
@@ -107,6 +109,8 @@ def main() -> None:
     ap.add_argument("--sizes", default="64,96")
     ap.add_argument("--images", type=int, default=192, help="encoder batch: 64 + 32 chunks x 2 frames")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--image-size", type=int, default=None, help="train the camera policy at this size")
+    ap.add_argument("--record-size", type=int, default=96, help="frame size of the recorded dataset (no --dataset)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -122,13 +126,13 @@ def main() -> None:
         sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
         from train_factory import make_camera_dataset
 
-        ds = make_camera_dataset(tmp / "ds", n_success=8, n_failed=4, image_size=96).path
+        ds = make_camera_dataset(tmp / "ds", n_success=8, n_failed=4, image_size=args.record_size).path
     out: dict = {"dataset": str(ds), "threads": args.threads, "load_start": _load(),
                  "note": "shared machine: noisy figures, best of the rounds"}
 
     out["encoder"] = [encoder_rate(int(s), args.images, args.rounds) for s in args.sizes.split(",")]
 
-    cam = make_config(method="carf", steps=args.steps, cameras=(args.camera,))
+    cam = make_config(method="carf", steps=args.steps, cameras=(args.camera,), image_size=args.image_size)
     state = make_config(method="carf", steps=args.state_steps)
     r_state = train(ds, tmp / "state", state)
     r_cam = train(ds, tmp / "cam", cam)
@@ -138,9 +142,9 @@ def main() -> None:
                        "camera_steps_per_s": r_cam.steps / r_cam.seconds,
                        "slowdown": (r_state.steps / r_state.seconds) / (r_cam.steps / r_cam.seconds), "load": _load()}
 
-    so = make_config(method="success_only", steps=args.steps, cameras=(args.camera,))
+    so = make_config(method="success_only", steps=args.steps, cameras=(args.camera,), image_size=args.image_size)
     data = load_chunks(ds, so.horizon, so.n_obs, so.pad, failed=FAILED_CHUNKS["success_only"],
-                       cameras=so.cameras)
+                       cameras=so.cameras, image_size=so.image_size)
     so.image_size = data.image_size
     bare_loop(data, so, 2)  # warm-up
     real, bare = [], []
