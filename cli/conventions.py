@@ -8,17 +8,33 @@
   ``(default: the run's)`` of options whose default is computed.
 
 Typer has no setting for the first two; they wrap two of its display methods, and
-``tests/test_cli_conventions.py`` fails if a Typer upgrade changes them.
+``tests/test_cli_conventions.py`` fails if a Typer upgrade changes them. The third is set when help is
+formatted, not at import: ``typer.rich_utils`` (and the ``rich.markdown`` it pulls in) costs about 0.08 s of
+CPU, and Typer imports it only to show help or an error, so a command that runs (``carf ingest``) does not
+pay for it (issue 30, the CLI's start-up).
 """
 
 from __future__ import annotations
 
-import typer.rich_utils
-from typer.core import TyperArgument, TyperOption
+from typer.core import TyperArgument, TyperCommand, TyperGroup, TyperOption
 
 DEFAULT_STRING = "(default: {})"
 
-typer.rich_utils.DEFAULT_STRING = DEFAULT_STRING
+
+def _default_string(format_help):
+    """``format_help`` with Typer's default string set to ours first (see the module docstring)."""
+
+    def wrapped(self, ctx, formatter):
+        import typer.rich_utils
+
+        typer.rich_utils.DEFAULT_STRING = DEFAULT_STRING
+        return format_help(self, ctx, formatter)
+
+    return wrapped
+
+
+TyperCommand.format_help = _default_string(TyperCommand.format_help)
+TyperGroup.format_help = _default_string(TyperGroup.format_help)
 
 _display_type_rich = TyperOption.display_type_rich
 

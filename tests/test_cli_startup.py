@@ -37,3 +37,12 @@ def test_a_stage_config_module_does_not_pull_its_stage():
              f"print([m for m in {HEAVY!r} if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_command_that_runs_does_not_load_the_help_formatter():
+    """Typer's rich help formatter (typer.rich_utils, rich.markdown: ~0.08 s of CPU) is loaded to show help,
+    not to run a command: carf's default string is set when help is formatted (cli/conventions.py)."""
+    probe = ("import sys; from carf_cli.app import app; "
+             "print([m for m in ('typer.rich_utils', 'rich.markdown') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
