@@ -22,6 +22,8 @@ nothing decoded, in this process; ingest / floor is what carf pays beyond readin
 average (``os.getloadavg``) before and after is printed with the ratios. Measured 2026-12-18 14:45 after the batched parts,
 200 episodes, load about 3.5 on 2 shared cores: bare decode / ingest 2.80x wall, 2.76x CPU through the CLI (short of
 3x; 3.9x / 3.5x through the API, without the CLI's start-up); ingest / floor 4.3 (CPU); docs/scale.md, "Fast paths".
+2026-12-25, after Typer's help formatter left the start-up (981eb1f), load about 6: the start-up 0.30 s CPU instead of
+0.41-0.43, bare decode / ingest 2.41-3.48x CPU through the CLI (2.28-2.34x before, same session; docs/scale.md).
 With ``--compare-workers N`` the CLI also runs with ``--workers N`` in the same alternation, and the
 speed-up wall(1) / wall(N) and the CPU ratio cpu(N) / cpu(1) are printed with the load average before
 and after (issue 14: N = 2 must beat 1 on 2 otherwise quiet cores; on a loaded machine the wall times
