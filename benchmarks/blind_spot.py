@@ -27,6 +27,9 @@ kinds and object state explicitly, so the defaults of `carf label` / `carf score
                                     [--remedies baseline,...] [--seeds 0] [--small] [--no-images]
                                     [--no-blind-spot]
 
+``--tasks metaworld/pick-place-v3`` (METAWORLD; run from the MetaWorld environment, `.ci/metaworld`'s
+``.venv-metaworld``) adds MetaWorld's pick-place with its injected modes (no natural failures: MetaWorld's
+reactive policies record no failure step for them); merge its results.json with the others' (--merge).
 ``--small`` records fewer episodes (RECORD_SMALL) without camera frames (no camera remedies then);
 ``--no-images`` records RECORD's episodes without camera frames (the same episodes, no camera remedies);
 the task ``sample`` is the bundled sample (``samples/``, ingested with ``samples/mapping.toml``), reported
@@ -64,6 +67,9 @@ from carf_data.score.stage import ScoreConfig, score_dataset
 # Episodes per task: successes, injected failures (split evenly over the task's modes by the recorder),
 # natural failures (a near-miss expert's own, `--natural`), seed.
 RECORD = {"pick_lift": (40, 30, 10, 1000), "pick_place": (30, 30, 10, 2000), "sequence": (20, 24, 8, 3000)}
+# MetaWorld (its own environment: mujoco 3.3.0, `.ci/metaworld`): injected modes only, since its reactive policies'
+# natural failures record no failure step to measure against. Run it from that environment with --tasks.
+METAWORLD = {"metaworld/pick-place-v3": (30, 24, 0, 4000)}
 RECORD_SMALL = {"pick_lift": (24, 16, 6, 1000), "pick_place": (24, 20, 6, 2000), "sequence": (16, 20, 6, 3000)}
 SAMPLE = "sample"  # the bundled sample (pick_lift, 40 successes, 16 failures with their failure steps)
 SAMPLES = Path(__file__).resolve().parents[1] / "samples"
@@ -85,6 +91,11 @@ REMEDIES = {
 }
 
 
+def _folder(task: str) -> str:
+    """A task's folder under --work ("metaworld/pick-place-v3" -> "metaworld+pick-place-v3")."""
+    return task.replace("/", "+")
+
+
 def _carf(*args: str) -> None:
     carf = Path(sys.executable).with_name("carf")  # the console script of this environment
     subprocess.run([str(carf), *args], check=True, stdout=subprocess.DEVNULL)
@@ -92,11 +103,11 @@ def _carf(*args: str) -> None:
 
 def prepare(work: Path, task: str, small: bool = False, images: bool = True) -> Path:
     """Record (once) and ingest (once) a task's episodes; returns the ingested dataset folder."""
-    rec, base = work / "rec" / task, work / "ingested" / task
+    rec, base = work / "rec" / _folder(task), work / "ingested" / _folder(task)
     if task == SAMPLE:
         rec = SAMPLES
     elif not (rec / "mapping.toml").is_file():
-        n_ok, n_fail, n_natural, seed = (RECORD_SMALL if small else RECORD)[task]
+        n_ok, n_fail, n_natural, seed = {**RECORD, **METAWORLD, **(RECORD_SMALL if small else {})}[task]
         _carf("sim", "record", "--task", task, "--success", str(n_ok), "--failures", str(n_fail), "--natural",
               str(n_natural), "--seed", str(seed), *(["--no-images"] if small or not images else []), "--out", str(rec))
     if not (base / "carf.json").is_file():
@@ -106,7 +117,7 @@ def prepare(work: Path, task: str, small: bool = False, images: bool = True) -> 
 
 def run(base: Path, work: Path, task: str, remedy: str, seed: int, blind_spot: bool = True) -> dict:
     kinds, object_state, cam = REMEDIES[remedy]
-    path = work / "runs" / task / f"{remedy}_s{seed}"
+    path = work / "runs" / _folder(task) / f"{remedy}_s{seed}"
     if path.exists():
         shutil.rmtree(path)
     shutil.copytree(base, path)
@@ -141,7 +152,7 @@ def collect(work: Path) -> list[dict]:
                 continue  # not finished
             remedy, seed = run_dir.name.rsplit("_s", 1)
             m = man["metrics"]["score"]
-            out.append({"task": task_dir.name, "remedy": remedy, "seed": int(seed),
+            out.append({"task": task_dir.name.replace("+", "/"), "remedy": remedy, "seed": int(seed),
                         "position": man["stages"]["score"].get(fp.KEY),
                         "position_recommended": audit.get(fp.KEY, {}).get("recommended"),
                         "false_alarm": m.get("false_alarm"), "progressive_false_alarm": m.get("progressive_false_alarm"),
@@ -150,7 +161,7 @@ def collect(work: Path) -> list[dict]:
                         "false_alarm_recommended": next(iter(audit["recommended"].values())).get("false_alarm"),
                         "estimated_blind_spot": (m.get("blind_spot") or {}).get("estimated_blind_spot")})
     order = {r: i for i, r in enumerate(REMEDIES)}
-    tasks = [*RECORD, SAMPLE]
+    tasks = [*RECORD, *METAWORLD, SAMPLE]
     return sorted(out, key=lambda r: (tasks.index(r["task"]), order.get(r["remedy"], 99), r["seed"]))
 
 
