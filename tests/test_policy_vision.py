@@ -159,10 +159,7 @@ def test_train_and_eval_a_camera_policy_end_to_end(cam_ds, tmp_path):
     chunks = list(RrdReader(res["recording"]).stream().to_chunks())
     cam = [c for c in chunks if str(c.entity_path) == "/rollouts/episode_000/camera"]
     assert sum(c.num_rows for c in cam) == res["episode_steps"][0]  # one frame per step: what the policy saw
-    blob = cam[0].to_record_batch().column(next(i for i, n in enumerate(cam[0].to_record_batch().schema.names)
-                                                if "blob" in n.lower()))[0]
-    data = bytes(np.asarray(blob.values.flatten(), np.uint8)) if hasattr(blob, "values") else bytes(blob)
-    assert Image.open(io.BytesIO(data)).size == (SIZE, SIZE)
+    assert Image.open(io.BytesIO(_first_recorded_frame(res["recording"]))).size == (SIZE, SIZE)
 
 
 def test_camera_errors_reach_the_cli_as_one_line(tmp_path):
@@ -202,6 +199,37 @@ def _write_robomimic_with_images(path, lengths=(14, 12, 10)):
         f.create_dataset("mask/failed", data=np.array([b"demo_2"]))
 
 
+def _robomimic_dataset(tmp_path, cameras: dict[str, str], name: str = "ds"):
+    """``_write_robomimic_with_images`` ingested with joint + gripper state and ``cameras`` ({name: HDF5 key}),
+    curated; returns its folder."""
+    from carf_data.ingest.mapping import parse_mapping
+    from carf_data.ingest.stage import ingest
+
+    (tmp_path / "rec").mkdir(exist_ok=True)
+    _write_robomimic_with_images(tmp_path / "rec" / "lift.hdf5")
+    mapping = parse_mapping({
+        "source": {"task": "lift", "fps": 20},
+        "fields": {"state": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"], "action": "actions",
+                   "gripper": "obs/robot0_gripper_qpos[0]"},
+        "gripper": {"open": 0.04, "closed": 0.0},
+        "cameras": cameras,
+        "labels": {"success": ["mask"]},
+    })
+    assert ingest([tmp_path / "rec"], tmp_path / name, mapping).bad == []
+    add_curated(Dataset.open(tmp_path / name))
+    return tmp_path / name
+
+
+def _first_recorded_frame(recording) -> bytes:
+    """The first camera frame of rollout 0 in a `carf eval --record` recording, as stored (PNG bytes)."""
+    from rerun.chunk import RrdReader
+
+    cam = [c for c in RrdReader(recording).stream().to_chunks() if str(c.entity_path) == "/rollouts/episode_000/camera"]
+    batch = cam[0].to_record_batch()
+    blob = batch.column(next(i for i, n in enumerate(batch.schema.names) if "blob" in n.lower()))[0]
+    return bytes(np.asarray(blob.values.flatten(), np.uint8)) if hasattr(blob, "values") else bytes(blob)
+
+
 def test_a_camera_policy_trains_on_a_real_robot_format_without_a_simulator(tmp_path):
     from carf_data.ingest.mapping import parse_mapping
     from carf_data.ingest.stage import ingest
@@ -236,24 +264,11 @@ def test_a_camera_policy_trains_on_a_real_robot_format_without_a_simulator(tmp_p
 def test_two_cameras_train_and_plan_from_both(tmp_path):
     """`--camera` twice: the policy encodes both views (one encoder each, recorded in the run's config) and
     plans only when given both."""
-    from carf_data.ingest.mapping import parse_mapping
-    from carf_data.ingest.stage import ingest
     from carf_train.evaluate import Policy
 
-    (tmp_path / "rec").mkdir()
-    _write_robomimic_with_images(tmp_path / "rec" / "lift.hdf5")
-    mapping = parse_mapping({
-        "source": {"task": "lift", "fps": 20},
-        "fields": {"state": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"], "action": "actions",
-                   "gripper": "obs/robot0_gripper_qpos[0]"},
-        "gripper": {"open": 0.04, "closed": 0.0},
-        "cameras": {"agentview": "obs/agentview_image", "wrist": "obs/robot0_eye_in_hand_image"},
-        "labels": {"success": ["mask"]},
-    })
-    assert ingest([tmp_path / "rec"], tmp_path / "ds", mapping).bad == []
-    add_curated(Dataset.open(tmp_path / "ds"))
+    ds = _robomimic_dataset(tmp_path, {"agentview": "obs/agentview_image", "wrist": "obs/robot0_eye_in_hand_image"})
     run = tmp_path / "run"
-    r = CliRunner().invoke(app, ["train", str(tmp_path / "ds"), "--method", "carf", "--camera", "agentview",
+    r = CliRunner().invoke(app, ["train", str(ds), "--method", "carf", "--camera", "agentview",
                                  "--camera", "wrist", "--steps", "2", "--out", str(run), *TINY])
     assert r.exit_code == 0, r.output
     cfg = json.loads((run / "config.json").read_text())
@@ -288,33 +303,13 @@ def test_a_two_camera_sim_run_is_evaluated_from_both_cameras(tmp_path):
     import io
 
     from PIL import Image
-    from rerun.chunk import RrdReader
 
-    cam = [c for c in RrdReader(res["recording"]).stream().to_chunks()
-           if str(c.entity_path) == "/rollouts/episode_000/camera"]
-    batch = cam[0].to_record_batch()
-    blob = batch.column(next(i for i, n in enumerate(batch.schema.names) if "blob" in n.lower()))[0]
-    data = bytes(np.asarray(blob.values.flatten(), np.uint8)) if hasattr(blob, "values") else bytes(blob)
-    view = np.asarray(Image.open(io.BytesIO(data)))
+    view = np.asarray(Image.open(io.BytesIO(_first_recorded_frame(res["recording"]))))
     assert view.shape == (SIZE, 2 * SIZE, 3)  # front | wrist
     assert np.abs(view[:, :SIZE].astype(int) - view[:, SIZE:]).mean() > 5  # two different views
 
-    (tmp_path / "rec").mkdir()
-    _write_robomimic_with_images(tmp_path / "rec" / "lift.hdf5")
-    from carf_data.ingest.mapping import parse_mapping
-    from carf_data.ingest.stage import ingest
-
-    mapping = parse_mapping({
-        "source": {"task": "lift", "fps": 20},
-        "fields": {"state": ["obs/robot0_joint_pos", "obs/robot0_gripper_qpos[0:1]"], "action": "actions",
-                   "gripper": "obs/robot0_gripper_qpos[0]"},
-        "gripper": {"open": 0.04, "closed": 0.0},
-        "cameras": {"agentview": "obs/agentview_image"},
-        "labels": {"success": ["mask"]},
-    })
-    assert ingest([tmp_path / "rec"], tmp_path / "rds", mapping).bad == []
-    add_curated(Dataset.open(tmp_path / "rds"))
-    r = CliRunner().invoke(app, ["train", str(tmp_path / "rds"), "--method", "carf", "--camera", "agentview",
+    rds = _robomimic_dataset(tmp_path, {"agentview": "obs/agentview_image"}, name="rds")
+    r = CliRunner().invoke(app, ["train", str(rds), "--method", "carf", "--camera", "agentview",
                                  "--steps", "1", "--out", str(tmp_path / "rrun"), *TINY])
     assert r.exit_code == 0, r.output
     r = subprocess.run(["carf", "eval", str(tmp_path / "rrun"), "--task", "pick_lift", "--episodes", "1"],
