@@ -483,7 +483,9 @@ def test_the_table_config_lists_its_plan_and_an_estimate_without_running_anythin
                "--dry-run", "--jobs", "2")
     assert res.returncode == 0, res.stderr
     out = " ".join((res.stdout + res.stderr).split())
-    assert "plan: 270 run(s)" in out and "estimated from the recorded run times" in out  # 9 methods x 3 seeds x 10
+    assert "plan: 270 run(s)" in out  # 9 methods x 3 seeds x 10 cells
+    # an estimate when something is left to run; with every record finished (as committed since 2026-12-25), none
+    assert "estimated from the recorded run times" in out or "270 finished; would prepare 0 dataset(s) and run 0 job(s)" in out
     exp = exp_config.load(Path(__file__).resolve().parents[1] / "experiments" / "table2.toml")
     assert exp.loss("carf_pipeline") == "carf" and "carf" in exp.methods  # beside the faithful carf, same loss
 
