@@ -148,7 +148,7 @@ def test_the_wrist_camera_is_recorded_beside_the_front_one_and_mapped(tmp_path):
         topics: dict[str, list] = {}
         for _, channel, message in make_reader(f).iter_messages():
             topics.setdefault(channel.topic, []).append(message.log_time)
-    assert camera_topic("front") == CAMERA_TOPIC
+    assert CAMERA_TOPIC == "/camera/front/image/compressed"  # the front camera's topic, as every recording has it
     assert topics[camera_topic("wrist")] == topics[CAMERA_TOPIC] and len(topics[CAMERA_TOPIC]) > 3
     cams = tomllib.loads((tmp_path / "two" / "mapping.toml").read_text())["cameras"]
     assert cams == {"front": CAMERA_TOPIC, "wrist": camera_topic("wrist")}

@@ -189,15 +189,16 @@ def make_pick_lift_dataset(path, n_success: int = 4, n_failed: int = 2, seed: in
 
 
 def make_camera_dataset(path, n_success: int = 3, n_failed: int = 1, image_size: int = 16, task: str = "pick_lift",
-                        seed: int = 0, cameras: tuple[str, ...] = ("front",)) -> Dataset:
+                        seed: int = 0, cameras: tuple[str, ...] | None = None) -> Dataset:
     """A camera dataset the way a user makes one: `carf sim record` (real MCAPs with JPEG frames of the
-    task's ``cameras`` at ``image_size``, and the mapping with [fields] proprio) and `carf ingest`, then a
+    task's ``cameras`` (default: the recorder's) at ``image_size``, and the mapping with [fields] proprio) and `carf ingest`, then a
     `curated` table (``add_curated``: no label/score run, to stay fast)."""
     from carf_data.ingest.mapping import load_mapping
     from carf_data.ingest.stage import ingest
     from carf_train.sim.recorder import RecordConfig, record
 
     rec = Path(path).with_name(Path(path).name + "_recordings")
-    record(task, n_success, n_failed, rec, RecordConfig(seed=seed, image_size=image_size, cameras=cameras))
+    record(task, n_success, n_failed, rec, RecordConfig(seed=seed, image_size=image_size,
+                                                        cameras=cameras or RecordConfig.cameras))
     ingest([rec], path, load_mapping(rec / "mapping.toml"))
     return add_curated(Dataset.open(path))

@@ -11,12 +11,13 @@ one batch of chunks for all of them at each re-plan (receding horizon: ``n_actio
 actions, then re-plan). An episode ends at its first success or after ``task.max_steps`` steps.
 
 A **camera run** (``carf train --camera``) sees what training showed it: every task instance renders
-each of its cameras (by the recordings' names: ``front``, ``wrist``, the task's ``cameras``) at the recorded frame size, every ``every`` control steps as the recordings had frames
-(the run's ``extra.vision``), before acting, as ``carf sim record`` does; each rendered frame is
-encoded as the training frames were stored (``camera.encode_like``: the same JPEG quantization tables
+each of its cameras (by the recordings' names: ``front``, ``wrist``, the task's ``cameras``) at the
+recorded frame size, every ``every`` control steps as the recordings had frames (the run's
+``extra.vision``), before acting, as ``carf sim record`` does; each rendered frame is encoded as the
+training frames were stored (``camera.encode_like``: the same JPEG quantization tables
 and chroma subsampling) and decoded by the same ``frames.decode`` to the run's image size; a step sees
-the latest frame, as in training. The recorded rollouts show these decoded frames, what the policy saw (two cameras side by side, in the run's
-order).
+the latest frame, as in training. The recorded rollouts show these decoded frames, what the policy saw
+(two cameras side by side, in the run's order).
 The result's ``timing`` splits the wall time into policy (planning), simulation and rendering
 (render + encode + decode), per control step of one episode.
 """

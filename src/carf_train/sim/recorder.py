@@ -52,12 +52,15 @@ STATE_TOPIC = "/carf/state"
 ACTION_TOPIC = "/carf/action"
 GRIPPER_TOPIC = "/gripper/joint_states"
 EE_TOPIC = "/ee_pose"
-CAMERA_TOPIC = "/camera/front/image/compressed"
+SIM_CAMERA = "front"  # the dataset's name for a task's default camera (MetaWorld's only one)
 
 
 def camera_topic(camera: str) -> str:
-    """The MCAP topic of a camera's frames (``CAMERA_TOPIC`` for ``front``)."""
+    """The MCAP topic of a camera's frames."""
     return f"/camera/{camera}/image/compressed"
+
+
+CAMERA_TOPIC = camera_topic(SIM_CAMERA)
 
 _SEP = "\n" + "=" * 80 + "\n"
 _TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
@@ -99,7 +102,7 @@ class RecordConfig:
     noise: float | None = None  # expert action noise; None: the expert's default
     failure_kinds: tuple[str, ...] = ()  # empty: every kind the task supports, in turn
     failure: FailureConfig = FailureConfig()
-    cameras: tuple[str, ...] = ("front",)  # recorded when images is on: the task's `cameras` (mjcf.CAMERAS)
+    cameras: tuple[str, ...] = (SIM_CAMERA,)  # recorded when images is on: the task's `cameras` (mjcf.CAMERAS)
     max_tries: int = 5  # seeds tried per episode before giving up (expert miss / failure that succeeded)
     natural_grasp_sigma: float = 0.012  # m: the near-miss expert's grasp-point error (std per horizontal axis)
     natural_place_sigma: float = 0.02  # m: its place-point error
@@ -261,8 +264,6 @@ def write_mcap(path: str | os.PathLike, ep: Episode) -> None:
     os.replace(tmp, path)
 
 
-SIM_CAMERA = "front"  # the dataset's name for a task's default camera (MetaWorld's only one)
-
 MAPPING_TOML = """# How `carf ingest` reads the recordings of `carf sim record` (see docs/mapping.md).
 [source]
 format = "mcap"
@@ -294,7 +295,7 @@ failure_pattern = "(^|/)fail(ure|ed)?/"
 
 def write_mapping(out_dir: str | os.PathLike, images: bool = True, gripper_open: float = mjcf.OPEN,
                   gripper_closed: float = mjcf.CLOSED, state_fields: list[tuple[int, int, str | None]] | None = None,
-                  cameras: tuple[str, ...] = (SIM_CAMERA,)) -> Path:
+                  cameras: tuple[str, ...] = RecordConfig.cameras) -> Path:
     """Write ``mapping.toml`` beside the recordings (its [cameras], one line per camera, only with images).
     ``state_fields`` (the task's ``state_fields()``): the state is mapped part by part, and the parts
     with a role are named under ``proprio`` and ``objects`` (the same state either way)."""
@@ -351,24 +352,19 @@ def record(task_name: str, n_success: int, n_failures: int, out_dir: str | os.Pa
     if out.exists() and not out.is_dir():
         raise CarfError("is a file, not a folder for the recordings", path=str(out), hint="pass another --out")
     task = make_task(task_name, render=config.images, image_size=config.image_size)
-    missing = [c for c in config.cameras if c not in task.cameras] if config.images else []
-    if missing or config.images and not config.cameras:  # before anything is written
-        task.close()
-        raise CarfError(f"task {task_name} has no camera {', '.join(missing) or '(none named)'}",
-                        hint=f"name its cameras: {', '.join(task.cameras)}")
     try:
+        missing = [c for c in config.cameras if c not in task.cameras] if config.images else []
+        if missing or config.images and not config.cameras:  # before anything is written
+            raise CarfError(f"task {task_name} has no camera {', '.join(missing) or '(none named)'}",
+                            hint=f"name its cameras: {', '.join(task.cameras)}")
         target = outputs.claim(out, "sim record", "--out")  # new, empty or carf's recordings: never a user's folder
-    except BaseException:
-        task.close()
-        raise
-    summary = RecordSummary(paths=[])
-    jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
-    jobs += [(f"failure/{task_name}_{j:04d}_{kinds[j % len(kinds)]}.mcap", config.seed + 100_000 + j, kinds[j % len(kinds)])
-             for j in range(n_failures)]
-    jobs += [(f"failure/{task_name}_{k:04d}_{NATURAL}.mcap", config.seed + 200_000 + k, NATURAL)
-             for k in range(n_natural)]
-    outputs.begin(target, [rel for rel, _, _ in jobs] + ["mapping.toml"])
-    try:
+        summary = RecordSummary(paths=[])
+        jobs = [(f"success/{task_name}_{i:04d}.mcap", config.seed + i, None) for i in range(n_success)]
+        jobs += [(f"failure/{task_name}_{j:04d}_{kinds[j % len(kinds)]}.mcap", config.seed + 100_000 + j, kinds[j % len(kinds)])
+                 for j in range(n_failures)]
+        jobs += [(f"failure/{task_name}_{k:04d}_{NATURAL}.mcap", config.seed + 200_000 + k, NATURAL)
+                 for k in range(n_natural)]
+        outputs.begin(target, [rel for rel, _, _ in jobs] + ["mapping.toml"])
         for rel, seed0, kind in jobs:
             # a near miss (natural, or a keypoint perturbation) often still succeeds: more seeds
             tries = config.natural_max_tries if kind == NATURAL or kind in KEYPOINT_KINDS else config.max_tries
