@@ -19,7 +19,8 @@ the truth. Reported per remedy, relative to the baseline (flips only) measured i
 
 Remedies (REMEDIES below): the paper's flips (baseline); the action kinds of `carf label --kinds`;
 object_offset; the object-aware state (`carf score --object-state`); both (carf's default where the
-mapping names the objects, issue 27); all of them; all five kinds without the object state (all_kinds);
+mapping names the objects, issue 27); object_offset with smaller shifts (SHIFTS: `carf label --object-shift`),
+alone and with the object state; all of them; all five kinds without the object state (all_kinds);
 the camera encoder (`carf score --camera front`) alone and with all the others. Every remedy names its
 kinds and object state explicitly, so the defaults of `carf label` / `carf score` do not enter.
 
@@ -86,9 +87,16 @@ REMEDIES = {
     "object_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True, None),
     "all": (ACTIONS + (SK.OBJECT_OFFSET,), True, None),
     "all_kinds": (ACTIONS + (SK.OBJECT_OFFSET,), False, None),
+    "wide_offset": ((SK.FLIP, SK.OBJECT_OFFSET), False, None),
+    "wide_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True, None),
+    "near_offset+state": ((SK.FLIP, SK.OBJECT_OFFSET), True, None),
     "camera": ((SK.FLIP,), False, CAMERA),
     "all+camera": (ACTIONS + (SK.OBJECT_OFFSET,), True, CAMERA),
 }
+
+# remedy -> object_offset's shift (carf label --object-shift), where it is not LabelConfig's default (1-3 spreads):
+# smaller shifts, for misses of a few cm (the sample's offset mode, issue 27 item 5), measured by the same rule.
+SHIFTS = {"wide_offset": (0.25, 3.0), "wide_offset+state": (0.25, 3.0), "near_offset+state": (0.25, 1.0)}
 
 
 def _folder(task: str) -> str:
@@ -125,7 +133,7 @@ def run(base: Path, work: Path, task: str, remedy: str, seed: int, blind_spot: b
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # kinds and object state given explicitly (not the defaults); objects: those the mapping names
-        label_dataset(ds, LabelConfig(kinds=kinds))
+        label_dataset(ds, LabelConfig(kinds=kinds, object_shift=SHIFTS.get(remedy, LabelConfig.object_shift)))
     ds = Dataset.open(path)
     r = score_dataset(ds, ScoreConfig(scorer=replace(ScorerConfig(), seed=seed), object_state=object_state,
                                       camera=cam, blind_spot=blind_spot))

@@ -34,6 +34,8 @@ _HELP = {
              "; --kinds " + ",".join(PAPER_KINDS) + " is the paper's setup. See docs/method.md §1 and §2.7.",
     "objects": "Comma-separated state index of each object's x (x, y, z follow), e.g. 4 or 4,11,18: for the "
                "object_offset kind and `carf score --object-state`.",
+    "object_shift": "object_offset's shift, MIN,MAX in units of the object's horizontal spread over the successful "
+                    "steps (a random direction, uniform in [MIN, MAX]).",
 }
 
 
@@ -58,6 +60,7 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option(help=_HELP["seed"])] = d.seed,
         kinds: Annotated[str, typer.Option(help=_HELP["kinds"], show_default=False)] = ",".join(d.kinds or ()),
         objects: Annotated[str, typer.Option(help=_HELP["objects"])] = ",".join(map(str, d.objects)),
+        object_shift: Annotated[str, typer.Option(help=_HELP["object_shift"])] = ",".join(map(str, d.object_shift)),
         force: Annotated[bool, typer.Option("--force", help="Relabel even if the labels are current.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout.")] = False,
     ) -> None:
@@ -78,12 +81,15 @@ def register(app: typer.Typer) -> None:
             try:
                 kind_names = parse_kinds(kinds) if kinds.strip() else None  # None: the default of the objects
                 object_idx = tuple(int(x) for x in objects.split(",") if x.strip())
+                shift = tuple(float(x) for x in object_shift.split(","))
+                if len(shift) != 2:
+                    raise ValueError(f"--object-shift takes MIN,MAX (got {object_shift!r})")
             except ValueError as e:
-                raise CarfError(f"--kinds / --objects: {e}", hint="see `carf label --help`") from None
+                raise CarfError(f"--kinds / --objects / --object-shift: {e}", hint="see `carf label --help`") from None
             config = LabelConfig(beta=beta, t0=t0, close_threshold=close_threshold, open_threshold=open_threshold,
                                  min_dwell=min_dwell, rescale=rescale, min_swing=min_swing, variants=variants,
                                  perturbations=perturbations, width=width, seed=seed, kinds=kind_names,
-                                 objects=object_idx)
+                                 objects=object_idx, object_shift=shift)
             dataset = Dataset.open(ds)
             with common.progress_bar(transient=True) as bar, warnings.catch_warnings():
                 # The K = 1 warning is printed below from the summary, in one line.

@@ -223,3 +223,21 @@ def test_default_kinds_follow_the_objects_and_the_paper_setup_is_one_flag_away(t
         ids = Dataset.open(path).read(S.SYNTHETIC)[S.VARIANT_ID].unique().to_list()
         assert {v.rsplit("#", 1)[1].rstrip("0123456789") for v in ids} == {
             FLIP_NAME if k == "flip" else k for k in want}
+
+
+def test_object_shift_is_recorded_and_refused_when_malformed(tmp_path):
+    """--object-shift MIN,MAX reaches the stage (recorded, and a new value relabels); a malformed or
+    non-positive range is one line naming the flag, and nothing is relabelled."""
+    path = tmp_path / "ds"
+    make_dataset(path, n_success=3, n_failed=1, num_steps=80, changes=(40,))
+    assert carf("label", path, "--variants", 1, "--objects", 3).exit_code == 0
+    before = Dataset.open(path).stage("label")
+    assert before["config"]["object_shift"] == list(LabelConfig.object_shift)
+    res = carf("label", path, "--variants", 1, "--objects", 3, "--object-shift", "0.25,0.5")
+    assert res.exit_code == 0, res.output
+    after = Dataset.open(path).stage("label")
+    assert after["config"]["object_shift"] == [0.25, 0.5] and after["fingerprint"] != before["fingerprint"]
+    for bad in ("0.5", "0,1", "2,1", "a,b"):
+        res = carf("label", path, "--variants", 1, "--objects", 3, "--object-shift", bad)
+        assert res.exit_code == 2 and "--object-shift" in res.stderr and "Traceback" not in res.output, bad
+    assert Dataset.open(path).stage("label")["fingerprint"] == after["fingerprint"]

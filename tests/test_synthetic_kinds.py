@@ -28,11 +28,11 @@ def arrays(lengths, seed=0):
     return action, state, P.progress_labels(sub, off, t0=10), off
 
 
-def make(kind, lengths, variants=2, width=8, seed=0):
+def make(kind, lengths, variants=2, width=8, seed=0, **kw):
     action, state, prog, off = arrays(lengths)
     keys = np.array([SY.episode_key(f"ep{i}") for i in range(len(lengths))], np.uint64)
     out = SK.make_kind(kind, action, prog, off, keys, action_index=-1, variants=variants, width=width, seed=seed,
-                       state=state, objects=(OBJ,))
+                       state=state, objects=(OBJ,), **kw)
     return out, (action, state, prog, off)
 
 
@@ -127,6 +127,22 @@ def test_object_offset_moves_one_object_horizontally_from_the_onset_to_the_end()
         assert np.allclose(dd, dd[0], atol=1e-5)  # one shift per variant
         assert SK.OBJECT_MIN * spread - 1e-4 <= np.hypot(*dd[0, 2:4]) <= SK.OBJECT_MAX * spread + 1e-4
     _progress_reset(out, prog, 3)
+
+
+def test_object_shift_sets_the_range_of_the_objects_move():
+    """`carf label --object-shift MIN,MAX`: every variant's shift lies in [MIN, MAX] spreads, and a smaller
+    range moves the objects less than the default one, from the same draws."""
+    out, (_, state, _, _) = make(SK.OBJECT_OFFSET, [60, 70, 50], variants=8, object_shift=(0.25, 0.5))
+    default, _ = make(SK.OBJECT_OFFSET, [60, 70, 50], variants=8)
+    spread = np.sqrt(state[:, OBJ:OBJ + 2].var(0).mean())
+
+    def shift(o):
+        d = o.state - state[o.row[o.perturbed]]
+        return np.hypot(d[:, 2], d[:, 3]) / spread
+
+    near, far = shift(out), shift(default)
+    assert near.min() >= 0.25 - 1e-4 and near.max() <= 0.5 + 1e-4
+    assert far.min() >= SK.OBJECT_MIN - 1e-4 and near.max() < far.min()
 
 
 def test_kinds_are_reproducible_and_differ_by_seed():

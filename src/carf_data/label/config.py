@@ -46,6 +46,8 @@ class LabelConfig:
     # State index of each object's position x (x, y, z follow): for the object_offset kind and the
     # scorer's object-aware state (`carf score --object-state`). Empty: the state names no object.
     objects: tuple[int, ...] = ()
+    # object_offset's |shift|, MIN and MAX in units of the object's horizontal spread over the successful steps.
+    object_shift: tuple[float, float] = (SK.OBJECT_MIN, SK.OBJECT_MAX)
 
     def resolved(self) -> LabelConfig:
         """This config with ``kinds`` filled in (default_kinds of ``objects`` when None)."""
@@ -80,5 +82,8 @@ class LabelConfig:
         if any(k in SK.NEEDS_OBJECTS for k in kinds) and not self.objects:
             raise bad("kinds", "object_offset needs the objects' positions: name their state fields in the mapping "
                       "([fields] objects) or give each one's state index (--objects 4)")
+        lo, hi = self.object_shift
+        if not 0.0 < lo <= hi:
+            raise bad("object-shift", f"must be MIN,MAX with 0 < MIN <= MAX (got {lo},{hi})")
         if any(i < 0 for i in self.objects):
             raise bad("objects", f"are state indices and must be >= 0 (got {list(self.objects)})")

@@ -89,7 +89,10 @@ def _gripper_convention(ds: Dataset) -> dict[str, Any]:
 
 
 def _fingerprint(ds: Dataset, config: LabelConfig, gripper: dict[str, Any]) -> str:
-    return fingerprint({"config": asdict(config), "gripper": gripper,
+    cfg = asdict(config)
+    if config.object_shift == LabelConfig.object_shift:  # the default: fingerprints from before the knob stand
+        del cfg["object_shift"]
+    return fingerprint({"config": cfg, "gripper": gripper,
                         "inputs": {t: ds.parts(t) for t in (S.EPISODES, S.STEPS)}})
 
 
@@ -307,7 +310,7 @@ def _synthetic_table(ds: Dataset, config: LabelConfig, gripper_cfg: dict[str, An
         else:
             out = SK.make_kind(kind, action, prog[sel], sub_offsets, keys, action_index=index,
                                variants=config.variants, width=config.width, seed=config.seed, state=state,
-                               objects=config.objects)
+                               objects=config.objects, object_shift=config.object_shift)
             grip, out_state, name = g[sel][out.row], out.state, SK.variant_name(kind)
         tables.append(_variant_table(eids, config.variants, name, out, grip, out_state))
         rows += len(out.step)

@@ -91,12 +91,14 @@ def _unit(u: np.ndarray, k: int) -> np.ndarray:
 
 def make_kind(kind: str, action: np.ndarray, progress: np.ndarray, offsets: np.ndarray, keys: np.ndarray, *,
               action_index: int, variants: int, width: int, seed: int = 0, state: np.ndarray | None = None,
-              objects: tuple[int, ...] = ()) -> KindVariants:
+              objects: tuple[int, ...] = (), object_shift: tuple[float, float] = (OBJECT_MIN, OBJECT_MAX)
+              ) -> KindVariants:
     """``variants`` copies per successful episode of one kind (see the module docstring).
 
     action (N, D), progress (N,) (and state (N, S) for object_offset) over the concatenated episodes
     ``offsets`` (E + 1); ``keys`` (E,) from ``synthetic.episode_key``; ``objects``: the state index of
-    each object's x (x, y at index, index + 1)."""
+    each object's x (x, y at index, index + 1); ``object_shift``: object_offset's (MIN, MAX) |shift| in units of
+    the object's horizontal spread."""
     if kind not in KINDS or kind == FLIP:
         raise ValueError(f"unknown kind {kind!r} (kinds here: {', '.join(KINDS[1:])})")
     if variants < 1 or width < 1:
@@ -139,7 +141,8 @@ def make_kind(kind: str, action: np.ndarray, progress: np.ndarray, offsets: np.n
         state = np.asarray(state, np.float32)
         which = np.asarray(objects, np.int64)[np.minimum((u[:, 0] * len(objects)).astype(np.int64), len(objects) - 1)]
         spread = {i: float(np.sqrt(state[:, i:i + 2].var(0).mean())) for i in set(objects)}
-        mag = (OBJECT_MIN + u[:, 1] * (OBJECT_MAX - OBJECT_MIN)) * np.array([spread[int(i)] for i in which])
+        lo, hi = object_shift
+        mag = (lo + u[:, 1] * (hi - lo)) * np.array([spread[int(i)] for i in which])
         ang = 2 * np.pi * u[:, 2]
         perturbed = step >= s
         rows = np.flatnonzero(perturbed)
