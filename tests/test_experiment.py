@@ -705,6 +705,38 @@ def test_a_task_with_images_is_a_camera_cell_and_a_file_without_them_keeps_its_f
             exp_config.load(write(tmp_path, TINY.replace('settings = ["stop"]', f'settings = ["stop"]\n{bad}')))
 
 
+def test_a_task_names_the_cameras_it_records(tmp_path, monkeypatch):
+    """``cameras = [...]`` with images (issue 29 item 4: the wrist camera beside the front one): checked, part
+    of the recordings' fingerprint only when given, and the recorder's RecordConfig carries it."""
+    from carf_train.experiment import prepare
+    from carf_train.experiment.plan import Cell
+    from carf_train.sim import recorder
+
+    def load(dirname, extra):
+        (tmp_path / dirname).mkdir(exist_ok=True)
+        return exp_config.load(write(tmp_path / dirname, TINY.replace(
+            'settings = ["stop"]', f'settings = ["stop"]\nimages = true\nimage_size = 16{extra}')))
+
+    front, both = load("front", ""), load("both", '\ncameras = ["front", "wrist"]')
+    assert front.tasks[0].cameras == () and both.tasks[0].cameras == ("front", "wrist")
+    assert Cell(front, front.tasks[0], "stop").data_fingerprint() != Cell(both, both.tasks[0], "stop").data_fingerprint()
+    for bad, needle in (('cameras = ["front"]', "cameras needs images = true"),
+                        ('images = true\ncameras = ["front", "front"]', "must be distinct camera names")):
+        with pytest.raises(CarfError, match=re.escape(needle)):
+            exp_config.load(write(tmp_path, TINY.replace('settings = ["stop"]', f'settings = ["stop"]\n{bad}')))
+    seen = {}
+
+    def fake_record(task, n, n_failed, out, cfg, n_natural=0):  # the recorder's own test is tests/test_sim.py
+        seen["cameras"] = cfg.cameras
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(recorder, "record", fake_record)
+    for exp, want in ((both, ("front", "wrist")), (front, recorder.RecordConfig.cameras)):
+        with pytest.raises(RuntimeError, match="stop here"):
+            prepare.record_cell(Cell(exp, exp.tasks[0], "stop"))
+        assert seen["cameras"] == want
+
+
 @pytest.mark.slow
 def test_a_camera_experiment_records_the_camera_trains_on_it_and_evaluates_from_rendered_frames(tmp_path):
     """issue 29 item 4's machinery: images recorded at the task's size, a camera policy per method, `carf eval`

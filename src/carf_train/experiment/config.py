@@ -32,6 +32,8 @@ translation_range = [0.005, 0.01]   # optional: the translation kind's magnitude
                                     # carf sim record's --translation-range); part of the recordings' fingerprint
 images = true                       # optional: record the task's camera ("front", at image_size px) for a
 image_size = 64                     # camera policy: train = { cameras = ["front"] } (default: no images)
+cameras = ["front", "wrist"]        # optional, with images: the cameras recorded (default: carf sim record's,
+                                    # "front"); part of the recordings' fingerprint only when given
 
 [train.attract_only]                # optional: one method's own options (here in every task)
 batch_size = 130
@@ -101,6 +103,7 @@ class TaskSpec:
     failures: tuple[str, ...] = ()  # the injected failure kinds to record (empty: the task's defaults, in turn)
     images: bool = False  # record the task's camera ("front") for a camera policy (train = { cameras = [...] })
     image_size: int | None = None  # the recorded frames' size (px); None: carf sim record's default
+    cameras: tuple[str, ...] = ()  # the cameras recorded (with images); empty: carf sim record's default
     # the keypoint translation's magnitude (m), min and max (issue 28 item 2: a sweep down to near misses);
     # None: carf sim record's default (FailureConfig.translation_min / translation_max)
     translation_range: tuple[float, float] | None = None
@@ -164,7 +167,8 @@ _EXPERIMENT_KEYS = {"name": str, "results": str, "methods": list, "seeds": list,
 _REQUIRED = ("name", "methods", "seeds", "scenes", "eval_seed", "steps")
 _TASK_KEYS = {"name": str, "successes": int, "injected": int, "natural": int, "settings": list, "calibrate": list,
               "natural_sigma": float, "label_args": list, "score_args": list, "steps": int, "train": object,
-              "failures": list, "images": bool, "image_size": int, "translation_range": list}
+              "failures": list, "images": bool, "image_size": int, "translation_range": list,
+              "cameras": list}
 _TRAIN_KEYS = {f.name for f in fields(TrainConfig)} - {"method", "seed", "steps", "epochs", "extra"}
 
 
@@ -306,6 +310,11 @@ def load(path: str | Path) -> ExperimentConfig:
             raise _err(path, f"{where}: successes must be >= 1 and injected, natural, calibrate >= 0")
         if v.get("image_size") is not None and not v.get("images", False):
             raise _err(path, f"{where} image_size needs images = true", "record the camera with images = true")
+        cams = v.get("cameras", [])
+        if cams and not v.get("images", False):
+            raise _err(path, f"{where} cameras needs images = true", "record the cameras with images = true")
+        if not all(isinstance(c, str) and c for c in cams) or len(set(cams)) != len(cams):
+            raise _err(path, f"{where} cameras = {cams!r} must be distinct camera names", 'e.g. cameras = ["front", "wrist"]')
         if not 8 <= v.get("image_size", 8) <= 512:
             raise _err(path, f"{where} image_size = {v['image_size']} must be 8..512 px")
         if v.get("steps", 1) < 1:
@@ -325,7 +334,7 @@ def load(path: str | Path) -> ExperimentConfig:
                               score_args=tuple(str(a) for a in v.get("score_args", ())), steps=v.get("steps"),
                               train=_train_table(path, f"{where} train", v.get("train", {}), train),
                               failures=_failure_kinds(path, where, v), images=v.get("images", False),
-                              image_size=v.get("image_size"),
+                              image_size=v.get("image_size"), cameras=tuple(cams),
                               translation_range=None if tr is None else (float(tr[0]), float(tr[1]))))
     names = [(t.name) for t in tasks]
     if len(set(names)) != len(names):

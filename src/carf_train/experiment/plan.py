@@ -160,7 +160,7 @@ class Cell:
         t = asdict(self.task)
         for key in ("calibrate", "successes", "steps", "train"):  # steps, train: the runs', not the data's
             t.pop(key)
-        for key in ("label_args", "score_args", "failures", "images"):  # only when given: files without them keep their records
+        for key in ("label_args", "score_args", "failures", "images", "cameras"):  # only when given: files without them keep their records
             if not t[key]:
                 t.pop(key)
         for key in ("image_size", "translation_range"):  # only when given, as above

@@ -67,7 +67,8 @@ def record_cell(cell: Cell) -> Path:
     if t.translation_range is not None:
         failure = replace(failure, translation_min=t.translation_range[0], translation_max=t.translation_range[1])
     cfg = replace(RecordConfig(), seed=cell.exp.record_seed, images=t.images,
-                  image_size=t.image_size or RecordConfig.image_size, natural_grasp_sigma=t.natural_sigma,
+                  image_size=t.image_size or RecordConfig.image_size, cameras=t.cameras or RecordConfig.cameras,
+                  natural_grasp_sigma=t.natural_sigma,
                   failure_kinds=t.failures, failure=failure)
     summary = record(t.name, cell.recorded_successes, t.injected, rec, cfg, n_natural=t.natural)
     marker.write_text(json.dumps({"fingerprint": fp, "successes": cell.recorded_successes, "tried": summary.tried, "expert_misses": summary.expert_misses,
