@@ -18,9 +18,9 @@ the truth. Reported per remedy, relative to the baseline (flips only) measured i
 - scorer training time (seconds, on this machine, in this run).
 
 Remedies (REMEDIES below): the paper's flips (baseline); the action kinds of `carf label --kinds`;
-object_offset; the object-aware state (`carf score --object-state`); both (carf's default where the
-mapping names the objects, issue 27); object_offset with smaller shifts (SHIFTS: `carf label --object-shift`),
-alone and with the object state; all of them; all five kinds without the object state (all_kinds);
+object_offset (shifts of 1-3 spreads); the object-aware state (`carf score --object-state`); both; object_offset
+with smaller shifts too (SHIFTS, `carf label --object-shift`: wide_offset, 0.25-3, alone and with the object state,
+carf's default where the mapping names the objects, issue 27; near_offset+state, 0.25-1); all of them; all five kinds without the object state (all_kinds);
 the camera encoder (`carf score --camera front`) alone and with all the others. Every remedy names its
 kinds and object state explicitly, so the defaults of `carf label` / `carf score` do not enter.
 
@@ -94,8 +94,9 @@ REMEDIES = {
     "all+camera": (ACTIONS + (SK.OBJECT_OFFSET,), True, CAMERA),
 }
 
-# remedy -> object_offset's shift (carf label --object-shift), where it is not LabelConfig's default (1-3 spreads):
-# smaller shifts, for misses of a few cm (the sample's offset mode, issue 27 item 5), measured by the same rule.
+# remedy -> object_offset's shift (carf label --object-shift), in spreads; every other remedy keeps the 1-3 it was
+# measured with (LEGACY_OBJECT_SHIFT), so that no default enters. wide_offset+state is carf's default since issue 27
+# item 5 (0.25-3: smaller shifts too, for misses of a few cm); near_offset+state the smaller shifts alone.
 SHIFTS = {"wide_offset": (0.25, 3.0), "wide_offset+state": (0.25, 3.0), "near_offset+state": (0.25, 1.0)}
 
 
@@ -133,7 +134,7 @@ def run(base: Path, work: Path, task: str, remedy: str, seed: int, blind_spot: b
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # kinds and object state given explicitly (not the defaults); objects: those the mapping names
-        label_dataset(ds, LabelConfig(kinds=kinds, object_shift=SHIFTS.get(remedy, LabelConfig.object_shift)))
+        label_dataset(ds, LabelConfig(kinds=kinds, object_shift=SHIFTS.get(remedy, SK.LEGACY_OBJECT_SHIFT)))
     ds = Dataset.open(path)
     r = score_dataset(ds, ScoreConfig(scorer=replace(ScorerConfig(), seed=seed), object_state=object_state,
                                       camera=cam, blind_spot=blind_spot))

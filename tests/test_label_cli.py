@@ -241,3 +241,26 @@ def test_object_shift_is_recorded_and_refused_when_malformed(tmp_path):
         res = carf("label", path, "--variants", 1, "--objects", 3, "--object-shift", bad)
         assert res.exit_code == 2 and "--object-shift" in res.stderr and "Traceback" not in res.output, bad
     assert Dataset.open(path).stage("label")["fingerprint"] == after["fingerprint"]
+
+
+def test_the_shift_enters_the_fingerprint_only_where_it_changes_the_labels(tmp_path):
+    """object_shift is part of the label fingerprint with object_offset at any value but the one it had before
+    it was a knob (those labels stay current); with flips only it changes nothing and is left out."""
+    from dataclasses import asdict
+
+    from carf_data.core.store import fingerprint
+    from carf_data.label import synthetic_kinds as SK
+    from carf_data.label.stage import _fingerprint
+
+    ds = make_dataset(tmp_path / "ds", n_success=2, n_failed=1, num_steps=60, changes=(30,))
+
+    def fp(**kw):
+        return _fingerprint(ds, LabelConfig(objects=(3,), **kw).resolved(), {})
+
+    assert fp(kinds=("flip",)) == fp(kinds=("flip",), object_shift=(0.5, 1.0))
+    assert len({fp(), fp(object_shift=SK.LEGACY_OBJECT_SHIFT), fp(object_shift=(0.5, 1.0))}) == 3
+    # at the old value, the fingerprint is the one computed before the knob existed (no object_shift key)
+    cfg = asdict(LabelConfig(objects=(3,)).resolved())
+    del cfg["object_shift"]
+    assert fp(object_shift=SK.LEGACY_OBJECT_SHIFT) == fingerprint(
+        {"config": cfg, "gripper": {}, "inputs": {t: ds.parts(t) for t in (S.EPISODES, S.STEPS)}})

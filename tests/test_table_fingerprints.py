@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from carf_data.label import synthetic_kinds as SK
+from carf_data.label.config import LabelConfig
 from carf_train.experiment import config, plan, prepare, provenance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,12 +36,17 @@ def test_every_cell_run_and_variant_fingerprint_is_mains():
 
 
 def test_the_paper_setup_is_pinned_where_a_task_or_method_gives_none():
-    assert prepare.paper_setup([], []) == (["--kinds", "flip"], ["--no-object-state"])
+    """The paper's flips without object state, and object_offset's shift as the table's carf_pipeline records
+    were made with it (1-3 spreads, not carf label's default now), unless the options say otherwise."""
+    assert SK.LEGACY_OBJECT_SHIFT != LabelConfig.object_shift
+    shift = ["--object-shift", "1.0,3.0"]
+    assert prepare.paper_setup([], []) == (["--kinds", "flip", *shift], ["--no-object-state"])
+    assert prepare.paper_setup(["--object-shift", "0.5,1"], [])[0] == ["--object-shift", "0.5,1", "--kinds", "flip"]
     exp = _exp()
     for cell in plan.cells(exp):
         assert cell.task.label_args == () and cell.task.score_args == ()  # so the pin is what keeps them faithful
-        label, score = prepare.paper_setup(*cell.dataset_args("carf_pipeline"))  # its own options, untouched
-        assert (label, score) == (["--kinds", "flip,object_offset"], ["--object-state"])
+        label, score = prepare.paper_setup(*cell.dataset_args("carf_pipeline"))  # its own kinds and state
+        assert (label, score) == (["--kinds", "flip,object_offset", *shift], ["--object-state"])
 
 
 @pytest.mark.slow
@@ -55,6 +62,8 @@ def test_a_faithful_cells_dataset_is_labelled_and_scored_as_on_main(tmp_path):
     prepare.build_dataset(cell, files, cell.dataset, cell.data_dir / "logs")
     want = MAIN["sample_dataset"][cell.key]
     got = json.loads(json.dumps(provenance.stage_configs(cell.dataset), default=str))
+    # object_shift is recorded since it became a knob; with flips only it changes nothing (nor the fingerprint)
+    assert got["label"].pop("object_shift") == list(SK.LEGACY_OBJECT_SHIFT)
     assert got["label"] == want["stage_configs"]["label"] and got["label"]["kinds"] == ["flip"]
     assert got["score"] == want["stage_configs"]["score"] and got["score"]["object_state"] is False
     manifest = json.loads((cell.dataset / "carf.json").read_text())

@@ -90,7 +90,9 @@ def _gripper_convention(ds: Dataset) -> dict[str, Any]:
 
 def _fingerprint(ds: Dataset, config: LabelConfig, gripper: dict[str, Any]) -> str:
     cfg = asdict(config)
-    if config.object_shift == LabelConfig.object_shift:  # the default: fingerprints from before the knob stand
+    # Left out where it changes nothing (no object_offset) and at the value it had before it was a knob, so
+    # that those labels stay current; a dataset labelled at the old default is relabelled at the new one.
+    if SK.OBJECT_OFFSET not in (config.kinds or ()) or tuple(config.object_shift) == SK.LEGACY_OBJECT_SHIFT:
         del cfg["object_shift"]
     return fingerprint({"config": cfg, "gripper": gripper,
                         "inputs": {t: ds.parts(t) for t in (S.EPISODES, S.STEPS)}})

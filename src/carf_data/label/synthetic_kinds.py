@@ -52,7 +52,11 @@ NEEDS_OBJECTS = (OBJECT_OFFSET,)
 
 OFFSET_SCALE = 3.0  # action_offset: |delta| in units of the actions' per-dimension sigma
 SHIFT_MIN, SHIFT_MAX = 16, 48  # time_shift: |dt| in steps (one to three chunks of H = 16)
-OBJECT_MIN, OBJECT_MAX = 1.0, 3.0  # object_offset: |shift| in units of the object's horizontal spread
+# object_offset: |shift| in units of the object's horizontal spread. 0.25-3 (issue 27, docs/method.md §2.7): by the
+# rule of issue 16 over four tasks, as the 1-3 before it (LEGACY_OBJECT_SHIFT), and it also covers misses smaller
+# than the spread (a grasp a few cm off, the bundled sample's offset mode).
+OBJECT_MIN, OBJECT_MAX = 0.25, 3.0
+LEGACY_OBJECT_SHIFT = (1.0, 3.0)  # the shift before it was a knob: fingerprints made with it leave it out
 MIN_CHANGE = 1.0  # an action step counts as perturbed if some dimension moved by more than this many sigma
 
 

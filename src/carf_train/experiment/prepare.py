@@ -99,13 +99,18 @@ def paper_setup(label_args: tuple[str, ...] | list[str], score_args: tuple[str, 
     """The options with the paper's scorer setup pinned where they leave it to carf's defaults: `carf label` /
     `carf score` default to object-aware kinds and state when the mapping names objects (docs/method.md §2.7),
     and the experiment's methods keep the paper's flips without object state unless their task or method says
-    otherwise (`carf_pipeline`'s label_args / score_args). Pinned here, not in the experiment file, so that
-    no fingerprint changes."""
+    otherwise (`carf_pipeline`'s label_args / score_args). object_offset's shift likewise stays the one the
+    table's `carf_pipeline` records were made with (LEGACY_OBJECT_SHIFT, 1-3 spreads; carf label's default
+    is now 0.25-3) unless the options give one. Pinned here, not in the experiment file, so that no
+    fingerprint changes."""
     from carf_data.label.config import PAPER_KINDS
+    from carf_data.label.synthetic_kinds import LEGACY_OBJECT_SHIFT
 
     label, score = list(label_args), list(score_args)
     if not any(a == "--kinds" or a.startswith("--kinds=") for a in label):
         label += ["--kinds", ",".join(PAPER_KINDS)]
+    if not any(a == "--object-shift" or a.startswith("--object-shift=") for a in label):
+        label += ["--object-shift", ",".join(map(str, LEGACY_OBJECT_SHIFT))]
     if not any(a in ("--object-state", "--no-object-state") for a in score):
         score += ["--no-object-state"]
     return label, score
