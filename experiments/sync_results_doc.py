@@ -7,7 +7,7 @@ A region of docs/results.md between
     <!-- end of copy -->
 
 is replaced by that section of that file (its heading line left out, up to the next heading of the same
-level or higher). ``--check`` exits non-zero, naming the region, where the page differs from the reports.
+level or higher; its relative image paths made relative to docs/). ``--check`` exits non-zero, naming the region, where the page differs from the reports.
 
     python experiments/sync_results_doc.py [--check]
 """
@@ -15,6 +15,7 @@ level or higher). ``--check`` exits non-zero, naming the region, where the page 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 from pathlib import Path
@@ -42,11 +43,27 @@ def section(text: str, head: str) -> str:
     return "\n".join(out).strip("\n") + "\n"
 
 
-def sync(doc: str) -> tuple[str, list[str]]:
+IMAGE = re.compile(r"(!\[[^\]]*\]\()([^)\s]+)(\))")
+
+
+def relink(text: str, report: str, doc: Path) -> str:
+    """The report's relative image paths made relative to the page the section is copied into."""
+    def repl(m: re.Match) -> str:
+        path = m.group(2)
+        if re.match(r"[a-z]+:|/|#", path):  # a URL, an absolute path or an anchor: as it is
+            return m.group(0)
+        target = (ROOT / report).parent / path
+        return m.group(1) + os.path.relpath(target, doc.parent).replace(os.sep, "/") + m.group(3)
+
+    return IMAGE.sub(repl, text)
+
+
+def sync(doc: str, path: Path = DOC) -> tuple[str, list[str]]:
     changed: list[str] = []
 
     def repl(m: re.Match) -> str:
-        body = "\n" + section((ROOT / m.group("file")).read_text(), m.group("head")) + "\n"
+        body = "\n" + relink(section((ROOT / m.group("file")).read_text(), m.group("head")), m.group("file"),
+                             path) + "\n"
         if body != m.group("body"):
             changed.append(f"{m.group('file')}: {m.group('head')}")
         return m.group(1) + body + m.group(5)

@@ -27,3 +27,17 @@ def test_a_region_behind_its_report_is_named(tmp_path, monkeypatch):
     assert changed == ["r.md: ## A"]
     assert new == "x\n<!-- copied from r.md: ## A -->\n\nnew line\n\n<!-- end of copy -->\ny\n"
     assert srd.sync(new)[1] == []
+
+
+def test_a_copied_sections_images_are_linked_from_the_page(tmp_path, monkeypatch):
+    """A report's relative image path points from docs/results.md to the report's folder; URLs stay."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import sync_results_doc as srd
+
+    (tmp_path / "experiments" / "results" / "x").mkdir(parents=True)
+    (tmp_path / "experiments" / "results" / "x" / "x.md").write_text(
+        "## A\n\n![m](x-margin.png) and ![u](https://e.org/a.png)\n")
+    monkeypatch.setattr(srd, "ROOT", tmp_path)
+    doc = "<!-- copied from experiments/results/x/x.md: ## A -->\n<!-- end of copy -->\n"
+    new, _ = srd.sync(doc, tmp_path / "docs" / "results.md")
+    assert "![m](../experiments/results/x/x-margin.png)" in new and "![u](https://e.org/a.png)" in new
