@@ -32,7 +32,9 @@ camera, 4.2x without (the files compared byte for byte, before label_source). Af
 
     camera no : export 26.09 s (3789 episodes, 168000 frames, 6,439 frames/s), floor 3.47 s, export/floor 7.5x, pyarrow writing the export's tables 5.65 s, export/write 4.6x; old 667.11 s, old/export 25.6x (the same export); load 13.6 -> 18.5 (1-min), 13.3 -> 16.2 (5-min)
 
-The camera was not re-measured then.
+With the camera, 2026-12-25, ``--data DIR --camera yes --repeats 1`` on an 800-episode dataset, a quiet machine:
+
+    camera yes: export 15.53 s (3789 episodes, 168000 frames, 10,816 frames/s), floor 0.37 s, export/floor 41.6x, pyarrow writing the export's tables 0.25 s, export/write 63.4x; old 92.02 s, old/export 5.9x (the same export); load 0.5 -> 0.9 (1-min), 0.9 -> 0.9 (5-min)
 """
 
 from __future__ import annotations
@@ -115,6 +117,7 @@ def write_floor(out: Path, tmp: Path) -> float:
 
 
 LABEL_SOURCE = "carf.label_source"  # added to the export after the old exporter (a238e81): left out of the check
+PLACEMENT = ("data/chunk_index", "data/file_index")  # meta/episodes' columns naming the data file of an episode
 
 
 def _without_label_source(obj):
@@ -142,8 +145,13 @@ def same_export(new: Path, old: Path) -> str | None:
     numbers (floats exactly) and each Parquet file the same table (values, types, metadata), leaving out what the
     old exporter did not write: the ``carf.label_source`` column with its feature and stats, the output marker
     ``.carf-output.json``, and ``meta/carf.json`` (the source folder, the label-source codes). Whether a Parquet
-    file's pages fall in the same places is not compared (the export writes each data file from whole columns)."""
+    file's pages fall in the same places is not compared (the export writes each data file from whole columns).
+    Nor is where a data file ends: the ``carf.label_source`` column counts towards the 100 MB a data file may hold,
+    so with the camera an episode can fall in the next file. The data files are compared as one table, in order,
+    and meta/episodes without the columns that place an episode in a file (PLACEMENT)."""
     import json
+
+    import pyarrow as pa
 
     skip = {".carf-output.json", "carf.json"}
     fn = {p.relative_to(new) for p in new.rglob("*") if p.is_file() and p.name not in skip}
@@ -151,13 +159,21 @@ def same_export(new: Path, old: Path) -> str | None:
     if fn != fo:
         return f"files {sorted(map(str, fn ^ fo))}"
     drop = LABEL_SOURCE not in (old / "meta/info.json").read_text()
-    for rel in sorted(fn):
+    data = sorted(r for r in fn if r.parts[0] == "data" and r.suffix == ".parquet")
+    parts_new = [_table(new / r, drop) for r in data]
+    parts_old = [_table(old / r, False) for r in data]
+    if not (pa.concat_tables([t for t, _ in parts_new]).equals(pa.concat_tables([t for t, _ in parts_old]))
+            and [m for _, m in parts_new] == [m for _, m in parts_old]):
+        return "the data files (as one table)"
+    for rel in sorted(fn - set(data)):
         if rel.suffix == ".json":
             a = json.loads((new / rel).read_text())
             if (_without_label_source(a) if drop else a) != json.loads((old / rel).read_text()):
                 return str(rel)
         elif rel.suffix == ".parquet":
             (ta, ma), (tb, mb) = _table(new / rel, drop), _table(old / rel, False)
+            if rel.parts[:2] == ("meta", "episodes"):
+                ta, tb = (t.drop_columns([c for c in PLACEMENT if c in t.column_names]) for t in (ta, tb))
             if not (ta.equals(tb) and ma == mb):
                 return str(rel)
         elif (new / rel).read_bytes() != (old / rel).read_bytes():
