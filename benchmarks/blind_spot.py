@@ -19,9 +19,9 @@ the truth. Reported per remedy, relative to the baseline (flips only) measured i
 
 Remedies (REMEDIES below): the paper's flips (baseline); the action kinds of `carf label --kinds`;
 object_offset (shifts of 1-3 spreads); the object-aware state (`carf score --object-state`); both; object_offset
-with smaller shifts too (SHIFTS, `carf label --object-shift`: wide_offset, 0.25-3, alone and with the object state,
-carf's default where the mapping names the objects, issue 27; near_offset+state, 0.25-1); all of them; all five kinds without the object state (all_kinds);
-the camera encoder (`carf score --camera front`) alone and with all the others. Every remedy names its
+with smaller shifts too (SHIFTS, `carf label --object-shift`: wide_offset, 0.25-3, alone and with the object
+state, carf's default where the mapping names the objects, issue 27; near_offset+state, 0.25-1); all of them;
+all five kinds without the object state (all_kinds); the camera encoder (`carf score --camera front`) alone and with all the others. Every remedy names its
 kinds and object state explicitly, so the defaults of `carf label` / `carf score` do not enter.
 
     python benchmarks/blind_spot.py [--work /tmp/blind_spot] [--tasks pick_lift,pick_place,sequence,sample]

@@ -7,7 +7,8 @@ A region of docs/results.md between
     <!-- end of copy -->
 
 is replaced by that section of that file (its heading line left out, up to the next heading of the same
-level or higher; its relative image paths made relative to docs/). ``--check`` exits non-zero, naming the region, where the page differs from the reports.
+level or higher; its relative image paths made relative to docs/). ``--check`` exits non-zero, naming the
+region, where the page differs from the reports.
 
     python experiments/sync_results_doc.py [--check]
 """

@@ -237,7 +237,7 @@ def test_object_shift_is_recorded_and_refused_when_malformed(tmp_path):
     assert res.exit_code == 0, res.output
     after = Dataset.open(path).stage("label")
     assert after["config"]["object_shift"] == [0.25, 0.5] and after["fingerprint"] != before["fingerprint"]
-    for bad in ("0.5", "0,1", "2,1", "a,b"):
+    for bad in ("0.5", "0,1", "2,1", "a,b", "nan,1", "1,inf"):
         res = carf("label", path, "--variants", 1, "--objects", 3, "--object-shift", bad)
         assert res.exit_code == 2 and "--object-shift" in res.stderr and "Traceback" not in res.output, bad
     assert Dataset.open(path).stage("label")["fingerprint"] == after["fingerprint"]

@@ -83,7 +83,7 @@ class LabelConfig:
             raise bad("kinds", "object_offset needs the objects' positions: name their state fields in the mapping "
                       "([fields] objects) or give each one's state index (--objects 4)")
         lo, hi = self.object_shift
-        if not 0.0 < lo <= hi:
+        if not 0.0 < lo <= hi < float("inf"):
             raise bad("object-shift", f"must be MIN,MAX with 0 < MIN <= MAX (got {lo},{hi})")
         if any(i < 0 for i in self.objects):
             raise bad("objects", f"are state indices and must be >= 0 (got {list(self.objects)})")
