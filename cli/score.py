@@ -252,7 +252,7 @@ def _blind_spot_line(summary: dict | None) -> str:
 
 
 def _print_blind_spot(summary: dict | None) -> None:
-    common.console.print(escape(_blind_spot_line(summary)), highlight=False, soft_wrap=True)
+    common.console.print(escape(_blind_spot_line(summary)), highlight=False)
 
 
 def _kappa(v) -> str:
@@ -310,10 +310,10 @@ def _print_audit(path: Path, r, budget: float) -> None:
             _print_position(summ, f"carf audit {path}: pair {name}, classes before / spanning / after the failure_step")
     blind = {name: summ for name, summ in (r.blind_spot or {}).items() if summ is not None}
     if blind and all(summ.get("estimated_blind_spot") is None for summ in blind.values()):
-        out.print(escape(_blind_spot_line(next(iter(blind.values())))), highlight=False, soft_wrap=True)  # why: once
+        out.print(escape(_blind_spot_line(next(iter(blind.values())))), highlight=False)  # why: once
     else:
         for name, summ in blind.items():
-            out.print(f"pair {name}: " + escape(_blind_spot_line(summ)), highlight=False, soft_wrap=True)
+            out.print(f"pair {name}: " + escape(_blind_spot_line(summ)), highlight=False)
     for n in r.notices:
         out.print(f"[yellow]notice:[/] {escape(n)}", highlight=False)
     out.print(f"report: {escape(str(r.report))} with {len(r.plots)} plot(s)", highlight=False)

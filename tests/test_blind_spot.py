@@ -120,7 +120,8 @@ def test_cli_prints_the_estimate_and_audit_reports_it(tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["score", str(ds.path), "--epochs", "1", "--hidden", "32", "--blind-spot-epochs", "1"])
     assert res.exit_code == 0, res.output
-    assert "estimated blind spot" in " ".join(res.output.split()) and "held-out scorers of 1 epochs" in res.output
+    text = " ".join(res.output.split())  # the line wraps at the terminal's width
+    assert "estimated blind spot" in text and "held-out scorers of 1 epochs" in text
     res = runner.invoke(app, ["audit", str(ds.path)])
     assert res.exit_code == 0, res.output
     report = (ds.path / "audit" / "report.md").read_text()
